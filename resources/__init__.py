@@ -1,0 +1,1 @@
+"""Shipped artefacts (body space, weights, joint regressor); see MODEL_CARD.md."""

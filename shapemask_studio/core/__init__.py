@@ -1,0 +1,1 @@
+"""Qt-free core: body space, masks, networks, inference, skeleton, measurements, scans, export."""

@@ -1,0 +1,1 @@
+"""Offline pipeline that builds what ``resources/`` ships (needs the ``train`` extra)."""

@@ -1,0 +1,70 @@
+"""Stage configs: one frozen dataclass per stage, overridden by ``--key=value`` or TOML."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any, get_type_hints
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _coerce(value: str, typ: Any) -> Any:
+    if typ is bool:
+        return value.lower() in ("1", "true", "yes", "on")
+    if typ in (int, float, str):
+        return typ(value)
+    if getattr(typ, "__origin__", None) is tuple or typ is tuple:
+        return tuple(v.strip() for v in value.split(",") if v.strip())
+    return json.loads(value)
+
+
+def parse_overrides(cls, args: list[str], base: Any | None = None):
+    """Build ``cls`` from ``--key=value`` args (and ``--config=file.toml``) over ``base``."""
+    hints = get_type_hints(cls)
+    values = dataclasses.asdict(base) if base is not None else {}
+    for arg in args:
+        if not arg.startswith("--") or "=" not in arg:
+            raise SystemExit(f"expected --key=value, got {arg!r}")
+        key, value = arg[2:].split("=", 1)
+        key = key.replace("-", "_")
+        if key == "config":
+            with open(value, "rb") as fh:
+                values.update(tomllib.load(fh))
+            continue
+        if key not in hints:
+            names = ", ".join(f.name for f in dataclasses.fields(cls))
+            raise SystemExit(f"unknown option --{key} for {cls.__name__}; known: {names}")
+        values[key] = _coerce(value, hints[key])
+    return cls(**values)
+
+
+def git_commit() -> str:
+    """The current commit (with '+dirty' when the tree has changes), or 'unknown'."""
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=REPO, capture_output=True, text=True, check=True,
+        ).stdout.strip()
+        return sha + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def write_run_record(run_dir: Path, stage: str, config: Any) -> None:
+    """Write ``config.json`` (config, stage, commit, python) into a run directory."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    record = {
+        "stage": stage,
+        "config": dataclasses.asdict(config),
+        "commit": git_commit(),
+        "python": sys.version.split()[0],
+    }
+    (run_dir / "config.json").write_text(json.dumps(record, indent=2, default=str))

@@ -1,0 +1,240 @@
+"""Stage ``space``: the base population from anny, the PCA body space, the joint regressor.
+
+``python -m training space [--n_bodies=4308 ...]`` writes
+
+- ``data/space/population.npz``: every base body's coefficients, phenotype and
+  local-change parameters, stature, joints, the split (``train`` / ``realworld``)
+  and the held-out real-world bodies' exact vertices (not their projection);
+- ``resources/body_space.npz`` (keys in ``shapemask_studio.core.body_space``);
+- ``data/space/floor.json``: the PCA floor (projection error of held-out bodies).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from shapemask_studio.core.body_space import MM_PER_UNIT, PART_NAMES, BodySpace, normalize_vertices
+from shapemask_studio.core.skeleton import JOINTS
+from training.config import REPO, write_run_record
+
+# Body-level local changes (not the face, hands or feet), matched on anny's labels.
+BODY_LOCAL_CHANGES = re.compile(
+    r"^(l-|r-)?(torso|hip|stomach|breast|buttocks|upperarm|lowerarm|upperleg|lowerleg|leg-valgus|"
+    r"upperlegs|lowerlegs|neck|pelvis|bulge|measure-)"
+)
+POSE_JITTER_BONES = ("upperarm01.L", "upperarm01.R", "upperleg01.L", "upperleg01.R", "neck01", "spine03")
+
+
+@dataclass(frozen=True)
+class SpaceConfig:
+    n_bodies: int = 4308  # base population size, like the paper's CAESAR set
+    n_realworld: int = 1000  # held out of the PCA and of training: the "real-world" test subset
+    n_components: int = 50  # k of the PCA
+    min_age_years: float = 18.0  # adults only (morphological age)
+    max_age_years: float = 80.0
+    local_change_std: float = 0.3  # std of each body-level local change (anny range [-1, 1])
+    local_change_asym_std: float = 0.05  # left/right difference on top of a shared value
+    pose_jitter_deg: float = 3.0  # std of the rotation at shoulders, hips, neck, spine
+    batch: int = 256
+    seed: int = 0
+    out_dir: str = "data/space"
+    resources_dir: str = "resources"
+
+
+def _part_of_bone(label: str) -> str:
+    if label in ("head", "eye.L", "eye.R"):
+        return "head"
+    side = "l" if label.endswith(".L") else "r"
+    if re.match(r"(shoulder01|upperarm|lowerarm|wrist|finger|metacarpal)", label):
+        return f"arm_{side}"
+    if re.match(r"(upperleg|lowerleg|foot|toe)", label):
+        return f"leg_{side}"
+    return "torso"
+
+
+def vertex_parts(model) -> np.ndarray:
+    """(N,) int8 part index of each vertex: the part of its heaviest skinning bone."""
+    w = model.vertex_bone_weights.detach().cpu().numpy()
+    idx = model.vertex_bone_indices.detach().cpu().numpy()
+    bone = idx[np.arange(len(idx)), w.argmax(axis=1)]
+    bone_part = np.array([PART_NAMES.index(_part_of_bone(b)) for b in model.bone_labels], np.int8)
+    return bone_part[bone]
+
+
+def _random_rotations(n: int, std_deg: float, gen: torch.Generator) -> torch.Tensor:
+    """(n, 4, 4) homogeneous rotations with a small random rotation vector."""
+    rotvec = torch.randn(n, 3, generator=gen, dtype=torch.float64) * math.radians(std_deg)
+    angle = rotvec.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    axis = rotvec / angle
+    k = torch.zeros(n, 3, 3, dtype=torch.float64)
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    k = k - k.transpose(1, 2)
+    a = angle[:, :, None]
+    r = torch.eye(3, dtype=torch.float64) + torch.sin(a) * k + (1 - torch.cos(a)) * (k @ k)
+    out = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+    out[:, :3, :3] = r
+    return out
+
+
+def generate_population(cfg: SpaceConfig):
+    """Sample the base population with anny. Returns a dict of numpy arrays."""
+    import anny
+    from anny.shape_distribution import SimpleShapeDistribution
+
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    model = anny.Anny(local_changes="default", phenotypes="all")
+    age = torch.distributions.Uniform(
+        torch.tensor(cfg.min_age_years, dtype=torch.float64), torch.tensor(cfg.max_age_years, dtype=torch.float64)
+    )
+    dist = SimpleShapeDistribution(model, morphological_age_distribution=age)
+    labels = list(model.local_change_labels)
+    body = [i for i, l in enumerate(labels) if BODY_LOCAL_CHANGES.match(l)]
+    # l-/r- pairs share one value (bodies are near-symmetric) plus a small asymmetry.
+    pair_of = {}
+    for i in body:
+        l = labels[i]
+        if l.startswith("r-") and ("l-" + l[2:]) in labels:
+            pair_of[i] = labels.index("l-" + l[2:])
+    bone_idx = [model.bone_labels.index(b) for b in POSE_JITTER_BONES]
+    joint_bones = [model.bone_labels.index(j.anny_bone) for j in JOINTS]
+
+    verts, joints, phen, local, stature = [], [], [], [], []
+    for start in tqdm(range(0, cfg.n_bodies, cfg.batch), desc="anny bodies"):
+        n = min(cfg.batch, cfg.n_bodies - start)
+        _, ph = dist.sample(n)
+        lc = torch.zeros(n, len(labels), dtype=torch.float64)
+        vals = torch.randn(n, len(body), generator=gen, dtype=torch.float64) * cfg.local_change_std
+        lc[:, body] = vals
+        for r, l in pair_of.items():
+            lc[:, r] = lc[:, l] + torch.randn(n, generator=gen, dtype=torch.float64) * cfg.local_change_asym_std
+        lc = lc.clamp(-1, 1)
+        pose = {model.bone_labels[b]: _random_rotations(n, cfg.pose_jitter_deg, gen) for b in bone_idx}
+        with torch.no_grad():
+            out = model(pose_parameters=pose, phenotype_kwargs=ph, local_changes_kwargs=lc)
+        v = out["vertices"].numpy()
+        j = out["bone_poses"][:, joint_bones, :3, 3].numpy()
+        verts.append(v.astype(np.float32))
+        joints.append(j.astype(np.float32))
+        phen.append(np.stack([ph[k].numpy() for k in model.phenotype_labels], axis=1).astype(np.float32))
+        local.append(lc[:, body].numpy().astype(np.float32))
+        stature.append((v[..., 2].max(1) - v[..., 2].min(1)).astype(np.float32))
+    return {
+        "vertices": np.concatenate(verts),
+        "joints": np.concatenate(joints),
+        "phenotypes": np.concatenate(phen),
+        "phenotype_labels": np.array(model.phenotype_labels),
+        "local_changes": np.concatenate(local),
+        "local_change_labels": np.array([labels[i] for i in body]),
+        "stature_m": np.concatenate(stature),
+        "faces": model.get_triangular_faces().numpy().astype(np.int32),
+        "parts": vertex_parts(model),
+        "anny_version": anny.__version__,
+    }
+
+
+def build_pca(train_vertices: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """PCA of (B, N, 3) normalized bodies -> mean (N,3), basis (k,N,3), sigma (k,)."""
+    b, n, _ = train_vertices.shape
+    mean = train_vertices.mean(axis=0)
+    x = (train_vertices - mean).reshape(b, -1).astype(np.float64)
+    gram = x @ x.T  # (B, B): cheaper than an SVD of (B, 3N)
+    evals, evecs = np.linalg.eigh(gram)
+    order = np.argsort(evals)[::-1][:k]
+    evals, evecs = evals[order], evecs[:, order]
+    basis = (evecs.T @ x) / np.sqrt(np.maximum(evals, 1e-12))[:, None]
+    # Re-orthonormalize against round-off, and fix each direction's sign for reproducibility.
+    q, _ = np.linalg.qr(basis.T)
+    basis = q.T * np.sign(np.sum(q.T * basis, axis=1, keepdims=True))
+    sigma = np.sqrt(evals / (b - 1))
+    return mean.astype(np.float32), basis.reshape(k, n, 3).astype(np.float32), sigma.astype(np.float32)
+
+
+def pca_floor(space: BodySpace, vertices: np.ndarray, ks=(5, 10, 15, 30, 50)) -> dict:
+    """Mean and max vertex error (mm at 1.70 m) of bodies projected onto k components."""
+    rows = {}
+    for k in ks:
+        c = space.project(vertices, k=k)
+        err = np.linalg.norm(space.to_vertices(c) - vertices, axis=-1) * MM_PER_UNIT
+        rows[str(k)] = {"mean_mm": float(err.mean()), "max_mm": float(err.max(axis=1).mean()),
+                        "worst_mm": float(err.max())}
+    return rows
+
+
+def fit_joint_regressor(coeffs: np.ndarray, joints: np.ndarray, ridge: float = 1e-3):
+    """Linear map coefficients -> joints: returns (joint_mean (J,3), joint_coeff_map (J,3,k))."""
+    b, k = coeffs.shape
+    x = np.concatenate([np.ones((b, 1)), coeffs], axis=1).astype(np.float64)
+    y = joints.reshape(b, -1).astype(np.float64)
+    reg = ridge * np.eye(k + 1)
+    reg[0, 0] = 0
+    w = np.linalg.solve(x.T @ x + reg, x.T @ y)  # (k+1, J*3)
+    j = joints.shape[1]
+    return w[0].reshape(j, 3).astype(np.float32), w[1:].T.reshape(j, 3, k).astype(np.float32)
+
+
+def run(cfg: SpaceConfig) -> dict:
+    from shapemask_studio.core import skeleton
+
+    out_dir = REPO / cfg.out_dir
+    write_run_record(out_dir, "space", cfg)
+    pop = generate_population(cfg)
+    normalized, offset, scale = normalize_vertices(pop["vertices"])
+    joints_n = ((pop["joints"] - offset[:, None, :]) * scale[:, None, None]).astype(np.float32)
+
+    rng = np.random.default_rng(cfg.seed)
+    order = rng.permutation(cfg.n_bodies)
+    realworld = np.sort(order[: cfg.n_realworld])
+    train = np.sort(order[cfg.n_realworld:])
+    mean, basis, sigma = build_pca(normalized[train], cfg.n_components)
+    space = BodySpace(mean=mean, basis=basis, sigma=sigma, faces=pop["faces"], parts=pop["parts"],
+                      stature_mean_m=float(pop["stature_m"][train].mean()))
+    coeffs = space.project(normalized).astype(np.float32)
+
+    # Joint regressor fitted on the PCA bodies' coefficients of the training split,
+    # checked on the held-out real-world bodies.
+    jm, jmap = fit_joint_regressor(coeffs[train], joints_n[train])
+    space = dataclasses.replace(
+        space, joint_names=tuple(j.name for j in JOINTS),
+        joint_parents=np.array([skeleton.parent_index(j) for j in JOINTS], np.int16),
+        joint_coeff_map=jmap, joint_mean=jm)
+    jerr = np.linalg.norm(space.joints(coeffs[realworld]) - joints_n[realworld], axis=-1) * MM_PER_UNIT
+    floor = pca_floor(space, normalized[realworld])
+    report = {
+        "pca_floor_realworld": floor,
+        "joint_error_mm": {"mean": float(jerr.mean()), "p95": float(np.percentile(jerr, 95)),
+                           "per_joint": {j.name: float(e) for j, e in zip(JOINTS, jerr.mean(axis=0))}},
+        "stature_m": {"mean": float(pop["stature_m"].mean()), "std": float(pop["stature_m"].std()),
+                      "min": float(pop["stature_m"].min()), "max": float(pop["stature_m"].max())},
+        "explained_variance_top10": (sigma[:10] ** 2 / np.sum(sigma ** 2)).tolist(),
+        "anny_version": pop["anny_version"],
+    }
+    (out_dir / "floor.json").write_text(json.dumps(report, indent=2))
+    np.savez(
+        out_dir / "population.npz",
+        coeffs=coeffs, joints=joints_n, split=np.where(np.isin(np.arange(cfg.n_bodies), realworld), 1, 0).astype(np.int8),
+        phenotypes=pop["phenotypes"], phenotype_labels=pop["phenotype_labels"],
+        local_changes=pop["local_changes"], local_change_labels=pop["local_change_labels"],
+        stature_m=pop["stature_m"], realworld_index=realworld,
+        realworld_vertices=normalized[realworld],
+    )
+    res = REPO / cfg.resources_dir
+    res.mkdir(parents=True, exist_ok=True)
+    tmp = res / "body_space.tmp.npz"
+    np.savez_compressed(tmp, **space.to_arrays())
+    tmp.replace(res / "body_space.npz")
+    from training.manifest import record_artefact
+
+    record_artefact(res, "body_space.npz", "space", cfg, extra={"anny_version": pop["anny_version"],
+                                                                "pca_floor_realworld": floor})
+    print(json.dumps({"pca_floor_realworld": floor, "joint_error_mm": report["joint_error_mm"]["mean"]}, indent=2))
+    return report
