@@ -31,7 +31,7 @@ BODY_LOCAL_CHANGES = re.compile(
     r"^(l-|r-)?(torso|hip|stomach|breast|buttocks|upperarm|lowerarm|upperleg|lowerleg|leg-valgus|"
     r"upperlegs|lowerlegs|neck|pelvis|bulge|measure-)"
 )
-POSE_JITTER_BONES = ("upperarm01.L", "upperarm01.R", "upperleg01.L", "upperleg01.R", "neck01", "spine03")
+POSE_JITTER_BONES = ("upperarm01.L", "upperarm01.R", "upperleg01.L", "upperleg01.R", "neck01")
 
 
 @dataclass(frozen=True)
@@ -41,9 +41,9 @@ class SpaceConfig:
     n_components: int = 50  # k of the PCA
     min_age_years: float = 18.0  # adults only (morphological age)
     max_age_years: float = 80.0
-    local_change_std: float = 0.3  # std of each body-level local change (anny range [-1, 1])
+    local_change_std: float = 0.2  # std of each body-level local change (anny range [-1, 1])
     local_change_asym_std: float = 0.05  # left/right difference on top of a shared value
-    pose_jitter_deg: float = 3.0  # std of the rotation at shoulders, hips, neck, spine
+    pose_jitter_deg: float = 2.0  # std of the rotation at shoulders, hips, neck, spine
     batch: int = 256
     seed: int = 0
     out_dir: str = "data/space"

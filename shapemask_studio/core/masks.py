@@ -1,0 +1,431 @@
+"""Frontal and lateral masks: exact rendering, framing, binarizing and repair.
+
+Conventions (DESIGN.md): masks are 128x128, row 0 at the top. Frontal: a photo
+of a person facing the camera (camera on -Y; the body's left, +X, on the
+image's right). Lateral: seen from the body's left (camera on +X), the body
+facing image-left, arms and right leg removed and the profile closed.
+
+Training masks and the app's masks pass through the same :func:`frame_mask`.
+Network input is the framed *area coverage* (float in [0, 1]), so that masks
+drawn or rendered at any resolution look alike to the networks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numba
+import numpy as np
+from scipy import ndimage
+
+from shapemask_studio.core.errors import ShapeMaskError
+
+MASK_PX = 128  #: side of a network mask
+BODY_ROWS_FRACTION = 120 / 128  #: the framed body spans this fraction of the rows
+RENDER_BODY_ROWS = 480  #: rows a rendered body spans before framing (4x the network's)
+MAX_IMAGE_PX = 8192  #: larger images are downscaled first
+_MAX_IMAGE_PIXELS = 80_000_000  #: refuse anything larger outright (a decompression bomb)
+
+
+# ----------------------------------------------------------------- rasterizer
+@numba.njit(cache=True, nogil=True)
+def _rasterize_kernel(x, y, faces, out):  # pragma: no cover - compiled
+    h, w = out.shape
+    for f in range(faces.shape[0]):
+        i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+        ymin = min(y[i0], y[i1], y[i2])
+        ymax = max(y[i0], y[i1], y[i2])
+        r0 = max(int(math.ceil(ymin - 0.5)), 0)
+        r1 = min(int(math.floor(ymax - 0.5)), h - 1)
+        for r in range(r0, r1 + 1):
+            yc = r + 0.5
+            xl = math.inf
+            xr = -math.inf
+            for e in range(3):
+                a = faces[f, e]
+                b = faces[f, (e + 1) % 3]
+                if a > b:
+                    a, b = b, a
+                ya = y[a]
+                yb = y[b]
+                # A flat edge's ends are ends of the other two edges, which reach
+                # them exactly at this row: skip it.
+                if ya == yb:
+                    continue
+                if yc < min(ya, yb) or yc > max(ya, yb):
+                    continue
+                xx = x[a] + (yc - ya) * ((x[b] - x[a]) / (yb - ya))
+                xl = min(xl, xx)
+                xr = max(xr, xx)
+            if xl > xr:
+                continue
+            c0 = max(int(math.ceil(xl - 0.5)), 0)
+            c1 = min(int(math.floor(xr - 0.5)), w - 1)
+            for c in range(c0, c1 + 1):
+                out[r, c] = True
+
+
+def rasterize_triangles(xy: np.ndarray, faces: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Exact union of 2D triangles, sampled at pixel centres.
+
+    A pixel is set when its centre lies inside (or on the edge of) any
+    triangle: no even-odd cancellation where triangles overlap, and no cracks
+    between neighbours, because each shared edge is evaluated with the same
+    arithmetic from both sides (its ends ordered by vertex index). Compiled
+    with numba and releases the GIL, so threads render in parallel.
+
+    Parameters
+    ----------
+    xy : (V, 2) float
+        Vertex positions in pixels: x to the right, y down; pixel (r, c) has its
+        centre at (c + 0.5, r + 0.5).
+    faces : (F, 3) int
+    shape : (H, W)
+
+    Returns
+    -------
+    (H, W) bool
+    """
+    out = np.zeros(shape, np.bool_)
+    faces = np.ascontiguousarray(faces, np.int64)
+    if faces.size:
+        p = np.asarray(xy, np.float64)
+        _rasterize_kernel(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), faces, out)
+    return out
+
+
+# -------------------------------------------------------------- views of a body
+@dataclass(frozen=True)
+class ViewGeometry:
+    """How a body was placed in a rendered image: pixel = (world - origin) * px_per_unit."""
+
+    px_per_unit: float
+    origin_h: float  # world coordinate (X frontal, Y lateral) at column 0
+    origin_z: float  # world z at row 0
+
+
+def _project(vertices: np.ndarray, view: str) -> np.ndarray:
+    if view == "front":
+        return vertices[:, [0, 2]]  # image x = world X (body's left on the right)
+    if view == "lateral":
+        return vertices[:, [1, 2]]  # camera on +X: image x = world Y, facing -Y is image-left
+    raise ValueError(f"unknown view {view!r}")
+
+
+def lateral_faces(faces: np.ndarray, parts: np.ndarray, part_names=("head", "torso", "arm_l", "arm_r", "leg_l", "leg_r")) -> np.ndarray:
+    """Triangles of the lateral view: everything but the arms and the right leg."""
+    removed = np.isin(parts, [part_names.index(n) for n in ("arm_l", "arm_r", "leg_r")])
+    return faces[~removed[faces].any(axis=1)]
+
+
+def fill_enclosed(mask: np.ndarray) -> np.ndarray:
+    """Fill every background region not connected to the image border (bool in, bool out)."""
+    h, w = mask.shape
+    pad = np.zeros((h + 2, w + 2), np.uint8)
+    pad[1:-1, 1:-1] = mask
+    flood = pad.copy()
+    cv2.floodFill(flood, np.zeros((h + 4, w + 4), np.uint8), (0, 0), 2)
+    return (flood != 2)[1:-1, 1:-1]
+
+
+def render_view(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    view: str,
+    body_rows: int = RENDER_BODY_ROWS,
+    margin_px: int = 4,
+    jitter_px: tuple[float, float] = (0.0, 0.0),
+    close_profile: bool | None = None,
+    used: np.ndarray | None = None,
+) -> tuple[np.ndarray, ViewGeometry]:
+    """Render one orthographic view of a mesh in the canonical frame, as a bool image.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, canonical frame (any scale)
+    faces : (F, 3) int, the triangles to draw (see :func:`lateral_faces`)
+    view : "front" or "lateral"
+    body_rows : rows the height of the drawn triangles spans
+    jitter_px : sub-pixel shift (x, y) of the body in the image
+    close_profile : fill enclosed holes (default: on for the lateral view)
+    used : indices of the vertices that ``faces`` reference (computed if None)
+    """
+    v = np.asarray(vertices, np.float64)
+    if v.ndim != 2 or v.shape[1] != 3 or not np.all(np.isfinite(v)):
+        raise ShapeMaskError("mesh vertices must be a finite (V, 3) array")
+    if len(faces) == 0:
+        raise ShapeMaskError("mesh has no faces")
+    if used is None:
+        used = np.unique(faces)
+    pv = _project(v, view)
+    q = pv[used]
+    zmin, zmax = q[:, 1].min(), q[:, 1].max()
+    if zmax - zmin <= 0:
+        raise ShapeMaskError("mesh has no height")
+    ppu = body_rows / (zmax - zmin)
+    hmin, hmax = q[:, 0].min(), q[:, 0].max()
+    width = int(np.ceil((hmax - hmin) * ppu)) + 2 * margin_px + 2
+    height = body_rows + 2 * margin_px + 2
+    geo = ViewGeometry(ppu, hmin - (margin_px + jitter_px[0]) / ppu, zmax + (margin_px + jitter_px[1]) / ppu)
+    xy = np.empty((len(v), 2))
+    xy[:, 0] = (pv[:, 0] - geo.origin_h) * ppu
+    xy[:, 1] = (geo.origin_z - pv[:, 1]) * ppu
+    img = rasterize_triangles(xy, faces, (height, width))
+    if close_profile if close_profile is not None else view == "lateral":
+        img = fill_enclosed(img)
+    return img, geo
+
+
+class MaskRenderer:
+    """Renders the two views of bodies in one topology (caches the lateral triangles).
+
+    Parameters
+    ----------
+    faces : (F, 3) int
+    parts : (N,) int part index per vertex (``body_space.PART_NAMES`` order)
+    """
+
+    def __init__(self, faces: np.ndarray, parts: np.ndarray, part_names=None):
+        from shapemask_studio.core.body_space import PART_NAMES
+
+        self.faces = np.ascontiguousarray(faces, np.int64)
+        self.lateral = np.ascontiguousarray(lateral_faces(self.faces, parts, part_names or PART_NAMES))
+        self.used_front = np.unique(self.faces)
+        self.used_lateral = np.unique(self.lateral)
+
+    def render(self, vertices: np.ndarray, body_rows: int = RENDER_BODY_ROWS,
+               jitter_px: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+        """Unframed (front, lateral) bool images; the body spans ``body_rows`` rows."""
+        front, _ = render_view(vertices, self.faces, "front", body_rows, jitter_px=jitter_px, used=self.used_front)
+        lat, _ = render_view(vertices, self.lateral, "lateral", body_rows, jitter_px=jitter_px, used=self.used_lateral)
+        return front, lat
+
+    def masks(self, vertices: np.ndarray, body_rows: int = RENDER_BODY_ROWS,
+              out_px: int = MASK_PX) -> tuple[np.ndarray, np.ndarray]:
+        """Framed (front, lateral), each (out_px, out_px) float32 coverage in [0, 1]."""
+        front, lat = self.render(vertices, body_rows)
+        return frame_mask(front, out_px), frame_mask(lat, out_px)
+
+
+def render_masks(vertices: np.ndarray, faces: np.ndarray, parts: np.ndarray,
+                 body_rows: int = RENDER_BODY_ROWS, out_px: int = MASK_PX) -> tuple[np.ndarray, np.ndarray]:
+    """Framed (front, lateral) masks of one body, each (out_px, out_px) float32 coverage.
+
+    Threshold at 0.5 for the bool masks of DESIGN.md. For many bodies, build one
+    :class:`MaskRenderer` instead.
+    """
+    return MaskRenderer(faces, parts).masks(vertices, body_rows, out_px)
+
+
+# ---------------------------------------------------------------- framing
+@dataclass(frozen=True)
+class Framing:
+    """Where :func:`frame_mask` put the body: out = (src - (row0, col0)) * scale + (top, left)."""
+
+    row0: int
+    col0: int
+    scale: float
+    top: int
+    left: int
+
+    def to_output(self, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return (rows - self.row0) * self.scale + self.top, (cols - self.col0) * self.scale + self.left
+
+
+def frame_mask(image: np.ndarray, out_px: int = MASK_PX, return_framing: bool = False):
+    """Any binary (or coverage) image of any size -> the framed network input.
+
+    Crops to the body's bounding box, scales uniformly so the body spans
+    ``BODY_ROWS_FRACTION * out_px`` rows (less if it would be too wide), centres
+    it horizontally, and resamples with area averaging.
+
+    Parameters
+    ----------
+    image : (H, W) bool or float in [0, 1] (coverage); use :func:`binarize` for files
+    out_px : side of the output
+
+    Returns
+    -------
+    (out_px, out_px) float32 in [0, 1]; with ``return_framing``, also a :class:`Framing`.
+    """
+    img = np.asarray(image)
+    if img.ndim != 2:
+        raise ShapeMaskError(f"a mask must be a 2D image, got shape {img.shape}")
+    src = img.astype(np.float32)
+    on = src > 0.5 if img.dtype != bool else img
+    rows = np.flatnonzero(on.any(axis=1))
+    if rows.size == 0:
+        raise ShapeMaskError("mask is empty")
+    cols = np.flatnonzero(on.any(axis=0))
+    r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    h, w = r1 - r0, c1 - c0
+    body_rows = BODY_ROWS_FRACTION * out_px
+    margin = (out_px - body_rows) / 2
+    scale = min(body_rows / h, (out_px - 2 * margin) / w)
+    new_h = max(1, int(round(h * scale)))
+    new_w = max(1, int(round(w * scale)))
+    crop = src[r0:r1, c0:c1]
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    small = cv2.resize(crop, (new_w, new_h), interpolation=interp)
+    out = np.zeros((out_px, out_px), np.float32)
+    top = int(round((out_px - new_h) / 2))
+    left = int(round((out_px - new_w) / 2))
+    out[top:top + new_h, left:left + new_w] = np.clip(small, 0, 1)
+    if return_framing:
+        return out, Framing(int(r0), int(c0), float(new_h / h), top, left)
+    return out
+
+
+# ------------------------------------------------------------ reading images
+def binarize(image: np.ndarray) -> np.ndarray:
+    """Any image (grey, RGB, RGBA; bool, 8- or 16-bit, float) -> bool mask; non-black is body.
+
+    With an alpha channel that is not uniform, transparent pixels are background.
+    """
+    img = np.asarray(image)
+    if img.size == 0:
+        raise ShapeMaskError("image is empty")
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[..., 0]
+    if img.ndim == 3 and img.shape[2] in (2, 4):
+        alpha = img[..., -1]
+        colour = img[..., :-1]
+        on = colour.max(axis=2) > _black_level(colour)
+        if alpha.min() != alpha.max():
+            on &= alpha > _black_level(alpha)
+        return on
+    if img.ndim == 3 and img.shape[2] == 3:
+        return img.max(axis=2) > _black_level(img)
+    if img.ndim != 2:
+        raise ShapeMaskError(f"unsupported image shape {img.shape}")
+    if img.dtype == bool:
+        return img.copy()
+    return img > _black_level(img)
+
+
+def _black_level(img: np.ndarray) -> float:
+    """Threshold under which a pixel counts as black: half of the dtype's range."""
+    if img.dtype == bool:
+        return 0.5
+    if np.issubdtype(img.dtype, np.integer):
+        return np.iinfo(img.dtype).max / 2.0
+    hi = float(np.nanmax(img)) if img.size else 1.0
+    return 0.5 if hi <= 1.0 else 127.5
+
+
+def read_mask_image(path) -> np.ndarray:
+    """Read a PNG/JPG/... file as a bool mask (any size, downscaled past MAX_IMAGE_PX)."""
+    import os
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ShapeMaskError(f"mask image not found: {path}")
+    data = np.fromfile(path, dtype=np.uint8)
+    if data.size == 0:
+        raise ShapeMaskError(f"mask image is an empty file: {path}")
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ShapeMaskError(f"cannot decode {path} as an image (corrupt or not an image)")
+    if img.shape[0] * img.shape[1] > _MAX_IMAGE_PIXELS:
+        raise ShapeMaskError(f"image {path} is too large ({img.shape[1]}x{img.shape[0]} px)")
+    if max(img.shape[:2]) > MAX_IMAGE_PX:
+        f = MAX_IMAGE_PX / max(img.shape[:2])
+        img = cv2.resize(img, (int(img.shape[1] * f), int(img.shape[0] * f)), interpolation=cv2.INTER_AREA)
+    if img.ndim == 3 and img.shape[2] >= 3:  # OpenCV decodes BGR(A); binarize takes the max anyway
+        img = img[..., [2, 1, 0, *range(3, img.shape[2])]]
+    return binarize(img)
+
+
+def mask_to_png_bytes(mask: np.ndarray) -> bytes:
+    """A bool or coverage mask -> 8-bit PNG bytes (white body on black)."""
+    m = np.asarray(mask)
+    img = (m > 0.5).astype(np.uint8) * 255 if m.dtype != bool else m.astype(np.uint8) * 255
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:  # pragma: no cover
+        raise ShapeMaskError("PNG encoding failed")
+    return buf.tobytes()
+
+
+# ----------------------------------------------------------------- repair
+@dataclass
+class RepairReport:
+    """What :func:`clean_mask` changed, step by step (pixel counts at input resolution)."""
+
+    steps: list[dict] = field(default_factory=list)
+
+    def add(self, step: str, changed_px: int, **info) -> None:
+        if changed_px:
+            self.steps.append({"step": step, "changed_px": int(changed_px), **info})
+
+    def summary(self) -> str:
+        if not self.steps:
+            return "no repairs needed"
+        return "; ".join(f"{s['step']}: {s['changed_px']} px" for s in self.steps)
+
+
+def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask") -> tuple[np.ndarray, RepairReport]:
+    """Repair a bool mask: keep the body component, drop specks, fill holes, close small gaps.
+
+    Raises :class:`ShapeMaskError` for an empty mask, an all-white one, or one
+    with no component shaped like a body.
+
+    Parameters
+    ----------
+    mask : (H, W) bool
+    close_px : radius of the closing; default ~1 px at the network's resolution
+    view : name used in error messages ("front", "lateral")
+    """
+    m = np.asarray(mask, bool)
+    report = RepairReport()
+    total = m.size
+    if m.sum() == 0:
+        raise ShapeMaskError(f"{view} mask is empty")
+    if m.mean() > 0.97:
+        raise ShapeMaskError(f"{view} mask is all white: draw the body in white on black")
+    labels, n = ndimage.label(m)
+    if n > 1:
+        sizes = np.bincount(labels.ravel())[1:]
+        biggest = int(np.argmax(sizes)) + 1
+        kept = labels == biggest
+        report.add("remove_specks", int(m.sum() - kept.sum()), components_removed=int(n - 1))
+        m = kept
+    rows = np.flatnonzero(m.any(axis=1))
+    cols = np.flatnonzero(m.any(axis=0))
+    h, w = rows[-1] - rows[0] + 1, cols[-1] - cols[0] + 1
+    if close_px is None:
+        close_px = max(1, int(round(h / MASK_PX)))
+    if close_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_px + 1, 2 * close_px + 1))
+        pad = close_px + 1
+        padded = np.pad(m, pad).astype(np.uint8)
+        closed = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, k)[pad:-pad, pad:-pad].astype(bool)
+        report.add("close_gaps", int(closed.sum() - m.sum()), radius_px=int(close_px))
+        m = closed
+    filled = ndimage.binary_fill_holes(m)
+    report.add("fill_holes", int(filled.sum() - m.sum()))
+    m = filled
+    fill = m.sum() / float(h * w)
+    if h < 16 or h < 1.05 * w * (0.5 if view == "front" else 1.0) or fill > 0.9:
+        raise ShapeMaskError(
+            f"{view} mask does not look like a standing body "
+            f"({w}x{h} px, {fill:.0%} of its box filled): draw a person, head up"
+        )
+    if m.sum() > 0.9 * total:
+        raise ShapeMaskError(f"{view} mask is all white: draw the body in white on black")
+    return m, report
+
+
+def prepare_mask(image: np.ndarray, view: str, out_px: int = MASK_PX) -> tuple[np.ndarray, RepairReport, np.ndarray]:
+    """Image of any kind -> (network input (out_px, out_px) float32, repairs, cleaned bool mask)."""
+    m, report = clean_mask(binarize(image), view=view)
+    return frame_mask(m, out_px), report, m
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two masks (bool, or coverage thresholded at 0.5)."""
+    a = np.asarray(a) > 0.5
+    b = np.asarray(b) > 0.5
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 1.0
