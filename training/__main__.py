@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-STAGES = ("space", "augment", "render", "train-branch", "extract-features", "train-joint", "evaluate", "all")
+STAGES = ("space", "augment", "render", "train-branch", "extract-features", "train-joint", "evaluate", "ship", "all")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,6 +44,16 @@ def main(argv: list[str] | None = None) -> int:
         from training.evaluate import EvalConfig, run
 
         run(parse_overrides(EvalConfig, args))
+    elif stage == "ship":
+        from pathlib import Path
+
+        from training.pipeline import ship
+
+        kv = dict(a[2:].split("=", 1) for a in args if a.startswith("--") and "=" in a)
+        ship(*(Path(kv.get(k, d)).resolve() for k, d in (("frontal_run", "runs/branch_frontal_cpu"),
+                                                           ("lateral_run", "runs/branch_lateral_cpu"),
+                                                           ("joint_run", "runs/joint"))),
+             kv.get("preset", "cpu"), Path(kv["eval_report"]).resolve() if "eval_report" in kv else None)
     elif stage == "all":
         from training.pipeline import run_all
 

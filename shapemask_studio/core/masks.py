@@ -403,11 +403,11 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
         closed = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, k)[pad:-pad, pad:-pad].astype(bool)
         report.add("close_gaps", int(closed.sum() - m.sum()), radius_px=int(close_px))
         m = closed
-    filled = ndimage.binary_fill_holes(m)
+    filled = fill_enclosed(m)
     report.add("fill_holes", int(filled.sum() - m.sum()))
     m = filled
     fill = m.sum() / float(h * w)
-    if h < 16 or h < 1.05 * w * (0.5 if view == "front" else 1.0) or fill > 0.9:
+    if h < 16 or h < 1.05 * w * (1.0 if view == "lateral" else 0.5) or fill > 0.9:
         raise ShapeMaskError(
             f"{view} mask does not look like a standing body "
             f"({w}x{h} px, {fill:.0%} of its box filled): draw a person, head up"

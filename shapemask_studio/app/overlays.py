@@ -1,0 +1,190 @@
+"""What the canvases draw over the masks, computed from a Prediction. No Qt.
+
+Everything here is plain numpy/OpenCV, run by the worker; the canvas only
+draws the result. Coordinates:
+
+- *framed* pixels: the 128x128 network image of ``core.masks.frame_mask``,
+  continuous, pixel ``(i, j)`` covering ``[i, i+1) x [j, j+1)``; the body
+  spans rows 4 to 124.
+- *document* pixels: the same convention on the canvas's :class:`MaskDocument`.
+- points are ``(x, y)`` = ``(col, row)``, as a painter wants them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from shapemask_studio.core.body_space import MM_PER_UNIT
+from shapemask_studio.core.masks import BODY_ROWS_FRACTION, MASK_PX, Framing, frame_mask
+
+FRAMED_TOP_PX = MASK_PX * (1 - BODY_ROWS_FRACTION) / 2  #: 4: first row of the framed body
+FRAMED_ROWS_PX = MASK_PX * BODY_ROWS_FRACTION  #: 120: rows the framed body spans
+MM_PER_FRAMED_PX = 2 * MM_PER_UNIT / FRAMED_ROWS_PX  #: a framed pixel in mm at 1.70 m (~14.2)
+SILHOUETTE_BAND_PX = 1.5  #: a vertex this close to the body's own outline is on its silhouette
+
+
+@dataclass
+class ViewOverlay:
+    """What one canvas draws for one prediction.
+
+    Attributes
+    ----------
+    outline : list of (K, 2) float32 closed polylines, document (x, y): the predicted body's silhouette
+    joints : (J, 2) float32 document (x, y) of the projected skeleton joints
+    ghost : (H, W) bool, the predicted silhouette in document pixels, for a view not drawn; else None
+    iou : silhouette IoU against the drawn mask (None when not drawn)
+    """
+
+    outline: list = field(default_factory=list)
+    joints: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    ghost: np.ndarray | None = None
+    iou: float | None = None
+
+
+def framing_of(mask: np.ndarray) -> Framing:
+    """Where :func:`frame_mask` puts ``mask``'s body in the framed image (``mask`` bool, any size)."""
+    return frame_mask(mask, return_framing=True)[1]
+
+
+def whole_image_framing(doc_shape: tuple[int, int]) -> Framing:
+    """The framing that maps the framed image onto a whole (empty) document of ``doc_shape``."""
+    return Framing(row0=0, col0=0, scale=MASK_PX / doc_shape[0], top=0, left=0)
+
+
+def framed_to_document(xy: np.ndarray, framing: Framing) -> np.ndarray:
+    """(K, 2) framed (x, y) -> document (x, y), inverting ``framing`` (edge coordinates)."""
+    xy = np.asarray(xy, np.float64)
+    out = np.empty_like(xy)
+    out[:, 0] = (xy[:, 0] - framing.left) / framing.scale + framing.col0
+    out[:, 1] = (xy[:, 1] - framing.top) / framing.scale + framing.row0
+    return out.astype(np.float32)
+
+
+def outline_paths(coverage: np.ndarray, framing: Framing, min_points: int = 8) -> list[np.ndarray]:
+    """Outer contours of ``coverage > 0.5`` (framed, float) as document-space (x, y) polylines."""
+    binary = (np.asarray(coverage) > 0.5).astype(np.uint8)
+    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    paths = []
+    for c in contours:
+        if len(c) < 3:
+            continue
+        # Contour points are pixel indices; their centres are at +0.5.
+        xy = c[:, 0, :].astype(np.float64) + 0.5
+        if len(xy) >= min_points or cv2.contourArea(c) > 4:
+            paths.append(framed_to_document(xy, framing))
+    return paths
+
+
+def project_to_framed(points: np.ndarray, bbox_vertices: np.ndarray, view: str) -> np.ndarray:
+    """Normalized 3D points -> framed (x, y) of a view, placed by the bbox of ``bbox_vertices``.
+
+    ``row = 4 + (zmax - z) / (zmax - zmin) * 120``,
+    ``col = 64 + (h - (hmin + hmax) / 2) / (zmax - zmin) * 120``, with ``h = x``
+    for the frontal view and ``h = y`` for the lateral (pass the lateral's kept
+    vertices as ``bbox_vertices``).
+    """
+    axis = 0 if view == "front" else 1
+    b = np.asarray(bbox_vertices, np.float64)
+    zmin, zmax = b[:, 2].min(), b[:, 2].max()
+    hmin, hmax = b[:, axis].min(), b[:, axis].max()
+    span = max(zmax - zmin, 1e-9)
+    p = np.asarray(points, np.float64)
+    out = np.empty((len(p), 2))
+    out[:, 1] = FRAMED_TOP_PX + (zmax - p[:, 2]) / span * FRAMED_ROWS_PX
+    out[:, 0] = MASK_PX / 2 + (p[:, axis] - (hmin + hmax) / 2) / span * FRAMED_ROWS_PX
+    return out
+
+
+def _boundary_distance(binary: np.ndarray) -> np.ndarray:
+    """(H, W) float32: distance in px from each pixel centre to the mask's boundary (either side)."""
+    b = binary.astype(np.uint8)
+    inside = cv2.distanceTransform(b, cv2.DIST_L2, 3)
+    outside = cv2.distanceTransform(1 - b, cv2.DIST_L2, 3)
+    # Each transform is 0 on the other side; the boundary lies half a pixel out.
+    return np.maximum(inside, outside) - 0.5
+
+
+def _sample(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    h, w = img.shape
+    c = np.clip(np.floor(xy[:, 0]).astype(int), 0, w - 1)
+    r = np.clip(np.floor(xy[:, 1]).astype(int), 0, h - 1)
+    return img[r, c]
+
+
+def silhouette_error_mm(vertices: np.ndarray, own_masks: dict, inputs: dict, lateral_vertices: np.ndarray) -> np.ndarray:
+    """Per-vertex disagreement between the body's silhouettes and the drawn masks, in mm at 1.70 m.
+
+    A vertex on the body's own outline in a view (within
+    :data:`SILHOUETTE_BAND_PX` of it) gets the distance from its projection to
+    the drawn mask's outline; other vertices get 0. The larger of the two views
+    is kept. Cheap: two distance transforms per view at 128 px.
+
+    Parameters
+    ----------
+    vertices : (N, 3) normalized
+    own_masks : {"front", "lateral"} -> (128, 128) coverage of the body's own silhouettes
+    inputs : the drawn views' framed inputs, {view: (128, 128) coverage}
+    lateral_vertices : (M,) int indices of the vertices kept in the lateral view
+
+    Returns
+    -------
+    (N,) float32 mm
+    """
+    v = np.asarray(vertices, np.float64)
+    err = np.zeros(len(v), np.float32)
+    for view, drawn in inputs.items():
+        own = own_masks.get(view)
+        if own is None:
+            continue
+        idx = np.arange(len(v)) if view == "front" else np.asarray(lateral_vertices)
+        xy = project_to_framed(v[idx], v[idx], view)
+        on_outline = _sample(_boundary_distance(np.asarray(own) > 0.5), xy) <= SILHOUETTE_BAND_PX
+        off_px = np.maximum(_sample(_boundary_distance(np.asarray(drawn) > 0.5), xy), 0.0)
+        e = np.where(on_outline, off_px * MM_PER_FRAMED_PX, 0.0).astype(np.float32)
+        err[idx] = np.maximum(err[idx], e)
+    return err
+
+
+def ghost_mask(coverage: np.ndarray, doc_shape: tuple[int, int]) -> np.ndarray:
+    """The framed (128, 128) coverage of a predicted view -> (H, W) bool over a whole document."""
+    c = np.asarray(coverage, np.float32)
+    return cv2.resize(c, (doc_shape[1], doc_shape[0]), interpolation=cv2.INTER_LINEAR) > 0.5
+
+
+def view_overlays(prediction, drawn: dict, doc_shapes: dict, lateral_vertices: np.ndarray) -> dict[str, ViewOverlay]:
+    """The overlays of both views for a prediction with its own masks rendered.
+
+    Parameters
+    ----------
+    prediction : core.inference.Prediction with ``masks`` (``render=True``)
+    drawn : {view: (H, W) bool document mask} for the views the user drew
+    doc_shapes : {view: (H, W)} document shapes
+    lateral_vertices : indices of the vertices kept in the lateral view
+    """
+    out = {}
+    v = prediction.vertices
+    for view in ("front", "lateral"):
+        own = prediction.masks.get(view)
+        if own is None:
+            continue
+        shape = doc_shapes[view]
+        if view in drawn:
+            fr = framing_of(drawn[view])
+            ghost = None
+        else:
+            fr = whole_image_framing(shape)
+            ghost = ghost_mask(own, shape)
+        idx = slice(None) if view == "front" else np.asarray(lateral_vertices)
+        joints = np.zeros((0, 2), np.float32)
+        if len(prediction.joints):
+            joints = framed_to_document(project_to_framed(prediction.joints, v[idx], view), fr)
+        out[view] = ViewOverlay(
+            outline=outline_paths(own, fr),
+            joints=joints,
+            ghost=ghost,
+            iou=prediction.iou.get(view),
+        )
+    return out

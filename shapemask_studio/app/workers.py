@@ -1,0 +1,514 @@
+"""All slow work of the app, off the GUI thread: model load, inference, scan import, refinement, export.
+
+One :class:`Worker` (a QObject living in the GUI thread) runs jobs on two
+background lanes and reports back through Qt signals, which Qt queues to the
+GUI thread:
+
+- the *live* lane runs predictions. Only the latest request per subject runs
+  (a newer one replaces a pending one), so painting never queues work up;
+  results carry the request id, and the window drops any that is older than
+  what it shows.
+- the *jobs* lane runs everything else in order: loading the body space and
+  the networks, importing a scan, refining, swapping, reading and writing
+  files. Jobs can report progress and be cancelled.
+
+Job functions take plain data (numpy arrays, paths, core objects) and return
+plain data; they never touch a widget or VTK.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+import traceback
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+from PySide6.QtCore import QObject, Signal
+
+from shapemask_studio.core.errors import ShapeMaskError
+
+LIVE, JOBS = "live", "jobs"
+
+
+# ----------------------------------------------------------------- results
+@dataclass
+class LiveResult:
+    """A prediction, ready to show.
+
+    Attributes
+    ----------
+    key : the subject it is for
+    prediction : core.inference.Prediction (without its own masks: see :class:`Extras`)
+    display_vertices : (N, 3) float32, what the 3D view shows: normalized, or fitted to the scan (metres)
+    frame : "normalized" or "scan"
+    worker_ms : time the worker spent on it
+    """
+
+    key: str
+    prediction: Any
+    display_vertices: np.ndarray
+    frame: str
+    worker_ms: float
+    versions: tuple = ()
+
+
+@dataclass
+class Extras:
+    """What follows a prediction: its own masks, canvas overlays, error maps, measurements.
+
+    Attributes
+    ----------
+    prediction : the same Prediction, with ``masks`` and ``iou`` filled
+    overlays : {view: overlays.ViewOverlay}
+    silhouette_error_mm : (N,) float32, vs the drawn masks
+    scan_error_mm : (N,) float32 distance to the scan, or None
+    measurements : {name: cm} or None; measure_error says why when None
+    """
+
+    key: str
+    prediction: Any
+    overlays: dict
+    silhouette_error_mm: np.ndarray
+    scan_error_mm: np.ndarray | None = None
+    measurements: dict | None = None
+    measure_error: str | None = None
+    worker_ms: float = 0.0
+
+
+@dataclass
+class LiveRequest:
+    """Masks to predict from. ``front``/``lateral`` are (H, W) bool document masks, None when not drawn."""
+
+    key: str
+    front: np.ndarray | None
+    lateral: np.ndarray | None
+    net: str = "auto"
+    height_cm: float = 170.0
+    scan: Any = None
+    versions: tuple = ()
+    extras: bool = True
+
+
+@dataclass
+class JobContext:
+    """Handed to each job: progress reporting and cancellation."""
+
+    job_id: int
+    worker: "Worker"
+    cancelled: threading.Event = field(default_factory=threading.Event)
+
+    def should_stop(self) -> bool:
+        return self.cancelled.is_set() or self.worker._stopping.is_set()
+
+    def progress(self, fraction: float, message: str = "") -> None:
+        self.worker.progress.emit(self.job_id, float(fraction), str(message))
+
+    def newer_pending(self, key: str) -> bool:
+        """Whether a newer request for ``key`` waits (then optional work is skipped)."""
+        return self.worker._has_pending(LIVE, key)
+
+
+@dataclass
+class _Job:
+    job_id: int
+    kind: str
+    fn: Callable
+    args: tuple
+    lane: str
+    key: str | None = None
+    ctx: JobContext | None = None
+
+
+class _Lane:
+    def __init__(self, name: str, worker: "Worker"):
+        self.name = name
+        self.worker = worker
+        self.queue: deque[_Job] = deque()
+        self.current: _Job | None = None
+        self.thread = threading.Thread(target=self._run, name=f"shapemask-{name}", daemon=True)
+
+    def _run(self) -> None:
+        w = self.worker
+        while True:
+            with w._cond:
+                while not self.queue and not w._stopping.is_set():
+                    w._cond.wait()
+                if w._stopping.is_set():
+                    return
+                job = self.queue.popleft()
+                self.current = job
+            try:
+                w._run_job(job)
+            finally:
+                with w._cond:
+                    self.current = None
+                    w._cond.notify_all()
+
+
+# ------------------------------------------------------------------ worker
+class Worker(QObject):
+    """The app's one worker.
+
+    Parameters
+    ----------
+    predictor_loader : () -> core.inference.Predictor (default ``Predictor.load``)
+    space_loader : () -> core.body_space.BodySpace (default ``BodySpace.load``)
+
+    Signals
+    -------
+    finished(job_id, kind, result) : a job's result (kinds below)
+    failed(job_id, kind, message) : a job raised; the message is for the user
+    progress(job_id, fraction, message)
+
+    Kinds: "space" (:class:`SpaceInfo`), "model" (dict info), "prediction"
+    (:class:`LiveResult`), "extras" (:class:`Extras`), "mask_image",
+    "scan" (:class:`ScanResult`), "refine" (Prediction), "swap" (dict),
+    "export" (list of paths), "session_read" (SessionState), "session_write".
+    """
+
+    finished = Signal(int, str, object)
+    failed = Signal(int, str, str)
+    progress = Signal(int, float, str)
+
+    def __init__(self, predictor_loader: Callable | None = None, space_loader: Callable | None = None,
+                 parent: QObject | None = None):
+        super().__init__(parent)
+        self._predictor_loader = predictor_loader
+        self._space_loader = space_loader
+        self.predictor = None  # set on the jobs lane once loaded; read by the live lane
+        self.space = None
+        self._cond = threading.Condition()
+        self._stopping = threading.Event()
+        self._next_id = 1
+        self._lanes = {LIVE: _Lane(LIVE, self), JOBS: _Lane(JOBS, self)}
+        for lane in self._lanes.values():
+            lane.thread.start()
+
+    # ------------------------------------------------------------ plumbing
+    def _submit(self, kind: str, fn: Callable, *args, lane: str = JOBS, key: str | None = None) -> int:
+        with self._cond:
+            if self._stopping.is_set():
+                return 0
+            job_id = self._next_id
+            self._next_id += 1
+            job = _Job(job_id, kind, fn, args, lane, key)
+            job.ctx = JobContext(job_id, self)
+            q = self._lanes[lane].queue
+            if key is not None:
+                # The latest request wins: drop pending ones for the same key.
+                for old in [j for j in q if j.key == key]:
+                    q.remove(old)
+            q.append(job)
+            self._cond.notify_all()
+        return job_id
+
+    def _has_pending(self, lane: str, key: str) -> bool:
+        with self._cond:
+            return any(j.key == key for j in self._lanes[lane].queue)
+
+    def _run_job(self, job: _Job) -> None:
+        try:
+            result = job.fn(job.ctx, *job.args)
+        except ShapeMaskError as exc:
+            self._emit_failed(job, str(exc))
+        except Exception as exc:  # a bug or an unexpected library error: report, keep running
+            traceback.print_exc()
+            self._emit_failed(job, f"unexpected error in {job.kind}: {type(exc).__name__}: {exc}")
+        else:
+            if job.ctx.cancelled.is_set() and job.kind != "prediction":
+                self._emit_failed(job, "cancelled")
+            elif result is not None and not self._stopping.is_set():
+                self.finished.emit(job.job_id, job.kind, result)
+
+    def _emit_failed(self, job: _Job, message: str) -> None:
+        if not self._stopping.is_set():
+            self.failed.emit(job.job_id, job.kind, message)
+
+    def emit_result(self, ctx: JobContext, kind: str, result) -> None:
+        """For jobs that deliver more than one result (a prediction, then its extras)."""
+        if not self._stopping.is_set():
+            self.finished.emit(ctx.job_id, kind, result)
+
+    def cancel(self, job_id: int) -> bool:
+        """Cancel a pending or running job; returns whether it was found."""
+        with self._cond:
+            for lane in self._lanes.values():
+                for j in list(lane.queue):
+                    if j.job_id == job_id:
+                        lane.queue.remove(j)
+                        return True
+                if lane.current is not None and lane.current.job_id == job_id:
+                    lane.current.ctx.cancelled.set()
+                    return True
+        return False
+
+    def busy(self, lane: str | None = None) -> bool:
+        with self._cond:
+            lanes = [self._lanes[lane]] if lane else self._lanes.values()
+            return any(ln.queue or ln.current is not None for ln in lanes)
+
+    def wait_idle(self, timeout_s: float = 10.0) -> bool:
+        """Block until both lanes are idle (for tests and shutdown); returns whether they became idle."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while any(ln.queue or ln.current is not None for ln in self._lanes.values()):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+        return True
+
+    def shutdown(self, timeout_s: float = 5.0) -> None:
+        """Stop both lanes: cancel what runs, drop what waits. Threads are daemons, so a stuck job cannot hang exit."""
+        with self._cond:
+            self._stopping.set()
+            for lane in self._lanes.values():
+                lane.queue.clear()
+                if lane.current is not None:
+                    lane.current.ctx.cancelled.set()
+            self._cond.notify_all()
+        for lane in self._lanes.values():
+            lane.thread.join(timeout_s)
+
+    # ------------------------------------------------------------ requests
+    def load_space(self) -> int:
+        return self._submit("space", _job_load_space, self._space_loader)
+
+    def load_model(self) -> int:
+        return self._submit("model", _job_load_model, self._predictor_loader)
+
+    def predict(self, request: LiveRequest) -> int:
+        return self._submit("prediction", _job_predict, request, lane=LIVE, key=request.key)
+
+    def read_mask_image(self, path: str, doc_shape: tuple[int, int], view: str) -> int:
+        return self._submit("mask_image", _job_read_mask_image, os.fspath(path), doc_shape, view)
+
+    def import_scan(self, path: str) -> int:
+        return self._submit("scan", _job_import_scan, os.fspath(path))
+
+    def refine(self, prediction, iterations: int = 60) -> int:
+        return self._submit("refine", _job_refine, prediction, int(iterations))
+
+    def swap(self, masks: dict, net: str = "auto") -> int:
+        return self._submit("swap", _job_swap, masks, net)
+
+    def export(self, files: dict) -> int:
+        """``files``: {path: payload builder () -> str | bytes}; all written atomically together."""
+        return self._submit("export", _job_export, files)
+
+    def read_session(self, path: str) -> int:
+        return self._submit("session_read", _job_read_session, os.fspath(path))
+
+    def write_session(self, path: str, data: bytes, kind: str = "session_write") -> int:
+        return self._submit(kind, _job_write_bytes, os.fspath(path), data,
+                            key=("autosave" if kind == "autosave" else None))
+
+
+# -------------------------------------------------------------------- jobs
+@dataclass
+class SpaceInfo:
+    """The body space and the mean body's masks (for "start from the mean body")."""
+
+    space: Any
+    lateral_vertices: np.ndarray
+    mean_masks: dict
+
+
+@dataclass
+class ScanResult:
+    """An imported scan: the mesh, its extracted and repaired masks, and what was repaired."""
+
+    path: str
+    scan: Any
+    masks: dict  # {view: (128, 128) float framed coverage}
+    repairs: dict  # {view: [step dicts]}
+    notices: list
+
+
+def _job_load_space(ctx: JobContext, loader) -> SpaceInfo:
+    from shapemask_studio.core.body_space import BodySpace
+    from shapemask_studio.core.masks import MaskRenderer
+
+    space = loader() if loader else BodySpace.load()
+    renderer = MaskRenderer(space.faces, space.parts)
+    front, lateral = renderer.masks(space.mean)
+    ctx.worker.space = space
+    return SpaceInfo(space, renderer.used_lateral, {"front": front, "lateral": lateral})
+
+
+def _job_load_model(ctx: JobContext, loader) -> dict:
+    import torch
+
+    from shapemask_studio.core.inference import Predictor
+
+    # The app shares two cores with everything else; one intra-op thread keeps
+    # inference from starving the GUI thread.
+    torch.set_num_threads(int(os.environ.get("SHAPEMASK_TORCH_THREADS", "1")))
+    t0 = time.perf_counter()
+    predictor = loader() if loader else Predictor.load()
+    load_ms = (time.perf_counter() - t0) * 1e3
+    # Warm up (numba kernels, torch's first call) so that the first stroke is fast.
+    front, lateral = predictor.renderer.masks(predictor.space.mean)
+    predictor.predict(front=front > 0.5, lateral=lateral > 0.5)
+    predictor.predict(front=front > 0.5)
+    predictor.predict(lateral=lateral > 0.5)
+    ctx.worker.predictor = predictor
+    return {"info": dict(getattr(predictor, "info", {}) or {}), "load_ms": load_ms, "predictor": predictor}
+
+
+def _require_predictor(ctx: JobContext):
+    p = ctx.worker.predictor
+    if p is None:
+        raise ShapeMaskError("the networks are not loaded (see the status bar); painting still works")
+    return p
+
+
+def _job_predict(ctx: JobContext, req: LiveRequest):
+    from shapemask_studio.app.overlays import silhouette_error_mm, view_overlays
+
+    predictor = _require_predictor(ctx)
+    t0 = time.perf_counter()
+    pred = predictor.predict(front=req.front, lateral=req.lateral, net=req.net, render=False)
+    display, frame = pred.vertices, "normalized"
+    if req.scan is not None:
+        from shapemask_studio.core.scan_import import fit_to_scan
+
+        display, frame = np.asarray(fit_to_scan(pred, req.scan), np.float32), "scan"
+    ctx.worker.emit_result(ctx, "prediction", LiveResult(req.key, pred, display, frame,
+                                                         (time.perf_counter() - t0) * 1e3, req.versions))
+    if not req.extras or ctx.newer_pending(req.key) or ctx.should_stop():
+        return None
+    t1 = time.perf_counter()
+    full = predictor.from_coeffs(pred.coeffs, pred.net, render=True, inputs=pred.inputs)
+    full.repairs = pred.repairs
+    full.timings_ms = {**pred.timings_ms, **{f"extras_{k}": v for k, v in full.timings_ms.items()}}
+    lateral_vertices = predictor.renderer.used_lateral
+    drawn = {}
+    for view, m in (("front", req.front), ("lateral", req.lateral)):
+        if m is not None:
+            drawn[view] = predictor.prepare(m, view)[2]  # the cleaned mask, framed as the network saw it
+    shapes = {"front": (req.front if req.front is not None else req.lateral).shape}
+    shapes["lateral"] = (req.lateral if req.lateral is not None else req.front).shape
+    extras = Extras(
+        key=req.key,
+        prediction=full,
+        overlays=view_overlays(full, drawn, shapes, lateral_vertices),
+        silhouette_error_mm=silhouette_error_mm(full.vertices, full.masks, full.inputs, lateral_vertices),
+    )
+    if req.scan is not None:
+        from shapemask_studio.core.scan_import import distance_to_scan
+
+        extras.scan_error_mm = np.asarray(distance_to_scan(display, req.scan), np.float32)
+    try:
+        from shapemask_studio.core.measure import measure
+
+        extras.measurements = measure(full.vertices, predictor.space, height_cm=req.height_cm)
+    except ImportError:
+        extras.measure_error = "measurements are not available yet (core.measure is missing)"
+    except ShapeMaskError as exc:
+        extras.measure_error = str(exc)
+    extras.worker_ms = (time.perf_counter() - t1) * 1e3
+    ctx.worker.emit_result(ctx, "extras", extras)
+    return None
+
+
+def _job_read_mask_image(ctx: JobContext, path: str, doc_shape, view: str) -> dict:
+    from shapemask_studio.core.masks import clean_mask, frame_mask, read_mask_image
+
+    from shapemask_studio.app.document import resample_mask
+
+    mask = read_mask_image(path)
+    cleaned, report = clean_mask(mask, view=view)
+    framed = frame_mask(cleaned, out_px=int(doc_shape[0])) if doc_shape[0] == doc_shape[1] else frame_mask(cleaned)
+    return {"path": path, "view": view, "mask": resample_mask(framed, doc_shape), "repairs": report.steps}
+
+
+def _job_import_scan(ctx: JobContext, path: str) -> ScanResult:
+    try:
+        from shapemask_studio.core.scan_import import load_scan, scan_masks
+    except ImportError:
+        raise ShapeMaskError("scan import is not available yet (core.scan_import is missing)") from None
+    predictor = _require_predictor(ctx)
+    ctx.progress(0.1, "reading the scan")
+    scan = load_scan(path)
+    if ctx.should_stop():
+        return None
+    ctx.progress(0.6, "extracting the masks")
+    sm = scan_masks(scan, predictor)
+    ctx.progress(1.0, "done")
+    return ScanResult(path, scan, {"front": np.asarray(sm.front), "lateral": np.asarray(sm.lateral)},
+                      dict(getattr(sm, "repairs", {}) or {}), list(getattr(scan, "notices", []) or []))
+
+
+def _job_refine(ctx: JobContext, prediction, iterations: int):
+    try:
+        from shapemask_studio.core.refine import refine
+    except ImportError:
+        raise ShapeMaskError("refinement is not available yet (core.refine is missing)") from None
+    predictor = _require_predictor(ctx)
+    count = [0]
+
+    def callback(*args, **kwargs):
+        # Accept the callback however refine calls it: (i, ...) or keywords.
+        i = kwargs.get("iteration", args[0] if args and isinstance(args[0], (int, np.integer)) else None)
+        count[0] = count[0] + 1 if i is None else int(i) + 1
+        ctx.progress(min(count[0] / max(iterations, 1), 1.0), f"refining {count[0]}/{iterations}")
+
+    result = refine(predictor, prediction, iterations=iterations, callback=callback, should_stop=ctx.should_stop)
+    if ctx.should_stop():
+        return None
+    return result
+
+
+def _job_swap(ctx: JobContext, masks: dict, net: str) -> dict:
+    """``masks``: {"A": {"front", "lateral"}, "B": {...}} -> the originals and the two exchanged bodies."""
+    predictor = _require_predictor(ctx)
+    a, b = masks["A"], masks["B"]
+    for name, m in (("A", a), ("B", b)):
+        for view in ("front", "lateral"):
+            if m.get(view) is None:
+                raise ShapeMaskError(f"subject {name} has no {view} mask drawn: swapping needs both views of A and B")
+    combos = {
+        "A": (a["front"], a["lateral"]),
+        "A front + B lateral": (a["front"], b["lateral"]),
+        "B front + A lateral": (b["front"], a["lateral"]),
+        "B": (b["front"], b["lateral"]),
+    }
+    out = {}
+    for i, (label, (f, lat)) in enumerate(combos.items()):
+        ctx.progress(i / len(combos), f"reconstructing {label}")
+        out[label] = predictor.predict(front=f, lateral=lat, net=net, render=False)
+        if ctx.should_stop():
+            return None
+    return out
+
+
+def _job_export(ctx: JobContext, files: dict) -> list:
+    from shapemask_studio.core.export import write_all_atomic
+
+    ready = {path: (build() if callable(build) else build) for path, build in files.items()}
+    write_all_atomic(ready)
+    return [str(p) for p in ready]
+
+
+def _job_read_session(ctx: JobContext, path: str):
+    from shapemask_studio.core.session import load_session
+
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(64 << 20)
+    except OSError as exc:
+        raise ShapeMaskError(f"cannot read {path}: {exc.strerror or exc}") from exc
+    state = load_session(data)
+    return {"path": path, "state": state}
+
+
+def _job_write_bytes(ctx: JobContext, path: str, data: bytes) -> str:
+    from shapemask_studio.core.export import write_atomic
+
+    write_atomic(path, data)
+    return path

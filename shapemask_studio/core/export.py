@@ -1,0 +1,235 @@
+"""Export: bodies to OBJ text, skeletons to JSON, heatmap colours, atomic writes.
+
+Functions here return data (``str`` or ``bytes``); the caller writes them with
+:func:`write_atomic` or :func:`write_all_atomic`, so a failed export never leaves
+a half-written file behind.
+
+Canonical frame (DESIGN.md): metres, Z up, the body faces -Y, +X is the body's
+left; an exported body stands with its feet at z = 0, centred on x = y = 0 (the
+mean of its vertices, as the normalized frame is) and scaled to the requested
+stature.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from shapemask_studio.core.errors import ShapeMaskError
+
+DEFAULT_HEIGHT_CM = 170.0
+MIN_HEIGHT_CM, MAX_HEIGHT_CM = 50.0, 300.0  #: statures outside this are surely a typo
+HEATMAP_COLORMAP = "viridis"
+NO_VALUE_RGB = (0.6, 0.6, 0.6)  #: colour of vertices without a finite value
+
+
+# ---------------------------------------------------------------- frames
+def check_height_cm(height_cm: float) -> float:
+    """The stature as a float, or a :class:`ShapeMaskError` if it is not a plausible one."""
+    try:
+        h = float(height_cm)
+    except (TypeError, ValueError) as exc:
+        raise ShapeMaskError(f"height must be a number of centimetres, got {height_cm!r}") from exc
+    if not np.isfinite(h) or not MIN_HEIGHT_CM <= h <= MAX_HEIGHT_CM:
+        raise ShapeMaskError(f"height {height_cm} cm is outside {MIN_HEIGHT_CM:g}-{MAX_HEIGHT_CM:g} cm")
+    return h
+
+
+def canonical_transform(vertices_norm: np.ndarray, height_cm: float = DEFAULT_HEIGHT_CM) -> tuple[np.ndarray, float]:
+    """The map normalized -> canonical metres: ``canonical = (v - offset) * scale``.
+
+    Parameters
+    ----------
+    vertices_norm : (N, 3) float, normalized frame (or any frame with Z up)
+    height_cm : stature of the result
+
+    Returns
+    -------
+    offset : (3,) float64, ``(mean_x, mean_y, zmin)`` of the input
+    scale : float, metres per input unit
+    """
+    v = np.asarray(vertices_norm, np.float64)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+        raise ShapeMaskError(f"vertices must be an (N, 3) array, got shape {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ShapeMaskError("vertices are not finite")
+    zmin, zmax = v[:, 2].min(), v[:, 2].max()
+    if zmax - zmin <= 0:
+        raise ShapeMaskError("body has no height")
+    scale = check_height_cm(height_cm) / 100.0 / (zmax - zmin)
+    return np.array([v[:, 0].mean(), v[:, 1].mean(), zmin]), float(scale)
+
+
+def to_canonical(vertices_norm: np.ndarray, height_cm: float = DEFAULT_HEIGHT_CM) -> np.ndarray:
+    """Normalized vertices -> canonical frame in metres.
+
+    Parameters
+    ----------
+    vertices_norm : (N, 3) float, normalized frame
+    height_cm : stature of the result (zmax - zmin), default 170 cm
+
+    Returns
+    -------
+    (N, 3) float64 metres: feet at z = 0, vertex mean at x = y = 0.
+    """
+    offset, scale = canonical_transform(vertices_norm, height_cm)
+    return (np.asarray(vertices_norm, np.float64) - offset) * scale
+
+
+# ------------------------------------------------------------------- OBJ
+def _format_rows(values: np.ndarray, prefix: str, fmt: str) -> str:
+    buf = io.StringIO()
+    np.savetxt(buf, values, fmt=fmt, delimiter=" ", newline="\n")
+    text = buf.getvalue()
+    return prefix + text[:-1].replace("\n", "\n" + prefix) + "\n" if text else ""
+
+
+def to_obj(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None, header: str = "") -> str:
+    """A triangle mesh as Wavefront OBJ text.
+
+    Parameters
+    ----------
+    vertices : (N, 3) float, written with 9 significant digits (float32 round-trips exactly)
+    faces : (F, 3) int, 0-based (written 1-based)
+    colors : (N, 3) float in [0, 1], optional per-vertex colours, written as
+        ``v x y z r g b`` (read by trimesh, MeshLab, Blender)
+    header : comment lines to put first (each is prefixed with ``# ``)
+
+    Returns
+    -------
+    str, the file's content
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ShapeMaskError(f"vertices must be (N, 3), got shape {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ShapeMaskError("cannot export non-finite vertices")
+    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+        raise ShapeMaskError(f"faces must be (F, 3) integers, got {f.dtype} {f.shape}")
+    if f.size and (f.min() < 0 or f.max() >= len(v)):
+        raise ShapeMaskError("faces reference vertices that do not exist")
+    rows, fmt = v, "%.9g %.9g %.9g"
+    if colors is not None:
+        c = np.asarray(colors, np.float64)
+        if c.shape != v.shape:
+            raise ShapeMaskError(f"colors must be (N, 3) like the vertices, got shape {c.shape}")
+        rows = np.concatenate([v, np.clip(np.nan_to_num(c, nan=0.0), 0.0, 1.0)], axis=1)
+        fmt += " %.4f %.4f %.4f"
+    lines = [f"# {line}".rstrip() for line in header.splitlines()] if header else []
+    head = "\n".join(lines + [f"# {len(v)} vertices, {len(f)} faces"]) + "\n"
+    return head + _format_rows(rows, "v ", fmt) + _format_rows(f.astype(np.int64) + 1, "f ", "%d %d %d")
+
+
+# -------------------------------------------------------------- skeleton
+def skeleton_json(joints_norm: np.ndarray, vertices_norm: np.ndarray, names, parents,
+                  height_cm: float = DEFAULT_HEIGHT_CM) -> str:
+    """The skeleton as JSON text, in the canonical frame of the body it belongs to.
+
+    Parameters
+    ----------
+    joints_norm : (J, 3) float, normalized frame
+    vertices_norm : (N, 3) float, the body (defines the transform, as in :func:`to_canonical`)
+    names : (J,) joint names; parents : (J,) int parent index, -1 for the root
+    height_cm : stature of the body
+
+    Returns
+    -------
+    str: ``{"units": "m", "frame": ..., "height_cm": ..., "joints": [{"name", "parent", "position"}]}``
+    """
+    from shapemask_studio.core.skeleton import skeleton_dict
+
+    j = np.asarray(joints_norm, np.float64)
+    if j.ndim != 2 or j.shape[1] != 3 or len(j) != len(names) or len(names) != len(parents):
+        raise ShapeMaskError(f"joints {j.shape}, {len(names)} names and {len(parents)} parents do not match")
+    offset, scale = canonical_transform(vertices_norm, height_cm)
+    data = skeleton_dict(names, np.asarray(parents), (j - offset) * scale)
+    data["height_cm"] = float(height_cm)
+    return json.dumps(data, indent=1) + "\n"
+
+
+# --------------------------------------------------------------- heatmap
+def heatmap_colors(values: np.ndarray, vmax: float | None = None, vmin: float = 0.0,
+                   colormap: str = HEATMAP_COLORMAP) -> np.ndarray:
+    """Per-vertex values (e.g. distance to a scan in mm) -> RGB colours.
+
+    Parameters
+    ----------
+    values : (N,) float; non-finite values get a neutral grey
+    vmax : value mapped to the top of the colormap (default: the largest finite value)
+    vmin : value mapped to the bottom
+    colormap : a matplotlib colormap name
+
+    Returns
+    -------
+    (N, 3) float64 in [0, 1]
+    """
+    from matplotlib import colormaps
+
+    x = np.asarray(values, np.float64).ravel()
+    finite = np.isfinite(x)
+    if vmax is None:
+        vmax = float(x[finite].max()) if finite.any() else 1.0
+    span = max(float(vmax) - float(vmin), 1e-12)
+    t = np.clip((np.where(finite, x, vmin) - vmin) / span, 0.0, 1.0)
+    rgb = colormaps[colormap](t)[:, :3]
+    rgb[~finite] = NO_VALUE_RGB
+    return rgb
+
+
+# --------------------------------------------------------------- writing
+def _temp_path(path: Path) -> Path:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def write_all_atomic(files: dict) -> None:
+    """Write several files so that either all of them appear or none do.
+
+    Every file is first written in full to a temporary file in its own folder,
+    then all are renamed into place (``os.replace``, atomic per file).
+
+    Parameters
+    ----------
+    files : {path: str | bytes}; str is written as UTF-8
+    """
+    staged: list[tuple[Path, Path]] = []
+    try:
+        for path, data in files.items():
+            path = Path(path)
+            if not path.parent.is_dir():
+                raise ShapeMaskError(f"folder does not exist: {path.parent}")
+            if path.is_dir():
+                raise ShapeMaskError(f"{path} is a folder, not a file name")
+            tmp = _temp_path(path)
+            staged.append((tmp, path))
+            payload = data.encode("utf-8") if isinstance(data, str) else bytes(data)
+            with open(tmp, "wb") as fh:
+                fh.write(payload)
+                fh.flush()
+                os.fsync(fh.fileno())
+        for tmp, path in staged:
+            os.replace(tmp, path)
+    except OSError as exc:
+        raise ShapeMaskError(f"cannot write {exc.filename or 'output'}: {exc.strerror or exc}") from exc
+    finally:
+        for tmp, _ in staged:
+            if tmp.exists():
+                tmp.unlink()
+
+
+def write_atomic(path, data: str | bytes) -> None:
+    """Write one file atomically: a temporary file in the same folder, then a rename.
+
+    Parameters
+    ----------
+    path : str or Path; its folder must exist
+    data : str (written as UTF-8) or bytes
+    """
+    write_all_atomic({Path(path): data})

@@ -1,0 +1,211 @@
+"""Masks in, body out: the :class:`Predictor` that the CLI and the app use.
+
+>>> from shapemask_studio.core.inference import Predictor
+>>> p = Predictor.load()
+>>> r = p.predict(front=front_img, lateral=lateral_img)   # images of any size
+>>> r.vertices, r.joints, r.coeffs, r.net
+
+With two masks JointMaskNet is used, with one FrontalNet or LateralNet
+(``net=`` overrides). Every input goes through ``core.masks``: binarize,
+clean (the repairs are reported), frame; the same path as training.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shapemask_studio.core.body_space import BodySpace
+from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.masks import MaskRenderer, binarize, clean_mask, frame_mask, iou, read_mask_image
+from shapemask_studio.core.nets import Branch, BranchArgs, JointArgs, JointMaskNet
+from shapemask_studio.core.resources import resource_path, sha256_of
+
+WEIGHTS_FORMAT = "shapemask-weights/1"
+NETS = ("auto", "frontal", "lateral", "joint")
+IOU_RENDER_ROWS = 240  #: resolution of the body's own masks used for IoU and outlines
+
+
+@dataclass
+class Prediction:
+    """One reconstruction.
+
+    Attributes
+    ----------
+    coeffs : (k,) float32 body-space coefficients
+    vertices : (N, 3) float32, normalized frame
+    joints : (J, 3) float32, normalized frame
+    net : "frontal", "lateral" or "joint"
+    inputs : framed network inputs, (128, 128) float32 coverage, per view given
+    masks : the body's own framed masks, (128, 128) float32, both views (outline, ghost)
+    iou : silhouette IoU of the body's masks against each given input
+    repairs : per view, the repair steps applied to the input
+    timings_ms : per stage
+    """
+
+    coeffs: np.ndarray
+    vertices: np.ndarray
+    joints: np.ndarray
+    net: str
+    inputs: dict[str, np.ndarray] = field(default_factory=dict)
+    masks: dict[str, np.ndarray] = field(default_factory=dict)
+    iou: dict[str, float] = field(default_factory=dict)
+    repairs: dict[str, list] = field(default_factory=dict)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def _load_weights(path: Path, kind: str, body_space_sha: str | None) -> dict:
+    if not path.exists():
+        raise ShapeMaskError(f"weights file not found: {path}")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ShapeMaskError(f"cannot read weights {path} (corrupt, or not a ShapeMask weights file): {exc}") from exc
+    if not isinstance(ck, dict) or ck.get("format") != WEIGHTS_FORMAT or ck.get("kind") != kind:
+        raise ShapeMaskError(f"{path} is not a ShapeMask {kind} weights file (format {WEIGHTS_FORMAT})")
+    if body_space_sha and ck.get("body_space_sha256") not in (None, body_space_sha):
+        raise ShapeMaskError(
+            f"{path.name} was trained for another body space (sha256 {str(ck.get('body_space_sha256'))[:12]}...); "
+            "use the weights shipped with this body space or retrain"
+        )
+    return ck
+
+
+def _build(ck: dict, path: Path):
+    try:
+        if ck["kind"] == "branch":
+            model = Branch(BranchArgs(**ck["args"]))
+        else:
+            model = JointMaskNet(JointArgs(**ck["args"]))
+        model.load_state_dict(ck["state_dict"])
+    except (TypeError, KeyError, RuntimeError) as exc:
+        raise ShapeMaskError(f"weights {path} do not match the network they claim to be: {exc}") from exc
+    return model.eval()
+
+
+class Predictor:
+    """The three networks and the body space, ready to predict.
+
+    Parameters
+    ----------
+    space : the body space the networks regress (whitened) coefficients of
+    frontal, lateral : :class:`Branch` networks
+    joint : :class:`JointMaskNet`
+    """
+
+    def __init__(self, space: BodySpace, frontal: Branch, lateral: Branch, joint: JointMaskNet,
+                 info: dict | None = None):
+        self.space = space
+        self.frontal = frontal.eval()
+        self.lateral = lateral.eval()
+        self.joint = joint.eval()
+        self.info = info or {}
+        self.renderer = MaskRenderer(space.faces, space.parts)
+        self._sigma = torch.as_tensor(space.sigma)
+
+    @classmethod
+    def load(cls, weights_dir: str | Path | None = None, body_space: str | Path | None = None) -> "Predictor":
+        """Load the shipped (or given) weights and body space; a clear error if they are missing or mismatched."""
+        bs_path = Path(body_space) if body_space else resource_path("body_space.npz")
+        space = BodySpace.load(bs_path)
+        wdir = Path(weights_dir) if weights_dir else resource_path("weights")
+        sha = sha256_of(bs_path) if bs_path.exists() else None
+        cks = {n: _load_weights(wdir / f"{n}.pt", "joint" if n == "joint" else "branch", sha)
+               for n in ("frontal", "lateral", "joint")}
+        nets = {n: _build(ck, wdir / f"{n}.pt") for n, ck in cks.items()}
+        for n in ("frontal", "lateral"):
+            if nets[n].head.out_features != space.n_components:
+                raise ShapeMaskError(f"{n}.pt predicts {nets[n].head.out_features} coefficients, "
+                                     f"the body space has {space.n_components}")
+        info = {"weights_dir": str(wdir), "preset": cks["frontal"].get("preset"), "commit": cks["frontal"].get("commit")}
+        return cls(space, nets["frontal"], nets["lateral"], nets["joint"], info)
+
+    # -------------------------------------------------------------- inputs
+    @staticmethod
+    def prepare(image, view: str) -> tuple[np.ndarray, list, np.ndarray]:
+        """Image (array of any size/kind, or a file path) -> (network input, repairs, cleaned bool mask)."""
+        if isinstance(image, (str, os.PathLike)):
+            mask = read_mask_image(image)
+        else:
+            mask = binarize(np.asarray(image))
+        cleaned, report = clean_mask(mask, view=view)
+        return frame_mask(cleaned), report.steps, cleaned
+
+    # ------------------------------------------------------------ networks
+    @torch.inference_mode()
+    def predict_inputs(self, front: np.ndarray | None, lateral: np.ndarray | None, net: str = "auto") -> tuple[np.ndarray, str]:
+        """Framed inputs (B, 128, 128) or (128, 128) float -> (coeffs (B, k) or (k,), net used)."""
+        net = self._choose(front is not None, lateral is not None, net)
+        single = (front if front is not None else lateral).ndim == 2
+
+        def t(x):
+            x = torch.as_tensor(np.asarray(x, np.float32))
+            return (x[None] if x.ndim == 2 else x)[:, None]
+
+        if net == "frontal":
+            w = self.frontal(t(front))
+        elif net == "lateral":
+            w = self.lateral(t(lateral))
+        else:
+            w = self.joint(self.frontal.descriptor(t(front)), self.lateral.descriptor(t(lateral)))
+        c = (w * self._sigma).numpy().astype(np.float32)
+        return (c[0] if single else c), net
+
+    @staticmethod
+    def _choose(has_front: bool, has_lateral: bool, net: str) -> str:
+        if net not in NETS:
+            raise ShapeMaskError(f"unknown net {net!r}; choose one of {', '.join(NETS)}")
+        if not (has_front or has_lateral):
+            raise ShapeMaskError("give a frontal mask, a lateral mask, or both")
+        if net == "auto":
+            return "joint" if has_front and has_lateral else ("frontal" if has_front else "lateral")
+        if net in ("frontal", "joint") and not has_front:
+            raise ShapeMaskError(f"--net {net} needs a frontal mask")
+        if net in ("lateral", "joint") and not has_lateral:
+            raise ShapeMaskError(f"--net {net} needs a lateral mask")
+        return net
+
+    # ------------------------------------------------------------- predict
+    def predict(self, front=None, lateral=None, net: str = "auto", render: bool = True) -> Prediction:
+        """Reconstruct a body from one or two masks of any size (arrays or file paths).
+
+        ``render`` also re-renders the body's own masks (for IoU, outlines and
+        the ghost of a missing view).
+        """
+        t0 = time.perf_counter()
+        net = self._choose(front is not None, lateral is not None, net)
+        inputs, repairs = {}, {}
+        if front is not None:
+            inputs["front"], repairs["front"], _ = self.prepare(front, "front")
+        if lateral is not None:
+            inputs["lateral"], repairs["lateral"], _ = self.prepare(lateral, "lateral")
+        t1 = time.perf_counter()
+        coeffs, net = self.predict_inputs(inputs.get("front"), inputs.get("lateral"), net)
+        t2 = time.perf_counter()
+        result = self.from_coeffs(coeffs, net, render=render, inputs=inputs)
+        result.repairs = repairs
+        result.timings_ms.update(prepare=(t1 - t0) * 1e3, network=(t2 - t1) * 1e3)
+        result.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
+        return result
+
+    def from_coeffs(self, coeffs: np.ndarray, net: str = "coeffs", render: bool = True,
+                    inputs: dict | None = None) -> Prediction:
+        """A :class:`Prediction` for given coefficients (vertices, joints, own masks, IoU)."""
+        t0 = time.perf_counter()
+        coeffs = np.asarray(coeffs, np.float32)
+        vertices = self.space.to_vertices(coeffs)
+        joints = self.space.joints(coeffs) if self.space.joint_coeff_map is not None else np.zeros((0, 3), np.float32)
+        result = Prediction(coeffs=coeffs, vertices=vertices, joints=joints, net=net, inputs=dict(inputs or {}))
+        t1 = time.perf_counter()
+        result.timings_ms["vertices"] = (t1 - t0) * 1e3
+        if render:
+            f, lat = self.renderer.masks(vertices, body_rows=IOU_RENDER_ROWS)
+            result.masks = {"front": f, "lateral": lat}
+            result.iou = {v: iou(result.masks[v], m) for v, m in result.inputs.items()}
+            result.timings_ms["render"] = (time.perf_counter() - t1) * 1e3
+        return result

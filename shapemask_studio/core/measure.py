@@ -1,0 +1,295 @@
+"""Body measurements in centimetres, ISO 8559-1 style (definitions in docs/MEASUREMENTS.md).
+
+A girth is the length of the convex hull of a cross-section of the mesh, which
+is what a tape measure lying on the skin reads: it bridges the concave parts
+(between the breasts, between the buttocks). Torso girths are horizontal and
+leave the arms out; limb and neck girths are taken in the plane perpendicular
+to the limb. Landmark heights (crotch, armpit, the buttocks' greatest
+protrusion, the narrowest waist, ...) are found from the body itself; joints
+come from the body space's regressor, on the body's projection.
+
+``measure`` takes ~10 ms for one body (the app updates it live).
+"""
+
+from __future__ import annotations
+
+import weakref
+
+import numpy as np
+
+from shapemask_studio.core.body_space import BodySpace
+from shapemask_studio.core.errors import ShapeMaskError
+
+#: Each measurement and how it is taken (the app shows these as tooltips).
+DEFINITIONS: dict[str, str] = {
+    "stature": "Vertical distance from the floor to the top of the head (the requested height).",
+    "chest": "Chest / bust girth: the largest horizontal girth of the torso (arms left out) between "
+             "the waist and the armpits, at the bust points for a woman.",
+    "underbust": "Horizontal girth of the torso just below the breasts: the highest level under the bust "
+                 "where the front of the torso has receded to within a quarter of the bust's forward "
+                 "protrusion over the ribcage.",
+    "waist": "Waist girth: the narrowest horizontal girth of the torso between the hip level and the "
+             "chest (natural waistline), arms left out.",
+    "hip": "Hip girth: horizontal girth around the buttocks and both thighs at the level of the "
+           "buttocks' greatest backward protrusion.",
+    "thigh": "Thigh girth: horizontal girth of the thigh just below the crotch (gluteal fold), mean of "
+             "both legs.",
+    "calf": "Calf girth: the largest horizontal girth of the lower leg between the ankle and the knee, "
+            "mean of both legs.",
+    "neck": "Neck girth: the smallest girth of the neck in planes perpendicular to the neck's axis, "
+            "between the neck's base and the skull's base.",
+    "upper_arm": "Upper-arm girth: girth perpendicular to the upper arm's axis, midway between the shoulder "
+                 "and the elbow joints, mean of both arms.",
+    "shoulder_width": "Biacromial breadth: straight distance between the left and right acromion points "
+                      "(the tops of the shoulders above the shoulder joints).",
+    "inseam": "Inside leg length: vertical distance from the crotch to the floor.",
+    "arm_length": "Arm length: from the acromion via the elbow joint to the wrist joint, mean of both arms.",
+}
+
+_N_TORSO_LEVELS = 64  # torso sections between the crotch and the armpits (~8 mm apart at 1.70 m)
+_N_LIMB_LEVELS = 16
+
+
+# ------------------------------------------------------------- slicing
+def _edges(faces: np.ndarray) -> np.ndarray:
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    return np.unique(np.sort(e, axis=1), axis=0)
+
+
+_N_DIRECTIONS = 128  # support-function samples for hull perimeters (error < 0.02% on a square)
+_ANGLES = np.linspace(0, 2 * np.pi, _N_DIRECTIONS, endpoint=False)
+_COS, _SIN = np.cos(_ANGLES).astype(np.float32), np.sin(_ANGLES).astype(np.float32)
+
+
+def hull_perimeters(points_2d: np.ndarray, groups: np.ndarray, n_groups: int) -> np.ndarray:
+    """Convex-hull perimeter of each group of 2D points, all groups at once.
+
+    Uses Cauchy's formula: the perimeter of a convex set is the integral of its
+    support function ``h(theta) = max_p p . (cos theta, sin theta)`` over a turn,
+    which vectorizes over groups (no per-hull qhull call).
+
+    Parameters
+    ----------
+    points_2d : (P, 2) float
+    groups : (P,) int in [0, n_groups), the group of each point
+    n_groups : number of groups
+
+    Returns
+    -------
+    (n_groups,) float, 0 for groups with fewer than 2 points
+    """
+    out = np.zeros(n_groups)
+    if len(points_2d) == 0:
+        return out
+    order = np.argsort(groups, kind="stable")
+    g = groups[order]
+    p = np.asarray(points_2d, np.float32)[order]
+    # (M, P), broadcast in float32 rather than a BLAS product: K = 2 is memory-bound anyway.
+    proj = _COS[:, None] * p[:, 0] + _SIN[:, None] * p[:, 1]
+    starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
+    counts = np.diff(np.r_[starts, len(g)])
+    h = np.maximum.reduceat(proj, starts, axis=1)
+    keep = counts >= 2
+    out[g[starts[keep]]] = h[:, keep].mean(axis=0, dtype=np.float64) * 2 * np.pi
+    return out
+
+
+def hull_perimeter(points_2d: np.ndarray) -> float:
+    """Length of the convex hull of (P, 2) points (0 for fewer than 2)."""
+    p = np.asarray(points_2d, np.float64).reshape(-1, 2)
+    return float(hull_perimeters(p, np.zeros(len(p), np.int64), 1)[0])
+
+
+def horizontal_sections(vertices: np.ndarray, edges: np.ndarray, levels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Edge crossings of horizontal planes at evenly spaced heights.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    edges : (E, 2) int
+    levels : (L,) float, evenly spaced increasing heights (or a single one)
+
+    Returns
+    -------
+    points : (P, 2) xy of the crossings
+    level : (P,) int, the index of the level of each point
+    """
+    levels = np.atleast_1d(np.asarray(levels, np.float64))
+    za, zb = vertices[edges[:, 0], 2], vertices[edges[:, 1], 2]
+    lo, hi = np.minimum(za, zb), np.maximum(za, zb)
+    z0 = levels[0]
+    dz = levels[1] - levels[0] if len(levels) > 1 else 1.0
+    # An edge crosses level i when lo < z_i <= hi.
+    first = np.maximum(np.floor((lo - z0) / dz).astype(np.int64) + 1, 0)
+    last = np.minimum(np.floor((hi - z0) / dz).astype(np.int64), len(levels) - 1)
+    if len(levels) == 1:
+        first, last = np.where(lo < z0, 0, 1), np.where(hi >= z0, 0, -1)
+    n = np.maximum(last - first + 1, 0)
+    edge = np.repeat(np.arange(len(edges)), n)
+    level = np.repeat(first, n) + (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n))
+    a, b = vertices[edges[edge, 0]], vertices[edges[edge, 1]]
+    t = ((levels[level] - a[:, 2]) / (b[:, 2] - a[:, 2]))[:, None]
+    return (a + t * (b - a))[:, :2], level
+
+
+def horizontal_section(vertices: np.ndarray, edges: np.ndarray, z: float) -> np.ndarray:
+    """(P, 2) xy of the points where the mesh edges cross the plane at height z."""
+    return horizontal_sections(vertices, edges, np.array([z]))[0]
+
+
+def plane_section(vertices: np.ndarray, edges: np.ndarray, origin: np.ndarray, normal: np.ndarray,
+                  radius: float) -> np.ndarray:
+    """(P, 2) in-plane coordinates of the edge crossings of a plane, within ``radius`` of ``origin``."""
+    n = normal / np.linalg.norm(normal)
+    d = (vertices - origin) @ n
+    da, db = d[edges[:, 0]], d[edges[:, 1]]
+    cross = (da < 0) != (db < 0)
+    a, b = vertices[edges[cross, 0]], vertices[edges[cross, 1]]
+    t = (da[cross] / (da[cross] - db[cross]))[:, None]
+    p = a + t * (b - a) - origin
+    p = p[np.linalg.norm(p, axis=1) < radius]
+    u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(n, u)
+    return np.stack([p @ u, p @ w], axis=1)
+
+
+class _Topology:
+    """Per body space: the edge sets that measurements slice, and the part seams."""
+
+    def __init__(self, space: BodySpace):
+        faces = np.asarray(space.faces, np.int64)
+        arm = space.part_mask("arm_l", "arm_r")
+        fa = arm[faces].any(axis=1)
+        self.trunk = _edges(faces[~fa])  # head, torso, legs: horizontal sections leave the arms out
+        self.limb = {}
+        for name in ("leg_l", "leg_r", "arm_l", "arm_r"):
+            self.limb[name] = _edges(faces[space.part_mask(name)[faces].any(axis=1)])
+        torso = space.part_mask("torso")
+        self.torso_vertices = np.flatnonzero(torso)
+        self.seam = {}  # vertices on triangles shared by an arm and the torso, per side
+        self.shoulder_region = {}
+        for side in ("l", "r"):
+            a = space.part_mask(f"arm_{side}")
+            mixed = faces[a[faces].any(axis=1) & torso[faces].any(axis=1)]
+            self.seam[side] = np.unique(mixed)
+            self.shoulder_region[side] = np.flatnonzero(a | torso)
+
+
+_TOPOLOGIES: dict[int, tuple[weakref.ref, _Topology]] = {}
+
+
+def _topology(space: BodySpace) -> _Topology:
+    hit = _TOPOLOGIES.get(id(space))
+    if hit is not None and hit[0]() is space:
+        return hit[1]
+    topo = _Topology(space)
+    _TOPOLOGIES[id(space)] = (weakref.ref(space), topo)
+    return topo
+
+
+# ---------------------------------------------------------- measurements
+def _torso_profile(v: np.ndarray, edges: np.ndarray, levels: np.ndarray):
+    """Girth, front-most -y and back-most y of the trunk section at each level."""
+    p, level = horizontal_sections(v, edges, levels)
+    girth = hull_perimeters(p, level, len(levels))
+    front = np.full(len(levels), -np.inf)
+    back = np.full(len(levels), -np.inf)
+    np.maximum.at(front, level, -p[:, 1])  # the body faces -Y
+    np.maximum.at(back, level, p[:, 1])
+    return girth, front, back
+
+
+def _argbest(values: np.ndarray, lo: int, hi: int, fn) -> int:
+    hi = max(hi, lo + 1)
+    return lo + int(fn(values[lo:hi]))
+
+
+def measure(vertices_norm: np.ndarray, space: BodySpace, height_cm: float = 170.0) -> dict[str, float]:
+    """Measurements of one body, in cm at the given stature.
+
+    Parameters
+    ----------
+    vertices_norm : (N, 3) float, normalized frame, in the body space's topology
+    space : the body space (faces, part labels, joint regressor)
+    height_cm : stature the body is scaled to
+
+    Returns
+    -------
+    dict name -> cm, in the order of :data:`DEFINITIONS`. Measurements that need
+    joints are NaN if the body space has no joint regressor.
+    """
+    from shapemask_studio.core.export import check_height_cm
+
+    v = np.asarray(vertices_norm, np.float64)
+    if v.shape != (space.n_vertices, 3):
+        raise ShapeMaskError(f"measure needs ({space.n_vertices}, 3) vertices of the body space, got {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ShapeMaskError("cannot measure a body with non-finite vertices")
+    height_cm = check_height_cm(height_cm)
+    topo = _topology(space)
+    zmin, zmax = v[:, 2].min(), v[:, 2].max()
+    stature = zmax - zmin
+    cm = height_cm / stature  # cm per normalized unit
+
+    joints = None
+    if space.joint_coeff_map is not None and space.joint_names:
+        # The projection as an einsum: a single-threaded loop beats a BLAS product here when
+        # other work holds the cores (BLAS threads then wait on each other).
+        coeffs = np.einsum("kn,n->k", space.basis.reshape(space.n_components, -1),
+                           (v.astype(np.float32) - space.mean).ravel())
+        joints = dict(zip(space.joint_names, space.joints(coeffs).astype(np.float64)))
+
+    # Landmark heights from the mesh itself.
+    crotch_z = v[topo.torso_vertices, 2].min()
+    armpit_z = np.mean([v[topo.seam[s], 2].min() for s in ("l", "r")])
+    levels = np.linspace(crotch_z + 0.005 * stature, armpit_z - 0.005 * stature, _N_TORSO_LEVELS)
+    girth, front, back = _torso_profile(v, topo.trunk, levels)
+    n = len(levels)
+    i_hip = _argbest(back, 0, n // 2, np.argmax)
+    i_waist = _argbest(girth, i_hip, i_hip + int(0.75 * (n - i_hip)), np.argmin)
+    i_chest = _argbest(girth, i_waist, n - 1, np.argmax)
+    f_chest = front[i_chest]
+    f_min = front[i_waist:i_chest + 1].min() if i_chest > i_waist else f_chest
+    threshold = f_min + 0.25 * (f_chest - f_min)
+    below = np.flatnonzero(front[i_waist:i_chest + 1] <= threshold)
+    i_under = i_waist + int(below.max()) if below.size else i_waist
+
+    out = {name: float("nan") for name in DEFINITIONS}
+    out["stature"] = height_cm
+    out["chest"] = girth[i_chest] * cm
+    out["underbust"] = girth[i_under] * cm
+    out["waist"] = girth[i_waist] * cm
+    out["hip"] = girth[i_hip] * cm
+    out["inseam"] = (crotch_z - zmin) * cm
+    out["thigh"] = np.mean([hull_perimeter(horizontal_section(v, topo.limb[f"leg_{s}"], crotch_z - 0.012 * stature))
+                            for s in ("l", "r")]) * cm
+
+    if joints is not None:
+        calf, upper_arm, arm_length, acromion = [], [], [], {}
+        for s in ("l", "r"):
+            knee, ankle = joints[f"knee_{s}"][2], joints[f"ankle_{s}"][2]
+            zs = np.linspace(ankle + 0.25 * (knee - ankle), knee - 0.1 * (knee - ankle), _N_LIMB_LEVELS)
+            p, level = horizontal_sections(v, topo.limb[f"leg_{s}"], zs)
+            calf.append(hull_perimeters(p, level, len(zs)).max())
+
+            shoulder, elbow, wrist = joints[f"shoulder_{s}"], joints[f"elbow_{s}"], joints[f"wrist_{s}"]
+            pts = plane_section(v, topo.limb[f"arm_{s}"], (shoulder + elbow) / 2, elbow - shoulder, 0.06 * stature)
+            upper_arm.append(hull_perimeter(pts))
+
+            region = topo.shoulder_region[s]
+            column = region[np.abs(v[region, 0] - shoulder[0]) < 0.01 * stature]
+            top = column[np.argmax(v[column, 2])] if column.size else region[np.argmax(v[region, 2])]
+            acromion[s] = v[top]
+            arm_length.append(np.linalg.norm(elbow - v[top]) + np.linalg.norm(wrist - elbow))
+        out["calf"] = float(np.mean(calf)) * cm
+        out["upper_arm"] = float(np.mean(upper_arm)) * cm
+        out["arm_length"] = float(np.mean(arm_length)) * cm
+        out["shoulder_width"] = float(np.linalg.norm(acromion["l"] - acromion["r"])) * cm
+
+        neck, head = joints["neck"], joints["head"]
+        out["neck"] = min(
+            hull_perimeter(plane_section(v, topo.trunk, neck + t * (head - neck), head - neck, 0.06 * stature))
+            for t in np.linspace(0.2, 0.8, 7)
+        ) * cm
+    return {k: float(out[k]) for k in DEFINITIONS}

@@ -1,0 +1,673 @@
+"""Masks: the rasterizer against a slow reference, views and their conventions, framing,
+binarizing, repair and reading files."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+from scipy import ndimage
+
+from shapemask_studio.core import masks as M
+from shapemask_studio.core.errors import ShapeMaskError
+
+LATERAL_REMOVED = ("arm_l", "arm_r", "leg_r")
+
+
+# ----------------------------------------------------------------- reference
+def reference_rasterize(xy: np.ndarray, faces: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Slow, independent rasterizer: a pixel is on when its centre is in (or on) a triangle.
+
+    For each triangle, every pixel centre of its bounding box gets the three edge
+    functions; inside means none of them has the sign opposite to the triangle's
+    orientation. Written for clarity, not speed.
+    """
+    h, w = shape
+    tri = np.asarray(xy, np.float64)[faces]  # (F, 3, 2)
+    c0 = np.clip(np.ceil(tri[..., 0].min(1) - 0.5), 0, w).astype(np.int64)
+    c1 = np.clip(np.floor(tri[..., 0].max(1) - 0.5), -1, w - 1).astype(np.int64)
+    r0 = np.clip(np.ceil(tri[..., 1].min(1) - 0.5), 0, h).astype(np.int64)
+    r1 = np.clip(np.floor(tri[..., 1].max(1) - 0.5), -1, h - 1).astype(np.int64)
+    nx, ny = np.maximum(c1 - c0 + 1, 0), np.maximum(r1 - r0 + 1, 0)
+    count = nx * ny
+    fi = np.repeat(np.arange(len(faces)), count)
+    local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+    cols = c0[fi] + local % nx[fi]
+    rows = r0[fi] + local // nx[fi]
+    p = np.stack([cols + 0.5, rows + 0.5], axis=1)
+    t = tri[fi]
+    a, b, c = t[:, 0], t[:, 1], t[:, 2]
+
+    def edge(u, v):
+        return (v[:, 0] - u[:, 0]) * (p[:, 1] - u[:, 1]) - (v[:, 1] - u[:, 1]) * (p[:, 0] - u[:, 0])
+
+    e = np.stack([edge(a, b), edge(b, c), edge(c, a)], axis=1)
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    inside = (area != 0) & np.all(e * np.sign(area)[:, None] >= 0, axis=1)
+    out = np.zeros(shape, bool)
+    out[rows[inside], cols[inside]] = True
+    return out
+
+
+def view_pixels(vertices: np.ndarray, view: str, geo: M.ViewGeometry) -> np.ndarray:
+    """(V, 2) pixel positions of the vertices, from the documented placement."""
+    horizontal = vertices[:, 0] if view == "front" else vertices[:, 1]
+    return np.stack([(horizontal - geo.origin_h) * geo.px_per_unit, (geo.origin_z - vertices[:, 2]) * geo.px_per_unit], 1)
+
+
+def kept_lateral_faces(body_space) -> np.ndarray:
+    removed = body_space.part_mask(*LATERAL_REMOVED)
+    return body_space.faces[~removed[body_space.faces].any(axis=1)]
+
+
+def bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    return rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+
+
+@pytest.fixture(scope="module")
+def small_front(renderer, body_space) -> np.ndarray:
+    """(128, 128) bool: the mean body's framed front mask, as a user would draw it."""
+    return M.frame_mask(renderer.render(body_space.mean)[0]) > 0.5
+
+
+@pytest.fixture(scope="module")
+def small_lateral(renderer, body_space) -> np.ndarray:
+    return M.frame_mask(renderer.render(body_space.mean)[1]) > 0.5
+
+
+# ----------------------------------------------------------------- rasterizer
+@pytest.mark.parametrize("body", range(4), ids=["sample0", "sample1", "sample2", "mean"])
+@pytest.mark.parametrize("view", ["front", "lateral"])
+def test_render_matches_reference(body_space, renderer, sampled_bodies, body, view):
+    v = sampled_bodies[body]
+    faces = body_space.faces if view == "front" else kept_lateral_faces(body_space)
+    img, geo = M.render_view(v, faces, view, M.RENDER_BODY_ROWS, close_profile=False)
+    ref = reference_rasterize(view_pixels(v, view, geo), faces, img.shape)
+    assert M.iou(img, ref) >= 0.995
+    assert np.count_nonzero(img != ref) <= 0.002 * ref.sum()
+
+    # What the renderer returns is that image, closed in the lateral view.
+    front, lateral = renderer.render(v)
+    if view == "front":
+        np.testing.assert_array_equal(front, img)
+    else:
+        np.testing.assert_array_equal(lateral, ndimage.binary_fill_holes(img))
+
+
+@pytest.mark.parametrize("body_rows", [128, 240, M.RENDER_BODY_ROWS])
+def test_render_placement(renderer, sampled_bodies, body_rows):
+    """The body spans ``body_rows`` rows, with an empty margin all round."""
+    for img in renderer.render(sampled_bodies[0], body_rows):
+        assert img.dtype == bool
+        r0, r1, c0, c1 = bbox(img)
+        assert abs((r1 - r0) - body_rows) <= 1
+        assert r0 >= 2 and c0 >= 2 and img.shape[0] - r1 >= 2 and img.shape[1] - c1 >= 2
+
+
+def test_masks_of_different_bodies_differ(renderer, sampled_bodies):
+    framed = [renderer.masks(v) for v in sampled_bodies]
+    for i in range(len(framed)):
+        for j in range(i + 1, len(framed)):
+            assert M.iou(framed[i][0], framed[j][0]) < 0.95, (i, j)
+            assert M.iou(framed[i][1], framed[j][1]) < 0.95, (i, j)
+    # Rendering again gives the same masks: nothing carries over from the previous body.
+    again = renderer.masks(sampled_bodies[1])
+    np.testing.assert_array_equal(again[0], framed[1][0])
+    np.testing.assert_array_equal(again[1], framed[1][1])
+
+
+def test_renderer_reads_the_vertices_each_time(renderer, sampled_bodies):
+    """A renderer that cached by array identity would draw the old body here."""
+    v = sampled_bodies[0].copy()
+    first = renderer.render(v)
+    v[:] = sampled_bodies[2]
+    second = renderer.render(v)
+    expected = renderer.render(sampled_bodies[2].copy())
+    for a, b, e in zip(first, second, expected):
+        np.testing.assert_array_equal(b, e)
+        assert a.shape != b.shape or not np.array_equal(a, b)
+
+
+def test_overlapping_triangles_give_their_union():
+    xy = np.array([[5.2, 3.1], [40.7, 8.3], [12.9, 37.6], [9.1, 6.4], [44.3, 30.2], [30.4, 41.8]])
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    both = M.rasterize_triangles(xy, faces, (48, 48))
+    one = M.rasterize_triangles(xy, faces[:1], (48, 48))
+    two = M.rasterize_triangles(xy, faces[1:], (48, 48))
+    overlap = one & two
+    assert overlap.sum() > 100
+    np.testing.assert_array_equal(both, one | two)
+    np.testing.assert_array_equal(both, reference_rasterize(xy, faces, (48, 48)))
+    # The same triangle twice, in both windings, is still drawn.
+    dup = M.rasterize_triangles(xy, np.array([[0, 1, 2], [0, 2, 1], [2, 1, 0]]), (48, 48))
+    np.testing.assert_array_equal(dup, one)
+
+
+def test_adjacent_triangles_leave_no_cracks():
+    """A jittered grid of triangles covers its square with no holes, even where many
+    pixel centres lie exactly on shared edges (vertices on half-pixel positions)."""
+    rng = np.random.default_rng(3)
+    n, step = 12, 6.0
+    gy, gx = np.mgrid[0 : n + 1, 0 : n + 1].astype(np.float64)
+    xy = np.stack([gx.ravel(), gy.ravel()], 1) * step + 2.5
+    interior = ((gx > 0) & (gx < n) & (gy > 0) & (gy < n)).ravel()
+    # Half the interior vertices move by half-pixels (centres on edges), half anywhere.
+    jitter = np.where(rng.random((len(xy), 1)) < 0.5, rng.integers(-4, 5, (len(xy), 2)) * 0.5, rng.uniform(-2.4, 2.4, (len(xy), 2)))
+    xy[interior] += jitter[interior]
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    rng.shuffle(faces)
+    img = M.rasterize_triangles(xy, faces, (80, 80))
+    lo, hi = 2.5, 2.5 + n * step
+    centres = np.arange(80) + 0.5
+    inside = (centres >= lo) & (centres <= hi)
+    expected = inside[:, None] & inside[None, :]
+    np.testing.assert_array_equal(img, expected)
+
+
+def test_fan_has_no_cracks_and_matches_reference():
+    k = 17
+    angle = np.linspace(0, 2 * np.pi, k, endpoint=False)
+    xy = np.concatenate([[[20.5, 20.5]], np.stack([20.5 + 15 * np.cos(angle), 20.5 + 15 * np.sin(angle)], 1)])
+    faces = np.array([[0, 1 + i, 1 + (i + 1) % k] for i in range(k)])
+    img = M.rasterize_triangles(xy, faces, (41, 41))
+    np.testing.assert_array_equal(img, ndimage.binary_fill_holes(img))
+    assert img.sum() > 0.95 * 0.5 * k * 15**2 * np.sin(2 * np.pi / k)  # the 17-gon's area
+    ref = reference_rasterize(xy, faces, (41, 41))
+    assert np.count_nonzero(img != ref) <= 2  # only centres exactly on an outer edge may differ
+
+
+def test_rasterizer_clips_and_handles_degenerate_input():
+    xy = np.array([[-30.0, -30.0], [80.0, 10.0], [10.0, 90.0], [5.0, 5.0], [5.0, 5.0], [5.0, 5.0]])
+    img = M.rasterize_triangles(xy, np.array([[0, 1, 2]]), (20, 30))
+    np.testing.assert_array_equal(img, reference_rasterize(xy, np.array([[0, 1, 2]]), (20, 30)))
+    assert not M.rasterize_triangles(xy, np.array([[3, 4, 5]]), (20, 30)).any()
+    assert not M.rasterize_triangles(xy, np.zeros((0, 3), int), (20, 30)).any()
+    far = np.array([[100.0, 100.0], [120.0, 100.0], [100.0, 130.0]])
+    assert not M.rasterize_triangles(far, np.array([[0, 1, 2]]), (20, 30)).any()
+
+
+def test_render_rejects_bad_meshes(body_space):
+    with pytest.raises(ShapeMaskError):
+        M.render_view(np.full((10, 3), np.nan), np.array([[0, 1, 2]]), "front")
+    with pytest.raises(ShapeMaskError):
+        M.render_view(body_space.mean, np.zeros((0, 3), np.int64), "front")
+    flat = body_space.mean.copy()
+    flat[:, 2] = 0
+    with pytest.raises(ShapeMaskError):
+        M.render_view(flat, body_space.faces, "front")
+
+
+# ----------------------------------------------------------------- views
+def test_lateral_view_removes_arms_and_right_leg(body_space, renderer):
+    """Moving a removed part changes nothing in the lateral view; moving a kept one does."""
+    v = body_space.mean
+    _, lateral = renderer.render(v)
+
+    def moved(*parts, dy=-0.4):
+        w = v.copy()
+        w[body_space.part_mask(*parts), 1] += dy
+        return w
+
+    for part in LATERAL_REMOVED:
+        np.testing.assert_array_equal(renderer.render(moved(part))[1], lateral, err_msg=part)
+    for part in ("leg_l", "head", "torso"):
+        assert not np.array_equal(renderer.render(moved(part))[1], lateral), part
+    # Drawn with every triangle, the arms moved 0.4 units forward widen the profile by about that much.
+    every, geo = M.render_view(moved("arm_l", "arm_r"), body_space.faces, "lateral")
+    _, _, c0, c1 = bbox(every)
+    _, _, d0, d1 = bbox(lateral)
+    assert (c1 - c0) - (d1 - d0) > 0.3 * geo.px_per_unit
+
+
+def test_lateral_view_has_no_holes(renderer, sampled_bodies):
+    for v in sampled_bodies:
+        _, lateral = renderer.render(v)
+        np.testing.assert_array_equal(lateral, ndimage.binary_fill_holes(lateral))
+        assert ndimage.label(lateral)[1] == 1
+
+
+def test_frontal_view_has_the_bodys_left_on_the_image_right(body_space):
+    v = body_space.mean
+    w = v.copy()
+    w[body_space.part_mask("arm_l"), 0] += 0.3  # the left arm further out
+    before, g0 = M.render_view(v, body_space.faces, "front")
+    after, g1 = M.render_view(w, body_space.faces, "front")
+    assert g0.origin_h == g1.origin_h and g0.px_per_unit == g1.px_per_unit  # the right side did not move
+    widened = np.zeros_like(after)
+    widened[: before.shape[0], : before.shape[1]] = before
+    changed = np.argwhere(after != widened)
+    assert len(changed) > 500
+    assert changed[:, 1].min() > before.shape[1] / 2, "the left arm must be drawn on the image's right"
+    # Head up: the top rows are the head (narrow), the bottom rows the two feet.
+    r0, r1, _, _ = bbox(before)
+    assert before[r0 + 5].sum() < before[(r0 + r1) // 2].sum()
+    assert ndimage.label(before[r1 - 5])[1] == 2
+
+
+def test_lateral_view_faces_image_left(body_space, renderer):
+    """A long nose (the head's most forward vertex, -Y) sticks out on the image's left, at head height."""
+    v = body_space.mean.copy()
+    head = np.flatnonzero(body_space.part_mask("head"))
+    nose = head[np.argmin(v[head, 1])]
+    v[nose, 1] -= 0.3
+    _, lateral = renderer.render(v)
+    r0, r1, c0, c1 = bbox(lateral)
+    leftmost_rows = np.flatnonzero(lateral[:, c0])
+    rightmost_rows = np.flatnonzero(lateral[:, c1 - 1])
+    head_rows = r0 + 0.15 * (r1 - r0)
+    assert leftmost_rows.max() < head_rows, "the nose must point to the image's left"
+    assert rightmost_rows.min() > head_rows
+    row = int((1 - (v[nose, 2] + 1) / 2) * (r1 - r0)) + r0  # about the nose's row
+    assert np.all(leftmost_rows >= row - 15) and np.all(leftmost_rows <= row + 15)
+
+
+def test_render_masks_function_and_renderer_agree(body_space, renderer, sampled_bodies):
+    f, l = M.render_masks(sampled_bodies[0], body_space.faces, body_space.parts)
+    g, m = renderer.masks(sampled_bodies[0])
+    np.testing.assert_array_equal(f, g)
+    np.testing.assert_array_equal(l, m)
+    for a in (f, l):
+        assert a.shape == (M.MASK_PX, M.MASK_PX) and a.dtype == np.float32
+        assert 0 <= a.min() and a.max() <= 1
+
+
+# ----------------------------------------------------------------- framing
+def test_frame_mask_output(renderer, sampled_bodies):
+    for img in renderer.render(sampled_bodies[0]):
+        out, framing = M.frame_mask(img, return_framing=True)
+        assert out.shape == (128, 128) and out.dtype == np.float32
+        assert out.min() >= 0 and out.max() <= 1
+        r0, r1, c0, c1 = bbox(out > 0)
+        assert (r0, r1) == (4, 124), "the body spans 120 rows with equal margins"
+        assert abs((c0 + c1) / 2 - 64) <= 1
+        # The framing maps the source's top-left body pixel to the output's.
+        src_r0, _, src_c0, _ = bbox(img)
+        top, left = framing.to_output(np.array([src_r0]), np.array([src_c0]))
+        assert top[0] == pytest.approx(r0, abs=1) and left[0] == pytest.approx(c0, abs=1)
+
+
+@pytest.mark.parametrize("body", [0, 3], ids=["sample0", "mean"])
+def test_frame_mask_agrees_across_resolutions_and_positions(renderer, sampled_bodies, body):
+    v = sampled_bodies[body]
+    base = [M.frame_mask(img) for img in renderer.render(v, 960)]
+    rng = np.random.default_rng(body)
+    for rows in (240, 333, M.RENDER_BODY_ROWS, 700):
+        jitter = tuple(rng.uniform(0, 1, 2))
+        for k, img in enumerate(renderer.render(v, rows, jitter_px=jitter)):
+            # Anywhere in a bigger canvas.
+            canvas = np.zeros((img.shape[0] + 50, img.shape[1] + 90), bool)
+            dy, dx = rng.integers(0, 50), rng.integers(0, 90)
+            canvas[dy : dy + img.shape[0], dx : dx + img.shape[1]] = img
+            out = M.frame_mask(canvas)
+            np.testing.assert_array_equal(out, M.frame_mask(img))
+            # Thin limbs on 128 px: a sub-pixel offset costs a few % of IoU (and the
+            # whole-pixel placement more: see test_frame_mask_centres_to_subpixel_accuracy).
+            assert M.iou(out, base[k]) >= 0.88, (rows, k)
+            assert np.abs(out - base[k]).mean() < 0.02, (rows, k)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG in frame_mask: horizontal placement and width are rounded to whole output pixels, "
+    "so the body's centre lands up to 0.5 px off the image centre",
+)
+@pytest.mark.parametrize("width", [101, 103, 150])
+def test_frame_mask_centres_to_subpixel_accuracy(width):
+    img = np.ones((480, width), bool)
+    out = M.frame_mask(img)
+    cols = out.sum(axis=0)
+    centre = (cols * (np.arange(128) + 0.5)).sum() / cols.sum()
+    assert centre == pytest.approx(64.0, abs=0.15)
+    assert cols.sum() / 120 == pytest.approx(width * 120 / 480, abs=0.15)  # uniform scale
+
+
+def test_frame_mask_takes_coverage_and_wide_shapes():
+    wide = np.zeros((50, 400), np.float32)
+    wide[10:30, 20:380] = 1.0
+    out = M.frame_mask(wide)
+    r0, r1, c0, c1 = bbox(out > 0.5)
+    assert c1 - c0 >= 118 and r1 - r0 < 20, "a wide shape is scaled to fit the width"
+    thin = np.zeros((300, 300), bool)
+    thin[10:290, 150] = True
+    assert M.frame_mask(thin).max() > 0
+    assert M.frame_mask(np.ones((1, 1), bool)).max() == 1
+    assert M.frame_mask(np.ones((64, 64), bool), out_px=64).shape == (64, 64)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((10, 10)), np.zeros((10, 10), bool), np.zeros((4, 4, 3)), np.zeros(5)])
+def test_frame_mask_rejects_empty_or_non_2d(bad):
+    with pytest.raises(ShapeMaskError):
+        M.frame_mask(bad)
+
+
+@pytest.mark.xfail(strict=True, reason="BUG in frame_mask: a NaN in a coverage image comes out as NaN")
+def test_frame_mask_never_returns_nan():
+    img = np.zeros((200, 80), np.float32)
+    img[10:190, 20:60] = 1
+    img[100, 40] = np.nan
+    try:
+        out = M.frame_mask(img)
+    except ShapeMaskError:
+        return
+    assert np.all(np.isfinite(out))
+
+
+# ----------------------------------------------------------------- binarize
+def test_binarize_grey_levels_and_dtypes():
+    body = np.zeros((6, 6), bool)
+    body[1:5, 2:4] = True
+    for dtype, on, off in [
+        (np.uint8, 255, 0), (np.uint8, 200, 30), (np.uint16, 65535, 0), (np.uint16, 50000, 2000),
+        (np.float32, 1.0, 0.0), (np.float64, 0.9, 0.1), (np.float32, 255.0, 3.0), (np.int32, 2**31 - 1, 0),
+    ]:
+        img = np.where(body, on, off).astype(dtype)
+        out = M.binarize(img)
+        assert out.dtype == bool and out.shape == body.shape
+        np.testing.assert_array_equal(out, body, err_msg=f"{np.dtype(dtype)} {on}/{off}")
+    np.testing.assert_array_equal(M.binarize(body), body)
+    assert M.binarize(body) is not body
+    np.testing.assert_array_equal(M.binarize(body[..., None].astype(np.uint8) * 255), body)
+
+
+def test_binarize_colour_and_alpha():
+    body = np.zeros((6, 6), bool)
+    body[1:5, 2:4] = True
+    rgb = np.zeros((6, 6, 3), np.uint8)
+    rgb[body] = (255, 0, 0)  # any colour that is not black counts
+    np.testing.assert_array_equal(M.binarize(rgb), body)
+    rgb16 = rgb.astype(np.uint16) * 257
+    np.testing.assert_array_equal(M.binarize(rgb16), body)
+    # Opaque everywhere: alpha says nothing, colour decides.
+    rgba = np.concatenate([rgb, np.full((6, 6, 1), 255, np.uint8)], axis=2)
+    np.testing.assert_array_equal(M.binarize(rgba), body)
+    # White everywhere, the body drawn by alpha: transparent is background.
+    white = np.full((6, 6, 4), 255, np.uint8)
+    white[..., 3] = body * 255
+    np.testing.assert_array_equal(M.binarize(white), body)
+    grey_alpha = np.stack([body * 255, body * 255], axis=2).astype(np.uint8)
+    np.testing.assert_array_equal(M.binarize(grey_alpha), body)
+    np.testing.assert_array_equal(M.binarize(rgb.astype(np.float32) / 255), body)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((0, 5)), np.zeros(7), np.zeros((4, 4, 5)), np.zeros((2, 2, 2, 2))])
+def test_binarize_rejects_bad_shapes(bad):
+    with pytest.raises(ShapeMaskError):
+        M.binarize(bad)
+
+
+# ----------------------------------------------------------------- clean_mask
+def steps(report: M.RepairReport) -> dict[str, dict]:
+    return {s["step"]: s for s in report.steps}
+
+
+def test_clean_mask_keeps_a_clean_body(small_front, small_lateral):
+    for mask, view in ((small_front, "front"), (small_lateral, "lateral")):
+        out, report = M.clean_mask(mask, view=view)
+        assert out.dtype == bool and out.shape == mask.shape
+        assert M.iou(out, mask) > 0.98
+        assert "remove_specks" not in steps(report) and "fill_holes" not in steps(report)
+        assert isinstance(report.summary(), str)
+
+
+def test_clean_mask_removes_specks(small_front):
+    noisy = small_front.copy()
+    noisy[5:7, 5:7] = True
+    noisy[120, 120] = True
+    noisy[60:63, 2] = True
+    out, report = M.clean_mask(noisy, view="front")
+    assert not out[5:7, 5:7].any() and not out[120, 120] and not out[60:63, 2].any()
+    s = steps(report)["remove_specks"]
+    assert s["changed_px"] == 4 + 1 + 3 and s["components_removed"] == 3
+    assert "remove_specks" in report.summary()
+    clean, _ = M.clean_mask(small_front, view="front")
+    np.testing.assert_array_equal(out, clean)
+
+
+def test_clean_mask_fills_holes(small_front):
+    holed = small_front.copy()
+    r0, r1, c0, c1 = bbox(small_front)
+    cy, cx = r0 + (r1 - r0) // 3, (c0 + c1) // 2  # in the chest
+    assert small_front[cy - 3 : cy + 4, cx - 3 : cx + 4].all()
+    holed[cy - 3 : cy + 4, cx - 3 : cx + 4] = False
+    out, report = M.clean_mask(holed, view="front")
+    assert out[cy - 3 : cy + 4, cx - 3 : cx + 4].all()
+    np.testing.assert_array_equal(out, M.clean_mask(small_front, view="front")[0])
+    # The closing rounds the hole's corners first; filling does the rest.
+    assert 40 <= steps(report)["fill_holes"]["changed_px"] <= 49
+
+
+def test_clean_mask_closes_one_pixel_cracks(small_front):
+    """A 1-px crack up from the crotch into the torso (the body stays in one piece) closes."""
+    cracked = small_front.copy()
+    _, _, c0, c1 = bbox(small_front)
+    cx = (c0 + c1) // 2
+    crotch = np.flatnonzero(small_front[:, cx])[-1]
+    cracked[crotch - 10 : crotch + 1, cx] = False
+    assert ndimage.label(cracked)[1] == 1
+    out, report = M.clean_mask(cracked, view="front")
+    assert out[crotch - 10 : crotch - 1, cx].all()
+    assert steps(report)["close_gaps"]["radius_px"] == 1
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG in clean_mask: specks are removed before gaps are closed, so a 1-px cut through "
+    "the neck drops the head (reported as 'remove_specks') instead of closing the gap",
+)
+def test_clean_mask_closes_a_one_pixel_cut_through_the_body(small_front):
+    cut = small_front.copy()
+    r0, r1, _, _ = bbox(small_front)
+    widths = small_front.sum(axis=1)
+    neck = r0 + 5 + int(np.argmin(widths[r0 + 5 : r0 + (r1 - r0) // 4]))  # narrowest row under the head
+    cut[neck] = False
+    assert ndimage.label(cut)[1] == 2
+    out, _ = M.clean_mask(cut, view="front")
+    assert out[r0 : neck].sum() >= 0.95 * small_front[r0 : neck].sum(), "the head was dropped"
+
+
+def test_clean_mask_scales_its_closing_with_the_image(renderer, body_space):
+    big, _ = renderer.render(body_space.mean)  # 480 rows: ~4 px per network pixel
+    _, report = M.clean_mask(big, view="front")
+    radius = steps(report).get("close_gaps", {}).get("radius_px")
+    assert radius is None or radius >= 3
+
+
+@pytest.mark.parametrize("view", ["front", "lateral"])
+def test_clean_mask_rejects_empty_and_white(view):
+    with pytest.raises(ShapeMaskError, match="empty"):
+        M.clean_mask(np.zeros((128, 128), bool), view=view)
+    with pytest.raises(ShapeMaskError, match="white"):
+        M.clean_mask(np.ones((128, 128), bool), view=view)
+    nearly = np.ones((128, 128), bool)
+    nearly[:3] = False
+    with pytest.raises(ShapeMaskError):
+        M.clean_mask(nearly, view=view)
+
+
+def disk(shape=(200, 200), radius=80) -> np.ndarray:
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    return (yy - shape[0] / 2) ** 2 + (xx - shape[1] / 2) ** 2 < radius**2
+
+
+@pytest.mark.parametrize("view", ["front", "lateral"])
+@pytest.mark.parametrize(
+    "shape_name",
+    ["wide_rectangle", "tall_rectangle", "tiny", "line"],
+)
+def test_clean_mask_rejects_non_bodies(view, shape_name):
+    m = np.zeros((200, 200), bool)
+    if shape_name == "wide_rectangle":
+        m[80:120, 10:190] = True
+    elif shape_name == "tall_rectangle":
+        m[10:190, 60:140] = True
+    elif shape_name == "tiny":
+        m[50:55, 50:53] = True
+    else:
+        m[100, 10:190] = True
+    with pytest.raises(ShapeMaskError, match="body"):
+        M.clean_mask(m, view=view)
+
+
+def test_clean_mask_rejects_a_disk_lateral():
+    with pytest.raises(ShapeMaskError, match="body"):
+        M.clean_mask(disk(), view="lateral")
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG in clean_mask: a filled disk (79% of its box) passes as a front body; "
+    "the fill limit is 90%, real front masks fill 22-34%",
+)
+def test_clean_mask_rejects_a_disk_front():
+    with pytest.raises(ShapeMaskError, match="body"):
+        M.clean_mask(disk(), view="front")
+
+
+def test_prepare_mask(small_front):
+    img = (small_front * 255).astype(np.uint8)
+    img = np.pad(img, ((30, 10), (5, 70)))
+    img[2, 2] = 255
+    net, report, cleaned = M.prepare_mask(img, "front")
+    assert net.shape == (128, 128) and net.dtype == np.float32
+    assert "remove_specks" in steps(report)
+    assert M.iou(net, M.frame_mask(small_front)) > 0.97
+    assert cleaned.shape == img.shape
+
+
+def test_iou():
+    a = np.zeros((4, 4), bool)
+    b = a.copy()
+    assert M.iou(a, b) == 1.0
+    a[0, :2] = True
+    b[0, 1:3] = True
+    assert M.iou(a, b) == pytest.approx(1 / 3)
+    assert M.iou(a.astype(np.float32) * 0.9, a) == 1.0
+
+
+# ----------------------------------------------------------------- files
+def test_png_round_trip(small_front, tmp_path):
+    path = tmp_path / "front.png"
+    path.write_bytes(M.mask_to_png_bytes(small_front))
+    np.testing.assert_array_equal(M.read_mask_image(path), small_front)
+    coverage = M.frame_mask(small_front)
+    path.write_bytes(M.mask_to_png_bytes(coverage))
+    np.testing.assert_array_equal(M.read_mask_image(path), coverage > 0.5)
+
+
+def test_read_other_formats(small_front, tmp_path):
+    rgba = np.zeros((*small_front.shape, 4), np.uint8)
+    rgba[..., :3] = 255
+    rgba[..., 3] = small_front * 255
+    cv2.imwrite(str(tmp_path / "alpha.png"), rgba)
+    np.testing.assert_array_equal(M.read_mask_image(tmp_path / "alpha.png"), small_front)
+    cv2.imwrite(str(tmp_path / "deep.png"), small_front.astype(np.uint16) * 65535)
+    np.testing.assert_array_equal(M.read_mask_image(tmp_path / "deep.png"), small_front)
+    red = np.zeros((*small_front.shape, 3), np.uint8)
+    red[small_front] = (0, 0, 255)  # BGR on disk
+    cv2.imwrite(str(tmp_path / "red.jpg"), red, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    assert M.iou(M.read_mask_image(tmp_path / "red.jpg"), small_front) > 0.95
+
+
+def test_read_large_image_is_downscaled(tmp_path):
+    img = np.zeros((M.MAX_IMAGE_PX + 808, 40), np.uint8)
+    img[100:-100, 10:30] = 255
+    cv2.imwrite(str(tmp_path / "tall.png"), img)
+    out = M.read_mask_image(tmp_path / "tall.png")
+    assert max(out.shape) <= M.MAX_IMAGE_PX and out.any()
+
+
+def test_read_bad_files_raise(small_front, tmp_path):
+    empty = tmp_path / "empty.png"
+    empty.write_bytes(b"")
+    corrupt = tmp_path / "corrupt.png"
+    corrupt.write_bytes(np.random.default_rng(0).integers(0, 256, 5000, dtype=np.uint8).tobytes())
+    text = tmp_path / "notes.png"
+    text.write_text("not an image\n")
+    for path, match in ((empty, "empty"), (corrupt, "decode"), (text, "decode"), (tmp_path / "missing.png", "not found"), (tmp_path, "not found")):
+        with pytest.raises(ShapeMaskError, match=match):
+            M.read_mask_image(path)
+
+
+def test_read_truncated_png_raises_or_reads(small_front, tmp_path):
+    """A truncated PNG must not crash: either an error or a mask."""
+    data = M.mask_to_png_bytes(small_front)
+    path = tmp_path / "cut.png"
+    path.write_bytes(data[: len(data) // 2])
+    try:
+        out = M.read_mask_image(path)
+    except ShapeMaskError:
+        return
+    assert out.dtype == bool and out.shape == small_front.shape
+
+
+# ----------------------------------------------------------------- fuzz
+images = st.one_of(
+    hnp.arrays(st.sampled_from([np.uint8, np.uint16]), hnp.array_shapes(min_dims=2, max_dims=3, min_side=1, max_side=40)),
+    hnp.arrays(np.bool_, hnp.array_shapes(min_dims=2, max_dims=2, min_side=1, max_side=40)),
+    hnp.arrays(np.float32, hnp.array_shapes(min_dims=2, max_dims=3, min_side=1, max_side=24),
+               elements=st.floats(-2, 300, width=32)),
+)
+
+
+def check_mask(out, shape=None):
+    assert isinstance(out, np.ndarray) and out.dtype == bool and out.ndim == 2
+    if shape is not None:
+        assert out.shape == shape
+
+
+def check_framed(out):
+    assert out.shape == (128, 128) and out.dtype == np.float32
+    assert np.all(np.isfinite(out)) and out.min() >= 0 and out.max() <= 1
+
+
+@given(images)
+def test_fuzz_random_images(img):
+    try:
+        m = M.binarize(img)
+    except ShapeMaskError:
+        return
+    check_mask(m, img.shape[:2])
+    try:
+        check_framed(M.frame_mask(m))
+    except ShapeMaskError:
+        assert not m.any()
+    try:
+        cleaned, report = M.clean_mask(m)
+    except ShapeMaskError:
+        return
+    check_mask(cleaned, m.shape)
+    assert all(s["changed_px"] > 0 for s in report.steps)
+    check_framed(M.frame_mask(cleaned))
+
+
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    specks=st.integers(0, 30),
+    holes=st.integers(0, 10),
+    scale=st.floats(0.3, 3.0),
+    view=st.sampled_from(["front", "lateral"]),
+)
+def test_fuzz_damaged_bodies(small_front, small_lateral, seed, specks, holes, scale, view):
+    rng = np.random.default_rng(seed)
+    base = small_front if view == "front" else small_lateral
+    size = (max(1, int(128 * scale)), max(1, int(128 * scale)))
+    m = cv2.resize(base.astype(np.uint8), size[::-1], interpolation=cv2.INTER_NEAREST).astype(bool)
+    for _ in range(specks):
+        r, c = rng.integers(0, m.shape[0]), rng.integers(0, m.shape[1])
+        m[r : r + rng.integers(1, 4), c : c + rng.integers(1, 4)] = True
+    for _ in range(holes):
+        r, c = rng.integers(0, m.shape[0]), rng.integers(0, m.shape[1])
+        m[r : r + rng.integers(1, 4), c : c + rng.integers(1, 4)] = False
+    try:
+        net, report, cleaned = M.prepare_mask(m, view)
+    except ShapeMaskError:
+        return
+    check_framed(net)
+    check_mask(cleaned, m.shape)
+    assert isinstance(report.summary(), str)

@@ -1,0 +1,186 @@
+"""Stage ``render``: masks, coefficients and joints of every body, in shards; and the torch Dataset.
+
+``python -m training render`` reads ``data/augment/bodies.npz`` and writes
+``data/dataset/``:
+
+- ``meta.npz``: ``coeffs (M, 50) float32``, ``scheme (M,) int8`` + ``scheme_names``,
+  ``split (M,) int8`` (0 train, 1 test, 2 realworld), ``joints (M, J, 3) float16``
+  (normalized frame, from the joint regressor; for real-world bodies, anny's own
+  rig joints), ``shard (M,) int32``, ``row (M,) int32``;
+- ``masks_NNN.npy``: ``(n, 2, STORE_PX * STORE_PX / 8) uint8``, the framed
+  front and lateral masks at ``STORE_PX`` (256) px, bit-packed; memory-mapped
+  by the DataLoader, never loaded whole;
+- ``manifest.json``: counts per scheme and split, timings, config.
+
+Real-world bodies are rendered from their exact anny vertices, everything else
+from its body-space coefficients. Rendering uses ``core.masks`` (the app's
+renderer and framing) over both cores (the kernel releases the GIL).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from shapemask_studio.core.body_space import BodySpace
+from shapemask_studio.core.masks import MaskRenderer, frame_mask
+from training.config import REPO, write_run_record
+
+STORE_PX = 256  #: stored masks are framed at twice the network's resolution
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    bodies: str = "data/augment/bodies.npz"
+    population: str = "data/space/population.npz"
+    out_dir: str = "data/dataset"
+    render_rows: int = 480  # rows the body spans when rendered, before framing to STORE_PX
+    shard_size: int = 4096
+    threads: int = 2
+    limit: int = 0  # render only the first N bodies (tests); 0 = all
+
+
+def pack(mask: np.ndarray) -> np.ndarray:
+    return np.packbits(mask.ravel())
+
+
+def unpack(bits: np.ndarray, px: int = STORE_PX) -> np.ndarray:
+    return np.unpackbits(np.asarray(bits), count=px * px).reshape(px, px).astype(bool)
+
+
+def _render_one(renderer: MaskRenderer, vertices: np.ndarray, rows: int) -> np.ndarray:
+    front, lateral = renderer.render(vertices, rows)
+    return np.stack([pack(frame_mask(front, STORE_PX) >= 0.5), pack(frame_mask(lateral, STORE_PX) >= 0.5)])
+
+
+def run(cfg: RenderConfig) -> dict:
+    out = REPO / cfg.out_dir
+    write_run_record(out, "render", cfg)
+    space = BodySpace.load()
+    bodies = np.load(REPO / cfg.bodies)
+    coeffs = bodies["coeffs"].astype(np.float32)
+    scheme, split = bodies["scheme"], bodies["split"]
+    m = len(coeffs) if not cfg.limit else min(cfg.limit, len(coeffs))
+    coeffs, scheme, split = coeffs[:m], scheme[:m], split[:m]
+    pop = np.load(REPO / cfg.population)
+    rw_rows = np.flatnonzero(split == 2)
+    rw_vertices = pop["realworld_vertices"]
+    if len(rw_rows) > len(rw_vertices):
+        raise RuntimeError("more real-world bodies than population.npz holds")
+    joints = space.joints(coeffs).astype(np.float16)
+    if len(rw_rows):
+        pop_joints = pop["joints"][pop["realworld_index"]]
+        joints[rw_rows] = pop_joints[: len(rw_rows)].astype(np.float16)
+
+    renderer = MaskRenderer(space.faces, space.parts)
+    renderer.render(space.mean, cfg.render_rows)  # compile the kernel once, before the threads
+    n_shards = (m + cfg.shard_size - 1) // cfg.shard_size
+    t0 = time.time()
+    rendered = 0
+    with ThreadPoolExecutor(cfg.threads) as pool:
+        for s in tqdm(range(n_shards), desc="shards"):
+            path = out / f"masks_{s:03d}.npy"
+            if path.exists():
+                continue  # resumable: finished shards are kept
+            idx = np.arange(s * cfg.shard_size, min(m, (s + 1) * cfg.shard_size))
+            verts = space.to_vertices(coeffs[idx])
+            rw = np.isin(idx, rw_rows)
+            if rw.any():
+                verts[rw] = rw_vertices[np.searchsorted(rw_rows, idx[rw])]
+            shard = np.stack(list(pool.map(lambda v: _render_one(renderer, v, cfg.render_rows), verts)))
+            tmp = out / f"masks_{s:03d}.tmp.npy"
+            np.save(tmp, shard)
+            tmp.replace(path)
+            rendered += len(idx)
+    elapsed = time.time() - t0
+    names = [str(x) for x in bodies["scheme_names"]]
+    np.savez(
+        out / "meta.npz", coeffs=coeffs, scheme=scheme, scheme_names=bodies["scheme_names"], split=split,
+        joints=joints, shard=(np.arange(m) // cfg.shard_size).astype(np.int32),
+        row=(np.arange(m) % cfg.shard_size).astype(np.int32),
+    )
+    manifest = {
+        "bodies": int(m),
+        "per_scheme": {n: int((scheme == i).sum()) for i, n in enumerate(names)},
+        "per_split": {k: int((split == i).sum()) for i, k in enumerate(("train", "test", "realworld"))},
+        "store_px": STORE_PX,
+        "render_rows": cfg.render_rows,
+        "rendered_now": rendered,
+        "seconds": round(elapsed, 1),
+        "pairs_per_s": round(rendered / elapsed, 1) if rendered else None,
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    print(json.dumps(manifest, indent=2))
+    return manifest
+
+
+class MaskDataset:
+    """Memory-mapped dataset of one split: items are (front, lateral, whitened coeffs).
+
+    Parameters
+    ----------
+    root : the render stage's output folder
+    split : 0 train, 1 test, 2 realworld
+    views : which masks to return ("front", "lateral" or both)
+    perturb : perturb masks (training) with this seed base; None = clean masks
+    """
+
+    def __init__(self, root: str | Path, split: int, views=("front", "lateral"), perturb: int | None = None,
+                 sigma: np.ndarray | None = None, limit: int = 0):
+        from training.perturb import PerturbConfig
+
+        self.root = Path(root)
+        meta = np.load(self.root / "meta.npz")
+        self.index = np.flatnonzero(meta["split"] == split)
+        if limit:
+            self.index = self.index[:limit]
+        self.coeffs = meta["coeffs"]
+        self.shard = meta["shard"]
+        self.row = meta["row"]
+        self.views = tuple(views)
+        self.perturb = perturb
+        self.sigma = sigma if sigma is not None else BodySpace.load().sigma
+        self.pcfg = PerturbConfig()
+        self._shards: dict[int, np.ndarray] = {}
+        self._rng = None
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _bits(self, i: int) -> np.ndarray:
+        s = int(self.shard[i])
+        if s not in self._shards:
+            self._shards[s] = np.load(self.root / f"masks_{s:03d}.npy", mmap_mode="r")
+        return self._shards[s][int(self.row[i])]
+
+    def mask(self, item: int, view: str) -> np.ndarray:
+        """Stored (256, 256) bool mask of item ``item``."""
+        return unpack(self._bits(int(self.index[item]))[0 if view == "front" else 1])
+
+    def __getitem__(self, item: int):
+        import torch
+
+        from training.perturb import make_input
+
+        i = int(self.index[item])
+        bits = self._bits(i)
+        rng = None
+        if self.perturb is not None:
+            if self._rng is None:
+                import torch.utils.data as tud
+
+                info = tud.get_worker_info()
+                self._rng = np.random.default_rng([self.perturb, info.id if info else 0])
+            rng = self._rng
+        out = []
+        for v in self.views:
+            m = unpack(bits[0 if v == "front" else 1])
+            out.append(torch.from_numpy(make_input(m, rng, self.pcfg))[None])
+        target = torch.from_numpy(self.coeffs[i] / self.sigma)
+        return (*out, target)

@@ -1,0 +1,138 @@
+"""``python -m training all --preset smoke|full|paper``: every stage in order, then ship.
+
+Presets
+-------
+smoke : a few hundred bodies and minutes of training; checks the pipeline end to end
+        (writes under ``runs/smoke``, ships nothing unless ``--ship=true``).
+full  : the shipped CPU preset: the ~50k dataset, both branches trained side by side
+        on the two cores (one thread each), then the joint head; <= 2 h here.
+paper : the paper's exact stride-1 networks (for a GPU; ``--ship=true`` to ship).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+from pathlib import Path
+
+from training.config import REPO, parse_overrides
+
+PRESETS = {
+    "smoke": {
+        "space": None,  # uses the existing body space and population
+        "augment": {"n_interp": 60, "n_gauss": 200, "n_segmerge": 100, "n_gan": 100, "gan_steps": 200,
+                    "out_dir": "runs/smoke/augment"},
+        "render": {"out_dir": "runs/smoke/dataset", "bodies": "runs/smoke/augment/bodies.npz", "limit": 0},
+        "branch": {"epochs": 1.0, "val_every": 100, "val_limit": 100, "limit": 400, "workers": 0},
+        "joint": {"epochs": 5},
+        "evaluate": {"synthetic_limit": 100, "realworld_limit": 60, "other_renderer": True, "nn_baseline": True,
+                     "out_dir": "runs/smoke/eval", "figures_dir": "runs/smoke/eval"},
+        "root": "runs/smoke",
+    },
+    "full": {
+        "space": {},
+        "augment": {},
+        "render": {},
+        "branch": {"epochs": 6.0, "workers": 0, "threads": 1},
+        "joint": {"epochs": 60},
+        "evaluate": {},
+        "root": "runs",
+    },
+    "paper": {
+        "space": None,
+        "augment": None,
+        "render": None,
+        "branch": {"preset": "paper", "epochs": 30.0, "batch": 128, "workers": 8, "threads": 8},
+        "joint": {"epochs": 100},
+        "evaluate": {},
+        "root": "runs/paper",
+    },
+}
+
+
+def _branch(kwargs: dict) -> None:
+    from training.train import BranchConfig, run_branch
+
+    run_branch(BranchConfig(**kwargs))
+
+
+def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eval_report: Path | None = None) -> None:
+    """Copy the trained nets into ``resources/weights`` and record them in the manifest."""
+    from training.manifest import record_artefact
+    from training.train import export_weights
+
+    res = REPO / "resources"
+    export_weights(frontal_run, lateral_run, joint_run, res / "weights", preset)
+    extra = {"preset": preset, "runs": [str(p.relative_to(REPO)) for p in (frontal_run, lateral_run, joint_run)]}
+    if eval_report and eval_report.exists():
+        extra["evaluation"] = str(eval_report.relative_to(REPO))
+    for name in ("frontal", "lateral", "joint"):
+        cfg = json.loads((({"frontal": frontal_run, "lateral": lateral_run, "joint": joint_run})[name]
+                          / "config.json").read_text())
+        record_artefact(res, f"weights/{name}.pt", cfg["stage"], cfg["config"], extra)
+
+
+def run_all(args: list[str]) -> None:
+    preset = "full"
+    ship_flag = None
+    rest = []
+    for a in args:
+        if a.startswith("--preset="):
+            preset = a.split("=", 1)[1]
+        elif a == "--preset":
+            continue
+        elif a.startswith("--ship="):
+            ship_flag = a.split("=", 1)[1].lower() in ("1", "true", "yes")
+        elif a in PRESETS:
+            preset = a
+        else:
+            rest.append(a)
+    if preset not in PRESETS:
+        raise SystemExit(f"unknown preset {preset!r}; choose {', '.join(PRESETS)}")
+    if rest:
+        raise SystemExit(f"`all` takes --preset and --ship only; run single stages for other options: {rest}")
+    p = PRESETS[preset]
+    root = p["root"]
+    if p["space"] is not None:
+        from training.space import SpaceConfig, run
+
+        run(SpaceConfig(**p["space"]))
+    if p["augment"] is not None:
+        from training.augment.pipeline import AugmentConfig, run
+
+        run(AugmentConfig(**p["augment"]))
+    data = p["render"].get("out_dir", "data/dataset") if p["render"] is not None else "data/dataset"
+    if p["render"] is not None:
+        from training.dataset import RenderConfig, run
+
+        run(RenderConfig(**p["render"]))
+    runs = {v: f"{root}/branch_{v}_{p['branch'].get('preset', 'cpu')}" for v in ("frontal", "lateral")}
+    # The two branches share nothing: train them side by side, one process (and core) each.
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_branch, args=({**p["branch"], "view": v, "data": data, "run_dir": runs[v]},))
+             for v in ("frontal", "lateral")]
+    for pr in procs:
+        pr.start()
+    for pr in procs:
+        pr.join()
+        if pr.exitcode:
+            raise SystemExit(f"branch training failed (exit {pr.exitcode})")
+    from training.train import FeatureConfig, JointConfig, run_features, run_joint
+
+    feats = f"{root}/features/features.npz"
+    run_features(FeatureConfig(data=data, frontal_run=runs["frontal"], lateral_run=runs["lateral"], out=feats,
+                               limit=p["branch"].get("limit", 0)))
+    run_joint(JointConfig(features=feats, run_dir=f"{root}/joint", **p["joint"]))
+    weights = f"{root}/weights"
+    from training.train import export_weights
+
+    export_weights(REPO / runs["frontal"], REPO / runs["lateral"], REPO / f"{root}/joint", REPO / weights,
+                   p["branch"].get("preset", "cpu"))
+    from training.evaluate import EvalConfig, run as evaluate
+
+    ev = {"data": data, "weights": weights, **p["evaluate"]}
+    evaluate(EvalConfig(**ev))
+    if ship_flag if ship_flag is not None else preset == "full":
+        ship(REPO / runs["frontal"], REPO / runs["lateral"], REPO / f"{root}/joint", p["branch"].get("preset", "cpu"),
+             REPO / ev.get("out_dir", "runs/eval") / "report.json")

@@ -1,0 +1,411 @@
+"""Staged training (paper): each branch alone, then the joint head on frozen descriptors.
+
+``python -m training train-branch --view=frontal``  (and ``--view=lateral``)
+``python -m training extract-features``
+``python -m training train-joint``
+
+Each run directory (``runs/<name>/``) keeps ``config.json`` (config, commit,
+seed), ``ckpt.pt`` (model args, weights, optimizer, step: a cut-off run resumes
+from it), ``log.csv`` and ``curves.png``. The same commands run under
+``torchrun --nproc_per_node=N`` (DDP; gloo on CPU, nccl on GPU).
+
+Loss (paper): ``(1 - l) |phi - phi_s|^2 + l |Omega (phi - phi_s)|^2 / N`` with l
+rising from 0. We regress whitened coefficients ``w = phi / sigma``, so the
+first term weighs every component alike, and the second is the true mean
+squared vertex displacement: with an orthonormal Omega it equals
+``sum_i sigma_i^2 (w_i - w_s,i)^2 / N``, which we divide by its value for the
+mean body (``sum sigma^2 / N``) so that both terms start near 1.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace
+from shapemask_studio.core.nets import Branch, BranchArgs, JointArgs, JointMaskNet
+from shapemask_studio.core.resources import sha256_of
+from training.config import REPO, git_commit, write_run_record
+
+VIEW_OF = {"frontal": "front", "lateral": "lateral"}
+
+
+# ------------------------------------------------------------------ helpers
+def lr_at(step: int, total: int, base: float, warmup: int) -> float:
+    """Linear warm-up then cosine decay to 5% of ``base``."""
+    if step < warmup:
+        return base * (step + 1) / warmup
+    t = min(1.0, (step - warmup) / max(1, total - warmup))
+    return base * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+def lam_at(step: int, total: int, lam_max: float, ramp: float) -> float:
+    """The paper's l: 0 at first, rising linearly to ``lam_max`` over ``ramp`` of training."""
+    return lam_max * min(1.0, step / max(1.0, ramp * total))
+
+
+def shape_loss(pred: torch.Tensor, target: torch.Tensor, sigma2: torch.Tensor, lam: float) -> torch.Tensor:
+    """(B, k) whitened prediction and target -> scalar loss (see the module docstring)."""
+    d2 = (pred - target) ** 2
+    coeff_term = d2.mean(dim=1)
+    vertex_term = (d2 * sigma2).sum(dim=1) / sigma2.sum()
+    return ((1 - lam) * coeff_term + lam * vertex_term).mean()
+
+
+def mean_vertex_mm(pred_w: torch.Tensor, true_w: torch.Tensor, space: BodySpace, sigma: torch.Tensor) -> torch.Tensor:
+    """(B,) mean per-vertex Euclidean error in mm at 1.70 m from whitened coefficients."""
+    d = ((pred_w - true_w) * sigma).float()
+    v = (d @ torch.as_tensor(space.basis.reshape(space.n_components, -1))).reshape(len(d), -1, 3)
+    return v.norm(dim=2).mean(dim=1) * MM_PER_UNIT
+
+
+def _dist():
+    """(rank, world, is_distributed) from torchrun's environment, initializing the group."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not torch.distributed.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        torch.distributed.init_process_group(backend)
+    rank = int(os.environ.get("RANK", "0"))
+    return rank, world, world > 1
+
+
+def _device() -> torch.device:
+    if torch.cuda.is_available():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    return torch.device("cpu")
+
+
+def save_atomic(obj, path: Path) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(obj, tmp)
+    tmp.replace(path)
+
+
+def plot_curves(log_path: Path, out_png: Path, keys=("train_loss", "val_mm")) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(open(log_path)))
+    if not rows:
+        return
+    fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.5))
+    for ax, k in zip(np.atleast_1d(axes), keys):
+        pts = [(float(r["step"]), float(r[k])) for r in rows if r.get(k) not in (None, "")]
+        if pts:
+            ax.plot(*zip(*pts))
+        ax.set_xlabel("step")
+        ax.set_ylabel(k)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=100)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------ branch stage
+@dataclass(frozen=True)
+class BranchConfig:
+    view: str = "frontal"  # frontal | lateral
+    preset: str = "cpu"  # cpu (default, shipped) | paper (the paper's exact stride-1 net, for a GPU)
+    data: str = "data/dataset"
+    run_dir: str = ""  # default runs/branch_<view>_<preset>
+    epochs: float = 6.0
+    batch: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 300
+    lam_max: float = 0.8  # final weight of the vertex term
+    lam_ramp: float = 0.5  # fraction of training over which l rises from 0
+    perturb: bool = True  # mask perturbation for robustness
+    workers: int = 1  # DataLoader worker processes
+    threads: int = 1  # torch intra-op threads per process
+    val_every: int = 500
+    val_limit: int = 1000
+    limit: int = 0  # use only the first N training samples (tests)
+    max_minutes: float = 0.0  # stop (and checkpoint) after this long; 0 = no limit
+    seed: int = 0
+
+
+def _loader(ds, batch, shuffle, workers, seed, distributed):
+    sampler = None
+    if distributed:
+        sampler = torch.utils.data.distributed.DistributedSampler(ds, shuffle=shuffle, seed=seed)
+    g = torch.Generator().manual_seed(seed)
+    return torch.utils.data.DataLoader(
+        ds, batch_size=batch, shuffle=shuffle and sampler is None, sampler=sampler, num_workers=workers,
+        drop_last=shuffle, generator=g, persistent_workers=workers > 0,
+    ), sampler
+
+
+def run_branch(cfg: BranchConfig) -> Path:
+    from training.dataset import MaskDataset
+
+    if cfg.view not in VIEW_OF:
+        raise SystemExit("--view must be frontal or lateral")
+    rank, world, distributed = _dist()
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    device = _device()
+    run_dir = REPO / (cfg.run_dir or f"runs/branch_{cfg.view}_{cfg.preset}")
+    if rank == 0:
+        write_run_record(run_dir, "train-branch", cfg)
+    space = BodySpace.load()
+    sigma = torch.as_tensor(space.sigma)
+    sigma2 = (sigma ** 2).to(device)
+    view = VIEW_OF[cfg.view]
+    train_ds = MaskDataset(REPO / cfg.data, 0, views=(view,), perturb=(cfg.seed + 1000 * rank) if cfg.perturb else None,
+                           sigma=space.sigma, limit=cfg.limit)
+    val_ds = MaskDataset(REPO / cfg.data, 1, views=(view,), perturb=None, sigma=space.sigma, limit=cfg.val_limit)
+    loader, sampler = _loader(train_ds, cfg.batch, True, cfg.workers, cfg.seed, distributed)
+    args = BranchArgs(preset=cfg.preset)
+    model = Branch(args).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = max(1, len(loader))
+    total = int(cfg.epochs * steps_per_epoch)
+    step = 0
+    ckpt_path = run_dir / "ckpt.pt"
+    if ckpt_path.exists():
+        ck = torch.load(ckpt_path, map_location=device, weights_only=True)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optim"])
+        step = int(ck["step"])
+        if rank == 0:
+            print(f"resuming {run_dir.name} at step {step}/{total}")
+    ddp = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
+    log_path = run_dir / "log.csv"
+    new_log = not log_path.exists() or step == 0
+    logf = open(log_path, "w" if new_log else "a", newline="") if rank == 0 else None
+    writer = csv.DictWriter(logf, ["step", "lr", "lam", "train_loss", "val_mm", "seconds"]) if logf else None
+    if writer and new_log:
+        writer.writeheader()
+    t0 = time.time()
+    epoch = step // steps_per_epoch
+    bar = tqdm(total=total, initial=step, desc=f"{cfg.view}", disable=rank != 0,
+               mininterval=0.1 if sys.stderr.isatty() else 30)
+    running = None
+
+    def checkpoint():
+        if rank == 0:
+            save_atomic({"model": model.state_dict(), "optim": opt.state_dict(), "step": step,
+                         "args": asdict(args), "config": asdict(cfg)}, ckpt_path)
+
+    stop = False
+    while step < total and not stop:
+        if sampler is not None:
+            sampler.set_epoch(epoch)
+        model.train()
+        skip = step % steps_per_epoch  # resume mid-epoch at roughly the right place
+        for i, (mask, target) in enumerate(loader):
+            if i < skip:
+                continue
+            lr = lr_at(step, total, cfg.lr, cfg.warmup_steps)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            lam = lam_at(step, total, cfg.lam_max, cfg.lam_ramp)
+            loss = shape_loss(ddp(mask.to(device)), target.to(device), sigma2, lam)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            running = loss.item() if running is None else 0.98 * running + 0.02 * loss.item()
+            bar.update(1)
+            bar.set_postfix(loss=f"{running:.4f}", lam=f"{lam:.2f}")
+            row = None
+            if step % 50 == 0 and writer:
+                row = {"step": step, "lr": f"{lr:.2e}", "lam": f"{lam:.3f}", "train_loss": f"{running:.5f}",
+                       "val_mm": "", "seconds": f"{time.time() - t0:.0f}"}
+            if step % cfg.val_every == 0 or step == total:
+                val = evaluate_branch(model, val_ds, space, device)
+                if writer:
+                    row = row or {"step": step, "lr": f"{lr:.2e}", "lam": f"{lam:.3f}",
+                                  "train_loss": f"{running:.5f}", "seconds": f"{time.time() - t0:.0f}"}
+                    row["val_mm"] = f"{val:.3f}"
+                    bar.write(f"step {step}: val mean vertex error {val:.2f} mm")
+                checkpoint()
+                model.train()
+            if row and writer:
+                writer.writerow(row)
+                logf.flush()
+            if cfg.max_minutes and time.time() - t0 > cfg.max_minutes * 60:
+                stop = True
+            if step >= total or stop:
+                break
+        epoch += 1
+    checkpoint()
+    bar.close()
+    if logf:
+        logf.close()
+        plot_curves(log_path, run_dir / "curves.png")
+    if distributed:
+        torch.distributed.barrier()
+    return run_dir
+
+
+@torch.no_grad()
+def evaluate_branch(model: nn.Module, ds, space: BodySpace, device, batch: int = 128) -> float:
+    """Mean vertex error (mm at 1.70 m) of a branch on a clean-mask dataset."""
+    model.eval()
+    sigma = torch.as_tensor(space.sigma)
+    errs = []
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch, num_workers=0)
+    for mask, target in loader:
+        pred = model(mask.to(device)).cpu()
+        errs.append(mean_vertex_mm(pred, target, space, sigma))
+    return float(torch.cat(errs).mean()) if errs else float("nan")
+
+
+# ------------------------------------------------------- features and joint
+@dataclass(frozen=True)
+class FeatureConfig:
+    data: str = "data/dataset"
+    frontal_run: str = "runs/branch_frontal_cpu"
+    lateral_run: str = "runs/branch_lateral_cpu"
+    out: str = "runs/features/features.npz"
+    perturbed_copies: int = 1  # extra perturbed descriptor copies of each training sample
+    batch: int = 256
+    threads: int = 2
+    limit: int = 0
+    seed: int = 0
+
+
+def load_branch(run: Path, device="cpu") -> Branch:
+    ck = torch.load(run / "ckpt.pt", map_location=device, weights_only=True)
+    model = Branch(BranchArgs(**ck["args"]))
+    model.load_state_dict(ck["model"])
+    return model.eval().to(device)
+
+
+@torch.no_grad()
+def _descriptors(model, ds, batch, device):
+    out = []
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch, num_workers=0)
+    for mask, _ in tqdm(loader, desc="descriptors", leave=False):
+        out.append(model.descriptor(mask.to(device)).cpu().half())
+    return torch.cat(out).numpy() if out else np.zeros((0, 512), np.float16)
+
+
+def run_features(cfg: FeatureConfig) -> Path:
+    from training.dataset import MaskDataset
+
+    torch.set_num_threads(cfg.threads)
+    device = _device()
+    out = REPO / cfg.out
+    write_run_record(out.parent, "extract-features", cfg)
+    space = BodySpace.load()
+    front = load_branch(REPO / cfg.frontal_run, device)
+    lateral = load_branch(REPO / cfg.lateral_run, device)
+    arrays = {}
+    for split, name in ((0, "train"), (1, "test"), (2, "realworld")):
+        copies = [None] + ([cfg.seed + 7 + c for c in range(cfg.perturbed_copies)] if split == 0 else [])
+        fs, ls, ws = [], [], []
+        for seed in copies:
+            fds = MaskDataset(REPO / cfg.data, split, views=("front",), perturb=seed, sigma=space.sigma, limit=cfg.limit)
+            lds = MaskDataset(REPO / cfg.data, split, views=("lateral",), perturb=None if seed is None else seed + 1,
+                              sigma=space.sigma, limit=cfg.limit)
+            fs.append(_descriptors(front, fds, cfg.batch, device))
+            ls.append(_descriptors(lateral, lds, cfg.batch, device))
+            ws.append((fds.coeffs[fds.index] / space.sigma).astype(np.float32))
+        arrays[f"{name}_front"] = np.concatenate(fs)
+        arrays[f"{name}_lateral"] = np.concatenate(ls)
+        arrays[f"{name}_target"] = np.concatenate(ws)
+    tmp = out.with_suffix(".tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.replace(out)
+    return out
+
+
+@dataclass(frozen=True)
+class JointConfig:
+    features: str = "runs/features/features.npz"
+    run_dir: str = "runs/joint"
+    epochs: int = 60
+    batch: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    lam_max: float = 0.8
+    lam_ramp: float = 0.5
+    dropout: float = 0.1
+    threads: int = 2
+    seed: int = 0
+
+
+def run_joint(cfg: JointConfig) -> Path:
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    run_dir = REPO / cfg.run_dir
+    write_run_record(run_dir, "train-joint", cfg)
+    space = BodySpace.load()
+    sigma = torch.as_tensor(space.sigma)
+    sigma2 = sigma ** 2
+    f = np.load(REPO / cfg.features)
+    xf, xl, y = (torch.from_numpy(f[f"train_{k}"].astype(np.float32)) for k in ("front", "lateral", "target"))
+    vf, vl, vy = (torch.from_numpy(f[f"test_{k}"].astype(np.float32)) for k in ("front", "lateral", "target"))
+    model = JointMaskNet(JointArgs(dropout=cfg.dropout))
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    n = len(y)
+    steps_per_epoch = max(1, n // cfg.batch)
+    total = cfg.epochs * steps_per_epoch
+    g = torch.Generator().manual_seed(cfg.seed)
+    log_path = run_dir / "log.csv"
+    best = (float("inf"), None)
+    with open(log_path, "w", newline="") as logf:
+        writer = csv.DictWriter(logf, ["step", "train_loss", "val_mm"])
+        writer.writeheader()
+        step = 0
+        for epoch in tqdm(range(cfg.epochs), desc="joint"):
+            model.train()
+            perm = torch.randperm(n, generator=g)
+            tot = 0.0
+            for b in range(steps_per_epoch):
+                idx = perm[b * cfg.batch:(b + 1) * cfg.batch]
+                for pg in opt.param_groups:
+                    pg["lr"] = lr_at(step, total, cfg.lr, 100)
+                loss = shape_loss(model(xf[idx], xl[idx]), y[idx], sigma2, lam_at(step, total, cfg.lam_max, cfg.lam_ramp))
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                step += 1
+                tot += loss.item()
+            model.eval()
+            with torch.no_grad():
+                val = float(mean_vertex_mm(model(vf, vl), vy, space, sigma).mean()) if len(vy) else float("nan")
+            writer.writerow({"step": step, "train_loss": f"{tot / steps_per_epoch:.5f}", "val_mm": f"{val:.3f}"})
+            logf.flush()
+            if val < best[0] or best[1] is None:
+                best = (val, {k: v.clone() for k, v in model.state_dict().items()})
+    model.load_state_dict(best[1])
+    save_atomic({"model": model.state_dict(), "args": asdict(model.args), "config": asdict(cfg),
+                 "val_mm": best[0]}, run_dir / "ckpt.pt")
+    plot_curves(log_path, run_dir / "curves.png")
+    print(f"joint head: best test mean vertex error {best[0]:.2f} mm")
+    return run_dir
+
+
+# ------------------------------------------------------------ shipping
+WEIGHTS_FORMAT = "shapemask-weights/1"
+
+
+def export_weights(frontal_run: Path, lateral_run: Path, joint_run: Path, out_dir: Path, preset: str,
+                   extra: dict | None = None) -> None:
+    """Write ``frontal.pt``, ``lateral.pt``, ``joint.pt`` (plain tensors and primitives only)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    bs_sha = sha256_of(REPO / "resources" / "body_space.npz")
+    common = {"format": WEIGHTS_FORMAT, "body_space_sha256": bs_sha, "commit": git_commit(), "preset": preset}
+    for name, run in (("frontal", frontal_run), ("lateral", lateral_run)):
+        ck = torch.load(run / "ckpt.pt", map_location="cpu", weights_only=True)
+        save_atomic({**common, "kind": "branch", "view": name, "args": ck["args"], "state_dict": ck["model"],
+                     "config": ck["config"], "step": ck["step"]}, out_dir / f"{name}.pt")
+    ck = torch.load(joint_run / "ckpt.pt", map_location="cpu", weights_only=True)
+    save_atomic({**common, "kind": "joint", "args": ck["args"], "state_dict": ck["model"], "config": ck["config"]},
+                out_dir / "joint.pt")
