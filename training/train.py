@@ -97,7 +97,8 @@ def plot_curves(log_path: Path, out_png: Path, keys=("train_loss", "val_mm")) ->
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = list(csv.DictReader(open(log_path)))
+    with open(log_path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
     if not rows:
         return
     fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.5))

@@ -1,0 +1,307 @@
+"""The mask canvas: a thin view of a :class:`MaskDocument`, plus what the prediction draws over it.
+
+The canvas turns mouse input into one document call each (begin_stroke,
+stroke_to, commit_stroke) and repaints the changed region when the document
+says so. Overlays (the predicted outline, projected joints, the ghost of a
+view not drawn) come ready-made from :mod:`overlays` via the worker.
+
+Mouse: left button paints with the current tool, right button erases; the
+wheel changes the brush radius.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from PySide6.QtCore import QPointF, QRect, QRectF, QSize, Qt, Signal
+from PySide6.QtGui import QColor, QImage, QPainter, QPainterPath, QPen
+from PySide6.QtWidgets import QSizePolicy, QWidget
+
+from shapemask_studio.app.document import DocumentChange, MaskDocument
+from shapemask_studio.app.overlays import ViewOverlay
+
+BODY_ARGB = 0xFFF2F2F2
+EMPTY_ARGB = 0xFF000000
+GHOST_ARGB = 0x664AA3FF
+OUTLINE_RGB = "#ff9e3d"
+JOINT_RGB = "#7ee787"
+BORDER_RGB = "#3a3f47"
+WINDOW_RGB = "#1b1d21"
+
+
+class MaskCanvas(QWidget):
+    """Shows and edits one :class:`MaskDocument`.
+
+    Signals
+    -------
+    stroke_finished(t_release) : a stroke ended (``time.perf_counter()`` at the mouse release)
+    files_dropped(view, paths) : files dropped on this canvas
+    activated(view) : the user started painting here
+    """
+
+    stroke_finished = Signal(float)
+    files_dropped = Signal(str, list)
+    activated = Signal(str)
+
+    def __init__(self, title: str, parent: QWidget | None = None):
+        super().__init__(parent)
+        self.title = title
+        self.document: MaskDocument | None = None
+        self.overlay: ViewOverlay | None = None
+        self.bones = np.zeros((0, 2), np.int64)
+        self.show_outline = True
+        self.show_joints = True
+        self.show_ghost = True
+        self.status_text = ""
+        self._argb: np.ndarray | None = None
+        self._image: QImage | None = None
+        self._ghost_argb: np.ndarray | None = None
+        self._ghost_image: QImage | None = None
+        self._cursor: QPointF | None = None
+        self._painting_button = None
+        self.setMouseTracking(True)
+        self.setAcceptDrops(True)
+        self.setFocusPolicy(Qt.FocusPolicy.StrongFocus)
+        self.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Expanding)
+        self.setMinimumSize(200, 200)
+        self.setCursor(Qt.CursorShape.CrossCursor)
+
+    def sizeHint(self) -> QSize:  # noqa: N802 (Qt)
+        return QSize(420, 420)
+
+    # ------------------------------------------------------------ models
+    def set_document(self, doc: MaskDocument) -> None:
+        if self.document is doc:
+            return
+        if self.document is not None:
+            self.document.events.changed.disconnect(self._on_document_changed)
+        self.document = doc
+        doc.events.changed.connect(self._on_document_changed)
+        h, w = doc.shape
+        self._argb = np.empty((h, w), np.uint32)
+        self._image = QImage(self._argb.data, w, h, 4 * w, QImage.Format.Format_ARGB32)
+        self._refresh_image(None)
+        self.overlay = None
+        self._set_ghost(None)
+        self.update()
+
+    def set_overlay(self, overlay: ViewOverlay | None) -> None:
+        self.overlay = overlay
+        self._set_ghost(overlay.ghost if overlay is not None else None)
+        self.update()
+
+    def set_bones(self, bones: np.ndarray) -> None:
+        self.bones = np.asarray(bones, np.int64).reshape(-1, 2)
+
+    def set_toggles(self, outline: bool | None = None, joints: bool | None = None, ghost: bool | None = None) -> None:
+        if outline is not None:
+            self.show_outline = bool(outline)
+        if joints is not None:
+            self.show_joints = bool(joints)
+        if ghost is not None:
+            self.show_ghost = bool(ghost)
+        self.update()
+
+    def set_status_text(self, text: str) -> None:
+        self.status_text = text
+        self.update()
+
+    @property
+    def ghost(self) -> np.ndarray | None:
+        """The ghost shown (predicted silhouette of this view, document pixels), if any."""
+        return self.overlay.ghost if self.overlay is not None else None
+
+    def _set_ghost(self, ghost: np.ndarray | None) -> None:
+        if ghost is None:
+            self._ghost_argb = self._ghost_image = None
+            return
+        g = np.where(ghost, np.uint32(GHOST_ARGB), np.uint32(0)).astype(np.uint32)
+        self._ghost_argb = np.ascontiguousarray(g)
+        h, w = g.shape
+        self._ghost_image = QImage(self._ghost_argb.data, w, h, 4 * w, QImage.Format.Format_ARGB32)
+
+    def _on_document_changed(self, ev: DocumentChange) -> None:
+        if ev.kind == "settings":
+            self._update_cursor_area()
+            return
+        self._refresh_image(ev.bbox)
+        if ev.kind in ("clear", "replace", "undo", "redo") and self.overlay is not None:
+            self.overlay = None  # it described the previous mask
+        if ev.bbox is None or ev.kind in ("clear", "replace"):
+            self.update()
+        else:
+            self.update(self._widget_rect(ev.bbox).adjusted(-2, -2, 2, 2))
+
+    def _refresh_image(self, bbox) -> None:
+        m = self.document.mask
+        if bbox is None:
+            r0, r1, c0, c1 = 0, m.shape[0], 0, m.shape[1]
+        else:
+            r0, r1, c0, c1 = bbox
+        self._argb[r0:r1, c0:c1] = np.where(m[r0:r1, c0:c1], np.uint32(BODY_ARGB), np.uint32(EMPTY_ARGB))
+
+    # ----------------------------------------------------------- geometry
+    def _layout(self) -> tuple[float, float, float]:
+        """(scale, x0, y0): widget = doc * scale + (x0, y0)."""
+        h, w = self.document.shape if self.document is not None else (1, 1)
+        top = 22.0  # room for the title
+        avail_w, avail_h = self.width() - 8.0, self.height() - top - 4.0
+        scale = max(min(avail_w / w, avail_h / h), 0.01)
+        x0 = (self.width() - w * scale) / 2
+        y0 = top + (avail_h - h * scale) / 2
+        return scale, x0, y0
+
+    def to_document(self, pos: QPointF) -> tuple[float, float]:
+        """Widget position -> document (row, col), continuous pixel units."""
+        s, x0, y0 = self._layout()
+        return (pos.y() - y0) / s, (pos.x() - x0) / s
+
+    def to_widget(self, row: float, col: float) -> QPointF:
+        s, x0, y0 = self._layout()
+        return QPointF(x0 + col * s, y0 + row * s)
+
+    def _widget_rect(self, bbox) -> QRect:
+        s, x0, y0 = self._layout()
+        r0, r1, c0, c1 = bbox
+        return QRectF(x0 + c0 * s, y0 + r0 * s, (c1 - c0) * s, (r1 - r0) * s).toAlignedRect()
+
+    def _cursor_rect(self, p: QPointF | None) -> QRect:
+        if p is None or self.document is None:
+            return QRect()
+        rad = self.document.radius_px * self._layout()[0] + 3
+        rect = QRectF(p.x() - rad, p.y() - rad, 2 * rad, 2 * rad)
+        if self.document.mirror:
+            rect = rect.united(QRectF(self.width() - p.x() - rad, p.y() - rad, 2 * rad, 2 * rad))
+            rect = rect.united(QRectF(0, 0, self.width(), 0))
+        return rect.toAlignedRect()
+
+    def _update_cursor_area(self) -> None:
+        if self.document is not None and self.document.mirror:
+            self.update()
+        else:
+            self.update(self._cursor_rect(self._cursor))
+
+    # -------------------------------------------------------------- input
+    def mousePressEvent(self, event) -> None:  # noqa: N802 (Qt)
+        if self.document is None or event.button() not in (Qt.MouseButton.LeftButton, Qt.MouseButton.RightButton):
+            return super().mousePressEvent(event)
+        self._painting_button = event.button()
+        self.activated.emit(self.document.view)
+        self.document.begin_stroke()
+        self._paint_at(event.position())
+        event.accept()
+
+    def mouseMoveEvent(self, event) -> None:  # noqa: N802 (Qt)
+        old = self._cursor_rect(self._cursor)
+        self._cursor = event.position()
+        self.update(old.united(self._cursor_rect(self._cursor)))
+        if self._painting_button is not None and self.document is not None:
+            self._paint_at(event.position())
+        event.accept()
+
+    def mouseReleaseEvent(self, event) -> None:  # noqa: N802 (Qt)
+        if self._painting_button is None or event.button() != self._painting_button:
+            return super().mouseReleaseEvent(event)
+        t = time.perf_counter()
+        self._paint_at(event.position())
+        self._painting_button = None
+        self.document.commit_stroke()
+        self.stroke_finished.emit(t)
+        event.accept()
+
+    def leaveEvent(self, event) -> None:  # noqa: N802 (Qt)
+        old = self._cursor_rect(self._cursor)
+        self._cursor = None
+        self.update(old)
+        super().leaveEvent(event)
+
+    def wheelEvent(self, event) -> None:  # noqa: N802 (Qt)
+        if self.document is None:
+            return
+        steps = event.angleDelta().y() / 120.0
+        if steps:
+            self.document.radius_px = self.document.radius_px * (1.15 ** steps)
+            event.accept()
+
+    def _paint_at(self, pos: QPointF) -> None:
+        r, c = self.to_document(pos)
+        erase = True if self._painting_button == Qt.MouseButton.RightButton else None
+        self.document.stroke_to(r, c, erase=erase)
+
+    # ------------------------------------------------------------- drops
+    def dragEnterEvent(self, event) -> None:  # noqa: N802 (Qt)
+        if event.mimeData().hasUrls():
+            event.acceptProposedAction()
+
+    def dropEvent(self, event) -> None:  # noqa: N802 (Qt)
+        paths = [u.toLocalFile() for u in event.mimeData().urls() if u.isLocalFile()]
+        if paths and self.document is not None:
+            self.files_dropped.emit(self.document.view, paths)
+            event.acceptProposedAction()
+
+    # ------------------------------------------------------------ drawing
+    def paintEvent(self, event) -> None:  # noqa: N802 (Qt)
+        p = QPainter(self)
+        p.fillRect(event.rect(), QColor(WINDOW_RGB))
+        if self.document is None:
+            return
+        s, x0, y0 = self._layout()
+        h, w = self.document.shape
+        target = QRectF(x0, y0, w * s, h * s)
+        p.setRenderHint(QPainter.RenderHint.SmoothPixmapTransform, False)
+        p.drawImage(target, self._image)
+        if self.show_ghost and self._ghost_image is not None:
+            p.drawImage(target, self._ghost_image)
+        p.setRenderHint(QPainter.RenderHint.Antialiasing, True)
+        p.setPen(QPen(QColor(BORDER_RGB), 1))
+        p.setBrush(Qt.BrushStyle.NoBrush)
+        p.drawRect(target)
+        ov = self.overlay
+        if ov is not None and self.show_outline:
+            pen = QPen(QColor(OUTLINE_RGB), 1.6)
+            pen.setCosmetic(True)
+            p.setPen(pen)
+            for path in ov.outline:
+                qp = QPainterPath()
+                qp.moveTo(x0 + path[0, 0] * s, y0 + path[0, 1] * s)
+                for x, y in path[1:]:
+                    qp.lineTo(x0 + x * s, y0 + y * s)
+                qp.closeSubpath()
+                p.drawPath(qp)
+        if ov is not None and self.show_joints and len(ov.joints):
+            pts = [QPointF(x0 + x * s, y0 + y * s) for x, y in ov.joints]
+            p.setPen(QPen(QColor(JOINT_RGB), 1.5))
+            for a, b in self.bones:
+                if a < len(pts) and b < len(pts):
+                    p.drawLine(pts[a], pts[b])
+            p.setBrush(QColor(JOINT_RGB))
+            p.setPen(QPen(QColor("#0d1117"), 1))
+            for q in pts:
+                p.drawEllipse(q, 3.2, 3.2)
+            p.setBrush(Qt.BrushStyle.NoBrush)
+        if self.document.mirror:
+            pen = QPen(QColor("#8b949e"), 1, Qt.PenStyle.DashLine)
+            p.setPen(pen)
+            xm = x0 + w * s / 2
+            p.drawLine(QPointF(xm, y0), QPointF(xm, y0 + h * s))
+        if self._cursor is not None:
+            rad = self.document.radius_px * s
+            color = QColor("#ff7b72") if self.document.tool == "eraser" else QColor("#58a6ff")
+            p.setPen(QPen(color, 1.2))
+            p.drawEllipse(self._cursor, rad, rad)
+            if self.document.mirror:
+                p.drawEllipse(QPointF(2 * xm - self._cursor.x(), self._cursor.y()), rad, rad)
+        p.setPen(QColor("#c9d1d9"))
+        title = self.title
+        if ov is not None and ov.iou is not None:
+            title += f"   IoU {ov.iou:.2f}"
+        elif ov is not None and ov.ghost is not None and self.show_ghost:
+            title += "   (ghost: predicted)"
+        p.drawText(QRectF(6, 2, self.width() - 12, 18), Qt.AlignmentFlag.AlignLeft | Qt.AlignmentFlag.AlignVCenter,
+                   title)
+        if self.status_text:
+            p.setPen(QColor("#f0c674"))
+            p.drawText(QRectF(6, 2, self.width() - 12, 18), Qt.AlignmentFlag.AlignRight | Qt.AlignmentFlag.AlignVCenter,
+                       self.status_text)
+        p.end()

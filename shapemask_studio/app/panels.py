@@ -1,0 +1,238 @@
+"""Side panels: measurements, subjects A/B and swaps, scan import, export, refinement.
+
+Each panel only shows state and emits a signal per user action; the main
+window does the work (through the worker).
+"""
+
+from __future__ import annotations
+
+from PySide6.QtCore import Qt, Signal
+from PySide6.QtWidgets import (
+    QButtonGroup,
+    QDoubleSpinBox,
+    QFormLayout,
+    QGridLayout,
+    QGroupBox,
+    QHBoxLayout,
+    QLabel,
+    QListWidget,
+    QProgressBar,
+    QPushButton,
+    QRadioButton,
+    QTableWidget,
+    QTableWidgetItem,
+    QVBoxLayout,
+    QWidget,
+    QHeaderView,
+)
+
+DEFAULT_HEIGHT_CM = 170.0
+
+
+class MeasurementsPanel(QGroupBox):
+    """Body measurements in cm, updated with each body."""
+
+    def __init__(self, parent: QWidget | None = None):
+        super().__init__("Measurements (cm)", parent)
+        self.table = QTableWidget(0, 2, self)
+        self.table.setHorizontalHeaderLabels(["", "cm"])
+        self.table.verticalHeader().setVisible(False)
+        self.table.horizontalHeader().setSectionResizeMode(0, QHeaderView.ResizeMode.Stretch)
+        self.table.horizontalHeader().setSectionResizeMode(1, QHeaderView.ResizeMode.ResizeToContents)
+        self.table.setEditTriggers(QTableWidget.EditTrigger.NoEditTriggers)
+        self.table.setSelectionMode(QTableWidget.SelectionMode.NoSelection)
+        self.table.setMinimumHeight(180)
+        self.note = QLabel("", self)
+        self.note.setWordWrap(True)
+        self.note.setStyleSheet("color: #8b949e;")
+        lay = QVBoxLayout(self)
+        lay.addWidget(self.table)
+        lay.addWidget(self.note)
+        self.values: dict[str, float] = {}
+        self._definitions: dict[str, str] = {}
+        try:
+            from shapemask_studio.core.measure import DEFINITIONS
+
+            self._definitions = dict(DEFINITIONS)
+        except ImportError:
+            pass
+
+    def set_measurements(self, values: dict | None, note: str = "") -> None:
+        self.values = dict(values or {})
+        self.note.setText(note)
+        names = list(self.values)
+        if self.table.rowCount() != len(names):
+            self.table.setRowCount(len(names))
+        for row, name in enumerate(names):
+            item = self.table.item(row, 0)
+            if item is None:
+                item = QTableWidgetItem()
+                self.table.setItem(row, 0, item)
+            item.setText(name.replace("_", " "))
+            item.setToolTip(self._definitions.get(name, ""))
+            val = self.table.item(row, 1)
+            if val is None:
+                val = QTableWidgetItem()
+                val.setTextAlignment(Qt.AlignmentFlag.AlignRight | Qt.AlignmentFlag.AlignVCenter)
+                self.table.setItem(row, 1, val)
+            v = self.values[name]
+            val.setText(f"{v:.1f}" if isinstance(v, (int, float)) else str(v))
+
+
+class SubjectsPanel(QGroupBox):
+    """Subjects A and B; swapping their masks."""
+
+    subject_selected = Signal(str)
+    swap_requested = Signal(str)  # "lateral" or "front"
+    comparison_closed = Signal()
+
+    def __init__(self, names=("A", "B"), parent: QWidget | None = None):
+        super().__init__("Subjects", parent)
+        self.group = QButtonGroup(self)
+        row = QHBoxLayout()
+        self.buttons: dict[str, QRadioButton] = {}
+        for name in names:
+            b = QRadioButton(f"Subject {name}", self)
+            self.group.addButton(b)
+            self.buttons[name] = b
+            b.toggled.connect(lambda on, n=name: on and self.subject_selected.emit(n))
+            row.addWidget(b)
+        self.buttons[names[0]].setChecked(True)
+        self.swap_lateral = QPushButton("Swap lateral masks", self)
+        self.swap_lateral.setToolTip("Build A's front with B's lateral and B's front with A's lateral; show them side by side")
+        self.swap_front = QPushButton("Swap frontal masks", self)
+        self.swap_front.setToolTip("Build B's front with A's lateral and A's front with B's lateral; show them side by side")
+        self.back = QPushButton("Back to one body", self)
+        self.back.setEnabled(False)
+        self.swap_lateral.clicked.connect(lambda: self.swap_requested.emit("lateral"))
+        self.swap_front.clicked.connect(lambda: self.swap_requested.emit("front"))
+        self.back.clicked.connect(self.comparison_closed.emit)
+        lay = QVBoxLayout(self)
+        lay.addLayout(row)
+        grid = QGridLayout()
+        grid.addWidget(self.swap_lateral, 0, 0)
+        grid.addWidget(self.swap_front, 0, 1)
+        grid.addWidget(self.back, 1, 0, 1, 2)
+        lay.addLayout(grid)
+
+    def select(self, name: str) -> None:
+        b = self.buttons.get(name)
+        if b is not None and not b.isChecked():
+            b.setChecked(True)
+
+
+class ScanPanel(QGroupBox):
+    """Scan import: what was loaded, what the mask extraction repaired."""
+
+    import_requested = Signal()
+    remove_requested = Signal()
+
+    def __init__(self, parent: QWidget | None = None):
+        super().__init__("Scan", parent)
+        self.import_button = QPushButton("Import scan…", self)
+        self.remove_button = QPushButton("Remove", self)
+        self.remove_button.setEnabled(False)
+        self.import_button.clicked.connect(self.import_requested.emit)
+        self.remove_button.clicked.connect(self.remove_requested.emit)
+        self.info = QLabel("Drop a mesh (OBJ, PLY, STL, …) here or import one; its masks are extracted, "
+                           "repaired, and can be fixed with the brush.", self)
+        self.info.setWordWrap(True)
+        self.repairs = QListWidget(self)
+        self.repairs.setMaximumHeight(110)
+        self.repairs.hide()
+        row = QHBoxLayout()
+        row.addWidget(self.import_button)
+        row.addWidget(self.remove_button)
+        lay = QVBoxLayout(self)
+        lay.addLayout(row)
+        lay.addWidget(self.info)
+        lay.addWidget(self.repairs)
+
+    def show_scan(self, name: str, n_vertices: int, notices: list, repairs: dict) -> None:
+        self.info.setText(f"<b>{name}</b>: {n_vertices} vertices. Fix the masks with the brush; "
+                          "the heatmap shows the distance to the scan.")
+        self.repairs.clear()
+        for notice in notices:
+            self.repairs.addItem(f"scan: {notice}")
+        for view, steps in repairs.items():
+            if not steps:
+                self.repairs.addItem(f"{view}: no repairs needed")
+            for s in steps:
+                if isinstance(s, dict):
+                    extra = ", ".join(f"{k} {v}" for k, v in s.items() if k not in ("step",))
+                    self.repairs.addItem(f"{view}: {s.get('step', '?')} ({extra})")
+                else:
+                    self.repairs.addItem(f"{view}: {s}")
+        self.repairs.setVisible(self.repairs.count() > 0)
+        self.remove_button.setEnabled(True)
+
+    def clear_scan(self) -> None:
+        self.info.setText("No scan.")
+        self.repairs.clear()
+        self.repairs.hide()
+        self.remove_button.setEnabled(False)
+
+
+class ExportPanel(QGroupBox):
+    """Stature and the export buttons."""
+
+    export_requested = Signal(str)  # "obj", "skeleton", "masks"
+    height_changed = Signal(float)
+
+    def __init__(self, parent: QWidget | None = None):
+        super().__init__("Export", parent)
+        self.height_cm = QDoubleSpinBox(self)
+        self.height_cm.setRange(50.0, 300.0)
+        self.height_cm.setDecimals(1)
+        self.height_cm.setSingleStep(1.0)
+        self.height_cm.setSuffix(" cm")
+        self.height_cm.setValue(DEFAULT_HEIGHT_CM)
+        self.height_cm.setKeyboardTracking(False)
+        self.height_cm.valueChanged.connect(self.height_changed.emit)
+        self.buttons = {}
+        row = QHBoxLayout()
+        for kind, text in (("obj", "OBJ…"), ("skeleton", "Skeleton JSON…"), ("masks", "Masks PNG…")):
+            b = QPushButton(text, self)
+            b.clicked.connect(lambda _=False, k=kind: self.export_requested.emit(k))
+            row.addWidget(b)
+            self.buttons[kind] = b
+        lay = QFormLayout(self)
+        lay.addRow("Stature", self.height_cm)
+        lay.addRow(row)
+
+
+class RefinePanel(QGroupBox):
+    """Silhouette refinement with progress and cancel."""
+
+    refine_requested = Signal()
+    cancel_requested = Signal()
+
+    def __init__(self, parent: QWidget | None = None):
+        super().__init__("Refine", parent)
+        self.refine_button = QPushButton("Refine to the silhouettes", self)
+        self.refine_button.setToolTip("Adjust the body so that its silhouettes match the drawn masks better")
+        self.cancel_button = QPushButton("Cancel", self)
+        self.cancel_button.setEnabled(False)
+        self.bar = QProgressBar(self)
+        self.bar.setRange(0, 100)
+        self.bar.setValue(0)
+        self.bar.setTextVisible(True)
+        self.refine_button.clicked.connect(self.refine_requested.emit)
+        self.cancel_button.clicked.connect(self.cancel_requested.emit)
+        row = QHBoxLayout()
+        row.addWidget(self.refine_button)
+        row.addWidget(self.cancel_button)
+        lay = QVBoxLayout(self)
+        lay.addLayout(row)
+        lay.addWidget(self.bar)
+
+    def set_running(self, running: bool) -> None:
+        self.refine_button.setEnabled(not running)
+        self.cancel_button.setEnabled(running)
+        if running:
+            self.bar.setValue(0)
+
+    def set_progress(self, fraction: float, text: str = "") -> None:
+        self.bar.setValue(int(round(100 * max(0.0, min(1.0, fraction)))))
+        if text:
+            self.bar.setFormat(f"{text}  %p%")

@@ -1,0 +1,388 @@
+"""The embedded 3D view: the body, its skeleton, error heatmaps, a reference, a scan, side-by-side bodies.
+
+A :class:`BodyView` composes a pyvistaqt ``QtInteractor``. Every actor is
+created once (when the topology is known) and later updates write new points,
+normals and scalars into its mesh (STYLE.md: update, don't rebuild); only a
+scan, whose topology is its own, gets a new actor per import.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pyvista as pv
+from PySide6.QtCore import Qt, Signal
+from PySide6.QtWidgets import QHBoxLayout, QLabel, QToolButton, QVBoxLayout, QWidget
+from pyvistaqt import QtInteractor
+from scipy import sparse
+
+BODY_RGB = "#d8b59a"
+REFERENCE_RGB = "#5b8fd9"
+SCAN_RGB = "#9aa0a6"
+COMPARE_RGBS = ("#d8b59a", "#e0a36b", "#8fbf8f", "#5b8fd9")
+BACKGROUND = "#23262b"
+SCALARS = "error_mm"
+MAX_COMPARE = 4
+COMPARE_SPACING = 1.6  #: normalized units between bodies shown side by side (the arms span ~1.3)
+
+CAMERA_PRESETS = {
+    # name: (direction from the body to the camera, view up)
+    "front": ((0.0, -1.0, 0.0), (0.0, 0.0, 1.0)),
+    "side": ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)),  # from the body's left, as the lateral mask
+    "three-quarter": ((0.75, -1.0, 0.25), (0.0, 0.0, 1.0)),
+}
+
+
+def _vtk_faces(faces: np.ndarray) -> np.ndarray:
+    f = np.asarray(faces, np.int64)
+    return np.hstack([np.full((len(f), 1), 3, np.int64), f]).ravel()
+
+
+class _Normals:
+    """Area-weighted vertex normals of one topology, fast enough to redo on every update (~2 ms)."""
+
+    def __init__(self, faces: np.ndarray, n_vertices: int):
+        self.faces = np.asarray(faces, np.int64)
+        nf = len(self.faces)
+        rows = self.faces.ravel()
+        cols = np.repeat(np.arange(nf), 3)
+        self.incidence = sparse.csr_matrix((np.ones(3 * nf, np.float32), (rows, cols)), shape=(n_vertices, nf))
+
+    def __call__(self, v: np.ndarray) -> np.ndarray:
+        v = np.asarray(v, np.float32)
+        a, b, c = v[self.faces[:, 0]], v[self.faces[:, 1]], v[self.faces[:, 2]]
+        fn = np.cross(b - a, c - a)
+        n = self.incidence @ fn
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        return n
+
+
+class _MeshSlot:
+    """One actor and its mesh, updated in place."""
+
+    def __init__(self, plotter, faces: np.ndarray, n_vertices: int, normals: _Normals, color: str,
+                 scalars: bool = False, scalar_bar_title: str = "", opacity: float = 1.0):
+        self.normals = normals
+        self.mesh = pv.PolyData(np.zeros((n_vertices, 3), np.float32), _vtk_faces(faces))
+        self.mesh.point_data["Normals"] = np.zeros((n_vertices, 3), np.float32)
+        self.mesh.point_data.active_normals_name = "Normals"
+        kw = dict(color=color, opacity=opacity, smooth_shading=False, specular=0.25, specular_power=20,
+                  reset_camera=False, render=False, show_scalar_bar=False)
+        if scalars:
+            self.mesh.point_data[SCALARS] = np.zeros(n_vertices, np.float32)
+            kw.update(scalars=SCALARS, cmap="inferno", clim=(0.0, 30.0), show_scalar_bar=True,
+                      scalar_bar_args=dict(title=scalar_bar_title, vertical=True, position_x=0.86, position_y=0.25,
+                                           height=0.5, width=0.06, n_labels=4, fmt="%.0f", color="white",
+                                           title_font_size=14, label_font_size=12))
+            # pyvista would otherwise make the scalars the normals' sibling only.
+            self.mesh.point_data.active_normals_name = "Normals"
+        self.actor = plotter.add_mesh(self.mesh, **kw)
+        # Keep normals interpolated over faces: smooth shading with our own normals.
+        self.actor.prop.interpolation = "gouraud"
+        if scalars:
+            self.actor.mapper.scalar_visibility = False
+        self.actor.visibility = False
+
+    def set_points(self, vertices: np.ndarray, offset=(0.0, 0.0, 0.0)) -> None:
+        v = np.asarray(vertices, np.float32)
+        if offset != (0.0, 0.0, 0.0):
+            v = v + np.asarray(offset, np.float32)
+        pts = self.mesh.points
+        pts[:] = v
+        self.mesh.point_data["Normals"][:] = self.normals(v)
+        self.mesh.GetPoints().Modified()
+        self.mesh.GetPointData().GetNormals().Modified()
+        self.mesh.Modified()
+
+    def set_scalars(self, values: np.ndarray) -> None:
+        arr = self.mesh.point_data[SCALARS]
+        arr[:] = np.asarray(values, np.float32)
+        self.mesh.GetPointData().GetArray(SCALARS).Modified()
+        self.mesh.Modified()
+
+
+class BodyView(QWidget):
+    """The 3D view of the current body (and what it is compared with).
+
+    Signals
+    -------
+    body_rendered(token) : after a new body was drawn; ``token`` is what :meth:`show_body` got
+    """
+
+    body_rendered = Signal(object)
+
+    def __init__(self, parent: QWidget | None = None):
+        super().__init__(parent)
+        layout = QVBoxLayout(self)
+        layout.setContentsMargins(0, 0, 0, 0)
+        layout.setSpacing(2)
+        bar = QHBoxLayout()
+        bar.setContentsMargins(4, 2, 4, 0)
+        self.camera_buttons = {}
+        for name in CAMERA_PRESETS:
+            b = QToolButton(self)
+            b.setText(name.capitalize())
+            b.setToolTip(f"Camera: {name} view")
+            b.clicked.connect(lambda _=False, n=name: self.camera_preset(n))
+            bar.addWidget(b)
+            self.camera_buttons[name] = b
+        bar.addStretch(1)
+        self.caption = QLabel("", self)
+        self.caption.setObjectName("bodyCaption")
+        bar.addWidget(self.caption)
+        layout.addLayout(bar)
+        # No periodic re-render (auto_update): the view renders when something
+        # changes, which matters on a machine with two busy cores.
+        self.plotter = QtInteractor(self, auto_update=False, multi_samples=0)
+        self.plotter.set_background(BACKGROUND)
+        # Drops go to the main window (scans, masks, sessions), not to pyvista's reader.
+        self.plotter.interactor.setAcceptDrops(False)
+        layout.addWidget(self.plotter.interactor, 1)
+        self.message = QLabel("", self)
+        self.message.setWordWrap(True)
+        self.message.setAlignment(Qt.AlignmentFlag.AlignCenter)
+        self.message.setStyleSheet("color: #f0c674; padding: 2px;")
+        self.message.hide()
+        layout.addWidget(self.message)
+
+        self.body: _MeshSlot | None = None
+        self.reference: _MeshSlot | None = None
+        self.compare: list[_MeshSlot] = []
+        self._skel_lines = self._skel_points = None
+        self._scan_actor = None
+        self._labels_actor = None
+        self._scalar_bar = None
+        self._frame = "normalized"
+        self._camera = "three-quarter"
+        self._has_body = False
+        self._skeleton_visible = False
+        self._overlap = False
+        self._heatmap_on = False
+        self._comparing = False
+        self._closed = False
+        self.last_render_ms = 0.0
+        self.vertices: np.ndarray | None = None
+
+    # ------------------------------------------------------------ topology
+    @property
+    def ready(self) -> bool:
+        return self.body is not None
+
+    def set_topology(self, faces: np.ndarray, n_vertices: int, bones: np.ndarray, n_joints: int) -> None:
+        """Create every actor once for a topology (the body space's)."""
+        if self.body is not None:
+            return
+        p = self.plotter
+        normals = _Normals(faces, n_vertices)
+        self.body = _MeshSlot(p, faces, n_vertices, normals, BODY_RGB, scalars=True, scalar_bar_title="error (mm)")
+        self._scalar_bar = p.scalar_bars["error (mm)"]
+        if self._scalar_bar is not None:
+            self._scalar_bar.SetVisibility(False)
+        self.reference = _MeshSlot(p, faces, n_vertices, normals, REFERENCE_RGB, opacity=0.35)
+        self.compare = [_MeshSlot(p, faces, n_vertices, normals, COMPARE_RGBS[i]) for i in range(MAX_COMPARE)]
+        bones = np.asarray(bones, np.int64).reshape(-1, 2)
+        n_joints = max(int(n_joints), 1)
+        lines = np.hstack([np.full((len(bones), 1), 2, np.int64), bones]).ravel() if len(bones) else None
+        skel = pv.PolyData(np.zeros((n_joints, 3), np.float32))
+        if lines is not None:
+            skel.lines = lines
+        self._skel_lines = (skel, p.add_mesh(skel, color="#7ee787", line_width=4, render_lines_as_tubes=True,
+                                             reset_camera=False, render=False, show_scalar_bar=False))
+        pts = pv.PolyData(np.zeros((n_joints, 3), np.float32))
+        self._skel_points = (pts, p.add_mesh(pts, color="#f85149", point_size=11, render_points_as_spheres=True,
+                                             reset_camera=False, render=False, show_scalar_bar=False))
+        for _, actor in (self._skel_lines, self._skel_points):
+            actor.visibility = False
+
+    # ---------------------------------------------------------------- body
+    def show_body(self, vertices: np.ndarray, frame: str = "normalized", token=None) -> None:
+        """Draw a new body (points and normals written in place) and render now."""
+        if self.body is None or self._closed:
+            return
+        self.vertices = np.asarray(vertices, np.float32)
+        self.body.set_points(self.vertices)
+        first = not self._has_body or frame != self._frame
+        self._frame = frame
+        self._has_body = True
+        if not self._comparing:
+            self.body.actor.visibility = True
+        self._apply_visibility()
+        if first:
+            self.camera_preset(self._camera, render=False)
+        self.render()
+        self.body_rendered.emit(token)
+
+    def set_heatmap(self, values_mm: np.ndarray | None, title: str = "error (mm)", vmax: float | None = None) -> None:
+        """Colour the body by per-vertex values in mm (None: plain colour)."""
+        if self.body is None:
+            return
+        self._heatmap_on = values_mm is not None
+        if values_mm is not None:
+            v = np.asarray(values_mm, np.float32)
+            self.body.set_scalars(np.nan_to_num(v, nan=0.0))
+            if vmax is None:
+                vmax = nice_vmax(v)
+            self.body.actor.mapper.scalar_range = (0.0, float(vmax))
+            if self._scalar_bar is not None:
+                self._scalar_bar.SetTitle(title)
+        self.body.actor.mapper.scalar_visibility = self._heatmap_on
+        self._apply_visibility()
+
+    def set_skeleton(self, joints: np.ndarray | None) -> None:
+        if self._skel_lines is None or joints is None or len(joints) == 0:
+            return
+        j = np.asarray(joints, np.float32)
+        for mesh, _ in (self._skel_lines, self._skel_points):
+            if mesh.n_points == len(j):
+                mesh.points[:] = j
+                mesh.GetPoints().Modified()
+                mesh.Modified()
+
+    def set_skeleton_visible(self, on: bool) -> None:
+        self._skeleton_visible = bool(on)
+        self._apply_visibility()
+
+    def set_reference(self, vertices: np.ndarray | None) -> None:
+        if self.reference is None:
+            return
+        self._reference_set = vertices is not None
+        if vertices is not None:
+            self.reference.set_points(vertices)
+        self._apply_visibility()
+
+    def set_overlap(self, on: bool) -> None:
+        """Show the pinned reference, translucent, together with the body."""
+        self._overlap = bool(on)
+        self._apply_visibility()
+
+    def set_message(self, text: str) -> None:
+        self.message.setText(text)
+        self.message.setVisible(bool(text))
+
+    # ---------------------------------------------------------------- scan
+    def set_scan(self, vertices_m: np.ndarray | None, faces: np.ndarray | None = None) -> None:
+        """Show a scan (its own topology: a new actor per scan), or remove it with None."""
+        if self._scan_actor is not None:
+            self.plotter.remove_actor(self._scan_actor, render=False)
+            self._scan_actor = None
+        if vertices_m is not None:
+            mesh = pv.PolyData(np.asarray(vertices_m, np.float32), _vtk_faces(faces))
+            self._scan_actor = self.plotter.add_mesh(mesh, color=SCAN_RGB, opacity=0.45, smooth_shading=True,
+                                                     reset_camera=False, render=False, show_scalar_bar=False)
+        self._apply_visibility()
+
+    @property
+    def has_scan(self) -> bool:
+        return self._scan_actor is not None
+
+    # ---------------------------------------------------------- comparison
+    def show_comparison(self, bodies: list[tuple[str, np.ndarray]]) -> None:
+        """Show up to four bodies side by side (normalized frame), labelled; hides the single body."""
+        if self.body is None:
+            return
+        bodies = bodies[:MAX_COMPARE]
+        self._comparing = True
+        heads = []
+        n = len(bodies)
+        for i, slot in enumerate(self.compare):
+            if i < n:
+                dx = (i - (n - 1) / 2) * COMPARE_SPACING
+                slot.set_points(bodies[i][1], offset=(dx, 0.0, 0.0))
+                heads.append((dx, 0.0, float(np.max(bodies[i][1][:, 2])) + 0.12))
+        if self._labels_actor is not None:
+            self.plotter.remove_actor(self._labels_actor, render=False)
+        self._labels_actor = self.plotter.add_point_labels(
+            np.array(heads, np.float32), [label for label, _ in bodies], font_size=14, text_color="white",
+            shape_opacity=0.0, show_points=False, always_visible=True, render=False, reset_camera=False)
+        self._compare_count = n
+        self._apply_visibility()
+        self.camera_preset("front", render=False)
+        self.render()
+
+    def end_comparison(self) -> None:
+        if not self._comparing:
+            return
+        self._comparing = False
+        if self._labels_actor is not None:
+            self.plotter.remove_actor(self._labels_actor, render=False)
+            self._labels_actor = None
+        self._apply_visibility()
+        self.camera_preset(self._camera, render=False)
+        self.render()
+
+    @property
+    def comparing(self) -> bool:
+        return self._comparing
+
+    # -------------------------------------------------------------- camera
+    def camera_preset(self, name: str, render: bool = True) -> None:
+        direction, up = CAMERA_PRESETS[name]
+        if not self._comparing:
+            self._camera = name
+        p = self.plotter
+        if name in ("front", "side"):  # orthographic, as the masks are
+            p.enable_parallel_projection()
+        else:
+            p.disable_parallel_projection()
+        p.view_vector(direction, viewup=up, render=False)
+        p.reset_camera(render=False)
+        p.camera.zoom(1.15)
+        if render:
+            self.render()
+
+    # ------------------------------------------------------------- helpers
+    def _apply_visibility(self) -> None:
+        if self.body is None:
+            return
+        single = not self._comparing
+        self.body.actor.visibility = single and self._has_body
+        # The skeleton sits inside the body: make the body see-through when it shows.
+        self.body.actor.prop.opacity = 0.35 if (self._skeleton_visible and single) else 1.0
+        for _, actor in (self._skel_lines, self._skel_points):
+            actor.visibility = single and self._skeleton_visible and self._has_body and self._frame == "normalized"
+        self.reference.actor.visibility = (single and self._overlap and getattr(self, "_reference_set", False)
+                                           and self._frame == "normalized")
+        if self._scan_actor is not None:
+            self._scan_actor.visibility = single
+        n = getattr(self, "_compare_count", 0)
+        for i, slot in enumerate(self.compare):
+            slot.actor.visibility = self._comparing and i < n
+        if self._scalar_bar is not None:
+            self._scalar_bar.SetVisibility(bool(single and self._heatmap_on))
+
+    def render(self) -> None:
+        if self._closed:
+            return
+        t0 = time.perf_counter()
+        self.plotter.render()
+        self.last_render_ms = (time.perf_counter() - t0) * 1e3
+
+    def screenshot(self) -> np.ndarray | None:
+        """(H, W, 3) uint8 of the 3D view as rendered now (None when it cannot render)."""
+        if self._closed:
+            return None
+        self.render()
+        try:
+            return np.asarray(self.plotter.screenshot(return_img=True))
+        except (RuntimeError, AttributeError):
+            return None
+
+    def close_plotter(self) -> None:
+        """Finalize VTK before the widget goes (pyvistaqt: close plotters in closeEvent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self.plotter.close()
+
+    def closeEvent(self, event) -> None:  # noqa: N802 (Qt)
+        self.close_plotter()
+        super().closeEvent(event)
+
+
+def nice_vmax(values: np.ndarray, floor_mm: float = 5.0) -> float:
+    """Top of the colour scale: the 98th percentile of the non-zero values, rounded up to 5 mm."""
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v) & (v > 0)]
+    top = float(np.percentile(v, 98)) if v.size else floor_mm
+    return max(floor_mm, float(np.ceil(top / 5.0) * 5.0))

@@ -1,0 +1,212 @@
+"""Silhouette refinement of a :class:`~shapemask_studio.core.inference.Prediction` (beyond the paper).
+
+The networks regress the body in one shot; refinement then moves its
+coefficients so that the body's own silhouettes match the input masks better,
+while a prior keeps it inside the body space.
+
+No differentiable rasterizer is needed. Each view's vertices are projected
+into the framed 128x128 mask coordinates exactly as :func:`core.masks.frame_mask`
+places a rendered body (top at row 4, 120 rows tall, centred horizontally on
+its bounding box), and the loss per view is
+
+- the mean, over the view's vertices, of the input mask's outside distance
+  (px) sampled at their positions: pulls the body inside the mask;
+- the mean distance from each input boundary pixel to the nearest projected
+  vertex (a one-sided chamfer): pushes the body out to fill the mask;
+
+plus the prior ``prior_weight * |c / sigma|^2 / k + anchor_weight * |(c - c0) / sigma|^2 / k``
+(``c0`` the network's answer, which also carries what the masks do not show,
+e.g. the depth of the body when only a frontal mask is given). A global 3D
+offset or scale is not optimized: the framing removes both.
+
+At the end, the real renderer (:class:`core.masks.MaskRenderer`) checks the
+IoU before and after, and the better of the two bodies is returned.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.masks import BODY_ROWS_FRACTION, MASK_PX
+
+REFINE_KEY = "refine"  #: key of the refinement record in ``Prediction.repairs``
+_AXIS = {"front": 0, "lateral": 1}  # the world axis seen as image x in each view
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineConfig:
+    """Weights and step size of the refinement (defaults tuned on held-out body-space bodies)."""
+
+    lr: float = 0.05  # Adam step on the whitened coefficients c / sigma
+    prior_weight: float = 0.02  # pull towards the mean body, per whitened coefficient
+    anchor_weight: float = 0.05  # pull towards the network's answer, per whitened coefficient
+    outside_weight: float = 1.0  # mean outside distance of the vertices, px
+    chamfer_weight: float = 1.0  # mean distance of input boundary pixels to the body, px
+    band_px: float = 4.0  # vertices within this of the body's own outline take part
+    band_every: int = 10  # steps between updates of that band
+
+
+class _ViewTarget:
+    """One input mask, ready for the loss: signed distance (px) and boundary pixel centres."""
+
+    def __init__(self, coverage: np.ndarray):
+        on = np.asarray(coverage) > 0.5
+        if not on.any():
+            raise ShapeMaskError("refinement got an empty input mask")
+        # Positive outside, negative inside, zero half a pixel past the boundary pixels' centres.
+        sdf = np.where(on, -(ndimage.distance_transform_edt(on) - 0.5), ndimage.distance_transform_edt(~on) - 0.5)
+        self.sdf = torch.as_tensor(sdf, dtype=torch.float32)[None, None]
+        edge = on & ~ndimage.binary_erosion(on, border_value=0)
+        r, c = np.nonzero(edge)
+        self.boundary = np.stack([c + 0.5, r + 0.5], axis=1).astype(np.float32)  # (B, 2) x, y
+        self.boundary_t = torch.as_tensor(self.boundary)
+
+
+def project_framed(vertices: torch.Tensor, view: str, out_px: int = MASK_PX) -> torch.Tensor:
+    """Vertices -> (x, y) in framed mask pixels, as ``frame_mask`` places a rendered body.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float tensor, the vertices the view draws (canonical axes, any scale)
+    view : "front" (image x = X) or "lateral" (image x = Y)
+
+    Returns
+    -------
+    (V, 2) tensor: x to the right, y down; pixel (r, c) has its centre at (c + 0.5, r + 0.5).
+    """
+    h = vertices[:, _AXIS[view]]
+    z = vertices[:, 2]
+    zmax, zmin = z.max(), z.min()
+    rows = BODY_ROWS_FRACTION * out_px
+    s = rows / (zmax - zmin)
+    top = round((out_px - rows) / 2)
+    x = out_px / 2 + (h - (h.max() + h.min()) / 2) * s
+    y = top + (zmax - z) * s
+    return torch.stack([x, y], dim=1)
+
+
+def silhouette_loss(xy: torch.Tensor, target: _ViewTarget, cfg: RefineConfig, out_px: int = MASK_PX) -> torch.Tensor:
+    """The two data terms of one view, in px (see the module docstring)."""
+    grid = (xy / (out_px / 2) - 1)[None, None]  # align_corners=False: -1 is the left edge of pixel 0
+    outside = F.grid_sample(target.sdf, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    loss = cfg.outside_weight * outside.clamp_min(0).mean()
+    tree = cKDTree(xy.detach().numpy())
+    _, nearest = tree.query(target.boundary, k=1)
+    d = (xy[torch.as_tensor(nearest)] - target.boundary_t).norm(dim=1)
+    return loss + cfg.chamfer_weight * d.mean()
+
+
+def _silhouette_band(predictor, coeffs: np.ndarray, views, used: dict, band_px: float) -> dict[str, np.ndarray]:
+    """Per view, the indices of the vertices whose framed projection lies near the body's own outline."""
+    vertices = predictor.space.to_vertices(coeffs)
+    rows = int(round(BODY_ROWS_FRACTION * MASK_PX))
+    own = dict(zip(("front", "lateral"), predictor.renderer.masks(vertices, body_rows=rows)))
+    out = {}
+    for v in views:
+        on = own[v] > 0.5
+        edge = on & ~ndimage.binary_erosion(on, border_value=0)
+        dist = ndimage.distance_transform_edt(~edge)
+        idx = used[v]
+        xy = project_framed(torch.as_tensor(vertices[idx]), v).numpy()
+        c = np.clip(xy[:, 0].astype(np.int64), 0, MASK_PX - 1)
+        r = np.clip(xy[:, 1].astype(np.int64), 0, MASK_PX - 1)
+        out[v] = idx[dist[r, c] <= band_px]
+    return out
+
+
+def _mean_iou(iou: dict) -> float:
+    return float(np.mean(list(iou.values()))) if iou else 0.0
+
+
+def refine(predictor, prediction, iterations: int = 60, callback=None, should_stop=None,
+           config: RefineConfig = RefineConfig()):
+    """Refine a prediction's coefficients against its input masks.
+
+    Parameters
+    ----------
+    predictor : :class:`~shapemask_studio.core.inference.Predictor` (body space and renderer)
+    prediction : :class:`~shapemask_studio.core.inference.Prediction` with ``inputs``
+        (the framed masks it was predicted from)
+    iterations : optimizer steps
+    callback : ``callback(i, n)`` after each step ``i`` of ``n`` (progress)
+    should_stop : ``should_stop() -> bool``, polled each step; True cancels and
+        keeps the best body found so far
+    config : loss weights and step size
+
+    Returns
+    -------
+    A new Prediction: the refined body if the real renderer's mean IoU did not
+    go down, else the input body. ``timings_ms["refine"]`` is the time spent;
+    ``repairs["refine"]`` holds one record ``{"step": "refine", "iou_before",
+    "iou_after", "kept": "refined" | "initial", "iterations", "cancelled"}``.
+    """
+    t0 = time.perf_counter()
+    views = [v for v in ("front", "lateral") if v in prediction.inputs]
+    if not views:
+        raise ShapeMaskError("nothing to refine against: the prediction has no input masks")
+    if iterations < 0:
+        raise ShapeMaskError(f"iterations must be >= 0, got {iterations}")
+    space = predictor.space
+    targets = {v: _ViewTarget(prediction.inputs[v]) for v in views}
+    used = {"front": predictor.renderer.used_front, "lateral": predictor.renderer.used_lateral}
+    sigma = torch.as_tensor(space.sigma, dtype=torch.float32)
+    w0 = torch.as_tensor(np.asarray(prediction.coeffs, np.float32)) / sigma
+    w = w0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([w], lr=config.lr)
+    k = float(len(w0))
+
+    best = (np.inf, w0.clone())
+    done, cancelled = 0, False
+    for i in range(iterations):
+        if should_stop is not None and should_stop():
+            cancelled = True
+            break
+        if i % config.band_every == 0:
+            # Only vertices near the body's outline shape its silhouette: work on those alone.
+            band = _silhouette_band(predictor, (w.detach() * sigma).numpy(), views, used, config.band_px)
+            sel = np.unique(np.concatenate(list(band.values())))
+            where = {v: torch.as_tensor(np.searchsorted(sel, band[v])) for v in views}
+            basis_sel = torch.as_tensor(space.basis[:, sel].reshape(space.n_components, -1))
+            mean_sel = torch.as_tensor(space.mean[sel])
+        opt.zero_grad(set_to_none=True)
+        vertices = ((w * sigma) @ basis_sel).reshape(-1, 3) + mean_sel
+        loss = (config.prior_weight * (w ** 2).sum() + config.anchor_weight * ((w - w0) ** 2).sum()) / k
+        for v in views:
+            loss = loss + silhouette_loss(project_framed(vertices[where[v]], v), targets[v], config)
+        value = float(loss.detach())
+        if value < best[0]:
+            best = (value, w.detach().clone())  # the loss of the parameters before this step
+        loss.backward()
+        opt.step()
+        done = i + 1
+        if callback is not None:
+            callback(done, iterations)
+
+    before = prediction
+    if not before.iou or set(before.iou) != set(views):
+        before = predictor.from_coeffs(prediction.coeffs, prediction.net, inputs=prediction.inputs)
+    coeffs = (best[1] * sigma).numpy().astype(np.float32)
+    after = predictor.from_coeffs(coeffs, prediction.net, inputs=prediction.inputs)
+    kept = "refined" if _mean_iou(after.iou) >= _mean_iou(before.iou) else "initial"
+    chosen = after if kept == "refined" else before
+    result = dataclasses.replace(chosen, inputs=dict(chosen.inputs), masks=dict(chosen.masks), iou=dict(chosen.iou))
+    result.repairs = {key: list(val) for key, val in prediction.repairs.items()}
+    result.repairs[REFINE_KEY] = [{
+        "step": "refine",
+        "iou_before": {v: round(before.iou[v], 4) for v in views},
+        "iou_after": {v: round(after.iou[v], 4) for v in views},
+        "kept": kept,
+        "iterations": done,
+        "cancelled": cancelled,
+    }]
+    result.timings_ms = {key: val for key, val in prediction.timings_ms.items()}
+    result.timings_ms[REFINE_KEY] = (time.perf_counter() - t0) * 1e3
+    return result

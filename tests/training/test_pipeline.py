@@ -1,0 +1,150 @@
+"""A tiny end-to-end run of the training pipeline: render -> branches -> features -> joint -> evaluate.
+
+Uses the shipped body space and a stand-in population sampled from it (anny is a
+training-only dependency and CI does not install it).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace
+from shapemask_studio.core.inference import Predictor
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A stand-in population, bodies file and rendered dataset of ~200 bodies."""
+    from training.dataset import RenderConfig, run
+
+    root = tmp_path_factory.mktemp("pipeline")
+    space = BodySpace.load()
+    rng = np.random.default_rng(0)
+    n_base, n_rw, n_gauss = 80, 30, 100
+    base = space.sample(n_base + n_rw, rng, scale=0.8)
+    rw_index = np.arange(n_base, n_base + n_rw)
+    np.savez(root / "population.npz", coeffs=base, split=np.r_[np.zeros(n_base), np.ones(n_rw)].astype(np.int8),
+             realworld_index=rw_index, realworld_vertices=space.to_vertices(base[rw_index]),
+             joints=space.joints(base))
+    coeffs = np.concatenate([base[:n_base], space.sample(n_gauss, rng), base[rw_index]])
+    scheme = np.r_[np.zeros(n_base), np.full(n_gauss, 2), np.full(n_rw, 5)].astype(np.int8)
+    split = np.r_[np.where(rng.random(n_base + n_gauss) < 0.2, 1, 0), np.full(n_rw, 2)].astype(np.int8)
+    np.savez(root / "bodies.npz", coeffs=coeffs.astype(np.float32), scheme=scheme, split=split,
+             base_index=np.full(len(coeffs), -1, np.int32),
+             scheme_names=np.array(["base", "interp", "gauss", "segmerge", "gan", "realworld"]))
+    manifest = run(RenderConfig(bodies=str(root / "bodies.npz"), population=str(root / "population.npz"),
+                                out_dir=str(root / "dataset"), render_rows=240, shard_size=64))
+    return root, manifest
+
+
+def test_render_stage_writes_shards_and_meta(tiny):
+    root, manifest = tiny
+    assert manifest["bodies"] == 210
+    assert manifest["per_split"]["realworld"] == 30
+    meta = np.load(root / "dataset" / "meta.npz")
+    assert meta["coeffs"].shape == (210, 50)
+    shards = sorted((root / "dataset").glob("masks_*.npy"))
+    assert len(shards) == 4
+    bits = np.load(shards[0], mmap_mode="r")
+    assert bits.shape[1:] == (2, 256 * 256 // 8)
+    from training.dataset import MaskDataset
+
+    ds = MaskDataset(root / "dataset", 0)
+    f, lat, w = ds[0]
+    assert f.shape == (1, 128, 128) and lat.shape == (1, 128, 128) and w.shape == (50,)
+    assert 0.0 <= float(f.min()) and float(f.max()) <= 1.0
+    # Different bodies give different masks (no stale renders).
+    assert not np.array_equal(ds.mask(0, "front"), ds.mask(1, "front"))
+
+
+def test_train_evaluate_end_to_end(tiny):
+    from training.evaluate import EvalConfig, run as evaluate
+    from training.train import (BranchConfig, FeatureConfig, JointConfig, export_weights, run_branch, run_features,
+                                run_joint)
+
+    root, _ = tiny
+    data = str(root / "dataset")
+    runs = {}
+    for view in ("frontal", "lateral"):
+        runs[view] = run_branch(BranchConfig(view=view, data=data, run_dir=str(root / f"b_{view}"), epochs=2,
+                                             batch=16, val_every=5, val_limit=20, workers=0, threads=1,
+                                             warmup_steps=2))
+        log = (runs[view] / "log.csv").read_text()
+        assert "val_mm" in log
+        ck = torch.load(runs[view] / "ckpt.pt", weights_only=True)
+        assert ck["args"]["preset"] == "cpu" and ck["step"] > 0
+    feats = run_features(FeatureConfig(data=data, frontal_run=str(runs["frontal"]), lateral_run=str(runs["lateral"]),
+                                       out=str(root / "features" / "features.npz"), threads=1))
+    f = np.load(feats)
+    assert f["train_front"].shape[1] == 512
+    n_train = int((np.load(root / "dataset" / "meta.npz")["split"] == 0).sum())
+    assert len(f["train_front"]) == 2 * n_train  # clean + one perturbed copy
+    joint = run_joint(JointConfig(features=str(feats), run_dir=str(root / "joint"), epochs=3, threads=1))
+    export_weights(runs["frontal"], runs["lateral"], joint, root / "weights", "cpu")
+    p = Predictor.load(root / "weights")
+    assert p.info["preset"] == "cpu"
+    report = evaluate(EvalConfig(weights=str(root / "weights"), data=data, population=str(root / "population.npz"),
+                                 out_dir=str(root / "eval"), figures_dir=str(root / "eval"), synthetic_limit=20,
+                                 realworld_limit=12, threads=1))
+    rw = report["splits"]["realworld"]
+    for route in ("clean", "hand_drawn", "other_renderer"):
+        for net in ("frontal", "lateral", "joint"):
+            s = rw["routes"][route][net]
+            assert np.isfinite(s["rmse_ii"]["mean"]) and s["rmse_i"]["mean"] >= s["rmse_ii"]["mean"]
+    # The real-world bodies here are body-space bodies, so the PCA floor is ~0.
+    assert rw["pca_floor"]["rmse_ii"]["mean"] < 0.1 < rw["mean_body"]["rmse_ii"]["mean"]
+    assert (root / "eval" / "error_hist.png").exists()
+    assert (root / "eval" / "heatmap_joint.png").exists()
+    assert "| clean | joint |" in (root / "eval" / "tables.md").read_text()
+    saved = json.loads((root / "eval" / "report.json").read_text())
+    assert saved["splits"]["realworld"]["n_bodies"] == 12
+
+
+def test_loss_terms():
+    from training.train import lam_at, shape_loss
+
+    sigma2 = torch.tensor([4.0, 1.0])
+    pred = torch.tensor([[1.0, 0.0]])
+    target = torch.zeros(1, 2)
+    # l = 0: plain mean squared whitened error; l = 1: relative vertex term.
+    assert shape_loss(pred, target, sigma2, 0.0).item() == pytest.approx(0.5)
+    assert shape_loss(pred, target, sigma2, 1.0).item() == pytest.approx(4.0 / 5.0)
+    assert lam_at(0, 100, 0.8, 0.5) == 0.0 and lam_at(50, 100, 0.8, 0.5) == pytest.approx(0.8)
+
+
+def test_mean_vertex_mm_matches_vertices():
+    from training.train import mean_vertex_mm
+
+    space = BodySpace.load()
+    rng = np.random.default_rng(1)
+    c1, c2 = space.sample(2, rng)
+    sigma = torch.as_tensor(space.sigma)
+    got = mean_vertex_mm(torch.as_tensor(c1 / space.sigma)[None], torch.as_tensor(c2 / space.sigma)[None], space, sigma)
+    want = np.linalg.norm(space.to_vertices(c1) - space.to_vertices(c2), axis=1).mean() * MM_PER_UNIT
+    assert float(got[0]) == pytest.approx(want, rel=1e-3)
+
+
+@pytest.mark.slow
+def test_torchrun_two_process_cpu_training(tiny, tmp_path):
+    root, _ = tiny
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    torchrun = Path(sys.executable).with_name("torchrun")
+    cmd = [str(torchrun), "--nproc_per_node=2", "--master_port=29633", "-m", "training", "train-branch",
+           "--view=frontal", f"--data={root / 'dataset'}", f"--run_dir={tmp_path / 'ddp'}", "--epochs=1",
+           "--batch=8", "--val_limit=8", "--val_every=1000", "--workers=0"]
+    out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    ck = torch.load(tmp_path / "ddp" / "ckpt.pt", weights_only=True)
+    # Each of the 2 ranks sees half of the training split: steps = train / (2 * 8).
+    n_train = int((np.load(root / "dataset" / "meta.npz")["split"] == 0).sum())
+    assert ck["step"] == n_train // 16
