@@ -275,8 +275,14 @@ class Worker(QObject):
             lane.thread.join(timeout_s)
 
     # ------------------------------------------------------------ requests
-    def load_space(self) -> int:
-        return self._submit("space", _job_load_space, self._space_loader)
+    @property
+    def next_id(self) -> int:
+        """The id the next request will get (every result older than it is from before now)."""
+        with self._cond:
+            return self._next_id
+
+    def load_space(self, doc_shape: tuple[int, int]) -> int:
+        return self._submit("space", _job_load_space, self._space_loader, tuple(doc_shape))
 
     def load_model(self) -> int:
         return self._submit("model", _job_load_model, self._predictor_loader)
@@ -290,8 +296,8 @@ class Worker(QObject):
     def import_scan(self, path: str) -> int:
         return self._submit("scan", _job_import_scan, os.fspath(path))
 
-    def refine(self, prediction, iterations: int = 60) -> int:
-        return self._submit("refine", _job_refine, prediction, int(iterations))
+    def refine(self, prediction, iterations: int = 60, scan=None) -> int:
+        return self._submit("refine", _job_refine, prediction, int(iterations), scan)
 
     def swap(self, masks: dict, net: str = "auto") -> int:
         return self._submit("swap", _job_swap, masks, net)
@@ -329,15 +335,18 @@ class ScanResult:
     notices: list
 
 
-def _job_load_space(ctx: JobContext, loader) -> SpaceInfo:
+def _job_load_space(ctx: JobContext, loader, doc_shape) -> SpaceInfo:
+    from shapemask_studio.app.document import resample_mask
     from shapemask_studio.core.body_space import BodySpace
     from shapemask_studio.core.masks import MaskRenderer
 
     space = loader() if loader else BodySpace.load()
     renderer = MaskRenderer(space.faces, space.parts)
-    front, lateral = renderer.masks(space.mean)
+    # Framed at the document's resolution (not the network's 128 px) for crisp edges.
+    front, lateral = renderer.masks(space.mean, out_px=int(max(doc_shape)))
     ctx.worker.space = space
-    return SpaceInfo(space, renderer.used_lateral, {"front": front, "lateral": lateral})
+    masks = {"front": resample_mask(front, doc_shape), "lateral": resample_mask(lateral, doc_shape)}
+    return SpaceInfo(space, renderer.used_lateral, masks)
 
 
 def _job_load_model(ctx: JobContext, loader) -> dict:
@@ -444,7 +453,7 @@ def _job_import_scan(ctx: JobContext, path: str) -> ScanResult:
                       dict(getattr(sm, "repairs", {}) or {}), list(getattr(scan, "notices", []) or []))
 
 
-def _job_refine(ctx: JobContext, prediction, iterations: int):
+def _job_refine(ctx: JobContext, prediction, iterations: int, scan=None):
     try:
         from shapemask_studio.core.refine import refine
     except ImportError:
@@ -461,7 +470,12 @@ def _job_refine(ctx: JobContext, prediction, iterations: int):
     result = refine(predictor, prediction, iterations=iterations, callback=callback, should_stop=ctx.should_stop)
     if ctx.should_stop():
         return None
-    return result
+    display, frame = result.vertices, "normalized"
+    if scan is not None:
+        from shapemask_studio.core.scan_import import fit_to_scan
+
+        display, frame = np.asarray(fit_to_scan(result, scan), np.float32), "scan"
+    return LiveResult("", result, display, frame, 0.0)
 
 
 def _job_swap(ctx: JobContext, masks: dict, net: str) -> dict:

@@ -227,8 +227,8 @@ class Framing:
     row0: int
     col0: int
     scale: float
-    top: int
-    left: int
+    top: float
+    left: float
 
     def to_output(self, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return (rows - self.row0) * self.scale + self.top, (cols - self.col0) * self.scale + self.left
@@ -253,7 +253,7 @@ def frame_mask(image: np.ndarray, out_px: int = MASK_PX, return_framing: bool = 
     img = np.asarray(image)
     if img.ndim != 2:
         raise ShapeMaskError(f"a mask must be a 2D image, got shape {img.shape}")
-    src = img.astype(np.float32)
+    src = np.nan_to_num(img.astype(np.float32), nan=0.0, posinf=1.0, neginf=0.0)
     on = src > 0.5 if img.dtype != bool else img
     rows = np.flatnonzero(on.any(axis=1))
     if rows.size == 0:
@@ -264,17 +264,27 @@ def frame_mask(image: np.ndarray, out_px: int = MASK_PX, return_framing: bool = 
     body_rows = BODY_ROWS_FRACTION * out_px
     margin = (out_px - body_rows) / 2
     scale = min(body_rows / h, (out_px - 2 * margin) / w)
-    new_h = max(1, int(round(h * scale)))
-    new_w = max(1, int(round(w * scale)))
     crop = src[r0:r1, c0:c1]
-    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
-    small = cv2.resize(crop, (new_w, new_h), interpolation=interp)
-    out = np.zeros((out_px, out_px), np.float32)
-    top = int(round((out_px - new_h) / 2))
-    left = int(round((out_px - new_w) / 2))
-    out[top:top + new_h, left:left + new_w] = np.clip(small, 0, 1)
+    # Exact (sub-pixel) placement: warp onto a 2x supersampled grid, then area-average.
+    # Much larger sources are first reduced by a whole factor n (area averaging).
+    k = 2
+    n = max(1, int(1.0 / (k * scale)))
+    if n > 1:
+        ph, pw = -h % n, -w % n
+        crop = np.pad(crop, ((0, ph), (0, pw)))
+        crop = cv2.resize(crop, (crop.shape[1] // n, crop.shape[0] // n), interpolation=cv2.INTER_AREA)
+    s_big = scale * n * k
+    top = (out_px - h * scale) / 2
+    left = (out_px - w * scale) / 2
+    # warpAffine maps pixel centres; corners map as x' = s_big * x + t.
+    mat = np.float32([[s_big, 0, left * k + 0.5 * s_big - 0.5], [0, s_big, top * k + 0.5 * s_big - 0.5]])
+    # Enlarging: each source pixel becomes a block (area semantics); reducing: linear.
+    flags = cv2.INTER_NEAREST if s_big > 1 else cv2.INTER_LINEAR
+    big = cv2.warpAffine(crop, mat, (out_px * k, out_px * k), flags=flags,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    out = np.clip(cv2.resize(big, (out_px, out_px), interpolation=cv2.INTER_AREA), 0, 1).astype(np.float32)
     if return_framing:
-        return out, Framing(int(r0), int(c0), float(new_h / h), top, left)
+        return out, Framing(int(r0), int(c0), float(scale), float(top), float(left))
     return out
 
 
@@ -311,7 +321,10 @@ def _black_level(img: np.ndarray) -> float:
         return 0.5
     if np.issubdtype(img.dtype, np.integer):
         return np.iinfo(img.dtype).max / 2.0
-    hi = float(np.nanmax(img)) if img.size else 1.0
+    finite = img[np.isfinite(img)]
+    if finite.size == 0:
+        raise ShapeMaskError("image has no finite pixel values")
+    hi = float(finite.max())
     return 0.5 if hi <= 1.0 else 127.5
 
 
@@ -384,6 +397,20 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
         raise ShapeMaskError(f"{view} mask is empty")
     if m.mean() > 0.97:
         raise ShapeMaskError(f"{view} mask is all white: draw the body in white on black")
+    rows = np.flatnonzero(m.any(axis=1))
+    cols = np.flatnonzero(m.any(axis=0))
+    h = rows[-1] - rows[0] + 1
+    if close_px is None:
+        close_px = max(1, int(round(h / MASK_PX)))
+    # Close small gaps first, so that a thin cut (a missing scan strip) does not
+    # split off a part that the component filter below would then drop.
+    if close_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_px + 1, 2 * close_px + 1))
+        pad = close_px + 1
+        padded = np.pad(m, pad).astype(np.uint8)
+        closed = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, k)[pad:-pad, pad:-pad].astype(bool)
+        report.add("close_gaps", int(closed.sum() - m.sum()), radius_px=int(close_px))
+        m = closed
     labels, n = ndimage.label(m)
     if n > 1:
         sizes = np.bincount(labels.ravel())[1:]
@@ -394,20 +421,13 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
     rows = np.flatnonzero(m.any(axis=1))
     cols = np.flatnonzero(m.any(axis=0))
     h, w = rows[-1] - rows[0] + 1, cols[-1] - cols[0] + 1
-    if close_px is None:
-        close_px = max(1, int(round(h / MASK_PX)))
-    if close_px > 0:
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_px + 1, 2 * close_px + 1))
-        pad = close_px + 1
-        padded = np.pad(m, pad).astype(np.uint8)
-        closed = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, k)[pad:-pad, pad:-pad].astype(bool)
-        report.add("close_gaps", int(closed.sum() - m.sum()), radius_px=int(close_px))
-        m = closed
     filled = fill_enclosed(m)
     report.add("fill_holes", int(filled.sum() - m.sum()))
     m = filled
     fill = m.sum() / float(h * w)
-    if h < 16 or h < 1.05 * w * (1.0 if view == "lateral" else 0.5) or fill > 0.9:
+    # Rendered bodies fill 22-34% of their box seen from the front, 42-63% from the side.
+    max_fill = 0.85 if view == "lateral" else 0.65
+    if h < 16 or h < 1.05 * w * (1.0 if view == "lateral" else 0.5) or fill > max_fill:
         raise ShapeMaskError(
             f"{view} mask does not look like a standing body "
             f"({w}x{h} px, {fill:.0%} of its box filled): draw a person, head up"

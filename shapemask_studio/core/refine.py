@@ -25,6 +25,7 @@ IoU before and after, and the better of the two bodies is returned.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 
@@ -106,7 +107,7 @@ def silhouette_loss(xy: torch.Tensor, target: _ViewTarget, cfg: RefineConfig, ou
 
 def _silhouette_band(predictor, coeffs: np.ndarray, views, used: dict, band_px: float) -> dict[str, np.ndarray]:
     """Per view, the indices of the vertices whose framed projection lies near the body's own outline."""
-    vertices = predictor.space.to_vertices(coeffs)
+    vertices = predictor.space.to_vertices_torch(torch.as_tensor(coeffs)).numpy()
     rows = int(round(BODY_ROWS_FRACTION * MASK_PX))
     own = dict(zip(("front", "lateral"), predictor.renderer.masks(vertices, body_rows=rows)))
     out = {}
@@ -122,8 +123,34 @@ def _silhouette_band(predictor, coeffs: np.ndarray, views, used: dict, band_px: 
     return out
 
 
+_BASIS_ROWS: dict[int, tuple] = {}
+
+
+def _basis_rows(space) -> tuple[torch.Tensor, torch.Tensor]:
+    """The basis as (N, 3, k) float32 (rows of a vertex are contiguous) and the mean (N, 3), cached per space."""
+    hit = _BASIS_ROWS.get(id(space))
+    if hit is None or hit[0] is not space.basis:
+        rows = torch.as_tensor(np.ascontiguousarray(np.moveaxis(space.basis, 0, -1)), dtype=torch.float32)
+        hit = (space.basis, rows, torch.as_tensor(space.mean, dtype=torch.float32))
+        _BASIS_ROWS.clear()  # one body space at a time in practice; do not keep old ones alive
+        _BASIS_ROWS[id(space)] = hit
+    return hit[1], hit[2]
+
+
 def _mean_iou(iou: dict) -> float:
     return float(np.mean(list(iou.values()))) if iou else 0.0
+
+
+@contextlib.contextmanager
+def _one_torch_thread():
+    """Run torch on one thread: its ops here are tiny, and extra threads only wait on each
+    other when the cores are busy (10x slower on a loaded 2-core machine)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 def refine(predictor, prediction, iterations: int = 60, callback=None, should_stop=None,
@@ -148,6 +175,11 @@ def refine(predictor, prediction, iterations: int = 60, callback=None, should_st
     ``repairs["refine"]`` holds one record ``{"step": "refine", "iou_before",
     "iou_after", "kept": "refined" | "initial", "iterations", "cancelled"}``.
     """
+    with _one_torch_thread():
+        return _refine(predictor, prediction, iterations, callback, should_stop, config)
+
+
+def _refine(predictor, prediction, iterations, callback, should_stop, config):
     t0 = time.perf_counter()
     views = [v for v in ("front", "lateral") if v in prediction.inputs]
     if not views:
@@ -157,6 +189,7 @@ def refine(predictor, prediction, iterations: int = 60, callback=None, should_st
     space = predictor.space
     targets = {v: _ViewTarget(prediction.inputs[v]) for v in views}
     used = {"front": predictor.renderer.used_front, "lateral": predictor.renderer.used_lateral}
+    basis_rows, mean_t = _basis_rows(space)
     sigma = torch.as_tensor(space.sigma, dtype=torch.float32)
     w0 = torch.as_tensor(np.asarray(prediction.coeffs, np.float32)) / sigma
     w = w0.clone().requires_grad_(True)
@@ -174,10 +207,10 @@ def refine(predictor, prediction, iterations: int = 60, callback=None, should_st
             band = _silhouette_band(predictor, (w.detach() * sigma).numpy(), views, used, config.band_px)
             sel = np.unique(np.concatenate(list(band.values())))
             where = {v: torch.as_tensor(np.searchsorted(sel, band[v])) for v in views}
-            basis_sel = torch.as_tensor(space.basis[:, sel].reshape(space.n_components, -1))
-            mean_sel = torch.as_tensor(space.mean[sel])
+            basis_sel = basis_rows[torch.as_tensor(sel)]  # (n, 3, k)
+            mean_sel = mean_t[sel]
         opt.zero_grad(set_to_none=True)
-        vertices = ((w * sigma) @ basis_sel).reshape(-1, 3) + mean_sel
+        vertices = basis_sel @ (w * sigma) + mean_sel
         loss = (config.prior_weight * (w ** 2).sum() + config.anchor_weight * ((w - w0) ** 2).sum()) / k
         for v in views:
             loss = loss + silhouette_loss(project_framed(vertices[where[v]], v), targets[v], config)

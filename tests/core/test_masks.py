@@ -308,15 +308,10 @@ def test_frame_mask_agrees_across_resolutions_and_positions(renderer, sampled_bo
             np.testing.assert_array_equal(out, M.frame_mask(img))
             # Thin limbs on 128 px: a sub-pixel offset costs a few % of IoU (and the
             # whole-pixel placement more: see test_frame_mask_centres_to_subpixel_accuracy).
-            assert M.iou(out, base[k]) >= 0.88, (rows, k)
+            assert M.iou(out, base[k]) >= 0.95, (rows, k)
             assert np.abs(out - base[k]).mean() < 0.02, (rows, k)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG in frame_mask: horizontal placement and width are rounded to whole output pixels, "
-    "so the body's centre lands up to 0.5 px off the image centre",
-)
 @pytest.mark.parametrize("width", [101, 103, 150])
 def test_frame_mask_centres_to_subpixel_accuracy(width):
     img = np.ones((480, width), bool)
@@ -346,7 +341,6 @@ def test_frame_mask_rejects_empty_or_non_2d(bad):
         M.frame_mask(bad)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG in frame_mask: a NaN in a coverage image comes out as NaN")
 def test_frame_mask_never_returns_nan():
     img = np.zeros((200, 80), np.float32)
     img[10:190, 20:60] = 1
@@ -455,11 +449,6 @@ def test_clean_mask_closes_one_pixel_cracks(small_front):
     assert steps(report)["close_gaps"]["radius_px"] == 1
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG in clean_mask: specks are removed before gaps are closed, so a 1-px cut through "
-    "the neck drops the head (reported as 'remove_specks') instead of closing the gap",
-)
 def test_clean_mask_closes_a_one_pixel_cut_through_the_body(small_front):
     cut = small_front.copy()
     r0, r1, _, _ = bbox(small_front)
@@ -519,11 +508,6 @@ def test_clean_mask_rejects_a_disk_lateral():
         M.clean_mask(disk(), view="lateral")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG in clean_mask: a filled disk (79% of its box) passes as a front body; "
-    "the fill limit is 90%, real front masks fill 22-34%",
-)
 def test_clean_mask_rejects_a_disk_front():
     with pytest.raises(ShapeMaskError, match="body"):
         M.clean_mask(disk(), view="front")

@@ -1,0 +1,1149 @@
+"""The main window: two mask canvases, the 3D view, the panels; wires models, views and the worker.
+
+Flow: a canvas edits its :class:`MaskDocument`; the document's change event
+reaches :meth:`MainWindow._on_document_changed`, which asks the worker for a
+prediction (throttled during a drag, at once when a stroke ends); results
+come back as signals and update the 3D view, the canvases' overlays and the
+panels. Nothing slow runs here: see :mod:`workers`.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from PySide6.QtCore import QPoint, QRectF, QStandardPaths, Qt, QTimer
+from PySide6.QtGui import QAction, QActionGroup, QColor, QImage, QKeySequence, QPainter
+from PySide6.QtWidgets import (
+    QComboBox,
+    QDoubleSpinBox,
+    QFileDialog,
+    QHBoxLayout,
+    QLabel,
+    QMainWindow,
+    QMessageBox,
+    QScrollArea,
+    QSplitter,
+    QVBoxLayout,
+    QWidget,
+)
+
+from shapemask_studio.app.canvas import MaskCanvas
+from shapemask_studio.app.document import DEFAULT_SHAPE, DocumentChange, EditHistory, MaskDocument, resample_mask
+from shapemask_studio.app.panels import ExportPanel, MeasurementsPanel, RefinePanel, ScanPanel, SubjectsPanel
+from shapemask_studio.app.view3d import BodyView
+from shapemask_studio.app.workers import Extras, LiveRequest, LiveResult, Worker
+from shapemask_studio.core.body_space import MM_PER_UNIT
+from shapemask_studio.core.errors import ShapeMaskError
+
+APP_NAME = "ShapeMask Studio"
+SUBJECTS = ("A", "B")
+VIEWS = ("front", "lateral")
+VIEW_TITLES = {"front": "Frontal", "lateral": "Lateral"}
+NET_LABELS = {"frontal": "Frontal", "lateral": "Lateral", "joint": "Joint", "coeffs": "—", "refined": "Refined"}
+HEATMAPS = ("auto", "off", "silhouette", "reference", "scan")
+HEATMAP_TITLES = {"silhouette": "silhouette error (mm)", "reference": "vs reference (mm)", "scan": "distance to scan (mm)"}
+LIVE_INTERVAL_MS = 50  #: during a drag, masks go to the worker at most this often
+AUTOSAVE_DELAY_MS = 2000  #: autosave this long after the last change
+AUTOSAVE_ENV = "SHAPEMASK_AUTOSAVE_DIR"
+AUTOSAVE_NAME = "autosave.smsession"
+MESH_SUFFIXES = {".obj", ".ply", ".stl", ".off", ".glb", ".gltf"}
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm"}
+SESSION_SUFFIX = ".smsession"
+
+
+@dataclass
+class Subject:
+    """One subject's masks and what was last shown for them (no Qt)."""
+
+    name: str
+    docs: dict
+    history: EditHistory
+    shown: LiveResult | None = None
+    shown_id: int = 0
+    extras: Extras | None = None
+    extras_id: int = 0
+    latest_id: int = 0
+    min_valid_id: int = 0
+    error: str = ""
+
+    @classmethod
+    def create(cls, name: str, shape=DEFAULT_SHAPE) -> "Subject":
+        docs = {v: MaskDocument(shape, v) for v in VIEWS}
+        return cls(name, docs, EditHistory(docs.values()))
+
+    def drawn(self) -> dict:
+        """{view: (H, W) bool copy} of the views that have anything drawn."""
+        return {v: d.snapshot() for v, d in self.docs.items() if not d.is_empty}
+
+    def versions(self) -> tuple:
+        return tuple(self.docs[v].version for v in VIEWS)
+
+
+def default_autosave_dir() -> Path:
+    env = os.environ.get(AUTOSAVE_ENV)
+    if env:
+        return Path(env)
+    base = QStandardPaths.writableLocation(QStandardPaths.StandardLocation.AppDataLocation)
+    return Path(base or Path.home() / ".local" / "share" / "shapemask-studio")
+
+
+class MainWindow(QMainWindow):
+    """ShapeMask Studio's window.
+
+    Parameters
+    ----------
+    predictor_loader : () -> Predictor, run on the worker (default ``Predictor.load``)
+    space_loader : () -> BodySpace (default ``BodySpace.load``)
+    autosave_dir : folder of the autosave file (default ``$SHAPEMASK_AUTOSAVE_DIR`` or the per-user data folder);
+        ``False`` turns autosave off
+    recovery : what to do with an autosave found at start: "ask", "restore" or "discard"
+    doc_shape : size of the painted masks
+    """
+
+    def __init__(self, predictor_loader=None, space_loader=None, autosave_dir=None, recovery: str = "ask",
+                 doc_shape=DEFAULT_SHAPE, parent=None):
+        super().__init__(parent)
+        self.setWindowTitle(APP_NAME)
+        self.setAcceptDrops(True)
+        self.doc_shape = tuple(doc_shape)
+        self.subjects = {n: Subject.create(n, self.doc_shape) for n in SUBJECTS}
+        self.active = "A"
+        self.space = None
+        self.space_info = None
+        self.model_ready = False
+        self.model_error = ""
+        self.scan = None
+        self.scan_name = ""
+        self.reference_coeffs: np.ndarray | None = None
+        self.reference_vertices: np.ndarray | None = None
+        self.heatmap_mode = "auto"
+        self.net = "auto"
+        self.errors: list[str] = []  # every error shown to the user, for tests and logs
+        self.latencies_ms: list[float] = []  # stroke release -> new mesh rendered
+        self.last_latency_ms: float | None = None
+        self.dropped_results = 0
+        self._release_t: dict[int, float] = {}
+        self._stroke_request: int | None = None
+        self._jobs: dict[int, str] = {}
+        self._refine_job: int | None = None
+        self._refine_versions = None
+        self._swap_kind = "lateral"
+        self._boxes: list[QMessageBox] = []
+        self._closing = False
+        self._autosave_dirty = False
+
+        self.worker = Worker(predictor_loader, space_loader, parent=self)
+        qc = Qt.ConnectionType.QueuedConnection
+        self.worker.finished.connect(self._on_job_finished, qc)
+        self.worker.failed.connect(self._on_job_failed, qc)
+        self.worker.progress.connect(self._on_job_progress, qc)
+
+        self._build_ui()
+        for subj in self.subjects.values():
+            for doc in subj.docs.values():
+                doc.events.changed.connect(lambda ev, s=subj.name: self._on_document_changed(s, ev))
+        self._show_subject(self.active)
+
+        self._live_timer = QTimer(self)
+        self._live_timer.setSingleShot(True)
+        self._live_timer.setInterval(LIVE_INTERVAL_MS)
+        self._live_timer.timeout.connect(self._send_live)
+        self._autosave_timer = QTimer(self)
+        self._autosave_timer.setSingleShot(True)
+        self._autosave_timer.setInterval(AUTOSAVE_DELAY_MS)
+        self._autosave_timer.timeout.connect(self.autosave_now)
+        if autosave_dir is False:
+            self.autosave_path = None
+        else:
+            self.autosave_path = Path(autosave_dir or default_autosave_dir()) / AUTOSAVE_NAME
+
+        self._jobs[self.worker.load_space(self.doc_shape)] = "space"
+        self._jobs[self.worker.load_model()] = "model"
+        self.model_label.setText("Networks: loading…")
+        if self.autosave_path is not None:
+            self._offer_recovery(recovery)
+
+    # ================================================================== UI
+    def _build_ui(self) -> None:
+        self.resize(1560, 920)
+        self.canvases = {v: MaskCanvas(VIEW_TITLES[v], self) for v in VIEWS}
+        for v, c in self.canvases.items():
+            c.stroke_finished.connect(self._on_stroke_finished)
+            c.files_dropped.connect(self._on_files_dropped)
+        left = QWidget(self)
+        row = QHBoxLayout(left)
+        row.setContentsMargins(2, 2, 2, 2)
+        row.setSpacing(4)
+        for c in self.canvases.values():
+            row.addWidget(c, 1)
+        self.body_view = BodyView(self)
+        self.splitter = QSplitter(Qt.Orientation.Horizontal, self)
+        self.splitter.addWidget(left)
+        self.splitter.addWidget(self.body_view)
+        self.splitter.setStretchFactor(0, 3)
+        self.splitter.setStretchFactor(1, 2)
+        self.splitter.setSizes([780, 480])
+
+        self.measurements = MeasurementsPanel(self)
+        self.subjects_panel = SubjectsPanel(SUBJECTS, self)
+        self.scan_panel = ScanPanel(self)
+        self.export_panel = ExportPanel(self)
+        self.refine_panel = RefinePanel(self)
+        side = QWidget(self)
+        col = QVBoxLayout(side)
+        col.setContentsMargins(4, 4, 4, 4)
+        for w in (self.subjects_panel, self.measurements, self.refine_panel, self.scan_panel, self.export_panel):
+            col.addWidget(w)
+        col.addStretch(1)
+        scroll = QScrollArea(self)
+        scroll.setWidget(side)
+        scroll.setWidgetResizable(True)
+        scroll.setMinimumWidth(300)
+        scroll.setMaximumWidth(340)
+        central = QWidget(self)
+        outer = QHBoxLayout(central)
+        outer.setContentsMargins(0, 0, 0, 0)
+        outer.addWidget(self.splitter, 1)
+        outer.addWidget(scroll)
+        self.setCentralWidget(central)
+
+        self.subjects_panel.subject_selected.connect(self._show_subject)
+        self.subjects_panel.swap_requested.connect(self.swap)
+        self.subjects_panel.comparison_closed.connect(self.end_comparison)
+        self.scan_panel.import_requested.connect(lambda: self.import_scan())
+        self.scan_panel.remove_requested.connect(self.remove_scan)
+        self.export_panel.export_requested.connect(self._on_export_requested)
+        self.export_panel.height_changed.connect(lambda _h: self._request_all())
+        self.refine_panel.refine_requested.connect(self.refine)
+        self.refine_panel.cancel_requested.connect(self.cancel_refine)
+
+        self._build_actions()
+        self.model_label = QLabel("", self)
+        self.net_label = QLabel("Net: —", self)
+        self.latency_label = QLabel("", self)
+        for w in (self.model_label, self.net_label, self.latency_label):
+            w.setContentsMargins(8, 0, 8, 0)
+            self.statusBar().addPermanentWidget(w)
+        self.setStyleSheet(
+            "QMainWindow, QWidget { background: #1b1d21; color: #c9d1d9; }"
+            "QGroupBox { border: 1px solid #30363d; border-radius: 4px; margin-top: 14px; padding-top: 4px; }"
+            "QGroupBox::title { subcontrol-origin: margin; left: 8px; color: #8b949e; }"
+            "QPushButton, QToolButton, QComboBox, QDoubleSpinBox { background: #2d333b; border: 1px solid #444c56;"
+            " border-radius: 3px; padding: 3px 8px; }"
+            "QToolButton:checked { background: #1f6feb; }"
+            "QTableWidget { background: #161b22; gridline-color: #30363d; }"
+            "QHeaderView::section { background: #22272e; color: #8b949e; border: 0; }"
+            "QProgressBar { border: 1px solid #444c56; border-radius: 3px; text-align: center; }"
+            "QProgressBar::chunk { background: #1f6feb; }"
+            "QStatusBar { background: #161b22; }"
+        )
+
+    def _action(self, text: str, slot, shortcut=None, checkable: bool = False, checked: bool = False,
+                tip: str = "") -> QAction:
+        a = QAction(text, self)
+        if shortcut is not None:
+            if isinstance(shortcut, (list, tuple)):
+                a.setShortcuts([QKeySequence(s) for s in shortcut])
+            else:
+                a.setShortcut(QKeySequence(shortcut))
+            a.setShortcutContext(Qt.ShortcutContext.ApplicationShortcut)
+        if checkable:
+            a.setCheckable(True)
+            a.setChecked(checked)
+            a.toggled.connect(slot)
+        else:
+            a.triggered.connect(lambda _=False: slot())
+        if tip:
+            a.setToolTip(tip)
+            a.setStatusTip(tip)
+        self.addAction(a)
+        return a
+
+    def _build_actions(self) -> None:
+        A = self._action
+        self.act = {}
+        act = self.act
+        act["open"] = A("Open session…", lambda: self.open_session(), QKeySequence.StandardKey.Open)
+        act["save"] = A("Save session…", lambda: self.save_session(), QKeySequence.StandardKey.Save)
+        act["import_scan"] = A("Import scan…", lambda: self.import_scan(), "Ctrl+I")
+        act["load_front"] = A("Load frontal mask…", lambda: self.load_mask_image("front"))
+        act["load_lateral"] = A("Load lateral mask…", lambda: self.load_mask_image("lateral"))
+        act["save_masks"] = A("Save masks (PNG)…", lambda: self.export("masks"))
+        act["export_obj"] = A("Export OBJ…", lambda: self.export("obj"), "Ctrl+E")
+        act["export_skeleton"] = A("Export skeleton JSON…", lambda: self.export("skeleton"))
+        act["quit"] = A("Quit", self.close, QKeySequence.StandardKey.Quit)
+        act["undo"] = A("Undo", self.undo, "Ctrl+Z", tip="Undo the last stroke (Ctrl+Z)")
+        act["redo"] = A("Redo", self.redo, ["Ctrl+Shift+Z", "Ctrl+Y"], tip="Redo (Ctrl+Shift+Z)")
+        act["clear"] = A("Clear", lambda: self.clear_view(), tip="Clear the canvas last painted on")
+        act["clear_all"] = A("Clear both views", self.clear_all)
+        act["mean"] = A("Start from the mean body", self.start_from_mean,
+                        tip="Replace both masks by the mean body's masks")
+        act["use_ghost"] = A("Use ghost", self.use_ghost, tip="Copy the predicted silhouette into the empty view")
+        act["smaller"] = A("Smaller brush", lambda: self.scale_brush(1 / 1.2), "[")
+        act["larger"] = A("Larger brush", lambda: self.scale_brush(1.2), "]")
+        tools = QActionGroup(self)
+        act["brush"] = A("Brush", lambda on: on and self.set_tool("brush"), "B", checkable=True, checked=True)
+        act["eraser"] = A("Eraser", lambda on: on and self.set_tool("eraser"), "E", checkable=True)
+        tools.addAction(act["brush"])
+        tools.addAction(act["eraser"])
+        act["mirror"] = A("Mirror L/R", self.set_mirror, "M", checkable=True,
+                          tip="Paint the frontal view symmetrically")
+        act["outline"] = A("Outline", lambda on: self._toggle_canvas(outline=on), checkable=True, checked=True,
+                           tip="The predicted body's silhouette over the masks")
+        act["joints"] = A("Joints", lambda on: self._toggle_canvas(joints=on), checkable=True, checked=True,
+                          tip="The projected skeleton joints over the masks")
+        act["ghost"] = A("Ghost", lambda on: self._toggle_canvas(ghost=on), checkable=True, checked=True,
+                         tip="When one view is drawn, the predicted other view")
+        act["skeleton"] = A("Skeleton", self.body_view.set_skeleton_visible, "K", checkable=True,
+                            tip="Bones and joints in the 3D view")
+        act["pin"] = A("Pin as reference", self.pin_reference, "P",
+                       tip="Keep the current body as the reference for the heatmap and the overlap")
+        act["overlap"] = A("Overlap", self.body_view.set_overlap, "O", checkable=True,
+                           tip="Show the pinned reference, translucent, with the body")
+        act["refine"] = A("Refine", self.refine, "Ctrl+R")
+        for i, name in enumerate(("front", "side", "three-quarter")):
+            act[f"cam_{name}"] = A(f"Camera: {name}", lambda n=name: self.body_view.camera_preset(n), str(i + 1))
+
+        m = self.menuBar()
+        file_menu = m.addMenu("&File")
+        for k in ("open", "save", None, "load_front", "load_lateral", "save_masks", None, "import_scan", None,
+                  "export_obj", "export_skeleton", None, "quit"):
+            file_menu.addSeparator() if k is None else file_menu.addAction(act[k])
+        edit = m.addMenu("&Edit")
+        for k in ("undo", "redo", None, "clear", "clear_all", "mean", "use_ghost", None, "brush", "eraser",
+                  "mirror", "smaller", "larger"):
+            edit.addSeparator() if k is None else edit.addAction(act[k])
+        view = m.addMenu("&View")
+        for k in ("outline", "joints", "ghost", None, "skeleton", "overlap", None, "cam_front", "cam_side",
+                  "cam_three-quarter"):
+            view.addSeparator() if k is None else view.addAction(act[k])
+        body = m.addMenu("&Body")
+        for k in ("pin", "refine"):
+            body.addAction(act[k])
+
+        tb = self.addToolBar("Tools")
+        tb.setObjectName("tools")
+        tb.setMovable(False)
+        for k in ("brush", "eraser", "mirror"):
+            tb.addAction(act[k])
+        self.radius_spin = QDoubleSpinBox(self)
+        self.radius_spin.setRange(0.5, 64.0)
+        self.radius_spin.setDecimals(1)
+        self.radius_spin.setPrefix("r ")
+        self.radius_spin.setSuffix(" px")
+        self.radius_spin.setToolTip("Brush radius ([ and ], or the mouse wheel over a canvas)")
+        self.radius_spin.setValue(self.subjects["A"].docs["front"].radius_px)
+        self.radius_spin.valueChanged.connect(self.set_radius)
+        tb.addWidget(self.radius_spin)
+        tb.addSeparator()
+        for k in ("undo", "redo", "clear", "mean", "use_ghost"):
+            tb.addAction(act[k])
+        tb.addSeparator()
+        for k in ("outline", "joints", "ghost"):
+            tb.addAction(act[k])
+        tb.addSeparator()
+        for k in ("skeleton", "pin", "overlap"):
+            tb.addAction(act[k])
+        tb.addSeparator()
+        tb.addWidget(QLabel(" Heatmap ", self))
+        self.heatmap_combo = QComboBox(self)
+        self.heatmap_combo.addItems(HEATMAPS)
+        self.heatmap_combo.setToolTip("auto: distance to the scan if one is loaded, else to the pinned reference, "
+                                      "else the silhouette disagreement with the drawn masks")
+        self.heatmap_combo.currentTextChanged.connect(self.set_heatmap_mode)
+        tb.addWidget(self.heatmap_combo)
+        tb.addWidget(QLabel(" Net ", self))
+        self.net_combo = QComboBox(self)
+        self.net_combo.addItems(["auto", "frontal", "lateral", "joint"])
+        self.net_combo.currentTextChanged.connect(self.set_net)
+        tb.addWidget(self.net_combo)
+
+    # ========================================================= properties
+    @property
+    def subject(self) -> Subject:
+        return self.subjects[self.active]
+
+    @property
+    def height_cm(self) -> float:
+        return float(self.export_panel.height_cm.value())
+
+    @property
+    def current_view(self) -> str:
+        return getattr(self, "_current_view", "front")
+
+    def document(self, view: str, subject: str | None = None) -> MaskDocument:
+        return self.subjects[subject or self.active].docs[view]
+
+    # ============================================================ errors
+    def show_error(self, message: str, title: str = "ShapeMask Studio", modal_box: bool = True) -> None:
+        """Tell the user; never raises, never blocks (the box is window-modal and opened, not exec'd)."""
+        self.errors.append(message)
+        self.statusBar().showMessage(message, 15000)
+        if modal_box and not self._closing:
+            box = QMessageBox(QMessageBox.Icon.Warning, title, message, QMessageBox.StandardButton.Ok, self)
+            box.setAttribute(Qt.WidgetAttribute.WA_DeleteOnClose)
+            box.finished.connect(lambda _r, b=box: b in self._boxes and self._boxes.remove(b))
+            self._boxes.append(box)
+            box.open()
+
+    def _guard(self, what: str, fn, *args):
+        """Run a user action; a ShapeMaskError or a bug becomes a message, never a crash."""
+        try:
+            return fn(*args)
+        except ShapeMaskError as exc:
+            self.show_error(str(exc), what)
+        except Exception as exc:  # a bug: report it, keep the drawing
+            traceback.print_exc()
+            self.show_error(f"{what} failed: {type(exc).__name__}: {exc}", what)
+        return None
+
+    # ====================================================== subjects/docs
+    def _show_subject(self, name: str) -> None:
+        self.active = name
+        subj = self.subjects[name]
+        for v, c in self.canvases.items():
+            c.set_document(subj.docs[v])
+        self.subjects_panel.select(name)
+        self._apply_shown(subj)
+
+    def _on_document_changed(self, subject: str, ev: DocumentChange) -> None:
+        if ev.kind == "settings":
+            # The wheel changes one document's radius: keep all of them and the spin box in step.
+            if abs(ev.document.radius_px - self.radius_spin.value()) > 1e-6:
+                self.set_radius(ev.document.radius_px)
+            return
+        subj = self.subjects[subject]
+        if self.body_view.comparing and ev.mask_changed:
+            self.end_comparison()
+        if subject == self.active:
+            self._current_view = ev.document.view
+        if ev.kind == "paint":
+            if not self._live_timer.isActive():
+                self._live_timer.start()
+            return
+        self._live_timer.stop()
+        rid = self._request(subj)
+        if ev.kind == "stroke":
+            self._stroke_request = rid
+        if ev.mask_changed:
+            self._autosave_dirty = True
+            if self.autosave_path is not None:
+                self._autosave_timer.start()
+
+    def _on_stroke_finished(self, t_release: float) -> None:
+        if self._stroke_request:
+            self._release_t[self._stroke_request] = t_release
+        self._stroke_request = None
+
+    def _send_live(self) -> None:
+        self._request(self.subject)
+
+    def _request(self, subj: Subject) -> int | None:
+        """Send the subject's masks to the worker (latest wins); show the mean body when nothing is drawn."""
+        drawn = subj.drawn()
+        if not drawn:
+            subj.latest_id = subj.min_valid_id = self.worker.next_id  # drop anything in flight
+            subj.shown, subj.extras, subj.error = None, None, ""
+            if subj.name == self.active:
+                self._apply_shown(subj)
+            return None
+        if not self.model_ready:
+            return None
+        req = LiveRequest(subj.name, drawn.get("front"), drawn.get("lateral"), net=self.net,
+                          height_cm=self.height_cm, scan=self.scan, versions=subj.versions())
+        rid = self.worker.predict(req)
+        subj.latest_id = rid
+        return rid
+
+    def _request_all(self) -> None:
+        for subj in self.subjects.values():
+            self._request(subj)
+
+    # =========================================================== results
+    def _on_job_finished(self, job_id: int, kind: str, result) -> None:
+        handler = getattr(self, f"_on_{kind}", None)
+        if kind != "prediction":  # a prediction job delivers its extras after it
+            self._jobs.pop(job_id, None)
+        if handler is not None:
+            self._guard(f"showing the {kind}", handler, job_id, result)
+
+    def _on_job_failed(self, job_id: int, kind: str, message: str) -> None:
+        self._jobs.pop(job_id, None)
+        if kind == "prediction":
+            for subj in self.subjects.values():
+                if job_id == subj.latest_id:
+                    subj.error = message
+                    if subj.name == self.active:
+                        self._show_live_error(message)
+            return
+        if kind == "model":
+            self.model_error = message
+            self.model_label.setText("Networks: not available")
+            self.body_view.set_message(f"Networks not available: {message}\nYou can keep painting; "
+                                       "the body appears once weights are installed and the app restarted.")
+            self.show_error(f"The networks could not be loaded: {message}\n\nYou can keep painting.",
+                            "Networks not available")
+            return
+        if kind == "refine":
+            self._refine_job = None
+            self.refine_panel.set_running(False)
+            self.refine_panel.set_progress(0, "cancelled" if message == "cancelled" else "failed")
+            if message == "cancelled":
+                self.statusBar().showMessage("Refinement cancelled", 5000)
+                return
+        if kind == "autosave":
+            self.statusBar().showMessage(f"Autosave failed: {message}", 10000)
+            self.errors.append(message)
+            return
+        titles = {"space": "Body space", "scan": "Import scan", "swap": "Swap", "export": "Export",
+                  "session_read": "Open session", "session_write": "Save session", "mask_image": "Load mask"}
+        self.show_error(message, titles.get(kind, "ShapeMask Studio"))
+
+    def _on_job_progress(self, job_id: int, fraction: float, message: str) -> None:
+        if job_id == self._refine_job:
+            self.refine_panel.set_progress(fraction, message)
+        elif message:
+            self.statusBar().showMessage(message, 3000)
+
+    def _show_live_error(self, message: str) -> None:
+        self.statusBar().showMessage(message, 8000)
+        self.body_view.set_message(message)
+
+    def _on_space(self, job_id: int, info) -> None:
+        from shapemask_studio.core.skeleton import bones
+
+        self.space_info = info
+        self.space = info.space
+        parents = np.asarray(self.space.joint_parents)
+        b = bones(parents) if len(parents) else np.zeros((0, 2), np.int64)
+        self.body_view.set_topology(self.space.faces, self.space.n_vertices, b, max(len(parents), 1))
+        for c in self.canvases.values():
+            c.set_bones(b)
+        if self.reference_coeffs is not None:
+            self._set_reference_coeffs(self.reference_coeffs)
+        self._apply_shown(self.subject)
+
+    def _on_model(self, job_id: int, info) -> None:
+        self.model_ready = True
+        self.model_error = ""
+        self.model_label.setText("Networks: ready")
+        self.body_view.set_message("")
+        self._request_all()
+
+    def _on_prediction(self, job_id: int, result: LiveResult) -> None:
+        subj = self.subjects[result.key]
+        if job_id <= subj.shown_id or job_id < subj.min_valid_id:
+            self.dropped_results += 1  # stale: something newer is shown already
+            return
+        subj.shown, subj.shown_id, subj.error = result, job_id, ""
+        if subj.name != self.active:
+            return
+        self._show_body(subj, token=job_id)
+        t = self._release_t.pop(job_id, None)
+        if t is not None:
+            self.last_latency_ms = (time.perf_counter() - t) * 1e3
+            self.latencies_ms.append(self.last_latency_ms)
+        # Older releases whose results were superseded will never render.
+        for k in [k for k in self._release_t if k < job_id]:
+            self._release_t.pop(k)
+        self._update_status(subj)
+
+    def _on_extras(self, job_id: int, extras: Extras) -> None:
+        subj = self.subjects[extras.key]
+        if job_id != subj.shown_id:
+            return  # it belongs to a body no longer shown
+        subj.extras, subj.extras_id = extras, job_id
+        if subj.name == self.active:
+            self._apply_extras(subj)
+
+    def _show_body(self, subj: Subject, token=None) -> None:
+        r = subj.shown
+        self.body_view.set_message("")
+        self.body_view.set_skeleton(r.prediction.joints)
+        self._update_heatmap(subj, render=False)
+        self.body_view.show_body(r.display_vertices, r.frame, token=token)
+
+    def _apply_shown(self, subj: Subject) -> None:
+        """Show what is known for a subject: its body (the mean body when nothing is drawn), overlays, panels."""
+        if self.space is None:
+            return
+        if subj.shown is not None:
+            self._show_body(subj)
+            self._apply_extras(subj)
+        else:
+            self.body_view.show_body(self.space.mean, "normalized")
+            if self.space.joint_mean is not None:
+                self.body_view.set_skeleton(self.space.joint_mean)
+            self.body_view.set_heatmap(None)
+            for c in self.canvases.values():
+                c.set_overlay(None)
+            self.measurements.set_measurements(None, "Draw a mask (or start from the mean body) to see the body's "
+                                               "measurements.")
+            self.body_view.caption.setText("mean body")
+            self.body_view.render()
+        self._update_status(subj)
+
+    def _apply_extras(self, subj: Subject) -> None:
+        ex = subj.extras
+        if ex is None:
+            return
+        for v, c in self.canvases.items():
+            c.set_overlay(ex.overlays.get(v))
+        note = ex.measure_error or (f"at a stature of {self.height_cm:.0f} cm")
+        self.measurements.set_measurements(ex.measurements, note)
+        self._update_heatmap(subj)
+
+    def _update_status(self, subj: Subject) -> None:
+        r = subj.shown
+        if r is None:
+            self.net_label.setText("Net: —")
+            return
+        net = NET_LABELS.get(r.prediction.net, r.prediction.net)
+        self.net_label.setText(f"Net: {net}")
+        lat = f"{self.last_latency_ms:.0f} ms" if self.last_latency_ms is not None else "—"
+        self.latency_label.setText(f"latency {lat} (worker {r.worker_ms:.0f} ms, 3D {self.body_view.last_render_ms:.0f} ms)")
+        iou = ""
+        if subj.extras is not None and subj.extras.prediction.iou:
+            iou = "  IoU " + " ".join(f"{k[0].upper()} {v:.2f}" for k, v in subj.extras.prediction.iou.items())
+        self.body_view.caption.setText(f"subject {subj.name} · {net}{iou}")
+
+    # =========================================================== heatmap
+    def effective_heatmap(self, subj: Subject | None = None) -> str:
+        subj = subj or self.subject
+        mode = self.heatmap_mode
+        if mode == "auto":
+            if self.scan is not None and subj.extras is not None and subj.extras.scan_error_mm is not None:
+                return "scan"
+            if self.reference_vertices is not None:
+                return "reference"
+            return "silhouette"
+        return mode
+
+    def heatmap_values(self, subj: Subject | None = None) -> np.ndarray | None:
+        subj = subj or self.subject
+        if subj.shown is None:
+            return None
+        mode = self.effective_heatmap(subj)
+        # Until a new body's extras arrive, the previous body's error map stands in.
+        ex = subj.extras
+        if mode == "reference" and self.reference_vertices is not None:
+            return np.linalg.norm(subj.shown.prediction.vertices - self.reference_vertices, axis=1) * MM_PER_UNIT
+        if mode == "scan" and ex is not None and ex.scan_error_mm is not None:
+            return ex.scan_error_mm
+        if mode == "silhouette" and ex is not None:
+            return ex.silhouette_error_mm
+        return None
+
+    def _update_heatmap(self, subj: Subject, render: bool = True) -> None:
+        mode = self.effective_heatmap(subj)
+        values = None if mode == "off" else self.heatmap_values(subj)
+        if values is None:
+            self.body_view.set_heatmap(None)
+        else:
+            self.body_view.set_heatmap(values, HEATMAP_TITLES[mode])
+        if render:
+            self.body_view.render()
+
+    def set_heatmap_mode(self, mode: str) -> None:
+        if mode not in HEATMAPS:
+            return
+        self.heatmap_mode = mode
+        if self.heatmap_combo.currentText() != mode:
+            self.heatmap_combo.setCurrentText(mode)
+        self._update_heatmap(self.subject)
+
+    # ============================================================ brush
+    def _all_docs(self):
+        for subj in self.subjects.values():
+            yield from subj.docs.values()
+
+    def set_radius(self, radius_px: float) -> None:
+        for d in self._all_docs():
+            d.radius_px = radius_px
+        r = self.subject.docs["front"].radius_px
+        if abs(self.radius_spin.value() - r) > 1e-6:
+            self.radius_spin.blockSignals(True)
+            self.radius_spin.setValue(r)
+            self.radius_spin.blockSignals(False)
+        for c in self.canvases.values():
+            c.update()
+
+    def scale_brush(self, factor: float) -> None:
+        self.set_radius(self.subject.docs["front"].radius_px * factor)
+
+    def set_tool(self, tool: str) -> None:
+        for d in self._all_docs():
+            d.tool = tool
+        self.act["brush" if tool == "brush" else "eraser"].setChecked(True)
+
+    def set_mirror(self, on: bool) -> None:
+        for d in self._all_docs():
+            d.mirror = on
+        if self.act["mirror"].isChecked() != bool(on):
+            self.act["mirror"].setChecked(bool(on))
+        for c in self.canvases.values():
+            c.update()
+
+    def set_net(self, net: str) -> None:
+        self.net = net
+        if self.net_combo.currentText() != net:
+            self.net_combo.setCurrentText(net)
+        self._request_all()
+
+    def _toggle_canvas(self, **kw) -> None:
+        for c in self.canvases.values():
+            c.set_toggles(**kw)
+
+    # ====================================================== edit actions
+    def undo(self) -> None:
+        if self.subject.history.undo() is None:
+            self.statusBar().showMessage("Nothing to undo", 2000)
+
+    def redo(self) -> None:
+        if self.subject.history.redo() is None:
+            self.statusBar().showMessage("Nothing to redo", 2000)
+
+    def clear_view(self, view: str | None = None) -> None:
+        self.document(view or self.current_view).clear()
+
+    def clear_all(self) -> None:
+        for d in self.subject.docs.values():
+            d.clear()
+
+    def start_from_mean(self) -> None:
+        if self.space_info is None:
+            self.show_error("The body space is not loaded yet.", "Start from the mean body")
+            return
+        for v in VIEWS:
+            self.document(v).set_mask(self.space_info.mean_masks[v])
+
+    def use_ghost(self) -> None:
+        for v, c in self.canvases.items():
+            if c.ghost is not None and self.document(v).is_empty:
+                self.document(v).set_mask(c.ghost)
+                return
+        self.statusBar().showMessage("No ghost to use: draw one view, and the other shows the predicted one", 5000)
+
+    # ======================================================== reference
+    def pin_reference(self) -> None:
+        shown = self.subject.shown
+        if shown is None:
+            self.show_error("Draw a body first: the current body becomes the reference.", "Pin reference")
+            return
+        self._set_reference_coeffs(shown.prediction.coeffs, shown.prediction.vertices)
+        self.statusBar().showMessage("Current body pinned as the reference", 4000)
+
+    def _set_reference_coeffs(self, coeffs, vertices=None) -> None:
+        self.reference_coeffs = np.asarray(coeffs, np.float32)
+        if vertices is None and self.space is not None:
+            vertices = self.space.to_vertices(self.reference_coeffs[: self.space.n_components])
+        self.reference_vertices = None if vertices is None else np.asarray(vertices, np.float32)
+        if self.reference_vertices is not None:
+            self.body_view.set_reference(self.reference_vertices)
+            self._update_heatmap(self.subject)
+
+    # ============================================================ swap
+    def swap(self, which: str = "lateral") -> None:
+        if not self.model_ready:
+            self.show_error("The networks are not loaded.", "Swap")
+            return
+        masks = {n: {v: (None if s.docs[v].is_empty else s.docs[v].snapshot()) for v in VIEWS}
+                 for n, s in self.subjects.items()}
+        self._swap_kind = which
+        self._jobs[self.worker.swap(masks, self.net)] = "swap"
+        self.statusBar().showMessage(f"Swapping {which} masks…", 3000)
+
+    def _on_swap(self, job_id: int, result: dict) -> None:
+        order = (["A", "A front + B lateral", "B front + A lateral", "B"] if self._swap_kind == "lateral"
+                 else ["A", "B front + A lateral", "A front + B lateral", "B"])
+        self.swap_result = result
+        self.body_view.show_comparison([(k, result[k].vertices) for k in order])
+        self.subjects_panel.back.setEnabled(True)
+        self.statusBar().showMessage("Swapped bodies side by side; paint or press 'Back to one body' to return", 8000)
+
+    def end_comparison(self) -> None:
+        self.body_view.end_comparison()
+        self.subjects_panel.back.setEnabled(False)
+
+    # ============================================================ files
+    def _ask_open(self, title: str, filters: str) -> str | None:
+        path, _ = QFileDialog.getOpenFileName(self, title, "", filters)
+        return path or None
+
+    def _ask_save(self, title: str, filters: str, default: str = "") -> str | None:
+        path, _ = QFileDialog.getSaveFileName(self, title, default, filters)
+        return path or None
+
+    def load_mask_image(self, view: str, path: str | None = None) -> int | None:
+        path = path or self._ask_open(f"Load {VIEW_TITLES[view].lower()} mask", "Images (*.png *.jpg *.jpeg *.bmp *.tif *.tiff)")
+        if not path:
+            return None
+        job = self.worker.read_mask_image(path, self.doc_shape, view)
+        self._jobs[job] = "mask_image"
+        self._mask_target = getattr(self, "_mask_target", {})
+        self._mask_target[job] = self.active
+        return job
+
+    def _on_mask_image(self, job_id: int, result: dict) -> None:
+        subject = getattr(self, "_mask_target", {}).pop(job_id, self.active)
+        self.subjects[subject].docs[result["view"]].set_mask(result["mask"])
+        steps = result.get("repairs") or []
+        msg = f"Loaded {Path(result['path']).name} as the {VIEW_TITLES[result['view']].lower()} mask"
+        if steps:
+            msg += " (repaired: " + ", ".join(s["step"].replace("_", " ") for s in steps) + ")"
+        self.statusBar().showMessage(msg, 6000)
+
+    def import_scan(self, path: str | None = None) -> int | None:
+        path = path or self._ask_open("Import a scan", "Meshes (*.obj *.ply *.stl *.off *.glb *.gltf)")
+        if not path:
+            return None
+        if not self.model_ready:
+            self.show_error("The networks are not loaded: a scan cannot be reconstructed yet.", "Import scan")
+            return None
+        job = self.worker.import_scan(path)
+        self._jobs[job] = "scan"
+        self.statusBar().showMessage(f"Importing {Path(path).name}…")
+        return job
+
+    def _on_scan(self, job_id: int, result) -> None:
+        self.scan = result.scan
+        self.scan_name = Path(result.path).name
+        faces = getattr(self.scan, "faces", None)
+        self.body_view.set_scan(np.asarray(self.scan.vertices), np.asarray(faces))
+        self.scan_panel.show_scan(self.scan_name, len(self.scan.vertices), result.notices, result.repairs)
+        subj = self.subject
+        for v in VIEWS:
+            subj.docs[v].set_mask(resample_mask(result.masks[v], self.doc_shape))
+        self.statusBar().showMessage(f"Imported {self.scan_name}: fix the masks with the brush if needed", 8000)
+
+    def remove_scan(self) -> None:
+        self.scan = None
+        self.body_view.set_scan(None)
+        self.scan_panel.clear_scan()
+        self._request_all()
+
+    def _on_export_requested(self, kind: str) -> None:
+        self.export(kind)
+
+    def export(self, kind: str, path: str | None = None) -> int | None:
+        """Export the current body as OBJ, its skeleton as JSON, or the masks as PNG (``path``: a folder for masks)."""
+        from shapemask_studio.core import export as ex
+        from shapemask_studio.core.masks import mask_to_png_bytes
+
+        subj = self.subject
+        h = self.height_cm
+        if kind == "masks":
+            if subj.docs["front"].is_empty and subj.docs["lateral"].is_empty:
+                self.show_error("Nothing is drawn.", "Save masks")
+                return None
+            folder = path or QFileDialog.getExistingDirectory(self, "Save the masks (front.png, lateral.png) in")
+            if not folder:
+                return None
+            files = {Path(folder) / f"{v}.png": mask_to_png_bytes(d.snapshot())
+                     for v, d in subj.docs.items() if not d.is_empty}
+        else:
+            if subj.shown is None or self.space is None:
+                self.show_error("There is no reconstructed body to export yet.", "Export")
+                return None
+            pred = subj.shown.prediction
+            v, faces = pred.vertices.copy(), self.space.faces
+            if kind == "obj":
+                path = path or self._ask_save("Export the body as OBJ", "OBJ (*.obj)", f"body_{subj.name}.obj")
+                if not path:
+                    return None
+                header = f"ShapeMask Studio body, subject {subj.name}, net {pred.net}, stature {h:.1f} cm\ncanonical frame: metres, Z up, facing -Y"
+                files = {Path(path): lambda: ex.to_obj(ex.to_canonical(v, h), faces, header=header)}
+            elif kind == "skeleton":
+                if len(pred.joints) == 0:
+                    self.show_error("This body space has no skeleton regressor.", "Export skeleton")
+                    return None
+                path = path or self._ask_save("Export the skeleton as JSON", "JSON (*.json)", f"skeleton_{subj.name}.json")
+                if not path:
+                    return None
+                j, names, parents = pred.joints.copy(), self.space.joint_names, np.asarray(self.space.joint_parents)
+                files = {Path(path): lambda: ex.skeleton_json(j, v, names, parents, h)}
+            else:
+                raise ValueError(kind)
+        job = self.worker.export(files)
+        self._jobs[job] = "export"
+        return job
+
+    def _on_export(self, job_id: int, paths: list) -> None:
+        self.statusBar().showMessage("Wrote " + ", ".join(Path(p).name for p in paths), 6000)
+
+    # ============================================================ refine
+    def refine(self) -> None:
+        subj = self.subject
+        if subj.shown is None or not self.model_ready:
+            self.show_error("There is no body to refine yet.", "Refine")
+            return
+        if self._refine_job is not None:
+            return
+        pred = subj.extras.prediction if subj.extras is not None else subj.shown.prediction
+        self._refine_versions = (subj.name, subj.versions())
+        self._refine_job = self.worker.refine(pred, scan=self.scan)
+        self._jobs[self._refine_job] = "refine"
+        self.refine_panel.set_running(True)
+
+    def cancel_refine(self) -> None:
+        if self._refine_job is not None:
+            self.worker.cancel(self._refine_job)
+
+    def _on_refine(self, job_id: int, result: LiveResult) -> None:
+        self._refine_job = None
+        self.refine_panel.set_running(False)
+        self.refine_panel.set_progress(1.0, "done")
+        name, versions = self._refine_versions
+        subj = self.subjects[name]
+        if subj.versions() != versions:
+            self.statusBar().showMessage("Refinement dropped: the masks changed meanwhile", 5000)
+            return
+        result.key, result.versions = name, versions
+        subj.shown = result
+        subj.shown_id = self.worker.next_id  # newer than anything in flight for these masks
+        if subj.name == self.active:
+            self._show_body(subj)
+            self._update_status(subj)
+        self.statusBar().showMessage("Refined to the silhouettes", 5000)
+
+    # =========================================================== sessions
+    def session_state(self):
+        from shapemask_studio.core.session import SessionState, SubjectState
+
+        d0 = self.subject.docs["front"]
+        settings = {
+            "radius_px": d0.radius_px, "tool": d0.tool, "mirror": self.act["mirror"].isChecked(),
+            "height_cm": self.height_cm, "net": self.net, "heatmap": self.heatmap_mode,
+            "show_outline": self.act["outline"].isChecked(), "show_joints": self.act["joints"].isChecked(),
+            "show_ghost": self.act["ghost"].isChecked(), "show_skeleton": self.act["skeleton"].isChecked(),
+            "overlap": self.act["overlap"].isChecked(), "scan": self.scan_name or None,
+        }
+        subjects = {n: SubjectState(s.docs["front"].snapshot(), s.docs["lateral"].snapshot(), f"Subject {n}")
+                    for n, s in self.subjects.items()}
+        return SessionState(subjects=subjects, active=self.active, settings=settings,
+                            reference_coeffs=self.reference_coeffs)
+
+    def apply_session(self, state) -> None:
+        """Load a session's masks (undoable), settings and reference."""
+        for name, st in state.subjects.items():
+            subj = self.subjects.get(name)
+            if subj is None:
+                continue
+            subj.min_valid_id = self.worker.next_id  # results for the old masks are stale
+            for v in VIEWS:
+                m = getattr(st, v)
+                if not np.array_equal(resample_mask(m, self.doc_shape), subj.docs[v].mask):
+                    subj.docs[v].set_mask(m)
+        self._apply_settings(state.settings)
+        if state.reference_coeffs is not None:
+            self._set_reference_coeffs(state.reference_coeffs)
+        if state.active in self.subjects:
+            self._show_subject(state.active)
+        self._request_all()
+
+    def _apply_settings(self, s: dict) -> None:
+        def get(key, typ, default=None):
+            v = s.get(key, default)
+            return v if isinstance(v, typ) and not (typ in (int, float) and isinstance(v, bool)) else default
+
+        r = get("radius_px", (int, float))
+        if r is not None:
+            self.set_radius(float(r))
+        if get("tool", str) in ("brush", "eraser"):
+            self.set_tool(s["tool"])
+        if get("mirror", bool) is not None:
+            self.set_mirror(s["mirror"])
+        h = get("height_cm", (int, float))
+        if h is not None and 50 <= h <= 300:
+            self.export_panel.height_cm.setValue(float(h))
+        if get("net", str) in ("auto", "frontal", "lateral", "joint"):
+            self.net_combo.setCurrentText(s["net"])
+        if get("heatmap", str) in HEATMAPS:
+            self.set_heatmap_mode(s["heatmap"])
+        for key in ("outline", "joints", "ghost", "skeleton", "overlap"):
+            v = get(f"show_{key}" if key != "overlap" else key, bool)
+            if v is not None:
+                self.act[key].setChecked(v)
+
+    def save_session(self, path: str | None = None) -> int | None:
+        from shapemask_studio.core.session import save_session
+
+        path = path or self._ask_save("Save the session", f"ShapeMask session (*{SESSION_SUFFIX})", "session" + SESSION_SUFFIX)
+        if not path:
+            return None
+        if not str(path).endswith(SESSION_SUFFIX):
+            path = str(path) + SESSION_SUFFIX
+        data = self._guard("Save session", lambda: save_session(self.session_state()))
+        if data is None:
+            return None
+        job = self.worker.write_session(path, data)
+        self._jobs[job] = "session_write"
+        return job
+
+    def _on_session_write(self, job_id: int, path: str) -> None:
+        self.statusBar().showMessage(f"Session saved to {path}", 6000)
+
+    def open_session(self, path: str | None = None) -> int | None:
+        path = path or self._ask_open("Open a session", f"ShapeMask session (*{SESSION_SUFFIX});;All files (*)")
+        if not path:
+            return None
+        job = self.worker.read_session(path)
+        self._jobs[job] = "session_read"
+        return job
+
+    def _on_session_read(self, job_id: int, result: dict) -> None:
+        self.apply_session(result["state"])
+        self.statusBar().showMessage(f"Opened {Path(result['path']).name}", 6000)
+
+    # ----------------------------------------------------------- autosave
+    def autosave_now(self, sync: bool = False) -> None:
+        """Write the autosave file (on the worker, or here when ``sync``, e.g. while closing)."""
+        from shapemask_studio.core.session import save_session
+
+        self._autosave_timer.stop()
+        if self.autosave_path is None or not self._autosave_dirty:
+            return
+        try:
+            self.autosave_path.parent.mkdir(parents=True, exist_ok=True)
+            data = save_session(self.session_state())
+            if sync:
+                from shapemask_studio.core.export import write_atomic
+
+                write_atomic(self.autosave_path, data)
+            else:
+                self._jobs[self.worker.write_session(str(self.autosave_path), data, kind="autosave")] = "autosave"
+            self._autosave_dirty = False
+        except (ShapeMaskError, OSError) as exc:
+            self.errors.append(str(exc))
+            self.statusBar().showMessage(f"Autosave failed: {exc}", 10000)
+
+    def _on_autosave(self, job_id: int, path: str) -> None:
+        pass
+
+    def _offer_recovery(self, policy: str) -> None:
+        from shapemask_studio.core.session import load_session
+
+        path = self.autosave_path
+        if path is None or not path.exists():
+            return
+        try:
+            state = load_session(path.read_bytes())
+        except (ShapeMaskError, OSError) as exc:
+            bad = path.with_suffix(".corrupt")
+            try:
+                os.replace(path, bad)
+            except OSError:
+                pass
+            self.show_error(f"The autosaved session could not be read ({exc}); it was moved to {bad.name}.",
+                            "Recovery", modal_box=False)
+            return
+        if state.is_empty():
+            return
+        if policy == "ask":
+            answer = QMessageBox.question(self, "Recover your drawing?",
+                                          "ShapeMask Studio found the masks of your last session. Restore them?",
+                                          QMessageBox.StandardButton.Yes | QMessageBox.StandardButton.No,
+                                          QMessageBox.StandardButton.Yes)
+            policy = "restore" if answer == QMessageBox.StandardButton.Yes else "discard"
+        if policy == "restore":
+            self.apply_session(state)
+            self.statusBar().showMessage("Restored the autosaved session", 6000)
+        else:
+            try:
+                os.replace(path, path.with_name("autosave.previous" + SESSION_SUFFIX))
+            except OSError:
+                pass
+
+    # ======================================================== drag/drop
+    def dragEnterEvent(self, event) -> None:  # noqa: N802 (Qt)
+        if event.mimeData().hasUrls():
+            event.acceptProposedAction()
+
+    def dropEvent(self, event) -> None:  # noqa: N802 (Qt)
+        paths = [u.toLocalFile() for u in event.mimeData().urls() if u.isLocalFile()]
+        if paths:
+            self._on_files_dropped(self.current_view, paths)
+            event.acceptProposedAction()
+
+    def _on_files_dropped(self, view: str, paths: list) -> None:
+        images = [p for p in paths if Path(p).suffix.lower() in IMAGE_SUFFIXES]
+        for p in paths:
+            suffix = Path(p).suffix.lower()
+            if suffix in MESH_SUFFIXES:
+                self.import_scan(p)
+            elif suffix == SESSION_SUFFIX:
+                self.open_session(p)
+            elif suffix not in IMAGE_SUFFIXES:
+                self.show_error(f"Cannot open {Path(p).name}: drop a mask image, a mesh or a session file.",
+                                "Drop")
+        if len(images) == 2 and view is not None:
+            # Two images at once: the frontal and the lateral, in name order.
+            for v, p in zip(VIEWS, sorted(images)):
+                self.load_mask_image(v, p)
+        elif images:
+            self.load_mask_image(view or "front", images[0])
+
+    # ========================================================== closing
+    def settled(self) -> bool:
+        """Whether everything asked for has arrived (for --screenshot and tests)."""
+        if self.space is None and "space" in self._jobs.values():
+            return False
+        if not self.model_ready and not self.model_error:
+            return False
+        if self.worker.busy():
+            return False
+        if self.model_ready:
+            subj = self.subject
+            if subj.drawn() and not subj.error:
+                if subj.shown is None or subj.shown_id < subj.latest_id:
+                    return False
+                if subj.extras is None or subj.extras_id != subj.shown_id:
+                    return False
+        return True
+
+    def grab_window(self) -> QImage:
+        """The whole window as an image, with the 3D view's own rendering composed in
+        (grabbing a VTK widget can give black under X servers without compositing)."""
+        image = self.grab().toImage().convertToFormat(QImage.Format.Format_RGB32)
+        shot = self.body_view.screenshot()
+        target = self.body_view.plotter.interactor
+        if shot is not None and shot.ndim == 3:
+            rgb = np.ascontiguousarray(shot[..., :3], np.uint8)
+            h, w = rgb.shape[:2]
+            qimg = QImage(rgb.data, w, h, 3 * w, QImage.Format.Format_RGB888).copy()
+            top_left = target.mapTo(self, QPoint(0, 0))
+            p = QPainter(image)
+            p.drawImage(QRectF(float(top_left.x()), float(top_left.y()), float(target.width()),
+                               float(target.height())), qimg)
+            p.end()
+        return image
+
+    def closeEvent(self, event) -> None:  # noqa: N802 (Qt)
+        self._closing = True
+        self._live_timer.stop()
+        for d in self._all_docs():
+            if d.in_stroke:
+                d.commit_stroke()
+        self.autosave_now(sync=True)
+        self.worker.shutdown()
+        self.body_view.close_plotter()
+        for b in list(self._boxes):
+            b.close()
+        super().closeEvent(event)
+
+
+def install_excepthook(window: MainWindow) -> None:
+    """Unexpected exceptions in Qt callbacks: print them, tell the user, keep the app and the drawing."""
+    def hook(exc_type, exc, tb):
+        traceback.print_exception(exc_type, exc, tb)
+        try:
+            window.show_error(f"Unexpected error: {exc_type.__name__}: {exc}\nYour drawing is kept.")
+        except Exception:  # the window may be gone
+            pass
+    sys.excepthook = hook

@@ -1,0 +1,392 @@
+"""Stage ``augment``: the base bodies plus three augmentation schemes (paper, "Data Augmentation").
+
+``python -m training augment [--key=value ...]`` reads ``data/space/population.npz``
+and ``resources/body_space.npz`` and writes into ``out_dir`` (``data/augment``):
+
+``bodies.npz`` (read by the render stage)
+
+=============  ==============  ==========================================================
+key            shape / dtype   meaning
+=============  ==============  ==========================================================
+coeffs         (M, 50) float32 raw body-space coefficients (not whitened)
+scheme         (M,) int8       index into ``scheme_names``
+scheme_names   (6,) str        base, interp, gauss, segmerge, gan, realworld
+split          (M,) int8       0 train, 1 test (20% of base + synthetic), 2 realworld
+base_index     (M,) int32      row of the population for base and realworld bodies, else -1
+=============  ==============  ==========================================================
+
+Rows are grouped by scheme in ``scheme_names`` order; the real-world bodies
+come last, in ``population["realworld_index"]`` order (the render stage renders
+their exact vertices, ``population["realworld_vertices"]``, in that order).
+
+``extras.npz``: per-body details the figures use (segment-and-merge levels,
+targets, measured ratios and subspace k; the GAN's training history;
+the measures of every body). ``report.json``: counts, drops, spreads, ratios,
+the GAN's ``M_global`` and timings. ``config.json``: the run record.
+
+Every synthetic and base body is checked (finite, ``|coeff_i| <= 4 sigma_i``
+for every i); bodies that fail are dropped and counted, and each synthetic
+scheme draws again until it has its count. The real-world bodies are *not*
+filtered (they are the real test set; dropping the unusual ones would flatter
+every later evaluation): how many lie outside is reported instead. They are
+never seen by any scheme.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from shapemask_studio.core.body_space import BodySpace
+from shapemask_studio.core.errors import ShapeMaskError
+from training.augment import gan, interpolation
+from training.augment.segment_merge import SegmentMerger, body_measures
+from training.config import REPO, write_run_record
+
+SCHEME_NAMES = ("base", "interp", "gauss", "segmerge", "gan", "realworld")
+SPLIT_NAMES = ("train", "test", "realworld")
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    n_interp: int = 5000  # bodies between k-means centroids (paper: 5k)
+    n_clusters: int = 100  # k-means clusters over the base coefficients (paper: 100)
+    n_gauss: int = 20000  # bodies drawn from N(0, sigma^2) (paper: 20k)
+    n_segmerge: int = 10000  # segment-and-merge bodies, all subspaces together (paper: 10k)
+    n_gan: int = 15000  # GAN bodies (paper: 15k)
+    max_abs_sigma: float = 4.0  # a body with any |coeff_i| > max_abs_sigma * sigma_i is dropped
+    test_fraction: float = 0.2  # of each scheme's base/synthetic bodies, seeded
+    max_rounds: int = 8  # draws per scheme to replace dropped bodies before giving up
+    # segment-and-merge
+    segmerge_levels: tuple[float, ...] = (-3.0, -1.5, 0.0, 1.5, 3.0)  # ratio targets, in stds (paper)
+    segmerge_subspaces: tuple[int, ...] = (50, 30, 15, 5)  # projections of each merged body (paper)
+    segmerge_part_components: int = 30  # part-model components a donor's part is rebuilt from
+    segmerge_seam_band: float = 0.12  # normalized units (~100 mm) over which a seam is fitted
+    segmerge_smooth_band: float = 0.04  # normalized units (~35 mm) each side of a seam smoothed
+    segmerge_smooth_iters: int = 10  # Laplacian iterations over that band
+    segmerge_arms_given_legs: bool = True  # arms' level on the arms|legs ratio distribution
+    segmerge_batch: int = 256  # merged bodies per batch (~40 MB each copy)
+    # GAN (BEGAN)
+    gan_latent_dim: int = 30  # paper: 30-dim uniform input
+    gan_hidden: int = 256  # MLP width
+    gan_code_dim: int = 32  # discriminator auto-encoder bottleneck
+    gan_steps: int = 4000  # ~80 s on one CPU core
+    gan_batch: int = 256
+    gan_lr: float = 2e-4
+    gan_gamma: float = 0.7  # BEGAN diversity ratio (higher: more diverse, less realistic)
+    gan_lambda_k: float = 0.01  # k_t learning rate
+    torch_threads: int = 1  # small MLPs gain nothing from more, and the machine is shared
+    seed: int = 0
+    population: str = "data/space/population.npz"
+    body_space: str = "resources/body_space.npz"
+    out_dir: str = "data/augment"
+    figures_dir: str = ""  # e.g. docs/figures; empty: no figures (see training.augment.figures)
+
+    def __post_init__(self):
+        # --key=value gives tuples of strings; store numbers so config.json is typed.
+        object.__setattr__(self, "segmerge_levels", tuple(float(v) for v in self.segmerge_levels))
+        object.__setattr__(self, "segmerge_subspaces", tuple(int(v) for v in self.segmerge_subspaces))
+
+    def gan_params(self) -> gan.BeganParams:
+        return gan.BeganParams(latent_dim=self.gan_latent_dim, hidden=self.gan_hidden, code_dim=self.gan_code_dim,
+                               steps=self.gan_steps, batch=self.gan_batch, lr=self.gan_lr, gamma=self.gan_gamma,
+                               lambda_k=self.gan_lambda_k, seed=self.seed,
+                               log_every=max(1, min(50, self.gan_steps // 20)))
+
+
+def _path(p: str) -> Path:
+    return REPO / p  # an absolute p stays as it is
+
+
+# ------------------------------------------------------------------ checks
+def check_bodies(coeffs: np.ndarray, sigma: np.ndarray, max_abs_sigma: float) -> tuple[np.ndarray, dict]:
+    """Which bodies pass: finite, and within ``max_abs_sigma`` sigmas on every coefficient.
+
+    Parameters
+    ----------
+    coeffs : (B, k) float
+    sigma : (k,) float
+    max_abs_sigma : float
+
+    Returns
+    -------
+    ok : (B,) bool
+    counts : dict
+        ``nonfinite`` and ``outside`` (finite but beyond the bound) bodies.
+    """
+    c = np.asarray(coeffs, np.float64)
+    finite = np.isfinite(c).all(axis=1)
+    with np.errstate(invalid="ignore"):
+        inside = (np.abs(c) <= max_abs_sigma * np.asarray(sigma, np.float64)).all(axis=1)
+    return finite & inside, {"nonfinite": int((~finite).sum()), "outside": int((finite & ~inside).sum())}
+
+
+def _fill(draw: Callable[[int], tuple[np.ndarray, dict]], n: int, sigma: np.ndarray, cfg: AugmentConfig):
+    """Draw until ``n`` bodies pass :func:`check_bodies`; keep the first ``n`` that pass.
+
+    ``draw(m)`` returns ``(coeffs (m', k), meta)`` with ``m' >= m`` rows and
+    ``meta`` a dict of arrays aligned with them.
+    """
+    kept_c, kept_meta = [], []
+    stats = {"generated": 0, "nonfinite": 0, "outside": 0, "rounds": 0}
+    have, keep_rate = 0, 1.0
+    while have < n and stats["rounds"] < cfg.max_rounds:
+        # Ask for what is missing, padded by the keep rate seen so far.
+        want = max(1, math.ceil((n - have) / max(keep_rate, 0.05) * (1.05 if stats["rounds"] else 1.0)))
+        c, meta = draw(want)
+        ok, counts = check_bodies(c, sigma, cfg.max_abs_sigma)
+        stats["generated"] += len(c)
+        stats["nonfinite"] += counts["nonfinite"]
+        stats["outside"] += counts["outside"]
+        stats["rounds"] += 1
+        kept_c.append(c[ok])
+        kept_meta.append({k: v[ok] for k, v in meta.items()})
+        have += int(ok.sum())
+        keep_rate = max(have, 1) / stats["generated"]
+    if have < n:
+        raise ShapeMaskError(f"only {have} of {n} bodies passed the +-{cfg.max_abs_sigma} sigma check after "
+                             f"{cfg.max_rounds} draws; raise max_rounds or max_abs_sigma")
+    coeffs = np.concatenate(kept_c)[:n].astype(np.float32)
+    meta = {k: np.concatenate([m[k] for m in kept_meta])[:n] for k in kept_meta[0]} if kept_meta else {}
+    stats["dropped"] = stats["nonfinite"] + stats["outside"]
+    # Bodies that passed but were not needed after the last draw are not "dropped".
+    stats["unused"] = have - n
+    return coeffs, meta, stats
+
+
+# ------------------------------------------------------------------ report
+def _spread(coeffs: np.ndarray, sigma: np.ndarray) -> dict:
+    z = np.asarray(coeffs, np.float64) / sigma
+    std = z.std(axis=0) if len(z) > 1 else np.zeros(z.shape[1])
+    return {"std_white_mean": float(std.mean()), "std_white_min": float(std.min()),
+            "std_white_max": float(std.max()), "std_white_first5": std[:5].round(4).tolist(),
+            "mean_abs_white": float(np.abs(z).mean()), "max_abs_white": float(np.abs(z).max()),
+            "rms_norm_white": float(np.sqrt((z ** 2).mean(axis=1)).mean())}
+
+
+def _stats(v: np.ndarray) -> dict:
+    v = np.asarray(v, np.float64)
+    if not len(v):
+        return {}
+    return {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max()),
+            "p1": float(np.percentile(v, 1)), "p99": float(np.percentile(v, 99))}
+
+
+def _write_npz(path: Path, **arrays) -> None:
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.replace(path)
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    tmp.replace(path)
+
+
+def split_indices(scheme: np.ndarray, test_fraction: float, rng: np.random.Generator) -> np.ndarray:
+    """(M,) int8 split, 0 train / 1 test, ``test_fraction`` of each scheme's rows in test.
+
+    Per scheme (stratified), so that every scheme appears in test at its share.
+    """
+    split = np.zeros(len(scheme), np.int8)
+    for s in np.unique(scheme):
+        rows = np.flatnonzero(scheme == s)
+        n_test = int(round(test_fraction * len(rows)))
+        split[rng.permutation(rows)[:n_test]] = 1
+    return split
+
+
+# --------------------------------------------------------------------- run
+def run(cfg: AugmentConfig) -> dict:
+    """Run the stage; returns the report (also written to ``out_dir/report.json``)."""
+    t_start = time.perf_counter()
+    out_dir = _path(cfg.out_dir)
+    write_run_record(out_dir, "augment", cfg)
+    space = BodySpace.load(_path(cfg.body_space))
+    pop_path = _path(cfg.population)
+    if not pop_path.exists():
+        raise ShapeMaskError(f"population not found: {pop_path}; run `python -m training space` first")
+    with np.load(pop_path) as z:
+        pop = {k: z[k] for k in ("coeffs", "split", "realworld_index", "stature_m")}
+    split_pop = pop["split"]
+    base_idx = np.flatnonzero(split_pop == 0)
+    rw_idx = np.asarray(pop["realworld_index"], np.int64)
+    if not np.array_equal(np.sort(rw_idx), np.flatnonzero(split_pop == 1)):
+        raise ShapeMaskError(f"{pop_path}: realworld_index does not match split == 1")
+    sigma = space.sigma.astype(np.float64)
+    k = space.n_components
+    streams = np.random.SeedSequence(cfg.seed).spawn(5)
+    rng_interp, rng_gauss, rng_merge, rng_gan, rng_split = (np.random.default_rng(s) for s in streams)
+    timings, drops, blocks = {}, {}, {}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.torch_threads)
+    try:
+        # -- base: the real training bodies, checked like every other body
+        t = time.perf_counter()
+        ok, counts = check_bodies(pop["coeffs"][base_idx], sigma, cfg.max_abs_sigma)
+        base_coeffs = pop["coeffs"][base_idx].astype(np.float32)  # all donors: the check is on outputs
+        blocks["base"] = (base_coeffs[ok], {"base_index": base_idx[ok]})
+        drops["base"] = {"generated": int(len(ok)), **counts, "dropped": int((~ok).sum()), "rounds": 1, "unused": 0}
+
+        # -- interpolation between k-means centroids, and Gaussian samples
+        centroids, labels = interpolation.kmeans(base_coeffs, min(cfg.n_clusters, len(base_coeffs)), rng_interp)
+
+        def draw_interp(m):
+            c, info = interpolation.interpolate_centroids(centroids, m, rng_interp)
+            return c, {"t": info["t"]}
+        c, meta, drops["interp"] = _fill(draw_interp, cfg.n_interp, sigma, cfg)
+        blocks["interp"] = (c, meta)
+        timings["interp_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        c, meta, drops["gauss"] = _fill(lambda m: (interpolation.sample_gaussian(sigma, m, rng_gauss), {}),
+                                        cfg.n_gauss, sigma, cfg)
+        blocks["gauss"] = (c, meta)
+        timings["gauss_s"] = time.perf_counter() - t
+
+        # -- segment-and-merge
+        t = time.perf_counter()
+        merger = SegmentMerger(space, base_coeffs, part_components=cfg.segmerge_part_components,
+                               seam_band=cfg.segmerge_seam_band, smooth_band=cfg.segmerge_smooth_band,
+                               smooth_iters=cfg.segmerge_smooth_iters)
+        base_ratios = merger.base_ratios()
+        ratio_mean, ratio_cov = base_ratios.mean(axis=0), np.cov(base_ratios.T)
+        subspaces = cfg.segmerge_subspaces
+        if max(subspaces) > k:
+            raise ShapeMaskError(f"segmerge_subspaces {subspaces} exceed the body space's k = {k}")
+
+        merges_done = 0
+
+        def draw_merge(m):
+            nonlocal merges_done
+            g = merger.generate(math.ceil(m / len(subspaces)), rng_merge, ratio_mean, ratio_cov,
+                                levels=cfg.segmerge_levels, subspaces=subspaces,
+                                arms_given_legs=cfg.segmerge_arms_given_legs, batch=cfg.segmerge_batch)
+            n_m, s = len(g["coeffs"]), len(subspaces)
+            merge_id = np.arange(merges_done, merges_done + n_m)
+            merges_done += n_m
+            # One row per projection of each merged body.
+            return g["coeffs"].reshape(-1, k), {
+                **{key: np.repeat(g[key], s, axis=0) for key in ("level", "target", "merged_ratio")},
+                "projected_ratio": g["projected_ratio"].reshape(-1, 2),
+                "subspace_k": np.tile(np.asarray(subspaces, np.int16), n_m),
+                "merge_id": np.repeat(merge_id, s),
+            }
+
+        c, meta, drops["segmerge"] = _fill(draw_merge, cfg.n_segmerge, sigma, cfg)
+        blocks["segmerge"] = (c, meta)
+        timings["segmerge_s"] = time.perf_counter() - t
+
+        # -- GAN
+        t = time.perf_counter()
+        x_white = base_coeffs / sigma.astype(np.float32)
+        generator, history = gan.train_began(x_white, cfg.gan_params())
+        timings["gan_train_s"] = time.perf_counter() - t
+
+        def draw_gan(m):
+            w = gan.sample(generator, m, seed=int(rng_gan.integers(2 ** 31)))
+            return (w * sigma).astype(np.float32), {}
+        c, meta, drops["gan"] = _fill(draw_gan, cfg.n_gan, sigma, cfg)
+        blocks["gan"] = (c, meta)
+        timings["gan_s"] = time.perf_counter() - t
+        gan_spread = gan.spread_stats(blocks["gan"][0] / sigma, x_white)
+    finally:
+        torch.set_num_threads(threads)
+
+    # -- real-world bodies: kept out of everything above, appended last, not filtered
+    rw_coeffs = pop["coeffs"][rw_idx].astype(np.float32)
+    rw_ok, rw_counts = check_bodies(rw_coeffs, sigma, cfg.max_abs_sigma)
+    if rw_counts["nonfinite"]:
+        raise ShapeMaskError(f"{rw_counts['nonfinite']} real-world bodies have non-finite coefficients")
+
+    # -- assemble
+    order = [s for s in SCHEME_NAMES if s != "realworld"]
+    coeffs = np.concatenate([blocks[s][0] for s in order] + [rw_coeffs]).astype(np.float32)
+    scheme = np.concatenate([np.full(len(blocks[s][0]), i, np.int8) for i, s in enumerate(order)]
+                            + [np.full(len(rw_coeffs), SCHEME_NAMES.index("realworld"), np.int8)])
+    base_index = np.full(len(coeffs), -1, np.int32)
+    base_index[: len(blocks["base"][0])] = blocks["base"][1]["base_index"]
+    base_index[-len(rw_idx):] = rw_idx
+    n_syn = len(coeffs) - len(rw_coeffs)
+    split = np.concatenate([split_indices(scheme[:n_syn], cfg.test_fraction, rng_split),
+                            np.full(len(rw_coeffs), 2, np.int8)])
+
+    t = time.perf_counter()
+    measures = body_measures(space, coeffs, merger.landmarks)
+    timings["measures_s"] = time.perf_counter() - t
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _write_npz(out_dir / "bodies.npz", coeffs=coeffs, scheme=scheme, scheme_names=np.array(SCHEME_NAMES),
+               split=split, base_index=base_index)
+    sm = blocks["segmerge"][1]
+    _write_npz(out_dir / "extras.npz",
+               **{f"segmerge_{key}": val for key, val in sm.items()},
+               sigma=space.sigma, base_ratio=base_ratios, ratio_mean=ratio_mean, ratio_cov=ratio_cov,
+               kmeans_centroids=centroids.astype(np.float32), kmeans_labels=labels,
+               interp_t=blocks["interp"][1]["t"],
+               **{f"gan_{key}": np.asarray(val) for key, val in history.items()},
+               **{f"measure_{key}": val.astype(np.float32) for key, val in measures.items()})
+
+    # -- report
+    per_scheme = {}
+    for i, name in enumerate(SCHEME_NAMES):
+        rows = scheme == i
+        entry = {"count": int(rows.sum()),
+                 "split": {sn: int(((split == j) & rows).sum()) for j, sn in enumerate(SPLIT_NAMES)},
+                 "coeff_spread": _spread(coeffs[rows], sigma),
+                 "legs_torso": _stats(measures["legs_torso"][rows]),
+                 "arms_torso": _stats(measures["arms_torso"][rows]),
+                 "hip_width_of_height": _stats(measures["hip_width"][rows])}
+        if name in drops:
+            entry["checked"] = drops[name]
+        if name in ("base", "realworld"):
+            entry["stature_m"] = _stats(pop["stature_m"][base_index[rows]])
+        per_scheme[name] = entry
+    per_scheme["realworld"]["outside_kept"] = rw_counts["outside"]
+    lv = sm["level"]
+    per_level = {}
+    for j, part in enumerate(("legs", "arms")):
+        per_level[part] = {str(L): {"kept": int((lv[:, j] == L).sum()),
+                                    "target_mean": float(sm["target"][lv[:, j] == L, j].mean()),
+                                    "merged_ratio_mean": float(sm["merged_ratio"][lv[:, j] == L, j].mean()),
+                                    "projected_ratio_mean": float(sm["projected_ratio"][lv[:, j] == L, j].mean())}
+                           for L in np.unique(lv[:, j])}
+    report = {
+        "counts": {"total": int(len(coeffs)),
+                   "per_scheme": {n: per_scheme[n]["count"] for n in SCHEME_NAMES},
+                   "per_split": {sn: int((split == j).sum()) for j, sn in enumerate(SPLIT_NAMES)}},
+        "dropped": {n: d["dropped"] for n, d in drops.items()},
+        "check": f"finite and |coeff_i| <= {cfg.max_abs_sigma} sigma_i; realworld not filtered",
+        "schemes": per_scheme,
+        "segmerge": {"base_ratio_mean": ratio_mean.tolist(), "base_ratio_std": np.sqrt(np.diag(ratio_cov)).tolist(),
+                     "base_ratio_corr": float(ratio_cov[0, 1] / np.sqrt(ratio_cov[0, 0] * ratio_cov[1, 1])),
+                     "head_exponent": merger.head_exponent,
+                     "part_variance_kept": {m.name: m.variance_kept(cfg.segmerge_part_components)
+                                            for m in (merger.torso, merger.legs, merger.arms)},
+                     "kept_per_subspace": {str(kk): int((sm["subspace_k"] == kk).sum()) for kk in subspaces},
+                     "per_level": per_level},
+        "gan": {"m_global_final": history["m_global_final"], "k_t_final": history["k_t"][-1],
+                "loss_real_final": history["loss_real"][-1], "loss_fake_final": history["loss_fake"][-1],
+                "m_global_first": history["m_global"][0], **{f"spread_{a}": b for a, b in gan_spread.items()}},
+        "timings_s": {**{a: round(b, 2) for a, b in timings.items()},
+                      "total_s": round(time.perf_counter() - t_start, 2)},
+    }
+    _write_json(out_dir / "report.json", report)
+    if cfg.figures_dir:
+        from training.augment import figures
+
+        t = time.perf_counter()
+        figures.make_all(out_dir, _path(cfg.figures_dir), space)
+        report["timings_s"]["figures_s"] = round(time.perf_counter() - t, 2)
+        _write_json(out_dir / "report.json", report)
+    print(json.dumps({"counts": report["counts"], "dropped": report["dropped"],
+                      "gan_m_global": report["gan"]["m_global_final"], "timings_s": report["timings_s"]}, indent=2))
+    return report
