@@ -34,8 +34,8 @@ PRESETS = {
         "space": {},
         "augment": {},
         "render": {},
-        "branch": {"epochs": 6.0, "workers": 0, "threads": 1},
-        "joint": {"epochs": 60},
+        "branch": {"epochs": 6.0, "workers": 0, "threads": 1, "max_minutes": 60.0},
+        "joint": {"epochs": 30},
         "evaluate": {},
         "root": "runs",
     },
@@ -76,9 +76,12 @@ def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eva
 def run_all(args: list[str]) -> None:
     preset = "full"
     ship_flag = None
+    start = "space"
     rest = []
     for a in args:
-        if a.startswith("--preset="):
+        if a.startswith("--from="):
+            start = a.split("=", 1)[1]
+        elif a.startswith("--preset="):
             preset = a.split("=", 1)[1]
         elif a == "--preset":
             continue
@@ -91,8 +94,13 @@ def run_all(args: list[str]) -> None:
     if preset not in PRESETS:
         raise SystemExit(f"unknown preset {preset!r}; choose {', '.join(PRESETS)}")
     if rest:
-        raise SystemExit(f"`all` takes --preset and --ship only; run single stages for other options: {rest}")
-    p = PRESETS[preset]
+        raise SystemExit(f"`all` takes --preset, --from and --ship only; run single stages for other options: {rest}")
+    order = ("space", "augment", "render", "branches", "joint")
+    if start not in order:
+        raise SystemExit(f"--from must be one of {', '.join(order)}")
+    p = {k: (None if k in order[:order.index(start)] and k in ("space", "augment", "render") else v)
+         for k, v in PRESETS[preset].items()}
+    skip_branches = order.index(start) > order.index("branches")
     root = p["root"]
     if p["space"] is not None:
         from training.space import SpaceConfig, run
@@ -102,7 +110,7 @@ def run_all(args: list[str]) -> None:
         from training.augment.pipeline import AugmentConfig, run
 
         run(AugmentConfig(**p["augment"]))
-    data = p["render"].get("out_dir", "data/dataset") if p["render"] is not None else "data/dataset"
+    data = (p["render"] or PRESETS[preset]["render"] or {}).get("out_dir", "data/dataset")
     if p["render"] is not None:
         from training.dataset import RenderConfig, run
 
@@ -110,8 +118,12 @@ def run_all(args: list[str]) -> None:
     runs = {v: f"{root}/branch_{v}_{p['branch'].get('preset', 'cpu')}" for v in ("frontal", "lateral")}
     # The two branches share nothing: train them side by side, one process (and core) each.
     ctx = mp.get_context("spawn")
+    if skip_branches:
+        procs_views = ()
+    else:
+        procs_views = ("frontal", "lateral")
     procs = [ctx.Process(target=_branch, args=({**p["branch"], "view": v, "data": data, "run_dir": runs[v]},))
-             for v in ("frontal", "lateral")]
+             for v in procs_views]
     for pr in procs:
         pr.start()
     for pr in procs:

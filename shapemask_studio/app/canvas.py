@@ -24,6 +24,8 @@ from shapemask_studio.app.overlays import ViewOverlay
 BODY_ARGB = 0xFFF2F2F2
 EMPTY_ARGB = 0xFF000000
 GHOST_ARGB = 0x664AA3FF
+REPAIR_ADDED_ARGB = 0xB03FB950  #: pixels a repair filled in (green)
+REPAIR_REMOVED_ARGB = 0xB0F85149  #: pixels a repair took away (red)
 OUTLINE_RGB = "#ff9e3d"
 JOINT_RGB = "#7ee787"
 BORDER_RGB = "#3a3f47"
@@ -58,6 +60,8 @@ class MaskCanvas(QWidget):
         self._image: QImage | None = None
         self._ghost_argb: np.ndarray | None = None
         self._ghost_image: QImage | None = None
+        self._repair_argb: np.ndarray | None = None
+        self._repair_image: QImage | None = None
         self._cursor: QPointF | None = None
         self._painting_button = None
         self.setMouseTracking(True)
@@ -107,6 +111,24 @@ class MaskCanvas(QWidget):
         self.status_text = text
         self.update()
 
+    def set_repairs(self, added: np.ndarray | None, removed: np.ndarray | None = None) -> None:
+        """Highlight what a repair changed (None: nothing); cleared when the user edits the mask."""
+        if added is None:
+            self._repair_argb = self._repair_image = None
+        else:
+            img = np.zeros(added.shape, np.uint32)
+            img[added] = REPAIR_ADDED_ARGB
+            if removed is not None:
+                img[removed] = REPAIR_REMOVED_ARGB
+            self._repair_argb = img
+            h, w = img.shape
+            self._repair_image = QImage(img.data, w, h, 4 * w, QImage.Format.Format_ARGB32)
+        self.update()
+
+    @property
+    def has_repairs(self) -> bool:
+        return self._repair_image is not None
+
     @property
     def ghost(self) -> np.ndarray | None:
         """The ghost shown (predicted silhouette of this view, document pixels), if any."""
@@ -128,6 +150,9 @@ class MaskCanvas(QWidget):
         self._refresh_image(ev.bbox)
         if ev.kind in ("clear", "replace", "undo", "redo") and self.overlay is not None:
             self.overlay = None  # it described the previous mask
+        if self._repair_image is not None:
+            self._repair_argb = self._repair_image = None  # the user is fixing the mask: the highlight is stale
+            self.update()
         if ev.bbox is None or ev.kind in ("clear", "replace"):
             self.update()
         else:
@@ -253,6 +278,8 @@ class MaskCanvas(QWidget):
         p.drawImage(target, self._image)
         if self.show_ghost and self._ghost_image is not None:
             p.drawImage(target, self._ghost_image)
+        if self._repair_image is not None:
+            p.drawImage(target, self._repair_image)
         p.setRenderHint(QPainter.RenderHint.Antialiasing, True)
         p.setPen(QPen(QColor(BORDER_RGB), 1))
         p.setBrush(Qt.BrushStyle.NoBrush)

@@ -47,7 +47,7 @@ VIEWS = ("front", "lateral")
 VIEW_TITLES = {"front": "Frontal", "lateral": "Lateral"}
 NET_LABELS = {"frontal": "Frontal", "lateral": "Lateral", "joint": "Joint", "coeffs": "—", "refined": "Refined"}
 HEATMAPS = ("auto", "off", "silhouette", "reference", "scan")
-HEATMAP_TITLES = {"silhouette": "silhouette error (mm)", "reference": "vs reference (mm)", "scan": "distance to scan (mm)"}
+HEATMAP_TITLES = {"silhouette": "silhouette, mm", "reference": "vs reference, mm", "scan": "to scan, mm"}
 LIVE_INTERVAL_MS = 50  #: during a drag, masks go to the worker at most this often
 AUTOSAVE_DELAY_MS = 2000  #: autosave this long after the last change
 AUTOSAVE_ENV = "SHAPEMASK_AUTOSAVE_DIR"
@@ -344,10 +344,15 @@ class MainWindow(QMainWindow):
         tb.addSeparator()
         for k in ("undo", "redo", "clear", "mean", "use_ghost"):
             tb.addAction(act[k])
-        tb.addSeparator()
+        self.addToolBarBreak()
+        tb = self.addToolBar("Show")
+        tb.setObjectName("show")
+        tb.setMovable(False)
+        tb.addWidget(QLabel(" On the masks: ", self))
         for k in ("outline", "joints", "ghost"):
             tb.addAction(act[k])
         tb.addSeparator()
+        tb.addWidget(QLabel(" 3D: ", self))
         for k in ("skeleton", "pin", "overlap"):
             tb.addAction(act[k])
         tb.addSeparator()
@@ -806,7 +811,7 @@ class MainWindow(QMainWindow):
         if not self.model_ready:
             self.show_error("The networks are not loaded: a scan cannot be reconstructed yet.", "Import scan")
             return None
-        job = self.worker.import_scan(path)
+        job = self.worker.import_scan(path, self.doc_shape)
         self._jobs[job] = "scan"
         self.statusBar().showMessage(f"Importing {Path(path).name}…")
         return job
@@ -820,6 +825,8 @@ class MainWindow(QMainWindow):
         subj = self.subject
         for v in VIEWS:
             subj.docs[v].set_mask(resample_mask(result.masks[v], self.doc_shape))
+            if v in result.repaired:
+                self.canvases[v].set_repairs(*result.repaired[v])
         self.statusBar().showMessage(f"Imported {self.scan_name}: fix the masks with the brush if needed", 8000)
 
     def remove_scan(self) -> None:

@@ -188,3 +188,37 @@ def view_overlays(prediction, drawn: dict, doc_shapes: dict, lateral_vertices: n
             iou=prediction.iou.get(view),
         )
     return out
+
+
+def repair_overlay(raw: np.ndarray, clean: np.ndarray, doc_shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Where repairing changed a mask, framed as the repaired mask and resampled to a document.
+
+    Parameters
+    ----------
+    raw, clean : (H, W) bool, unframed, before and after ``core.masks.clean_mask``
+    doc_shape : (h, w) of the document the repaired mask is shown in
+
+    Returns
+    -------
+    added, removed : (h, w) bool, pixels the repair filled in / took away
+    """
+    clean = np.asarray(clean, bool)
+    if not clean.any():
+        empty = np.zeros(doc_shape, bool)
+        return empty, empty.copy()
+    fr = framing_of(clean)
+    # Source pixels -> document pixels: frame_mask's map, then framed -> document.
+    s = fr.scale * doc_shape[0] / MASK_PX
+    h, w = clean.shape
+    size = (max(1, int(round(w * s))), max(1, int(round(h * s))))
+    tx = fr.left * doc_shape[1] / MASK_PX - fr.col0 * s
+    ty = fr.top * doc_shape[0] / MASK_PX - fr.row0 * s
+    shift = np.float32([[1, 0, tx], [0, 1, ty]])
+
+    def to_document(x):
+        small = cv2.resize(np.asarray(x, np.float32), size, interpolation=cv2.INTER_AREA)
+        return cv2.warpAffine(small, shift, (doc_shape[1], doc_shape[0]), flags=cv2.INTER_LINEAR)
+
+    r, c = to_document(raw), to_document(clean)
+    # A repair can be thinner than a document pixel: any visible change counts.
+    return (c - r) > 0.15, (r - c) > 0.15

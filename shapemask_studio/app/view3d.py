@@ -23,6 +23,7 @@ SCAN_RGB = "#9aa0a6"
 COMPARE_RGBS = ("#d8b59a", "#e0a36b", "#8fbf8f", "#5b8fd9")
 BACKGROUND = "#23262b"
 SCALARS = "error_mm"
+HEATMAP_CMAP = "YlOrRd"  #: 0 mm is a pale yellow close to the skin colour, so error-free parts stay quiet
 MAX_COMPARE = 4
 COMPARE_SPACING = 1.6  #: normalized units between bodies shown side by side (the arms span ~1.3)
 
@@ -71,8 +72,8 @@ class _MeshSlot:
                   reset_camera=False, render=False, show_scalar_bar=False)
         if scalars:
             self.mesh.point_data[SCALARS] = np.zeros(n_vertices, np.float32)
-            kw.update(scalars=SCALARS, cmap="inferno", clim=(0.0, 30.0), show_scalar_bar=True,
-                      scalar_bar_args=dict(title=scalar_bar_title, vertical=True, position_x=0.86, position_y=0.25,
+            kw.update(scalars=SCALARS, cmap=HEATMAP_CMAP, clim=(0.0, 30.0), show_scalar_bar=True,
+                      scalar_bar_args=dict(title=scalar_bar_title, vertical=True, position_x=0.8, position_y=0.25,
                                            height=0.5, width=0.06, n_labels=4, fmt="%.0f", color="white",
                                            title_font_size=14, label_font_size=12))
             # pyvista would otherwise make the scalars the normals' sibling only.

@@ -293,8 +293,8 @@ class Worker(QObject):
     def read_mask_image(self, path: str, doc_shape: tuple[int, int], view: str) -> int:
         return self._submit("mask_image", _job_read_mask_image, os.fspath(path), doc_shape, view)
 
-    def import_scan(self, path: str) -> int:
-        return self._submit("scan", _job_import_scan, os.fspath(path))
+    def import_scan(self, path: str, doc_shape: tuple[int, int] = (256, 256)) -> int:
+        return self._submit("scan", _job_import_scan, os.fspath(path), tuple(doc_shape))
 
     def refine(self, prediction, iterations: int = 60, scan=None) -> int:
         return self._submit("refine", _job_refine, prediction, int(iterations), scan)
@@ -333,6 +333,7 @@ class ScanResult:
     masks: dict  # {view: (128, 128) float framed coverage}
     repairs: dict  # {view: [step dicts]}
     notices: list
+    repaired: dict = field(default_factory=dict)  # {view: ((H, W) bool added, (H, W) bool removed)} at doc size
 
 
 def _job_load_space(ctx: JobContext, loader, doc_shape) -> SpaceInfo:
@@ -436,21 +437,28 @@ def _job_read_mask_image(ctx: JobContext, path: str, doc_shape, view: str) -> di
     return {"path": path, "view": view, "mask": resample_mask(framed, doc_shape), "repairs": report.steps}
 
 
-def _job_import_scan(ctx: JobContext, path: str) -> ScanResult:
+def _job_import_scan(ctx: JobContext, path: str, doc_shape) -> ScanResult:
+    from shapemask_studio.app.overlays import repair_overlay
+
     try:
         from shapemask_studio.core.scan_import import load_scan, scan_masks
     except ImportError:
         raise ShapeMaskError("scan import is not available yet (core.scan_import is missing)") from None
     predictor = _require_predictor(ctx)
     ctx.progress(0.1, "reading the scan")
-    scan = load_scan(path)
+    scan = load_scan(path, predictor=predictor)
     if ctx.should_stop():
         return None
     ctx.progress(0.6, "extracting the masks")
     sm = scan_masks(scan, predictor)
+    repaired = {}
+    for view in ("front", "lateral"):
+        raw, clean = getattr(sm, f"{view}_raw", None), getattr(sm, f"{view}_clean", None)
+        if raw is not None and clean is not None:
+            repaired[view] = repair_overlay(raw, clean, doc_shape)
     ctx.progress(1.0, "done")
     return ScanResult(path, scan, {"front": np.asarray(sm.front), "lateral": np.asarray(sm.lateral)},
-                      dict(getattr(sm, "repairs", {}) or {}), list(getattr(scan, "notices", []) or []))
+                      dict(getattr(sm, "repairs", {}) or {}), list(getattr(scan, "notices", []) or []), repaired)
 
 
 def _job_refine(ctx: JobContext, prediction, iterations: int, scan=None):
@@ -461,11 +469,11 @@ def _job_refine(ctx: JobContext, prediction, iterations: int, scan=None):
     predictor = _require_predictor(ctx)
     count = [0]
 
-    def callback(*args, **kwargs):
-        # Accept the callback however refine calls it: (i, ...) or keywords.
-        i = kwargs.get("iteration", args[0] if args and isinstance(args[0], (int, np.integer)) else None)
-        count[0] = count[0] + 1 if i is None else int(i) + 1
-        ctx.progress(min(count[0] / max(iterations, 1), 1.0), f"refining {count[0]}/{iterations}")
+    def callback(i=None, n=None, *_args, **_kwargs):
+        # refine calls callback(i, n) after step i of n.
+        count[0] = count[0] + 1 if i is None else int(i)
+        total = int(n) if n else iterations
+        ctx.progress(min(count[0] / max(total, 1), 1.0), f"refining {count[0]}/{total}")
 
     result = refine(predictor, prediction, iterations=iterations, callback=callback, should_stop=ctx.should_stop)
     if ctx.should_stop():

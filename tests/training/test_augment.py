@@ -242,10 +242,11 @@ def test_segmerge_ratios_move_the_intended_way(space, merger):
         # Legs moved with the arms at the mean, then the arms with the legs at the mean.
         v = merger.merge(d, d[::-1], (d + 1) % 7, (d + 2) % 7, np.full(4, mu[0] + level * sd[0]), np.full(4, mu[1]))
         got = ratios_from_vertices(v, merger.landmarks)
-        np.testing.assert_allclose(got[:, 0], mu[0] + level * sd[0], atol=0.02)
+        # Smoothing over the seams moves their centroids a little: within 2%.
+        np.testing.assert_allclose(got[:, 0], mu[0] + level * sd[0], rtol=0.02)
         legs_out.append(body_measures(space, space.project(v), merger.landmarks)["legs_torso"])
         v = merger.merge(d, d[::-1], (d + 1) % 7, (d + 2) % 7, np.full(4, mu[0]), np.full(4, mu[1] + level * sd[1]))
-        np.testing.assert_allclose(ratios_from_vertices(v, merger.landmarks)[:, 1], mu[1] + level * sd[1], atol=0.02)
+        np.testing.assert_allclose(ratios_from_vertices(v, merger.landmarks)[:, 1], mu[1] + level * sd[1], rtol=0.02)
         arms_out.append(body_measures(space, space.project(v), merger.landmarks)["arms_torso"])
     # After projection into the body space (k = 50) the ordering holds for every body.
     assert np.all(np.diff(np.stack(legs_out), axis=0) > 0.5 * sd[0])
@@ -269,13 +270,13 @@ def test_generate_levels_subspaces_and_normalization(space, merger):
 # --------------------------------------------------------------------- GAN
 def test_gan_output_is_finite_with_sane_spread(space):
     x = np.clip(np.random.default_rng(0).standard_normal((600, 50)), -3.5, 3.5).astype(np.float32)
-    params = gan.BeganParams(steps=300, hidden=64, batch=64, lambda_k=0.01, log_every=25, seed=1)
+    params = gan.BeganParams(steps=600, hidden=64, batch=64, lr=1e-3, lambda_k=0.01, log_every=25, seed=1)
     g, hist = gan.train_began(x, params)
     s = gan.sample(g, 2000, seed=0)
     assert s.shape == (2000, 50) and np.isfinite(s).all()
     stats = gan.spread_stats(s, x)
-    assert 0.2 < stats["std_ratio_mean"] < 2.0
-    assert stats["std_ratio_min"] > 0.02  # no component collapsed to a constant
+    assert 0.3 < stats["std_ratio_mean"] < 2.0
+    assert stats["std_ratio_min"] > 0.05  # no component collapsed to a constant
     assert np.abs(s).mean() < 2.0
     assert hist["m_global_final"] < hist["m_global"][0]  # BEGAN's convergence measure falls
     assert all(0.0 <= k <= 1.0 for k in hist["k_t"])

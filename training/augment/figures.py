@@ -148,33 +148,48 @@ def _gallery_masks(space: BodySpace, bodies: dict, rows, path: Path, n_per_row: 
 
 
 def plot_ratio_hist(extras: dict, report: dict, path: Path) -> None:
-    """Base-body ratio histograms with Gaussian fits and the merge levels (paper, Fig. "ratio")."""
+    """Ratio distributions (paper, Fig. "ratio") and where segment-and-merge put its bodies.
+
+    Top: the base bodies' legs/torso and arms/torso ratios with their Gaussian
+    fit and the merge levels. Bottom: the kept segment-and-merge bodies, on the
+    merged mesh and after projection into each subspace.
+    """
     plt = _plt()
     base = extras["base_ratio"]
     mu, cov = extras["ratio_mean"], extras["ratio_cov"]
     sd = np.sqrt(np.diag(cov))
-    levels = np.unique(extras["segmerge_level"][:, 0]) if len(extras["segmerge_level"]) else np.array([])
-    sm_k = extras["segmerge_subspace_k"]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for j, (ax, name) in enumerate(zip(axes, ("legs / torso", "arms / torso"))):
+    levels = np.unique(extras["segmerge_level"][:, 0])
+    sub_k = extras["segmerge_subspace_k"]
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7))
+    for j, name in enumerate(("legs/torso", "arms/torso")):
+        ax = axes[0, j]
         x = base[:, j]
-        ax.hist(x, bins=50, density=True, color=COLORS["base"], alpha=0.55, label=f"base bodies (n={len(x)})")
+        ax.hist(x, bins=50, density=True, color=COLORS["base"], alpha=0.6, label=f"base bodies (n={len(x)})")
         grid = np.linspace(mu[j] - 4.5 * sd[j], mu[j] + 4.5 * sd[j], 300)
         ax.plot(grid, np.exp(-0.5 * ((grid - mu[j]) / sd[j]) ** 2) / (sd[j] * np.sqrt(2 * np.pi)), "k-", lw=1.5,
-                label=f"Gaussian fit  mu={mu[j]:.3f}  s={sd[j]:.3f}")
-        if len(sm_k):
-            merged = extras["segmerge_merged_ratio"][sm_k == sm_k.max(), j]
-            ax.hist(merged, bins=60, density=True, histtype="step", color=COLORS["segmerge"], lw=1.3,
-                    label=f"segment-and-merge, merged (n={len(merged)})")
+                label=f"Gaussian fit: mu = {mu[j]:.3f}, s = {sd[j]:.3f}")
         if j == 0:
             for lv in levels:
-                ax.axvline(mu[j] + lv * sd[j], color=COLORS["segmerge"], ls="--", lw=0.8)
-            ax.set_title("legs/torso: levels mu + {-3,-1.5,0,1.5,3} s (dashed)", fontsize=9)
+                ax.axvline(mu[j] + lv * sd[j], color=COLORS["segmerge"], ls="--", lw=0.9)
+            ax.set_title("legs/torso; dashed: merge levels mu + {-3, -1.5, 0, 1.5, 3} s", fontsize=9)
         else:
-            ax.set_title("arms/torso: levels on its distribution given legs/torso"
-                         if report["segmerge"].get("base_ratio_corr") is not None else "arms/torso", fontsize=9)
+            ax.set_title("arms/torso (merge levels taken given legs/torso)", fontsize=9)
         ax.set_xlabel(f"{name} length ratio")
         ax.set_ylabel("density")
+        ax.legend(fontsize=7, loc="upper right")
+
+        ax = axes[1, j]
+        lo, hi = mu[j] - 4.5 * sd[j], mu[j] + 4.5 * sd[j]
+        bins = np.linspace(lo, hi, 90)
+        ax.hist(extras["segmerge_merged_ratio"][sub_k == sub_k.max(), j], bins=bins, histtype="step", lw=1.4,
+                color="k", label="merged mesh")
+        shades = plt.cm.Oranges(np.linspace(0.9, 0.4, len(np.unique(sub_k))))
+        for kk, col in zip(sorted(np.unique(sub_k), reverse=True), shades):
+            ax.hist(extras["segmerge_projected_ratio"][sub_k == kk, j], bins=bins, histtype="step", lw=1.1,
+                    color=col, label=f"projected, k = {kk} (n={int((sub_k == kk).sum())})")
+        ax.set_title("segment-and-merge bodies kept (after the +-4 sigma check)", fontsize=9)
+        ax.set_xlabel(f"{name} length ratio")
+        ax.set_ylabel("bodies")
         ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=130)

@@ -154,8 +154,10 @@ def _fill(draw: Callable[[int], tuple[np.ndarray, dict]], n: int, sigma: np.ndar
     if have < n:
         raise ShapeMaskError(f"only {have} of {n} bodies passed the +-{cfg.max_abs_sigma} sigma check after "
                              f"{cfg.max_rounds} draws; raise max_rounds or max_abs_sigma")
+    if not kept_c:  # n == 0: the scheme is switched off
+        return np.zeros((0, len(sigma)), np.float32), {}, {**stats, "dropped": 0, "unused": 0}
     coeffs = np.concatenate(kept_c)[:n].astype(np.float32)
-    meta = {k: np.concatenate([m[k] for m in kept_meta])[:n] for k in kept_meta[0]} if kept_meta else {}
+    meta = {k: np.concatenate([m[k] for m in kept_meta])[:n] for k in kept_meta[0]}
     stats["dropped"] = stats["nonfinite"] + stats["outside"]
     # Bodies that passed but were not needed after the last draw are not "dropped".
     stats["unused"] = have - n
@@ -165,6 +167,8 @@ def _fill(draw: Callable[[int], tuple[np.ndarray, dict]], n: int, sigma: np.ndar
 # ------------------------------------------------------------------ report
 def _spread(coeffs: np.ndarray, sigma: np.ndarray) -> dict:
     z = np.asarray(coeffs, np.float64) / sigma
+    if not len(z):
+        return {}
     std = z.std(axis=0) if len(z) > 1 else np.zeros(z.shape[1])
     return {"std_white_mean": float(std.mean()), "std_white_min": float(std.min()),
             "std_white_max": float(std.max()), "std_white_first5": std[:5].round(4).tolist(),
@@ -288,7 +292,11 @@ def run(cfg: AugmentConfig) -> dict:
         # -- GAN
         t = time.perf_counter()
         x_white = base_coeffs / sigma.astype(np.float32)
-        generator, history = gan.train_began(x_white, cfg.gan_params())
+        if cfg.n_gan > 0:
+            generator, history = gan.train_began(x_white, cfg.gan_params())
+        else:
+            generator, history = None, {"m_global_final": None, "k_t": [None], "loss_real": [None],
+                                        "loss_fake": [None], "m_global": [None], "step": []}
         timings["gan_train_s"] = time.perf_counter() - t
 
         def draw_gan(m):
@@ -297,7 +305,7 @@ def run(cfg: AugmentConfig) -> dict:
         c, meta, drops["gan"] = _fill(draw_gan, cfg.n_gan, sigma, cfg)
         blocks["gan"] = (c, meta)
         timings["gan_s"] = time.perf_counter() - t
-        gan_spread = gan.spread_stats(blocks["gan"][0] / sigma, x_white)
+        gan_spread = gan.spread_stats(blocks["gan"][0] / sigma, x_white) if cfg.n_gan > 0 else {}
     finally:
         torch.set_num_threads(threads)
 
@@ -326,13 +334,15 @@ def run(cfg: AugmentConfig) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_npz(out_dir / "bodies.npz", coeffs=coeffs, scheme=scheme, scheme_names=np.array(SCHEME_NAMES),
                split=split, base_index=base_index)
-    sm = blocks["segmerge"][1]
+    sm = blocks["segmerge"][1] or {"level": np.zeros((0, 2)), "target": np.zeros((0, 2)),
+                                   "merged_ratio": np.zeros((0, 2)), "projected_ratio": np.zeros((0, 2)),
+                                   "subspace_k": np.zeros(0, np.int16), "merge_id": np.zeros(0, np.int64)}
     _write_npz(out_dir / "extras.npz",
                **{f"segmerge_{key}": val for key, val in sm.items()},
                sigma=space.sigma, base_ratio=base_ratios, ratio_mean=ratio_mean, ratio_cov=ratio_cov,
                kmeans_centroids=centroids.astype(np.float32), kmeans_labels=labels,
-               interp_t=blocks["interp"][1]["t"],
-               **{f"gan_{key}": np.asarray(val) for key, val in history.items()},
+               interp_t=blocks["interp"][1].get("t", np.zeros(0)),
+               **{f"gan_{key}": np.asarray(val, dtype=float) for key, val in history.items()},
                **{f"measure_{key}": val.astype(np.float32) for key, val in measures.items()})
 
     # -- report

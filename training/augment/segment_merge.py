@@ -6,7 +6,9 @@ model over the base bodies; the head is taken as it is and scaled to the neck
 seam. A new body takes its torso from one base individual, its legs, arms and
 head from three others, scales the legs and the arms so that the legs/torso
 and arms/torso length ratios hit chosen values of the measured ratio
-distribution (``mu + {-3, -1.5, 0, 1.5, 3} s``), scales the regions around the
+distribution (``mu + {-3, -1.5, 0, 1.5, 3} s``; the arms' level is taken on the
+arms/torso distribution given the legs' target, since the two ratios
+correlate), scales the regions around the
 seams so that the parts meet, smooths a band over each seam, renormalizes
 (z spans [-1, 1]) and projects the result into the body space with k = 50 and
 into the subspaces k = 30, 15, 5 for extra individuals.
@@ -337,10 +339,11 @@ class SegmentMerger:
         self.ring_in = {l: np.searchsorted(pi[l], ring[l]) for l in LIMBS}
         self.tip_in = {l: np.searchsorted(pi[l], lm.tip[l]) for l in lm.tip}
 
+        self._head_basis = space.basis[:, pi["head"]].reshape(len(space.basis), -1)  # (k, 3 n_head)
+
         # Near a seam: falloff (1 on the ring, 0 from seam_band on) and the
         # inverse-distance weights of the 4 nearest ring vertices, through which
         # the ring's remaining mismatch spreads into the limb.
-        self._head_basis = space.basis[:, pi["head"]].reshape(len(space.basis), -1)
         self.falloff, self.spread = {}, {}
         for l in LIMBS:
             pts, rpts = mean[pi[l]], mean[ring[l]]
@@ -355,13 +358,13 @@ class SegmentMerger:
 
         # A donor head is scaled by (neck-ring ratio) ** head_exponent, the slope of
         # log head size on log neck-ring size over the base bodies: the head size the
-        # new neck predicts. Scaling it by the full ring ratio would give heads far
-        # outside the population (necks vary ~3x more than heads).
+        # new neck predicts. Scaling it by the full ring ratio would give heads
+        # outside the population: necks vary more than heads, and only partly with them.
         size_h, size_r = [], []
         head = pi["head"]
         for s in range(0, len(self.base_coeffs), 512):
             c = self.base_coeffs[s:s + 512]
-            hv = space.mean[head] + (c @ space.basis[:, head].reshape(len(space.basis), -1)).reshape(len(c), -1, 3)
+            hv = space.mean[head] + (c @ self._head_basis).reshape(len(c), -1, 3)
             rc = hv[:, self.ring_in["head"]]
             size_h.append(_rms(hv - rc.mean(1, keepdims=True)))
             size_r.append(_rms(rc - rc.mean(1, keepdims=True)))

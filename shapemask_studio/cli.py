@@ -1,0 +1,329 @@
+"""``shapemask``: reconstruct a body from masks or a scan, extract a scan's masks, swap views.
+
+::
+
+    shapemask reconstruct [--front PNG] [--lateral PNG] [--scan MESH] --out OUT.obj
+                          [--height-cm H] [--net auto|frontal|lateral|joint] [--refine] [--json]
+                          [--unit m|cm|mm] [--up y|z] [--facing -y|+y|-x|+x|-z|+z]
+                          [--skeleton OUT.json] [--masks-dir DIR] [--heatmap]
+    shapemask masks --scan MESH --out-dir DIR [--unit ...] [--up ...] [--facing ...] [--json]
+    shapemask swap --a-front PNG --a-lateral PNG --b-front PNG --b-lateral PNG --out-dir DIR
+                   [--height-cm H] [--refine] [--json]
+
+Bad input prints ``error: <message>`` on stderr and exits with status 2; nothing
+is written then, because every output is computed first and all files are
+written together at the end (each one atomically).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from shapemask_studio.core.errors import ShapeMaskError
+
+EXIT_BAD_INPUT = 2
+
+
+# ---------------------------------------------------------------- helpers
+def _rounded(d: dict, ndigits: int) -> dict:
+    return {k: (round(float(v), ndigits) if isinstance(v, (float, np.floating)) else v) for k, v in d.items()}
+
+
+def _prediction_report(pred, measurements: dict | None = None) -> dict:
+    from shapemask_studio.core.refine import REFINE_KEY
+
+    repairs = {k: v for k, v in pred.repairs.items() if k != REFINE_KEY}
+    out = {
+        "net": pred.net,
+        "coeffs": [round(float(c), 5) for c in pred.coeffs],
+        "iou": _rounded(pred.iou, 4),
+        "timings_ms": _rounded(pred.timings_ms, 2),
+        "repairs": repairs,
+    }
+    if REFINE_KEY in pred.repairs:
+        out["refine"] = pred.repairs[REFINE_KEY][0]
+    if measurements is not None:
+        out["measurements_cm"] = _rounded(measurements, 1)
+    return out
+
+
+def _mask_files(out_dir: Path, pred) -> dict[Path, bytes]:
+    """PNG files of the network inputs and of the body's own masks (incl. a predicted missing view)."""
+    from shapemask_studio.core.masks import mask_to_png_bytes
+
+    files = {out_dir / f"input_{view}.png": mask_to_png_bytes(m) for view, m in pred.inputs.items()}
+    files.update({out_dir / f"body_{view}.png": mask_to_png_bytes(m) for view, m in pred.masks.items()})
+    return files
+
+
+def _check_out_file(path: str, suffix: str, flag: str) -> Path:
+    p = Path(path)
+    if p.suffix.lower() != suffix:
+        raise ShapeMaskError(f"{flag} must name a {suffix} file, got {path}")
+    if not p.parent.is_dir():
+        raise ShapeMaskError(f"folder for {flag} does not exist: {p.parent}")
+    return p
+
+
+def _check_out_dir(path: str) -> Path:
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ShapeMaskError(f"--out-dir {path} exists and is not a folder")
+    if not p.exists() and not p.parent.is_dir():
+        raise ShapeMaskError(f"cannot create {path}: its parent folder does not exist")
+    return p
+
+
+def _write(files: dict, dirs: tuple[Path, ...] = ()) -> None:
+    from shapemask_studio.core.export import write_all_atomic
+
+    for d in dirs:
+        try:
+            d.mkdir(exist_ok=True)
+        except OSError as exc:
+            raise ShapeMaskError(f"cannot create folder {d}: {exc.strerror or exc}") from exc
+    write_all_atomic(files)
+
+
+def _load_predictor():
+    from shapemask_studio.core.inference import Predictor
+
+    return Predictor.load()
+
+
+def _print(report: dict, as_json: bool, lines: list[str]) -> None:
+    if as_json:
+        print(json.dumps(report, indent=1))
+    else:
+        print("\n".join(lines))
+
+
+# ------------------------------------------------------------ reconstruct
+def cmd_reconstruct(args) -> dict:
+    from shapemask_studio.core import export, measure, skeleton
+    from shapemask_studio.core.refine import refine
+
+    t0 = time.perf_counter()
+    from_masks = args.front is not None or args.lateral is not None
+    if args.scan and from_masks:
+        raise ShapeMaskError("give masks (--front/--lateral) or a --scan, not both")
+    if not args.scan and not from_masks:
+        raise ShapeMaskError("give a frontal mask (--front), a lateral mask (--lateral), both, or a --scan")
+    if not args.scan and any(x is not None for x in (args.unit, args.up, args.facing)):
+        raise ShapeMaskError("--unit, --up and --facing apply to --scan only")
+    out = _check_out_file(args.out, ".obj", "--out")
+    skel_path = _check_out_file(args.skeleton, ".json", "--skeleton") if args.skeleton else None
+    masks_dir = _check_out_dir(args.masks_dir) if args.masks_dir else None
+    if args.height_cm is not None:
+        export.check_height_cm(args.height_cm)
+
+    predictor = _load_predictor()
+    space = predictor.space
+    report: dict = {"input": {}}
+    scan = None
+    if args.scan:
+        from shapemask_studio.core import scan_import
+
+        scan = scan_import.load_scan(args.scan, unit=args.unit, up=args.up, facing=args.facing, predictor=predictor)
+        masks = scan_import.scan_masks(scan, predictor)
+        pred = scan_import.predict_from_masks(predictor, masks, args.net)
+        report["input"] = {"scan": str(args.scan)}
+    else:
+        pred = predictor.predict(front=args.front, lateral=args.lateral, net=args.net)
+        report["input"] = {k: v for k, v in (("front", args.front), ("lateral", args.lateral)) if v}
+    if args.refine:
+        pred = refine(predictor, pred)
+
+    header = f"shapemask reconstruct: {pred.net} net" + (", refined" if args.refine else "")
+    if scan is not None:
+        height_cm = args.height_cm if args.height_cm is not None else scan.height_m * 100.0
+        scale, shift = scan_import.fit_transform(pred, scan)
+        body_m = np.asarray(pred.vertices, np.float64) * scale + shift
+        distance_mm = scan_import.distance_to_scan(body_m, scan)
+        vertices = scan.to_scan_frame(body_m)
+        joints_out = scan.to_scan_frame(np.asarray(pred.joints, np.float64) * scale + shift)
+        colors = export.heatmap_colors(distance_mm, vmax=float(np.percentile(distance_mm, 99))) if args.heatmap else None
+        header += f"\nin the scan's frame and units ({scan.detected['unit']}, up {scan.detected['up']}, " \
+                  f"facing {scan.detected['facing']}) of {Path(args.scan).name}"
+        report["scan"] = {"detected": masks.detected, "notices": scan.notices,
+                          "distance_to_scan": scan_import.distance_stats(distance_mm)}
+    else:
+        height_cm = args.height_cm if args.height_cm is not None else export.DEFAULT_HEIGHT_CM
+        vertices = export.to_canonical(pred.vertices, height_cm)
+        colors = None
+        if args.heatmap:
+            deviation_mm = np.linalg.norm(vertices - export.to_canonical(space.mean, height_cm), axis=1) * 1000
+            colors = export.heatmap_colors(deviation_mm)
+            report["heatmap"] = "distance from the mean body, mm"
+        header += f"\ncanonical frame: metres, Z up, facing -Y, stature {height_cm:g} cm"
+
+    measurements = measure.measure(pred.vertices, space, height_cm)
+    report.update(_prediction_report(pred, measurements))
+    report["height_cm"] = round(float(height_cm), 2)
+    files: dict = {out: export.to_obj(vertices, space.faces, colors, header=header)}
+    if skel_path is not None:
+        if scan is not None:
+            unit = scan.detected["unit"]
+            data = skeleton.skeleton_dict(space.joint_names, space.joint_parents, joints_out)
+            data.update(units=unit, frame=f"the scan's frame ({Path(args.scan).name})")
+            files[skel_path] = json.dumps(data, indent=1) + "\n"
+        else:
+            files[skel_path] = export.skeleton_json(pred.joints, pred.vertices, space.joint_names,
+                                                    space.joint_parents, height_cm)
+    if masks_dir is not None:
+        files.update(_mask_files(masks_dir, pred))
+    report["outputs"] = [str(p) for p in files]
+    report["timings_ms"]["cli_total"] = round((time.perf_counter() - t0) * 1e3, 1)
+    _write(files, (masks_dir,) if masks_dir is not None else ())
+
+    lines = [f"wrote {out} ({pred.net} net, IoU " + ", ".join(f"{k} {v:.3f}" for k, v in pred.iou.items()) + ")"]
+    if "refine" in report:
+        r = report["refine"]
+        lines.append(f"refined: IoU {r['iou_before']} -> {r['iou_after']}, kept the {r['kept']} body")
+    if scan is not None:
+        d = report["scan"]["distance_to_scan"]
+        det = scan.detected
+        lines.append(f"scan: unit {det['unit']} ({det['unit_source']}), up {det['up']} ({det['up_source']}), "
+                     f"facing {det['facing']} ({det['facing_source']}), height {det['height_m']} m")
+        lines.append(f"distance to the scan: mean {d['mean_mm']} mm, p95 {d['p95_mm']} mm, max {d['max_mm']} mm")
+        lines.extend(f"notice: {n}" for n in scan.notices)
+    lines.extend(f"repair ({view}): {step['step']} {step['changed_px']} px"
+                 for view, steps in report["repairs"].items() for step in steps)
+    _print(report, args.json, lines)
+    return report
+
+
+# ------------------------------------------------------------------ masks
+def cmd_masks(args) -> dict:
+    from shapemask_studio.core import scan_import
+    from shapemask_studio.core.masks import mask_to_png_bytes
+
+    out_dir = _check_out_dir(args.out_dir)
+    predictor = _load_predictor()
+    scan = scan_import.load_scan(args.scan, unit=args.unit, up=args.up, facing=args.facing, predictor=predictor)
+    masks = scan_import.scan_masks(scan, predictor)
+    report = {"scan": str(args.scan), "detected": masks.detected, "notices": scan.notices, "repairs": masks.repairs,
+              "mask_px": list(masks.front.shape)}
+    files = {out_dir / "front.png": mask_to_png_bytes(masks.front),
+             out_dir / "lateral.png": mask_to_png_bytes(masks.lateral)}
+    files[out_dir / "report.json"] = json.dumps(report, indent=1) + "\n"
+    _write(files, (out_dir,))
+    det = scan.detected
+    _print(report, args.json, [
+        f"wrote {out_dir / 'front.png'}, {out_dir / 'lateral.png'}, {out_dir / 'report.json'}",
+        f"scan: unit {det['unit']} ({det['unit_source']}), up {det['up']} ({det['up_source']}), "
+        f"facing {det['facing']} ({det['facing_source']}), height {det['height_m']} m",
+        *(f"notice: {n}" for n in scan.notices),
+        *(f"repair ({view}): {s['step']} {s['changed_px']} px" for view, steps in masks.repairs.items() for s in steps),
+    ])
+    return report
+
+
+# ------------------------------------------------------------------- swap
+def cmd_swap(args) -> dict:
+    from shapemask_studio.core import export, measure
+    from shapemask_studio.core.refine import refine
+
+    out_dir = _check_out_dir(args.out_dir)
+    height_cm = export.check_height_cm(args.height_cm)
+    predictor = _load_predictor()
+    space = predictor.space
+    pairs = {"a_front_b_lateral": (args.a_front, args.b_lateral), "b_front_a_lateral": (args.b_front, args.a_lateral)}
+    report: dict = {"height_cm": height_cm, "bodies": {}}
+    files: dict = {}
+    for name, (front, lateral) in pairs.items():
+        pred = predictor.predict(front=front, lateral=lateral, net="joint")
+        if args.refine:
+            pred = refine(predictor, pred)
+        path = out_dir / f"{name}.obj"
+        header = f"shapemask swap: front {Path(front).name} + lateral {Path(lateral).name}\n" \
+                 f"canonical frame: metres, Z up, facing -Y, stature {height_cm:g} cm"
+        files[path] = export.to_obj(export.to_canonical(pred.vertices, height_cm), space.faces, header=header)
+        entry = {"front": str(front), "lateral": str(lateral), "obj": str(path)}
+        entry.update(_prediction_report(pred, measure.measure(pred.vertices, space, height_cm)))
+        report["bodies"][name] = entry
+    files[out_dir / "swap.json"] = json.dumps(report, indent=1) + "\n"
+    _write(files, (out_dir,))
+    _print(report, args.json, [f"wrote {p}" for p in files])
+    return report
+
+
+# ----------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    from shapemask_studio.core.inference import NETS
+
+    parser = argparse.ArgumentParser(prog="shapemask", description="Reconstruct 3D human bodies from masks or scans.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def scan_frame_options(p):
+        p.add_argument("--unit", choices=("m", "cm", "mm"), help="the scan's unit (default: from its height)")
+        p.add_argument("--up", choices=("y", "z"), help="the scan's up axis (default: detected)")
+        p.add_argument("--facing", choices=("-y", "+y", "-x", "+x", "-z", "+z"),
+                       help="the direction the person faces, in the scan's axes (default: detected)")
+
+    def json_option(p):
+        p.add_argument("--json", action="store_true", help="print a JSON report on stdout")
+
+    r = sub.add_parser("reconstruct", help="masks or a scan in, a body (OBJ) out")
+    r.add_argument("--front", metavar="PNG", help="frontal mask: any size and framing, non-black is body")
+    r.add_argument("--lateral", metavar="PNG", help="lateral mask (seen from the body's left, facing image-left)")
+    r.add_argument("--scan", metavar="MESH", help="a scan (OBJ, PLY, STL, OFF, GLB, glTF) instead of masks")
+    r.add_argument("--out", required=True, metavar="OUT.obj", help="the body; from a scan, in the scan's frame")
+    r.add_argument("--height-cm", type=float, metavar="H",
+                   help="stature of the body (default 170 cm; from a scan, the scan's height)")
+    r.add_argument("--net", choices=NETS, default="auto", help="network (default: joint with two masks)")
+    r.add_argument("--refine", action="store_true", help="refine the body against the masks' silhouettes")
+    r.add_argument("--skeleton", metavar="OUT.json", help="also write the skeleton (joints, parents, positions)")
+    r.add_argument("--masks-dir", metavar="DIR",
+                   help="also write the network inputs and the body's own masks (both views) as PNG")
+    r.add_argument("--heatmap", action="store_true",
+                   help="vertex colours: distance to the scan, or from the mean body for masks")
+    scan_frame_options(r)
+    json_option(r)
+    r.set_defaults(func=cmd_reconstruct)
+
+    m = sub.add_parser("masks", help="a scan's frontal and lateral masks (PNG) and a report")
+    m.add_argument("--scan", required=True, metavar="MESH")
+    m.add_argument("--out-dir", required=True, metavar="DIR")
+    scan_frame_options(m)
+    json_option(m)
+    m.set_defaults(func=cmd_masks)
+
+    s = sub.add_parser("swap", help="A's front with B's lateral, and B's front with A's lateral")
+    for who in ("a", "b"):
+        for view in ("front", "lateral"):
+            s.add_argument(f"--{who}-{view}", required=True, metavar="PNG")
+    s.add_argument("--out-dir", required=True, metavar="DIR")
+    s.add_argument("--height-cm", type=float, default=170.0, metavar="H", help="stature of both bodies")
+    s.add_argument("--refine", action="store_true")
+    json_option(s)
+    s.set_defaults(func=cmd_swap)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; returns the exit status (0, or 2 for bad input)."""
+    import torch
+
+    # One thread: the networks are small, and extra threads stall when the cores are busy.
+    torch.set_num_threads(1)
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except ShapeMaskError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

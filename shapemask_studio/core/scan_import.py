@@ -1,0 +1,611 @@
+"""3D scans in: load, find the frame, extract the two masks, align a body, measure the distance.
+
+Scans arrive in metres, centimetres or millimetres, Y-up or Z-up, facing any of
+the four horizontal directions, off-origin, noisy, with holes, remeshed or in
+another topology entirely. :func:`load_scan` brings a scan into the canonical
+frame (metres, Z up, facing -Y, +X the body's left, feet at z = 0, centred on
+x = y = 0) and says what it detected:
+
+- **up axis**: the longest extent; the head end is the one whose shoulder band
+  (20-30 % of the height from that end: shoulders and arms) is wider than the
+  other end's (the shins);
+- **units**: the one that makes the height a person's (1.2-2.2 m);
+- **facing**: the left-right axis is the wider horizontal direction of the
+  shoulder band; the front is where the feet stick out (toes forward of the
+  ankles). With a predictor, the four facings are also tried and the one whose
+  silhouettes the networks fit best (mean IoU) wins, which is more robust.
+
+Overrides (``unit``, ``up``, ``facing``) replace any detection. The scan's frame
+is kept (:meth:`Scan.to_scan_frame`) so that a body can be written back over it.
+
+:func:`scan_masks` renders the frontal mask from the whole scan; for the lateral
+it fits a body to the frontal mask (FrontalNet), aligns it to the scan, gives each
+scan triangle the part label of the nearest body vertex and renders only the
+head, torso and left leg, closing the profile. Both masks are repaired with
+:func:`core.masks.clean_mask`, which reports each repair.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import sparse
+from scipy.spatial import cKDTree
+
+from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.masks import RENDER_BODY_ROWS, clean_mask, frame_mask, render_view
+
+SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}  #: metres per file unit
+PERSON_HEIGHT_M = (1.2, 2.2)  #: heights that identify the unit
+MAX_FILE_BYTES = 2 << 30  #: larger files are refused before reading
+MAX_FACES = 2_000_000  #: larger meshes are decimated
+DECIMATE_TO_FACES = 500_000
+MIN_FACES = 100
+PROBE_FACES = 60_000  #: the facing is scored on a copy decimated to this
+SPECK_AREA_FRACTION = 0.002  #: connected pieces smaller than this share of the area are dropped
+N_SAMPLES = 40_000  #: area-weighted surface samples for detection and alignment
+N_DISTANCE_SAMPLES = 300_000  #: denser samples for distances
+FACINGS = ("-y", "+y", "-x", "+x", "-z", "+z")
+
+
+# ------------------------------------------------------------------ data
+@dataclass
+class Scan:
+    """A scan in the canonical frame.
+
+    Attributes
+    ----------
+    vertices : (V, 3) float64, canonical frame, metres
+    faces : (F, 3) int64
+    m_per_unit : metres per unit of the file
+    rotation : (3, 3) float64, rows are the canonical X, Y, Z axes in the file's axes
+    origin : (3,) float64, file point (file units) that maps to the canonical origin
+    detected : what was detected or given: unit, up, facing, height_m, and how each was decided
+    notices : what was changed on the way (decimation, dropped pieces, ...), for the user
+    path : the file it came from
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    m_per_unit: float
+    rotation: np.ndarray
+    origin: np.ndarray
+    detected: dict = field(default_factory=dict)
+    notices: list[str] = field(default_factory=list)
+    path: str = ""
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def height_m(self) -> float:
+        return float(self.vertices[:, 2].max() - self.vertices[:, 2].min())
+
+    def to_scan_frame(self, points_canonical_m: np.ndarray) -> np.ndarray:
+        """Canonical points (metres) -> the file's frame and units, (..., 3) float64."""
+        p = np.asarray(points_canonical_m, np.float64)
+        return p @ self.rotation / self.m_per_unit + self.origin
+
+    def from_scan_frame(self, points_file: np.ndarray) -> np.ndarray:
+        """File points (file units) -> canonical metres, (..., 3) float64."""
+        p = np.asarray(points_file, np.float64)
+        return (p - self.origin) * self.m_per_unit @ self.rotation.T
+
+    def samples(self, n: int = N_SAMPLES) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 3) area-weighted surface samples (canonical metres) and their (n,) faces; cached."""
+        key = ("samples", n)
+        if key not in self._cache:
+            self._cache[key] = sample_surface(self.vertices, self.faces, n, seed=0)
+        return self._cache[key]
+
+
+@dataclass
+class ScanMasks:
+    """The two masks of a scan.
+
+    Attributes
+    ----------
+    front, lateral : (128, 128) float32 coverage, framed, repaired: the network inputs
+    front_raw, lateral_raw : bool, unframed, as rendered from the scan (before repair)
+    front_clean, lateral_clean : bool, unframed, after repair
+    repairs : {"front": [...], "lateral": [...]}, the steps of :func:`core.masks.clean_mask`
+    detected : the scan's ``detected`` plus how the lateral mask was made
+    fit : the FrontalNet body used to label the scan (normalized :class:`Prediction`)
+    """
+
+    front: np.ndarray
+    lateral: np.ndarray
+    front_raw: np.ndarray
+    lateral_raw: np.ndarray
+    front_clean: np.ndarray
+    lateral_clean: np.ndarray
+    repairs: dict[str, list]
+    detected: dict
+    fit: object = None
+
+
+# -------------------------------------------------------------- geometry
+def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,) triangle areas."""
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted random points on a triangle mesh.
+
+    Returns
+    -------
+    points : (n, 3) float64
+    face : (n,) int64, the triangle of each point
+    """
+    areas = face_areas(vertices, faces)
+    total = areas.sum()
+    if not np.isfinite(total) or total <= 0:
+        raise ShapeMaskError("scan has no surface area (all triangles are degenerate)")
+    rng = np.random.default_rng(seed)
+    face = np.searchsorted(np.cumsum(areas), rng.random(n) * total).clip(0, len(faces) - 1)
+    u, v = rng.random((2, n))
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    a, b, c = (vertices[faces[face, i]] for i in range(3))
+    return a + u[:, None] * (b - a) + v[:, None] * (c - a), face
+
+
+def vertex_components(n_vertices: int, faces: np.ndarray) -> np.ndarray:
+    """(V,) int label of the connected piece of each vertex."""
+    from scipy.sparse.csgraph import connected_components
+
+    rows = np.concatenate([faces[:, 0], faces[:, 1]])
+    cols = np.concatenate([faces[:, 1], faces[:, 2]])
+    graph = sparse.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n_vertices, n_vertices))
+    return connected_components(graph, directed=False)[1]
+
+
+def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex-clustering decimation: merge the vertices in each cell of a grid.
+
+    The cell size is chosen from the surface area so that about ``target_faces``
+    triangles remain. Robust on any input (no manifold assumptions).
+    """
+    total = face_areas(vertices, faces).sum()
+    cell = np.sqrt(2.0 * total / max(target_faces, 1))
+    for _ in range(4):
+        key = np.floor((vertices - vertices.min(axis=0)) / cell).astype(np.int64)
+        _, inverse = np.unique(key, axis=0, return_inverse=True)
+        inverse = inverse.ravel()
+        n = inverse.max() + 1
+        counts = np.bincount(inverse, minlength=n)[:, None]
+        merged = np.stack([np.bincount(inverse, vertices[:, i], minlength=n) for i in range(3)], axis=1) / counts
+        f = inverse[faces]
+        f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+        f = np.unique(np.sort(f, axis=1), axis=0) if len(f) else f
+        if len(f) <= 1.3 * target_faces:
+            break
+        cell *= np.sqrt(len(f) / target_faces)
+    used, f = np.unique(f, return_inverse=True)
+    return merged[used], f.reshape(-1, 3)
+
+
+def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    used, inverse = np.unique(faces, return_inverse=True)
+    return vertices[used], inverse.reshape(-1, 3).astype(np.int64)
+
+
+# --------------------------------------------------------------- loading
+def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a mesh file (OBJ, PLY, STL, OFF, GLB/glTF) -> (vertices (V, 3) float64, faces (F, 3) int64).
+
+    Scenes (glTF) are flattened with their node transforms. Any failure is a
+    :class:`ShapeMaskError` that names the file.
+    """
+    import trimesh
+
+    path = Path(os.fspath(path))
+    if not path.is_file():
+        raise ShapeMaskError(f"scan not found: {path}")
+    suffix = path.suffix.lower()
+    if suffix not in SUFFIXES:
+        raise ShapeMaskError(f"unsupported scan format {suffix or '(none)'}: use one of {', '.join(SUFFIXES)}")
+    size = path.stat().st_size
+    if size == 0:
+        raise ShapeMaskError(f"scan is an empty file: {path}")
+    if size > MAX_FILE_BYTES:
+        raise ShapeMaskError(f"scan {path.name} is {size / 2**30:.1f} GiB, too large to load: "
+                             f"decimate it below {MAX_FILE_BYTES >> 30} GiB first")
+    try:
+        mesh = trimesh.load(str(path), file_type=suffix[1:], force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many kinds on corrupt input
+        raise ShapeMaskError(f"cannot read scan {path.name} (corrupt or not a {suffix[1:].upper()} mesh): "
+                             f"{type(exc).__name__}: {exc}") from exc
+    faces = getattr(mesh, "faces", None)
+    vertices = getattr(mesh, "vertices", None)
+    if vertices is None or len(vertices) == 0:
+        raise ShapeMaskError(f"scan {path.name} has no vertices")
+    if faces is None or len(faces) == 0:
+        raise ShapeMaskError(f"scan {path.name} has no faces (a point cloud?): export it as a triangle mesh")
+    return np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+
+
+def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Drop what cannot be used: bad indices, non-finite vertices, degenerate triangles, specks;
+    decimate meshes past :data:`MAX_FACES`. Returns (vertices, faces, notices)."""
+    notices = []
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise ShapeMaskError(f"{name} is not a triangle mesh (vertices {v.shape}, faces {f.shape})")
+    ok = np.all((f >= 0) & (f < len(v)), axis=1)
+    if not ok.all():
+        notices.append(f"dropped {int((~ok).sum())} faces with invalid vertex indices")
+        f = f[ok]
+    finite = np.all(np.isfinite(v), axis=1)
+    if not finite.all():
+        bad = ~finite[f].all(axis=1)
+        notices.append(f"dropped {int(bad.sum())} faces with non-finite (NaN or infinite) coordinates")
+        f = f[~bad]
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+    if len(f) < MIN_FACES:
+        raise ShapeMaskError(f"{name} has only {len(f)} usable faces: is it empty, corrupt or not finite?")
+    v, f = _compact(v, f)
+    # Files that store each triangle's corners apart (STL) would fall into one piece per triangle.
+    v, inverse = np.unique(v, axis=0, return_inverse=True)
+    f = inverse.ravel()[f]
+    if np.ptp(v, axis=0).max() <= 0:
+        raise ShapeMaskError(f"{name} has no extent (all vertices at one point)")
+    if len(f) > MAX_FACES:
+        n0 = len(f)
+        v, f = cluster_decimate(v, f, DECIMATE_TO_FACES)
+        notices.append(f"decimated from {n0} to {len(f)} faces (vertex clustering) to fit in memory")
+    area = face_areas(v, f)
+    labels = vertex_components(len(v), f)
+    piece_area = np.bincount(labels[f[:, 0]], area, minlength=labels.max() + 1)
+    small = piece_area < SPECK_AREA_FRACTION * piece_area.sum()
+    if small.any() and not small.all():
+        keep = ~small[labels[f[:, 0]]]
+        notices.append(f"dropped {int(small.sum())} loose pieces ({int((~keep).sum())} faces, "
+                       f"{piece_area[small].sum() / piece_area.sum():.2%} of the area)")
+        v, f = _compact(v, f[keep])
+    return v, f, notices
+
+
+def _parse_axis(text: str, what: str) -> np.ndarray:
+    t = str(text).strip().lower()
+    sign = -1.0 if t.startswith("-") else 1.0
+    t = t.lstrip("+-")
+    if t not in ("x", "y", "z"):
+        raise ShapeMaskError(f"{what} must be one of x, y, z (optionally signed, e.g. -y), got {text!r}")
+    out = np.zeros(3)
+    out["xyz".index(t)] = sign
+    return out
+
+
+def _axis_name(vec: np.ndarray) -> str:
+    i = int(np.argmax(np.abs(vec)))
+    return ("+" if vec[i] > 0 else "-") + "xyz"[i]
+
+
+def _band(t: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    return (t >= lo) & (t <= hi)
+
+
+def _spread(points: np.ndarray) -> np.ndarray:
+    """Robust extent of points along each column (2nd to 98th percentile)."""
+    if len(points) < 10:
+        return np.zeros(points.shape[1])
+    lo, hi = np.percentile(points, [2, 98], axis=0)
+    return hi - lo
+
+
+def detect_up(samples: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Up direction of a standing person from surface samples (file frame): (3,) unit vector, info."""
+    extent = np.ptp(samples, axis=0)
+    axis = int(np.argmax(extent))
+    s = samples[:, axis]
+    t = (s - s.min()) / max(np.ptp(s), 1e-12)
+    horiz = [i for i in range(3) if i != axis]
+    eps = 1e-9 * extent[axis]
+    # The shoulder band (with the arms) is wider than the shins...
+    wide_hi = _spread(samples[_band(t, 0.70, 0.82)][:, horiz]).max() + eps
+    wide_lo = _spread(samples[_band(t, 0.18, 0.30)][:, horiz]).max() + eps
+    # ... and the crown of the head covers less ground than the two feet.
+    end_hi = np.prod(_spread(samples[_band(t, 0.97, 1.0)][:, horiz])) + eps ** 2
+    end_lo = np.prod(_spread(samples[_band(t, 0.0, 0.03)][:, horiz])) + eps ** 2
+    score = np.log(wide_hi / wide_lo) + 0.5 * np.log(end_lo / end_hi)  # > 0: +axis is up
+    up = np.zeros(3)
+    up[axis] = 1.0 if score >= 0 else -1.0
+    return up, {"up_axis_extent_ratio": round(float(extent[axis] / np.sort(extent)[-2]), 3),
+                "head_end_score": round(float(abs(score)), 3)}
+
+
+def detect_facing(samples: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, dict]:
+    """The direction the person faces (file frame, axis-aligned, horizontal): (3,) vector, info.
+
+    The left-right axis is the wider horizontal axis of the shoulder band; the
+    front is where the feet stick out past the shins (toes forward).
+    """
+    axis = int(np.argmax(np.abs(up)))
+    h = samples @ up
+    t = (h - h.min()) / max(np.ptp(h), 1e-12)
+    horiz = [i for i in range(3) if i != axis]
+    shoulders = samples[_band(t, 0.72, 0.82)][:, horiz]
+    width = _spread(shoulders)
+    fwd_axis = horiz[int(np.argmin(width))]
+    feet = samples[_band(t, 0.0, 0.04), fwd_axis]
+    shins = samples[_band(t, 0.07, 0.14), fwd_axis]
+    if len(feet) < 10 or len(shins) < 10:
+        score = 0.0
+    else:
+        f_lo, f_hi = np.percentile(feet, [2, 98])
+        s_lo, s_hi = np.percentile(shins, [2, 98])
+        score = (f_hi - s_hi) - (s_lo - f_lo)  # > 0: the feet reach further towards +axis
+    facing = np.zeros(3)
+    facing[fwd_axis] = 1.0 if score >= 0 else -1.0
+    return facing, {"shoulder_width_depth_ratio": round(float(width.max() / max(width.min(), 1e-12)), 3),
+                    "toe_offset_ratio": round(float(score / max(np.ptp(h), 1e-12)), 4)}
+
+
+def _rotation(up: np.ndarray, facing: np.ndarray) -> np.ndarray:
+    z = up / np.linalg.norm(up)
+    y = -facing / np.linalg.norm(facing)
+    x = np.cross(y, z)
+    return np.stack([x, y, z])
+
+
+def _canonical_scan(v_file: np.ndarray, faces: np.ndarray, m_per_unit: float, rotation: np.ndarray,
+                    samples_file: np.ndarray, **kw) -> Scan:
+    rotated = v_file @ rotation.T * m_per_unit
+    samples = samples_file @ rotation.T * m_per_unit
+    shift = np.array([samples[:, 0].mean(), samples[:, 1].mean(), rotated[:, 2].min()])
+    origin = shift @ rotation / m_per_unit  # file point of the canonical origin
+    return Scan(vertices=rotated - shift, faces=faces, m_per_unit=m_per_unit, rotation=rotation, origin=origin, **kw)
+
+
+def load_scan(path, unit: str | None = None, up: str | None = None, facing: str | None = None,
+              predictor=None) -> Scan:
+    """Load a scan file into the canonical frame, detecting its unit, up axis and facing.
+
+    Parameters
+    ----------
+    path : OBJ, PLY, STL, OFF, GLB or glTF file
+    unit : "m", "cm" or "mm" (default: detected from the height)
+    up : "y" or "z" (or "x", or signed, e.g. "-y"; default: detected)
+    facing : the direction the person faces in the file's axes: "-y", "+y", "-x",
+        "+x" (and "-z", "+z" for Y-up files); default: detected
+    predictor : optional :class:`~shapemask_studio.core.inference.Predictor`; with
+        it, an undetermined facing is chosen by how well the networks fit each of
+        the four (see the module docstring)
+
+    Returns
+    -------
+    :class:`Scan`; ``detected`` says what was found and how, ``notices`` what was changed.
+    """
+    t0 = time.perf_counter()
+    v_file, faces = read_mesh(path)
+    v_file, faces, notices = clean_mesh(v_file, faces, name=f"scan {Path(path).name}")
+    samples_file, _ = sample_surface(v_file, faces, N_SAMPLES, seed=0)
+    detected: dict = {}
+
+    if up is None:
+        up_vec, info = detect_up(samples_file)
+        detected.update(info, up_source="detected")
+    else:
+        up_vec = _parse_axis(up, "--up")
+        detected["up_source"] = "given"
+    detected["up"] = _axis_name(up_vec)
+
+    height_units = float(np.ptp(v_file @ up_vec))
+    if unit is None:
+        candidates = {u: height_units * m for u, m in UNITS_M.items()}
+        fitting = [u for u, h in candidates.items() if PERSON_HEIGHT_M[0] <= h <= PERSON_HEIGHT_M[1]]
+        chosen = fitting[0] if fitting else min(candidates, key=lambda u: abs(np.log(candidates[u] / 1.7)))
+        if not fitting:
+            notices.append(f"no unit makes the height ({height_units:g} file units) a person's "
+                           f"{PERSON_HEIGHT_M[0]}-{PERSON_HEIGHT_M[1]} m; assumed {chosen}: pass --unit if wrong")
+        detected.update(unit=chosen, unit_source="detected")
+    else:
+        if unit not in UNITS_M:
+            raise ShapeMaskError(f"--unit must be one of {', '.join(UNITS_M)}, got {unit!r}")
+        detected.update(unit=unit, unit_source="given")
+    m_per_unit = UNITS_M[detected["unit"]]
+    detected["height_m"] = round(height_units * m_per_unit, 4)
+
+    if facing is None:
+        facing_vec, info = detect_facing(samples_file, up_vec)
+        detected.update(info, facing_source="detected (feet)")
+    else:
+        facing_vec = _parse_axis(facing, "--facing")
+        if abs(facing_vec @ up_vec) > 0.5:
+            raise ShapeMaskError(f"--facing {facing} is the up axis; give a horizontal direction")
+        detected["facing_source"] = "given"
+    detected["facing"] = _axis_name(facing_vec)
+
+    def build(fv: np.ndarray, v: np.ndarray = v_file, f: np.ndarray = faces) -> Scan:
+        return _canonical_scan(v, f, m_per_unit, _rotation(up_vec, fv), samples_file,
+                               detected=dict(detected, facing=_axis_name(fv)), notices=list(notices),
+                               path=str(path))
+
+    if facing is None and predictor is not None:
+        # Score the four facings on a light copy; big scans cost the same as small ones here.
+        light = (v_file, faces) if len(faces) <= PROBE_FACES else cluster_decimate(v_file, faces, PROBE_FACES)
+        best, info = _facing_by_fit(lambda fv: build(fv, *light), up_vec, facing_vec, predictor)
+        detected.update(info)
+        facing_vec = best
+    scan = build(facing_vec)
+    scan.detected["load_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
+    return scan
+
+
+def _facing_by_fit(build, up_vec: np.ndarray, geometric: np.ndarray, predictor) -> tuple[np.ndarray, dict]:
+    """Try the four horizontal facings; return the one whose masks the networks fit best, and the scores."""
+    axis = int(np.argmax(np.abs(up_vec)))
+    scores, vectors = {}, {}
+    for i in (j for j in range(3) if j != axis):
+        for sign in (1.0, -1.0):
+            fv = np.zeros(3)
+            fv[i] = sign
+            try:
+                masks = scan_masks(build(fv), predictor, render_rows=RENDER_BODY_ROWS // 2)
+                score = float(np.mean(list(predict_from_masks(predictor, masks).iou.values())))
+            except ShapeMaskError:
+                score = 0.0  # e.g. a sideways view that does not look like a body
+            scores[_axis_name(fv)] = round(score, 4)
+            vectors[_axis_name(fv)] = fv
+    best = max(scores, key=scores.get)
+    source = "detected (network fit)"
+    if best != _axis_name(geometric):
+        source += f"; the feet said {_axis_name(geometric)}"
+    return vectors[best], {"facing_fit_iou": scores, "facing_source": source}
+
+
+# ------------------------------------------------------------------ masks
+def fit_transform(prediction, scan: Scan) -> tuple[float, np.ndarray]:
+    """How :func:`fit_to_scan` places a body: ``canonical_m = normalized * scale + shift``.
+
+    Uniform scale from the scan's height; translation from the bounding boxes,
+    then a few robust nearest-point steps (median offsets, the feet kept on the floor).
+
+    Returns
+    -------
+    scale : float, metres per normalized unit
+    shift : (3,) float64, metres
+    """
+    v = np.asarray(prediction.vertices, np.float64)
+    z = v[:, 2]
+    scale = scan.height_m / (z.max() - z.min())
+    shift = np.array([0.0, 0.0, -z.min() * scale])
+    body = v * scale + shift
+    sv = scan.vertices
+    for axis in (0, 1):
+        d = (sv[:, axis].min() + sv[:, axis].max() - body[:, axis].min() - body[:, axis].max()) / 2
+        body[:, axis] += d
+        shift[axis] += d
+    samples, _ = scan.samples()
+    if "samples_tree" not in scan._cache:
+        scan._cache["samples_tree"] = cKDTree(samples)
+    tree = scan._cache["samples_tree"]
+    probe = slice(None, None, 4)  # every 4th vertex is plenty for a translation
+    for _ in range(5):
+        _, idx = tree.query(body[probe], k=1)
+        step = np.median(samples[idx] - body[probe], axis=0)
+        step[2] = 0.0  # feet stay on the floor
+        body += step
+        shift += step
+        if np.linalg.norm(step) < 1e-4:
+            break
+    return float(scale), shift
+
+
+def fit_to_scan(prediction, scan: Scan) -> np.ndarray:
+    """A predicted body scaled and moved onto the scan.
+
+    Parameters
+    ----------
+    prediction : :class:`Prediction` (normalized vertices)
+    scan : the :class:`Scan` it was predicted from
+
+    Returns
+    -------
+    (N, 3) float64, canonical metres, overlaying ``scan.vertices`` (see :func:`fit_transform`).
+    """
+    scale, shift = fit_transform(prediction, scan)
+    return np.asarray(prediction.vertices, np.float64) * scale + shift
+
+
+def scan_masks(scan: Scan, predictor, render_rows: int = RENDER_BODY_ROWS) -> ScanMasks:
+    """The frontal and lateral masks of a scan (see the module docstring).
+
+    Parameters
+    ----------
+    scan : from :func:`load_scan`
+    predictor : :class:`Predictor` (its FrontalNet labels the scan's parts)
+    render_rows : rows the scan's height spans before framing
+
+    Returns
+    -------
+    :class:`ScanMasks`
+    """
+    space = predictor.space
+    front_raw, _ = render_view(scan.vertices, scan.faces, "front", render_rows, close_profile=False)
+    front_clean, rep_front = clean_mask(front_raw, view="front")
+    front = frame_mask(front_clean)
+
+    coeffs, _ = predictor.predict_inputs(front, None, "frontal")
+    fit = predictor.from_coeffs(coeffs, "frontal", render=False, inputs={"front": front})
+    body = fit_to_scan(fit, scan)
+    centroids = scan.vertices[scan.faces].mean(axis=1)
+    _, nearest = cKDTree(body).query(centroids, k=1)
+    keep_parts = [space.part_names.index(n) for n in ("head", "torso", "leg_l")]
+    lateral_faces = scan.faces[np.isin(space.parts[nearest], keep_parts)]
+    if len(lateral_faces) < MIN_FACES:
+        raise ShapeMaskError("could not find the scan's head, torso and left leg for the lateral mask; "
+                             "check --up and --facing")
+    lateral_raw, _ = render_view(scan.vertices, lateral_faces, "lateral", render_rows, close_profile=False)
+    lateral_clean, rep_lat = clean_mask(lateral_raw, view="lateral")
+    lateral = frame_mask(lateral_clean)
+    detected = dict(scan.detected, lateral_faces=int(len(lateral_faces)), lateral_removed_faces=int(
+        len(scan.faces) - len(lateral_faces)))
+    return ScanMasks(front=front, lateral=lateral, front_raw=front_raw, lateral_raw=lateral_raw,
+                     front_clean=front_clean, lateral_clean=lateral_clean,
+                     repairs={"front": rep_front.steps, "lateral": rep_lat.steps}, detected=detected, fit=fit)
+
+
+def predict_from_masks(predictor, masks: ScanMasks, net: str = "auto"):
+    """A :class:`Prediction` from a scan's masks (already framed: no second repair pass)."""
+    t0 = time.perf_counter()
+    views = {"frontal": ("front",), "lateral": ("lateral",)}.get(net, ("front", "lateral"))
+    inputs = {v: getattr(masks, v) for v in views}
+    coeffs, net = predictor.predict_inputs(inputs.get("front"), inputs.get("lateral"), net)
+    t1 = time.perf_counter()
+    pred = predictor.from_coeffs(coeffs, net, inputs=inputs)
+    pred.repairs = {k: list(v) for k, v in masks.repairs.items()}
+    pred.timings_ms["network"] = (t1 - t0) * 1e3
+    pred.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
+    return pred
+
+
+# -------------------------------------------------------------- distance
+def distance_to_scan(points_m: np.ndarray, scan: Scan, candidates: int = 6) -> np.ndarray:
+    """Distance from each point to the scan's surface, in mm.
+
+    The triangles near each point are found through a KD-tree on dense
+    area-weighted surface samples; the distance to each candidate triangle is
+    exact.
+
+    Parameters
+    ----------
+    points_m : (N, 3) float, canonical metres (e.g. :func:`fit_to_scan`'s output)
+    scan : the :class:`Scan`
+    candidates : nearest samples whose triangles are tried per point
+
+    Returns
+    -------
+    (N,) float64 mm
+    """
+    from trimesh.triangles import closest_point
+
+    p = np.asarray(points_m, np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or not np.all(np.isfinite(p)):
+        raise ShapeMaskError(f"points must be a finite (N, 3) array, got shape {p.shape}")
+    key = "distance_tree"
+    if key not in scan._cache:
+        samples, face = scan.samples(N_DISTANCE_SAMPLES)
+        scan._cache[key] = (cKDTree(samples), face)
+    tree, face = scan._cache[key]
+    _, idx = tree.query(p, k=candidates)
+    faces = face[idx]  # (N, k)
+    tri = scan.vertices[scan.faces[faces.ravel()]]
+    closest = closest_point(tri, np.repeat(p, candidates, axis=0))
+    d = np.linalg.norm(closest - np.repeat(p, candidates, axis=0), axis=1).reshape(len(p), candidates)
+    return d.min(axis=1) * 1000.0
+
+
+def distance_stats(distances_mm: np.ndarray) -> dict[str, float]:
+    """Mean, 95th percentile and max of per-vertex distances (mm)."""
+    d = np.asarray(distances_mm, np.float64)
+    return {"mean_mm": round(float(d.mean()), 2), "p95_mm": round(float(np.percentile(d, 95)), 2),
+            "max_mm": round(float(d.max()), 2)}

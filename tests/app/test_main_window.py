@@ -1,0 +1,295 @@
+"""The app with real widgets: painting, live reconstruction, undo, swap, scan import, export, sessions, errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from PySide6.QtCore import Qt
+
+from shapemask_studio.core.errors import ShapeMaskError
+
+from .conftest import SETTLE_TIMEOUT_MS, body_masks, drag, wait_settled
+
+N_VERTICES = 13718
+
+
+def mesh_points(window) -> np.ndarray:
+    return np.array(window.body_view.body.mesh.points, copy=True)
+
+
+def start_from_mean(qtbot, window):
+    qtbot.waitUntil(lambda: window.space_info is not None, timeout=SETTLE_TIMEOUT_MS)
+    window.start_from_mean()
+    wait_settled(qtbot, window)
+
+
+def qtbot_stroke(qtbot, canvas, points):
+    """A stroke made of qtbot mouse events (press, moves, release) through document (row, col) points."""
+    pos = [canvas.to_widget(r, c).toPoint() for r, c in points]
+    qtbot.mousePress(canvas, Qt.MouseButton.LeftButton, pos=pos[0])
+    for p in pos[1:]:
+        qtbot.mouseMove(canvas, p)
+    qtbot.mouseRelease(canvas, Qt.MouseButton.LeftButton, pos=pos[-1])
+
+
+# ------------------------------------------------------------------ painting
+def test_stroke_reconstructs_and_undo_restores(qtbot, window):
+    start_from_mean(qtbot, window)
+    doc = window.document("front")
+    mask0, points0 = doc.snapshot(), mesh_points(window)
+    shown0 = window.subject.shown_id
+    assert window.subject.shown is not None and window.net_label.text() == "Net: Joint"
+
+    canvas = window.canvases["front"]
+    doc.radius_px = 8
+    # Widen the waist on the body's left: a vertical stroke just outside the silhouette.
+    rows = np.flatnonzero(mask0.any(axis=1))
+    r_mid = int((rows[0] + rows[-1]) * 0.45)
+    right_edge = np.flatnonzero(mask0[r_mid])[-1]
+    qtbot_stroke(qtbot, canvas, [(r_mid - 20 + i * 4, right_edge + 4) for i in range(11)])
+    assert not np.array_equal(doc.mask, mask0), "the stroke did not paint"
+    qtbot.waitUntil(lambda: window.subject.shown_id > shown0, timeout=SETTLE_TIMEOUT_MS)
+    wait_settled(qtbot, window)
+    points1 = mesh_points(window)
+    assert not np.array_equal(points1, points0), "the mesh did not change"
+    assert window.last_latency_ms is not None and window.last_latency_ms > 0
+    assert "latency" in window.latency_label.text()
+
+    qtbot.keyClick(window, Qt.Key.Key_Z, Qt.KeyboardModifier.ControlModifier)
+    assert np.array_equal(doc.mask, mask0)
+    shown1 = window.subject.shown_id
+    qtbot.waitUntil(lambda: window.subject.shown_id > shown1, timeout=SETTLE_TIMEOUT_MS)
+    wait_settled(qtbot, window)
+    np.testing.assert_allclose(mesh_points(window), points0, atol=1e-5)
+
+    qtbot.keyClick(window, Qt.Key.Key_Z, Qt.KeyboardModifier.ControlModifier | Qt.KeyboardModifier.ShiftModifier)
+    assert not np.array_equal(doc.mask, mask0)
+
+
+def test_overlays_and_ghost(qtbot, window, predictor):
+    front, _ = body_masks(predictor)
+    window.document("front").set_mask(front)
+    wait_settled(qtbot, window)
+    assert window.subject.shown.prediction.net == "frontal"
+    ov_front = window.canvases["front"].overlay
+    assert ov_front is not None and ov_front.outline and len(ov_front.joints) == len(predictor.space.joint_names)
+    assert ov_front.iou is not None and ov_front.iou > 0.5
+    # The lateral view is not drawn: it shows the predicted one as a ghost, which the user can start from.
+    ghost = window.canvases["lateral"].ghost
+    assert ghost is not None and ghost.any()
+    window.use_ghost()
+    assert np.array_equal(window.document("lateral").mask, ghost)
+    wait_settled(qtbot, window)
+    assert window.subject.shown.prediction.net == "joint"
+    assert window.canvases["lateral"].ghost is None
+
+
+def test_brush_keys_wheel_and_mirror(qtbot, window):
+    doc = window.document("front")
+    r0 = doc.radius_px
+    qtbot.keyClick(window, Qt.Key.Key_BracketRight)
+    assert doc.radius_px > r0 and window.document("lateral").radius_px == doc.radius_px
+    qtbot.keyClick(window, Qt.Key.Key_BracketLeft)
+    qtbot.keyClick(window, Qt.Key.Key_BracketLeft)
+    assert doc.radius_px < r0
+    assert window.radius_spin.value() == pytest.approx(doc.radius_px)
+    window.set_mirror(True)
+    drag(window.canvases["front"], [(100, 60), (120, 60)])
+    m = doc.mask
+    assert m.any() and np.array_equal(m, m[:, ::-1])
+    window.set_tool("eraser")
+    drag(window.canvases["front"], [(100, 60), (120, 60)])
+    assert not doc.mask.any()
+
+
+def test_heatmap_vs_reference(qtbot, window, predictor):
+    start_from_mean(qtbot, window)
+    assert window.effective_heatmap() == "silhouette"
+    window.pin_reference()
+    assert window.effective_heatmap() == "reference"
+    values = window.heatmap_values()
+    assert values is not None and np.allclose(values, 0.0, atol=1e-3)
+    front, lateral = body_masks(predictor, seed=5)
+    window.document("front").set_mask(front)
+    window.document("lateral").set_mask(lateral)
+    wait_settled(qtbot, window)
+    values = window.heatmap_values()
+    assert values.shape == (N_VERTICES,) and values.max() > 1.0  # mm
+    assert window.body_view.body.actor.mapper.scalar_visibility
+    window.act["overlap"].setChecked(True)
+    assert window.body_view.reference.actor.visibility
+
+
+# ---------------------------------------------------------------- subjects
+def test_swap_gives_two_different_bodies(qtbot, window, predictor):
+    for name, seed in (("A", None), ("B", 11)):
+        front, lateral = body_masks(predictor, seed=seed)
+        window.document("front", name).set_mask(front)
+        window.document("lateral", name).set_mask(lateral)
+    wait_settled(qtbot, window)
+    window.swap("lateral")
+    qtbot.waitUntil(lambda: getattr(window, "swap_result", None) is not None, timeout=SETTLE_TIMEOUT_MS)
+    r = window.swap_result
+    ab, ba = r["A front + B lateral"].vertices, r["B front + A lateral"].vertices
+    assert not np.allclose(ab, ba, atol=1e-4)
+    assert window.body_view.comparing
+    window.end_comparison()
+    assert not window.body_view.comparing
+
+
+def test_subjects_have_their_own_masks(qtbot, window, predictor):
+    front, lateral = body_masks(predictor)
+    window.document("front").set_mask(front)
+    window.subjects_panel.select("B")
+    assert window.active == "B" and window.canvases["front"].document is window.document("front", "B")
+    assert window.document("front").is_empty
+
+
+# -------------------------------------------------------------------- scan
+def test_import_scan_gives_masks_and_body(qtbot, window, predictor, tmp_path):
+    pytest.importorskip("shapemask_studio.core.scan_import")
+    from shapemask_studio.core.export import to_canonical, to_obj
+
+    space = predictor.space
+    v = space.to_vertices(space.sample(1, np.random.default_rng(2))[0])
+    path = tmp_path / "scan.obj"
+    path.write_text(to_obj(to_canonical(v, 175.0), space.faces))
+    window.import_scan(str(path))
+    qtbot.waitUntil(lambda: bool(window.scan is not None or window.errors), timeout=SETTLE_TIMEOUT_MS)
+    assert window.scan is not None, window.errors
+    assert not window.document("front").is_empty and not window.document("lateral").is_empty
+    wait_settled(qtbot, window)
+    subj = window.subject
+    assert subj.shown.frame == "scan" and subj.extras.scan_error_mm is not None
+    assert window.effective_heatmap() == "scan"
+    assert np.isfinite(subj.extras.scan_error_mm).all()
+    assert window.scan_panel.repairs.count() >= 1
+
+
+# ------------------------------------------------------------------ export
+def test_export_obj_skeleton_masks(qtbot, window, tmp_path):
+    trimesh = pytest.importorskip("trimesh")
+    start_from_mean(qtbot, window)
+    window.export_panel.height_cm.setValue(180.0)
+    wait_settled(qtbot, window)
+    obj, js, masks = tmp_path / "body.obj", tmp_path / "skel.json", tmp_path / "masks"
+    masks.mkdir()
+    window.export("obj", str(obj))
+    window.export("skeleton", str(js))
+    window.export("masks", str(masks))
+    qtbot.waitUntil(lambda: obj.exists() and js.exists() and (masks / "lateral.png").exists(),
+                    timeout=SETTLE_TIMEOUT_MS)
+    mesh = trimesh.load(str(obj), process=False)
+    assert len(mesh.vertices) == N_VERTICES
+    assert mesh.vertices[:, 2].max() - mesh.vertices[:, 2].min() == pytest.approx(1.80, abs=1e-3)
+    data = json.loads(js.read_text())
+    assert len(data["joints"]) == len(window.space.joint_names)
+    from shapemask_studio.core.masks import read_mask_image
+
+    assert np.array_equal(read_mask_image(masks / "front.png"), window.document("front").mask)
+
+
+# ---------------------------------------------------------------- sessions
+def test_session_save_and_load(qtbot, make_window, window, predictor, tmp_path):
+    front, lateral = body_masks(predictor, seed=4)
+    window.document("front").set_mask(front)
+    window.document("lateral", "B").set_mask(lateral)
+    window.set_radius(11.0)
+    path = tmp_path / "s.smsession"
+    window.save_session(str(path))
+    qtbot.waitUntil(path.exists, timeout=SETTLE_TIMEOUT_MS)
+
+    other = make_window()
+    other.open_session(str(path))
+    qtbot.waitUntil(lambda: not other.document("front").is_empty, timeout=SETTLE_TIMEOUT_MS)
+    assert np.array_equal(other.document("front").mask, front)
+    assert np.array_equal(other.document("lateral", "B").mask, lateral)
+    assert other.document("lateral").is_empty
+    assert other.document("front").radius_px == pytest.approx(11.0)
+    other.undo()  # loading is one undoable step
+    assert other.document("front").is_empty
+
+
+@pytest.mark.parametrize("content", [b"", b"not a zip at all", b"PK\x03\x04broken"])
+def test_bad_session_file_gives_message(qtbot, window, predictor, tmp_path, content):
+    front, _ = body_masks(predictor)
+    window.document("front").set_mask(front)
+    path = tmp_path / "bad.smsession"
+    path.write_bytes(content)
+    n = len(window.errors)
+    window.open_session(str(path))
+    qtbot.waitUntil(lambda: len(window.errors) > n, timeout=SETTLE_TIMEOUT_MS)
+    assert "session" in window.errors[-1].lower()
+    assert np.array_equal(window.document("front").mask, front)  # the drawing is kept
+    assert window.isVisible()
+
+
+def test_autosave_and_recovery(qtbot, make_window, predictor, autosave_dir):
+    w = make_window()
+    front, lateral = body_masks(predictor, seed=8)
+    w.document("front").set_mask(front)
+    w.document("lateral").set_mask(lateral)
+    w.close()  # closing flushes the autosave at once
+    assert (autosave_dir / "autosave.smsession").exists()
+    again = make_window(recovery="restore")
+    assert np.array_equal(again.document("front").mask, front)
+    assert np.array_equal(again.document("lateral").mask, lateral)
+
+
+def test_autosave_is_debounced(qtbot, make_window, predictor, autosave_dir):
+    w = make_window()
+    front, _ = body_masks(predictor)
+    w.document("front").set_mask(front)
+    path = autosave_dir / "autosave.smsession"
+    assert not path.exists()
+    qtbot.waitUntil(path.exists, timeout=15_000)
+
+
+def test_corrupt_autosave_is_set_aside(qtbot, make_window, autosave_dir):
+    autosave_dir.mkdir(parents=True)
+    (autosave_dir / "autosave.smsession").write_bytes(b"garbage")
+    w = make_window(recovery="restore")
+    assert any("autosave" in e for e in w.errors)
+    assert (autosave_dir / "autosave.corrupt").exists()
+
+
+# ------------------------------------------------------------------ errors
+def test_missing_weights_gives_message_and_painting_works(qtbot, make_window):
+    def missing():
+        raise ShapeMaskError("weights file not found: /nowhere/frontal.pt")
+
+    w = make_window(predictor_loader=missing)
+    qtbot.waitUntil(lambda: bool(w.model_error), timeout=SETTLE_TIMEOUT_MS)
+    assert "weights file not found" in w.errors[-1]
+    assert w.body_view.message.isVisible()
+    drag(w.canvases["front"], [(60, 60), (80, 90)])
+    assert not w.document("front").is_empty
+    wait_settled(qtbot, w)
+
+
+def test_bad_mask_image_gives_message(qtbot, window, tmp_path):
+    bad = tmp_path / "x.png"
+    bad.write_bytes(b"\x89PNG garbage")
+    n = len(window.errors)
+    window.load_mask_image("front", str(bad))
+    qtbot.waitUntil(lambda: len(window.errors) > n, timeout=SETTLE_TIMEOUT_MS)
+    assert "decode" in window.errors[-1]
+
+
+def test_scribble_is_reported_not_reconstructed(qtbot, window):
+    drag(window.canvases["front"], [(100, 100), (104, 104)])
+    wait_settled(qtbot, window)
+    assert window.subject.error  # e.g. "front mask does not look like a standing body"
+    assert window.subject.shown is None
+
+
+def test_screenshot_composes_the_3d_view(qtbot, window):
+    start_from_mean(qtbot, window)
+    image = window.grab_window()
+    assert image.width() == window.width() and image.height() == window.height()
+    c = window.body_view.plotter.interactor
+    centre = c.mapTo(window, c.rect().center())
+    colour = image.pixelColor(centre)
+    assert (colour.red(), colour.green(), colour.blue()) != (0, 0, 0)

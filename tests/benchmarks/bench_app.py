@@ -1,0 +1,155 @@
+"""Benchmark of the app with real widgets: stroke-to-body latency and painting throughput under inference.
+
+Run by hand (not collected by pytest), under an X server::
+
+    xvfb-run -a -s "-screen 0 1600x1000x24" .venv/bin/python tests/benchmarks/bench_app.py [--strokes 40] [--seconds 4]
+
+1. *Latency*: a stroke is released on the frontal canvas; the time until the
+   new mesh has been rendered in the 3D view (``MainWindow.latencies_ms``,
+   measured from the mouse release event to the end of the VTK render).
+   Target: p95 <= 40 ms. The worker's share (inference) and the 3D render's
+   are reported beside it.
+2. *Throughput*: strokes (press, 4 moves, release, each followed by the event
+   loop's processing and a repaint) as fast as possible for a few seconds,
+   while every stroke sends a prediction, so inference runs all the time and
+   results keep arriving. Target: >= 60 strokes/s.
+
+Prints one JSON object; ``--out FILE`` writes it too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+
+def _pcts(values) -> dict:
+    v = np.asarray(values, np.float64)
+    if v.size == 0:
+        return {"n": 0}
+    return {"n": int(v.size), "p50": round(float(np.percentile(v, 50)), 1), "p95": round(float(np.percentile(v, 95)), 1),
+            "max": round(float(v.max()), 1), "mean": round(float(v.mean()), 1)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--strokes", type=int, default=40, help="strokes for the latency measurement")
+    ap.add_argument("--seconds", type=float, default=4.0, help="duration of the throughput measurement")
+    ap.add_argument("--out", help="also write the JSON here")
+    args = ap.parse_args(argv)
+
+    os.environ["QT_QPA_PLATFORM"] = "xcb"
+    from PySide6.QtCore import QEvent, QPointF, Qt
+    from PySide6.QtGui import QMouseEvent
+    from PySide6.QtWidgets import QApplication
+
+    from shapemask_studio.app.main_window import MainWindow
+
+    app = QApplication.instance() or QApplication(sys.argv[:1])
+    w = MainWindow(autosave_dir=False, recovery="discard")
+    w.show()
+
+    def spin_until(cond, timeout_s=300.0):
+        t_end = time.monotonic() + timeout_s
+        while not cond():
+            app.processEvents()
+            time.sleep(0.001)
+            if time.monotonic() > t_end:
+                raise TimeoutError("timed out")
+
+    spin_until(lambda: bool(w.model_ready or w.model_error) and w.space_info is not None)
+    if not w.model_ready:
+        print(json.dumps({"error": w.model_error}))
+        return 1
+    w.start_from_mean()
+    spin_until(w.settled)
+    canvas = w.canvases["front"]
+    doc = w.document("front")
+    doc.radius_px = 6
+
+    def send(kind, row, col, button, buttons):
+        p = canvas.to_widget(row, col)
+        ev = QMouseEvent(kind, QPointF(p), QPointF(canvas.mapToGlobal(p.toPoint())), button, buttons,
+                         Qt.KeyboardModifier.NoModifier)
+        QApplication.sendEvent(canvas, ev)
+
+    def stroke(points, button=Qt.MouseButton.LeftButton, pump=False):
+        send(QEvent.Type.MouseButtonPress, *points[0], button, button)
+        if pump:
+            app.processEvents()
+        for r, c in points[1:]:
+            send(QEvent.Type.MouseMove, r, c, button, button)
+            if pump:
+                app.processEvents()
+        send(QEvent.Type.MouseButtonRelease, *points[-1], button, Qt.MouseButton.NoButton)
+        if pump:
+            app.processEvents()
+
+    mask = doc.snapshot()
+    rows = np.flatnonzero(mask.any(axis=1))
+    r_mid = int(rows[0] + 0.45 * (rows[-1] - rows[0]))
+    edge = int(np.flatnonzero(mask[r_mid])[-1])
+    bump = [(r_mid - 12 + 4 * i, edge + 3) for i in range(7)]
+
+    # ------------------------------------------------------------ latency
+    w.latencies_ms.clear()
+    worker_ms, render_ms = [], []
+    for i in range(args.strokes):
+        shown = w.subject.shown_id
+        button = Qt.MouseButton.LeftButton if i % 2 == 0 else Qt.MouseButton.RightButton  # add, then erase
+        stroke(bump, button)
+        spin_until(lambda: w.subject.shown_id > shown and w.subject.shown_id >= w.subject.latest_id)
+        worker_ms.append(w.subject.shown.worker_ms)
+        render_ms.append(w.body_view.last_render_ms)
+        spin_until(w.settled)  # let the extras land too, so that strokes do not overlap
+    latency = list(w.latencies_ms)
+
+    # --------------------------------------------------------- throughput
+    n, busy_results = 0, 0
+    stroke_ms = []
+    shown0 = w.subject.shown_id
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < args.seconds:
+        ts = time.perf_counter()
+        button = Qt.MouseButton.LeftButton if n % 2 == 0 else Qt.MouseButton.RightButton
+        stroke(bump[::2] if n % 4 < 2 else bump[1::2], button, pump=True)
+        canvas.repaint()
+        stroke_ms.append((time.perf_counter() - ts) * 1e3)
+        n += 1
+    elapsed = time.perf_counter() - t0
+    results_during = w.subject.shown_id != shown0
+    spin_until(w.settled)
+
+    out = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}",
+        "torch_threads": os.environ.get("SHAPEMASK_TORCH_THREADS", "1"),
+        "window_px": [w.width(), w.height()],
+        "view3d_px": [w.body_view.plotter.interactor.width(), w.body_view.plotter.interactor.height()],
+        "latency_release_to_rendered_ms": _pcts(latency),
+        "worker_ms": _pcts(worker_ms),
+        "render_3d_ms": _pcts(render_ms),
+        "throughput_strokes_per_s": round(n / elapsed, 1),
+        "stroke_processing_ms": _pcts(stroke_ms),
+        "bodies_shown_during_throughput": bool(results_during),
+        "dropped_stale_results": w.dropped_results,
+    }
+    w.close()
+    text = json.dumps(out, indent=1)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

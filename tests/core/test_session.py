@@ -1,0 +1,137 @@
+"""Session files: round trip, and every kind of bad file gives a ShapeMaskError (never a crash)."""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.session import (
+    HEADER_NAME,
+    SESSION_FORMAT,
+    SESSION_VERSION,
+    SessionState,
+    SubjectState,
+    load_session,
+    save_session,
+)
+
+
+def _state(shape=(256, 256), rng=None) -> SessionState:
+    rng = rng or np.random.default_rng(0)
+    subjects = {n: SubjectState(rng.random(shape) > 0.5, rng.random(shape) > 0.7, f"Subject {n}") for n in "AB"}
+    return SessionState(subjects, active="B", settings={"radius_px": 7.5, "mirror": True, "net": "auto"},
+                        reference_coeffs=np.linspace(-1, 1, 50).astype(np.float32))
+
+
+def test_round_trip():
+    st = _state()
+    back = load_session(save_session(st))
+    assert list(back.subjects) == ["A", "B"] and back.active == "B"
+    for n in "AB":
+        assert np.array_equal(back.subjects[n].front, st.subjects[n].front)
+        assert np.array_equal(back.subjects[n].lateral, st.subjects[n].lateral)
+        assert back.subjects[n].front.dtype == bool
+    assert back.settings == st.settings and back.subjects["A"].label == "Subject A"
+    np.testing.assert_array_equal(back.reference_coeffs, st.reference_coeffs)
+
+
+def test_empty_and_other_sizes():
+    st = SessionState({"A": SubjectState(np.zeros((128, 96), bool), np.zeros((128, 96), bool))})
+    back = load_session(save_session(st))
+    assert back.is_empty() and back.mask_shape == (128, 96) and back.reference_coeffs is None
+
+
+def _rewrite(data: bytes, header_fn=None, drop=None, replace=None) -> bytes:
+    src = zipfile.ZipFile(io.BytesIO(data))
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w") as zf:
+        for name in src.namelist():
+            if name == drop:
+                continue
+            content = src.read(name)
+            if name == HEADER_NAME and header_fn:
+                h = json.loads(content)
+                header_fn(h)
+                content = json.dumps(h).encode()
+            if replace and name in replace:
+                content = replace[name]
+            zf.writestr(name, content)
+    return out.getvalue()
+
+
+def _bad_png(shape):
+    import cv2
+
+    return cv2.imencode(".png", np.zeros(shape, np.uint8))[1].tobytes()
+
+
+def _other_zip() -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        zf.writestr("x.txt", "x")
+    return buf.getvalue()
+
+
+GOOD = save_session(_state((128, 128)))
+BAD = {
+    "empty": b"",
+    "text": b"hello, not a session",
+    "truncated": GOOD[: len(GOOD) // 2],
+    "other zip": _other_zip(),
+    "bad json": _rewrite(GOOD, replace={HEADER_NAME: b"{not json"}),
+    "wrong format": _rewrite(GOOD, lambda h: h.update(format="something-else")),
+    "newer version": _rewrite(GOOD, lambda h: h.update(version=SESSION_VERSION + 1)),
+    "no version": _rewrite(GOOD, lambda h: h.pop("version")),
+    "bad shape": _rewrite(GOOD, lambda h: h.update(mask_shape=[5, 5])),
+    "huge shape": _rewrite(GOOD, lambda h: h.update(mask_shape=[100000, 100000])),
+    "shape mismatch": _rewrite(GOOD, lambda h: h.update(mask_shape=[256, 256])),
+    "png size": _rewrite(GOOD, replace={"masks/A_front.png": _bad_png((64, 64))}),
+    "not png": _rewrite(GOOD, replace={"masks/A_front.png": b"GIF89a....................."}),
+    "corrupt png": _rewrite(GOOD, replace={"masks/A_front.png": _bad_png((128, 128))[:40]}),
+    "missing mask": _rewrite(GOOD, drop="masks/B_lateral.png"),
+    "no subjects": _rewrite(GOOD, lambda h: h.update(subjects=[])),
+    "bad subject": _rewrite(GOOD, lambda h: h.update(subjects=["A"])),
+    "bad reference": _rewrite(GOOD, lambda h: h.update(reference_coeffs=["x"])),
+    "nan reference": _rewrite(GOOD, lambda h: h.update(reference_coeffs=[float("nan")])),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD))
+def test_bad_files_raise_shapemask_error(name):
+    with pytest.raises(ShapeMaskError) as exc:
+        load_session(BAD[name])
+    assert str(exc.value)
+
+
+def test_messages_say_what_is_wrong():
+    with pytest.raises(ShapeMaskError, match="not a ShapeMask session"):
+        load_session(BAD["text"])
+    with pytest.raises(ShapeMaskError, match="newer"):
+        load_session(BAD["newer version"])
+    with pytest.raises(ShapeMaskError, match="px"):
+        load_session(BAD["png size"])
+
+
+def test_header_keys():
+    h = json.loads(zipfile.ZipFile(io.BytesIO(GOOD)).read(HEADER_NAME))
+    assert h["format"] == SESSION_FORMAT and h["version"] == SESSION_VERSION
+    assert h["mask_shape"] == [128, 128] and {s["name"] for s in h["subjects"]} == {"A", "B"}
+
+
+def test_save_refuses_bad_states():
+    m = np.zeros((128, 128), bool)
+    with pytest.raises(ShapeMaskError):
+        save_session(SessionState({}))
+    with pytest.raises(ShapeMaskError):
+        save_session(SessionState({"A": SubjectState(m, np.zeros((64, 64), bool))}))
+    with pytest.raises(ShapeMaskError):
+        save_session(SessionState({"A": SubjectState(m, m)}, active="C"))
+    with pytest.raises(ShapeMaskError):
+        save_session(SessionState({"A": SubjectState(m, m)}, settings={"x": object()}))
+    with pytest.raises(ShapeMaskError):
+        save_session(SessionState({"A/../x": SubjectState(m, m)}, active="A/../x"))
