@@ -307,13 +307,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _join_signed_values(argv: list[str]) -> list[str]:
+    """``--facing -x`` -> ``--facing=-x``: argparse would take ``-x`` for an option."""
+    out, i = [], 0
+    while i < len(argv):
+        if argv[i] == "--facing" and i + 1 < len(argv) and argv[i + 1] in ("-x", "-y", "-z"):
+            out.append(f"--facing={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit status (0, or 2 for bad input)."""
     import torch
 
     # One thread: the networks are small, and extra threads stall when the cores are busy.
     torch.set_num_threads(1)
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(_join_signed_values(sys.argv[1:] if argv is None else list(argv)))
     try:
         args.func(args)
     except ShapeMaskError as exc:

@@ -32,6 +32,17 @@ BORDER_RGB = "#3a3f47"
 WINDOW_RGB = "#1b1d21"
 
 
+def make_native(widget: QWidget) -> None:
+    """Give an often-updated widget its own native window.
+
+    A window that holds a native child (the VTK view) flushes all of itself to
+    the X server for each repaint of a plain child, 10-20 ms on a software X
+    server; a native widget flushes only its own area.
+    """
+    widget.setAttribute(Qt.WidgetAttribute.WA_NativeWindow)
+
+
+
 class MaskCanvas(QWidget):
     """Shows and edits one :class:`MaskDocument`.
 
@@ -63,6 +74,9 @@ class MaskCanvas(QWidget):
         self._repair_argb: np.ndarray | None = None
         self._repair_image: QImage | None = None
         self._cursor: QPointF | None = None
+        self._paths_key = None
+        self._paths: list = []
+        self._joint_points: list = []
         self._painting_button = None
         self.setMouseTracking(True)
         self.setAcceptDrops(True)
@@ -70,6 +84,12 @@ class MaskCanvas(QWidget):
         self.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Expanding)
         self.setMinimumSize(200, 200)
         self.setCursor(Qt.CursorShape.CrossCursor)
+        make_native(self)  # ~0.5 ms per brush dab instead of a whole-window flush (see make_native)
+
+    @property
+    def painting(self) -> bool:
+        """A mouse button is down: a stroke is being drawn."""
+        return self._painting_button is not None
 
     def sizeHint(self) -> QSize:  # noqa: N802 (Qt)
         return QSize(420, 420)
@@ -266,6 +286,24 @@ class MaskCanvas(QWidget):
             event.acceptProposedAction()
 
     # ------------------------------------------------------------ drawing
+    def _overlay_geometry(self, s: float, x0: float, y0: float):
+        """The overlay's outline paths and joint points in widget coordinates, built once per overlay and size."""
+        key = (id(self.overlay), s, x0, y0)
+        if key != self._paths_key:
+            self._paths_key = key
+            self._paths, self._joint_points = [], []
+            ov = self.overlay
+            if ov is not None:
+                for path in ov.outline:
+                    qp = QPainterPath()
+                    qp.moveTo(x0 + path[0, 0] * s, y0 + path[0, 1] * s)
+                    for x, y in path[1:]:
+                        qp.lineTo(x0 + x * s, y0 + y * s)
+                    qp.closeSubpath()
+                    self._paths.append(qp)
+                self._joint_points = [QPointF(x0 + x * s, y0 + y * s) for x, y in ov.joints]
+        return self._paths, self._joint_points
+
     def paintEvent(self, event) -> None:  # noqa: N802 (Qt)
         p = QPainter(self)
         p.fillRect(event.rect(), QColor(WINDOW_RGB))
@@ -285,19 +323,14 @@ class MaskCanvas(QWidget):
         p.setBrush(Qt.BrushStyle.NoBrush)
         p.drawRect(target)
         ov = self.overlay
+        paths, pts = self._overlay_geometry(s, x0, y0)
         if ov is not None and self.show_outline:
             pen = QPen(QColor(OUTLINE_RGB), 1.6)
             pen.setCosmetic(True)
             p.setPen(pen)
-            for path in ov.outline:
-                qp = QPainterPath()
-                qp.moveTo(x0 + path[0, 0] * s, y0 + path[0, 1] * s)
-                for x, y in path[1:]:
-                    qp.lineTo(x0 + x * s, y0 + y * s)
-                qp.closeSubpath()
+            for qp in paths:
                 p.drawPath(qp)
-        if ov is not None and self.show_joints and len(ov.joints):
-            pts = [QPointF(x0 + x * s, y0 + y * s) for x, y in ov.joints]
+        if ov is not None and self.show_joints and pts:
             p.setPen(QPen(QColor(JOINT_RGB), 1.5))
             for a, b in self.bones:
                 if a < len(pts) and b < len(pts):

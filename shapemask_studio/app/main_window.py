@@ -33,7 +33,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from shapemask_studio.app.canvas import MaskCanvas
+from shapemask_studio.app.canvas import MaskCanvas, make_native
 from shapemask_studio.app.document import DEFAULT_SHAPE, DocumentChange, EditHistory, MaskDocument, resample_mask
 from shapemask_studio.app.panels import ExportPanel, MeasurementsPanel, RefinePanel, ScanPanel, SubjectsPanel
 from shapemask_studio.app.view3d import BodyView
@@ -49,6 +49,8 @@ NET_LABELS = {"frontal": "Frontal", "lateral": "Lateral", "joint": "Joint", "coe
 HEATMAPS = ("auto", "off", "silhouette", "reference", "scan")
 HEATMAP_TITLES = {"silhouette": "silhouette, mm", "reference": "vs reference, mm", "scan": "to scan, mm"}
 LIVE_INTERVAL_MS = 50  #: during a drag, masks go to the worker at most this often
+PAINTING_RENDER_GAP_MS = 200  #: while the user paints, 3D renders leave at least this gap for the brush
+PAINTING_ACTIVE_S = 0.3  #: the user counts as painting this long after the last brush dab
 AUTOSAVE_DELAY_MS = 2000  #: autosave this long after the last change
 AUTOSAVE_ENV = "SHAPEMASK_AUTOSAVE_DIR"
 AUTOSAVE_NAME = "autosave.smsession"
@@ -129,6 +131,8 @@ class MainWindow(QMainWindow):
         self.last_latency_ms: float | None = None
         self.dropped_results = 0
         self._release_t: dict[int, float] = {}
+        self._latency_t: float | None = None  # release time of the body waiting for its render
+        self._last_paint_t = 0.0
         self._stroke_request: int | None = None
         self._jobs: dict[int, str] = {}
         self._refine_job: int | None = None
@@ -183,6 +187,7 @@ class MainWindow(QMainWindow):
         for c in self.canvases.values():
             row.addWidget(c, 1)
         self.body_view = BodyView(self)
+        self.body_view.rendered.connect(self._on_rendered)
         self.splitter = QSplitter(Qt.Orientation.Horizontal, self)
         self.splitter.addWidget(left)
         self.splitter.addWidget(self.body_view)
@@ -206,6 +211,7 @@ class MainWindow(QMainWindow):
         scroll.setWidgetResizable(True)
         scroll.setMinimumWidth(300)
         scroll.setMaximumWidth(340)
+        make_native(scroll)
         central = QWidget(self)
         outer = QHBoxLayout(central)
         outer.setContentsMargins(0, 0, 0, 0)
@@ -230,6 +236,7 @@ class MainWindow(QMainWindow):
         for w in (self.model_label, self.net_label, self.latency_label):
             w.setContentsMargins(8, 0, 8, 0)
             self.statusBar().addPermanentWidget(w)
+        make_native(self.statusBar())
         self.setStyleSheet(
             "QMainWindow, QWidget { background: #1b1d21; color: #c9d1d9; }"
             "QGroupBox { border: 1px solid #30363d; border-radius: 4px; margin-top: 14px; padding-top: 4px; }"
@@ -428,6 +435,8 @@ class MainWindow(QMainWindow):
             self.end_comparison()
         if subject == self.active:
             self._current_view = ev.document.view
+        if ev.kind in ("paint", "stroke"):
+            self._last_paint_t = time.perf_counter()
         if ev.kind == "paint":
             if not self._live_timer.isActive():
                 self._live_timer.start()
@@ -447,9 +456,10 @@ class MainWindow(QMainWindow):
         self._stroke_request = None
 
     def _send_live(self) -> None:
-        self._request(self.subject)
+        # During a drag: the body only; overlays, error maps and measurements follow the stroke's end.
+        self._request(self.subject, extras=False)
 
-    def _request(self, subj: Subject) -> int | None:
+    def _request(self, subj: Subject, extras: bool = True) -> int | None:
         """Send the subject's masks to the worker (latest wins); show the mean body when nothing is drawn."""
         drawn = subj.drawn()
         if not drawn:
@@ -461,7 +471,7 @@ class MainWindow(QMainWindow):
         if not self.model_ready:
             return None
         req = LiveRequest(subj.name, drawn.get("front"), drawn.get("lateral"), net=self.net,
-                          height_cm=self.height_cm, scan=self.scan, versions=subj.versions())
+                          height_cm=self.height_cm, scan=self.scan, versions=subj.versions(), extras=extras)
         rid = self.worker.predict(req)
         subj.latest_id = rid
         return rid
@@ -549,11 +559,8 @@ class MainWindow(QMainWindow):
         subj.shown, subj.shown_id, subj.error = result, job_id, ""
         if subj.name != self.active:
             return
-        self._show_body(subj, token=job_id)
-        t = self._release_t.pop(job_id, None)
-        if t is not None:
-            self.last_latency_ms = (time.perf_counter() - t) * 1e3
-            self.latencies_ms.append(self.last_latency_ms)
+        self._latency_t = self._release_t.pop(job_id, None)
+        self._show_body(subj)
         # Older releases whose results were superseded will never render.
         for k in [k for k in self._release_t if k < job_id]:
             self._release_t.pop(k)
@@ -567,12 +574,29 @@ class MainWindow(QMainWindow):
         if subj.name == self.active:
             self._apply_extras(subj)
 
-    def _show_body(self, subj: Subject, token=None) -> None:
+    def _render_gap_ms(self) -> float:
+        """While the user paints, 3D renders (tens of ms on a software GL) give way to the brush.
+
+        Bodies are then drawn at most every PAINTING_RENDER_GAP_MS; the body of a
+        stroke that ends after a pause is drawn at once.
+        """
+        painting = any(c.painting for c in self.canvases.values())
+        recent = time.perf_counter() - self._last_paint_t < PAINTING_ACTIVE_S
+        return PAINTING_RENDER_GAP_MS if (painting or recent) else 0.0
+
+    def _on_rendered(self) -> None:
+        if self._latency_t is not None:
+            self.last_latency_ms = (time.perf_counter() - self._latency_t) * 1e3
+            self.latencies_ms.append(self.last_latency_ms)
+            self._latency_t = None
+
+    def _show_body(self, subj: Subject) -> None:
         r = subj.shown
         self.body_view.set_message("")
         self.body_view.set_skeleton(r.prediction.joints)
         self._update_heatmap(subj, render=False)
-        self.body_view.show_body(r.display_vertices, r.frame, token=token)
+        self.body_view.show_body(r.display_vertices, r.frame, min_interval_ms=self._render_gap_ms(),
+                                 normals=r.normals)
 
     def _apply_shown(self, subj: Subject) -> None:
         """Show what is known for a subject: its body (the mean body when nothing is drawn), overlays, panels."""
@@ -653,7 +677,7 @@ class MainWindow(QMainWindow):
         else:
             self.body_view.set_heatmap(values, HEATMAP_TITLES[mode])
         if render:
-            self.body_view.render()
+            self.body_view.request_render(self._render_gap_ms())
 
     def set_heatmap_mode(self, mode: str) -> None:
         if mode not in HEATMAPS:
@@ -1103,7 +1127,7 @@ class MainWindow(QMainWindow):
             return False
         if not self.model_ready and not self.model_error:
             return False
-        if self.worker.busy():
+        if self.worker.busy() or self.body_view.render_pending:
             return False
         if self.model_ready:
             subj = self.subject

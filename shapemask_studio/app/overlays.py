@@ -44,6 +44,32 @@ class ViewOverlay:
     iou: float | None = None
 
 
+class VertexNormals:
+    """Area-weighted vertex normals of one topology; ~2 ms per body (a sparse product).
+
+    Parameters
+    ----------
+    faces : (F, 3) int
+    n_vertices : N
+    """
+
+    def __init__(self, faces: np.ndarray, n_vertices: int):
+        from scipy import sparse
+
+        self.faces = np.asarray(faces, np.int64)
+        nf = len(self.faces)
+        self.incidence = sparse.csr_matrix(
+            (np.ones(3 * nf, np.float32), (self.faces.ravel(), np.repeat(np.arange(nf), 3))), shape=(n_vertices, nf))
+
+    def __call__(self, vertices: np.ndarray) -> np.ndarray:
+        """(N, 3) vertices -> (N, 3) float32 unit normals."""
+        v = np.asarray(vertices, np.float32)
+        a, b, c = v[self.faces[:, 0]], v[self.faces[:, 1]], v[self.faces[:, 2]]
+        n = self.incidence @ np.cross(b - a, c - a)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        return n.astype(np.float32, copy=False)
+
+
 def framing_of(mask: np.ndarray) -> Framing:
     """Where :func:`frame_mask` puts ``mask``'s body in the framed image (``mask`` bool, any size)."""
     return frame_mask(mask, return_framing=True)[1]

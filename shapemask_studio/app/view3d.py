@@ -12,10 +12,12 @@ import time
 
 import numpy as np
 import pyvista as pv
-from PySide6.QtCore import Qt, Signal
+from PySide6.QtCore import QTimer, Qt, Signal
 from PySide6.QtWidgets import QHBoxLayout, QLabel, QToolButton, QVBoxLayout, QWidget
 from pyvistaqt import QtInteractor
-from scipy import sparse
+
+from shapemask_studio.app.canvas import make_native
+from shapemask_studio.app.overlays import VertexNormals
 
 BODY_RGB = "#d8b59a"
 REFERENCE_RGB = "#5b8fd9"
@@ -40,29 +42,10 @@ def _vtk_faces(faces: np.ndarray) -> np.ndarray:
     return np.hstack([np.full((len(f), 1), 3, np.int64), f]).ravel()
 
 
-class _Normals:
-    """Area-weighted vertex normals of one topology, fast enough to redo on every update (~2 ms)."""
-
-    def __init__(self, faces: np.ndarray, n_vertices: int):
-        self.faces = np.asarray(faces, np.int64)
-        nf = len(self.faces)
-        rows = self.faces.ravel()
-        cols = np.repeat(np.arange(nf), 3)
-        self.incidence = sparse.csr_matrix((np.ones(3 * nf, np.float32), (rows, cols)), shape=(n_vertices, nf))
-
-    def __call__(self, v: np.ndarray) -> np.ndarray:
-        v = np.asarray(v, np.float32)
-        a, b, c = v[self.faces[:, 0]], v[self.faces[:, 1]], v[self.faces[:, 2]]
-        fn = np.cross(b - a, c - a)
-        n = self.incidence @ fn
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        return n
-
-
 class _MeshSlot:
     """One actor and its mesh, updated in place."""
 
-    def __init__(self, plotter, faces: np.ndarray, n_vertices: int, normals: _Normals, color: str,
+    def __init__(self, plotter, faces: np.ndarray, n_vertices: int, normals: VertexNormals, color: str,
                  scalars: bool = False, scalar_bar_title: str = "", opacity: float = 1.0):
         self.normals = normals
         self.mesh = pv.PolyData(np.zeros((n_vertices, 3), np.float32), _vtk_faces(faces))
@@ -85,13 +68,14 @@ class _MeshSlot:
             self.actor.mapper.scalar_visibility = False
         self.actor.visibility = False
 
-    def set_points(self, vertices: np.ndarray, offset=(0.0, 0.0, 0.0)) -> None:
+    def set_points(self, vertices: np.ndarray, offset=(0.0, 0.0, 0.0), normals: np.ndarray | None = None) -> None:
+        """New points (and normals: computed when not given) written into the mesh."""
         v = np.asarray(vertices, np.float32)
         if offset != (0.0, 0.0, 0.0):
             v = v + np.asarray(offset, np.float32)
         pts = self.mesh.points
         pts[:] = v
-        self.mesh.point_data["Normals"][:] = self.normals(v)
+        self.mesh.point_data["Normals"][:] = self.normals(v) if normals is None else normals
         self.mesh.GetPoints().Modified()
         self.mesh.GetPointData().GetNormals().Modified()
         self.mesh.Modified()
@@ -108,17 +92,19 @@ class BodyView(QWidget):
 
     Signals
     -------
-    body_rendered(token) : after a new body was drawn; ``token`` is what :meth:`show_body` got
+    rendered() : after each render of the scene
     """
 
-    body_rendered = Signal(object)
+    rendered = Signal()
 
     def __init__(self, parent: QWidget | None = None):
         super().__init__(parent)
         layout = QVBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)
         layout.setSpacing(2)
-        bar = QHBoxLayout()
+        header = QWidget(self)
+        make_native(header)
+        bar = QHBoxLayout(header)
         bar.setContentsMargins(4, 2, 4, 0)
         self.camera_buttons = {}
         for name in CAMERA_PRESETS:
@@ -132,7 +118,7 @@ class BodyView(QWidget):
         self.caption = QLabel("", self)
         self.caption.setObjectName("bodyCaption")
         bar.addWidget(self.caption)
-        layout.addLayout(bar)
+        layout.addWidget(header)
         # No periodic re-render (auto_update): the view renders when something
         # changes, which matters on a machine with two busy cores.
         self.plotter = QtInteractor(self, auto_update=False, multi_samples=0)
@@ -145,7 +131,14 @@ class BodyView(QWidget):
         self.message.setAlignment(Qt.AlignmentFlag.AlignCenter)
         self.message.setStyleSheet("color: #f0c674; padding: 2px;")
         self.message.hide()
+        make_native(self.message)
         layout.addWidget(self.message)
+        self._render_timer = QTimer(self)
+        self._render_timer.setSingleShot(True)
+        self._render_timer.timeout.connect(self.render)
+        self._last_render_end = 0.0
+        self._last_body_render_end = 0.0
+        self._body_dirty = False
 
         self.body: _MeshSlot | None = None
         self.reference: _MeshSlot | None = None
@@ -175,7 +168,7 @@ class BodyView(QWidget):
         if self.body is not None:
             return
         p = self.plotter
-        normals = _Normals(faces, n_vertices)
+        normals = VertexNormals(faces, n_vertices)
         self.body = _MeshSlot(p, faces, n_vertices, normals, BODY_RGB, scalars=True, scalar_bar_title="error (mm)")
         self._scalar_bar = p.scalar_bars["error (mm)"]
         if self._scalar_bar is not None:
@@ -197,12 +190,18 @@ class BodyView(QWidget):
             actor.visibility = False
 
     # ---------------------------------------------------------------- body
-    def show_body(self, vertices: np.ndarray, frame: str = "normalized", token=None) -> None:
-        """Draw a new body (points and normals written in place) and render now."""
+    def show_body(self, vertices: np.ndarray, frame: str = "normalized", min_interval_ms: float = 0.0,
+                  normals: np.ndarray | None = None) -> None:
+        """Draw a new body (points and normals written in place) and render it.
+
+        It renders now, unless ``min_interval_ms`` asks for a gap since the last
+        render (e.g. while the user paints, so that rendering leaves the GUI
+        thread free for the brush); then the render is scheduled.
+        """
         if self.body is None or self._closed:
             return
         self.vertices = np.asarray(vertices, np.float32)
-        self.body.set_points(self.vertices)
+        self.body.set_points(self.vertices, normals=normals)
         first = not self._has_body or frame != self._frame
         self._frame = frame
         self._has_body = True
@@ -211,8 +210,16 @@ class BodyView(QWidget):
         self._apply_visibility()
         if first:
             self.camera_preset(self._camera, render=False)
-        self.render()
-        self.body_rendered.emit(token)
+        self._body_dirty = True
+        if first:
+            self.render()
+        else:
+            # Bodies are spaced from the last body drawn (not from a heatmap update).
+            wait_ms = min_interval_ms - (time.perf_counter() - self._last_body_render_end) * 1e3
+            if wait_ms <= 0:
+                self.render()
+            else:
+                self._render_timer.start(int(wait_ms))
 
     def set_heatmap(self, values_mm: np.ndarray | None, title: str = "error (mm)", vmax: float | None = None) -> None:
         """Colour the body by per-vertex values in mm (None: plain colour)."""
@@ -353,11 +360,29 @@ class BodyView(QWidget):
             self._scalar_bar.SetVisibility(bool(single and self._heatmap_on))
 
     def render(self) -> None:
+        """Render now (and drop a scheduled render)."""
+        self._render_timer.stop()
         if self._closed:
             return
         t0 = time.perf_counter()
         self.plotter.render()
-        self.last_render_ms = (time.perf_counter() - t0) * 1e3
+        self._last_render_end = time.perf_counter()
+        if self._body_dirty:
+            self._last_body_render_end = self._last_render_end
+            self._body_dirty = False
+        self.last_render_ms = (self._last_render_end - t0) * 1e3
+        self.rendered.emit()
+
+    def request_render(self, min_interval_ms: float = 0.0) -> None:
+        """Render soon, once for all changes made until then, at least ``min_interval_ms`` after the last render."""
+        if self._closed or self._render_timer.isActive():
+            return
+        wait_ms = min_interval_ms - (time.perf_counter() - self._last_render_end) * 1e3
+        self._render_timer.start(int(max(0.0, wait_ms)))
+
+    @property
+    def render_pending(self) -> bool:
+        return self._render_timer.isActive()
 
     def screenshot(self) -> np.ndarray | None:
         """(H, W, 3) uint8 of the 3D view as rendered now (None when it cannot render)."""

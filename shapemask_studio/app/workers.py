@@ -19,6 +19,7 @@ plain data; they never touch a widget or VTK.
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import time
 import traceback
@@ -32,6 +33,18 @@ from PySide6.QtCore import QObject, Signal
 from shapemask_studio.core.errors import ShapeMaskError
 
 LIVE, JOBS = "live", "jobs"
+LANE_NICENESS = 5  #: the lanes' threads run this much nicer than the GUI thread, so the brush comes first
+
+
+def _lower_thread_priority(increment: int) -> None:
+    """Make the calling thread nicer (Linux schedules threads by their own nice value); no-op elsewhere."""
+    if not hasattr(os, "setpriority") or not hasattr(threading, "get_native_id"):
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + increment))
+    except OSError:
+        pass
 
 
 # ----------------------------------------------------------------- results
@@ -46,6 +59,7 @@ class LiveResult:
     display_vertices : (N, 3) float32, what the 3D view shows: normalized, or fitted to the scan (metres)
     frame : "normalized" or "scan"
     worker_ms : time the worker spent on it
+    normals : (N, 3) float32 vertex normals of ``display_vertices`` (computed here, not on the GUI thread)
     """
 
     key: str
@@ -54,6 +68,7 @@ class LiveResult:
     frame: str
     worker_ms: float
     versions: tuple = ()
+    normals: np.ndarray | None = None
 
 
 @dataclass
@@ -133,6 +148,7 @@ class _Lane:
 
     def _run(self) -> None:
         w = self.worker
+        _lower_thread_priority(LANE_NICENESS)
         while True:
             with w._cond:
                 while not self.queue and not w._stopping.is_set():
@@ -177,10 +193,14 @@ class Worker(QObject):
     def __init__(self, predictor_loader: Callable | None = None, space_loader: Callable | None = None,
                  parent: QObject | None = None):
         super().__init__(parent)
+        # The lanes run Python between the native calls that release the GIL;
+        # a short switch interval hands it back to the GUI thread quickly.
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
         self._predictor_loader = predictor_loader
         self._space_loader = space_loader
         self.predictor = None  # set on the jobs lane once loaded; read by the live lane
         self.space = None
+        self._normals = None
         self._cond = threading.Condition()
         self._stopping = threading.Event()
         self._next_id = 1
@@ -232,6 +252,16 @@ class Worker(QObject):
         """For jobs that deliver more than one result (a prediction, then its extras)."""
         if not self._stopping.is_set():
             self.finished.emit(ctx.job_id, kind, result)
+
+    def normals(self, vertices: np.ndarray) -> np.ndarray | None:
+        """Vertex normals in the body space's topology (None before it is loaded)."""
+        from shapemask_studio.app.overlays import VertexNormals
+
+        if self.space is None:
+            return None
+        if self._normals is None:
+            self._normals = VertexNormals(self.space.faces, self.space.n_vertices)
+        return self._normals(vertices)
 
     def cancel(self, job_id: int) -> bool:
         """Cancel a pending or running job; returns whether it was found."""
@@ -388,8 +418,9 @@ def _job_predict(ctx: JobContext, req: LiveRequest):
         from shapemask_studio.core.scan_import import fit_to_scan
 
         display, frame = np.asarray(fit_to_scan(pred, req.scan), np.float32), "scan"
+    normals = ctx.worker.normals(display)
     ctx.worker.emit_result(ctx, "prediction", LiveResult(req.key, pred, display, frame,
-                                                         (time.perf_counter() - t0) * 1e3, req.versions))
+                                                         (time.perf_counter() - t0) * 1e3, req.versions, normals))
     if not req.extras or ctx.newer_pending(req.key) or ctx.should_stop():
         return None
     t1 = time.perf_counter()

@@ -225,6 +225,12 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     faces = getattr(mesh, "faces", None)
     vertices = getattr(mesh, "vertices", None)
     if vertices is None or len(vertices) == 0:
+        try:  # force="mesh" empties a point cloud: say what it is
+            is_cloud = isinstance(trimesh.load(str(path), file_type=suffix[1:], process=False), trimesh.PointCloud)
+        except Exception:
+            is_cloud = False
+        if is_cloud:
+            raise ShapeMaskError(f"scan {path.name} is a point cloud (no faces): export it as a triangle mesh")
         raise ShapeMaskError(f"scan {path.name} has no vertices")
     if faces is None or len(faces) == 0:
         raise ShapeMaskError(f"scan {path.name} has no faces (a point cloud?): export it as a triangle mesh")

@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# The paper's exact preset (stride-1 networks at 128x128) on one GPU.
+#
+#   scripts/train_paper_gpu.sh            # needs data/augment/bodies.npz and data/space/population.npz
+#
+# Renders the dataset if it is missing (all cores), trains both branches with the
+# `paper` preset one after the other on the GPU, then the joint head, exports the
+# weights to runs/paper/weights and evaluates them (runs/paper/eval). It ships
+# nothing: compare runs/paper/eval/tables.md with resources/MODEL_CARD.md and ship
+# with `python -m training ship --frontal_run=runs/paper/branch_frontal_paper
+# --lateral_run=runs/paper/branch_lateral_paper --joint_run=runs/paper/joint --preset=paper`
+# only if it is better. A cut-off run resumes from its run directories.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+py="${PYTHON:-.venv/bin/python}"
+"$py" -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 'no CUDA device: this script is for a GPU machine')"
+if [[ ! -f data/dataset/meta.npz ]]; then
+    "$py" -m training render --threads="$(nproc)"
+fi
+for view in frontal lateral; do
+    "$py" -m training train-branch --view=$view --preset=paper --epochs=30 --batch=128 --workers=8 --threads=8 \
+        --run_dir=runs/paper/branch_${view}_paper
+done
+"$py" -m training extract-features --frontal_run=runs/paper/branch_frontal_paper \
+    --lateral_run=runs/paper/branch_lateral_paper --out=runs/paper/features/features.npz --threads=8
+"$py" -m training train-joint --features=runs/paper/features/features.npz --run_dir=runs/paper/joint --epochs=100
+"$py" - <<'PY'
+from pathlib import Path
+from training.train import export_weights
+export_weights(Path("runs/paper/branch_frontal_paper"), Path("runs/paper/branch_lateral_paper"),
+               Path("runs/paper/joint"), Path("runs/paper/weights"), "paper")
+PY
+"$py" -m training evaluate --weights=runs/paper/weights --out_dir=runs/paper/eval --figures_dir=runs/paper/eval

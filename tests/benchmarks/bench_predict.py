@@ -1,0 +1,88 @@
+"""Latency of prediction (two 128x128 masks), refinement and measurements, with the shipped weights.
+
+Run by hand (not collected by pytest)::
+
+    nice -n 15 .venv/bin/python tests/benchmarks/bench_predict.py [--calls 200] [--refines 10] [--threads 1]
+
+Targets on the 2-core development machine: predict p95 <= 15 ms, refine <= 1 s,
+measure < 50 ms. Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import numpy as np
+import torch
+
+from shapemask_studio.core.inference import Predictor
+from shapemask_studio.core.measure import measure
+from shapemask_studio.core.refine import refine
+
+
+def _stats(times_s: list[float]) -> dict:
+    ms = np.asarray(times_s) * 1e3
+    return {"n": len(ms), "p50_ms": round(float(np.percentile(ms, 50)), 2),
+            "p95_ms": round(float(np.percentile(ms, 95)), 2), "max_ms": round(float(ms.max()), 2)}
+
+
+def _time(fn, n: int, warmup: int = 5) -> dict:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return _stats(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--calls", type=int, default=200, help="predict and measure calls")
+    parser.add_argument("--refines", type=int, default=10, help="refine calls (60 iterations each)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (0: leave torch's default)")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    predictor = Predictor.load()
+    space = predictor.space
+    coeffs = space.sample(8, np.random.default_rng(0))
+    bodies = space.to_vertices(coeffs)
+    masks = [tuple(m > 0.5 for m in predictor.renderer.masks(v)) for v in bodies]  # bool, 128x128
+    counter = iter(range(10 ** 9))
+
+    def predict(render=True):
+        front, lateral = masks[next(counter) % len(masks)]
+        return predictor.predict(front=front, lateral=lateral, render=render)
+
+    report = {
+        "machine": {"cpus": os.cpu_count(), "load_avg_1m": round(os.getloadavg()[0], 2),
+                    "python": platform.python_version(), "torch": torch.__version__,
+                    "torch_threads": torch.get_num_threads()},
+        "weights": predictor.info,
+        "predict_two_masks": _time(predict, args.calls),
+        "predict_two_masks_no_render": _time(lambda: predict(render=False), args.calls),
+        "network_only": _time(lambda: predictor.predict_inputs(*[m.astype(np.float32) for m in masks[0]]), args.calls),
+        "measure": _time(lambda: measure(bodies[next(counter) % len(bodies)], space), args.calls),
+    }
+    preds = [predict() for _ in range(args.refines)]
+    refine_ms, gains = [], []
+    for p in preds:
+        r = refine(predictor, p)
+        refine_ms.append(r.timings_ms["refine"] / 1e3)
+        rec = r.repairs["refine"][0]
+        gains.append(np.mean(list(rec["iou_after"].values())) - np.mean(list(rec["iou_before"].values())))
+    report["refine_60_iterations"] = _stats(refine_ms)
+    report["refine_60_iterations"]["mean_iou_gain"] = round(float(np.mean(gains)), 4)
+    report["machine"]["load_avg_1m_after"] = round(os.getloadavg()[0], 2)
+    print(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,178 @@
+"""Export: canonical frame, OBJ round trips through trimesh, skeleton JSON, heatmap colours, atomic writes."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from shapemask_studio.core import export
+from shapemask_studio.core.errors import ShapeMaskError
+
+N_VERTICES = 13718
+
+
+def _load_obj(text: str) -> trimesh.Trimesh:
+    return trimesh.load(io.BytesIO(text.encode()), file_type="obj", process=False)
+
+
+# ------------------------------------------------------------ canonical frame
+@pytest.mark.parametrize("height_cm", [170.0, 152.5, 201.0])
+def test_to_canonical_stands_on_the_floor_at_the_stature(sampled_bodies, height_cm):
+    for v in sampled_bodies:
+        c = export.to_canonical(v, height_cm)
+        assert c.shape == v.shape and c.dtype == np.float64
+        assert c[:, 2].min() == pytest.approx(0.0, abs=1e-9)
+        assert c[:, 2].max() == pytest.approx(height_cm / 100, rel=1e-9)
+        np.testing.assert_allclose(c[:, :2].mean(axis=0), 0.0, atol=1e-9)
+        # A uniform scale: proportions are kept.
+        ratio = np.ptp(c, axis=0) / np.ptp(v.astype(np.float64), axis=0)
+        np.testing.assert_allclose(ratio, ratio[2], rtol=1e-6)
+
+
+def test_to_canonical_keeps_axes(body_space):
+    c = export.to_canonical(body_space.mean)
+    left = body_space.part_mask("arm_l")
+    assert c[left, 0].mean() > 0, "+X stays the body's left"
+    head = body_space.part_mask("head")
+    assert c[head, 2].mean() > 1.4
+
+
+@pytest.mark.parametrize("bad_height", [0, -170, 20, 1000, float("nan"), "tall"])
+def test_implausible_heights_raise(body_space, bad_height):
+    with pytest.raises(ShapeMaskError, match="height"):
+        export.to_canonical(body_space.mean, bad_height)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((0, 3)), np.zeros((5, 2)), np.full((5, 3), np.nan), np.ones((5, 3))],
+                         ids=["empty", "2d", "nan", "flat"])
+def test_to_canonical_rejects_bad_vertices(bad):
+    with pytest.raises(ShapeMaskError):
+        export.to_canonical(bad)
+
+
+# ------------------------------------------------------------------------ OBJ
+def test_obj_round_trip_through_trimesh(body_space, sampled_bodies):
+    v = export.to_canonical(sampled_bodies[0], 181.0)
+    text = export.to_obj(v, body_space.faces, header="a body\nsecond line")
+    assert text.startswith("# a body\n# second line\n")
+    mesh = _load_obj(text)
+    assert len(mesh.vertices) == N_VERTICES
+    np.testing.assert_allclose(mesh.vertices, v, atol=1e-8, rtol=1e-8)
+    np.testing.assert_array_equal(mesh.faces, body_space.faces)
+
+
+def test_obj_float32_vertices_round_trip_exactly(body_space):
+    v = body_space.mean
+    mesh = _load_obj(export.to_obj(v, body_space.faces))
+    np.testing.assert_array_equal(mesh.vertices.astype(np.float32), v)
+
+
+def test_obj_with_vertex_colours(body_space):
+    v = export.to_canonical(body_space.mean)
+    colors = export.heatmap_colors(v[:, 2])
+    mesh = _load_obj(export.to_obj(v, body_space.faces, colors))
+    assert len(mesh.vertices) == N_VERTICES
+    np.testing.assert_allclose(mesh.vertices, v, atol=1e-8)
+    rgb = np.asarray(mesh.visual.vertex_colors)[:, :3] / 255.0
+    np.testing.assert_allclose(rgb, colors, atol=1 / 255 + 1e-3)
+
+
+@pytest.mark.parametrize("case", ["nan", "bad_index", "float_faces", "colour_shape", "vertex_shape"])
+def test_obj_rejects_bad_input(body_space, case):
+    v = body_space.mean.astype(np.float64)
+    f = body_space.faces
+    kwargs = {}
+    if case == "nan":
+        v = v.copy()
+        v[3] = np.nan
+    elif case == "bad_index":
+        f = f.copy()
+        f[0, 0] = len(v)
+    elif case == "float_faces":
+        f = f.astype(np.float64)
+    elif case == "colour_shape":
+        kwargs["colors"] = np.zeros((3, 3))
+    else:
+        v = v[:, :2]
+    with pytest.raises(ShapeMaskError):
+        export.to_obj(v, f, **kwargs)
+
+
+# ------------------------------------------------------------------- skeleton
+def test_skeleton_json_uses_the_body_transform(body_space, sampled_bodies):
+    coeffs = body_space.project(sampled_bodies[1])
+    joints = body_space.joints(coeffs)
+    v = sampled_bodies[1]
+    data = json.loads(export.skeleton_json(joints, v, body_space.joint_names, body_space.joint_parents, 165.0))
+    assert data["units"] == "m" and data["height_cm"] == 165.0
+    names = [j["name"] for j in data["joints"]]
+    assert names == list(body_space.joint_names)
+    parents = {j["name"]: j["parent"] for j in data["joints"]}
+    assert parents["pelvis"] is None and parents["knee_l"] == "hip_l"
+    pos = np.array([j["position"] for j in data["joints"]])
+    v64 = v.astype(np.float64)
+    offset = np.array([v64[:, 0].mean(), v64[:, 1].mean(), v64[:, 2].min()])
+    scale = 1.65 / np.ptp(v64[:, 2])
+    np.testing.assert_allclose(pos, (joints - offset) * scale, atol=1e-5)
+    body = export.to_canonical(v, 165.0)
+    assert np.all(pos >= body.min(axis=0) - 0.02) and np.all(pos <= body.max(axis=0) + 0.02)
+
+
+def test_skeleton_json_rejects_mismatched_lengths(body_space):
+    with pytest.raises(ShapeMaskError):
+        export.skeleton_json(np.zeros((3, 3)), body_space.mean, ["a", "b"], [-1, 0])
+
+
+# -------------------------------------------------------------------- heatmap
+def test_heatmap_colors():
+    values = np.array([0.0, 5.0, 10.0, np.nan, 20.0])
+    rgb = export.heatmap_colors(values, vmax=10.0)
+    assert rgb.shape == (5, 3) and np.all((rgb >= 0) & (rgb <= 1))
+    np.testing.assert_allclose(rgb[3], export.NO_VALUE_RGB)
+    np.testing.assert_allclose(rgb[4], rgb[2])  # clipped at vmax
+    assert not np.allclose(rgb[0], rgb[2])
+    default = export.heatmap_colors(values)
+    np.testing.assert_allclose(default[4], rgb[2])  # default vmax: the largest value
+    assert export.heatmap_colors(np.full(4, np.nan)).shape == (4, 3)
+
+
+# --------------------------------------------------------------------- writes
+def test_write_atomic_writes_and_replaces(tmp_path):
+    path = tmp_path / "body.obj"
+    export.write_atomic(path, "first")
+    export.write_atomic(path, b"second")
+    assert path.read_bytes() == b"second"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["body.obj"], "no temporary files left"
+
+
+def test_write_atomic_into_a_missing_folder_raises(tmp_path):
+    with pytest.raises(ShapeMaskError, match="folder"):
+        export.write_atomic(tmp_path / "missing" / "x.obj", "data")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_write_all_atomic_writes_nothing_when_one_fails(tmp_path):
+    (tmp_path / "adir").mkdir()
+    files = {tmp_path / "a.obj": "a", tmp_path / "adir": "b"}
+    with pytest.raises(ShapeMaskError):
+        export.write_all_atomic(files)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["adir"]
+    assert list((tmp_path / "adir").iterdir()) == []
+
+
+def test_write_atomic_keeps_the_old_file_when_writing_fails(tmp_path, monkeypatch):
+    path = tmp_path / "body.obj"
+    path.write_text("old")
+
+    def broken_fsync(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(export.os, "fsync", broken_fsync)
+    with pytest.raises(ShapeMaskError, match="No space"):
+        export.write_atomic(path, "new")
+    assert path.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["body.obj"]

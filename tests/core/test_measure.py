@@ -1,0 +1,155 @@
+"""Measurements: hull perimeters and sections on analytic shapes, bodies, scaling, speed, anny's waist."""
+
+from __future__ import annotations
+
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from shapemask_studio.core import measure
+from shapemask_studio.core.errors import ShapeMaskError
+
+DOC = Path(__file__).resolve().parents[2] / "docs" / "MEASUREMENTS.md"
+
+
+# ------------------------------------------------------------ analytic shapes
+def test_hull_perimeter_of_a_circle_and_a_square(rng):
+    r = 0.37
+    t = rng.uniform(0, 2 * np.pi, 2000)
+    circle = np.stack([r * np.cos(t), r * np.sin(t)], axis=1) + [3.0, -2.0]
+    inside = rng.uniform(-0.2, 0.2, (500, 2)) + [3.0, -2.0]
+    assert measure.hull_perimeter(np.concatenate([circle, inside])) == pytest.approx(2 * np.pi * r, rel=1e-3)
+    square = np.array([[0, 0], [2, 0], [2, 2], [0, 2], [1, 1], [0.5, 1.5]], float)
+    assert measure.hull_perimeter(square) == pytest.approx(8.0, rel=1e-3)
+    assert measure.hull_perimeter(np.zeros((1, 2))) == 0.0
+
+
+def test_hull_perimeters_by_group_match_one_at_a_time(rng):
+    pts = rng.normal(size=(300, 2))
+    groups = rng.integers(0, 5, 300)
+    groups[groups == 3] = 2  # group 3 empty
+    out = measure.hull_perimeters(pts, groups, 6)
+    for g in range(6):
+        assert out[g] == pytest.approx(measure.hull_perimeter(pts[groups == g]), rel=1e-9)
+    assert out[3] == 0 and out[5] == 0
+
+
+@pytest.mark.parametrize("radius", [0.05, 0.16, 0.4])
+def test_cylinder_girth_is_two_pi_r(radius):
+    mesh = trimesh.creation.cylinder(radius=radius, height=1.0, sections=96)
+    edges = measure._edges(np.asarray(mesh.faces))
+    v = np.asarray(mesh.vertices, np.float64)
+    levels = np.linspace(-0.4, 0.4, 9)
+    p, level = measure.horizontal_sections(v, edges, levels)
+    girths = measure.hull_perimeters(p, level, len(levels))
+    np.testing.assert_allclose(girths, 2 * np.pi * radius, rtol=0.01)
+    assert measure.hull_perimeter(measure.horizontal_section(v, edges, 0.1)) == pytest.approx(2 * np.pi * radius,
+                                                                                               rel=0.01)
+
+
+def test_tilted_cylinder_girth_perpendicular_to_its_axis():
+    radius = 0.1
+    mesh = trimesh.creation.cylinder(radius=radius, height=1.0, sections=96)
+    rot = trimesh.transformations.rotation_matrix(np.radians(35), [1, 1, 0])
+    mesh.apply_transform(rot)
+    axis = rot[:3, :3] @ [0, 0, 1]
+    v = np.asarray(mesh.vertices, np.float64)
+    pts = measure.plane_section(v, measure._edges(np.asarray(mesh.faces)), 0.2 * axis, axis, radius=0.5)
+    assert measure.hull_perimeter(pts) == pytest.approx(2 * np.pi * radius, rel=0.01)
+    # A horizontal cut of the tilted cylinder is an ellipse, longer than the true girth.
+    flat = measure.horizontal_section(v, measure._edges(np.asarray(mesh.faces)), 0.0)
+    assert measure.hull_perimeter(flat) > 1.05 * 2 * np.pi * radius
+
+
+# ----------------------------------------------------------------------- bodies
+def test_measure_gives_every_measurement_in_a_plausible_range(body_space, sampled_bodies):
+    ranges = {"stature": (169.9, 170.1), "chest": (70, 150), "underbust": (60, 140), "waist": (55, 140),
+              "hip": (75, 150), "thigh": (35, 85), "calf": (25, 55), "neck": (25, 50), "upper_arm": (18, 45),
+              "shoulder_width": (25, 50), "inseam": (65, 95), "arm_length": (45, 70)}
+    assert set(ranges) == set(measure.DEFINITIONS)
+    for v in sampled_bodies:
+        m = measure.measure(v, body_space)
+        assert list(m) == list(measure.DEFINITIONS)
+        for name, (lo, hi) in ranges.items():
+            assert lo <= m[name] <= hi, (name, m[name])
+        assert m["waist"] <= m["chest"] and m["waist"] <= m["hip"]
+        assert m["underbust"] <= m["chest"] + 1e-6
+
+
+def test_lengths_scale_with_the_stature(body_space, sampled_bodies):
+    a = measure.measure(sampled_bodies[0], body_space, 170.0)
+    b = measure.measure(sampled_bodies[0], body_space, 187.0)
+    for name in measure.DEFINITIONS:
+        assert b[name] == pytest.approx(a[name] * 187 / 170, rel=1e-6), name
+
+
+def test_torso_girths_follow_a_wider_body(body_space, sampled_bodies):
+    v = sampled_bodies[2].copy()
+    wide = v * np.float32([1.1, 1.1, 1.0])
+    a, b = measure.measure(v, body_space), measure.measure(wide, body_space)
+    for name in ("chest", "waist", "hip", "thigh", "calf"):
+        assert b[name] == pytest.approx(1.1 * a[name], rel=0.02), name
+    assert b["inseam"] == pytest.approx(a["inseam"], rel=1e-6)
+
+
+def test_measure_is_fast(body_space, sampled_bodies):
+    measure.measure(sampled_bodies[0], body_space)
+    times = []
+    for v in sampled_bodies:
+        t0 = time.perf_counter()
+        measure.measure(v, body_space)
+        times.append(time.perf_counter() - t0)
+    # 50 ms is the target on an idle machine (see tests/benchmarks); this guards regressions.
+    assert np.median(times) < 0.15, f"measure took {np.median(times) * 1e3:.0f} ms"
+
+
+def test_measure_rejects_bad_input(body_space):
+    with pytest.raises(ShapeMaskError, match="vertices"):
+        measure.measure(body_space.mean[:100], body_space)
+    bad = body_space.mean.copy()
+    bad[5] = np.nan
+    with pytest.raises(ShapeMaskError, match="non-finite"):
+        measure.measure(bad, body_space)
+    with pytest.raises(ShapeMaskError, match="height"):
+        measure.measure(body_space.mean, body_space, height_cm=-3)
+
+
+def test_joint_measurements_are_nan_without_a_joint_regressor(body_space):
+    from shapemask_studio.core.body_space import BodySpace
+
+    data = body_space.to_arrays()
+    del data["joint_coeff_map"], data["joint_mean"]
+    m = measure.measure(body_space.mean, BodySpace.from_arrays(data))
+    assert np.isnan(m["calf"]) and np.isnan(m["neck"])
+    assert np.isfinite(m["waist"]) and np.isfinite(m["inseam"])
+
+
+def test_every_measurement_is_documented():
+    text = DOC.read_text()
+    for name in measure.DEFINITIONS:
+        assert re.search(rf"`{name}`", text), f"{name} missing from docs/MEASUREMENTS.md"
+
+
+# ------------------------------------------------------------------------ anny
+@pytest.mark.slow
+def test_waist_agrees_with_annys_waist_loop(body_space, sampled_bodies):
+    """anny measures the waist along a fixed vertex loop; ours is the narrowest convex girth."""
+    anny = pytest.importorskip("anny")
+    torch = pytest.importorskip("torch")
+    from anny.anthropometry import Anthropometry
+
+    from shapemask_studio.core.export import to_canonical
+
+    anthropometry = Anthropometry(anny.Anny())
+    ours, theirs = [], []
+    for v in sampled_bodies:
+        c = torch.as_tensor(to_canonical(v, 170.0)[None])
+        theirs.append(float(anthropometry.waist_circumference(c)[0]) * 100)
+        ours.append(measure.measure(v, body_space, 170.0)["waist"])
+    ratio = np.array(ours) / np.array(theirs)
+    # The narrowest convex girth is at most the loop's length, and not far from it.
+    assert np.all((ratio > 0.85) & (ratio < 1.02)), ratio

@@ -1,0 +1,138 @@
+"""Silhouette refinement: the projection matches the renderer, it improves bodies, it reports, it cancels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy import ndimage
+
+from shapemask_studio.core.body_space import vertex_error_mm
+from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.inference import Predictor
+from shapemask_studio.core.masks import MASK_PX
+from shapemask_studio.core.nets import Branch, JointMaskNet
+from shapemask_studio.core.refine import REFINE_KEY, project_framed, refine
+
+
+@pytest.fixture(scope="module")
+def random_predictor(body_space):
+    """Untrained networks: enough for everything but accuracy."""
+    torch.manual_seed(0)
+    return Predictor(body_space, Branch(), Branch(), JointMaskNet())
+
+
+@pytest.fixture(scope="module")
+def trained_predictor():
+    from shapemask_studio.core.errors import ShapeMaskError as Missing
+
+    try:
+        return Predictor.load()
+    except Missing as exc:
+        pytest.skip(f"no trained weights: {exc}")
+
+
+def _mean_body_prediction(predictor, target_vertices, views=("front", "lateral")):
+    front, lateral = predictor.renderer.masks(target_vertices)
+    inputs = {k: m for k, m in (("front", front), ("lateral", lateral)) if k in views}
+    return predictor.from_coeffs(np.zeros(predictor.space.n_components, np.float32), "joint", inputs=inputs)
+
+
+# ------------------------------------------------------------------ projection
+@pytest.mark.parametrize("view", ["front", "lateral"])
+def test_projection_lands_on_the_rendered_mask(random_predictor, sampled_bodies, view):
+    r = random_predictor.renderer
+    used = r.used_front if view == "front" else r.used_lateral
+    for v in sampled_bodies:
+        masks = dict(zip(("front", "lateral"), r.masks(v, body_rows=480)))
+        on = masks[view] > 0.5
+        xy = project_framed(torch.as_tensor(v[used]), view).numpy()
+        rows, cols = np.nonzero(on)
+        # The body's bounding box is where frame_mask put the rendered body's (within a pixel).
+        assert xy[:, 1].min() == pytest.approx(rows.min(), abs=1.0)
+        assert xy[:, 1].max() == pytest.approx(rows.max() + 1, abs=1.0)
+        assert xy[:, 0].min() == pytest.approx(cols.min(), abs=1.0)
+        assert xy[:, 0].max() == pytest.approx(cols.max() + 1, abs=1.0)
+        grown = ndimage.binary_dilation(on, iterations=1)
+        c = np.clip(xy[:, 0].astype(int), 0, MASK_PX - 1)
+        rr = np.clip(xy[:, 1].astype(int), 0, MASK_PX - 1)
+        assert grown[rr, c].mean() > 0.98  # fingers thinner than a pixel vanish at 128 px
+
+
+# ------------------------------------------------------------------ behaviour
+@pytest.mark.parametrize("views", [("front", "lateral"), ("front",), ("lateral",)])
+def test_refine_moves_the_mean_body_towards_the_masks(random_predictor, sampled_bodies, views):
+    target = sampled_bodies[0]
+    start = _mean_body_prediction(random_predictor, target, views)
+    out = refine(random_predictor, start, iterations=40)
+    record = out.repairs[REFINE_KEY][0]
+    assert record["kept"] == "refined" and record["iterations"] == 40 and not record["cancelled"]
+    assert set(record["iou_before"]) == set(views) == set(out.iou)
+    assert np.mean(list(out.iou.values())) > np.mean(list(record["iou_before"].values())) + 0.02
+    assert vertex_error_mm(out.vertices, target).mean() < vertex_error_mm(start.vertices, target).mean()
+    assert out.timings_ms[REFINE_KEY] > 0
+    assert out.coeffs.shape == start.coeffs.shape and out.coeffs.dtype == np.float32
+    assert set(out.masks) == {"front", "lateral"}, "both views are rendered, the missing one too"
+    assert out.net == start.net
+
+
+def test_refine_never_returns_a_worse_silhouette(random_predictor, body_space, sampled_bodies):
+    true = body_space.project(sampled_bodies[1])
+    start = random_predictor.from_coeffs(true, "joint", inputs=dict(zip(
+        ("front", "lateral"), random_predictor.renderer.masks(sampled_bodies[1]))))
+    out = refine(random_predictor, start, iterations=15)
+    record = out.repairs[REFINE_KEY][0]
+    assert np.mean(list(out.iou.values())) >= np.mean(list(record["iou_before"].values()))
+    if record["kept"] == "initial":
+        np.testing.assert_array_equal(out.coeffs, start.coeffs)
+
+
+def test_refine_reports_progress_and_cancels(random_predictor, sampled_bodies):
+    start = _mean_body_prediction(random_predictor, sampled_bodies[2])
+    calls = []
+    out = refine(random_predictor, start, iterations=12, callback=lambda i, n: calls.append((i, n)))
+    assert calls == [(i, 12) for i in range(1, 13)]
+
+    steps = []
+    stopped = refine(random_predictor, start, iterations=50, callback=lambda i, n: steps.append(i),
+                     should_stop=lambda: len(steps) >= 5)
+    record = stopped.repairs[REFINE_KEY][0]
+    assert record["cancelled"] and record["iterations"] == 5
+    now = refine(random_predictor, start, iterations=50, should_stop=lambda: True)
+    assert now.repairs[REFINE_KEY][0]["iterations"] == 0
+    np.testing.assert_array_equal(now.coeffs, start.coeffs)
+    assert out is not start and start.repairs == {}, "the input prediction is left alone"
+
+
+def test_refine_keeps_the_repairs_and_timings(random_predictor, sampled_bodies):
+    front, _ = random_predictor.renderer.render(sampled_bodies[0], body_rows=300)
+    pred = random_predictor.predict(front=front)
+    out = refine(random_predictor, pred, iterations=3)
+    assert out.repairs["front"] == pred.repairs["front"]
+    assert {"prepare", "network", REFINE_KEY} <= set(out.timings_ms)
+
+
+def test_refine_needs_input_masks(random_predictor):
+    bare = random_predictor.from_coeffs(np.zeros(50, np.float32))
+    with pytest.raises(ShapeMaskError, match="no input masks"):
+        refine(random_predictor, bare)
+
+
+# ------------------------------------------------------------ trained networks
+def test_trained_reconstruction_beats_the_mean_body_and_refinement_does_not_hurt(trained_predictor):
+    p = trained_predictor
+    space = p.space
+    coeffs = space.sample(4, np.random.default_rng(20261214))
+    errors = {"mean": [], "predicted": [], "refined": []}
+    for c in coeffs:
+        v = space.to_vertices(c)
+        front, lateral = p.renderer.render(v, body_rows=400)
+        pred = p.predict(front=front, lateral=lateral)
+        out = refine(p, pred)
+        errors["mean"].append(vertex_error_mm(space.mean, v).mean())
+        errors["predicted"].append(vertex_error_mm(pred.vertices, v).mean())
+        errors["refined"].append(vertex_error_mm(out.vertices, v).mean())
+        assert out.timings_ms[REFINE_KEY] < 5000
+    mean = {k: float(np.mean(e)) for k, e in errors.items()}
+    assert mean["predicted"] < mean["mean"], mean
+    assert mean["refined"] <= mean["predicted"] + 0.25, mean

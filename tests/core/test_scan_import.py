@@ -1,0 +1,296 @@
+"""Scan import: formats, frame detection and overrides, repairs, masks, alignment, distances, bad files.
+
+The scans are made here from body-space bodies: placed in a file frame (units,
+up axis, facing, off-origin), subdivided (another topology), with holes punched
+and noise added, written with trimesh.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+from scipy.spatial import cKDTree
+
+from shapemask_studio.core import scan_import
+from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.export import to_canonical
+from shapemask_studio.core.inference import Predictor
+from shapemask_studio.core.masks import iou
+from shapemask_studio.core.nets import Branch, JointMaskNet
+
+HEIGHT_M = 1.75
+# Rows: where the canonical X, Y, Z axes point in the file's axes (file = canonical @ M).
+FRAMES = {
+    ("+z", "-y"): np.eye(3),
+    ("+z", "+y"): np.array([[-1, 0, 0], [0, -1, 0], [0, 0, 1.0]]),
+    ("+z", "-x"): np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]]),
+    ("+z", "+x"): np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1.0]]),
+    ("+y", "+x"): np.array([[0, 0, -1], [-1, 0, 0], [0, 1, 0.0]]),
+    ("+y", "+z"): np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0.0]]),
+    ("+y", "-z"): np.array([[-1, 0, 0], [0, 0, 1], [0, 1, 0.0]]),
+}
+UNIT_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+def make_scan(space, coeffs, path, unit="mm", up="+y", facing="+x", holes=4, noise_mm=2.0, subdivide=True,
+              offset=(310.0, -1200.0, 45.0), seed=0):
+    """Write a scan of a body-space body; returns its canonical vertices (metres) before the file transform."""
+    rng = np.random.default_rng(seed)
+    v = to_canonical(space.to_vertices(coeffs), HEIGHT_M * 100)
+    f = space.faces.astype(np.int64)
+    if subdivide:
+        v, f = trimesh.remesh.subdivide(v, f)
+    for _ in range(holes):
+        centre = v[rng.integers(len(v))]
+        near = np.linalg.norm(v - centre, axis=1) < 0.03
+        f = f[~near[f].any(axis=1)]
+    noisy = v + rng.normal(0, noise_mm / 1000, v.shape)
+    m = FRAMES[(up, facing)]
+    assert np.isclose(np.linalg.det(m), 1.0)
+    file_v = noisy @ m / UNIT_M[unit] + np.asarray(offset)
+    trimesh.Trimesh(file_v, f, process=False).export(str(path))
+    return v
+
+
+@pytest.fixture(scope="module")
+def body_coeffs(body_space):
+    return body_space.sample(1, np.random.default_rng(3))[0]
+
+
+@pytest.fixture(scope="module")
+def random_predictor(body_space):
+    torch.manual_seed(0)
+    return Predictor(body_space, Branch(), Branch(), JointMaskNet())
+
+
+@pytest.fixture(scope="module")
+def ply_scan(tmp_path_factory, body_space, body_coeffs):
+    path = tmp_path_factory.mktemp("scan") / "person.ply"
+    truth = make_scan(body_space, body_coeffs, path)
+    return path, truth
+
+
+def _orientation_error_m(scan, truth_canonical):
+    """Mean distance from the scan's canonical vertices to the true body, after matching bounding boxes.
+
+    A right orientation gives the noise (~2 mm), a wrong one several centimetres."""
+    def centred(p):
+        return p - (p.min(axis=0) + p.max(axis=0)) / 2
+
+    t, s = centred(truth_canonical), centred(scan.vertices)
+    return float(cKDTree(t).query(s[::7])[0].mean())
+
+
+# ------------------------------------------------------------------ frames
+@pytest.mark.parametrize("suffix,unit,up,facing", [
+    (".ply", "mm", "+y", "+x"),
+    (".obj", "cm", "+z", "-x"),
+    (".stl", "m", "+y", "-z"),
+    (".off", "cm", "+y", "+z"),
+    (".glb", "mm", "+z", "+y"),
+    (".obj", "m", "+z", "-y"),
+])
+def test_detects_unit_up_and_facing(tmp_path, body_space, body_coeffs, suffix, unit, up, facing):
+    path = tmp_path / f"scan{suffix}"
+    truth = make_scan(body_space, body_coeffs, path, unit=unit, up=up, facing=facing, subdivide=suffix != ".glb")
+    scan = scan_import.load_scan(path)
+    d = scan.detected
+    assert (d["unit"], d["up"], d["facing"]) == (unit, up, facing), d
+    assert d["unit_source"] == d["up_source"] == "detected"
+    assert scan.height_m == pytest.approx(HEIGHT_M, abs=0.01)
+    assert d["height_m"] == pytest.approx(HEIGHT_M, abs=0.01)
+    assert scan.vertices[:, 2].min() == pytest.approx(0.0, abs=1e-9)
+    assert _orientation_error_m(scan, truth) < 0.01, "canonical frame: Z up, facing -Y, +X the body's left"
+
+
+def test_scan_frame_round_trip(ply_scan):
+    path, _ = ply_scan
+    scan = scan_import.load_scan(path)
+    raw = trimesh.load(str(path), process=False)
+    back = scan.to_scan_frame(scan.vertices)
+    dist, _ = cKDTree(raw.vertices).query(back)
+    assert dist.max() < 1e-6, "canonical vertices map back onto the file's vertices"
+    np.testing.assert_allclose(scan.from_scan_frame(back), scan.vertices, atol=1e-9)
+    assert np.isclose(np.linalg.det(scan.rotation), 1.0), "a rotation, never a mirror"
+
+
+def test_overrides_win(tmp_path, body_space, body_coeffs):
+    path = tmp_path / "scan.obj"
+    make_scan(body_space, body_coeffs, path, unit="cm", up="+z", facing="-x", subdivide=False)
+    scan = scan_import.load_scan(path, unit="mm", up="z", facing="+y")
+    d = scan.detected
+    assert (d["unit"], d["up"], d["facing"]) == ("mm", "+z", "+y")
+    assert d["unit_source"] == d["up_source"] == d["facing_source"] == "given"
+    assert scan.height_m == pytest.approx(HEIGHT_M / 10, abs=0.002)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"unit": "inch"}, "unit"), ({"up": "w"}, "up"), ({"facing": "sideways"}, "facing"),
+    ({"up": "z", "facing": "-z"}, "up axis"),
+])
+def test_bad_overrides_raise(ply_scan, kwargs, match):
+    with pytest.raises(ShapeMaskError, match=match):
+        scan_import.load_scan(ply_scan[0], **kwargs)
+
+
+def test_an_implausible_height_is_reported(tmp_path, body_space, body_coeffs):
+    path = tmp_path / "tiny.ply"
+    make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False)
+    mesh = trimesh.load(str(path), process=False)
+    trimesh.Trimesh(mesh.vertices * 0.3, mesh.faces, process=False).export(str(path))  # 52 cm tall
+    scan = scan_import.load_scan(path)
+    assert any("--unit" in n for n in scan.notices)
+
+
+# ------------------------------------------------------------------ repairs
+def test_cleaning_drops_specks_and_merges_split_corners(tmp_path, body_space, body_coeffs):
+    path = tmp_path / "specks.stl"  # STL stores each triangle's corners apart
+    make_scan(body_space, body_coeffs, path, unit="mm", up="+z", facing="-y", subdivide=False, holes=0)
+    mesh = trimesh.load(str(path), process=False)
+    speck = trimesh.creation.icosphere(subdivisions=1, radius=8.0)  # 8 mm, far away
+    speck.apply_translation(mesh.vertices.mean(axis=0) + [900.0, 0, 0])
+    trimesh.util.concatenate([mesh, speck]).export(str(path))
+    scan = scan_import.load_scan(path)
+    assert any("loose pieces" in n for n in scan.notices)
+    assert np.ptp(scan.vertices[:, 0]) < 1.2, "the speck is gone"
+
+
+def test_nan_vertices_are_dropped_with_a_notice(tmp_path, body_space, body_coeffs):
+    path = tmp_path / "nan.ply"
+    make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0)
+    mesh = trimesh.load(str(path), process=False)
+    v = np.array(mesh.vertices)
+    v[::500] = np.nan
+    trimesh.Trimesh(v, mesh.faces, process=False).export(str(path))
+    scan = scan_import.load_scan(path)
+    assert np.all(np.isfinite(scan.vertices))
+    assert any("non-finite" in n for n in scan.notices)
+
+
+def test_huge_scans_are_decimated(tmp_path, body_space, body_coeffs, monkeypatch):
+    path = tmp_path / "big.ply"
+    make_scan(body_space, body_coeffs, path, unit="mm", up="+y", facing="+x")
+    monkeypatch.setattr(scan_import, "MAX_FACES", 40_000)
+    monkeypatch.setattr(scan_import, "DECIMATE_TO_FACES", 20_000)
+    scan = scan_import.load_scan(path)
+    assert len(scan.faces) < 30_000
+    assert any("decimated" in n for n in scan.notices)
+    assert (scan.detected["unit"], scan.detected["up"], scan.detected["facing"]) == ("mm", "+y", "+x")
+
+
+def test_cluster_decimate_keeps_the_shape():
+    mesh = trimesh.creation.icosphere(subdivisions=5, radius=1.0)
+    v, f = scan_import.cluster_decimate(np.asarray(mesh.vertices), np.asarray(mesh.faces), 2000)
+    assert 500 < len(f) < 2600 and f.max() < len(v)
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=0.03)
+
+
+# ------------------------------------------------------------------ masks
+def test_scan_masks_match_the_bodys_own(ply_scan, random_predictor, body_space, body_coeffs):
+    scan = scan_import.load_scan(ply_scan[0])
+    masks = scan_import.scan_masks(scan, random_predictor)
+    assert masks.front.shape == masks.lateral.shape == (128, 128) and masks.front.dtype == np.float32
+    assert masks.front_raw.dtype == bool and masks.front_clean.dtype == bool
+    truth_front, truth_lateral = random_predictor.renderer.masks(body_space.to_vertices(body_coeffs))
+    assert iou(masks.front, truth_front) > 0.93
+    assert iou(masks.lateral, truth_lateral) > 0.88, "arms and right leg removed, profile closed"
+    steps = {s["step"] for s in masks.repairs["front"] + masks.repairs["lateral"]}
+    assert "fill_holes" in steps, "the removed arm leaves holes that are filled and reported"
+    assert masks.detected["lateral_removed_faces"] > 0
+
+
+def test_fit_and_distance_to_the_scan(ply_scan, random_predictor, body_coeffs):
+    scan = scan_import.load_scan(ply_scan[0])
+    true = random_predictor.from_coeffs(body_coeffs, "truth", render=False)
+    body = scan_import.fit_to_scan(true, scan)
+    assert body.shape == (13718, 3)
+    d = scan_import.distance_to_scan(body, scan)
+    stats = scan_import.distance_stats(d)
+    assert stats["mean_mm"] < 4.0 and stats["p95_mm"] < 10.0, stats
+    moved = scan_import.distance_to_scan(body + [0.0, 0.05, 0.0], scan)
+    assert moved.mean() > 5 * d.mean()
+    # The body written back in the file's frame overlays the file's vertices.
+    raw = trimesh.load(str(ply_scan[0]), process=False)
+    in_file = scan.to_scan_frame(body)
+    assert np.median(cKDTree(raw.vertices).query(in_file)[0]) < 10.0  # mm
+
+
+def test_distance_is_exact_on_a_square():
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    scan = scan_import.Scan(v, f, 1.0, np.eye(3), np.zeros(3))
+    pts = np.array([[0.5, 0.5, 0.2], [0.25, 0.75, -0.1], [1.5, 0.5, 0.0], [2.0, 2.0, 1.0]])
+    expected = np.array([0.2, 0.1, 0.5, np.sqrt(3.0)]) * 1000
+    np.testing.assert_allclose(scan_import.distance_to_scan(pts, scan), expected, rtol=1e-9, atol=1e-6)
+
+
+def test_facing_by_network_fit_with_trained_weights(tmp_path, body_space, body_coeffs):
+    try:
+        predictor = Predictor.load()
+    except ShapeMaskError as exc:
+        pytest.skip(f"no trained weights: {exc}")
+    path = tmp_path / "scan.ply"
+    make_scan(body_space, body_coeffs, path, unit="cm", up="+z", facing="+y", subdivide=False)
+    scan = scan_import.load_scan(path, predictor=predictor)
+    assert scan.detected["facing"] == "+y"
+    scores = scan.detected["facing_fit_iou"]
+    assert set(scores) == {"+x", "-x", "+y", "-y"} and max(scores, key=scores.get) == "+y"
+
+
+# ------------------------------------------------------------------ bad files
+def test_bad_files_raise(tmp_path):
+    cases = {"missing.ply": None, "empty.obj": b"", "garbage.ply": b"\x00\x01not a mesh" * 50,
+             "garbage.glb": b"glTF" + bytes(200), "text.stl": b"solid nothing\nendsolid\n",
+             "scan.xyz": b"1 2 3\n", "only_vertices.obj": b"v 0 0 0\nv 1 0 0\nv 0 1 0\n",
+             "nan.obj": b"v nan nan nan\nv 1 0 0\nv 0 1 0\nf 1 2 3\n" * 200}
+    for name, data in cases.items():
+        path = tmp_path / name
+        if data is not None:
+            path.write_bytes(data)
+        with pytest.raises(ShapeMaskError):
+            scan_import.load_scan(path)
+
+
+def test_point_cloud_says_so(tmp_path):
+    path = tmp_path / "cloud.ply"
+    trimesh.PointCloud(np.random.default_rng(0).normal(size=(100, 3))).export(str(path))
+    with pytest.raises(ShapeMaskError, match="no faces"):
+        scan_import.load_scan(path)
+
+
+def test_too_large_files_are_refused(tmp_path, monkeypatch):
+    path = tmp_path / "big.obj"
+    path.write_bytes(b"v 0 0 0\n" * 1000)
+    monkeypatch.setattr(scan_import, "MAX_FILE_BYTES", 1000)
+    with pytest.raises(ShapeMaskError, match="too large"):
+        scan_import.load_scan(path)
+
+
+@settings(max_examples=40, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.binary(min_size=1, max_size=2000), suffix=st.sampled_from(scan_import.SUFFIXES))
+def test_fuzzed_files_load_or_raise_a_clear_error(tmp_path, data, suffix):
+    path = tmp_path / f"fuzz{suffix}"
+    path.write_bytes(data)
+    try:
+        scan = scan_import.load_scan(path)
+    except ShapeMaskError as exc:
+        assert str(exc)
+    else:
+        assert np.all(np.isfinite(scan.vertices))
+
+
+@settings(max_examples=60)
+@given(vertices=arrays(np.float64, st.tuples(st.integers(3, 60), st.just(3)),
+                       elements=st.one_of(st.floats(-1e3, 1e3), st.sampled_from([np.nan, np.inf]))),
+       faces=arrays(np.int64, st.tuples(st.integers(0, 300), st.just(3)), elements=st.integers(-2, 70)))
+def test_fuzzed_meshes_clean_or_raise(vertices, faces):
+    try:
+        v, f, _ = scan_import.clean_mesh(vertices, faces)
+    except ShapeMaskError:
+        return
+    assert np.all(np.isfinite(v)) and f.min() >= 0 and f.max() < len(v) and len(f) >= scan_import.MIN_FACES

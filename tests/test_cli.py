@@ -1,0 +1,322 @@
+"""The ``shapemask`` CLI: reconstruct (masks or a scan), masks, swap; reports; errors that write nothing.
+
+Runs against a resources folder with untrained (seeded) weights, so that it
+tests the plumbing whether or not trained weights are present.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import trimesh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+from scipy.spatial import cKDTree
+
+from shapemask_studio import cli
+from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.export import to_canonical
+from shapemask_studio.core.inference import WEIGHTS_FORMAT, Predictor
+from shapemask_studio.core.nets import Branch, JointMaskNet
+from shapemask_studio.core.resources import resource_path, sha256_of
+
+REPO = Path(__file__).resolve().parents[1]
+N_VERTICES = 13718
+
+
+def _write_weights(folder: Path, sha: str) -> None:
+    torch.manual_seed(0)
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in ("frontal", "lateral"):
+        net = Branch()
+        torch.save({"format": WEIGHTS_FORMAT, "kind": "branch", "view": name, "args": asdict(net.args),
+                    "state_dict": net.state_dict(), "body_space_sha256": sha, "preset": "cpu"}, folder / f"{name}.pt")
+    joint = JointMaskNet()
+    torch.save({"format": WEIGHTS_FORMAT, "kind": "joint", "args": asdict(joint.args),
+                "state_dict": joint.state_dict(), "body_space_sha256": sha, "preset": "cpu"}, folder / "joint.pt")
+
+
+@pytest.fixture(scope="session")
+def resources(tmp_path_factory):
+    """A resources folder: the shipped body space and untrained weights."""
+    root = tmp_path_factory.mktemp("resources")
+    space = resource_path("body_space.npz")
+    (root / "body_space.npz").symlink_to(space)
+    _write_weights(root / "weights", sha256_of(space))
+    return root
+
+
+@pytest.fixture(autouse=True)
+def use_resources(resources, monkeypatch):
+    monkeypatch.setenv("SHAPEMASK_RESOURCES", str(resources))
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)  # main() sets one thread for the process
+
+
+@pytest.fixture(scope="session")
+def inputs(tmp_path_factory, body_space):
+    """Masks of two body-space bodies (PNG front, JPG lateral, any framing) and a Z-up cm scan of the first."""
+    from shapemask_studio.core.masks import MaskRenderer
+
+    root = tmp_path_factory.mktemp("inputs")
+    renderer = MaskRenderer(body_space.faces, body_space.parts)
+    coeffs = body_space.sample(2, np.random.default_rng(11))
+    files = {}
+    for who, c in zip("ab", coeffs):
+        front, lateral = renderer.render(body_space.to_vertices(c), body_rows=500)
+        files[f"{who}_front"] = root / f"{who}_front.png"
+        files[f"{who}_lateral"] = root / f"{who}_lateral.jpg"
+        cv2.imwrite(str(files[f"{who}_front"]), np.pad(front, ((30, 10), (60, 5))).astype(np.uint8) * 255)
+        cv2.imwrite(str(files[f"{who}_lateral"]), np.pad(lateral, 20).astype(np.uint8) * 200)
+    # A scan: cm, Z up, facing -X, off-origin, a little noise.
+    v = to_canonical(body_space.to_vertices(coeffs[0]), 168.0)
+    rot = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])  # canonical axes in the file's axes
+    noisy = v + np.random.default_rng(0).normal(0, 0.002, v.shape)
+    files["scan"] = root / "scan.obj"
+    trimesh.Trimesh(noisy @ rot * 100 + [40.0, 25.0, -3.0], body_space.faces, process=False).export(str(files["scan"]))
+    bad = {"black.png": np.zeros((200, 100), np.uint8), "white.png": np.full((200, 100), 255, np.uint8),
+           "bar.png": np.pad(np.full((20, 180), 255, np.uint8), 30)}
+    for name, img in bad.items():
+        files[name] = root / name
+        cv2.imwrite(str(files[name]), img)
+    files["corrupt.png"] = root / "corrupt.png"
+    files["corrupt.png"].write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(100))
+    files["corrupt.ply"] = root / "corrupt.ply"
+    files["corrupt.ply"].write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
+    return files
+
+
+def run(argv, capsys):
+    rc = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def _obj(path) -> trimesh.Trimesh:
+    return trimesh.load(str(path), process=False)
+
+
+# -------------------------------------------------------------- reconstruct
+def test_reconstruct_from_two_masks(inputs, tmp_path, capsys):
+    out = tmp_path / "body.obj"
+    rc, stdout, err = run(["reconstruct", "--front", inputs["a_front"], "--lateral", inputs["a_lateral"],
+                           "--out", out, "--height-cm", 182, "--json", "--skeleton", tmp_path / "skel.json",
+                           "--masks-dir", tmp_path / "masks", "--heatmap"], capsys)
+    assert rc == 0, err
+    report = json.loads(stdout)
+    assert report["net"] == "joint" and len(report["coeffs"]) == 50
+    assert set(report["iou"]) == {"front", "lateral"} and all(0 < x <= 1 for x in report["iou"].values())
+    assert {"prepare", "network", "total", "cli_total"} <= set(report["timings_ms"])
+    assert set(report["repairs"]) == {"front", "lateral"}
+    assert report["measurements_cm"]["stature"] == 182.0 and report["height_cm"] == 182.0
+    mesh = _obj(out)
+    assert len(mesh.vertices) == N_VERTICES and len(mesh.faces) == 27420
+    v = np.asarray(mesh.vertices)
+    assert v[:, 2].min() == pytest.approx(0, abs=1e-6) and v[:, 2].max() == pytest.approx(1.82, abs=1e-6)
+    np.testing.assert_allclose(v[:, :2].mean(axis=0), 0, atol=1e-6)
+    colours = np.asarray(mesh.visual.vertex_colors)[:, :3]
+    assert len(np.unique(colours, axis=0)) > 10, "the heatmap is written as vertex colours"
+    skel = json.loads((tmp_path / "skel.json").read_text())
+    assert len(skel["joints"]) == 21 and skel["units"] == "m"
+    pos = np.array([j["position"] for j in skel["joints"]])
+    assert np.all(pos[:, 2] > 0) and np.all(pos[:, 2] < 1.82)
+    names = sorted(p.name for p in (tmp_path / "masks").iterdir())
+    assert names == ["body_front.png", "body_lateral.png", "input_front.png", "input_lateral.png"]
+    assert cv2.imread(str(tmp_path / "masks" / "body_front.png"), cv2.IMREAD_GRAYSCALE).shape == (128, 128)
+
+
+def test_one_mask_predicts_the_missing_view(inputs, tmp_path, capsys):
+    rc, stdout, err = run(["reconstruct", "--front", inputs["b_front"], "--out", tmp_path / "b.obj",
+                           "--masks-dir", tmp_path / "m"], capsys)
+    assert rc == 0, err
+    assert "frontal net" in stdout
+    lateral = cv2.imread(str(tmp_path / "m" / "body_lateral.png"), cv2.IMREAD_GRAYSCALE)
+    assert lateral.shape == (128, 128) and (lateral > 0).mean() > 0.05
+    assert not (tmp_path / "m" / "input_lateral.png").exists()
+
+
+def test_reconstruct_with_refinement_reports_iou_before_and_after(inputs, tmp_path, capsys):
+    rc, stdout, err = run(["reconstruct", "--front", inputs["a_front"], "--lateral", inputs["a_lateral"],
+                           "--net", "joint", "--out", tmp_path / "r.obj", "--refine", "--json"], capsys)
+    assert rc == 0, err
+    report = json.loads(stdout)
+    r = report["refine"]
+    assert set(r["iou_before"]) == set(r["iou_after"]) == {"front", "lateral"} and r["kept"] in ("refined", "initial")
+    assert "refine" in report["timings_ms"] and "refine" not in report["repairs"]
+
+
+def test_reconstruct_from_a_scan_overlays_it(inputs, tmp_path, capsys):
+    out = tmp_path / "fit.obj"
+    rc, stdout, err = run(["reconstruct", "--scan", inputs["scan"], "--out", out, "--json", "--heatmap",
+                           "--skeleton", tmp_path / "s.json"], capsys)
+    assert rc == 0, err
+    report = json.loads(stdout)
+    det = report["scan"]["detected"]
+    assert (det["unit"], det["up"], det["facing"]) == ("cm", "+z", "-x")
+    assert set(report["scan"]["distance_to_scan"]) == {"mean_mm", "p95_mm", "max_mm"}
+    assert report["measurements_cm"]["stature"] == pytest.approx(168.0, abs=1.0), "the scan's own height"
+    fit = np.asarray(_obj(out).vertices)
+    scan = np.asarray(_obj(inputs["scan"]).vertices)
+    assert len(fit) == N_VERTICES
+    # In the scan's frame and units (cm): within a few cm of the scan everywhere that matters.
+    assert np.median(cKDTree(scan).query(fit)[0]) < 4.0
+    assert np.ptp(fit[:, 2]) == pytest.approx(np.ptp(scan[:, 2]), rel=0.01)
+    skel = json.loads((tmp_path / "s.json").read_text())
+    assert skel["units"] == "cm"
+
+
+def test_scan_overrides_are_used(inputs, tmp_path, capsys):
+    rc, stdout, err = run(["reconstruct", "--scan", inputs["scan"], "--out", tmp_path / "o.obj", "--json",
+                           "--unit", "cm", "--up", "z", "--facing", "-x"], capsys)
+    assert rc == 0, err
+    det = json.loads(stdout)["scan"]["detected"]
+    assert det["unit_source"] == det["up_source"] == det["facing_source"] == "given"
+
+
+# --------------------------------------------------------------- masks, swap
+def test_masks_from_a_scan(inputs, tmp_path, capsys):
+    out_dir = tmp_path / "new"
+    rc, stdout, err = run(["masks", "--scan", inputs["scan"], "--out-dir", out_dir], capsys)
+    assert rc == 0, err
+    assert sorted(p.name for p in out_dir.iterdir()) == ["front.png", "lateral.png", "report.json"]
+    for name in ("front.png", "lateral.png"):
+        img = cv2.imread(str(out_dir / name), cv2.IMREAD_GRAYSCALE)
+        assert img.shape == (128, 128) and set(np.unique(img)) <= {0, 255}
+    report = json.loads((out_dir / "report.json").read_text())
+    assert {"detected", "notices", "repairs"} <= set(report)
+    assert "unit cm" in stdout
+
+
+def test_swap(inputs, tmp_path, capsys):
+    rc, stdout, err = run(["swap", "--a-front", inputs["a_front"], "--a-lateral", inputs["a_lateral"],
+                           "--b-front", inputs["b_front"], "--b-lateral", inputs["b_lateral"],
+                           "--out-dir", tmp_path / "sw", "--json"], capsys)
+    assert rc == 0, err
+    names = sorted(p.name for p in (tmp_path / "sw").iterdir())
+    assert names == ["a_front_b_lateral.obj", "b_front_a_lateral.obj", "swap.json"]
+    report = json.loads(stdout)
+    ab = report["bodies"]["a_front_b_lateral"]
+    assert ab["front"].endswith("a_front.png") and ab["lateral"].endswith("b_lateral.jpg") and ab["net"] == "joint"
+    for name in names[:2]:
+        v = np.asarray(_obj(tmp_path / "sw" / name).vertices)
+        assert len(v) == N_VERTICES and np.ptp(v[:, 2]) == pytest.approx(1.70, abs=1e-6)
+
+
+# -------------------------------------------------------------------- errors
+def _error_cases(f, tmp):
+    return {
+        "missing file": (["reconstruct", "--front", tmp / "nope.png", "--out", tmp / "o.obj"], "not found"),
+        "empty mask": (["reconstruct", "--front", f["black.png"], "--out", tmp / "o.obj"], "empty"),
+        "all white": (["reconstruct", "--lateral", f["white.png"], "--out", tmp / "o.obj"], "white"),
+        "not a body": (["reconstruct", "--front", f["bar.png"], "--out", tmp / "o.obj"], "standing body"),
+        "corrupt image": (["reconstruct", "--front", f["corrupt.png"], "--out", tmp / "o.obj"], "decode"),
+        "no input": (["reconstruct", "--out", tmp / "o.obj"], "give a frontal mask"),
+        "both": (["reconstruct", "--front", f["a_front"], "--scan", f["scan"], "--out", tmp / "o.obj"], "not both"),
+        "net needs a view": (["reconstruct", "--front", f["a_front"], "--net", "lateral", "--out", tmp / "o.obj"],
+                             "lateral mask"),
+        "bad height": (["reconstruct", "--front", f["a_front"], "--height-cm", "0", "--out", tmp / "o.obj"],
+                       "height"),
+        "not obj": (["reconstruct", "--front", f["a_front"], "--out", tmp / "o.ply"], ".obj"),
+        "missing folder": (["reconstruct", "--front", f["a_front"], "--out", tmp / "no" / "o.obj"], "folder"),
+        "unit without scan": (["reconstruct", "--front", f["a_front"], "--unit", "cm", "--out", tmp / "o.obj"],
+                              "--scan only"),
+        "corrupt scan": (["reconstruct", "--scan", f["corrupt.ply"], "--out", tmp / "o.obj"], "cannot read"),
+        "masks corrupt scan": (["masks", "--scan", f["corrupt.ply"], "--out-dir", tmp / "d"], "cannot read"),
+        "swap missing": (["swap", "--a-front", f["a_front"], "--a-lateral", f["a_lateral"],
+                          "--b-front", f["b_front"], "--b-lateral", tmp / "nope.png", "--out-dir", tmp / "d"],
+                         "not found"),
+        "skeleton is a folder": (["reconstruct", "--front", f["a_front"], "--out", tmp / "o.obj",
+                                  "--skeleton", tmp / "adir.json"], "folder"),
+    }
+
+
+@pytest.mark.parametrize("case", list(_error_cases({k: Path(k) for k in (
+    "black.png", "white.png", "bar.png", "corrupt.png", "a_front", "a_lateral", "b_front", "scan", "corrupt.ply")},
+    Path("."))))
+def test_bad_input_exits_2_and_writes_nothing(inputs, tmp_path, capsys, case):
+    (tmp_path / "adir.json").mkdir()
+    argv, message = _error_cases(inputs, tmp_path)[case]
+    before = sorted(p.name for p in tmp_path.iterdir())
+    rc, stdout, err = run(argv, capsys)
+    assert rc == cli.EXIT_BAD_INPUT
+    assert err.startswith("error: ") and message in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == before, "nothing written"
+    assert list((tmp_path / "adir.json").iterdir()) == []
+
+
+def test_huge_image_is_refused(tmp_path, capsys):
+    path = tmp_path / "huge.png"
+    cv2.imwrite(str(path), np.zeros((9000, 9000), np.uint8), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    rc, _, err = run(["reconstruct", "--front", path, "--out", tmp_path / "o.obj"], capsys)
+    assert rc == 2 and "too large" in err
+
+
+def test_missing_and_mismatched_weights(inputs, tmp_path, capsys, monkeypatch):
+    empty = tmp_path / "res"
+    empty.mkdir()
+    (empty / "body_space.npz").symlink_to(resource_path("body_space.npz"))
+    monkeypatch.setenv("SHAPEMASK_RESOURCES", str(empty))
+    rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
+    assert rc == 2 and "weights" in err
+    _write_weights(empty / "weights", "0" * 64)
+    rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
+    assert rc == 2 and "another body space" in err
+    assert not (tmp_path / "o.obj").exists()
+
+
+def test_the_module_runs_as_a_program(inputs, tmp_path, resources):
+    env = dict(os.environ, SHAPEMASK_RESOURCES=str(resources))
+    bad = subprocess.run([sys.executable, "-m", "shapemask_studio.cli", "reconstruct", "--front",
+                          str(inputs["black.png"]), "--out", str(tmp_path / "o.obj")],
+                         capture_output=True, text=True, env=env, cwd=REPO, timeout=300)
+    assert bad.returncode == 2 and bad.stderr.startswith("error: ") and "empty" in bad.stderr
+    usage = subprocess.run([sys.executable, "-m", "shapemask_studio.cli", "reconstruct"],
+                           capture_output=True, text=True, env=env, cwd=REPO, timeout=300)
+    assert usage.returncode == 2 and "--out" in usage.stderr
+
+
+# ----------------------------------------------------------------------- fuzz
+@settings(max_examples=80)
+@given(image=st.one_of(
+    arrays(np.uint8, st.tuples(st.integers(1, 80), st.integers(1, 80))),
+    arrays(np.uint8, st.tuples(st.integers(1, 40), st.integers(1, 40), st.sampled_from([1, 3, 4]))),
+    arrays(np.float32, st.tuples(st.integers(1, 40), st.integers(1, 40)),
+           elements=st.one_of(st.floats(-2, 300, width=32), st.just(np.float32(np.nan)))),
+    arrays(np.bool_, st.tuples(st.integers(1, 80), st.integers(1, 80))),
+))
+def test_fuzzed_masks_give_an_input_or_a_clear_error(image):
+    try:
+        framed, repairs, cleaned = Predictor.prepare(image, "front")
+    except ShapeMaskError as exc:
+        assert str(exc)
+        return
+    assert framed.shape == (128, 128) and framed.dtype == np.float32
+    assert np.all((framed >= 0) & (framed <= 1)) and isinstance(repairs, list)
+
+
+@settings(max_examples=12, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.one_of(st.binary(max_size=300),
+                      arrays(np.uint8, st.tuples(st.integers(1, 60), st.integers(1, 60))).map(
+                          lambda a: cv2.imencode(".png", a)[1].tobytes())))
+def test_fuzzed_files_through_the_cli(tmp_path, capsys, data):
+    path = tmp_path / "fuzz.png"
+    path.write_bytes(data)
+    out = tmp_path / "fuzz.obj"
+    if out.exists():
+        out.unlink()
+    rc, _, err = run(["reconstruct", "--front", path, "--out", out], capsys)
+    assert rc in (0, 2)
+    assert out.exists() == (rc == 0)
+    if rc == 2:
+        assert err.startswith("error: ")
