@@ -181,6 +181,6 @@ class MaskDataset:
         out = []
         for v in self.views:
             m = unpack(bits[0 if v == "front" else 1])
-            out.append(torch.from_numpy(make_input(m, rng, self.pcfg))[None])
+            out.append(torch.from_numpy(make_input(m, v, rng, self.pcfg))[None])
         target = torch.from_numpy(self.coeffs[i] / self.sigma)
         return (*out, target)

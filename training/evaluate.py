@@ -33,7 +33,7 @@ from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace
 from shapemask_studio.core.inference import Predictor
 from shapemask_studio.core.masks import frame_mask, lateral_faces
 from training.config import REPO, write_run_record
-from training.dataset import STORE_PX, MaskDataset
+from training.dataset import MaskDataset
 from training.perturb import PerturbConfig, make_input, network_input
 
 MAX_Z_MM = 1700.0
@@ -131,10 +131,10 @@ def run(cfg: EvalConfig) -> dict:
         clean_f, clean_l, hand_f, hand_l = [], [], [], []
         for i in tqdm(range(len(ds)), desc=f"{name} masks"):
             mf, ml = ds.mask(i, "front"), ds.mask(i, "lateral")
-            clean_f.append(network_input(mf))
-            clean_l.append(network_input(ml))
-            hand_f.append(make_input(mf, rng, HAND_DRAWN))
-            hand_l.append(make_input(ml, rng, HAND_DRAWN))
+            clean_f.append(network_input(mf, "front"))
+            clean_l.append(network_input(ml, "lateral"))
+            hand_f.append(make_input(mf, "front", rng, HAND_DRAWN))
+            hand_l.append(make_input(ml, "lateral", rng, HAND_DRAWN))
         routes["clean"] = (np.stack(clean_f), np.stack(clean_l))
         routes["hand_drawn"] = (np.stack(hand_f), np.stack(hand_l))
         if split == 2 and cfg.other_renderer:
@@ -143,8 +143,8 @@ def run(cfg: EvalConfig) -> dict:
             for i in tqdm(range(len(ds)), desc="other renderer"):
                 rows = int(rng.integers(150, 400))
                 shift = float(rng.uniform(0, 1))
-                of.append(network_input(render_other(true_v[i], space.faces, "front", rows, shift)))
-                ol.append(network_input(render_other(true_v[i], lf, "lateral", rows, shift)))
+                of.append(network_input(render_other(true_v[i], space.faces, "front", rows, shift), "front"))
+                ol.append(network_input(render_other(true_v[i], lf, "lateral", rows, shift), "lateral"))
             routes["other_renderer"] = (np.stack(of), np.stack(ol))
         res = {"n_bodies": len(ds),
                "pca_floor": summarize(metrics(floor_v, true_v)),

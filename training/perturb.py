@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.masks import MASK_PX, clean_mask, frame_mask
 
 
@@ -70,10 +71,11 @@ def perturb_mask(mask: np.ndarray, rng: np.random.Generator, cfg: PerturbConfig 
     if rng.random() < cfg.p_wobble:
         amp = cfg.wobble_px * px * rng.uniform(0.3, 1.0)
         cells = int(rng.integers(4, 10))
-        gx = _smooth_noise(m.shape, cells, rng) * amp
-        gy = _smooth_noise(m.shape, cells, rng) * amp
+        gx = _smooth_noise(m.shape, cells, rng) * np.float32(amp)
+        gy = _smooth_noise(m.shape, cells, rng) * np.float32(amp)
         yy, xx = np.mgrid[0:m.shape[0], 0:m.shape[1]].astype(np.float32)
-        m = cv2.remap(m.astype(np.uint8), xx + gx, yy + gy, cv2.INTER_NEAREST).astype(bool)
+        m = cv2.remap(m.astype(np.uint8), (xx + gx).astype(np.float32), (yy + gy).astype(np.float32),
+                      cv2.INTER_NEAREST).astype(bool)
     if rng.random() < cfg.p_morph:
         r = rng.uniform(0.5, cfg.max_morph_px) * px
         k = max(1, int(round(r)))
@@ -102,17 +104,18 @@ def perturb_mask(mask: np.ndarray, rng: np.random.Generator, cfg: PerturbConfig 
     return m
 
 
-def network_input(mask: np.ndarray) -> np.ndarray:
-    """The app's path for a bool mask: clean, then frame -> (128, 128) float32 coverage."""
-    cleaned, _ = clean_mask(mask)
+def network_input(mask: np.ndarray, view: str) -> np.ndarray:
+    """The app's path for a bool mask of a view ("front", "lateral"): clean, frame -> (128, 128) float32."""
+    cleaned, _ = clean_mask(mask, view=view)
     return frame_mask(cleaned)
 
 
-def make_input(mask: np.ndarray, rng: np.random.Generator | None, cfg: PerturbConfig = PerturbConfig()) -> np.ndarray:
+def make_input(mask: np.ndarray, view: str, rng: np.random.Generator | None,
+               cfg: PerturbConfig = PerturbConfig()) -> np.ndarray:
     """Stored bool mask -> network input, perturbed when ``rng`` is given (falls back to clean)."""
     if rng is None:
-        return network_input(mask)
+        return network_input(mask, view)
     try:
-        return network_input(perturb_mask(mask, rng, cfg))
-    except Exception:  # a perturbation that broke the body (rare): use the clean mask
-        return network_input(mask)
+        return network_input(perturb_mask(mask, rng, cfg), view)
+    except ShapeMaskError:  # a perturbation that broke the body (rare): use the clean mask
+        return network_input(mask, view)

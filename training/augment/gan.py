@@ -19,7 +19,6 @@ numbers, not images:
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,13 +32,15 @@ class BeganParams:
 
     latent_dim: int = 30  # paper: 30-dimensional uniform input
     hidden: int = 256  # width of the MLPs' hidden layers
-    code_dim: int = 32  # the discriminator auto-encoder's bottleneck (< 50 so it cannot copy)
-    steps: int = 6000  # optimizer steps of each network
+    # The auto-encoder's bottleneck: >= 50 lets it learn the identity (no signal,
+    # the generator collapses); far below 50 the generator learns to shrink the
+    # directions the bottleneck drops. 40 gave the most even spread.
+    code_dim: int = 40
+    steps: int = 4000  # optimizer steps of each network
     batch: int = 256
     lr: float = 2e-4  # Adam, halved at 50% and 75% of the steps
-    gamma: float = 0.7  # diversity ratio: E[L(G(z))] = gamma E[L(x)] at equilibrium
-    lambda_k: float = 1e-3  # learning rate of k_t (BEGAN's value)
-    ema: float = 0.999  # decay of the moving average of G's weights that is sampled (0: last weights)
+    gamma: float = 0.9  # diversity ratio: E[L(G(z))] = gamma E[L(x)] at equilibrium
+    lambda_k: float = 1e-2  # learning rate of k_t (BEGAN: 1e-3, for ~10x more steps)
     seed: int = 0
     log_every: int = 50  # steps between history records
 
@@ -91,10 +92,7 @@ def train_began(x_white: np.ndarray, params: BeganParams = BeganParams()) -> tup
     Returns
     -------
     generator : Generator
-        In eval mode: the exponential moving average of the generator's weights
-        over training (decay ``params.ema``). Adversarial training oscillates
-        around the equilibrium; the average sits nearer it, and its samples
-        drift less from one step to the next (Yazici et al. 2019).
+        In eval mode.
     history : dict
         ``step``, ``m_global``, ``k_t``, ``loss_real``, ``loss_fake``: lists
         sampled every ``log_every`` steps (each a mean over those steps), and
@@ -109,7 +107,6 @@ def train_began(x_white: np.ndarray, params: BeganParams = BeganParams()) -> tup
         torch.manual_seed(p.seed)
         g = Generator(p.latent_dim, p.hidden, k)
         d = AutoEncoder(k, p.hidden, p.code_dim)
-    g_avg = copy.deepcopy(g).requires_grad_(False)
     opt_g = torch.optim.Adam(g.parameters(), lr=p.lr, betas=(0.5, 0.999))
     opt_d = torch.optim.Adam(d.parameters(), lr=p.lr, betas=(0.5, 0.999))
     milestones = [int(p.steps * 0.5), int(p.steps * 0.75)]
@@ -138,11 +135,6 @@ def train_began(x_white: np.ndarray, params: BeganParams = BeganParams()) -> tup
         opt_g.step()
         sched_d.step()
         sched_g.step()
-        # The decay ramps up so that short runs do not average in the initial weights.
-        decay = min(p.ema, (1.0 + step) / (10.0 + step))
-        with torch.no_grad():
-            for pa, pg in zip(g_avg.parameters(), g.parameters()):
-                pa.lerp_(pg, 1.0 - decay)
 
         lr_, lf = float(loss_real.detach()), float(loss_fake_g.detach())
         balance = p.gamma * lr_ - lf
@@ -160,8 +152,8 @@ def train_began(x_white: np.ndarray, params: BeganParams = BeganParams()) -> tup
             hist["k_t"].append(k_t)
             acc[:] = 0
     hist["m_global_final"] = float(np.mean(tail)) if tail else float(hist["m_global"][-1])
-    g_avg.eval()
-    return g_avg, hist
+    g.eval()
+    return g, hist
 
 
 def sample(generator: Generator, n: int, seed: int, batch: int = 8192) -> np.ndarray:

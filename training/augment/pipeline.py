@@ -77,11 +77,11 @@ class AugmentConfig:
     # GAN (BEGAN)
     gan_latent_dim: int = 30  # paper: 30-dim uniform input
     gan_hidden: int = 256  # MLP width
-    gan_code_dim: int = 32  # discriminator auto-encoder bottleneck
-    gan_steps: int = 4000  # ~80 s on one CPU core
+    gan_code_dim: int = 40  # discriminator auto-encoder bottleneck (see gan.BeganParams)
+    gan_steps: int = 4000  # ~1-2 min on one CPU core
     gan_batch: int = 256
     gan_lr: float = 2e-4
-    gan_gamma: float = 0.7  # BEGAN diversity ratio (higher: more diverse, less realistic)
+    gan_gamma: float = 0.9  # BEGAN diversity ratio (higher: more diverse, less realistic)
     gan_lambda_k: float = 0.01  # k_t learning rate
     torch_threads: int = 1  # small MLPs gain nothing from more, and the machine is shared
     seed: int = 0
