@@ -238,3 +238,64 @@ def run(cfg: SpaceConfig) -> dict:
                                                                 "pca_floor_realworld": floor})
     print(json.dumps({"pca_floor_realworld": floor, "joint_error_mm": report["joint_error_mm"]["mean"]}, indent=2))
     return report
+
+
+def shaded_view(ax, vertices: np.ndarray, faces: np.ndarray, yaw_deg: float = 25.0) -> None:
+    """Draw a mesh (canonical frame) on a matplotlib axis: Lambert-shaded, painter's algorithm."""
+    from matplotlib.collections import PolyCollection
+
+    a = np.radians(yaw_deg)
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    v = vertices @ rot.T
+    tri = v[faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+    light = np.array([-0.4, -0.8, 0.45])
+    shade = np.abs(n @ light) / np.linalg.norm(light) * 0.75 + 0.2  # two-sided: face winding varies
+    order = np.argsort(-tri[:, :, 1].mean(axis=1))  # far (large y) first; the camera looks along +Y
+    polys = tri[order][:, :, [0, 2]]
+    colors = np.clip(np.array([0.85, 0.72, 0.62])[None] * shade[order, None], 0, 1)
+    ax.add_collection(PolyCollection(polys, facecolors=colors, edgecolors=colors, linewidths=0.2))
+    ax.set_xlim(v[:, 0].min() - 0.05, v[:, 0].max() + 0.05)
+    ax.set_ylim(v[:, 2].min() - 0.05, v[:, 2].max() + 0.05)
+    ax.set_aspect("equal")
+    ax.axis("off")
+
+
+def plot_gallery(space: BodySpace, vertices: np.ndarray, path: Path, n: int = 12) -> None:
+    """Rows of bodies with their framed frontal and lateral masks (the foundation's gallery)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from shapemask_studio.core.masks import MaskRenderer
+
+    renderer = MaskRenderer(space.faces, space.parts)
+    cols = 6
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows * 3, cols, figsize=(cols * 1.9, rows * 3 * 2.2))
+    for i in range(rows * cols):
+        r, c = divmod(i, cols)
+        ax_body, ax_f, ax_l = axes[3 * r, c], axes[3 * r + 1, c], axes[3 * r + 2, c]
+        for ax in (ax_body, ax_f, ax_l):
+            ax.axis("off")
+        if i >= n:
+            continue
+        shaded_view(ax_body, vertices[i], space.faces)
+        front, lateral = renderer.masks(vertices[i])
+        ax_f.imshow(front, cmap="gray", vmin=0, vmax=1)
+        ax_l.imshow(lateral, cmap="gray", vmin=0, vmax=1)
+        if c == 0:
+            ax_f.set_title("front mask", fontsize=7, loc="left")
+            ax_l.set_title("lateral mask", fontsize=7, loc="left")
+    fig.suptitle("Base bodies (held-out real-world subset, exact anny meshes) and their 128x128 masks", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+if __name__ == "__main__":  # python -m training.space: redraw the gallery from population.npz
+    _pop = np.load(REPO / "data/space/population.npz")
+    (REPO / "docs/figures").mkdir(parents=True, exist_ok=True)
+    plot_gallery(BodySpace.load(), _pop["realworld_vertices"][:12], REPO / "docs/figures/base_gallery.png")

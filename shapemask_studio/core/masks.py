@@ -178,6 +178,30 @@ def render_view(
     return img, geo
 
 
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """Closed loops of boundary edges (edges used by one triangle), as vertex index arrays."""
+    f = np.asarray(faces, np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    key = np.sort(e, axis=1)
+    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    boundary = e[counts[inv.ravel()] == 1]
+    nxt = {}
+    for a, b in boundary:
+        nxt.setdefault(int(a), []).append(int(b))
+    loops, seen = [], set()
+    for start in list(nxt):
+        if start in seen:
+            continue
+        loop, cur = [], start
+        while cur not in seen and cur in nxt:
+            seen.add(cur)
+            loop.append(cur)
+            cur = nxt[cur][0]
+        if len(loop) >= 3 and cur == start:
+            loops.append(np.array(loop, np.int64))
+    return loops
+
+
 class MaskRenderer:
     """Renders the two views of bodies in one topology (caches the lateral triangles).
 
@@ -194,12 +218,28 @@ class MaskRenderer:
         self.lateral = np.ascontiguousarray(lateral_faces(self.faces, parts, part_names or PART_NAMES))
         self.used_front = np.unique(self.faces)
         self.used_lateral = np.unique(self.lateral)
+        # Removing the arms and the right leg opens holes in the torso; seen from
+        # the side they can reach the outline as notches that no hole filling
+        # closes. Cap every open boundary loop with a fan from its centroid.
+        self.caps = boundary_loops(self.lateral)
+        n = len(parts)
+        fans = [np.stack([loop, np.roll(loop, -1), np.full(len(loop), n + i)], axis=1)
+                for i, loop in enumerate(self.caps)]
+        self.lateral_capped = np.ascontiguousarray(np.concatenate([self.lateral, *fans]) if fans else self.lateral)
+
+    def lateral_vertices(self, vertices: np.ndarray) -> np.ndarray:
+        """Vertices plus one centroid per capped loop (what ``lateral_capped`` indexes)."""
+        v = np.asarray(vertices, np.float64)
+        if not self.caps:
+            return v
+        return np.concatenate([v, np.stack([v[loop].mean(axis=0) for loop in self.caps])])
 
     def render(self, vertices: np.ndarray, body_rows: int = RENDER_BODY_ROWS,
                jitter_px: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
         """Unframed (front, lateral) bool images; the body spans ``body_rows`` rows."""
         front, _ = render_view(vertices, self.faces, "front", body_rows, jitter_px=jitter_px, used=self.used_front)
-        lat, _ = render_view(vertices, self.lateral, "lateral", body_rows, jitter_px=jitter_px, used=self.used_lateral)
+        lat, _ = render_view(self.lateral_vertices(vertices), self.lateral_capped, "lateral", body_rows,
+                             jitter_px=jitter_px, used=self.used_lateral)
         return front, lat
 
     def masks(self, vertices: np.ndarray, body_rows: int = RENDER_BODY_ROWS,

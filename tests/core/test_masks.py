@@ -655,3 +655,20 @@ def test_fuzz_damaged_bodies(small_front, small_lateral, seed, specks, holes, sc
     check_framed(net)
     check_mask(cleaned, m.shape)
     assert isinstance(report.summary(), str)
+
+
+def test_lateral_view_caps_the_holes_left_by_removed_parts(body_space):
+    r = M.MaskRenderer(body_space.faces, body_space.parts)
+    # Arms and right leg removed: three open loops (two shoulders, one hip), all capped.
+    assert len(r.caps) == 3
+    rng = np.random.default_rng(3)
+    for c in body_space.sample(6, rng, scale=1.5):
+        v = body_space.to_vertices(c)
+        capped = r.render(v)[1]
+        open_, _ = M.render_view(v, r.lateral, "lateral", M.RENDER_BODY_ROWS, used=r.used_lateral)
+        assert capped.shape == open_.shape
+        assert np.all(capped >= open_)  # caps only add
+        # No notch: the capped profile has nothing a small closing would still fill.
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+        closed = cv2.morphologyEx(np.pad(capped, 4).astype(np.uint8), cv2.MORPH_CLOSE, k)[4:-4, 4:-4].astype(bool)
+        assert (closed & ~capped).sum() < 0.002 * capped.sum()
