@@ -148,9 +148,12 @@ def cmd_reconstruct(args) -> dict:
         distance_mm = scan_import.distance_to_scan(body_m, scan)
         vertices = scan.to_scan_frame(body_m)
         joints_out = scan.to_scan_frame(np.asarray(pred.joints, np.float64) * scale + shift)
-        colors = export.heatmap_colors(distance_mm, vmax=float(np.percentile(distance_mm, 99))) if args.heatmap else None
-        header += f"\nin the scan's frame and units ({scan.detected['unit']}, up {scan.detected['up']}, " \
-                  f"facing {scan.detected['facing']}) of {Path(args.scan).name}"
+        colors = None
+        if args.heatmap:  # the scale tops out at the 99th percentile, so one outlier does not wash it out
+            colors = export.heatmap_colors(distance_mm, vmax=float(np.percentile(distance_mm, 99)))
+            report["heatmap"] = "distance to the scan, mm (0 to the 99th percentile)"
+        header += (f"\nin the scan's frame and units ({scan.detected['unit']}, up {scan.detected['up']}, "
+                   f"facing {scan.detected['facing']}) of {Path(args.scan).name}")
         report["scan"] = {"detected": masks.detected, "notices": scan.notices,
                           "distance_to_scan": scan_import.distance_stats(distance_mm)}
     else:
@@ -276,7 +279,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--scan", metavar="MESH", help="a scan (OBJ, PLY, STL, OFF, GLB, glTF) instead of masks")
     r.add_argument("--out", required=True, metavar="OUT.obj", help="the body; from a scan, in the scan's frame")
     r.add_argument("--height-cm", type=float, metavar="H",
-                   help="stature of the body (default 170 cm; from a scan, the scan's height)")
+                   help="stature of the body (default 170 cm); with a scan, the stature for the "
+                        "measurements only (default: the scan's height), the body keeps the scan's size")
     r.add_argument("--net", choices=NETS, default="auto", help="network (default: joint with two masks)")
     r.add_argument("--refine", action="store_true", help="refine the body against the masks' silhouettes")
     r.add_argument("--skeleton", metavar="OUT.json", help="also write the skeleton (joints, parents, positions)")

@@ -384,15 +384,26 @@ def _union(boxes) -> list[int]:
 
 
 def resample_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """A bool or coverage mask of any size -> (H, W) bool of ``shape`` (area/linear resampling, threshold 0.5)."""
+    """A bool or coverage mask of any size -> (H, W) bool of ``shape``, threshold 0.5.
+
+    A mask of another aspect ratio is scaled uniformly to fit and centred
+    (never stretched); area resampling when shrinking, linear when enlarging.
+    """
     m = np.asarray(mask)
     if m.ndim != 2:
         raise ValueError(f"a mask must be 2D, got shape {m.shape}")
-    if m.shape == tuple(shape):
+    h, w = (int(s) for s in shape)
+    if m.shape == (h, w):
         return (m > 0.5) if m.dtype != bool else m.copy()
     src = m.astype(np.float32)
-    interp = cv2.INTER_AREA if m.shape[0] > shape[0] else cv2.INTER_LINEAR
-    return cv2.resize(src, (shape[1], shape[0]), interpolation=interp) > 0.5
+    scale = min(h / m.shape[0], w / m.shape[1])
+    nh, nw = max(1, int(round(m.shape[0] * scale))), max(1, int(round(m.shape[1] * scale)))
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    small = cv2.resize(src, (nw, nh), interpolation=interp)
+    out = np.zeros((h, w), bool)
+    top, left = (h - nh) // 2, (w - nw) // 2
+    out[top:top + nh, left:left + nw] = small > 0.5
+    return out
 
 
 class EditHistory:

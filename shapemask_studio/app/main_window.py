@@ -136,7 +136,6 @@ class MainWindow(QMainWindow):
         self._stroke_request: int | None = None
         self._jobs: dict[int, str] = {}
         self._refine_job: int | None = None
-        self._refine_versions = None
         self._swap_kind = "lateral"
         self._boxes: list[QMessageBox] = []
         self._closing = False
@@ -314,6 +313,8 @@ class MainWindow(QMainWindow):
         act["overlap"] = A("Overlap", self.body_view.set_overlap, "O", checkable=True,
                            tip="Show the pinned reference, translucent, with the body")
         act["refine"] = A("Refine", self.refine, "Ctrl+R")
+        act["reload"] = A("Reload networks", self.reload_networks,
+                          tip="Load the weights again (e.g. after newer ones were installed)")
         for i, name in enumerate(("front", "side", "three-quarter")):
             act[f"cam_{name}"] = A(f"Camera: {name}", lambda n=name: self.body_view.camera_preset(n), str(i + 1))
 
@@ -331,8 +332,8 @@ class MainWindow(QMainWindow):
                   "cam_three-quarter"):
             view.addSeparator() if k is None else view.addAction(act[k])
         body = m.addMenu("&Body")
-        for k in ("pin", "refine"):
-            body.addAction(act[k])
+        for k in ("pin", "refine", None, "reload"):
+            body.addSeparator() if k is None else body.addAction(act[k])
 
         tb = self.addToolBar("Tools")
         tb.setObjectName("tools")
@@ -498,14 +499,20 @@ class MainWindow(QMainWindow):
                         self._show_live_error(message)
             return
         if kind == "model":
+            if self.model_ready:  # a reload failed: the networks loaded before still work
+                self.model_label.setText("Networks: ready (reload failed)")
+                self.show_error(f"The networks could not be reloaded: {message}", "Reload networks")
+                return
             self.model_error = message
             self.model_label.setText("Networks: not available")
             self.body_view.set_message(f"Networks not available: {message}\nYou can keep painting; "
-                                       "the body appears once weights are installed and the app restarted.")
+                                       "install the weights, then use Body > Reload networks.")
             self.show_error(f"The networks could not be loaded: {message}\n\nYou can keep painting.",
                             "Networks not available")
             return
         if kind == "refine":
+            if job_id != self._refine_job:
+                return  # a cancel that came after the result
             self._refine_job = None
             self.refine_panel.set_running(False)
             self.refine_panel.set_progress(0, "cancelled" if message == "cancelled" else "failed")
@@ -759,6 +766,13 @@ class MainWindow(QMainWindow):
                 return
         self.statusBar().showMessage("No ghost to use: draw one view, and the other shows the predicted one", 5000)
 
+    def reload_networks(self) -> None:
+        """Load the networks again (newer weights, or ones installed after a failed start)."""
+        if "model" in self._jobs.values():
+            return
+        self.model_label.setText("Networks: loading…")
+        self._jobs[self.worker.load_model()] = "model"
+
     # ======================================================== reference
     def pin_reference(self) -> None:
         shown = self.subject.shown
@@ -792,7 +806,7 @@ class MainWindow(QMainWindow):
         order = (["A", "A front + B lateral", "B front + A lateral", "B"] if self._swap_kind == "lateral"
                  else ["A", "B front + A lateral", "A front + B lateral", "B"])
         self.swap_result = result
-        self.body_view.show_comparison([(k, result[k].vertices) for k in order])
+        self.body_view.show_comparison([(k.replace(" + ", "\n+ "), result[k].vertices) for k in order])
         self.subjects_panel.back.setEnabled(True)
         self.statusBar().showMessage("Swapped bodies side by side; paint or press 'Back to one body' to return", 8000)
 
@@ -846,6 +860,12 @@ class MainWindow(QMainWindow):
         faces = getattr(self.scan, "faces", None)
         self.body_view.set_scan(np.asarray(self.scan.vertices), np.asarray(faces))
         self.scan_panel.show_scan(self.scan_name, len(self.scan.vertices), result.notices, result.repairs)
+        height_cm = float(self.scan.height_m) * 100.0 if hasattr(self.scan, "height_m") else None
+        if height_cm and 50.0 <= height_cm <= 300.0:
+            # Measurements and exports at the scanned person's stature.
+            self.export_panel.height_cm.blockSignals(True)
+            self.export_panel.height_cm.setValue(round(height_cm, 1))
+            self.export_panel.height_cm.blockSignals(False)
         subj = self.subject
         for v in VIEWS:
             subj.docs[v].set_mask(resample_mask(result.masks[v], self.doc_shape))
@@ -917,8 +937,10 @@ class MainWindow(QMainWindow):
         if self._refine_job is not None:
             return
         pred = subj.extras.prediction if subj.extras is not None else subj.shown.prediction
-        self._refine_versions = (subj.name, subj.versions())
-        self._refine_job = self.worker.refine(pred, scan=self.scan)
+        drawn = subj.drawn()
+        req = LiveRequest(subj.name, drawn.get("front"), drawn.get("lateral"), net=self.net, height_cm=self.height_cm,
+                          scan=self.scan, versions=subj.versions())
+        self._refine_job = self.worker.refine(pred, req)
         self._jobs[self._refine_job] = "refine"
         self.refine_panel.set_running(True)
 
@@ -927,21 +949,31 @@ class MainWindow(QMainWindow):
             self.worker.cancel(self._refine_job)
 
     def _on_refine(self, job_id: int, result: LiveResult) -> None:
+        if job_id != self._refine_job:
+            return
         self._refine_job = None
         self.refine_panel.set_running(False)
         self.refine_panel.set_progress(1.0, "done")
-        name, versions = self._refine_versions
-        subj = self.subjects[name]
-        if subj.versions() != versions:
+        subj = self.subjects[result.key]
+        if subj.versions() != result.versions:
             self.statusBar().showMessage("Refinement dropped: the masks changed meanwhile", 5000)
             return
-        result.key, result.versions = name, versions
-        subj.shown = result
-        subj.shown_id = self.worker.next_id  # newer than anything in flight for these masks
+        # Its id is newer than every prediction of these masks that was asked for before it;
+        # its extras follow under the same id.
+        subj.shown, subj.shown_id = result, job_id
         if subj.name == self.active:
             self._show_body(subj)
             self._update_status(subj)
-        self.statusBar().showMessage("Refined to the silhouettes", 5000)
+        rec = (result.prediction.repairs or {}).get("refine") or [{}]
+        rec = rec[0] if isinstance(rec, list) and rec else rec
+        if isinstance(rec, dict) and "iou_before" in rec:
+            def mean(x):
+                return float(np.mean(list(x.values()))) if isinstance(x, dict) else float(x)
+
+            self.statusBar().showMessage(f"Refined: silhouette IoU {mean(rec['iou_before']):.3f} -> "
+                                         f"{mean(rec['iou_after']):.3f} ({rec.get('kept', '')})", 8000)
+        else:
+            self.statusBar().showMessage("Refined to the silhouettes", 5000)
 
     # =========================================================== sessions
     def session_state(self):

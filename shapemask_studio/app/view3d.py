@@ -56,8 +56,8 @@ class _MeshSlot:
         if scalars:
             self.mesh.point_data[SCALARS] = np.zeros(n_vertices, np.float32)
             kw.update(scalars=SCALARS, cmap=HEATMAP_CMAP, clim=(0.0, 30.0), show_scalar_bar=True,
-                      scalar_bar_args=dict(title=scalar_bar_title, vertical=True, position_x=0.8, position_y=0.25,
-                                           height=0.5, width=0.06, n_labels=4, fmt="%.0f", color="white",
+                      scalar_bar_args=dict(title=scalar_bar_title, vertical=True, position_x=0.83, position_y=0.25,
+                                           height=0.5, width=0.05, n_labels=4, fmt="%.0f", color="white",
                                            title_font_size=14, label_font_size=12))
             # pyvista would otherwise make the scalars the normals' sibling only.
             self.mesh.point_data.active_normals_name = "Normals"
@@ -297,11 +297,11 @@ class BodyView(QWidget):
             if i < n:
                 dx = (i - (n - 1) / 2) * COMPARE_SPACING
                 slot.set_points(bodies[i][1], offset=(dx, 0.0, 0.0))
-                heads.append((dx, 0.0, float(np.max(bodies[i][1][:, 2])) + 0.12))
+                heads.append((dx, 0.0, float(np.max(bodies[i][1][:, 2])) + 0.05))
         if self._labels_actor is not None:
             self.plotter.remove_actor(self._labels_actor, render=False)
         self._labels_actor = self.plotter.add_point_labels(
-            np.array(heads, np.float32), [label for label, _ in bodies], font_size=14, text_color="white",
+            np.array(heads, np.float32), [label for label, _ in bodies], font_size=12, text_color="white",
             shape_opacity=0.0, show_points=False, always_visible=True, render=False, reset_camera=False)
         self._compare_count = n
         self._apply_visibility()
@@ -335,9 +335,23 @@ class BodyView(QWidget):
             p.disable_parallel_projection()
         p.view_vector(direction, viewup=up, render=False)
         p.reset_camera(render=False)
-        p.camera.zoom(1.15)
+        if name in ("front", "side"):
+            # Room above the heads for the labels when comparing.
+            self._fit_parallel(horizontal_axis=0 if name == "front" else 1, margin=1.15 if self._comparing else 1.06)
+        else:
+            p.camera.zoom(1.15)
         if render:
             self.render()
+
+    def _fit_parallel(self, horizontal_axis: int, margin: float = 1.06) -> None:
+        """Orthographic views: fit what is shown to the view's height and width (reset_camera fits a sphere)."""
+        b = self.plotter.renderer.ComputeVisiblePropBounds()
+        if not np.all(np.isfinite(b)) or b[1] < b[0]:
+            return
+        height = b[5] - b[4]
+        width = b[2 * horizontal_axis + 1] - b[2 * horizontal_axis]
+        w, h = max(self.plotter.interactor.width(), 1), max(self.plotter.interactor.height(), 1)
+        self.plotter.camera.parallel_scale = margin * max(height / 2, width / 2 * h / w)
 
     # ------------------------------------------------------------- helpers
     def _apply_visibility(self) -> None:

@@ -270,11 +270,18 @@ class Worker(QObject):
                 for j in list(lane.queue):
                     if j.job_id == job_id:
                         lane.queue.remove(j)
+                        self._cond.notify_all()
+                        break
+                else:
+                    if lane.current is not None and lane.current.job_id == job_id:
+                        lane.current.ctx.cancelled.set()  # the job sees it and reports "cancelled"
                         return True
-                if lane.current is not None and lane.current.job_id == job_id:
-                    lane.current.ctx.cancelled.set()
-                    return True
-        return False
+                    continue
+                break
+            else:
+                return False
+        self._emit_failed(j, "cancelled")  # it never ran: say so, as a running job would
+        return True
 
     def busy(self, lane: str | None = None) -> bool:
         with self._cond:
@@ -326,8 +333,9 @@ class Worker(QObject):
     def import_scan(self, path: str, doc_shape: tuple[int, int] = (256, 256)) -> int:
         return self._submit("scan", _job_import_scan, os.fspath(path), tuple(doc_shape))
 
-    def refine(self, prediction, iterations: int = 60, scan=None) -> int:
-        return self._submit("refine", _job_refine, prediction, int(iterations), scan)
+    def refine(self, prediction, request: LiveRequest, iterations: int = 60) -> int:
+        """Refine ``prediction`` (made from ``request``'s masks); delivers "refine", then its "extras"."""
+        return self._submit("refine", _job_refine, prediction, request, int(iterations))
 
     def swap(self, masks: dict, net: str = "auto") -> int:
         return self._submit("swap", _job_swap, masks, net)
@@ -391,11 +399,9 @@ def _job_load_model(ctx: JobContext, loader) -> dict:
     t0 = time.perf_counter()
     predictor = loader() if loader else Predictor.load()
     load_ms = (time.perf_counter() - t0) * 1e3
-    # Warm up (numba kernels, torch's first call) so that the first stroke is fast.
+    # Warm up (numba kernels, torch's first call: all three nets' layers) so that the first stroke is fast.
     front, lateral = predictor.renderer.masks(predictor.space.mean)
     predictor.predict(front=front > 0.5, lateral=lateral > 0.5)
-    predictor.predict(front=front > 0.5)
-    predictor.predict(lateral=lateral > 0.5)
     ctx.worker.predictor = predictor
     return {"info": dict(getattr(predictor, "info", {}) or {}), "load_ms": load_ms, "predictor": predictor}
 
@@ -408,8 +414,6 @@ def _require_predictor(ctx: JobContext):
 
 
 def _job_predict(ctx: JobContext, req: LiveRequest):
-    from shapemask_studio.app.overlays import silhouette_error_mm, view_overlays
-
     predictor = _require_predictor(ctx)
     t0 = time.perf_counter()
     pred = predictor.predict(front=req.front, lateral=req.lateral, net=req.net, render=False)
@@ -423,6 +427,14 @@ def _job_predict(ctx: JobContext, req: LiveRequest):
                                                          (time.perf_counter() - t0) * 1e3, req.versions, normals))
     if not req.extras or ctx.newer_pending(req.key) or ctx.should_stop():
         return None
+    ctx.worker.emit_result(ctx, "extras", _extras(predictor, req, pred, display))
+    return None
+
+
+def _extras(predictor, req: LiveRequest, pred, display: np.ndarray) -> Extras:
+    """Everything that follows a body: its own masks, the canvases' overlays, error maps, measurements."""
+    from shapemask_studio.app.overlays import silhouette_error_mm, view_overlays
+
     t1 = time.perf_counter()
     full = predictor.from_coeffs(pred.coeffs, pred.net, render=True, inputs=pred.inputs)
     full.repairs = pred.repairs
@@ -453,8 +465,7 @@ def _job_predict(ctx: JobContext, req: LiveRequest):
     except ShapeMaskError as exc:
         extras.measure_error = str(exc)
     extras.worker_ms = (time.perf_counter() - t1) * 1e3
-    ctx.worker.emit_result(ctx, "extras", extras)
-    return None
+    return extras
 
 
 def _job_read_mask_image(ctx: JobContext, path: str, doc_shape, view: str) -> dict:
@@ -492,7 +503,7 @@ def _job_import_scan(ctx: JobContext, path: str, doc_shape) -> ScanResult:
                       dict(getattr(sm, "repairs", {}) or {}), list(getattr(scan, "notices", []) or []), repaired)
 
 
-def _job_refine(ctx: JobContext, prediction, iterations: int, scan=None):
+def _job_refine(ctx: JobContext, prediction, req: LiveRequest, iterations: int):
     try:
         from shapemask_studio.core.refine import refine
     except ImportError:
@@ -506,15 +517,19 @@ def _job_refine(ctx: JobContext, prediction, iterations: int, scan=None):
         total = int(n) if n else iterations
         ctx.progress(min(count[0] / max(total, 1), 1.0), f"refining {count[0]}/{total}")
 
+    t0 = time.perf_counter()
     result = refine(predictor, prediction, iterations=iterations, callback=callback, should_stop=ctx.should_stop)
     if ctx.should_stop():
         return None
     display, frame = result.vertices, "normalized"
-    if scan is not None:
+    if req.scan is not None:
         from shapemask_studio.core.scan_import import fit_to_scan
 
-        display, frame = np.asarray(fit_to_scan(result, scan), np.float32), "scan"
-    return LiveResult("", result, display, frame, 0.0)
+        display, frame = np.asarray(fit_to_scan(result, req.scan), np.float32), "scan"
+    ctx.worker.emit_result(ctx, "refine", LiveResult(req.key, result, display, frame, (time.perf_counter() - t0) * 1e3,
+                                                     req.versions, ctx.worker.normals(display)))
+    ctx.worker.emit_result(ctx, "extras", _extras(predictor, req, result, display))
+    return None
 
 
 def _job_swap(ctx: JobContext, masks: dict, net: str) -> dict:

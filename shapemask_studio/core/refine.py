@@ -52,7 +52,8 @@ class RefineConfig:
     outside_weight: float = 1.0  # mean outside distance of the vertices, px
     chamfer_weight: float = 1.0  # mean distance of input boundary pixels to the body, px
     band_px: float = 4.0  # vertices within this of the body's own outline take part
-    band_every: int = 10  # steps between updates of that band
+    band_every: int = 10  # steps between updates of that band (a multiple of nearest_every)
+    nearest_every: int = 1  # steps between nearest-vertex searches (2 saves ~20 % time, costs accuracy)
 
 
 class _ViewTarget:
@@ -94,15 +95,29 @@ def project_framed(vertices: torch.Tensor, view: str, out_px: int = MASK_PX) -> 
     return torch.stack([x, y], dim=1)
 
 
-def silhouette_loss(xy: torch.Tensor, target: _ViewTarget, cfg: RefineConfig, out_px: int = MASK_PX) -> torch.Tensor:
-    """The two data terms of one view, in px (see the module docstring)."""
+def silhouette_loss(xy: torch.Tensor, target: _ViewTarget, cfg: RefineConfig, out_px: int = MASK_PX,
+                    nearest: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two data terms of one view, in px (see the module docstring).
+
+    Parameters
+    ----------
+    xy : (V, 2) projected vertices (:func:`project_framed`)
+    target : the input mask
+    nearest : (B,) index of the vertex nearest to each input boundary pixel; found
+        again (KD-tree) when None. The body moves little per step, so callers reuse it.
+
+    Returns
+    -------
+    loss : scalar tensor
+    nearest : the indices used
+    """
     grid = (xy / (out_px / 2) - 1)[None, None]  # align_corners=False: -1 is the left edge of pixel 0
     outside = F.grid_sample(target.sdf, grid, mode="bilinear", padding_mode="border", align_corners=False)
     loss = cfg.outside_weight * outside.clamp_min(0).mean()
-    tree = cKDTree(xy.detach().numpy())
-    _, nearest = tree.query(target.boundary, k=1)
-    d = (xy[torch.as_tensor(nearest)] - target.boundary_t).norm(dim=1)
-    return loss + cfg.chamfer_weight * d.mean()
+    if nearest is None:
+        nearest = torch.as_tensor(cKDTree(xy.detach().numpy()).query(target.boundary, k=1)[1])
+    d = (xy[nearest] - target.boundary_t).norm(dim=1)
+    return loss + cfg.chamfer_weight * d.mean(), nearest
 
 
 def _silhouette_band(predictor, coeffs: np.ndarray, views, used: dict, band_px: float) -> dict[str, np.ndarray]:
@@ -196,8 +211,9 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
     opt = torch.optim.Adam([w], lr=config.lr)
     k = float(len(w0))
 
-    best = (np.inf, w0.clone())
+    best_value, best_w = np.inf, None  # None: the network's own coefficients
     done, cancelled = 0, False
+    nearest: dict[str, torch.Tensor] = {}
     for i in range(iterations):
         if should_stop is not None and should_stop():
             cancelled = True
@@ -213,10 +229,13 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
         vertices = basis_sel @ (w * sigma) + mean_sel
         loss = (config.prior_weight * (w ** 2).sum() + config.anchor_weight * ((w - w0) ** 2).sum()) / k
         for v in views:
-            loss = loss + silhouette_loss(project_framed(vertices[where[v]], v), targets[v], config)
+            reuse = nearest.get(v) if i % config.nearest_every else None  # band updates fall on these steps
+            term, nearest[v] = silhouette_loss(project_framed(vertices[where[v]], v), targets[v], config,
+                                               nearest=reuse)
+            loss = loss + term
         value = float(loss.detach())
-        if value < best[0]:
-            best = (value, w.detach().clone())  # the loss of the parameters before this step
+        if value < best_value:  # the loss of the parameters before this step
+            best_value, best_w = value, (None if i == 0 else w.detach().clone())
         loss.backward()
         opt.step()
         done = i + 1
@@ -226,9 +245,12 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
     before = prediction
     if not before.iou or set(before.iou) != set(views):
         before = predictor.from_coeffs(prediction.coeffs, prediction.net, inputs=prediction.inputs)
-    coeffs = (best[1] * sigma).numpy().astype(np.float32)
-    after = predictor.from_coeffs(coeffs, prediction.net, inputs=prediction.inputs)
-    kept = "refined" if _mean_iou(after.iou) >= _mean_iou(before.iou) else "initial"
+    if best_w is None:
+        after = before
+    else:
+        after = predictor.from_coeffs((best_w * sigma).numpy().astype(np.float32), prediction.net,
+                                      inputs=prediction.inputs)
+    kept = "refined" if best_w is not None and _mean_iou(after.iou) >= _mean_iou(before.iou) else "initial"
     chosen = after if kept == "refined" else before
     result = dataclasses.replace(chosen, inputs=dict(chosen.inputs), masks=dict(chosen.masks), iou=dict(chosen.iou))
     result.repairs = {key: list(val) for key, val in prediction.repairs.items()}

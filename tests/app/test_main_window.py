@@ -293,3 +293,61 @@ def test_screenshot_composes_the_3d_view(qtbot, window):
     centre = c.mapTo(window, c.rect().center())
     colour = image.pixelColor(centre)
     assert (colour.red(), colour.green(), colour.blue()) != (0, 0, 0)
+
+
+# ------------------------------------------------------------------ refine
+def test_refine_with_progress(qtbot, window, predictor):
+    pytest.importorskip("shapemask_studio.core.refine")
+    front, lateral = body_masks(predictor, seed=3)
+    window.document("front").set_mask(front)
+    window.document("lateral").set_mask(lateral)
+    wait_settled(qtbot, window)
+    progress = []
+    window.worker.progress.connect(lambda job, f, msg: progress.append(f))
+    window.refine()
+    assert window.refine_panel.cancel_button.isEnabled()
+    qtbot.waitUntil(lambda: window._refine_job is None, timeout=SETTLE_TIMEOUT_MS)
+    assert not window.errors, window.errors
+    assert progress and max(progress) == pytest.approx(1.0)
+    assert window.refine_panel.refine_button.isEnabled()
+    assert "refine" in window.subject.shown.prediction.repairs
+
+
+def test_refine_cancel_keeps_the_body(qtbot, window, predictor):
+    pytest.importorskip("shapemask_studio.core.refine")
+    front, lateral = body_masks(predictor, seed=3)
+    window.document("front").set_mask(front)
+    window.document("lateral").set_mask(lateral)
+    wait_settled(qtbot, window)
+    shown = window.subject.shown
+    window.refine()
+    window.cancel_refine()
+    qtbot.waitUntil(lambda: window._refine_job is None, timeout=SETTLE_TIMEOUT_MS)
+    assert window.subject.shown is shown
+    assert window.refine_panel.refine_button.isEnabled()
+
+
+# -------------------------------------------------------------- drag & drop
+def test_drop_mask_images(qtbot, window, predictor, tmp_path):
+    import cv2
+    from PySide6.QtCore import QMimeData, QPoint, QUrl
+    from PySide6.QtGui import QDropEvent
+
+    front, lateral = body_masks(predictor, seed=6)
+    paths = []
+    for name, m in (("a_front.png", front), ("b_lateral.png", lateral)):
+        cv2.imwrite(str(tmp_path / name), m.astype(np.uint8) * 255)
+        paths.append(tmp_path / name)
+    mime = QMimeData()
+    mime.setUrls([QUrl.fromLocalFile(str(p)) for p in paths])
+    canvas = window.canvases["front"]
+    ev = QDropEvent(QPoint(50, 50).toPointF(), Qt.DropAction.CopyAction, mime, Qt.MouseButton.NoButton,
+                    Qt.KeyboardModifier.NoModifier)
+    canvas.dropEvent(ev)  # the handler itself: Qt delivers synthetic drops only after a real drag
+    assert ev.isAccepted()
+    qtbot.waitUntil(lambda: bool(not window.document("lateral").is_empty or window.errors), timeout=SETTLE_TIMEOUT_MS)
+    assert not window.errors, window.errors
+    assert not window.document("front").is_empty
+    (tmp_path / "notes.txt").write_text("x")
+    window._on_files_dropped("front", [str(tmp_path / "notes.txt")])
+    assert "Cannot open" in window.errors[-1]

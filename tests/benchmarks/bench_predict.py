@@ -16,12 +16,17 @@ import os
 import platform
 import time
 
-import numpy as np
-import torch
+# One BLAS thread, set before numpy loads: with other work on the cores, BLAS threads
+# stall each other and the small products here take several times longer.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from shapemask_studio.core.inference import Predictor
-from shapemask_studio.core.measure import measure
-from shapemask_studio.core.refine import refine
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from shapemask_studio.core.inference import Predictor  # noqa: E402
+from shapemask_studio.core.measure import measure  # noqa: E402
+from shapemask_studio.core.refine import refine  # noqa: E402
 
 
 def _stats(times_s: list[float]) -> dict:
@@ -31,14 +36,19 @@ def _stats(times_s: list[float]) -> dict:
 
 
 def _time(fn, n: int, warmup: int = 5) -> dict:
+    """Wall-clock stats, plus the process's CPU time per call: on a shared machine the wall
+    clock also counts the time other processes held the cores."""
     for _ in range(warmup):
         fn()
     times = []
+    c0 = time.process_time()
     for _ in range(n):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return _stats(times)
+    out = _stats(times)
+    out["cpu_mean_ms"] = round((time.process_time() - c0) / n * 1e3, 2)
+    return out
 
 
 def main() -> None:
@@ -73,12 +83,14 @@ def main() -> None:
     }
     preds = [predict() for _ in range(args.refines)]
     refine_ms, gains = [], []
+    c0 = time.process_time()
     for p in preds:
         r = refine(predictor, p)
         refine_ms.append(r.timings_ms["refine"] / 1e3)
         rec = r.repairs["refine"][0]
         gains.append(np.mean(list(rec["iou_after"].values())) - np.mean(list(rec["iou_before"].values())))
     report["refine_60_iterations"] = _stats(refine_ms)
+    report["refine_60_iterations"]["cpu_mean_ms"] = round((time.process_time() - c0) / len(preds) * 1e3, 2)
     report["refine_60_iterations"]["mean_iou_gain"] = round(float(np.mean(gains)), 4)
     report["machine"]["load_avg_1m_after"] = round(os.getloadavg()[0], 2)
     print(json.dumps(report, indent=1))

@@ -160,3 +160,9 @@ def test_resample_mask():
     r = resample_mask(m, (200, 100))
     assert r.shape == (200, 100) and r[100, 50] and not r[5, 5]
     assert resample_mask(m.astype(np.float32), (100, 50)).dtype == bool
+    # Another aspect ratio: fitted and centred, not stretched.
+    sq = resample_mask(m, (100, 100))
+    cols = np.flatnonzero(sq.any(axis=0))
+    rows = np.flatnonzero(sq.any(axis=1))
+    assert rows[-1] - rows[0] + 1 == 80 and cols[-1] - cols[0] + 1 == 30
+    assert abs((cols[0] + cols[-1]) / 2 - 49.5) <= 1

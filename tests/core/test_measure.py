@@ -100,11 +100,11 @@ def test_measure_is_fast(body_space, sampled_bodies):
     measure.measure(sampled_bodies[0], body_space)
     times = []
     for v in sampled_bodies:
-        t0 = time.perf_counter()
+        t0 = time.process_time()  # CPU time: the wall clock also counts other processes on a shared machine
         measure.measure(v, body_space)
-        times.append(time.perf_counter() - t0)
-    # 50 ms is the target on an idle machine (see tests/benchmarks); this guards regressions.
-    assert np.median(times) < 0.15, f"measure took {np.median(times) * 1e3:.0f} ms"
+        times.append(time.process_time() - t0)
+    # 50 ms is the target (see tests/benchmarks/bench_predict.py); this guards against regressions.
+    assert np.median(times) < 0.15, f"measure took {np.median(times) * 1e3:.0f} ms of CPU"
 
 
 def test_measure_rejects_bad_input(body_space):

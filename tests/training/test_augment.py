@@ -97,12 +97,26 @@ def test_counts_and_splits(runs):
     for i, n in enumerate(SCHEME_NAMES[:-1]):
         rows = b["scheme"] == i
         assert set(np.unique(b["split"][rows])) <= {0, 1}
-        assert int((b["split"][rows] == 1).sum()) == round(cfg.test_fraction * want[n])
+        n_test, share = int((b["split"][rows] == 1).sum()), round(cfg.test_fraction * want[n])
+        # Segment-and-merge splits by merged body (len(subspaces) rows each).
+        slack = len(cfg.segmerge_subspaces) - 1 if n == "segmerge" else 0
+        assert share <= n_test <= share + slack, n
     assert report["counts"]["per_split"]["realworld"] == N_RW
     assert report["dropped"]["base"] == N_OUTLIERS
     for n in ("interp", "gauss", "segmerge", "gan"):
         checked = report["schemes"][n]["checked"]
         assert checked["generated"] - checked["dropped"] - checked["unused"] == want[n]
+
+
+def test_projections_of_one_merge_share_a_split(runs):
+    cfg, _, report, b = runs[0]
+    with np.load(Path(cfg.out_dir) / "extras.npz") as z:
+        merge_id, sub_k = z["segmerge_merge_id"], z["segmerge_subspace_k"]
+    split = b["split"][b["scheme"] == SCHEME_NAMES.index("segmerge")]
+    assert len(merge_id) == len(split) == cfg.n_segmerge
+    assert set(np.unique(sub_k)) <= set(cfg.segmerge_subspaces)
+    for m in np.unique(merge_id):
+        assert len(np.unique(split[merge_id == m])) == 1
 
 
 def test_realworld_kept_out_and_last(runs):
@@ -171,6 +185,12 @@ def test_split_is_stratified_and_seeded():
     s2 = split_indices(scheme, 0.2, np.random.default_rng(1))
     np.testing.assert_array_equal(s1, s2)
     assert [int(s1[scheme == i].sum()) for i in range(3)] == [2, 10, 1]
+    groups = np.arange(len(scheme)) // 4
+    s3 = split_indices(scheme, 0.2, np.random.default_rng(1), groups)
+    for g in np.unique(groups):
+        for i in range(3):
+            assert len(np.unique(s3[(groups == g) & (scheme == i)])) <= 1
+    assert 10 <= int(s3[scheme == 1].sum()) <= 13
 
 
 # ------------------------------------------------------ interpolation, Gauss
@@ -280,5 +300,12 @@ def test_gan_output_is_finite_with_sane_spread(space):
     assert np.abs(s).mean() < 2.0
     assert hist["m_global_final"] < hist["m_global"][0]  # BEGAN's convergence measure falls
     assert all(0.0 <= k <= 1.0 for k in hist["k_t"])
-    g2, _ = gan.train_began(x, params)
-    np.testing.assert_array_equal(s, gan.sample(g2, 2000, seed=0))  # seeded
+
+
+def test_gan_is_seeded():
+    x = np.random.default_rng(0).standard_normal((200, 50)).astype(np.float32)
+    short = gan.BeganParams(steps=40, hidden=32, batch=32, log_every=10)
+    a = gan.sample(gan.train_began(x, short)[0], 100, seed=0)
+    np.testing.assert_array_equal(a, gan.sample(gan.train_began(x, short)[0], 100, seed=0))
+    assert not np.array_equal(a, gan.sample(gan.train_began(x, dataclasses.replace(short, seed=1))[0], 100, seed=0))
+    assert not np.array_equal(a, gan.sample(gan.train_began(x, short)[0], 100, seed=1))

@@ -44,7 +44,8 @@ def _plt():
     return plt
 
 
-def gallery_rows(bodies: dict, extras: dict, n_per_row: int = 6, seed: int = 0) -> list[tuple[str, list[int], list[str]]]:
+def gallery_rows(bodies: dict, extras: dict, n_per_row: int = 6,
+                 seed: int = 0) -> list[tuple[str, list[int], list[str]]]:
     """Which bodies the gallery shows: ``(row label, body rows, captions)`` per row."""
     rng = np.random.default_rng(seed)
     names = [str(s) for s in bodies["scheme_names"]]

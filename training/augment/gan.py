@@ -19,6 +19,7 @@ numbers, not images:
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +44,20 @@ class BeganParams:
     lambda_k: float = 1e-2  # learning rate of k_t (BEGAN: 1e-3, for ~10x more steps)
     seed: int = 0
     log_every: int = 50  # steps between history records
+    # Tiny matmuls gain nothing from more threads, and on a shared machine extra
+    # threads make them far slower (spin-waiting on busy cores).
+    threads: int = 1
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Run the block with ``n`` torch intra-op threads, then restore the previous count."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(max(1, int(n)))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _mlp(n_in: int, hidden: int, n_out: int) -> nn.Sequential:
@@ -98,6 +113,11 @@ def train_began(x_white: np.ndarray, params: BeganParams = BeganParams()) -> tup
         sampled every ``log_every`` steps (each a mean over those steps), and
         ``m_global_final``: the mean ``M_global`` over the last 10% of the steps.
     """
+    with torch_threads(params.threads):
+        return _train(x_white, params)
+
+
+def _train(x_white: np.ndarray, params: BeganParams) -> tuple[Generator, dict]:
     p = params
     x = torch.as_tensor(np.asarray(x_white, np.float32))
     n, k = x.shape

@@ -15,7 +15,9 @@ split          (M,) int8       0 train, 1 test (20% of base + synthetic), 2 real
 base_index     (M,) int32      row of the population for base and realworld bodies, else -1
 =============  ==============  ==========================================================
 
-Rows are grouped by scheme in ``scheme_names`` order; the real-world bodies
+The train/test split is seeded and per scheme; the projections of one merged
+body (segment-and-merge) share a split. Rows are grouped by scheme in
+``scheme_names`` order; the real-world bodies
 come last, in ``population["realworld_index"]`` order (the render stage renders
 their exact vertices, ``population["realworld_vertices"]``, in that order).
 
@@ -34,7 +36,6 @@ never seen by any scheme.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import time
@@ -43,7 +44,6 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import torch
 
 from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.errors import ShapeMaskError
@@ -83,7 +83,7 @@ class AugmentConfig:
     gan_lr: float = 2e-4
     gan_gamma: float = 0.9  # BEGAN diversity ratio (higher: more diverse, less realistic)
     gan_lambda_k: float = 0.01  # k_t learning rate
-    torch_threads: int = 1  # small MLPs gain nothing from more, and the machine is shared
+    torch_threads: int = 1  # for the GAN: small MLPs gain nothing from more
     seed: int = 0
     population: str = "data/space/population.npz"
     body_space: str = "resources/body_space.npz"
@@ -98,7 +98,7 @@ class AugmentConfig:
     def gan_params(self) -> gan.BeganParams:
         return gan.BeganParams(latent_dim=self.gan_latent_dim, hidden=self.gan_hidden, code_dim=self.gan_code_dim,
                                steps=self.gan_steps, batch=self.gan_batch, lr=self.gan_lr, gamma=self.gan_gamma,
-                               lambda_k=self.gan_lambda_k, seed=self.seed,
+                               lambda_k=self.gan_lambda_k, seed=self.seed, threads=self.torch_threads,
                                log_every=max(1, min(50, self.gan_steps // 20)))
 
 
@@ -196,16 +196,36 @@ def _write_json(path: Path, obj) -> None:
     tmp.replace(path)
 
 
-def split_indices(scheme: np.ndarray, test_fraction: float, rng: np.random.Generator) -> np.ndarray:
+def split_indices(scheme: np.ndarray, test_fraction: float, rng: np.random.Generator,
+                  groups: np.ndarray | None = None) -> np.ndarray:
     """(M,) int8 split, 0 train / 1 test, ``test_fraction`` of each scheme's rows in test.
 
     Per scheme (stratified), so that every scheme appears in test at its share.
+    Rows that share a group id go to the same split: the projections of one
+    merged body into k = 50, 30, 15, 5 are near-copies, and one in train with
+    another in test would make the test set partly a training set.
+
+    Parameters
+    ----------
+    scheme : (M,) int
+    test_fraction : float
+    rng : numpy.random.Generator
+    groups : (M,) int, optional
+        Group id per row, compared within a scheme (default: every row alone).
+        A scheme's test share may then exceed ``test_fraction`` by less than
+        one group.
     """
+    groups = np.arange(len(scheme)) if groups is None else np.asarray(groups)
     split = np.zeros(len(scheme), np.int8)
     for s in np.unique(scheme):
         rows = np.flatnonzero(scheme == s)
         n_test = int(round(test_fraction * len(rows)))
-        split[rng.permutation(rows)[:n_test]] = 1
+        if n_test == 0:
+            continue
+        ids, inverse, counts = np.unique(groups[rows], return_inverse=True, return_counts=True)
+        order = rng.permutation(len(ids))
+        n_groups = int(np.searchsorted(np.cumsum(counts[order]), n_test)) + 1
+        split[rows[np.isin(inverse, order[:n_groups])]] = 1
     return split
 
 
@@ -231,9 +251,7 @@ def run(cfg: AugmentConfig) -> dict:
     streams = np.random.SeedSequence(cfg.seed).spawn(5)
     rng_interp, rng_gauss, rng_merge, rng_gan, rng_split = (np.random.default_rng(s) for s in streams)
     timings, drops, blocks = {}, {}, {}
-    threads = torch.get_num_threads()
-    torch.set_num_threads(cfg.torch_threads)
-    try:
+    with gan.torch_threads(cfg.torch_threads):
         # -- base: the real training bodies, checked like every other body
         t = time.perf_counter()
         ok, counts = check_bodies(pop["coeffs"][base_idx], sigma, cfg.max_abs_sigma)
@@ -306,8 +324,6 @@ def run(cfg: AugmentConfig) -> dict:
         blocks["gan"] = (c, meta)
         timings["gan_s"] = time.perf_counter() - t
         gan_spread = gan.spread_stats(blocks["gan"][0] / sigma, x_white) if cfg.n_gan > 0 else {}
-    finally:
-        torch.set_num_threads(threads)
 
     # -- real-world bodies: kept out of everything above, appended last, not filtered
     rw_coeffs = pop["coeffs"][rw_idx].astype(np.float32)
@@ -324,7 +340,11 @@ def run(cfg: AugmentConfig) -> dict:
     base_index[: len(blocks["base"][0])] = blocks["base"][1]["base_index"]
     base_index[-len(rw_idx):] = rw_idx
     n_syn = len(coeffs) - len(rw_coeffs)
-    split = np.concatenate([split_indices(scheme[:n_syn], cfg.test_fraction, rng_split),
+    groups = np.arange(n_syn)
+    sm_rows = np.flatnonzero(scheme[:n_syn] == SCHEME_NAMES.index("segmerge"))
+    if len(sm_rows):
+        groups[sm_rows] = blocks["segmerge"][1]["merge_id"]
+    split = np.concatenate([split_indices(scheme[:n_syn], cfg.test_fraction, rng_split, groups),
                             np.full(len(rw_coeffs), 2, np.int8)])
 
     t = time.perf_counter()
