@@ -1,0 +1,37 @@
+"""The shipped weights load and beat the mean body on stored held-out test masks."""
+
+import numpy as np
+import pytest
+
+from shapemask_studio.core.body_space import MM_PER_UNIT
+from shapemask_studio.core.inference import Predictor
+from shapemask_studio.core.resources import resource_path
+
+
+@pytest.fixture(scope="module")
+def samples():
+    z = np.load(resource_path("samples", "realworld_samples.npz"))
+    h, w = z["shape"]
+    unpack = lambda a: np.unpackbits(a, axis=-1)[..., :w].astype(bool)
+    return unpack(z["front"]), unpack(z["lateral"]), z["vertices"].astype(np.float32)
+
+
+def test_shipped_weights_beat_the_mean_body(samples):
+    p = Predictor.load()
+    fronts, lats, verts = samples
+    base = np.linalg.norm(p.space.mean[None] - verts, axis=-1).mean(axis=1) * MM_PER_UNIT
+    for net, kw in (("joint", lambda i: dict(front=fronts[i], lateral=lats[i])),
+                    ("frontal", lambda i: dict(front=fronts[i])), ("lateral", lambda i: dict(lateral=lats[i]))):
+        err = []
+        for i in range(len(verts)):
+            r = p.predict(**kw(i), render=False)
+            assert r.net == net
+            err.append(np.linalg.norm(r.vertices - verts[i], axis=1).mean() * MM_PER_UNIT)
+        err = np.array(err)
+        assert err.mean() < 0.8 * base.mean(), (net, err.mean(), base.mean())
+
+
+def test_sample_pngs_reconstruct(tmp_path):
+    p = Predictor.load()
+    r = p.predict(front=resource_path("samples", "front_0.png"), lateral=resource_path("samples", "lateral_0.png"))
+    assert r.net == "joint" and r.iou["front"] > 0.8 and r.iou["lateral"] > 0.8
