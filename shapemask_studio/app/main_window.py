@@ -803,8 +803,10 @@ class MainWindow(QMainWindow):
         self.statusBar().showMessage(f"Swapping {which} masks…", 3000)
 
     def _on_swap(self, job_id: int, result: dict) -> None:
-        order = (["A", "A front + B lateral", "B front + A lateral", "B"] if self._swap_kind == "lateral"
-                 else ["A", "B front + A lateral", "A front + B lateral", "B"])
+        # The originals first, then the exchanged bodies, each under the subject whose masks it keeps most
+        # of: its frontal mask after a lateral swap, its lateral mask after a frontal one.
+        order = (["A", "B", "A front + B lateral", "B front + A lateral"] if self._swap_kind == "lateral"
+                 else ["A", "B", "B front + A lateral", "A front + B lateral"])
         self.swap_result = result
         self.body_view.show_comparison([(k.replace(" + ", "\n+ "), result[k].vertices) for k in order])
         self.subjects_panel.back.setEnabled(True)

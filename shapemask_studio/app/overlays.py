@@ -70,6 +70,32 @@ class VertexNormals:
         return n.astype(np.float32, copy=False)
 
 
+class VertexSmoother:
+    """Averages per-vertex values over each vertex's neighbours (and itself), for calmer error maps.
+
+    Parameters
+    ----------
+    faces : (F, 3) int
+    n_vertices : N
+    """
+
+    def __init__(self, faces: np.ndarray, n_vertices: int):
+        from scipy import sparse
+
+        f = np.asarray(faces, np.int64)
+        rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0], np.arange(n_vertices)])
+        cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2], np.arange(n_vertices)])
+        adj = sparse.csr_matrix((np.ones(len(rows), np.float32), (rows, cols)), shape=(n_vertices, n_vertices))
+        adj.data[:] = 1.0  # duplicates (edges shared by two faces) count once
+        self.op = sparse.diags(1.0 / np.asarray(adj.sum(axis=1)).ravel()).astype(np.float32) @ adj
+
+    def __call__(self, values: np.ndarray, iterations: int = 2) -> np.ndarray:
+        v = np.asarray(values, np.float32)
+        for _ in range(iterations):
+            v = self.op @ v
+        return v.astype(np.float32, copy=False)
+
+
 def framing_of(mask: np.ndarray) -> Framing:
     """Where :func:`frame_mask` puts ``mask``'s body in the framed image (``mask`` bool, any size)."""
     return frame_mask(mask, return_framing=True)[1]
@@ -140,7 +166,8 @@ def _sample(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return img[r, c]
 
 
-def silhouette_error_mm(vertices: np.ndarray, own_masks: dict, inputs: dict, lateral_vertices: np.ndarray) -> np.ndarray:
+def silhouette_error_mm(vertices: np.ndarray, own_masks: dict, inputs: dict, lateral_vertices: np.ndarray,
+                        smoother: VertexSmoother | None = None) -> np.ndarray:
     """Per-vertex disagreement between the body's silhouettes and the drawn masks, in mm at 1.70 m.
 
     A vertex on the body's own outline in a view (within
@@ -154,6 +181,7 @@ def silhouette_error_mm(vertices: np.ndarray, own_masks: dict, inputs: dict, lat
     own_masks : {"front", "lateral"} -> (128, 128) coverage of the body's own silhouettes
     inputs : the drawn views' framed inputs, {view: (128, 128) coverage}
     lateral_vertices : (M,) int indices of the vertices kept in the lateral view
+    smoother : spreads the values over neighbouring vertices (the outline band is ragged otherwise)
 
     Returns
     -------
@@ -171,6 +199,9 @@ def silhouette_error_mm(vertices: np.ndarray, own_masks: dict, inputs: dict, lat
         off_px = np.maximum(_sample(_boundary_distance(np.asarray(drawn) > 0.5), xy), 0.0)
         e = np.where(on_outline, off_px * MM_PER_FRAMED_PX, 0.0).astype(np.float32)
         err[idx] = np.maximum(err[idx], e)
+    if smoother is not None:
+        # Keep the peaks: a smoothed map that never drops below a third of the raw one.
+        err = np.maximum(smoother(err), err / 3)
     return err
 
 

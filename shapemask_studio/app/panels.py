@@ -41,7 +41,7 @@ class MeasurementsPanel(QGroupBox):
         self.table.horizontalHeader().setSectionResizeMode(1, QHeaderView.ResizeMode.ResizeToContents)
         self.table.setEditTriggers(QTableWidget.EditTrigger.NoEditTriggers)
         self.table.setSelectionMode(QTableWidget.SelectionMode.NoSelection)
-        self.table.setMinimumHeight(230)
+        self.table.setMinimumHeight(200)
         self.note = QLabel("", self)
         self.note.setWordWrap(True)
         self.note.setStyleSheet("color: #8b949e;")

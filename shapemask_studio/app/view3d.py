@@ -28,6 +28,7 @@ SCALARS = "error_mm"
 HEATMAP_CMAP = "YlOrRd"  #: 0 mm is a pale yellow close to the skin colour, so error-free parts stay quiet
 MAX_COMPARE = 4
 COMPARE_SPACING = 1.6  #: normalized units between bodies shown side by side (the arms span ~1.3)
+COMPARE_ROW_PITCH = 2.45  #: between rows of bodies (a body is 2 tall; room for the labels)
 
 CAMERA_PRESETS = {
     # name: (direction from the body to the camera, view up)
@@ -123,6 +124,11 @@ class BodyView(QWidget):
         # changes, which matters on a machine with two busy cores.
         self.plotter = QtInteractor(self, auto_update=False, multi_samples=0)
         self.plotter.set_background(BACKGROUND)
+        # Two lights instead of pyvista's five-light kit: each light costs fragment
+        # shading, which a software GL pays for every pixel (a third less render time).
+        self.plotter.remove_all_lights()
+        self.plotter.add_light(pv.Light(light_type="headlight", intensity=0.75))
+        self.plotter.add_light(pv.Light(position=(-1.0, 1.5, 1.0), light_type="camera light", intensity=0.45))
         # Drops go to the main window (scans, masks, sessions), not to pyvista's reader.
         self.plotter.interactor.setAcceptDrops(False)
         layout.addWidget(self.plotter.interactor, 1)
@@ -286,18 +292,35 @@ class BodyView(QWidget):
 
     # ---------------------------------------------------------- comparison
     def show_comparison(self, bodies: list[tuple[str, np.ndarray]]) -> None:
-        """Show up to four bodies side by side (normalized frame), labelled; hides the single body."""
+        """Show up to four bodies side by side (normalized frame), labelled; hides the single body.
+
+        In a view taller than wide, four bodies go in two rows of two (bigger
+        on screen), in the order given: first row, then second row. The camera
+        buttons still work: the bodies are laid out across the screen for each.
+        """
         if self.body is None:
             return
-        bodies = bodies[:MAX_COMPARE]
+        self._compare_bodies = list(bodies[:MAX_COMPARE])
         self._comparing = True
-        heads = []
+        self.camera_preset("front", render=False)
+        self.render()
+
+    def _layout_comparison(self, across_axis: int) -> None:
+        """Place the compared bodies in a grid across the screen (``across_axis``: 0 = X, 1 = Y)."""
+        bodies = getattr(self, "_compare_bodies", [])
         n = len(bodies)
-        for i, slot in enumerate(self.compare):
-            if i < n:
-                dx = (i - (n - 1) / 2) * COMPARE_SPACING
-                slot.set_points(bodies[i][1], offset=(dx, 0.0, 0.0))
-                heads.append((dx, 0.0, float(np.max(bodies[i][1][:, 2])) + 0.05))
+        tall = self.plotter.interactor.height() > self.plotter.interactor.width()
+        cols = 2 if (n == 4 and tall) else max(n, 1)
+        rows = (n + cols - 1) // cols
+        heads = []
+        for i, slot in enumerate(self.compare[:n]):
+            r, c = divmod(i, cols)
+            offset = [0.0, 0.0, ((rows - 1) / 2 - r) * COMPARE_ROW_PITCH]
+            offset[across_axis] = (c - (cols - 1) / 2) * COMPARE_SPACING
+            slot.set_points(bodies[i][1], offset=tuple(offset))
+            head = list(offset)
+            head[2] += float(np.max(bodies[i][1][:, 2])) + 0.05
+            heads.append(head)
         if self._labels_actor is not None:
             self.plotter.remove_actor(self._labels_actor, render=False)
         self._labels_actor = self.plotter.add_point_labels(
@@ -305,8 +328,6 @@ class BodyView(QWidget):
             shape_opacity=0.0, show_points=False, always_visible=True, render=False, reset_camera=False)
         self._compare_count = n
         self._apply_visibility()
-        self.camera_preset("front", render=False)
-        self.render()
 
     def end_comparison(self) -> None:
         if not self._comparing:
@@ -328,6 +349,8 @@ class BodyView(QWidget):
         direction, up = CAMERA_PRESETS[name]
         if not self._comparing:
             self._camera = name
+        else:
+            self._layout_comparison(1 if name == "side" else 0)
         p = self.plotter
         if name in ("front", "side"):  # orthographic, as the masks are
             p.enable_parallel_projection()

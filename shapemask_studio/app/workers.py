@@ -201,6 +201,7 @@ class Worker(QObject):
         self.predictor = None  # set on the jobs lane once loaded; read by the live lane
         self.space = None
         self._normals = None
+        self._smoother = None
         self._cond = threading.Condition()
         self._stopping = threading.Event()
         self._next_id = 1
@@ -262,6 +263,16 @@ class Worker(QObject):
         if self._normals is None:
             self._normals = VertexNormals(self.space.faces, self.space.n_vertices)
         return self._normals(vertices)
+
+    def smoother(self):
+        """Neighbour averaging in the body space's topology (None before it is loaded)."""
+        from shapemask_studio.app.overlays import VertexSmoother
+
+        if self.space is None:
+            return None
+        if self._smoother is None:
+            self._smoother = VertexSmoother(self.space.faces, self.space.n_vertices)
+        return self._smoother
 
     def cancel(self, job_id: int) -> bool:
         """Cancel a pending or running job; returns whether it was found."""
@@ -427,11 +438,11 @@ def _job_predict(ctx: JobContext, req: LiveRequest):
                                                          (time.perf_counter() - t0) * 1e3, req.versions, normals))
     if not req.extras or ctx.newer_pending(req.key) or ctx.should_stop():
         return None
-    ctx.worker.emit_result(ctx, "extras", _extras(predictor, req, pred, display))
+    ctx.worker.emit_result(ctx, "extras", _extras(predictor, req, pred, display, ctx.worker.smoother()))
     return None
 
 
-def _extras(predictor, req: LiveRequest, pred, display: np.ndarray) -> Extras:
+def _extras(predictor, req: LiveRequest, pred, display: np.ndarray, smoother=None) -> Extras:
     """Everything that follows a body: its own masks, the canvases' overlays, error maps, measurements."""
     from shapemask_studio.app.overlays import silhouette_error_mm, view_overlays
 
@@ -450,7 +461,7 @@ def _extras(predictor, req: LiveRequest, pred, display: np.ndarray) -> Extras:
         key=req.key,
         prediction=full,
         overlays=view_overlays(full, drawn, shapes, lateral_vertices),
-        silhouette_error_mm=silhouette_error_mm(full.vertices, full.masks, full.inputs, lateral_vertices),
+        silhouette_error_mm=silhouette_error_mm(full.vertices, full.masks, full.inputs, lateral_vertices, smoother),
     )
     if req.scan is not None:
         from shapemask_studio.core.scan_import import distance_to_scan
@@ -528,7 +539,7 @@ def _job_refine(ctx: JobContext, prediction, req: LiveRequest, iterations: int):
         display, frame = np.asarray(fit_to_scan(result, req.scan), np.float32), "scan"
     ctx.worker.emit_result(ctx, "refine", LiveResult(req.key, result, display, frame, (time.perf_counter() - t0) * 1e3,
                                                      req.versions, ctx.worker.normals(display)))
-    ctx.worker.emit_result(ctx, "extras", _extras(predictor, req, result, display))
+    ctx.worker.emit_result(ctx, "extras", _extras(predictor, req, result, display, ctx.worker.smoother()))
     return None
 
 

@@ -351,3 +351,29 @@ def test_drop_mask_images(qtbot, window, predictor, tmp_path):
     (tmp_path / "notes.txt").write_text("x")
     window._on_files_dropped("front", [str(tmp_path / "notes.txt")])
     assert "Cannot open" in window.errors[-1]
+
+
+# -------------------------------------------------------------- command line
+def test_screenshot_command(qtbot, predictor, tmp_path, monkeypatch):
+    import sys
+
+    import cv2
+    from PySide6.QtGui import QImage
+
+    from shapemask_studio.app.__main__ import main
+    from shapemask_studio.core.inference import Predictor
+
+    try:
+        Predictor.load()
+    except ShapeMaskError:
+        pytest.skip("the shipped weights do not load here")
+    monkeypatch.setattr(sys, "excepthook", sys.excepthook)
+    front, lateral = body_masks(predictor, seed=9)
+    for name, m in (("f.png", front), ("l.png", lateral)):
+        cv2.imwrite(str(tmp_path / name), m.astype(np.uint8) * 255)
+    out = tmp_path / "shot.png"
+    rc = main(["--front", str(tmp_path / "f.png"), "--lateral", str(tmp_path / "l.png"), "--screenshot", str(out),
+               "--size", "1200x800"])
+    assert rc == 0
+    image = QImage(str(out))
+    assert (image.width(), image.height()) == (1200, 800)

@@ -139,6 +139,8 @@ def main(argv=None) -> int:
         "worker_ms": _pcts(worker_ms),
         "render_3d_ms": _pcts(render_ms),
         "throughput_strokes_per_s": round(n / elapsed, 1),
+        # Each stroke is a press, 4 moves and a release, each handled (and painted) by the event loop.
+        "brush_events_per_s": round(n * 6 / elapsed, 1),
         "stroke_processing_ms": _pcts(stroke_ms),
         "bodies_shown_during_throughput": bool(results_during),
         "dropped_stale_results": w.dropped_results,
