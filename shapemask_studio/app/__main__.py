@@ -19,12 +19,14 @@ SETTLE_MS = 400  #: after everything arrived, let the window paint once more
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="shapemask-studio", description="ShapeMask Studio: paint two masks, get a 3D body.")
+    p = argparse.ArgumentParser(prog="shapemask-studio",
+                                description="ShapeMask Studio: paint two masks, get a 3D body.")
     p.add_argument("--front", metavar="PNG", help="frontal mask image (any size; anything non-black is body)")
     p.add_argument("--lateral", metavar="PNG", help="lateral mask image")
     p.add_argument("--scan", metavar="MESH", help="a body scan to import (OBJ, PLY, STL, ...)")
     p.add_argument("--session", metavar="FILE", help="a session file to open")
-    p.add_argument("--screenshot", metavar="OUT.png", help="save a screenshot of the window once the body is shown, then exit")
+    p.add_argument("--screenshot", metavar="OUT.png",
+                   help="save a screenshot of the window once the body is shown, then exit")
     p.add_argument("--size", metavar="WxH", default=None, help="window size, e.g. 1560x920")
     return p.parse_args(argv)
 

@@ -13,12 +13,12 @@ import os
 import sys
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from PySide6.QtCore import QPoint, QRectF, QStandardPaths, Qt, QTimer
-from PySide6.QtGui import QAction, QActionGroup, QColor, QImage, QKeySequence, QPainter
+from PySide6.QtGui import QAction, QActionGroup, QImage, QKeySequence, QPainter
 from PySide6.QtWidgets import (
     QComboBox,
     QDoubleSpinBox,
@@ -643,7 +643,8 @@ class MainWindow(QMainWindow):
         net = NET_LABELS.get(r.prediction.net, r.prediction.net)
         self.net_label.setText(f"Net: {net}")
         lat = f"{self.last_latency_ms:.0f} ms" if self.last_latency_ms is not None else "—"
-        self.latency_label.setText(f"latency {lat} (worker {r.worker_ms:.0f} ms, 3D {self.body_view.last_render_ms:.0f} ms)")
+        self.latency_label.setText(
+            f"latency {lat} (worker {r.worker_ms:.0f} ms, 3D {self.body_view.last_render_ms:.0f} ms)")
         iou = ""
         if subj.extras is not None and subj.extras.prediction.iou:
             iou = "  IoU " + " ".join(f"{k[0].upper()} {v:.2f}" for k, v in subj.extras.prediction.iou.items())
@@ -826,7 +827,8 @@ class MainWindow(QMainWindow):
         return path or None
 
     def load_mask_image(self, view: str, path: str | None = None) -> int | None:
-        path = path or self._ask_open(f"Load {VIEW_TITLES[view].lower()} mask", "Images (*.png *.jpg *.jpeg *.bmp *.tif *.tiff)")
+        path = path or self._ask_open(f"Load {VIEW_TITLES[view].lower()} mask",
+                                      "Images (*.png *.jpg *.jpeg *.bmp *.tif *.tiff)")
         if not path:
             return None
         job = self.worker.read_mask_image(path, self.doc_shape, view)
@@ -910,13 +912,15 @@ class MainWindow(QMainWindow):
                 path = path or self._ask_save("Export the body as OBJ", "OBJ (*.obj)", f"body_{subj.name}.obj")
                 if not path:
                     return None
-                header = f"ShapeMask Studio body, subject {subj.name}, net {pred.net}, stature {h:.1f} cm\ncanonical frame: metres, Z up, facing -Y"
+                header = (f"ShapeMask Studio body, subject {subj.name}, net {pred.net}, stature {h:.1f} cm\n"
+                          "canonical frame: metres, Z up, facing -Y")
                 files = {Path(path): lambda: ex.to_obj(ex.to_canonical(v, h), faces, header=header)}
             elif kind == "skeleton":
                 if len(pred.joints) == 0:
                     self.show_error("This body space has no skeleton regressor.", "Export skeleton")
                     return None
-                path = path or self._ask_save("Export the skeleton as JSON", "JSON (*.json)", f"skeleton_{subj.name}.json")
+                path = path or self._ask_save("Export the skeleton as JSON", "JSON (*.json)",
+                                              f"skeleton_{subj.name}.json")
                 if not path:
                     return None
                 j, names, parents = pred.joints.copy(), self.space.joint_names, np.asarray(self.space.joint_parents)
@@ -1039,7 +1043,8 @@ class MainWindow(QMainWindow):
     def save_session(self, path: str | None = None) -> int | None:
         from shapemask_studio.core.session import save_session
 
-        path = path or self._ask_save("Save the session", f"ShapeMask session (*{SESSION_SUFFIX})", "session" + SESSION_SUFFIX)
+        path = path or self._ask_save("Save the session", f"ShapeMask session (*{SESSION_SUFFIX})",
+                                      "session" + SESSION_SUFFIX)
         if not path:
             return None
         if not str(path).endswith(SESSION_SUFFIX):

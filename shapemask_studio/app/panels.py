@@ -99,9 +99,11 @@ class SubjectsPanel(QGroupBox):
             row.addWidget(b)
         self.buttons[names[0]].setChecked(True)
         self.swap_lateral = QPushButton("Swap lateral masks", self)
-        self.swap_lateral.setToolTip("Build A's front with B's lateral and B's front with A's lateral; show them side by side")
+        self.swap_lateral.setToolTip("Build A's front with B's lateral and B's front with A's lateral; "
+                                     "show them side by side")
         self.swap_front = QPushButton("Swap frontal masks", self)
-        self.swap_front.setToolTip("Build B's front with A's lateral and A's front with B's lateral; show them side by side")
+        self.swap_front.setToolTip("Build B's front with A's lateral and A's front with B's lateral; "
+                                   "show them side by side")
         self.back = QPushButton("Back to one body", self)
         self.back.setEnabled(False)
         self.swap_lateral.clicked.connect(lambda: self.swap_requested.emit("lateral"))
