@@ -33,6 +33,7 @@ from torch import nn
 from tqdm import tqdm
 
 from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace
+from shapemask_studio.core.inference import WEIGHTS_FORMAT
 from shapemask_studio.core.nets import Branch, BranchArgs, JointArgs, JointMaskNet
 from shapemask_studio.core.resources import sha256_of
 from training.config import REPO, git_commit, write_run_record
@@ -394,9 +395,6 @@ def run_joint(cfg: JointConfig) -> Path:
 
 
 # ------------------------------------------------------------ shipping
-WEIGHTS_FORMAT = "shapemask-weights/1"
-
-
 def export_weights(frontal_run: Path, lateral_run: Path, joint_run: Path, out_dir: Path, preset: str,
                    extra: dict | None = None) -> None:
     """Write ``frontal.pt``, ``lateral.pt``, ``joint.pt`` (plain tensors and primitives only)."""
