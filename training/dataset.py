@@ -129,10 +129,11 @@ class MaskDataset:
     split : 0 train, 1 test, 2 realworld
     views : which masks to return ("front", "lateral" or both)
     perturb : perturb masks (training) with this seed base; None = clean masks
+    oversample_base : list each base (real, PCA-building) body this many times
     """
 
     def __init__(self, root: str | Path, split: int, views=("front", "lateral"), perturb: int | None = None,
-                 sigma: np.ndarray | None = None, limit: int = 0):
+                 sigma: np.ndarray | None = None, limit: int = 0, oversample_base: int = 1):
         from training.perturb import PerturbConfig
 
         self.root = Path(root)
@@ -140,6 +141,13 @@ class MaskDataset:
         self.index = np.flatnonzero(meta["split"] == split)
         if limit:
             self.index = self.index[:limit]
+        self.scheme = meta["scheme"]
+        self.is_base = self.scheme[self.index] == list(meta["scheme_names"]).index("base") \
+            if "base" in list(meta["scheme_names"]) else np.zeros(len(self.index), bool)
+        if oversample_base > 1:  # the real bodies, seen this many times an epoch
+            extra = np.repeat(self.index[self.is_base], oversample_base - 1)
+            self.index = np.concatenate([self.index, extra])
+            self.is_base = np.concatenate([self.is_base, np.ones(len(extra), bool)])
         self.coeffs = meta["coeffs"]
         self.shard = meta["shard"]
         self.row = meta["row"]

@@ -26,7 +26,7 @@ class PerturbConfig:
     min_body_rows: int = 90  # ... with the body spanning this many rows at least
     max_body_rows: int = 240  # ... and at most
     p_morph: float = 0.4  # erode or dilate
-    max_morph_px: float = 2.0  # radius at the network's 128 px scale
+    max_morph_px: float = 1.5  # radius at the network's 128 px scale
     p_wobble: float = 0.4  # low-frequency boundary wobble
     wobble_px: float = 1.0  # its amplitude at the 128 px scale
     p_holes: float = 0.2  # a few small holes inside the body

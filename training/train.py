@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace
 from shapemask_studio.core.inference import WEIGHTS_FORMAT
-from shapemask_studio.core.nets import Branch, BranchArgs, JointArgs, JointMaskNet
+from shapemask_studio.core.nets import Branch, BranchArgs, JointArgs, JointMaskNet, branch_args
 from shapemask_studio.core.resources import sha256_of
 from training.config import REPO, git_commit, write_run_record
 
@@ -130,6 +130,8 @@ class BranchConfig:
     lam_max: float = 0.8  # final weight of the vertex term
     lam_ramp: float = 0.5  # fraction of training over which l rises from 0
     perturb: bool = True  # mask perturbation for robustness
+    oversample_base: int = 3  # each real (base) body is seen this many times an epoch
+    amp: str = "auto"  # bf16 autocast: auto (where the CPU has bf16 units, or on a GPU) | on | off
     workers: int = 1  # DataLoader worker processes
     threads: int = 1  # torch intra-op threads per process
     val_every: int = 500
@@ -137,6 +139,17 @@ class BranchConfig:
     limit: int = 0  # use only the first N training samples (tests)
     max_minutes: float = 0.0  # stop (and checkpoint) after this long; 0 = no limit
     seed: int = 0
+
+
+def use_bf16(mode: str, device: torch.device) -> bool:
+    """Whether to train under bf16 autocast (2-2.5x faster on CPUs with AMX / AVX-512 bf16)."""
+    if mode not in ("auto", "on", "off"):
+        raise SystemExit("--amp must be auto, on or off")
+    if mode != "auto":
+        return mode == "on"
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 def _loader(ds, batch, shuffle, workers, seed, distributed):
@@ -167,11 +180,12 @@ def run_branch(cfg: BranchConfig) -> Path:
     sigma2 = (sigma ** 2).to(device)
     view = VIEW_OF[cfg.view]
     train_ds = MaskDataset(REPO / cfg.data, 0, views=(view,), perturb=(cfg.seed + 1000 * rank) if cfg.perturb else None,
-                           sigma=space.sigma, limit=cfg.limit)
+                           sigma=space.sigma, limit=cfg.limit, oversample_base=cfg.oversample_base)
     val_ds = MaskDataset(REPO / cfg.data, 1, views=(view,), perturb=None, sigma=space.sigma, limit=cfg.val_limit)
     loader, sampler = _loader(train_ds, cfg.batch, True, cfg.workers, cfg.seed, distributed)
-    args = BranchArgs(preset=cfg.preset)
-    model = Branch(args).to(device)
+    args = branch_args(cfg.preset, view)
+    model = Branch(args).to(device, memory_format=torch.channels_last)
+    bf16 = use_bf16(cfg.amp, device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = max(1, len(loader))
     total = int(cfg.epochs * steps_per_epoch)
@@ -215,7 +229,9 @@ def run_branch(cfg: BranchConfig) -> Path:
             for g in opt.param_groups:
                 g["lr"] = lr
             lam = lam_at(step, total, cfg.lam_max, cfg.lam_ramp)
-            loss = shape_loss(ddp(mask.to(device)), target.to(device), sigma2, lam)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+                pred = ddp(mask.to(device, memory_format=torch.channels_last))
+            loss = shape_loss(pred.float(), target.to(device), sigma2, lam)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -285,7 +301,7 @@ def load_branch(run: Path, device="cpu") -> Branch:
     ck = torch.load(run / "ckpt.pt", map_location=device, weights_only=True)
     model = Branch(BranchArgs(**ck["args"]))
     model.load_state_dict(ck["model"])
-    return model.eval().to(device)
+    return model.eval().to(device, memory_format=torch.channels_last)
 
 
 @torch.no_grad()
@@ -293,7 +309,7 @@ def _descriptors(model, ds, batch, device):
     out = []
     loader = torch.utils.data.DataLoader(ds, batch_size=batch, num_workers=0)
     for mask, _ in tqdm(loader, desc="descriptors", leave=False):
-        out.append(model.descriptor(mask.to(device)).cpu().half())
+        out.append(model.descriptor(mask.to(device, memory_format=torch.channels_last)).cpu().half())
     return torch.cat(out).numpy() if out else np.zeros((0, 512), np.float16)
 
 
@@ -310,7 +326,7 @@ def run_features(cfg: FeatureConfig) -> Path:
     arrays = {}
     for split, name in ((0, "train"), (1, "test"), (2, "realworld")):
         copies = [None] + ([cfg.seed + 7 + c for c in range(cfg.perturbed_copies)] if split == 0 else [])
-        fs, ls, ws = [], [], []
+        fs, ls, ws, bs = [], [], [], []
         for seed in copies:
             fds = MaskDataset(REPO / cfg.data, split, views=("front",), perturb=seed, sigma=space.sigma, limit=cfg.limit)
             lds = MaskDataset(REPO / cfg.data, split, views=("lateral",), perturb=None if seed is None else seed + 1,
@@ -318,7 +334,9 @@ def run_features(cfg: FeatureConfig) -> Path:
             fs.append(_descriptors(front, fds, cfg.batch, device))
             ls.append(_descriptors(lateral, lds, cfg.batch, device))
             ws.append((fds.coeffs[fds.index] / space.sigma).astype(np.float32))
+            bs.append(fds.is_base)
         arrays[f"{name}_front"] = np.concatenate(fs)
+        arrays[f"{name}_base"] = np.concatenate(bs)
         arrays[f"{name}_lateral"] = np.concatenate(ls)
         arrays[f"{name}_target"] = np.concatenate(ws)
     tmp = out.with_suffix(".tmp.npz")
@@ -338,6 +356,7 @@ class JointConfig:
     lam_max: float = 0.8
     lam_ramp: float = 0.5
     dropout: float = 0.1
+    oversample_base: int = 3  # each real (base) body's descriptors are seen this many times an epoch
     threads: int = 2
     seed: int = 0
 
@@ -353,9 +372,13 @@ def run_joint(cfg: JointConfig) -> Path:
     f = np.load(REPO / cfg.features)
     xf, xl, y = (torch.from_numpy(f[f"train_{k}"].astype(np.float32)) for k in ("front", "lateral", "target"))
     vf, vl, vy = (torch.from_numpy(f[f"test_{k}"].astype(np.float32)) for k in ("front", "lateral", "target"))
+    rows = torch.arange(len(y))
+    if cfg.oversample_base > 1 and "train_base" in f.files:
+        base = torch.from_numpy(f["train_base"]).nonzero().flatten()
+        rows = torch.cat([rows, base.repeat(cfg.oversample_base - 1)])
     model = JointMaskNet(JointArgs(dropout=cfg.dropout))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    n = len(y)
+    n = len(rows)
     steps_per_epoch = max(1, n // cfg.batch)
     total = cfg.epochs * steps_per_epoch
     g = torch.Generator().manual_seed(cfg.seed)
@@ -367,7 +390,7 @@ def run_joint(cfg: JointConfig) -> Path:
         step = 0
         for epoch in tqdm(range(cfg.epochs), desc="joint"):
             model.train()
-            perm = torch.randperm(n, generator=g)
+            perm = rows[torch.randperm(n, generator=g)]
             tot = 0.0
             for b in range(steps_per_epoch):
                 idx = perm[b * cfg.batch:(b + 1) * cfg.batch]

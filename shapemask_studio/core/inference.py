@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,7 +29,7 @@ from shapemask_studio.core.resources import resource_path, sha256_of
 
 WEIGHTS_FORMAT = "shapemask-weights/1"
 NETS = ("auto", "frontal", "lateral", "joint")
-IOU_RENDER_ROWS = 240  #: resolution of the body's own masks used for IoU and outlines
+IOU_RENDER_ROWS = 120  #: rows the body spans in its own re-rendered masks (IoU, outlines, ghost): about the 120 rows it spans in a framed 128 px mask
 
 
 @dataclass
@@ -101,12 +102,16 @@ class Predictor:
     def __init__(self, space: BodySpace, frontal: Branch, lateral: Branch, joint: JointMaskNet,
                  info: dict | None = None):
         self.space = space
-        self.frontal = frontal.eval()
-        self.lateral = lateral.eval()
+        # channels_last: oneDNN's fastest layout for these convolutions (~1.6x at batch 1)
+        self.frontal = frontal.eval().to(memory_format=torch.channels_last)
+        self.lateral = lateral.eval().to(memory_format=torch.channels_last)
         self.joint = joint.eval()
         self.info = info or {}
         self.renderer = MaskRenderer(space.faces, space.parts)
         self._sigma = torch.as_tensor(space.sigma)
+        # With two masks, the lateral branch runs on a second thread beside the frontal one
+        # (torch releases the GIL): ~25 % off the networks' time on two cores.
+        self._side = ThreadPoolExecutor(1, thread_name_prefix="lateral-net") if (os.cpu_count() or 1) > 1 else None
 
     @classmethod
     def load(cls, weights_dir: str | Path | None = None, body_space: str | Path | None = None) -> "Predictor":
@@ -145,16 +150,30 @@ class Predictor:
 
         def t(x):
             x = torch.as_tensor(np.asarray(x, np.float32))
-            return (x[None] if x.ndim == 2 else x)[:, None]
+            return (x[None] if x.ndim == 2 else x)[:, None].contiguous(memory_format=torch.channels_last)
 
         if net == "frontal":
             w = self.frontal(t(front))
         elif net == "lateral":
             w = self.lateral(t(lateral))
         else:
-            w = self.joint(self.frontal.descriptor(t(front)), self.lateral.descriptor(t(lateral)))
+            w = self.joint(*self._descriptors(t(front), t(lateral)))
         c = (w * self._sigma).numpy().astype(np.float32)
         return (c[0] if single else c), net
+
+    def _descriptors(self, front: torch.Tensor, lateral: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both branches' descriptors; the lateral one on the side thread when there is one."""
+        if self._side is None:
+            return self.frontal.descriptor(front), self.lateral.descriptor(lateral)
+        threads = torch.get_num_threads()
+
+        def lateral_descriptor():
+            torch.set_num_threads(threads)  # the thread count and grad mode are per thread
+            with torch.inference_mode():
+                return self.lateral.descriptor(lateral)
+
+        side = self._side.submit(lateral_descriptor)
+        return self.frontal.descriptor(front), side.result()
 
     @staticmethod
     def _choose(has_front: bool, has_lateral: bool, net: str) -> str:

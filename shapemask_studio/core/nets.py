@@ -14,6 +14,10 @@ Presets
 ``cpu`` (default, shipped): the same design, but the two first convolutions
 have stride 2, so the dense blocks run at 32, 16 and 8 px instead of 128, 64
 and 32 (about 16x fewer multiply-adds). Trainable on 2 CPU cores.
+LateralNet of the ``cpu`` preset keeps only the central 64 of the 128 columns
+(a profile spans at most ~32 of them) and its first convolution has
+horizontal stride 1: the same cost, twice the horizontal resolution where the
+body's depth is read. See :func:`branch_args`.
 
 The networks regress *whitened* coefficients ``coeffs / sigma``.
 """
@@ -43,10 +47,21 @@ class BranchArgs:
     descriptor: int = DESCRIPTOR
     n_out: int = N_COEFFS
     dropout: float = 0.0
+    crop_cols: int = 0  # keep only the central columns of the input; 0 = all
+    first_stride_w: int = 0  # horizontal stride of the first convolution; 0 = as the vertical one
 
     @property
     def stem_stride(self) -> int:
         return 1 if self.preset == "paper" else 2
+
+
+def branch_args(preset: str, view: str) -> BranchArgs:
+    """The architecture of a preset's branch for a view ("front" or "lateral")."""
+    if preset not in ("cpu", "paper"):
+        raise ValueError(f"unknown preset {preset!r}; known: cpu, paper")
+    if preset == "cpu" and view == "lateral":
+        return BranchArgs(preset=preset, crop_cols=64, first_stride_w=1)
+    return BranchArgs(preset=preset)
 
 
 class DenseLayer(nn.Module):
@@ -72,21 +87,23 @@ class Branch(nn.Module):
         super().__init__()
         self.args = args
         s = args.stem_stride
+        sw = args.first_stride_w or s
         c = args.stem_channels
         layers: list[nn.Module] = [
-            nn.Conv2d(1, c, 11, stride=s, padding=5, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True),
+            nn.Conv2d(1, c, 11, stride=(s, sw), padding=5, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True),
             nn.Conv2d(c, c, 7, stride=s, padding=3, bias=False),
         ]
-        px = args.in_px // (s * s)
+        rows = args.in_px // (s * s)
+        cols = (args.crop_cols or args.in_px) // (sw * s)
         for _ in range(args.blocks):
             for _ in range(args.layers_per_block):
                 layers.append(DenseLayer(c, args.growth))
                 c += args.growth
             layers.append(Transition(c, c))  # the paper gives no compression factor
-            px //= 2
+            rows, cols = rows // 2, cols // 2
         self.features = nn.Sequential(*layers)
         self.fc = nn.Sequential(
-            nn.Flatten(), nn.Linear(c * px * px, args.fc_hidden), nn.ReLU(inplace=True), nn.Dropout(args.dropout),
+            nn.Flatten(), nn.Linear(c * rows * cols, args.fc_hidden), nn.ReLU(inplace=True), nn.Dropout(args.dropout),
             nn.Linear(args.fc_hidden, args.fc_hidden), nn.ReLU(inplace=True), nn.Dropout(args.dropout),
             nn.Linear(args.fc_hidden, args.descriptor), nn.ReLU(inplace=True),
         )
@@ -94,6 +111,9 @@ class Branch(nn.Module):
 
     def descriptor(self, mask: torch.Tensor) -> torch.Tensor:
         """(B, 1, H, W) float coverage in [0, 1] -> (B, 512)."""
+        if self.args.crop_cols:
+            c0 = (mask.shape[-1] - self.args.crop_cols) // 2
+            mask = mask[..., c0:c0 + self.args.crop_cols]
         return self.fc(self.features(mask))
 
     def forward(self, mask: torch.Tensor) -> torch.Tensor:

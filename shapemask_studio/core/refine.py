@@ -54,6 +54,8 @@ class RefineConfig:
     band_px: float = 4.0  # vertices within this of the body's own outline take part
     band_every: int = 10  # steps between updates of that band (a multiple of nearest_every)
     nearest_every: int = 1  # steps between nearest-vertex searches (2 saves ~20 % time, costs accuracy)
+    max_seconds: float = 0.85  # time budget of the steps (the whole call stays under 1 s); 0 = none
+    patience: int = 15  # stop after this many steps without a lower loss; 0 = never
 
 
 class _ViewTarget:
@@ -188,7 +190,9 @@ def refine(predictor, prediction, iterations: int = 60, callback=None, should_st
     A new Prediction: the refined body if the real renderer's mean IoU did not
     go down, else the input body. ``timings_ms["refine"]`` is the time spent;
     ``repairs["refine"]`` holds one record ``{"step": "refine", "iou_before",
-    "iou_after", "kept": "refined" | "initial", "iterations", "cancelled"}``.
+    "iou_after", "kept": "refined" | "initial", "iterations", "cancelled",
+    "stopped_early": "" | "converged" | "time budget"}``. The steps stop at
+    ``config.max_seconds`` (the whole call then stays under about 1 s).
     """
     with _one_torch_thread():
         return _refine(predictor, prediction, iterations, callback, should_stop, config)
@@ -212,11 +216,17 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
     k = float(len(w0))
 
     best_value, best_w = np.inf, None  # None: the network's own coefficients
-    done, cancelled = 0, False
+    done, cancelled, stopped, since_best = 0, False, "", 0
     nearest: dict[str, torch.Tensor] = {}
     for i in range(iterations):
         if should_stop is not None and should_stop():
             cancelled = True
+            break
+        if i and config.max_seconds and time.perf_counter() - t0 > config.max_seconds:
+            stopped = "time budget"
+            break
+        if config.patience and since_best >= config.patience:
+            stopped = "converged"
             break
         if i % config.band_every == 0:
             # Only vertices near the body's outline shape its silhouette: work on those alone.
@@ -236,6 +246,9 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
         value = float(loss.detach())
         if value < best_value:  # the loss of the parameters before this step
             best_value, best_w = value, (None if i == 0 else w.detach().clone())
+            since_best = 0
+        else:
+            since_best += 1
         loss.backward()
         opt.step()
         done = i + 1
@@ -261,6 +274,7 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
         "kept": kept,
         "iterations": done,
         "cancelled": cancelled,
+        "stopped_early": stopped,  # "", "converged" or "time budget"
     }]
     result.timings_ms = {key: val for key, val in prediction.timings_ms.items()}
     result.timings_ms[REFINE_KEY] = (time.perf_counter() - t0) * 1e3

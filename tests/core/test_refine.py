@@ -12,7 +12,7 @@ from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.inference import Predictor
 from shapemask_studio.core.masks import MASK_PX
 from shapemask_studio.core.nets import Branch, JointMaskNet
-from shapemask_studio.core.refine import REFINE_KEY, project_framed, refine
+from shapemask_studio.core.refine import REFINE_KEY, RefineConfig, project_framed, refine
 
 
 @pytest.fixture(scope="module")
@@ -64,9 +64,11 @@ def test_projection_lands_on_the_rendered_mask(random_predictor, sampled_bodies,
 def test_refine_moves_the_mean_body_towards_the_masks(random_predictor, sampled_bodies, views):
     target = sampled_bodies[0]
     start = _mean_body_prediction(random_predictor, target, views)
-    out = refine(random_predictor, start, iterations=40)
+    unbounded = RefineConfig(max_seconds=0.0, patience=0)  # all 40 steps, however busy the machine
+    out = refine(random_predictor, start, iterations=40, config=unbounded)
     record = out.repairs[REFINE_KEY][0]
     assert record["kept"] == "refined" and record["iterations"] == 40 and not record["cancelled"]
+    assert record["stopped_early"] == ""
     assert set(record["iou_before"]) == set(views) == set(out.iou)
     assert np.mean(list(out.iou.values())) > np.mean(list(record["iou_before"].values())) + 0.02
     assert vertex_error_mm(out.vertices, target).mean() < vertex_error_mm(start.vertices, target).mean()
@@ -82,7 +84,7 @@ def test_refine_never_returns_a_worse_silhouette(random_predictor, body_space, s
         ("front", "lateral"), random_predictor.renderer.masks(sampled_bodies[1]))))
     out = refine(random_predictor, start, iterations=15)
     record = out.repairs[REFINE_KEY][0]
-    assert np.mean(list(out.iou.values())) >= np.mean(list(record["iou_before"].values()))
+    assert np.mean(list(out.iou.values())) >= np.mean(list(record["iou_before"].values())) - 1e-4  # rounded to 4 places
     if record["kept"] == "initial":
         np.testing.assert_array_equal(out.coeffs, start.coeffs)
 
@@ -90,14 +92,19 @@ def test_refine_never_returns_a_worse_silhouette(random_predictor, body_space, s
 def test_refine_reports_progress_and_cancels(random_predictor, sampled_bodies):
     start = _mean_body_prediction(random_predictor, sampled_bodies[2])
     calls = []
-    out = refine(random_predictor, start, iterations=12, callback=lambda i, n: calls.append((i, n)))
+    unbounded = RefineConfig(max_seconds=0.0, patience=0)
+    out = refine(random_predictor, start, iterations=12, callback=lambda i, n: calls.append((i, n)), config=unbounded)
     assert calls == [(i, 12) for i in range(1, 13)]
 
     steps = []
     stopped = refine(random_predictor, start, iterations=50, callback=lambda i, n: steps.append(i),
-                     should_stop=lambda: len(steps) >= 5)
+                     should_stop=lambda: len(steps) >= 5, config=unbounded)
     record = stopped.repairs[REFINE_KEY][0]
     assert record["cancelled"] and record["iterations"] == 5
+    budget = refine(random_predictor, start, iterations=10_000, config=RefineConfig(max_seconds=0.05, patience=0))
+    record = budget.repairs[REFINE_KEY][0]
+    assert record["stopped_early"] == "time budget" and 0 < record["iterations"] < 10_000
+    assert budget.timings_ms[REFINE_KEY] < 5_000
     now = refine(random_predictor, start, iterations=50, should_stop=lambda: True)
     assert now.repairs[REFINE_KEY][0]["iterations"] == 0
     np.testing.assert_array_equal(now.coeffs, start.coeffs)

@@ -1,0 +1,80 @@
+"""FrontalNet, LateralNet and JointMaskNet: shapes, presets, batched vs single, the lateral crop."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from shapemask_studio.core.nets import DESCRIPTOR, N_COEFFS, Branch, BranchArgs, JointMaskNet, branch_args
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
+
+
+@pytest.mark.parametrize("preset", ["cpu", "paper"])
+@pytest.mark.parametrize("view", ["front", "lateral"])
+def test_branch_shapes(preset, view):
+    net = Branch(branch_args(preset, view)).eval()
+    x = torch.rand(2, 1, 128, 128)
+    with torch.no_grad():
+        assert net.descriptor(x).shape == (2, DESCRIPTOR)
+        assert net(x).shape == (2, N_COEFFS)
+    # The paper's layers: 11x11 then 7x7, and nine 5x5 dense-block convolutions with growth rate 12.
+    convs = [m for m in net.features if isinstance(m, torch.nn.Conv2d)]
+    assert convs[0].kernel_size == (11, 11) and convs[1].kernel_size == (7, 7)
+    dense = [m for m in net.modules() if isinstance(m, torch.nn.Conv2d) and m.kernel_size == (5, 5)]
+    assert len(dense) == 9 and all(m.out_channels == 12 for m in dense)
+    stride = 1 if preset == "paper" else 2
+    assert convs[1].stride == (stride, stride)
+
+
+def test_paper_preset_runs_at_full_resolution():
+    assert Branch(branch_args("paper", "front")).features[0].stride == (1, 1)
+    assert branch_args("paper", "lateral").crop_cols == 0
+    with pytest.raises(ValueError, match="unknown preset"):
+        branch_args("gpu", "front")
+
+
+def test_joint_net_shapes_and_branches_share_nothing():
+    f, lat = Branch(branch_args("cpu", "front")), Branch(branch_args("cpu", "lateral"))
+    assert not {id(p) for p in f.parameters()} & {id(p) for p in lat.parameters()}
+    joint = JointMaskNet().eval()
+    with torch.no_grad():
+        out = joint(f.descriptor(torch.rand(3, 1, 128, 128)), lat.descriptor(torch.rand(3, 1, 128, 128)))
+    assert out.shape == (3, N_COEFFS)
+    assert joint.mlp[0].in_features == 2 * DESCRIPTOR
+
+
+@pytest.mark.parametrize("view", ["front", "lateral"])
+def test_batched_and_single_agree(view):
+    net = Branch(branch_args("cpu", view)).eval()
+    x = torch.rand(5, 1, 128, 128)
+    with torch.no_grad():
+        batched = net(x)
+        single = torch.cat([net(x[i:i + 1]) for i in range(len(x))])
+        channels_last = net.to(memory_format=torch.channels_last)(x.contiguous(memory_format=torch.channels_last))
+    torch.testing.assert_close(batched, single, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(batched, channels_last, rtol=1e-4, atol=1e-5)
+
+
+def test_lateral_branch_reads_only_the_central_columns():
+    args = branch_args("cpu", "lateral")
+    assert args.crop_cols == 64 and args.first_stride_w == 1
+    net = Branch(args).eval()
+    x = torch.zeros(1, 1, 128, 128)
+    x[..., 8:120, 52:76] = 1.0  # a profile
+    y = x.clone()
+    y[..., :, :30] = 1.0  # junk outside the central 64 columns
+    z = x.clone()
+    z[..., 60:70, 40:50] = 0.0  # a change inside them
+    with torch.no_grad():
+        torch.testing.assert_close(net(x), net(y))
+        assert not torch.allclose(net(x), net(z))
+
+
+def test_old_checkpoints_without_the_crop_fields_still_build():
+    old = {k: v for k, v in BranchArgs().__dict__.items() if k not in ("crop_cols", "first_stride_w")}
+    net = Branch(BranchArgs(**old))
+    assert net.args.crop_cols == 0 and net(torch.rand(1, 1, 128, 128)).shape == (1, N_COEFFS)
