@@ -33,6 +33,10 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    # Before numpy loads: BLAS/OpenMP pools on one thread (the worker's products are
+    # small; idle pool threads spinning on two cores slow the brush and the worker).
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
     from PySide6.QtCore import QTimer
     from PySide6.QtWidgets import QApplication
 

@@ -36,6 +36,26 @@ LIVE, JOBS = "live", "jobs"
 LANE_NICENESS = 5  #: the lanes' threads run this much nicer than the GUI thread, so the brush comes first
 
 
+def torch_threads() -> int:
+    """Intra-op threads for the lanes' torch work (``$SHAPEMASK_TORCH_THREADS``, default 1)."""
+    return max(1, int(os.environ.get("SHAPEMASK_TORCH_THREADS", "1")))
+
+
+def _single_threaded_libraries() -> None:
+    """The lanes' numerical libraries run on the calling thread only.
+
+    The app's work items are small (a 256 px mask, a batch of one); library
+    thread pools (OpenCV's, OpenMP's) then cost more in hand-offs than they
+    save, and on two cores their helper threads take the core the GUI thread
+    and the predictor's side thread need (measured: a fifth of the worker's time).
+    """
+    import cv2
+    import torch
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(torch_threads())  # OpenMP's thread count is per calling thread
+
+
 def _lower_thread_priority(increment: int) -> None:
     """Make the calling thread nicer (Linux schedules threads by their own nice value); no-op elsewhere."""
     if not hasattr(os, "setpriority") or not hasattr(threading, "get_native_id"):
@@ -149,6 +169,7 @@ class _Lane:
     def _run(self) -> None:
         w = self.worker
         _lower_thread_priority(LANE_NICENESS)
+        _single_threaded_libraries()
         while True:
             with w._cond:
                 while not self.queue and not w._stopping.is_set():
@@ -406,7 +427,7 @@ def _job_load_model(ctx: JobContext, loader) -> dict:
 
     # The app shares two cores with everything else; one intra-op thread keeps
     # inference from starving the GUI thread.
-    torch.set_num_threads(int(os.environ.get("SHAPEMASK_TORCH_THREADS", "1")))
+    torch.set_num_threads(torch_threads())
     t0 = time.perf_counter()
     predictor = loader() if loader else Predictor.load()
     load_ms = (time.perf_counter() - t0) * 1e3

@@ -109,8 +109,9 @@ class Predictor:
         self.info = info or {}
         self.renderer = MaskRenderer(space.faces, space.parts)
         self._sigma = torch.as_tensor(space.sigma)
-        # With two masks, the lateral branch runs on a second thread beside the frontal one
-        # (torch releases the GIL): ~25 % off the networks' time on two cores.
+        # With two masks, the lateral view (cleaning, framing, its branch, its own mask)
+        # runs on a second thread beside the frontal one: torch, OpenCV and the
+        # rasterizer release the GIL.
         self._side = ThreadPoolExecutor(1, thread_name_prefix="lateral-net") if (os.cpu_count() or 1) > 1 else None
 
     @classmethod
@@ -148,10 +149,7 @@ class Predictor:
         net = self._choose(front is not None, lateral is not None, net)
         single = (front if front is not None else lateral).ndim == 2
 
-        def t(x):
-            x = torch.as_tensor(np.asarray(x, np.float32))
-            return (x[None] if x.ndim == 2 else x)[:, None].contiguous(memory_format=torch.channels_last)
-
+        t = self._tensor
         if net == "frontal":
             w = self.frontal(t(front))
         elif net == "lateral":
@@ -165,15 +163,40 @@ class Predictor:
         """Both branches' descriptors; the lateral one on the side thread when there is one."""
         if self._side is None:
             return self.frontal.descriptor(front), self.lateral.descriptor(lateral)
-        threads = torch.get_num_threads()
-
-        def lateral_descriptor():
-            torch.set_num_threads(threads)  # the thread count and grad mode are per thread
-            with torch.inference_mode():
-                return self.lateral.descriptor(lateral)
-
-        side = self._side.submit(lateral_descriptor)
+        side = self._side.submit(self._side_call, self.lateral.descriptor, lateral)
         return self.frontal.descriptor(front), side.result()
+
+    @staticmethod
+    def _side_call(fn, *args):
+        """Run ``fn`` on the side thread: one torch thread (the caller's is the other core), no autograd."""
+        torch.set_num_threads(1)
+        with torch.inference_mode():
+            return fn(*args)
+
+    @torch.inference_mode()
+    def _predict_joint_parallel(self, front, lateral):
+        """Two masks: the lateral view's preparation and branch on the side thread, the frontal here."""
+
+        def lateral_view():
+            x, steps, _ = self.prepare(lateral, "lateral")
+            return x, steps, self.lateral.descriptor(self._tensor(x))
+
+        side = self._side.submit(self._side_call, lateral_view)
+        try:
+            xf, steps_f, _ = self.prepare(front, "front")
+            t_prepared = time.perf_counter()  # the frontal view's; the lateral one's overlaps it
+            df = self.frontal.descriptor(self._tensor(xf))
+        finally:
+            xl, steps_l, dl = side.result()  # its errors (e.g. an empty lateral mask) surface here
+        w = self.joint(df, dl)
+        coeffs = (w * self._sigma).numpy().astype(np.float32)[0]
+        return coeffs, {"front": xf, "lateral": xl}, {"front": steps_f, "lateral": steps_l}, t_prepared
+
+    @staticmethod
+    def _tensor(x: np.ndarray) -> torch.Tensor:
+        """(H, W) or (B, H, W) framed input -> (B, 1, H, W) channels-last float tensor."""
+        t = torch.as_tensor(np.asarray(x, np.float32))
+        return (t[None] if t.ndim == 2 else t)[:, None].contiguous(memory_format=torch.channels_last)
 
     @staticmethod
     def _choose(has_front: bool, has_lateral: bool, net: str) -> str:
@@ -199,12 +222,15 @@ class Predictor:
         t0 = time.perf_counter()
         net = self._choose(front is not None, lateral is not None, net)
         inputs, repairs = {}, {}
-        if front is not None:
-            inputs["front"], repairs["front"], _ = self.prepare(front, "front")
-        if lateral is not None:
-            inputs["lateral"], repairs["lateral"], _ = self.prepare(lateral, "lateral")
-        t1 = time.perf_counter()
-        coeffs, net = self.predict_inputs(inputs.get("front"), inputs.get("lateral"), net)
+        if net == "joint" and self._side is not None:
+            coeffs, inputs, repairs, t1 = self._predict_joint_parallel(front, lateral)
+        else:
+            if front is not None:
+                inputs["front"], repairs["front"], _ = self.prepare(front, "front")
+            if lateral is not None:
+                inputs["lateral"], repairs["lateral"], _ = self.prepare(lateral, "lateral")
+            t1 = time.perf_counter()
+            coeffs, net = self.predict_inputs(inputs.get("front"), inputs.get("lateral"), net)
         t2 = time.perf_counter()
         result = self.from_coeffs(coeffs, net, render=render, inputs=inputs)
         result.repairs = repairs
@@ -223,7 +249,10 @@ class Predictor:
         t1 = time.perf_counter()
         result.timings_ms["vertices"] = (t1 - t0) * 1e3
         if render:
-            f, lat = self.renderer.masks(vertices, body_rows=IOU_RENDER_ROWS)
+            side = self._side.submit(self._side_call, self.renderer.mask, vertices, "lateral",
+                                     IOU_RENDER_ROWS) if self._side is not None else None
+            f = self.renderer.mask(vertices, "front", IOU_RENDER_ROWS)
+            lat = side.result() if side is not None else self.renderer.mask(vertices, "lateral", IOU_RENDER_ROWS)
             result.masks = {"front": f, "lateral": lat}
             result.iou = {v: iou(result.masks[v], m) for v, m in result.inputs.items()}
             result.timings_ms["render"] = (time.perf_counter() - t1) * 1e3

@@ -27,7 +27,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+# As the app's entry point does, before numpy loads: one BLAS/OpenMP thread.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
@@ -49,7 +53,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     os.environ["QT_QPA_PLATFORM"] = "xcb"
-    from PySide6.QtCore import QEvent, QPointF, Qt
+    from PySide6.QtCore import QEvent, QEventLoop, QPointF, Qt, QTimer
     from PySide6.QtGui import QMouseEvent
     from PySide6.QtWidgets import QApplication
 
@@ -60,12 +64,23 @@ def main(argv=None) -> int:
     w.show()
 
     def spin_until(cond, timeout_s=300.0):
+        """Run the event loop until ``cond()``: the GUI thread waits in Qt, as in the real app.
+
+        (A busy loop of processEvents() + sleep(1 ms) takes the GIL a thousand times a
+        second and doubles the worker's time: it measured the benchmark, not the app.)
+        """
+        if cond():
+            return
         t_end = time.monotonic() + timeout_s
-        while not cond():
-            app.processEvents()
-            time.sleep(0.001)
-            if time.monotonic() > t_end:
-                raise TimeoutError("timed out")
+        loop = QEventLoop()
+        timer = QTimer()
+        timer.setInterval(2)
+        timer.timeout.connect(lambda: (cond() or time.monotonic() > t_end) and loop.quit())
+        timer.start()
+        loop.exec()
+        timer.stop()
+        if not cond():
+            raise TimeoutError("timed out")
 
     spin_until(lambda: bool(w.model_ready or w.model_error) and w.space_info is not None)
     if not w.model_ready:
