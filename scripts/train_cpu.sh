@@ -10,13 +10,13 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 py="${PYTHON:-.venv/bin/python}"
 bodies="${BODIES:-data/augment/bodies.npz}"
-epochs="${EPOCHS:-6}"
-minutes="${MAX_MINUTES:-60}"
+epochs="${EPOCHS:-10}"
+minutes="${MAX_MINUTES:-0}"  # 0: no limit; a cut-off run resumes from its checkpoint
 mkdir -p runs/logs
 log() { echo "$(date -u +%H:%M:%S) $*" | tee -a runs/logs/train_cpu.log; }
 log "render from $bodies"
 "$py" -m training render --bodies="$bodies" > runs/logs/render.log 2>&1
-log "branches ($epochs epochs, at most $minutes min)"
+log "branches ($epochs epochs)"
 for view in frontal lateral; do
     "$py" -m training train-branch --view=$view --epochs="$epochs" --threads=1 --workers=0 \
         --max_minutes="$minutes" > runs/logs/branch_$view.log 2>&1 &

@@ -34,7 +34,7 @@ PRESETS = {
         "space": {},
         "augment": {},
         "render": {},
-        "branch": {"epochs": 6.0, "workers": 0, "threads": 1, "max_minutes": 60.0},
+        "branch": {"epochs": 10.0, "workers": 0, "threads": 1},
         "joint": {"epochs": 30},
         "evaluate": {},
         "root": "runs",

@@ -122,7 +122,7 @@ class BranchConfig:
     preset: str = "cpu"  # cpu (default, shipped) | paper (the paper's exact stride-1 net, for a GPU)
     data: str = "data/dataset"
     run_dir: str = ""  # default runs/branch_<view>_<preset>
-    epochs: float = 6.0
+    epochs: float = 10.0
     batch: int = 64
     lr: float = 1e-3
     weight_decay: float = 1e-4

@@ -65,6 +65,11 @@ def test_render_stage_writes_shards_and_meta(tiny):
     assert 0.0 <= float(f.min()) and float(f.max()) <= 1.0
     # Different bodies give different masks (no stale renders).
     assert not np.array_equal(ds.mask(0, "front"), ds.mask(1, "front"))
+    # Oversampling lists each base (real) body more often, and only those.
+    over = MaskDataset(root / "dataset", 0, oversample_base=3)
+    n_base = int(ds.is_base.sum())
+    assert n_base > 0 and len(over) == len(ds) + 2 * n_base and over.is_base.sum() == 3 * n_base
+    assert set(over.index[len(ds):]) == set(ds.index[ds.is_base])
 
 
 def test_train_evaluate_end_to_end(tiny):
@@ -145,6 +150,10 @@ def test_torchrun_two_process_cpu_training(tiny, tmp_path):
     out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     ck = torch.load(tmp_path / "ddp" / "ckpt.pt", weights_only=True)
-    # Each of the 2 ranks sees half of the training split: steps = train / (2 * 8).
-    n_train = int((np.load(root / "dataset" / "meta.npz")["split"] == 0).sum())
-    assert ck["step"] == n_train // 16
+    # Each of the 2 ranks sees half of an epoch: steps = epoch / (2 * 8), where an epoch
+    # lists every training body once and each base (real) body oversample_base times.
+    meta = np.load(root / "dataset" / "meta.npz")
+    train = meta["split"] == 0
+    n_epoch = int(train.sum()) + (ck["config"]["oversample_base"] - 1) * int((train & (meta["scheme"] == 0)).sum())
+    assert ck["config"]["oversample_base"] == 3 and n_epoch > train.sum()
+    assert ck["step"] == n_epoch // 16
