@@ -959,7 +959,10 @@ class MainWindow(QMainWindow):
             return
         self._refine_job = None
         self.refine_panel.set_running(False)
-        self.refine_panel.set_progress(1.0, "done")
+        rec = (result.prediction.repairs or {}).get("refine") or [{}]
+        rec = rec[0] if isinstance(rec, list) and rec else rec
+        stopped = isinstance(rec, dict) and rec.get("cancelled")
+        self.refine_panel.set_progress(1.0, "stopped: kept the best so far" if stopped else "done")
         subj = self.subjects[result.key]
         if subj.versions() != result.versions:
             self.statusBar().showMessage("Refinement dropped: the masks changed meanwhile", 5000)
@@ -970,14 +973,13 @@ class MainWindow(QMainWindow):
         if subj.name == self.active:
             self._show_body(subj)
             self._update_status(subj)
-        rec = (result.prediction.repairs or {}).get("refine") or [{}]
-        rec = rec[0] if isinstance(rec, list) and rec else rec
         if isinstance(rec, dict) and "iou_before" in rec:
             def mean(x):
                 return float(np.mean(list(x.values()))) if isinstance(x, dict) else float(x)
 
-            self.statusBar().showMessage(f"Refined: silhouette IoU {mean(rec['iou_before']):.3f} -> "
-                                         f"{mean(rec['iou_after']):.3f} ({rec.get('kept', '')})", 8000)
+            how = f"stopped after {rec.get('iterations', '?')} steps, " if stopped else ""
+            self.statusBar().showMessage(f"Refined ({how}{rec.get('kept', '')}): silhouette IoU "
+                                         f"{mean(rec['iou_before']):.3f} -> {mean(rec['iou_after']):.3f}", 8000)
         else:
             self.statusBar().showMessage("Refined to the silhouettes", 5000)
 

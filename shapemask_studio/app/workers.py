@@ -551,8 +551,15 @@ def _job_refine(ctx: JobContext, prediction, req: LiveRequest, iterations: int):
 
     t0 = time.perf_counter()
     result = refine(predictor, prediction, iterations=iterations, callback=callback, should_stop=ctx.should_stop)
-    if ctx.should_stop():
+    if ctx.worker._stopping.is_set():
         return None
+    record = (result.repairs.get("refine") or [{}])[0]
+    if record.get("stopped_early"):  # converged, or out of its time budget, before the last step
+        ctx.progress(1.0, f"refined ({record['stopped_early']})")
+    if ctx.cancelled.is_set() and record.get("kept") != "refined":
+        return None  # cancelled before it found a better body: nothing changes ("cancelled")
+    # Cancelled midway with a better body: deliver the best found so far (its record says
+    # "cancelled"), as the Refine panel promises.
     display, frame = result.vertices, "normalized"
     if req.scan is not None:
         from shapemask_studio.core.scan_import import fit_to_scan

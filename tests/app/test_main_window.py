@@ -327,6 +327,27 @@ def test_refine_cancel_keeps_the_body(qtbot, window, predictor):
     assert window.refine_panel.refine_button.isEnabled()
 
 
+def test_refine_cancelled_midway_keeps_the_best_body_so_far(qtbot, window, predictor):
+    pytest.importorskip("shapemask_studio.core.refine")
+    front, lateral = body_masks(predictor, seed=4)
+    window.document("front").set_mask(front)
+    window.document("lateral").set_mask(lateral)
+    wait_settled(qtbot, window)
+    before = window.subject.shown
+    window.worker.progress.connect(lambda job, f, msg: f >= 0.2 and window.cancel_refine())
+    window.refine()
+    qtbot.waitUntil(lambda: window._refine_job is None, timeout=SETTLE_TIMEOUT_MS)
+    assert not window.errors, window.errors
+    shown = window.subject.shown
+    if shown is before:  # cancelled before any better body was found: nothing changed
+        return
+    record = shown.prediction.repairs["refine"][0]
+    assert record["kept"] == "refined"
+    if record["cancelled"]:
+        assert 0 < record["iterations"] < 60
+        assert "stopped" in window.refine_panel.bar.format()
+
+
 # -------------------------------------------------------------- drag & drop
 def test_drop_mask_images(qtbot, window, predictor, tmp_path):
     import cv2
