@@ -221,6 +221,7 @@ class MainWindow(QMainWindow):
         self.subjects_panel.subject_selected.connect(self._show_subject)
         self.subjects_panel.swap_requested.connect(self.swap)
         self.subjects_panel.comparison_closed.connect(self.end_comparison)
+        self.subjects_panel.swap_kept.connect(self.keep_swap)
         self.scan_panel.import_requested.connect(lambda: self.import_scan())
         self.scan_panel.remove_requested.connect(self.remove_scan)
         self.export_panel.export_requested.connect(self._on_export_requested)
@@ -811,11 +812,24 @@ class MainWindow(QMainWindow):
         self.swap_result = result
         self.body_view.show_comparison([(k.replace(" + ", "\n+ "), result[k].vertices) for k in order])
         self.subjects_panel.back.setEnabled(True)
+        self.subjects_panel.keep.setEnabled(True)
         self.statusBar().showMessage("Swapped bodies side by side; paint or press 'Back to one body' to return", 8000)
 
     def end_comparison(self) -> None:
         self.body_view.end_comparison()
         self.subjects_panel.back.setEnabled(False)
+        self.subjects_panel.keep.setEnabled(False)
+
+    def keep_swap(self) -> None:
+        """Make the shown swap real: exchange that view's masks between A and B (one undo step each)."""
+        view = "lateral" if self._swap_kind == "lateral" else "front"
+        a, b = self.subjects["A"].docs[view], self.subjects["B"].docs[view]
+        mask_a, mask_b = a.snapshot(), b.snapshot()
+        self.end_comparison()
+        a.set_mask(mask_b)
+        b.set_mask(mask_a)
+        self.statusBar().showMessage(f"Swapped the {VIEW_TITLES[view].lower()} masks of A and B "
+                                     "(Ctrl+Z on each canvas undoes it)", 8000)
 
     # ============================================================ files
     def _ask_open(self, title: str, filters: str) -> str | None:

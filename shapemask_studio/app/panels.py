@@ -85,6 +85,7 @@ class SubjectsPanel(QGroupBox):
     subject_selected = Signal(str)
     swap_requested = Signal(str)  # "lateral" or "front"
     comparison_closed = Signal()
+    swap_kept = Signal()
 
     def __init__(self, names=("A", "B"), parent: QWidget | None = None):
         super().__init__("Subjects", parent)
@@ -106,6 +107,10 @@ class SubjectsPanel(QGroupBox):
                                    "show them side by side")
         self.back = QPushButton("Back to one body", self)
         self.back.setEnabled(False)
+        self.keep = QPushButton("Keep the swap", self)
+        self.keep.setToolTip("Exchange the swapped masks between A and B for good (Ctrl+Z undoes it, per canvas)")
+        self.keep.setEnabled(False)
+        self.keep.clicked.connect(self.swap_kept.emit)
         self.swap_lateral.clicked.connect(lambda: self.swap_requested.emit("lateral"))
         self.swap_front.clicked.connect(lambda: self.swap_requested.emit("front"))
         self.back.clicked.connect(self.comparison_closed.emit)
@@ -114,7 +119,8 @@ class SubjectsPanel(QGroupBox):
         grid = QGridLayout()
         grid.addWidget(self.swap_lateral, 0, 0)
         grid.addWidget(self.swap_front, 0, 1)
-        grid.addWidget(self.back, 1, 0, 1, 2)
+        grid.addWidget(self.back, 1, 0)
+        grid.addWidget(self.keep, 1, 1)
         lay.addLayout(grid)
 
     def select(self, name: str) -> None:

@@ -139,6 +139,29 @@ def test_swap_gives_two_different_bodies(qtbot, window, predictor):
     assert not window.body_view.comparing
 
 
+def test_keep_swap_exchanges_the_masks_and_undo_restores_them(qtbot, window, predictor):
+    masks = {}
+    for name, seed in (("A", None), ("B", 11)):
+        masks[name] = body_masks(predictor, seed=seed)
+        window.document("front", name).set_mask(masks[name][0])
+        window.document("lateral", name).set_mask(masks[name][1])
+    wait_settled(qtbot, window)
+    lat_a, lat_b = window.document("lateral", "A").snapshot(), window.document("lateral", "B").snapshot()
+    front_a = window.document("front", "A").snapshot()
+    window.swap("lateral")
+    qtbot.waitUntil(lambda: window.subjects_panel.keep.isEnabled(), timeout=SETTLE_TIMEOUT_MS)
+    window.subjects_panel.keep.click()
+    assert not window.body_view.comparing and not window.subjects_panel.keep.isEnabled()
+    np.testing.assert_array_equal(window.document("lateral", "A").snapshot(), lat_b)
+    np.testing.assert_array_equal(window.document("lateral", "B").snapshot(), lat_a)
+    np.testing.assert_array_equal(window.document("front", "A").snapshot(), front_a)
+    wait_settled(qtbot, window)  # A's body is now the one from A's front and B's lateral
+    expected = window.swap_result["A front + B lateral"].vertices
+    np.testing.assert_allclose(window.subjects["A"].shown.prediction.vertices, expected, atol=1e-4)
+    window.document("lateral", "A").undo()
+    np.testing.assert_array_equal(window.document("lateral", "A").snapshot(), lat_a)
+
+
 def test_subjects_have_their_own_masks(qtbot, window, predictor):
     front, lateral = body_masks(predictor)
     window.document("front").set_mask(front)
