@@ -122,6 +122,14 @@ def wait_settled(qtbot, window, timeout=SETTLE_TIMEOUT_MS):
     qtbot.waitUntil(window.settled, timeout=timeout)
 
 
+def draw_body(qtbot, window, predictor, seed=None):
+    """Put a body's two masks on the active subject's canvases and wait until its body is shown."""
+    front, lateral = body_masks(predictor, seed=seed)
+    window.document("front").set_mask(front)
+    window.document("lateral").set_mask(lateral)
+    wait_settled(qtbot, window)
+
+
 def drag(canvas, points, button=Qt.MouseButton.LeftButton):
     """A real mouse stroke on a canvas through document (row, col) points: press, moves, release."""
     pos = [canvas.to_widget(r, c) for r, c in points]

@@ -10,7 +10,7 @@ from PySide6.QtCore import Qt
 
 from shapemask_studio.core.errors import ShapeMaskError
 
-from .conftest import SETTLE_TIMEOUT_MS, body_masks, drag, wait_settled
+from .conftest import SETTLE_TIMEOUT_MS, body_masks, drag, draw_body, wait_settled
 
 N_VERTICES = 13718
 
@@ -321,10 +321,7 @@ def test_screenshot_composes_the_3d_view(qtbot, window):
 # ------------------------------------------------------------------ refine
 def test_refine_with_progress(qtbot, window, predictor):
     pytest.importorskip("shapemask_studio.core.refine")
-    front, lateral = body_masks(predictor, seed=3)
-    window.document("front").set_mask(front)
-    window.document("lateral").set_mask(lateral)
-    wait_settled(qtbot, window)
+    draw_body(qtbot, window, predictor, seed=3)
     progress = []
     window.worker.progress.connect(lambda job, f, msg: progress.append(f))
     window.refine()
@@ -338,10 +335,7 @@ def test_refine_with_progress(qtbot, window, predictor):
 
 def test_refine_cancel_keeps_the_body(qtbot, window, predictor):
     pytest.importorskip("shapemask_studio.core.refine")
-    front, lateral = body_masks(predictor, seed=3)
-    window.document("front").set_mask(front)
-    window.document("lateral").set_mask(lateral)
-    wait_settled(qtbot, window)
+    draw_body(qtbot, window, predictor, seed=3)
     shown = window.subject.shown
     window.refine()
     window.cancel_refine()
@@ -352,10 +346,7 @@ def test_refine_cancel_keeps_the_body(qtbot, window, predictor):
 
 def test_refine_cancelled_midway_keeps_the_best_body_so_far(qtbot, window, predictor):
     pytest.importorskip("shapemask_studio.core.refine")
-    front, lateral = body_masks(predictor, seed=4)
-    window.document("front").set_mask(front)
-    window.document("lateral").set_mask(lateral)
-    wait_settled(qtbot, window)
+    draw_body(qtbot, window, predictor, seed=4)
     before = window.subject.shown
     window.worker.progress.connect(lambda job, f, msg: f >= 0.2 and window.cancel_refine())
     window.refine()

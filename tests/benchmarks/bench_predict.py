@@ -54,7 +54,7 @@ def _time(fn, n: int, warmup: int = 5) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--calls", type=int, default=200, help="predict and measure calls")
-    parser.add_argument("--refines", type=int, default=10, help="refine calls (60 iterations each)")
+    parser.add_argument("--refines", type=int, default=10, help="refine calls (up to 60 iterations each, at most ~1 s)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (0: leave torch's default)")
     args = parser.parse_args()
     if args.threads:
@@ -82,16 +82,18 @@ def main() -> None:
         "measure": _time(lambda: measure(bodies[next(counter) % len(bodies)], space), args.calls),
     }
     preds = [predict() for _ in range(args.refines)]
+    refine(predictor, preds[0])  # warm-up: the first call builds caches (basis rows, torch's kernels)
     refine_ms, gains = [], []
     c0 = time.process_time()
     for p in preds:
+        t0 = time.perf_counter()
         r = refine(predictor, p)
-        refine_ms.append(r.timings_ms["refine"] / 1e3)
+        refine_ms.append(time.perf_counter() - t0)  # the whole call, as a user waits for it
         rec = r.repairs["refine"][0]
         gains.append(np.mean(list(rec["iou_after"].values())) - np.mean(list(rec["iou_before"].values())))
-    report["refine_60_iterations"] = _stats(refine_ms)
-    report["refine_60_iterations"]["cpu_mean_ms"] = round((time.process_time() - c0) / len(preds) * 1e3, 2)
-    report["refine_60_iterations"]["mean_iou_gain"] = round(float(np.mean(gains)), 4)
+    report["refine"] = _stats(refine_ms)
+    report["refine"]["cpu_mean_ms"] = round((time.process_time() - c0) / len(preds) * 1e3, 2)
+    report["refine"]["mean_iou_gain"] = round(float(np.mean(gains)), 4)
     report["machine"]["load_avg_1m_after"] = round(os.getloadavg()[0], 2)
     print(json.dumps(report, indent=1))
 
