@@ -55,6 +55,7 @@ class RefineConfig:
     band_every: int = 10  # steps between updates of that band (a multiple of nearest_every)
     nearest_every: int = 1  # steps between nearest-vertex searches (2 saves ~20 % time, costs accuracy)
     max_seconds: float = 0.85  # time budget of the steps (the whole call stays under 1 s); 0 = none
+    min_iterations: int = 10  # steps always taken (unless cancelled), whatever the budget says
     patience: int = 15  # stop after this many steps without a lower loss; 0 = never
 
 
@@ -222,7 +223,8 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
         if should_stop is not None and should_stop():
             cancelled = True
             break
-        if i and config.max_seconds and time.perf_counter() - t0 > config.max_seconds:
+        over_budget = config.max_seconds and time.perf_counter() - t0 > config.max_seconds
+        if over_budget and i >= max(1, config.min_iterations):
             stopped = "time budget"
             break
         if config.patience and since_best >= config.patience:
