@@ -355,7 +355,7 @@ class JointConfig:
     weight_decay: float = 1e-4
     lam_max: float = 0.8
     lam_ramp: float = 0.5
-    dropout: float = 0.1
+    dropout: float = 0.3  # 0.3 beat 0.1 on the real-world bodies (10.35 vs 10.82 mm from the same descriptors)
     oversample_base: int = 3  # each real (base) body's descriptors are seen this many times an epoch
     threads: int = 2
     seed: int = 0
