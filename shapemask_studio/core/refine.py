@@ -49,6 +49,9 @@ class RefineConfig:
     lr: float = 0.05  # Adam step on the whitened coefficients c / sigma
     prior_weight: float = 0.02  # pull towards the mean body, per whitened coefficient
     anchor_weight: float = 0.05  # pull towards the network's answer, per whitened coefficient
+    # With one mask the other view's extent is free: hold the network's answer harder
+    # (on held-out bodies 0.05 raised FrontalNet's error 12.18 -> 12.26 mm, 1.0 lowered it to 11.98).
+    single_view_anchor_weight: float = 1.0
     outside_weight: float = 1.0  # mean outside distance of the vertices, px
     chamfer_weight: float = 1.0  # mean distance of input boundary pixels to the body, px
     band_px: float = 4.0  # vertices within this of the body's own outline take part
@@ -215,6 +218,7 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
     w = w0.clone().requires_grad_(True)
     opt = torch.optim.Adam([w], lr=config.lr)
     k = float(len(w0))
+    anchor = config.anchor_weight if len(views) > 1 else config.single_view_anchor_weight
 
     best_value, best_w = np.inf, None  # None: the network's own coefficients
     done, cancelled, stopped, since_best = 0, False, "", 0
@@ -239,7 +243,7 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
             mean_sel = mean_t[sel]
         opt.zero_grad(set_to_none=True)
         vertices = basis_sel @ (w * sigma) + mean_sel
-        loss = (config.prior_weight * (w ** 2).sum() + config.anchor_weight * ((w - w0) ** 2).sum()) / k
+        loss = (config.prior_weight * (w ** 2).sum() + anchor * ((w - w0) ** 2).sum()) / k
         for v in views:
             reuse = nearest.get(v) if i % config.nearest_every else None  # band updates fall on these steps
             term, nearest[v] = silhouette_loss(project_framed(vertices[where[v]], v), targets[v], config,
