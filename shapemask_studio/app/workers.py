@@ -429,7 +429,7 @@ def _job_load_model(ctx: JobContext, loader) -> dict:
     # inference from starving the GUI thread.
     torch.set_num_threads(torch_threads())
     t0 = time.perf_counter()
-    predictor = loader() if loader else Predictor.load()
+    predictor = loader() if loader else Predictor.load(parallel=False)  # the GUI thread needs the other core
     load_ms = (time.perf_counter() - t0) * 1e3
     # Warm up (numba kernels, torch's first call: all three nets' layers) so that the first stroke is fast.
     front, lateral = predictor.renderer.masks(predictor.space.mean)

@@ -97,10 +97,12 @@ class Predictor:
     space : the body space the networks regress (whitened) coefficients of
     frontal, lateral : :class:`Branch` networks
     joint : :class:`JointMaskNet`
+    info : where the weights came from (shown by the CLI and the app)
+    parallel : with two masks, run the lateral view on a second thread (two cores)
     """
 
     def __init__(self, space: BodySpace, frontal: Branch, lateral: Branch, joint: JointMaskNet,
-                 info: dict | None = None):
+                 info: dict | None = None, parallel: bool = True):
         self.space = space
         # channels_last: oneDNN's fastest layout for these convolutions (~1.6x at batch 1)
         self.frontal = frontal.eval().to(memory_format=torch.channels_last)
@@ -112,10 +114,14 @@ class Predictor:
         # With two masks, the lateral view (cleaning, framing, its branch, its own mask)
         # runs on a second thread beside the frontal one: torch, OpenCV and the
         # rasterizer release the GIL.
-        self._side = ThreadPoolExecutor(1, thread_name_prefix="lateral-net") if (os.cpu_count() or 1) > 1 else None
+        # The app turns this off: there the GUI thread needs the second core (measured: the
+        # same stroke latency, but 41 instead of 53 strokes/s painted while inference runs).
+        use_side = parallel and (os.cpu_count() or 1) > 1
+        self._side = ThreadPoolExecutor(1, thread_name_prefix="lateral-net") if use_side else None
 
     @classmethod
-    def load(cls, weights_dir: str | Path | None = None, body_space: str | Path | None = None) -> "Predictor":
+    def load(cls, weights_dir: str | Path | None = None, body_space: str | Path | None = None,
+             parallel: bool = True) -> "Predictor":
         """Load the shipped (or given) weights and body space; a clear error if they are missing or mismatched."""
         bs_path = Path(body_space) if body_space else resource_path("body_space.npz")
         space = BodySpace.load(bs_path)
@@ -129,7 +135,7 @@ class Predictor:
                 raise ShapeMaskError(f"{n}.pt predicts {nets[n].head.out_features} coefficients, "
                                      f"the body space has {space.n_components}")
         info = {"weights_dir": str(wdir), "preset": cks["frontal"].get("preset"), "commit": cks["frontal"].get("commit")}
-        return cls(space, nets["frontal"], nets["lateral"], nets["joint"], info)
+        return cls(space, nets["frontal"], nets["lateral"], nets["joint"], info, parallel=parallel)
 
     # -------------------------------------------------------------- inputs
     @staticmethod
