@@ -47,7 +47,7 @@ def _single_threaded_libraries() -> None:
     The app's work items are small (a 256 px mask, a batch of one); library
     thread pools (OpenCV's, OpenMP's) then cost more in hand-offs than they
     save, and on two cores their helper threads take the core the GUI thread
-    and the predictor's side thread need (measured: a fifth of the worker's time).
+    needs (measured: an OpenCV pool thread used ~12 ms of CPU per prediction).
     """
     import cv2
     import torch
