@@ -68,7 +68,7 @@ def test_lateral_branch_reads_only_the_central_columns():
     y = x.clone()
     y[..., :, :30] = 1.0  # junk outside the central 64 columns
     z = x.clone()
-    z[..., 60:70, 40:50] = 0.0  # a change inside them
+    z[..., 40:80, 56:70] = 0.0  # a change inside them (a hole in the profile)
     with torch.no_grad():
         torch.testing.assert_close(net(x), net(y))
         assert not torch.allclose(net(x), net(z))
