@@ -141,9 +141,9 @@ class MaskDataset:
         self.index = np.flatnonzero(meta["split"] == split)
         if limit:
             self.index = self.index[:limit]
-        self.scheme = meta["scheme"]
-        self.is_base = self.scheme[self.index] == list(meta["scheme_names"]).index("base") \
-            if "base" in list(meta["scheme_names"]) else np.zeros(len(self.index), bool)
+        names = [str(n) for n in meta["scheme_names"]]
+        self.is_base = (meta["scheme"][self.index] == names.index("base") if "base" in names
+                        else np.zeros(len(self.index), bool))
         if oversample_base > 1:  # the real bodies, seen this many times an epoch
             extra = np.repeat(self.index[self.is_base], oversample_base - 1)
             self.index = np.concatenate([self.index, extra])

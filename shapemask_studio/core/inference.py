@@ -29,7 +29,8 @@ from shapemask_studio.core.resources import resource_path, sha256_of
 
 WEIGHTS_FORMAT = "shapemask-weights/1"
 NETS = ("auto", "frontal", "lateral", "joint")
-IOU_RENDER_ROWS = 120  #: rows the body spans in its own re-rendered masks (IoU, outlines, ghost): about the 120 rows it spans in a framed 128 px mask
+#: rows the body spans in its own re-rendered masks (IoU, outlines, ghost): as in a framed 128 px mask
+IOU_RENDER_ROWS = 120
 
 
 @dataclass
