@@ -21,7 +21,7 @@ from training.config import REPO, parse_overrides
 PRESETS = {
     "smoke": {
         "space": None,  # uses the existing body space and population
-        "augment": {"n_interp": 60, "n_gauss": 200, "n_segmerge": 100, "n_gan": 100, "gan_steps": 200,
+        "augment": {"n_interp": 60, "n_gauss": 200, "n_segmerge": 100, "n_gan": 100, "n_anny": 100, "gan_steps": 200,
                     "out_dir": "runs/smoke/augment"},
         "render": {"out_dir": "runs/smoke/dataset", "bodies": "runs/smoke/augment/bodies.npz", "limit": 0},
         "branch": {"epochs": 1.0, "val_every": 100, "val_limit": 100, "limit": 400, "workers": 0},

@@ -23,11 +23,13 @@ from shapemask_studio.core.errors import ShapeMaskError
 #: Each measurement and how it is taken (the app shows these as tooltips).
 DEFINITIONS: dict[str, str] = {
     "stature": "Vertical distance from the floor to the top of the head (the requested height).",
-    "chest": "Chest / bust girth: the largest horizontal girth of the torso (arms left out) between "
-             "the waist and the armpits, at the bust points for a woman.",
+    "chest": "Chest / bust girth: the largest horizontal girth of the torso (arms left out) in the "
+             "top fifth between the crotch and the armpits, above the waist: at the bust points for a "
+             "woman.",
     "underbust": "Horizontal girth of the torso just below the breasts: the highest level under the bust "
-                 "where the front of the torso has receded to within a quarter of the bust's forward "
-                 "protrusion over the ribcage.",
+                 "(at most 10 cm below it at 1.70 m) where the front of the torso has receded to within a "
+                 "quarter of the bust's forward protrusion over the ribcage; on a flat chest, 7 cm below "
+                 "the bust.",
     "waist": "Waist girth: the narrowest horizontal girth of the torso between the hip level and the "
              "chest (natural waistline), arms left out.",
     "hip": "Hip girth: horizontal girth around the buttocks and both thighs at the level of the "
@@ -47,6 +49,10 @@ DEFINITIONS: dict[str, str] = {
 }
 
 _N_TORSO_LEVELS = 64  # torso sections between the crotch and the armpits (~8 mm apart at 1.70 m)
+_CHEST_FROM = 0.78  # of the crotch-to-armpit levels: the bust is looked for above this (it lies at ~0.97)
+_UNDERBUST_SEARCH = 0.06  # of the stature: how far below the bust the underbust is looked for (~10 cm)
+_FLAT_CHEST = 0.006  # of the stature: a bust protruding less than this (~1 cm) counts as flat
+_UNDERBUST_DROP = 0.04  # of the stature: bust to underbust on a flat chest (~7 cm at 1.70 m)
 _N_LIMB_LEVELS = 16
 
 
@@ -205,6 +211,27 @@ def _argbest(values: np.ndarray, lo: int, hi: int, fn) -> int:
     return lo + int(fn(values[lo:hi]))
 
 
+def _underbust_level(levels: np.ndarray, front: np.ndarray, i_waist: int, i_chest: int, stature: float) -> int:
+    """Index of the underbust level: below the bust, where the front has receded.
+
+    The search looks at most ``_UNDERBUST_SEARCH`` of the stature below the bust
+    (a belly further down is not the ribcage). There, the highest level whose
+    front is within a quarter of the bust's protrusion over the ribcage; on a
+    flat chest (protrusion under ``_FLAT_CHEST``), or when nothing recedes, the
+    level a typical bust-to-underbust drop below the bust.
+    """
+    if i_chest <= i_waist:
+        return i_waist
+    lo = max(i_waist, int(np.searchsorted(levels, levels[i_chest] - _UNDERBUST_SEARCH * stature)))
+    window = front[lo:i_chest]  # strictly below the bust
+    protrusion = front[i_chest] - window.min()
+    if protrusion >= _FLAT_CHEST * stature:
+        below = np.flatnonzero(window <= window.min() + 0.25 * protrusion)
+        return lo + int(below.max())
+    drop = int(np.searchsorted(levels, levels[i_chest] - _UNDERBUST_DROP * stature))
+    return int(np.clip(drop, i_waist, i_chest - 1))
+
+
 def measure(vertices_norm: np.ndarray, space: BodySpace, height_cm: float = 170.0) -> dict[str, float]:
     """Measurements of one body, in cm at the given stature.
 
@@ -248,12 +275,10 @@ def measure(vertices_norm: np.ndarray, space: BodySpace, height_cm: float = 170.
     n = len(levels)
     i_hip = _argbest(back, 0, n // 2, np.argmax)
     i_waist = _argbest(girth, i_hip, i_hip + int(0.75 * (n - i_hip)), np.argmin)
-    i_chest = _argbest(girth, i_waist, n - 1, np.argmax)
-    f_chest = front[i_chest]
-    f_min = front[i_waist:i_chest + 1].min() if i_chest > i_waist else f_chest
-    threshold = f_min + 0.25 * (f_chest - f_min)
-    below = np.flatnonzero(front[i_waist:i_chest + 1] <= threshold)
-    i_under = i_waist + int(below.max()) if below.size else i_waist
+    # The bust sits in the top fifth of the trunk, above the waist (on a round belly the
+    # girth falls all the way up, and its largest value would be the waist's).
+    i_chest = _argbest(girth, max(i_waist + 1, int(_CHEST_FROM * n)), n - 1, np.argmax)
+    i_under = _underbust_level(levels, front, i_waist, i_chest, stature)
 
     out = {name: float("nan") for name in DEFINITIONS}
     out["stature"] = height_cm

@@ -77,7 +77,24 @@ def test_measure_gives_every_measurement_in_a_plausible_range(body_space, sample
         for name, (lo, hi) in ranges.items():
             assert lo <= m[name] <= hi, (name, m[name])
         assert m["waist"] <= m["chest"] and m["waist"] <= m["hip"]
-        assert m["underbust"] <= m["chest"] + 1e-6
+        assert m["underbust"] < m["chest"]  # these bodies have no round belly: the bust is larger
+
+
+def test_underbust_level_below_the_bust():
+    """On profiles of the torso's front: a bust, a flat chest, and a belly further down."""
+    stature, levels = 2.0, np.linspace(-0.1, 0.45, 64)  # normalized units, ~0.9 cm apart
+    i_waist, i_chest = 20, 60
+    bust = np.where(np.abs(levels - levels[i_chest]) < 0.03, 0.03, 0.0)  # 3 cm forward over 5 cm
+    i = measure._underbust_level(levels, 0.1 + bust, i_waist, i_chest, stature)
+    assert i < i_chest and bust[i] == 0 and bust[i + 1] > 0  # the first level under the breasts
+    flat = np.full(64, 0.1)
+    i = measure._underbust_level(levels, flat, i_waist, i_chest, stature)
+    assert levels[i_chest] - levels[i] == pytest.approx(measure._UNDERBUST_DROP * stature, abs=0.01)
+    # A belly that protrudes below the search range does not drag the underbust down to it.
+    belly = flat + np.where(levels < levels[i_chest] - 0.15, 0.08, 0.0)
+    i = measure._underbust_level(levels, belly, i_waist, i_chest, stature)
+    assert levels[i_chest] - levels[i] <= measure._UNDERBUST_SEARCH * stature + 0.01
+    assert measure._underbust_level(levels, flat, 30, 30, stature) == 30  # no room: the waist level
 
 
 def test_lengths_scale_with_the_stature(body_space, sampled_bodies):

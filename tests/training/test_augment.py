@@ -2,7 +2,9 @@
 
 The population is fake (coefficients drawn from the body space's Gaussian) so the
 tests need only ``resources/body_space.npz``; a few base bodies are put beyond
-4 sigma on purpose, and a second run changes only the real-world bodies.
+4 sigma on purpose, and a second run changes only the real-world bodies. anny's
+sampler is replaced by a fake one too (seeded bodies in metres, off-origin), so
+the anny scheme's plumbing is tested without anny.
 """
 
 from __future__ import annotations
@@ -15,8 +17,10 @@ import numpy as np
 import pytest
 
 from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace, normalize_vertices
+from shapemask_studio.core.errors import ShapeMaskError
 from training.augment import gan, interpolation
-from training.augment.pipeline import SCHEME_NAMES, AugmentConfig, check_bodies, run, split_indices
+from training.augment import pipeline as augment_pipeline
+from training.augment.pipeline import SCHEME_NAMES, AugmentConfig, check_bodies, run, sample_anny, split_indices
 from training.augment.segment_merge import (
     Landmarks,
     SegmentMerger,
@@ -28,7 +32,25 @@ from training.config import parse_overrides
 
 N_POP, N_RW, N_OUTLIERS = 260, 60, 2
 TINY = dict(n_interp=40, n_clusters=10, n_gauss=60, n_segmerge=48, n_gan=50, gan_steps=150, gan_hidden=64,
-            gan_batch=64, segmerge_batch=64, seed=3)
+            gan_batch=64, segmerge_batch=64, n_anny=30, anny_batch=16, seed=3)
+SEEDS_SEEN: list[int] = []  # the seeds the fake anny sampler was called with
+
+
+def fake_generate_population(cfg):
+    """Stands in for anny: ``cfg.n_bodies`` seeded bodies, in metres (1.6-1.9 m), off-origin."""
+    SEEDS_SEEN.append(cfg.seed)
+    space = BodySpace.load()
+    rng = np.random.default_rng(cfg.seed)
+    v = space.to_vertices(np.clip(space.sample(cfg.n_bodies, rng), -3 * space.sigma, 3 * space.sigma))
+    metres = rng.uniform(1.6, 1.9, cfg.n_bodies)[:, None, None] / 2.0
+    return {"vertices": (v * metres + rng.normal(0, 0.5, (cfg.n_bodies, 1, 3))).astype(np.float32)}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def fake_anny():
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(augment_pipeline, "generate_population", fake_generate_population)
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +101,8 @@ def test_output_format(runs):
     m = len(b["coeffs"])
     assert b["coeffs"].shape == (m, 50) and b["coeffs"].dtype == np.float32
     assert b["scheme"].dtype == np.int8 and b["split"].dtype == np.int8 and b["base_index"].dtype == np.int32
-    assert tuple(b["scheme_names"]) == SCHEME_NAMES == ("base", "interp", "gauss", "segmerge", "gan", "realworld")
+    assert tuple(b["scheme_names"]) == SCHEME_NAMES == ("base", "interp", "gauss", "segmerge", "gan", "anny",
+                                                          "realworld")
     record = json.loads((Path(cfg.out_dir) / "config.json").read_text())
     assert record["stage"] == "augment" and record["config"]["n_gan"] == TINY["n_gan"]
     assert record["config"]["segmerge_levels"] == [-3.0, -1.5, 0.0, 1.5, 3.0]
@@ -89,7 +112,7 @@ def test_counts_and_splits(runs):
     cfg, pop, report, b = runs[0]
     n_base = N_POP - N_RW - N_OUTLIERS
     want = {"base": n_base, "interp": cfg.n_interp, "gauss": cfg.n_gauss, "segmerge": cfg.n_segmerge,
-            "gan": cfg.n_gan, "realworld": N_RW}
+            "gan": cfg.n_gan, "anny": cfg.n_anny, "realworld": N_RW}
     got = {n: int((b["scheme"] == i).sum()) for i, n in enumerate(SCHEME_NAMES)}
     assert got == want
     assert report["counts"]["per_scheme"] == want
@@ -103,7 +126,7 @@ def test_counts_and_splits(runs):
         assert share <= n_test <= share + slack, n
     assert report["counts"]["per_split"]["realworld"] == N_RW
     assert report["dropped"]["base"] == N_OUTLIERS
-    for n in ("interp", "gauss", "segmerge", "gan"):
+    for n in ("interp", "gauss", "segmerge", "gan", "anny"):
         checked = report["schemes"][n]["checked"]
         assert checked["generated"] - checked["dropped"] - checked["unused"] == want[n]
 
@@ -159,9 +182,33 @@ def test_seed_reproduces_and_realworld_does_not_leak(runs):
 def test_other_seed_changes_every_scheme(tmp_path, space, runs):
     a = runs[0][3]
     _, _, _, b = tiny_run(tmp_path, space, "s4", seed=TINY["seed"] + 1)
-    for name in ("interp", "gauss", "segmerge", "gan"):
+    for name in ("interp", "gauss", "segmerge", "gan", "anny"):
         i = SCHEME_NAMES.index(name)
         assert not np.allclose(a["coeffs"][a["scheme"] == i], b["coeffs"][b["scheme"] == i]), name
+
+
+def test_anny_bodies_are_projections_of_fresh_samples(space):
+    """Each batch is a new seed (never the population's 0); rows are the normalized bodies' projections."""
+    SEEDS_SEEN.clear()
+    c = sample_anny(space, 40, np.random.default_rng(5), batch=16)
+    assert c.shape == (40, 50) and c.dtype == np.float32
+    assert len(SEEDS_SEEN) == 3 and len(set(SEEDS_SEEN)) == 3 and 0 not in SEEDS_SEEN
+    first = fake_generate_population(dataclasses.replace(augment_pipeline.SpaceConfig(), n_bodies=16,
+                                                         seed=SEEDS_SEEN[0]))
+    normalized, _, _ = normalize_vertices(first["vertices"])
+    np.testing.assert_allclose(c[:16], space.project(normalized), atol=1e-4)
+    # Normalized: within the body space's range, not metres off-origin.
+    assert np.abs(c / space.sigma).max() < 6
+
+
+def test_anny_scheme_without_anny_says_how_to_go_on(tmp_path, space, monkeypatch):
+    def no_anny(cfg):
+        raise ImportError("No module named 'anny'")
+    monkeypatch.setattr(augment_pipeline, "generate_population", no_anny)
+    with pytest.raises(ShapeMaskError, match="n_anny=0"):
+        sample_anny(space, 5, np.random.default_rng(0))
+    _, _, report, b = tiny_run(tmp_path, space, "off", n_anny=0)  # switched off: no anny needed
+    assert report["counts"]["per_scheme"]["anny"] == 0 and not (b["scheme"] == SCHEME_NAMES.index("anny")).any()
 
 
 def test_overrides_are_typed():

@@ -1,4 +1,4 @@
-"""Stage ``augment``: the base bodies plus three augmentation schemes (paper, "Data Augmentation").
+"""Stage ``augment``: the base bodies, the paper's augmentation schemes ("Data Augmentation"), and fresh anny bodies.
 
 ``python -m training augment [--key=value ...]`` reads ``data/space/population.npz``
 and ``resources/body_space.npz`` and writes into ``out_dir`` (``data/augment``):
@@ -10,10 +10,15 @@ key            shape / dtype   meaning
 =============  ==============  ==========================================================
 coeffs         (M, 50) float32 raw body-space coefficients (not whitened)
 scheme         (M,) int8       index into ``scheme_names``
-scheme_names   (6,) str        base, interp, gauss, segmerge, gan, realworld
+scheme_names   (7,) str        base, interp, gauss, segmerge, gan, anny, realworld
 split          (M,) int8       0 train, 1 test (20% of base + synthetic), 2 realworld
 base_index     (M,) int32      row of the population for base and realworld bodies, else -1
 =============  ==============  ==========================================================
+
+The ``anny`` scheme (beyond the paper, which had no body model to draw from) is
+``n_anny`` new bodies from the same anny sampler as the base population (other
+seeds), projected onto the body space: more bodies like the real ones than the
+4308-body population holds. It needs anny; ``n_anny=0`` switches it off.
 
 The train/test split is seeded and per scheme; the projections of one merged
 body (segment-and-merge) share a split. Rows are grouped by scheme in
@@ -36,6 +41,7 @@ never seen by any scheme.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -45,13 +51,14 @@ from typing import Callable
 
 import numpy as np
 
-from shapemask_studio.core.body_space import BodySpace
+from shapemask_studio.core.body_space import BodySpace, normalize_vertices
 from shapemask_studio.core.errors import ShapeMaskError
 from training.augment import gan, interpolation
 from training.augment.segment_merge import SegmentMerger, body_measures
 from training.config import REPO, write_run_record
+from training.space import SpaceConfig, generate_population
 
-SCHEME_NAMES = ("base", "interp", "gauss", "segmerge", "gan", "realworld")
+SCHEME_NAMES = ("base", "interp", "gauss", "segmerge", "gan", "anny", "realworld")
 SPLIT_NAMES = ("train", "test", "realworld")
 
 
@@ -59,9 +66,11 @@ SPLIT_NAMES = ("train", "test", "realworld")
 class AugmentConfig:
     n_interp: int = 5000  # bodies between k-means centroids (paper: 5k)
     n_clusters: int = 100  # k-means clusters over the base coefficients (paper: 100)
-    n_gauss: int = 20000  # bodies drawn from N(0, sigma^2) (paper: 20k)
+    n_gauss: int = 10000  # bodies drawn from N(0, sigma^2) (paper: 20k; half of them gave way to n_anny)
     n_segmerge: int = 10000  # segment-and-merge bodies, all subspaces together (paper: 10k)
     n_gan: int = 15000  # GAN bodies (paper: 15k)
+    n_anny: int = 15000  # fresh anny bodies, projected (beyond the paper; 0 = off, as the paper)
+    anny_batch: int = 2048  # anny bodies generated at a time (~340 MB of vertices)
     max_abs_sigma: float = 4.0  # a body with any |coeff_i| > max_abs_sigma * sigma_i is dropped
     test_fraction: float = 0.2  # of each scheme's base/synthetic bodies, seeded
     max_rounds: int = 8  # draws per scheme to replace dropped bodies before giving up
@@ -164,6 +173,26 @@ def _fill(draw: Callable[[int], tuple[np.ndarray, dict]], n: int, sigma: np.ndar
     return coeffs, meta, stats
 
 
+def sample_anny(space: BodySpace, n: int, rng: np.random.Generator, batch: int = 2048) -> np.ndarray:
+    """(n, k) coefficients of ``n`` new anny bodies, drawn as the base population is.
+
+    Each batch gets its own seed from ``rng``, so no body repeats the
+    population's (seed 0) or another batch's.
+    """
+    out = []
+    for start in range(0, n, batch):
+        m = min(batch, n - start)
+        try:
+            pop = generate_population(dataclasses.replace(SpaceConfig(), n_bodies=m,
+                                                          seed=int(rng.integers(1, 2 ** 31))))
+        except ImportError as exc:  # anny is a training-only dependency
+            raise ShapeMaskError(f"the anny scheme needs the anny package ({exc}); install it or pass "
+                                 "--n_anny=0") from exc
+        normalized, _, _ = normalize_vertices(pop["vertices"])
+        out.append(space.project(normalized))
+    return np.concatenate(out).astype(np.float32) if out else np.zeros((0, space.n_components), np.float32)
+
+
 # ------------------------------------------------------------------ report
 def _spread(coeffs: np.ndarray, sigma: np.ndarray) -> dict:
     z = np.asarray(coeffs, np.float64) / sigma
@@ -248,8 +277,8 @@ def run(cfg: AugmentConfig) -> dict:
         raise ShapeMaskError(f"{pop_path}: realworld_index does not match split == 1")
     sigma = space.sigma.astype(np.float64)
     k = space.n_components
-    streams = np.random.SeedSequence(cfg.seed).spawn(5)
-    rng_interp, rng_gauss, rng_merge, rng_gan, rng_split = (np.random.default_rng(s) for s in streams)
+    streams = np.random.SeedSequence(cfg.seed).spawn(6)  # the first five as before the anny scheme
+    rng_interp, rng_gauss, rng_merge, rng_gan, rng_split, rng_anny = (np.random.default_rng(s) for s in streams)
     timings, drops, blocks = {}, {}, {}
     with gan.torch_threads(cfg.torch_threads):
         # -- base: the real training bodies, checked like every other body
@@ -324,6 +353,13 @@ def run(cfg: AugmentConfig) -> dict:
         blocks["gan"] = (c, meta)
         timings["gan_s"] = time.perf_counter() - t
         gan_spread = gan.spread_stats(blocks["gan"][0] / sigma, x_white) if cfg.n_gan > 0 else {}
+
+    # -- fresh anny bodies (beyond the paper)
+    t = time.perf_counter()
+    c, meta, drops["anny"] = _fill(lambda m: (sample_anny(space, m, rng_anny, cfg.anny_batch), {}),
+                                   cfg.n_anny, sigma, cfg)
+    blocks["anny"] = (c, meta)
+    timings["anny_s"] = time.perf_counter() - t
 
     # -- real-world bodies: kept out of everything above, appended last, not filtered
     rw_coeffs = pop["coeffs"][rw_idx].astype(np.float32)
