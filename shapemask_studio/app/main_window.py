@@ -5,23 +5,22 @@ reaches :meth:`MainWindow._on_document_changed`, which asks the worker for a
 prediction (throttled during a drag, at once when a stroke ends); results
 come back as signals and update the 3D view, the canvases' overlays and the
 panels. Nothing slow runs here: see :mod:`workers`.
+
+The menus and toolbars are built in :mod:`actions`, the session files and
+autosave live in :mod:`sessions`, a subject's model in :mod:`subjects`.
 """
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 import traceback
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from PySide6.QtCore import QPoint, QRectF, QStandardPaths, Qt, QTimer
-from PySide6.QtGui import QAction, QActionGroup, QImage, QKeySequence, QPainter
+from PySide6.QtCore import QPoint, QRectF, Qt, QTimer
+from PySide6.QtGui import QImage, QPainter
 from PySide6.QtWidgets import (
-    QComboBox,
-    QDoubleSpinBox,
     QFileDialog,
     QHBoxLayout,
     QLabel,
@@ -33,69 +32,30 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from shapemask_studio.app.actions import HEATMAPS, STYLE_SHEET, build_actions
 from shapemask_studio.app.canvas import MaskCanvas, make_native
-from shapemask_studio.app.document import DEFAULT_SHAPE, DocumentChange, EditHistory, MaskDocument, resample_mask
+from shapemask_studio.app.document import DEFAULT_SHAPE, DocumentChange, MaskDocument, resample_mask
 from shapemask_studio.app.panels import ExportPanel, MeasurementsPanel, RefinePanel, ScanPanel, SubjectsPanel
+from shapemask_studio.app.sessions import AUTOSAVE_DELAY_MS, AUTOSAVE_NAME, SessionMixin, default_autosave_dir
+from shapemask_studio.app.subjects import SUBJECTS, VIEWS, Subject
 from shapemask_studio.app.view3d import BodyView
 from shapemask_studio.app.workers import Extras, LiveRequest, LiveResult, Worker
 from shapemask_studio.core.body_space import MM_PER_UNIT
 from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.session import SESSION_SUFFIX
 
 APP_NAME = "ShapeMask Studio"
-SUBJECTS = ("A", "B")
-VIEWS = ("front", "lateral")
 VIEW_TITLES = {"front": "Frontal", "lateral": "Lateral"}
 NET_LABELS = {"frontal": "Frontal", "lateral": "Lateral", "joint": "Joint", "coeffs": "—", "refined": "Refined"}
-HEATMAPS = ("auto", "off", "silhouette", "reference", "scan")
 HEATMAP_TITLES = {"silhouette": "silhouette, mm", "reference": "vs reference, mm", "scan": "to scan, mm"}
 LIVE_INTERVAL_MS = 50  #: during a drag, masks go to the worker at most this often
 PAINTING_RENDER_GAP_MS = 200  #: while the user paints, 3D renders leave at least this gap for the brush
 PAINTING_ACTIVE_S = 0.3  #: the user counts as painting this long after the last brush dab
-AUTOSAVE_DELAY_MS = 2000  #: autosave this long after the last change
-AUTOSAVE_ENV = "SHAPEMASK_AUTOSAVE_DIR"
-AUTOSAVE_NAME = "autosave.smsession"
 MESH_SUFFIXES = {".obj", ".ply", ".stl", ".off", ".glb", ".gltf"}
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm"}
-SESSION_SUFFIX = ".smsession"
 
 
-@dataclass
-class Subject:
-    """One subject's masks and what was last shown for them (no Qt)."""
-
-    name: str
-    docs: dict
-    history: EditHistory
-    shown: LiveResult | None = None
-    shown_id: int = 0
-    extras: Extras | None = None
-    extras_id: int = 0
-    latest_id: int = 0
-    min_valid_id: int = 0
-    error: str = ""
-
-    @classmethod
-    def create(cls, name: str, shape=DEFAULT_SHAPE) -> "Subject":
-        docs = {v: MaskDocument(shape, v) for v in VIEWS}
-        return cls(name, docs, EditHistory(docs.values()))
-
-    def drawn(self) -> dict:
-        """{view: (H, W) bool copy} of the views that have anything drawn."""
-        return {v: d.snapshot() for v, d in self.docs.items() if not d.is_empty}
-
-    def versions(self) -> tuple:
-        return tuple(self.docs[v].version for v in VIEWS)
-
-
-def default_autosave_dir() -> Path:
-    env = os.environ.get(AUTOSAVE_ENV)
-    if env:
-        return Path(env)
-    base = QStandardPaths.writableLocation(QStandardPaths.StandardLocation.AppDataLocation)
-    return Path(base or Path.home() / ".local" / "share" / "shapemask-studio")
-
-
-class MainWindow(QMainWindow):
+class MainWindow(SessionMixin, QMainWindow):
     """ShapeMask Studio's window.
 
     Parameters
@@ -229,7 +189,7 @@ class MainWindow(QMainWindow):
         self.refine_panel.refine_requested.connect(self.refine)
         self.refine_panel.cancel_requested.connect(self.cancel_refine)
 
-        self._build_actions()
+        self.act = build_actions(self)
         self.model_label = QLabel("", self)
         self.net_label = QLabel("Net: —", self)
         self.latency_label = QLabel("", self)
@@ -237,146 +197,7 @@ class MainWindow(QMainWindow):
             w.setContentsMargins(8, 0, 8, 0)
             self.statusBar().addPermanentWidget(w)
         make_native(self.statusBar())
-        self.setStyleSheet(
-            "QMainWindow, QWidget { background: #1b1d21; color: #c9d1d9; }"
-            "QGroupBox { border: 1px solid #30363d; border-radius: 4px; margin-top: 14px; padding-top: 4px; }"
-            "QGroupBox::title { subcontrol-origin: margin; left: 8px; color: #8b949e; }"
-            "QPushButton, QToolButton, QComboBox, QDoubleSpinBox { background: #2d333b; border: 1px solid #444c56;"
-            " border-radius: 3px; padding: 3px 8px; }"
-            "QToolButton:checked { background: #1f6feb; }"
-            "QTableWidget { background: #161b22; gridline-color: #30363d; }"
-            "QHeaderView::section { background: #22272e; color: #8b949e; border: 0; }"
-            "QProgressBar { border: 1px solid #444c56; border-radius: 3px; text-align: center; }"
-            "QProgressBar::chunk { background: #1f6feb; }"
-            "QStatusBar { background: #161b22; }"
-        )
-
-    def _action(self, text: str, slot, shortcut=None, checkable: bool = False, checked: bool = False,
-                tip: str = "") -> QAction:
-        a = QAction(text, self)
-        if shortcut is not None:
-            if isinstance(shortcut, (list, tuple)):
-                a.setShortcuts([QKeySequence(s) for s in shortcut])
-            else:
-                a.setShortcut(QKeySequence(shortcut))
-            a.setShortcutContext(Qt.ShortcutContext.ApplicationShortcut)
-        if checkable:
-            a.setCheckable(True)
-            a.setChecked(checked)
-            a.toggled.connect(slot)
-        else:
-            a.triggered.connect(lambda _=False: slot())
-        if tip:
-            a.setToolTip(tip)
-            a.setStatusTip(tip)
-        self.addAction(a)
-        return a
-
-    def _build_actions(self) -> None:
-        A = self._action
-        self.act = {}
-        act = self.act
-        act["open"] = A("Open session…", lambda: self.open_session(), QKeySequence.StandardKey.Open)
-        act["save"] = A("Save session…", lambda: self.save_session(), QKeySequence.StandardKey.Save)
-        act["import_scan"] = A("Import scan…", lambda: self.import_scan(), "Ctrl+I")
-        act["load_front"] = A("Load frontal mask…", lambda: self.load_mask_image("front"))
-        act["load_lateral"] = A("Load lateral mask…", lambda: self.load_mask_image("lateral"))
-        act["save_masks"] = A("Save masks (PNG)…", lambda: self.export("masks"))
-        act["export_obj"] = A("Export OBJ…", lambda: self.export("obj"), "Ctrl+E")
-        act["export_skeleton"] = A("Export skeleton JSON…", lambda: self.export("skeleton"))
-        act["quit"] = A("Quit", self.close, QKeySequence.StandardKey.Quit)
-        act["undo"] = A("Undo", self.undo, "Ctrl+Z", tip="Undo the last stroke (Ctrl+Z)")
-        act["redo"] = A("Redo", self.redo, ["Ctrl+Shift+Z", "Ctrl+Y"], tip="Redo (Ctrl+Shift+Z)")
-        act["clear"] = A("Clear", lambda: self.clear_view(), tip="Clear the canvas last painted on")
-        act["clear_all"] = A("Clear both views", self.clear_all)
-        act["mean"] = A("Start from the mean body", self.start_from_mean,
-                        tip="Replace both masks by the mean body's masks")
-        act["use_ghost"] = A("Use ghost", self.use_ghost, tip="Copy the predicted silhouette into the empty view")
-        act["smaller"] = A("Smaller brush", lambda: self.scale_brush(1 / 1.2), "[")
-        act["larger"] = A("Larger brush", lambda: self.scale_brush(1.2), "]")
-        tools = QActionGroup(self)
-        act["brush"] = A("Brush", lambda on: on and self.set_tool("brush"), "B", checkable=True, checked=True)
-        act["eraser"] = A("Eraser", lambda on: on and self.set_tool("eraser"), "E", checkable=True)
-        tools.addAction(act["brush"])
-        tools.addAction(act["eraser"])
-        act["mirror"] = A("Mirror L/R", self.set_mirror, "M", checkable=True,
-                          tip="Paint the frontal view symmetrically")
-        act["outline"] = A("Outline", lambda on: self._toggle_canvas(outline=on), checkable=True, checked=True,
-                           tip="The predicted body's silhouette over the masks")
-        act["joints"] = A("Joints", lambda on: self._toggle_canvas(joints=on), checkable=True, checked=True,
-                          tip="The projected skeleton joints over the masks")
-        act["ghost"] = A("Ghost", lambda on: self._toggle_canvas(ghost=on), checkable=True, checked=True,
-                         tip="When one view is drawn, the predicted other view")
-        act["skeleton"] = A("Skeleton", self.body_view.set_skeleton_visible, "K", checkable=True,
-                            tip="Bones and joints in the 3D view")
-        act["pin"] = A("Pin as reference", self.pin_reference, "P",
-                       tip="Keep the current body as the reference for the heatmap and the overlap")
-        act["overlap"] = A("Overlap", self.body_view.set_overlap, "O", checkable=True,
-                           tip="Show the pinned reference, translucent, with the body")
-        act["refine"] = A("Refine", self.refine, "Ctrl+R")
-        act["reload"] = A("Reload networks", self.reload_networks,
-                          tip="Load the weights again (e.g. after newer ones were installed)")
-        for i, name in enumerate(("front", "side", "three-quarter")):
-            act[f"cam_{name}"] = A(f"Camera: {name}", lambda n=name: self.body_view.camera_preset(n), str(i + 1))
-
-        m = self.menuBar()
-        file_menu = m.addMenu("&File")
-        for k in ("open", "save", None, "load_front", "load_lateral", "save_masks", None, "import_scan", None,
-                  "export_obj", "export_skeleton", None, "quit"):
-            file_menu.addSeparator() if k is None else file_menu.addAction(act[k])
-        edit = m.addMenu("&Edit")
-        for k in ("undo", "redo", None, "clear", "clear_all", "mean", "use_ghost", None, "brush", "eraser",
-                  "mirror", "smaller", "larger"):
-            edit.addSeparator() if k is None else edit.addAction(act[k])
-        view = m.addMenu("&View")
-        for k in ("outline", "joints", "ghost", None, "skeleton", "overlap", None, "cam_front", "cam_side",
-                  "cam_three-quarter"):
-            view.addSeparator() if k is None else view.addAction(act[k])
-        body = m.addMenu("&Body")
-        for k in ("pin", "refine", None, "reload"):
-            body.addSeparator() if k is None else body.addAction(act[k])
-
-        tb = self.addToolBar("Tools")
-        tb.setObjectName("tools")
-        tb.setMovable(False)
-        for k in ("brush", "eraser", "mirror"):
-            tb.addAction(act[k])
-        self.radius_spin = QDoubleSpinBox(self)
-        self.radius_spin.setRange(0.5, 64.0)
-        self.radius_spin.setDecimals(1)
-        self.radius_spin.setPrefix("r ")
-        self.radius_spin.setSuffix(" px")
-        self.radius_spin.setToolTip("Brush radius ([ and ], or the mouse wheel over a canvas)")
-        self.radius_spin.setValue(self.subjects["A"].docs["front"].radius_px)
-        self.radius_spin.valueChanged.connect(self.set_radius)
-        tb.addWidget(self.radius_spin)
-        tb.addSeparator()
-        for k in ("undo", "redo", "clear", "mean", "use_ghost"):
-            tb.addAction(act[k])
-        self.addToolBarBreak()
-        tb = self.addToolBar("Show")
-        tb.setObjectName("show")
-        tb.setMovable(False)
-        tb.addWidget(QLabel(" On the masks: ", self))
-        for k in ("outline", "joints", "ghost"):
-            tb.addAction(act[k])
-        tb.addSeparator()
-        tb.addWidget(QLabel(" 3D: ", self))
-        for k in ("skeleton", "pin", "overlap"):
-            tb.addAction(act[k])
-        tb.addSeparator()
-        tb.addWidget(QLabel(" Heatmap ", self))
-        self.heatmap_combo = QComboBox(self)
-        self.heatmap_combo.addItems(HEATMAPS)
-        self.heatmap_combo.setToolTip("auto: distance to the scan if one is loaded, else to the pinned reference, "
-                                      "else the silhouette disagreement with the drawn masks")
-        self.heatmap_combo.currentTextChanged.connect(self.set_heatmap_mode)
-        tb.addWidget(self.heatmap_combo)
-        tb.addWidget(QLabel(" Net ", self))
-        self.net_combo = QComboBox(self)
-        self.net_combo.addItems(["auto", "frontal", "lateral", "joint"])
-        self.net_combo.currentTextChanged.connect(self.set_net)
-        tb.addWidget(self.net_combo)
+        self.setStyleSheet(STYLE_SHEET)
 
     # ========================================================= properties
     @property
@@ -996,155 +817,6 @@ class MainWindow(QMainWindow):
                                          f"{mean(rec['iou_before']):.3f} -> {mean(rec['iou_after']):.3f}", 8000)
         else:
             self.statusBar().showMessage("Refined to the silhouettes", 5000)
-
-    # =========================================================== sessions
-    def session_state(self):
-        from shapemask_studio.core.session import SessionState, SubjectState
-
-        d0 = self.subject.docs["front"]
-        settings = {
-            "radius_px": d0.radius_px, "tool": d0.tool, "mirror": self.act["mirror"].isChecked(),
-            "height_cm": self.height_cm, "net": self.net, "heatmap": self.heatmap_mode,
-            "show_outline": self.act["outline"].isChecked(), "show_joints": self.act["joints"].isChecked(),
-            "show_ghost": self.act["ghost"].isChecked(), "show_skeleton": self.act["skeleton"].isChecked(),
-            "overlap": self.act["overlap"].isChecked(), "scan": self.scan_name or None,
-        }
-        subjects = {n: SubjectState(s.docs["front"].snapshot(), s.docs["lateral"].snapshot(), f"Subject {n}")
-                    for n, s in self.subjects.items()}
-        return SessionState(subjects=subjects, active=self.active, settings=settings,
-                            reference_coeffs=self.reference_coeffs)
-
-    def apply_session(self, state) -> None:
-        """Load a session's masks (undoable), settings and reference."""
-        for name, st in state.subjects.items():
-            subj = self.subjects.get(name)
-            if subj is None:
-                continue
-            subj.min_valid_id = self.worker.next_id  # results for the old masks are stale
-            for v in VIEWS:
-                m = getattr(st, v)
-                if not np.array_equal(resample_mask(m, self.doc_shape), subj.docs[v].mask):
-                    subj.docs[v].set_mask(m)
-        self._apply_settings(state.settings)
-        if state.reference_coeffs is not None:
-            self._set_reference_coeffs(state.reference_coeffs)
-        if state.active in self.subjects:
-            self._show_subject(state.active)
-        self._request_all()
-
-    def _apply_settings(self, s: dict) -> None:
-        def get(key, typ, default=None):
-            v = s.get(key, default)
-            return v if isinstance(v, typ) and not (typ in (int, float) and isinstance(v, bool)) else default
-
-        r = get("radius_px", (int, float))
-        if r is not None:
-            self.set_radius(float(r))
-        if get("tool", str) in ("brush", "eraser"):
-            self.set_tool(s["tool"])
-        if get("mirror", bool) is not None:
-            self.set_mirror(s["mirror"])
-        h = get("height_cm", (int, float))
-        if h is not None and 50 <= h <= 300:
-            self.export_panel.height_cm.setValue(float(h))
-        if get("net", str) in ("auto", "frontal", "lateral", "joint"):
-            self.net_combo.setCurrentText(s["net"])
-        if get("heatmap", str) in HEATMAPS:
-            self.set_heatmap_mode(s["heatmap"])
-        for key in ("outline", "joints", "ghost", "skeleton", "overlap"):
-            v = get(f"show_{key}" if key != "overlap" else key, bool)
-            if v is not None:
-                self.act[key].setChecked(v)
-
-    def save_session(self, path: str | None = None) -> int | None:
-        from shapemask_studio.core.session import save_session
-
-        path = path or self._ask_save("Save the session", f"ShapeMask session (*{SESSION_SUFFIX})",
-                                      "session" + SESSION_SUFFIX)
-        if not path:
-            return None
-        if not str(path).endswith(SESSION_SUFFIX):
-            path = str(path) + SESSION_SUFFIX
-        data = self._guard("Save session", lambda: save_session(self.session_state()))
-        if data is None:
-            return None
-        job = self.worker.write_session(path, data)
-        self._jobs[job] = "session_write"
-        return job
-
-    def _on_session_write(self, job_id: int, path: str) -> None:
-        self.statusBar().showMessage(f"Session saved to {path}", 6000)
-
-    def open_session(self, path: str | None = None) -> int | None:
-        path = path or self._ask_open("Open a session", f"ShapeMask session (*{SESSION_SUFFIX});;All files (*)")
-        if not path:
-            return None
-        job = self.worker.read_session(path)
-        self._jobs[job] = "session_read"
-        return job
-
-    def _on_session_read(self, job_id: int, result: dict) -> None:
-        self.apply_session(result["state"])
-        self.statusBar().showMessage(f"Opened {Path(result['path']).name}", 6000)
-
-    # ----------------------------------------------------------- autosave
-    def autosave_now(self, sync: bool = False) -> None:
-        """Write the autosave file (on the worker, or here when ``sync``, e.g. while closing)."""
-        from shapemask_studio.core.session import save_session
-
-        self._autosave_timer.stop()
-        if self.autosave_path is None or not self._autosave_dirty:
-            return
-        try:
-            self.autosave_path.parent.mkdir(parents=True, exist_ok=True)
-            data = save_session(self.session_state())
-            if sync:
-                from shapemask_studio.core.export import write_atomic
-
-                write_atomic(self.autosave_path, data)
-            else:
-                self._jobs[self.worker.write_session(str(self.autosave_path), data, kind="autosave")] = "autosave"
-            self._autosave_dirty = False
-        except (ShapeMaskError, OSError) as exc:
-            self.errors.append(str(exc))
-            self.statusBar().showMessage(f"Autosave failed: {exc}", 10000)
-
-    def _on_autosave(self, job_id: int, path: str) -> None:
-        pass
-
-    def _offer_recovery(self, policy: str) -> None:
-        from shapemask_studio.core.session import load_session
-
-        path = self.autosave_path
-        if path is None or not path.exists():
-            return
-        try:
-            state = load_session(path.read_bytes())
-        except (ShapeMaskError, OSError) as exc:
-            bad = path.with_suffix(".corrupt")
-            try:
-                os.replace(path, bad)
-            except OSError:
-                pass
-            self.show_error(f"The autosaved session could not be read ({exc}); it was moved to {bad.name}.",
-                            "Recovery", modal_box=False)
-            return
-        if state.is_empty():
-            return
-        if policy == "ask":
-            answer = QMessageBox.question(self, "Recover your drawing?",
-                                          "ShapeMask Studio found the masks of your last session. Restore them?",
-                                          QMessageBox.StandardButton.Yes | QMessageBox.StandardButton.No,
-                                          QMessageBox.StandardButton.Yes)
-            policy = "restore" if answer == QMessageBox.StandardButton.Yes else "discard"
-        if policy == "restore":
-            self.apply_session(state)
-            self.statusBar().showMessage("Restored the autosaved session", 6000)
-        else:
-            try:
-                os.replace(path, path.with_name("autosave.previous" + SESSION_SUFFIX))
-            except OSError:
-                pass
 
     # ======================================================== drag/drop
     def dragEnterEvent(self, event) -> None:  # noqa: N802 (Qt)

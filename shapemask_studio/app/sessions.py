@@ -1,0 +1,186 @@
+"""Sessions in the window: save and open session files, autosave, and recovery at start.
+
+:class:`SessionMixin` is part of :class:`MainWindow`; the file format is
+:mod:`shapemask_studio.core.session`, and the files are read and written on
+the worker.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from PySide6.QtCore import QStandardPaths
+from PySide6.QtWidgets import QMessageBox
+
+from shapemask_studio.app.actions import HEATMAPS
+from shapemask_studio.app.document import resample_mask
+from shapemask_studio.app.subjects import VIEWS
+from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.session import SESSION_SUFFIX
+
+AUTOSAVE_DELAY_MS = 2000  #: autosave this long after the last change
+AUTOSAVE_ENV = "SHAPEMASK_AUTOSAVE_DIR"
+AUTOSAVE_NAME = "autosave.smsession"
+
+
+def default_autosave_dir() -> Path:
+    env = os.environ.get(AUTOSAVE_ENV)
+    if env:
+        return Path(env)
+    base = QStandardPaths.writableLocation(QStandardPaths.StandardLocation.AppDataLocation)
+    return Path(base or Path.home() / ".local" / "share" / "shapemask-studio")
+
+
+class SessionMixin:
+    """Session files and autosave for :class:`MainWindow` (uses its documents, settings and worker)."""
+
+    def session_state(self):
+        from shapemask_studio.core.session import SessionState, SubjectState
+
+        d0 = self.subject.docs["front"]
+        settings = {
+            "radius_px": d0.radius_px, "tool": d0.tool, "mirror": self.act["mirror"].isChecked(),
+            "height_cm": self.height_cm, "net": self.net, "heatmap": self.heatmap_mode,
+            "show_outline": self.act["outline"].isChecked(), "show_joints": self.act["joints"].isChecked(),
+            "show_ghost": self.act["ghost"].isChecked(), "show_skeleton": self.act["skeleton"].isChecked(),
+            "overlap": self.act["overlap"].isChecked(), "scan": self.scan_name or None,
+        }
+        subjects = {n: SubjectState(s.docs["front"].snapshot(), s.docs["lateral"].snapshot(), f"Subject {n}")
+                    for n, s in self.subjects.items()}
+        return SessionState(subjects=subjects, active=self.active, settings=settings,
+                            reference_coeffs=self.reference_coeffs)
+
+    def apply_session(self, state) -> None:
+        """Load a session's masks (undoable), settings and reference."""
+        for name, st in state.subjects.items():
+            subj = self.subjects.get(name)
+            if subj is None:
+                continue
+            subj.min_valid_id = self.worker.next_id  # results for the old masks are stale
+            for v in VIEWS:
+                m = getattr(st, v)
+                if not np.array_equal(resample_mask(m, self.doc_shape), subj.docs[v].mask):
+                    subj.docs[v].set_mask(m)
+        self._apply_settings(state.settings)
+        if state.reference_coeffs is not None:
+            self._set_reference_coeffs(state.reference_coeffs)
+        if state.active in self.subjects:
+            self._show_subject(state.active)
+        self._request_all()
+
+    def _apply_settings(self, s: dict) -> None:
+        def get(key, typ, default=None):
+            v = s.get(key, default)
+            return v if isinstance(v, typ) and not (typ in (int, float) and isinstance(v, bool)) else default
+
+        r = get("radius_px", (int, float))
+        if r is not None:
+            self.set_radius(float(r))
+        if get("tool", str) in ("brush", "eraser"):
+            self.set_tool(s["tool"])
+        if get("mirror", bool) is not None:
+            self.set_mirror(s["mirror"])
+        h = get("height_cm", (int, float))
+        if h is not None and 50 <= h <= 300:
+            self.export_panel.height_cm.setValue(float(h))
+        if get("net", str) in ("auto", "frontal", "lateral", "joint"):
+            self.net_combo.setCurrentText(s["net"])
+        if get("heatmap", str) in HEATMAPS:
+            self.set_heatmap_mode(s["heatmap"])
+        for key in ("outline", "joints", "ghost", "skeleton", "overlap"):
+            v = get(f"show_{key}" if key != "overlap" else key, bool)
+            if v is not None:
+                self.act[key].setChecked(v)
+
+    def save_session(self, path: str | None = None) -> int | None:
+        from shapemask_studio.core.session import save_session
+
+        path = path or self._ask_save("Save the session", f"ShapeMask session (*{SESSION_SUFFIX})",
+                                      "session" + SESSION_SUFFIX)
+        if not path:
+            return None
+        if not str(path).endswith(SESSION_SUFFIX):
+            path = str(path) + SESSION_SUFFIX
+        data = self._guard("Save session", lambda: save_session(self.session_state()))
+        if data is None:
+            return None
+        job = self.worker.write_session(path, data)
+        self._jobs[job] = "session_write"
+        return job
+
+    def _on_session_write(self, job_id: int, path: str) -> None:
+        self.statusBar().showMessage(f"Session saved to {path}", 6000)
+
+    def open_session(self, path: str | None = None) -> int | None:
+        path = path or self._ask_open("Open a session", f"ShapeMask session (*{SESSION_SUFFIX});;All files (*)")
+        if not path:
+            return None
+        job = self.worker.read_session(path)
+        self._jobs[job] = "session_read"
+        return job
+
+    def _on_session_read(self, job_id: int, result: dict) -> None:
+        self.apply_session(result["state"])
+        self.statusBar().showMessage(f"Opened {Path(result['path']).name}", 6000)
+
+    # ----------------------------------------------------------- autosave
+    def autosave_now(self, sync: bool = False) -> None:
+        """Write the autosave file (on the worker, or here when ``sync``, e.g. while closing)."""
+        from shapemask_studio.core.session import save_session
+
+        self._autosave_timer.stop()
+        if self.autosave_path is None or not self._autosave_dirty:
+            return
+        try:
+            self.autosave_path.parent.mkdir(parents=True, exist_ok=True)
+            data = save_session(self.session_state())
+            if sync:
+                from shapemask_studio.core.export import write_atomic
+
+                write_atomic(self.autosave_path, data)
+            else:
+                self._jobs[self.worker.write_session(str(self.autosave_path), data, kind="autosave")] = "autosave"
+            self._autosave_dirty = False
+        except (ShapeMaskError, OSError) as exc:
+            self.errors.append(str(exc))
+            self.statusBar().showMessage(f"Autosave failed: {exc}", 10000)
+
+    def _on_autosave(self, job_id: int, path: str) -> None:
+        pass
+
+    def _offer_recovery(self, policy: str) -> None:
+        from shapemask_studio.core.session import load_session
+
+        path = self.autosave_path
+        if path is None or not path.exists():
+            return
+        try:
+            state = load_session(path.read_bytes())
+        except (ShapeMaskError, OSError) as exc:
+            bad = path.with_suffix(".corrupt")
+            try:
+                os.replace(path, bad)
+            except OSError:
+                pass
+            self.show_error(f"The autosaved session could not be read ({exc}); it was moved to {bad.name}.",
+                            "Recovery", modal_box=False)
+            return
+        if state.is_empty():
+            return
+        if policy == "ask":
+            answer = QMessageBox.question(self, "Recover your drawing?",
+                                          "ShapeMask Studio found the masks of your last session. Restore them?",
+                                          QMessageBox.StandardButton.Yes | QMessageBox.StandardButton.No,
+                                          QMessageBox.StandardButton.Yes)
+            policy = "restore" if answer == QMessageBox.StandardButton.Yes else "discard"
+        if policy == "restore":
+            self.apply_session(state)
+            self.statusBar().showMessage("Restored the autosaved session", 6000)
+        else:
+            try:
+                os.replace(path, path.with_name("autosave.previous" + SESSION_SUFFIX))
+            except OSError:
+                pass
+

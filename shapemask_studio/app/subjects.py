@@ -1,0 +1,39 @@
+"""A subject (A or B): its two mask documents, their shared undo history, and what was last shown."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from shapemask_studio.app.document import DEFAULT_SHAPE, EditHistory, MaskDocument
+from shapemask_studio.app.workers import Extras, LiveResult
+
+SUBJECTS = ("A", "B")
+VIEWS = ("front", "lateral")
+
+
+@dataclass
+class Subject:
+    """One subject's masks and what was last shown for them (no Qt)."""
+
+    name: str
+    docs: dict
+    history: EditHistory
+    shown: LiveResult | None = None
+    shown_id: int = 0
+    extras: Extras | None = None
+    extras_id: int = 0
+    latest_id: int = 0
+    min_valid_id: int = 0
+    error: str = ""
+
+    @classmethod
+    def create(cls, name: str, shape=DEFAULT_SHAPE) -> "Subject":
+        docs = {v: MaskDocument(shape, v) for v in VIEWS}
+        return cls(name, docs, EditHistory(docs.values()))
+
+    def drawn(self) -> dict:
+        """{view: (H, W) bool copy} of the views that have anything drawn."""
+        return {v: d.snapshot() for v, d in self.docs.items() if not d.is_empty}
+
+    def versions(self) -> tuple:
+        return tuple(self.docs[v].version for v in VIEWS)
