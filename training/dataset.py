@@ -120,6 +120,23 @@ def run(cfg: RenderConfig) -> dict:
     return manifest
 
 
+def oversampled(is_base: np.ndarray, factor: int) -> np.ndarray:
+    """Rows that list every row once and each base (real) row ``factor`` times in all.
+
+    Parameters
+    ----------
+    is_base : (M,) bool
+    factor : int, >= 1
+
+    Returns
+    -------
+    (M + (factor - 1) * is_base.sum(),) int64: ``0..M-1``, then the base rows' extra copies.
+    """
+    is_base = np.asarray(is_base, bool)
+    extra = np.repeat(np.flatnonzero(is_base), max(int(factor), 1) - 1)
+    return np.concatenate([np.arange(len(is_base)), extra])
+
+
 class MaskDataset:
     """Memory-mapped dataset of one split: items are (front, lateral, whitened coeffs).
 
@@ -144,10 +161,8 @@ class MaskDataset:
         names = [str(n) for n in meta["scheme_names"]]
         self.is_base = (meta["scheme"][self.index] == names.index("base") if "base" in names
                         else np.zeros(len(self.index), bool))
-        if oversample_base > 1:  # the real bodies, seen this many times an epoch
-            extra = np.repeat(self.index[self.is_base], oversample_base - 1)
-            self.index = np.concatenate([self.index, extra])
-            self.is_base = np.concatenate([self.is_base, np.ones(len(extra), bool)])
+        rows = oversampled(self.is_base, oversample_base)
+        self.index, self.is_base = self.index[rows], self.is_base[rows]
         self.coeffs = meta["coeffs"]
         self.shard = meta["shard"]
         self.row = meta["row"]

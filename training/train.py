@@ -37,6 +37,7 @@ from shapemask_studio.core.inference import WEIGHTS_FORMAT
 from shapemask_studio.core.nets import Branch, BranchArgs, JointArgs, JointMaskNet, branch_args
 from shapemask_studio.core.resources import sha256_of
 from training.config import REPO, git_commit, write_run_record
+from training.dataset import oversampled
 
 VIEW_OF = {"frontal": "front", "lateral": "lateral"}
 
@@ -372,10 +373,8 @@ def run_joint(cfg: JointConfig) -> Path:
     f = np.load(REPO / cfg.features)
     xf, xl, y = (torch.from_numpy(f[f"train_{k}"].astype(np.float32)) for k in ("front", "lateral", "target"))
     vf, vl, vy = (torch.from_numpy(f[f"test_{k}"].astype(np.float32)) for k in ("front", "lateral", "target"))
-    rows = torch.arange(len(y))
-    if cfg.oversample_base > 1 and "train_base" in f.files:
-        base = torch.from_numpy(f["train_base"]).nonzero().flatten()
-        rows = torch.cat([rows, base.repeat(cfg.oversample_base - 1)])
+    is_base = f["train_base"] if "train_base" in f.files else np.zeros(len(y), bool)
+    rows = torch.from_numpy(oversampled(is_base, cfg.oversample_base))
     model = JointMaskNet(JointArgs(dropout=cfg.dropout))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     n = len(rows)

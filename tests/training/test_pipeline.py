@@ -57,7 +57,7 @@ def test_render_stage_writes_shards_and_meta(tiny):
     assert len(shards) == 4
     bits = np.load(shards[0], mmap_mode="r")
     assert bits.shape[1:] == (2, 256 * 256 // 8)
-    from training.dataset import MaskDataset
+    from training.dataset import MaskDataset, oversampled
 
     ds = MaskDataset(root / "dataset", 0)
     f, lat, w = ds[0]
@@ -70,6 +70,8 @@ def test_render_stage_writes_shards_and_meta(tiny):
     n_base = int(ds.is_base.sum())
     assert n_base > 0 and len(over) == len(ds) + 2 * n_base and over.is_base.sum() == 3 * n_base
     assert set(over.index[len(ds):]) == set(ds.index[ds.is_base])
+    np.testing.assert_array_equal(oversampled(np.array([0, 1, 0, 1], bool), 3), [0, 1, 2, 3, 1, 1, 3, 3])
+    np.testing.assert_array_equal(oversampled(np.array([0, 1], bool), 1), [0, 1])
 
 
 def test_train_evaluate_end_to_end(tiny):
