@@ -66,19 +66,32 @@ def main(argv=None) -> int:
     def spin_until(cond, timeout_s=300.0):
         """Run the event loop until ``cond()``: the GUI thread waits in Qt, as in the real app.
 
-        (A busy loop of processEvents() + sleep(1 ms) takes the GIL a thousand times a
-        second and doubles the worker's time: it measured the benchmark, not the app.)
+        ``cond`` is checked when a job ends or a render is done (signals), with a slow
+        timer as a fallback. (A busy loop of processEvents() + sleep(1 ms) takes the GIL
+        a thousand times a second and doubles the worker's time; even a 2 ms polling
+        timer wakes the GUI thread 500 times a second: both measured the benchmark,
+        not the app.)
         """
         if cond():
             return
         t_end = time.monotonic() + timeout_s
         loop = QEventLoop()
+
+        def check(*_):
+            if cond() or time.monotonic() > t_end:
+                loop.quit()
+
+        signals = (w.worker.finished, w.worker.failed, w.body_view.rendered)
+        for sig in signals:
+            sig.connect(check, Qt.ConnectionType.QueuedConnection)  # after the window's own slots
         timer = QTimer()
-        timer.setInterval(2)
-        timer.timeout.connect(lambda: (cond() or time.monotonic() > t_end) and loop.quit())
+        timer.setInterval(50)
+        timer.timeout.connect(check)
         timer.start()
         loop.exec()
         timer.stop()
+        for sig in signals:
+            sig.disconnect(check)
         if not cond():
             raise TimeoutError("timed out")
 
