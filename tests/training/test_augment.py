@@ -356,3 +356,16 @@ def test_gan_is_seeded():
     np.testing.assert_array_equal(a, gan.sample(gan.train_began(x, short)[0], 100, seed=0))
     assert not np.array_equal(a, gan.sample(gan.train_began(x, dataclasses.replace(short, seed=1))[0], 100, seed=0))
     assert not np.array_equal(a, gan.sample(gan.train_began(x, short)[0], 100, seed=1))
+
+
+def test_gallery_rows_show_every_scheme(runs):
+    from training.augment import figures
+
+    cfg, _, _, b = runs[0]
+    with np.load(Path(cfg.out_dir) / "extras.npz") as z:
+        extras = {k: z[k] for k in z.files}
+    rows = figures.gallery_rows(b, extras, n_per_row=4)
+    assert [r[0] for r in rows] == ["base", "interp / gauss", "segmerge", "gan", "anny"]
+    for label, picked, caps in rows:
+        assert len(picked) == len(caps) == 4, label
+        assert np.all(b["split"][picked] == 0), label  # training bodies only

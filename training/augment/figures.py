@@ -24,7 +24,7 @@ import numpy as np
 from shapemask_studio.core.body_space import BodySpace
 
 COLORS = {"base": "#4c72b0", "interp": "#55a868", "gauss": "#8fbc8f", "segmerge": "#dd8452",
-          "gan": "#c44e52", "realworld": "#7f7f7f"}
+          "gan": "#c44e52", "anny": "#8172b2", "realworld": "#7f7f7f"}
 
 
 def _load(run_dir: Path) -> tuple[dict, dict, dict]:
@@ -75,6 +75,8 @@ def gallery_rows(bodies: dict, extras: dict, n_per_row: int = 6,
         caps += [f"k={sub_k[np.searchsorted(sm_rows, e)]}" for e in extra]
     out.append(("segmerge", chosen[:n_per_row], caps[:n_per_row]))
     out.append(("gan", pick("gan", n_per_row), [""] * n_per_row))
+    if "anny" in names and np.any(scheme == names.index("anny")):
+        out.append(("anny", pick("anny", n_per_row), [""] * n_per_row))
     return out
 
 
