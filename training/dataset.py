@@ -164,6 +164,7 @@ class MaskDataset:
         rows = oversampled(self.is_base, oversample_base)
         self.index, self.is_base = self.index[rows], self.is_base[rows]
         self.coeffs = meta["coeffs"]
+        self.scheme, self.scheme_names = meta["scheme"], names
         self.shard = meta["shard"]
         self.row = meta["row"]
         self.views = tuple(views)
@@ -175,6 +176,12 @@ class MaskDataset:
 
     def __len__(self) -> int:
         return len(self.index)
+
+    def take(self, items: np.ndarray) -> "MaskDataset":
+        """Keep only these items (e.g. a seeded random sample of the split); returns self."""
+        items = np.asarray(items, np.int64)
+        self.index, self.is_base = self.index[items], self.is_base[items]
+        return self
 
     def _bits(self, i: int) -> np.ndarray:
         s = int(self.shard[i])

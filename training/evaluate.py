@@ -48,7 +48,7 @@ class EvalConfig:
     population: str = "data/space/population.npz"
     out_dir: str = "runs/eval"
     figures_dir: str = "docs/figures"
-    synthetic_limit: int = 2000  # bodies of the synthetic test split to evaluate
+    synthetic_limit: int = 2000  # a seeded random sample of the synthetic test split (every scheme at its share)
     realworld_limit: int = 0  # 0 = all real-world bodies
     other_renderer: bool = True
     nn_baseline: bool = True
@@ -117,10 +117,15 @@ def run(cfg: EvalConfig) -> dict:
     t_start = time.time()
     per_vertex_for_heatmap = {}
     for split, name in ((2, "realworld"), (1, "synthetic_test")):
-        limit = cfg.realworld_limit if split == 2 else cfg.synthetic_limit
-        ds = MaskDataset(REPO / cfg.data, split, sigma=space.sigma, limit=limit)
+        if split == 2:  # the real-world bodies are in population order: the first N
+            ds = MaskDataset(REPO / cfg.data, split, sigma=space.sigma, limit=cfg.realworld_limit)
+        else:  # the synthetic split is grouped by scheme: a random sample keeps every scheme's share
+            ds = MaskDataset(REPO / cfg.data, split, sigma=space.sigma)
+            if cfg.synthetic_limit and len(ds) > cfg.synthetic_limit:
+                ds.take(np.sort(np.random.default_rng(cfg.seed).choice(len(ds), cfg.synthetic_limit, replace=False)))
         if len(ds) == 0:
             continue
+        schemes = ds.scheme[ds.index]
         coeffs_true = ds.coeffs[ds.index]
         if split == 2:
             true_v = pop["realworld_vertices"][: len(ds)]
@@ -160,6 +165,9 @@ def run(cfg: EvalConfig) -> dict:
                 s = summarize(m)
                 s["per_region_mm"] = {n: float(m["per_vertex"][:, space.parts == k].mean())
                                       for k, n in enumerate(space.part_names)}
+                if split == 1:
+                    s["per_scheme_mm"] = {n: float(m["rmse_ii"][schemes == k].mean())
+                                          for k, n in enumerate(ds.scheme_names) if np.any(schemes == k)}
                 res["routes"][route][net] = s
                 if route == "clean" and split == 2:
                     per_vertex_for_heatmap[net] = m["per_vertex"].mean(axis=0)
@@ -266,4 +274,7 @@ def tables_md(report: dict) -> str:
         if clean:
             lines.append("\nPer region, joint net, clean masks (mean vertex error, mm): "
                          + ", ".join(f"{k} {v:.2f}" for k, v in clean["per_region_mm"].items()))
+        if clean and "per_scheme_mm" in clean:
+            lines.append("\nPer scheme, joint net, clean masks (mean vertex error, mm): "
+                         + ", ".join(f"{k} {v:.2f}" for k, v in clean["per_scheme_mm"].items()))
     return "\n".join(lines) + "\n"

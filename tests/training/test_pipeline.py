@@ -115,6 +115,11 @@ def test_train_evaluate_end_to_end(tiny):
     assert "| clean | joint |" in (root / "eval" / "tables.md").read_text()
     saved = json.loads((root / "eval" / "report.json").read_text())
     assert saved["splits"]["realworld"]["n_bodies"] == 12
+    # The synthetic sample is drawn across the split's schemes, and reported per scheme.
+    syn = saved["splits"]["synthetic_test"]
+    assert syn["n_bodies"] == 20
+    per_scheme = syn["routes"]["clean"]["joint"]["per_scheme_mm"]
+    assert len(per_scheme) >= 2 and all(np.isfinite(v) for v in per_scheme.values())
 
 
 def test_loss_terms():
