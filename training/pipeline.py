@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import multiprocessing as mp
+import shutil
 from pathlib import Path
 
 from training.config import REPO, parse_overrides
@@ -65,8 +66,9 @@ def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eva
     res = REPO / "resources"
     export_weights(frontal_run, lateral_run, joint_run, res / "weights", preset)
     extra = {"preset": preset, "runs": [str(p.relative_to(REPO)) for p in (frontal_run, lateral_run, joint_run)]}
-    if eval_report and eval_report.exists():
-        extra["evaluation"] = str(eval_report.relative_to(REPO))
+    if eval_report and eval_report.exists():  # shipped beside the weights it describes
+        shutil.copyfile(eval_report, res / "eval_report.json")
+        extra["evaluation"] = "resources/eval_report.json"
     for name in ("frontal", "lateral", "joint"):
         cfg = json.loads((({"frontal": frontal_run, "lateral": lateral_run, "joint": joint_run})[name]
                           / "config.json").read_text())
