@@ -103,7 +103,7 @@ class Predictor:
     """
 
     def __init__(self, space: BodySpace, frontal: Branch, lateral: Branch, joint: JointMaskNet,
-                 info: dict | None = None, parallel: bool = True):
+                 info: dict | None = None, parallel: bool = False):
         self.space = space
         # channels_last: oneDNN's fastest layout for these convolutions (~1.6x at batch 1)
         self.frontal = frontal.eval().to(memory_format=torch.channels_last)
@@ -115,14 +115,16 @@ class Predictor:
         # With two masks, the lateral view (cleaning, framing, its branch, its own mask)
         # runs on a second thread beside the frontal one: torch, OpenCV and the
         # rasterizer release the GIL.
-        # The app turns this off: there the GUI thread needs the second core (measured: the
-        # same stroke latency, but 41 instead of 53 strokes/s painted while inference runs).
+        # Off by default: on the 2-core development machine the two threads slow each
+        # other down (shared caches and memory bandwidth) and a prediction took longer
+        # (p50 15 ms against 12 ms serial); in the app the GUI thread needs the second core.
         use_side = parallel and (os.cpu_count() or 1) > 1
-        self._side = ThreadPoolExecutor(1, thread_name_prefix="lateral-net") if use_side else None
+        self._side = (ThreadPoolExecutor(1, thread_name_prefix="lateral-net", initializer=torch.set_num_threads,
+                                         initargs=(1,)) if use_side else None)
 
     @classmethod
     def load(cls, weights_dir: str | Path | None = None, body_space: str | Path | None = None,
-             parallel: bool = True) -> "Predictor":
+             parallel: bool = False) -> "Predictor":
         """Load the shipped (or given) weights and body space; a clear error if they are missing or mismatched."""
         bs_path = Path(body_space) if body_space else resource_path("body_space.npz")
         space = BodySpace.load(bs_path)
@@ -175,8 +177,7 @@ class Predictor:
 
     @staticmethod
     def _side_call(fn, *args):
-        """Run ``fn`` on the side thread: one torch thread (the caller's is the other core), no autograd."""
-        torch.set_num_threads(1)
+        """Run ``fn`` on the side thread (one torch thread, set by the pool's initializer), no autograd."""
         with torch.inference_mode():
             return fn(*args)
 
