@@ -421,15 +421,11 @@ def _job_load_space(ctx: JobContext, loader, doc_shape) -> SpaceInfo:
 
 
 def _job_load_model(ctx: JobContext, loader) -> dict:
-    import torch
-
     from shapemask_studio.core.inference import Predictor
 
-    # The app shares two cores with everything else; one intra-op thread keeps
-    # inference from starving the GUI thread.
-    torch.set_num_threads(torch_threads())
+    # The lane's torch thread count is set where the lane starts (_single_threaded_libraries).
     t0 = time.perf_counter()
-    predictor = loader() if loader else Predictor.load(parallel=False)  # the GUI thread needs the other core
+    predictor = loader() if loader else Predictor.load()
     load_ms = (time.perf_counter() - t0) * 1e3
     # Warm up (numba kernels, torch's first call: all three nets' layers) so that the first stroke is fast.
     front, lateral = predictor.renderer.masks(predictor.space.mean)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -99,11 +98,15 @@ class Predictor:
     frontal, lateral : :class:`Branch` networks
     joint : :class:`JointMaskNet`
     info : where the weights came from (shown by the CLI and the app)
-    parallel : with two masks, run the lateral view on a second thread (two cores)
+
+    Everything runs on the calling thread. (Running the lateral view on a second
+    thread made a prediction slower on the 2-core development machine, p50 15 ms
+    against 12-13 ms: the two threads share caches and memory bandwidth; and in
+    the app the GUI thread needs the other core.)
     """
 
     def __init__(self, space: BodySpace, frontal: Branch, lateral: Branch, joint: JointMaskNet,
-                 info: dict | None = None, parallel: bool = False):
+                 info: dict | None = None):
         self.space = space
         # channels_last: oneDNN's fastest layout for these convolutions (~1.6x at batch 1)
         self.frontal = frontal.eval().to(memory_format=torch.channels_last)
@@ -112,19 +115,9 @@ class Predictor:
         self.info = info or {}
         self.renderer = MaskRenderer(space.faces, space.parts)
         self._sigma = torch.as_tensor(space.sigma)
-        # With two masks, the lateral view (cleaning, framing, its branch, its own mask)
-        # runs on a second thread beside the frontal one: torch, OpenCV and the
-        # rasterizer release the GIL.
-        # Off by default: on the 2-core development machine the two threads slow each
-        # other down (shared caches and memory bandwidth) and a prediction took longer
-        # (p50 15 ms against 12 ms serial); in the app the GUI thread needs the second core.
-        use_side = parallel and (os.cpu_count() or 1) > 1
-        self._side = (ThreadPoolExecutor(1, thread_name_prefix="lateral-net", initializer=torch.set_num_threads,
-                                         initargs=(1,)) if use_side else None)
 
     @classmethod
-    def load(cls, weights_dir: str | Path | None = None, body_space: str | Path | None = None,
-             parallel: bool = False) -> "Predictor":
+    def load(cls, weights_dir: str | Path | None = None, body_space: str | Path | None = None) -> "Predictor":
         """Load the shipped (or given) weights and body space; a clear error if they are missing or mismatched."""
         bs_path = Path(body_space) if body_space else resource_path("body_space.npz")
         space = BodySpace.load(bs_path)
@@ -138,7 +131,7 @@ class Predictor:
                 raise ShapeMaskError(f"{n}.pt predicts {nets[n].head.out_features} coefficients, "
                                      f"the body space has {space.n_components}")
         info = {"weights_dir": str(wdir), "preset": cks["frontal"].get("preset"), "commit": cks["frontal"].get("commit")}
-        return cls(space, nets["frontal"], nets["lateral"], nets["joint"], info, parallel=parallel)
+        return cls(space, nets["frontal"], nets["lateral"], nets["joint"], info)
 
     # -------------------------------------------------------------- inputs
     @staticmethod
@@ -164,41 +157,9 @@ class Predictor:
         elif net == "lateral":
             w = self.lateral(t(lateral))
         else:
-            w = self.joint(*self._descriptors(t(front), t(lateral)))
+            w = self.joint(self.frontal.descriptor(t(front)), self.lateral.descriptor(t(lateral)))
         c = (w * self._sigma).numpy().astype(np.float32)
         return (c[0] if single else c), net
-
-    def _descriptors(self, front: torch.Tensor, lateral: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Both branches' descriptors; the lateral one on the side thread when there is one."""
-        if self._side is None:
-            return self.frontal.descriptor(front), self.lateral.descriptor(lateral)
-        side = self._side.submit(self._side_call, self.lateral.descriptor, lateral)
-        return self.frontal.descriptor(front), side.result()
-
-    @staticmethod
-    def _side_call(fn, *args):
-        """Run ``fn`` on the side thread (one torch thread, set by the pool's initializer), no autograd."""
-        with torch.inference_mode():
-            return fn(*args)
-
-    @torch.inference_mode()
-    def _predict_joint_parallel(self, front, lateral):
-        """Two masks: the lateral view's preparation and branch on the side thread, the frontal here."""
-
-        def lateral_view():
-            x, steps, _ = self.prepare(lateral, "lateral")
-            return x, steps, self.lateral.descriptor(self._tensor(x))
-
-        side = self._side.submit(self._side_call, lateral_view)
-        try:
-            xf, steps_f, _ = self.prepare(front, "front")
-            t_prepared = time.perf_counter()  # the frontal view's; the lateral one's overlaps it
-            df = self.frontal.descriptor(self._tensor(xf))
-        finally:
-            xl, steps_l, dl = side.result()  # its errors (e.g. an empty lateral mask) surface here
-        w = self.joint(df, dl)
-        coeffs = (w * self._sigma).numpy().astype(np.float32)[0]
-        return coeffs, {"front": xf, "lateral": xl}, {"front": steps_f, "lateral": steps_l}, t_prepared
 
     @staticmethod
     def _tensor(x: np.ndarray) -> torch.Tensor:
@@ -230,15 +191,12 @@ class Predictor:
         t0 = time.perf_counter()
         net = self._choose(front is not None, lateral is not None, net)
         inputs, repairs = {}, {}
-        if net == "joint" and self._side is not None:
-            coeffs, inputs, repairs, t1 = self._predict_joint_parallel(front, lateral)
-        else:
-            if front is not None:
-                inputs["front"], repairs["front"], _ = self.prepare(front, "front")
-            if lateral is not None:
-                inputs["lateral"], repairs["lateral"], _ = self.prepare(lateral, "lateral")
-            t1 = time.perf_counter()
-            coeffs, net = self.predict_inputs(inputs.get("front"), inputs.get("lateral"), net)
+        if front is not None:
+            inputs["front"], repairs["front"], _ = self.prepare(front, "front")
+        if lateral is not None:
+            inputs["lateral"], repairs["lateral"], _ = self.prepare(lateral, "lateral")
+        t1 = time.perf_counter()
+        coeffs, net = self.predict_inputs(inputs.get("front"), inputs.get("lateral"), net)
         t2 = time.perf_counter()
         result = self.from_coeffs(coeffs, net, render=render, inputs=inputs)
         result.repairs = repairs
@@ -257,10 +215,7 @@ class Predictor:
         t1 = time.perf_counter()
         result.timings_ms["vertices"] = (t1 - t0) * 1e3
         if render:
-            side = self._side.submit(self._side_call, self.renderer.mask, vertices, "lateral",
-                                     IOU_RENDER_ROWS) if self._side is not None else None
-            f = self.renderer.mask(vertices, "front", IOU_RENDER_ROWS)
-            lat = side.result() if side is not None else self.renderer.mask(vertices, "lateral", IOU_RENDER_ROWS)
+            f, lat = self.renderer.masks(vertices, body_rows=IOU_RENDER_ROWS)
             result.masks = {"front": f, "lateral": lat}
             result.iou = {v: iou(result.masks[v], m) for v, m in result.inputs.items()}
             result.timings_ms["render"] = (time.perf_counter() - t1) * 1e3

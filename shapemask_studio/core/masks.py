@@ -234,29 +234,19 @@ class MaskRenderer:
             return v
         return np.concatenate([v, np.stack([v[loop].mean(axis=0) for loop in self.caps])])
 
-    def render_one(self, vertices: np.ndarray, view: str, body_rows: int = RENDER_BODY_ROWS,
-                   jitter_px: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
-        """One unframed bool image of ``view`` ("front" or "lateral"); the body spans ``body_rows`` rows."""
-        if view == "front":
-            return render_view(vertices, self.faces, "front", body_rows, jitter_px=jitter_px, used=self.used_front)[0]
-        return render_view(self.lateral_vertices(vertices), self.lateral_capped, "lateral", body_rows,
-                           jitter_px=jitter_px, used=self.used_lateral)[0]
-
     def render(self, vertices: np.ndarray, body_rows: int = RENDER_BODY_ROWS,
                jitter_px: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
         """Unframed (front, lateral) bool images; the body spans ``body_rows`` rows."""
-        return (self.render_one(vertices, "front", body_rows, jitter_px),
-                self.render_one(vertices, "lateral", body_rows, jitter_px))
-
-    def mask(self, vertices: np.ndarray, view: str, body_rows: int = RENDER_BODY_ROWS,
-             out_px: int = MASK_PX) -> np.ndarray:
-        """One framed view, (out_px, out_px) float32 coverage in [0, 1]."""
-        return frame_mask(self.render_one(vertices, view, body_rows), out_px)
+        front, _ = render_view(vertices, self.faces, "front", body_rows, jitter_px=jitter_px, used=self.used_front)
+        lat, _ = render_view(self.lateral_vertices(vertices), self.lateral_capped, "lateral", body_rows,
+                             jitter_px=jitter_px, used=self.used_lateral)
+        return front, lat
 
     def masks(self, vertices: np.ndarray, body_rows: int = RENDER_BODY_ROWS,
               out_px: int = MASK_PX) -> tuple[np.ndarray, np.ndarray]:
         """Framed (front, lateral), each (out_px, out_px) float32 coverage in [0, 1]."""
-        return self.mask(vertices, "front", body_rows, out_px), self.mask(vertices, "lateral", body_rows, out_px)
+        front, lat = self.render(vertices, body_rows)
+        return frame_mask(front, out_px), frame_mask(lat, out_px)
 
 
 def render_masks(vertices: np.ndarray, faces: np.ndarray, parts: np.ndarray,
