@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace
 from shapemask_studio.core.inference import WEIGHTS_FORMAT
-from shapemask_studio.core.nets import Branch, BranchArgs, JointArgs, JointMaskNet, branch_args
+from shapemask_studio.core.nets import Branch, BranchArgs, JointArgs, JointMaskNet, branch_args, fast_bf16_cpu
 from shapemask_studio.core.resources import sha256_of
 from training.config import REPO, git_commit, write_run_record
 from training.dataset import oversampled
@@ -150,7 +150,7 @@ def use_bf16(mode: str, device: torch.device) -> bool:
         return mode == "on"
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
-    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    return fast_bf16_cpu()
 
 
 def _loader(ds, batch, shuffle, workers, seed, distributed):
@@ -309,8 +309,9 @@ def load_branch(run: Path, device="cpu") -> Branch:
 def _descriptors(model, ds, batch, device):
     out = []
     loader = torch.utils.data.DataLoader(ds, batch_size=batch, num_workers=0)
+    bf16 = device.type == "cpu" and fast_bf16_cpu()  # as the Predictor runs them on this CPU
     for mask, _ in tqdm(loader, desc="descriptors", leave=False):
-        out.append(model.descriptor(mask.to(device, memory_format=torch.channels_last)).cpu().half())
+        out.append(model.descriptor(mask.to(device, memory_format=torch.channels_last), bf16).cpu().half())
     return torch.cat(out).numpy() if out else np.zeros((0, 512), np.float16)
 
 

@@ -24,7 +24,9 @@ The networks regress *whitened* coefficients ``coeffs / sigma``.
 
 from __future__ import annotations
 
+import os
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -109,16 +111,26 @@ class Branch(nn.Module):
         )
         self.head = nn.Linear(args.descriptor, args.n_out)
 
-    def descriptor(self, mask: torch.Tensor) -> torch.Tensor:
-        """(B, 1, H, W) float coverage in [0, 1] -> (B, 512)."""
+    def descriptor(self, mask: torch.Tensor, bf16_convs: bool = False) -> torch.Tensor:
+        """(B, 1, H, W) float coverage in [0, 1] -> (B, 512).
+
+        ``bf16_convs`` runs the convolutions under bf16 autocast (as they were
+        trained) and the fully connected layers in fp32: at batch 1 on a CPU
+        with AMX the convolutions are ~3x faster, while the fp32 FC layers,
+        memory-bound, gain nothing from bf16.
+        """
         if self.args.crop_cols:
             c0 = (mask.shape[-1] - self.args.crop_cols) // 2
             mask = mask[..., c0:c0 + self.args.crop_cols]
+        if bf16_convs:
+            with torch.autocast(mask.device.type, dtype=torch.bfloat16):
+                x = self.features(mask)
+            return self.fc(x.float())
         return self.fc(self.features(mask))
 
-    def forward(self, mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, mask: torch.Tensor, bf16_convs: bool = False) -> torch.Tensor:
         """(B, 1, H, W) -> (B, 50) whitened coefficients."""
-        return self.head(self.descriptor(mask))
+        return self.head(self.descriptor(mask, bf16_convs))
 
 
 FrontalNet = Branch
@@ -147,6 +159,76 @@ class JointMaskNet(nn.Module):
 
     def forward(self, front_desc: torch.Tensor, lateral_desc: torch.Tensor) -> torch.Tensor:
         return self.mlp(torch.cat([front_desc, lateral_desc], dim=1))
+
+
+def fast_bf16_cpu() -> bool:
+    """Whether this CPU has native bf16 units (AMX or AVX-512 BF16).
+
+    Elsewhere oneDNN emulates bf16, slower than fp32, so inference stays fp32.
+    ``SHAPEMASK_BF16=0`` or ``=1`` overrides the detection.
+    """
+    forced = os.environ.get("SHAPEMASK_BF16", "").strip()
+    if forced in ("0", "1"):
+        return forced == "1"
+    try:
+        if not (torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()):
+            return False
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except (OSError, RuntimeError, AttributeError):
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+class Int8Linear(nn.Module):
+    """Inference-only ``nn.Linear`` with int8 weights (symmetric, one scale per output row).
+
+    Weight-only quantization: the product runs on bf16 activations and returns
+    fp32; a row's result does not depend on the batch it is in. The fully connected layers are memory-bound at
+    batch 1 (their fp32 weights are 34 MB, read afresh on every prediction);
+    int8 weights read a quarter of that (network 8 -> 6.5 ms per prediction).
+    The op is oneDNN's int8 weight x bf16 activation kernel, the one that torchao's
+    int8 weight-only quantization runs on.
+    """
+
+    def __init__(self, linear: nn.Linear):
+        super().__init__()
+        if not self.supports(linear):
+            raise ValueError(f"the int8 weight op needs a multiple of 16 inputs, not {linear.in_features}")
+        w = linear.weight.detach().float()
+        scale = w.abs().amax(dim=1).clamp_min(1e-12) / 127.0
+        self.register_buffer("weight_int8", torch.round(w / scale[:, None]).clamp(-127, 127).to(torch.int8))
+        self.register_buffer("scale", scale.to(torch.bfloat16))
+        bias = linear.bias.detach() if linear.bias is not None else torch.zeros(w.shape[0])
+        self.register_buffer("bias", bias.float())
+        self.in_features, self.out_features = linear.in_features, linear.out_features
+
+    @staticmethod
+    def supports(linear: nn.Linear) -> bool:
+        # other widths crash the op or give wrong sums (measured in torch 2.13)
+        return linear.in_features >= 16 and linear.in_features % 16 == 0
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.ops.aten._weight_int8pack_mm(x.to(torch.bfloat16), self.weight_int8, self.scale).float() + self.bias
+
+
+def quantize_linears(module: nn.Module) -> nn.Module:
+    """Replace every ``nn.Linear`` inside ``module`` that the op supports by an :class:`Int8Linear`, in place."""
+    for name, child in module.named_children():
+        if isinstance(child, nn.Linear) and Int8Linear.supports(child):
+            setattr(module, name, Int8Linear(child))
+        else:
+            quantize_linears(child)
+    return module
+
+
+def int8_linear_available() -> bool:
+    """Whether this torch build runs :class:`Int8Linear` (a private aten op: checked, not assumed)."""
+    try:
+        x = torch.ones(1, 32, dtype=torch.bfloat16)
+        y = torch.ops.aten._weight_int8pack_mm(x, torch.ones(8, 32, dtype=torch.int8), torch.ones(8, dtype=torch.bfloat16))
+        return bool(torch.allclose(y.float(), torch.full((1, 8), 32.0)))
+    except (AttributeError, RuntimeError, NotImplementedError):
+        return False
 
 
 def args_dict(args) -> dict:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from shapemask_studio.core.nets import DESCRIPTOR, N_COEFFS, Branch, BranchArgs, JointMaskNet, branch_args
+from shapemask_studio.core.nets import (DESCRIPTOR, N_COEFFS, Branch, BranchArgs, Int8Linear, JointMaskNet, branch_args,
+                                        fast_bf16_cpu, int8_linear_available, quantize_linears)
 
 
 @pytest.fixture(autouse=True)
@@ -78,3 +79,59 @@ def test_old_checkpoints_without_the_crop_fields_still_build():
     old = {k: v for k, v in BranchArgs().__dict__.items() if k not in ("crop_cols", "first_stride_w")}
     net = Branch(BranchArgs(**old))
     assert net.args.crop_cols == 0 and net(torch.rand(1, 1, 128, 128)).shape == (1, N_COEFFS)
+
+
+needs_int8 = pytest.mark.skipif(not int8_linear_available(), reason="this torch build lacks the int8 weight op")
+
+
+@needs_int8
+def test_int8_linear_follows_the_fp32_layer_and_ignores_the_batch():
+    lin = torch.nn.Linear(320, 64)
+    q = Int8Linear(lin)
+    x = torch.randn(7, 320)
+    with torch.no_grad():
+        ref, out = lin(x), q(x)
+        single = torch.cat([q(x[i:i + 1]) for i in range(len(x))])
+    assert out.dtype == torch.float32 and out.shape == (7, 64)
+    # int8 weights (one scale a row) and bf16 activations: about 1 % of the output's range
+    assert (out - ref).abs().max() < 0.02 * ref.abs().max()
+    torch.testing.assert_close(out, single)  # weight-only: a row's result does not depend on its batch
+    # a quantized weight that is wrong (a scale per column, say) would be far off
+    assert not torch.allclose(q(x), torch.nn.Linear(320, 64)(x), atol=0.1)
+    with pytest.raises(ValueError, match="multiple of 16"):
+        Int8Linear(torch.nn.Linear(300, 64))  # the op would crash on it
+    mixed = quantize_linears(torch.nn.Sequential(torch.nn.Linear(320, 50), torch.nn.Linear(50, 8)))
+    assert isinstance(mixed[0], Int8Linear) and isinstance(mixed[1], torch.nn.Linear)
+
+
+@needs_int8
+def test_quantize_linears_replaces_every_linear_and_keeps_the_output():
+    branch = Branch(branch_args("cpu", "front")).eval()
+    joint = JointMaskNet().eval()
+    x = torch.rand(3, 1, 128, 128)
+    with torch.no_grad():
+        d_ref = branch.descriptor(x)
+        ref = joint(d_ref, d_ref)
+        quantize_linears(branch)
+        quantize_linears(joint)
+        d = branch.descriptor(x)
+        out = joint(d, d)
+    assert not [m for m in (*branch.modules(), *joint.modules()) if isinstance(m, torch.nn.Linear)]
+    assert sum(isinstance(m, Int8Linear) for m in branch.modules()) == 4
+    torch.testing.assert_close(out, ref, rtol=0.05, atol=0.05 * float(ref.abs().max()))
+
+
+def test_bf16_convolutions_give_nearly_the_fp32_descriptor():
+    net = Branch(branch_args("cpu", "lateral")).eval()
+    x = (torch.rand(2, 1, 128, 128) > 0.5).float()
+    with torch.no_grad():
+        ref, out = net.descriptor(x), net.descriptor(x, bf16_convs=True)
+    assert out.dtype == torch.float32
+    assert (out - ref).abs().max() < 0.05 * ref.abs().max() + 1e-3
+
+
+def test_fast_bf16_cpu_obeys_the_override(monkeypatch):
+    monkeypatch.setenv("SHAPEMASK_BF16", "0")
+    assert fast_bf16_cpu() is False
+    monkeypatch.setenv("SHAPEMASK_BF16", "1")
+    assert fast_bf16_cpu() is True

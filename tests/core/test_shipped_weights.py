@@ -35,3 +35,21 @@ def test_sample_pngs_reconstruct(tmp_path):
     p = Predictor.load()
     r = p.predict(front=resource_path("samples", "front_0.png"), lateral=resource_path("samples", "lateral_0.png"))
     assert r.net == "joint" and r.iou["front"] > 0.8 and r.iou["lateral"] > 0.8
+
+
+def test_the_fast_path_gives_nearly_the_fp32_body(samples, monkeypatch):
+    """bf16 convolutions and int8 fully connected weights (where the CPU has bf16 units) move a
+    vertex by well under a millimetre on average: small beside the networks' ~10 mm error."""
+    fronts, lats, _ = samples
+    monkeypatch.setenv("SHAPEMASK_BF16", "0")
+    exact = Predictor.load()
+    assert exact.info["convs"] == "fp32" and exact.info["fully_connected"] == "fp32"
+    monkeypatch.setenv("SHAPEMASK_BF16", "1")
+    fast = Predictor.load()
+    assert fast.info["convs"] == "bf16"
+    diffs = []
+    for i in range(min(8, len(fronts))):
+        a = exact.predict(front=fronts[i], lateral=lats[i], render=False).vertices
+        b = fast.predict(front=fronts[i], lateral=lats[i], render=False).vertices
+        diffs.append(np.linalg.norm(a - b, axis=1).mean() * MM_PER_UNIT)
+    assert 0.0 < np.mean(diffs) < 1.0, diffs
