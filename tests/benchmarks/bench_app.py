@@ -131,13 +131,17 @@ def main(argv=None) -> int:
 
     # ------------------------------------------------------------ latency
     w.latencies_ms.clear()
-    worker_ms, render_ms = [], []
+    worker_ms, render_ms, parts_ms = [], [], {"prepare": [], "network": [], "vertices": [], "normals": []}
     for i in range(args.strokes):
         shown = w.subject.shown_id
         button = Qt.MouseButton.LeftButton if i % 2 == 0 else Qt.MouseButton.RightButton  # add, then erase
         stroke(bump, button)
         spin_until(lambda: w.subject.shown_id > shown and w.subject.shown_id >= w.subject.latest_id)
         worker_ms.append(w.subject.shown.worker_ms)
+        t = w.subject.shown.prediction.timings_ms
+        for k in ("prepare", "network", "vertices"):
+            parts_ms[k].append(t.get(k, np.nan))
+        parts_ms["normals"].append(w.subject.shown.worker_ms - t.get("total", np.nan))  # and the hand-over
         render_ms.append(w.body_view.last_render_ms)
         spin_until(w.settled)  # let the extras land too, so that strokes do not overlap
     latency = list(w.latencies_ms)
@@ -165,6 +169,7 @@ def main(argv=None) -> int:
         "view3d_px": [w.body_view.plotter.interactor.width(), w.body_view.plotter.interactor.height()],
         "latency_release_to_rendered_ms": _pcts(latency),
         "worker_ms": _pcts(worker_ms),
+        "worker_parts_p50_ms": {k: round(float(np.nanpercentile(v, 50)), 1) for k, v in parts_ms.items()},
         "render_3d_ms": _pcts(render_ms),
         "throughput_strokes_per_s": round(n / elapsed, 1),
         # Each stroke is a press, 4 moves and a release, each handled (and painted) by the event loop.
