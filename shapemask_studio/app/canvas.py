@@ -75,6 +75,8 @@ class MaskCanvas(QWidget):
         self._repair_image: QImage | None = None
         self._cursor: QPointF | None = None
         self._paths_key = None
+        self._layer_key = None
+        self._layer: QImage | None = None
         self._paths: list = []
         self._joint_points: list = []
         self._painting_button = None
@@ -304,6 +306,46 @@ class MaskCanvas(QWidget):
                 self._joint_points = [QPointF(x0 + x * s, y0 + y * s) for x, y in ov.joints]
         return self._paths, self._joint_points
 
+    def _overlay_layer(self, s: float, x0: float, y0: float) -> QImage | None:
+        """The outline and joints drawn once into a transparent image, per overlay, size and toggles.
+
+        A brush dab repaints a few dozen pixels; stroking the antialiased outline
+        (hundreds of points) for each one took a tenth of the GUI thread while
+        painting. Now a dab's repaint copies that region of the layer.
+        """
+        ov = self.overlay
+        if ov is None or not (self.show_outline or self.show_joints):
+            return None
+        key = (id(ov), s, x0, y0, self.width(), self.height(), self.show_outline, self.show_joints, id(self.bones))
+        if key == self._layer_key:
+            return self._layer
+        paths, pts = self._overlay_geometry(s, x0, y0)
+        ratio = self.devicePixelRatioF()
+        img = QImage(QSize(max(1, round(self.width() * ratio)), max(1, round(self.height() * ratio))),
+                     QImage.Format.Format_ARGB32_Premultiplied)
+        img.setDevicePixelRatio(ratio)
+        img.fill(Qt.GlobalColor.transparent)
+        p = QPainter(img)
+        p.setRenderHint(QPainter.RenderHint.Antialiasing, True)
+        if self.show_outline:
+            pen = QPen(QColor(OUTLINE_RGB), 1.6)
+            pen.setCosmetic(True)
+            p.setPen(pen)
+            for qp in paths:
+                p.drawPath(qp)
+        if self.show_joints and pts:
+            p.setPen(QPen(QColor(JOINT_RGB), 1.5))
+            for a, b in self.bones:
+                if a < len(pts) and b < len(pts):
+                    p.drawLine(pts[a], pts[b])
+            p.setBrush(QColor(JOINT_RGB))
+            p.setPen(QPen(QColor("#0d1117"), 1))
+            for q in pts:
+                p.drawEllipse(q, 3.2, 3.2)
+        p.end()
+        self._layer_key, self._layer = key, img
+        return img
+
     def paintEvent(self, event) -> None:  # noqa: N802 (Qt)
         p = QPainter(self)
         p.fillRect(event.rect(), QColor(WINDOW_RGB))
@@ -323,23 +365,9 @@ class MaskCanvas(QWidget):
         p.setBrush(Qt.BrushStyle.NoBrush)
         p.drawRect(target)
         ov = self.overlay
-        paths, pts = self._overlay_geometry(s, x0, y0)
-        if ov is not None and self.show_outline:
-            pen = QPen(QColor(OUTLINE_RGB), 1.6)
-            pen.setCosmetic(True)
-            p.setPen(pen)
-            for qp in paths:
-                p.drawPath(qp)
-        if ov is not None and self.show_joints and pts:
-            p.setPen(QPen(QColor(JOINT_RGB), 1.5))
-            for a, b in self.bones:
-                if a < len(pts) and b < len(pts):
-                    p.drawLine(pts[a], pts[b])
-            p.setBrush(QColor(JOINT_RGB))
-            p.setPen(QPen(QColor("#0d1117"), 1))
-            for q in pts:
-                p.drawEllipse(q, 3.2, 3.2)
-            p.setBrush(Qt.BrushStyle.NoBrush)
+        layer = self._overlay_layer(s, x0, y0)
+        if layer is not None:
+            p.drawImage(QPointF(0, 0), layer)  # clipped to the repainted region
         if self.document.mirror:
             pen = QPen(QColor("#8b949e"), 1, Qt.PenStyle.DashLine)
             p.setPen(pen)
