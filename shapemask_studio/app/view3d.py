@@ -52,7 +52,7 @@ class _MeshSlot:
         self.mesh = pv.PolyData(np.zeros((n_vertices, 3), np.float32), _vtk_faces(faces))
         self.mesh.point_data["Normals"] = np.zeros((n_vertices, 3), np.float32)
         self.mesh.point_data.active_normals_name = "Normals"
-        kw = dict(color=color, opacity=opacity, smooth_shading=False, specular=0.25, specular_power=20,
+        kw = dict(color=color, opacity=opacity, smooth_shading=False, specular=0.0,
                   reset_camera=False, render=False, show_scalar_bar=False)
         if scalars:
             self.mesh.point_data[SCALARS] = np.zeros(n_vertices, np.float32)
@@ -124,11 +124,11 @@ class BodyView(QWidget):
         # changes, which matters on a machine with two busy cores.
         self.plotter = QtInteractor(self, auto_update=False, multi_samples=0)
         self.plotter.set_background(BACKGROUND)
-        # Two lights instead of pyvista's five-light kit: each light costs fragment
-        # shading, which a software GL pays for every pixel (a third less render time).
+        # One headlight instead of pyvista's five-light kit, and a matte material:
+        # each light and the specular term cost fragment shading, which a software
+        # GL pays for every pixel (13 -> 9.6 ms per render of the body under Xvfb).
         self.plotter.remove_all_lights()
-        self.plotter.add_light(pv.Light(light_type="headlight", intensity=0.75))
-        self.plotter.add_light(pv.Light(position=(-1.0, 1.5, 1.0), light_type="camera light", intensity=0.45))
+        self.plotter.add_light(pv.Light(light_type="headlight", intensity=1.0))
         # Drops go to the main window (scans, masks, sessions), not to pyvista's reader.
         self.plotter.interactor.setAcceptDrops(False)
         layout.addWidget(self.plotter.interactor, 1)
