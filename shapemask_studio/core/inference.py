@@ -100,6 +100,10 @@ class Predictor:
     joint : :class:`JointMaskNet`
     info : where the weights came from (shown by the CLI and the app)
 
+    On a CPU with bf16 units the networks are changed in place for inference
+    (bf16 convolutions, :class:`~shapemask_studio.core.nets.Int8Linear` fully
+    connected layers; ``info`` says which); ``SHAPEMASK_BF16=0`` keeps fp32.
+
     Everything runs on the calling thread. (Running the lateral view on a second
     thread made a prediction slower on the 2-core development machine, p50 15 ms
     against 12-13 ms: the two threads share caches and memory bandwidth; and in

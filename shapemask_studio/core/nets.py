@@ -115,9 +115,9 @@ class Branch(nn.Module):
         """(B, 1, H, W) float coverage in [0, 1] -> (B, 512).
 
         ``bf16_convs`` runs the convolutions under bf16 autocast (as they were
-        trained) and the fully connected layers in fp32: at batch 1 on a CPU
-        with AMX the convolutions are ~3x faster, while the fp32 FC layers,
-        memory-bound, gain nothing from bf16.
+        trained; ~3x faster at batch 1 on a CPU with AMX) and the fully
+        connected layers outside it: fp32, or the :class:`Int8Linear` layers
+        that the Predictor swaps in (memory-bound, they gain nothing from bf16).
         """
         if self.args.crop_cols:
             c0 = (mask.shape[-1] - self.args.crop_cols) // 2
@@ -183,11 +183,12 @@ class Int8Linear(nn.Module):
     """Inference-only ``nn.Linear`` with int8 weights (symmetric, one scale per output row).
 
     Weight-only quantization: the product runs on bf16 activations and returns
-    fp32; a row's result does not depend on the batch it is in. The fully connected layers are memory-bound at
-    batch 1 (their fp32 weights are 34 MB, read afresh on every prediction);
-    int8 weights read a quarter of that (network 8 -> 6.5 ms per prediction).
-    The op is oneDNN's int8 weight x bf16 activation kernel, the one that torchao's
-    int8 weight-only quantization runs on.
+    fp32, so a row's result does not depend on the batch it is in. At batch 1
+    the fully connected layers are memory-bound (34 MB of fp32 weights, read
+    afresh on every prediction); int8 weights are a quarter of that (the
+    network went from 8 to 6.5 ms a prediction). The op,
+    ``aten._weight_int8pack_mm``, is the one torchao's int8 weight-only
+    quantization runs on; :func:`int8_linear_available` checks it first.
     """
 
     def __init__(self, linear: nn.Linear):
