@@ -31,10 +31,14 @@ _MAX_IMAGE_PIXELS = 80_000_000  #: refuse anything larger outright (a decompress
 
 # ----------------------------------------------------------------- rasterizer
 @numba.njit(cache=True, nogil=True)
-def _rasterize_kernel(x, y, faces, out):  # pragma: no cover - compiled
+def _rasterize_kernel(x, y, faces, out, keep_sign):  # pragma: no cover - compiled
     h, w = out.shape
     for f in range(faces.shape[0]):
         i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+        if keep_sign != 0:
+            area = (x[i1] - x[i0]) * (y[i2] - y[i0]) - (x[i2] - x[i0]) * (y[i1] - y[i0])
+            if area * keep_sign <= 0.0:
+                continue
         ymin = min(y[i0], y[i1], y[i2])
         ymax = max(y[i0], y[i1], y[i2])
         r0 = max(int(math.ceil(ymin - 0.5)), 0)
@@ -67,7 +71,7 @@ def _rasterize_kernel(x, y, faces, out):  # pragma: no cover - compiled
                 out[r, c] = True
 
 
-def rasterize_triangles(xy: np.ndarray, faces: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+def rasterize_triangles(xy: np.ndarray, faces: np.ndarray, shape: tuple[int, int], keep_sign: int = 0) -> np.ndarray:
     """Exact union of 2D triangles, sampled at pixel centres.
 
     A pixel is set when its centre lies inside (or on the edge of) any
@@ -83,6 +87,9 @@ def rasterize_triangles(xy: np.ndarray, faces: np.ndarray, shape: tuple[int, int
         centre at (c + 0.5, r + 0.5).
     faces : (F, 3) int
     shape : (H, W)
+    keep_sign : 0 draws every triangle; +1 or -1 draws only those whose signed
+        area in (x, y) has that sign (back-face culling: for a closed mesh the
+        front-facing triangles alone cover its silhouette exactly)
 
     Returns
     -------
@@ -92,7 +99,7 @@ def rasterize_triangles(xy: np.ndarray, faces: np.ndarray, shape: tuple[int, int
     faces = np.ascontiguousarray(faces, np.int64)
     if faces.size:
         p = np.asarray(xy, np.float64)
-        _rasterize_kernel(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), faces, out)
+        _rasterize_kernel(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), faces, out, int(keep_sign))
     return out
 
 
@@ -139,6 +146,7 @@ def render_view(
     jitter_px: tuple[float, float] = (0.0, 0.0),
     close_profile: bool | None = None,
     used: np.ndarray | None = None,
+    keep_sign: int = 0,
 ) -> tuple[np.ndarray, ViewGeometry]:
     """Render one orthographic view of a mesh in the canonical frame, as a bool image.
 
@@ -151,6 +159,7 @@ def render_view(
     jitter_px : sub-pixel shift (x, y) of the body in the image
     close_profile : fill enclosed holes (default: on for the lateral view)
     used : indices of the vertices that ``faces`` reference (computed if None)
+    keep_sign : back-face culling, see :func:`rasterize_triangles` (only for a closed mesh)
     """
     v = np.asarray(vertices, np.float64)
     if v.ndim != 2 or v.shape[1] != 3 or not np.all(np.isfinite(v)):
@@ -172,10 +181,20 @@ def render_view(
     xy = np.empty((len(v), 2))
     xy[:, 0] = (pv[:, 0] - geo.origin_h) * ppu
     xy[:, 1] = (geo.origin_z - pv[:, 1]) * ppu
-    img = rasterize_triangles(xy, faces, (height, width))
+    img = rasterize_triangles(xy, faces, (height, width), keep_sign)
     if close_profile if close_profile is not None else view == "lateral":
         img = fill_enclosed(img)
     return img, geo
+
+
+def is_closed(faces: np.ndarray) -> bool:
+    """Whether every edge of the triangles is shared by exactly two of them (a closed surface)."""
+    f = np.asarray(faces, np.int64)
+    if len(f) == 0:
+        return False
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(e, axis=0, return_counts=True)
+    return bool(np.all(counts == 2))
 
 
 def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
@@ -226,6 +245,19 @@ class MaskRenderer:
         fans = [np.stack([loop, np.roll(loop, -1), np.full(len(loop), n + i)], axis=1)
                 for i, loop in enumerate(self.caps)]
         self.lateral_capped = np.ascontiguousarray(np.concatenate([self.lateral, *fans]) if fans else self.lateral)
+        # The whole body is closed: its front view needs only the triangles facing the camera
+        # (half the rasterizer's work, the same mask). Which winding faces it is known from the
+        # first body drawn (its signed volume). The lateral view, cut open and capped, draws all.
+        self._front_sign: int | None = None if is_closed(self.faces) else 0
+
+    def _front_keep_sign(self, vertices: np.ndarray) -> int:
+        if self._front_sign is None:
+            v = np.asarray(vertices, np.float64)
+            f = self.faces
+            volume = np.einsum("ij,ij->", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]]))
+            # Outward winding (positive volume) seen from -Y, in image (x right, y down): negative area.
+            self._front_sign = 0 if volume == 0 else (-1 if volume > 0 else 1)
+        return self._front_sign
 
     def lateral_vertices(self, vertices: np.ndarray) -> np.ndarray:
         """Vertices plus one centroid per capped loop (what ``lateral_capped`` indexes)."""
@@ -237,7 +269,8 @@ class MaskRenderer:
     def render(self, vertices: np.ndarray, body_rows: int = RENDER_BODY_ROWS,
                jitter_px: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
         """Unframed (front, lateral) bool images; the body spans ``body_rows`` rows."""
-        front, _ = render_view(vertices, self.faces, "front", body_rows, jitter_px=jitter_px, used=self.used_front)
+        front, _ = render_view(vertices, self.faces, "front", body_rows, jitter_px=jitter_px, used=self.used_front,
+                               keep_sign=self._front_keep_sign(vertices))
         lat, _ = render_view(self.lateral_vertices(vertices), self.lateral_capped, "lateral", body_rows,
                              jitter_px=jitter_px, used=self.used_lateral)
         return front, lat

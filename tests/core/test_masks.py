@@ -672,3 +672,27 @@ def test_lateral_view_caps_the_holes_left_by_removed_parts(body_space):
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
         closed = cv2.morphologyEx(np.pad(capped, 4).astype(np.uint8), cv2.MORPH_CLOSE, k)[4:-4, 4:-4].astype(bool)
         assert (closed & ~capped).sum() < 0.002 * capped.sum()
+
+
+def test_back_face_culling_keeps_one_winding():
+    xy = np.array([[5.0, 5.0], [40.0, 5.0], [5.0, 40.0]])  # signed area (x1-x0)(y2-y0)-(x2-x0)(y1-y0) > 0
+    tri = np.array([[0, 1, 2]])
+    full = M.rasterize_triangles(xy, tri, (48, 48))
+    assert full.sum() > 400
+    np.testing.assert_array_equal(M.rasterize_triangles(xy, tri, (48, 48), keep_sign=1), full)
+    assert not M.rasterize_triangles(xy, tri, (48, 48), keep_sign=-1).any()
+    np.testing.assert_array_equal(M.rasterize_triangles(xy, tri[:, ::-1], (48, 48), keep_sign=-1), full)
+
+
+def test_the_culled_front_view_is_the_whole_bodys_front_view(body_space, sampled_bodies):
+    renderer = M.MaskRenderer(body_space.faces, body_space.parts)
+    assert M.is_closed(body_space.faces)
+    for v in sampled_bodies:
+        for rows, jitter in ((120, (0.0, 0.0)), (480, (0.3, 0.7))):
+            front, _ = renderer.render(v, rows, jitter_px=jitter)
+            full, _ = M.render_view(v, body_space.faces, "front", rows, jitter_px=jitter)
+            np.testing.assert_array_equal(front, full)
+    assert renderer._front_sign == -1  # outward winding seen from the front: culling is on
+    # A mesh with a hole is drawn whole: through the hole the inside would show.
+    opened = M.MaskRenderer(body_space.faces[10:], body_space.parts)
+    assert not M.is_closed(body_space.faces[10:]) and opened._front_keep_sign(sampled_bodies[0]) == 0
