@@ -5,6 +5,7 @@ import pytest
 
 from shapemask_studio.core.body_space import MM_PER_UNIT
 from shapemask_studio.core.inference import Predictor
+from shapemask_studio.core.nets import Int8Linear, int8_linear_available
 from shapemask_studio.core.resources import resource_path
 
 
@@ -47,6 +48,9 @@ def test_the_fast_path_gives_nearly_the_fp32_body(samples, monkeypatch):
     monkeypatch.setenv("SHAPEMASK_BF16", "1")
     fast = Predictor.load()
     assert fast.info["convs"] == "bf16"
+    if int8_linear_available():
+        assert fast.info["fully_connected"] == "int8 weights"
+        assert any(isinstance(m, Int8Linear) for m in fast.joint.modules())
     diffs = []
     for i in range(min(8, len(fronts))):
         a = exact.predict(front=fronts[i], lateral=lats[i], render=False).vertices
