@@ -290,8 +290,9 @@ class MaskCanvas(QWidget):
     # ------------------------------------------------------------ drawing
     def _overlay_geometry(self, s: float, x0: float, y0: float):
         """The overlay's outline paths and joint points in widget coordinates, built once per overlay and size."""
-        key = (id(self.overlay), s, x0, y0)
-        if key != self._paths_key:
+        # The key holds the overlay itself, not just its id: a new overlay cannot reuse a live object's id.
+        key = (self.overlay, s, x0, y0)
+        if self._paths_key is None or key[0] is not self._paths_key[0] or key[1:] != self._paths_key[1:]:
             self._paths_key = key
             self._paths, self._joint_points = [], []
             ov = self.overlay
@@ -316,8 +317,9 @@ class MaskCanvas(QWidget):
         ov = self.overlay
         if ov is None or not (self.show_outline or self.show_joints):
             return None
-        key = (id(ov), s, x0, y0, self.width(), self.height(), self.show_outline, self.show_joints, id(self.bones))
-        if key == self._layer_key:
+        key = (ov, self.bones, s, x0, y0, self.width(), self.height(), self.show_outline, self.show_joints)
+        old = self._layer_key
+        if old is not None and old[0] is ov and old[1] is self.bones and old[2:] == key[2:]:
             return self._layer
         paths, pts = self._overlay_geometry(s, x0, y0)
         ratio = self.devicePixelRatioF()
