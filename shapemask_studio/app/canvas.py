@@ -74,11 +74,8 @@ class MaskCanvas(QWidget):
         self._repair_argb: np.ndarray | None = None
         self._repair_image: QImage | None = None
         self._cursor: QPointF | None = None
-        self._paths_key = None
         self._layer_key = None
         self._layer: QImage | None = None
-        self._paths: list = []
-        self._joint_points: list = []
         self._painting_button = None
         self.setMouseTracking(True)
         self.setAcceptDrops(True)
@@ -288,24 +285,18 @@ class MaskCanvas(QWidget):
             event.acceptProposedAction()
 
     # ------------------------------------------------------------ drawing
-    def _overlay_geometry(self, s: float, x0: float, y0: float):
-        """The overlay's outline paths and joint points in widget coordinates, built once per overlay and size."""
-        # The key holds the overlay itself, not just its id: a new overlay cannot reuse a live object's id.
-        key = (self.overlay, s, x0, y0)
-        if self._paths_key is None or key[0] is not self._paths_key[0] or key[1:] != self._paths_key[1:]:
-            self._paths_key = key
-            self._paths, self._joint_points = [], []
-            ov = self.overlay
-            if ov is not None:
-                for path in ov.outline:
-                    qp = QPainterPath()
-                    qp.moveTo(x0 + path[0, 0] * s, y0 + path[0, 1] * s)
-                    for x, y in path[1:]:
-                        qp.lineTo(x0 + x * s, y0 + y * s)
-                    qp.closeSubpath()
-                    self._paths.append(qp)
-                self._joint_points = [QPointF(x0 + x * s, y0 + y * s) for x, y in ov.joints]
-        return self._paths, self._joint_points
+    @staticmethod
+    def _overlay_geometry(ov: ViewOverlay, s: float, x0: float, y0: float):
+        """The overlay's outline paths and joint points in widget coordinates (for the layer image)."""
+        paths = []
+        for path in ov.outline:
+            qp = QPainterPath()
+            qp.moveTo(x0 + path[0, 0] * s, y0 + path[0, 1] * s)
+            for x, y in path[1:]:
+                qp.lineTo(x0 + x * s, y0 + y * s)
+            qp.closeSubpath()
+            paths.append(qp)
+        return paths, [QPointF(x0 + x * s, y0 + y * s) for x, y in ov.joints]
 
     def _overlay_layer(self, s: float, x0: float, y0: float) -> QImage | None:
         """The outline and joints drawn once into a transparent image, per overlay, size and toggles.
@@ -317,11 +308,13 @@ class MaskCanvas(QWidget):
         ov = self.overlay
         if ov is None or not (self.show_outline or self.show_joints):
             return None
+        # The key holds the overlay and bones themselves (compared by identity), not their ids,
+        # which a new object could reuse once the old one is freed.
         key = (ov, self.bones, s, x0, y0, self.width(), self.height(), self.show_outline, self.show_joints)
         old = self._layer_key
         if old is not None and old[0] is ov and old[1] is self.bones and old[2:] == key[2:]:
             return self._layer
-        paths, pts = self._overlay_geometry(s, x0, y0)
+        paths, pts = self._overlay_geometry(ov, s, x0, y0)
         ratio = self.devicePixelRatioF()
         img = QImage(QSize(max(1, round(self.width() * ratio)), max(1, round(self.height() * ratio))),
                      QImage.Format.Format_ARGB32_Premultiplied)
