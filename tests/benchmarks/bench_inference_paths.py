@@ -37,11 +37,15 @@ from shapemask_studio.core.inference import Predictor  # noqa: E402
 
 
 def _load(fast: bool) -> Predictor:
+    before = os.environ.get("SHAPEMASK_BF16")
     os.environ["SHAPEMASK_BF16"] = "1" if fast else "0"
     try:
         return Predictor.load()
     finally:
-        os.environ.pop("SHAPEMASK_BF16", None)
+        if before is None:
+            os.environ.pop("SHAPEMASK_BF16")
+        else:
+            os.environ["SHAPEMASK_BF16"] = before
 
 
 def main() -> int:
