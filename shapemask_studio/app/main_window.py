@@ -92,6 +92,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self.dropped_results = 0
         self._release_t: dict[int, float] = {}
         self._latency_t: float | None = None  # release time of the body waiting for its render
+        self._undrawn_job: int | None = None  # the prediction whose body waits for its render
         self._last_paint_t = 0.0
         self._stroke_request: int | None = None
         self._jobs: dict[int, str] = {}
@@ -384,11 +385,14 @@ class MainWindow(SessionMixin, QMainWindow):
         subj = self.subjects[result.key]
         if job_id <= subj.shown_id or job_id < subj.min_valid_id:
             self.dropped_results += 1  # stale: something newer is shown already
+            self.worker.body_drawn(job_id)
             return
         subj.shown, subj.shown_id, subj.error = result, job_id, ""
         if subj.name != self.active:
+            self.worker.body_drawn(job_id)
             return
         self._latency_t = self._release_t.pop(job_id, None)
+        self._undrawn_job = job_id  # its extras wait for the render (Worker.body_drawn)
         self._show_body(subj)
         # Older releases whose results were superseded will never render.
         for k in [k for k in self._release_t if k < job_id]:
@@ -414,6 +418,9 @@ class MainWindow(SessionMixin, QMainWindow):
         return PAINTING_RENDER_GAP_MS if (painting or recent) else 0.0
 
     def _on_rendered(self) -> None:
+        if self._undrawn_job is not None:
+            self.worker.body_drawn(self._undrawn_job)
+            self._undrawn_job = None
         if self._latency_t is not None:
             self.last_latency_ms = (time.perf_counter() - self._latency_t) * 1e3
             self.latencies_ms.append(self.last_latency_ms)

@@ -34,6 +34,9 @@ from shapemask_studio.core.errors import ShapeMaskError
 
 LIVE, JOBS = "live", "jobs"
 LANE_NICENESS = 5  #: the lanes' threads run this much nicer than the GUI thread, so the brush comes first
+#: a prediction's extras wait (at most this long) until the window has drawn its body, so that the
+#: 3D render (software GL, both cores) does not share the CPU with them
+EXTRAS_WAIT_S = 0.25
 
 
 def torch_threads() -> int:
@@ -223,6 +226,8 @@ class Worker(QObject):
         self.space = None
         self._normals = None
         self._smoother = None
+        self._view_caches: dict = {}  # subject key -> core.inference.ViewCache (live lane only)
+        self._drawn_id = 0  # the newest prediction job whose body the window has drawn (or will not draw)
         self._cond = threading.Condition()
         self._stopping = threading.Event()
         self._next_id = 1
@@ -251,6 +256,26 @@ class Worker(QObject):
     def _has_pending(self, lane: str, key: str) -> bool:
         with self._cond:
             return any(j.key == key for j in self._lanes[lane].queue)
+
+    def body_drawn(self, job_id: int) -> None:
+        """The window has drawn prediction ``job_id``'s body, or will not draw it (stale, another subject)."""
+        with self._cond:
+            if job_id > self._drawn_id:
+                self._drawn_id = job_id
+                self._cond.notify_all()
+
+    def _wait_drawn(self, ctx: JobContext, key: str, timeout_s: float) -> None:
+        """Until the window has drawn ``ctx``'s body, a newer request for ``key`` waits, or ``timeout_s``."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._drawn_id >= ctx.job_id or self._stopping.is_set()
+                                or ctx.cancelled.is_set() or any(j.key == key for j in self._lanes[LIVE].queue),
+                                timeout_s)
+
+    def view_cache(self, key: str):
+        """The live lane's :class:`~shapemask_studio.core.inference.ViewCache` for a subject."""
+        from shapemask_studio.core.inference import ViewCache
+
+        return self._view_caches.setdefault(key, ViewCache())
 
     def _run_job(self, job: _Job) -> None:
         try:
@@ -444,7 +469,9 @@ def _require_predictor(ctx: JobContext):
 def _job_predict(ctx: JobContext, req: LiveRequest):
     predictor = _require_predictor(ctx)
     t0 = time.perf_counter()
-    pred = predictor.predict(front=req.front, lateral=req.lateral, net=req.net, render=False)
+    # A stroke changes one view: the other view's input and descriptor come from the subject's cache.
+    pred = predictor.predict(front=req.front, lateral=req.lateral, net=req.net, render=False,
+                             cache=ctx.worker.view_cache(req.key))
     display, frame = pred.vertices, "normalized"
     if req.scan is not None:
         from shapemask_studio.core.scan_import import fit_to_scan
@@ -454,6 +481,9 @@ def _job_predict(ctx: JobContext, req: LiveRequest):
     ctx.worker.emit_result(ctx, "prediction", LiveResult(req.key, pred, display, frame,
                                                          (time.perf_counter() - t0) * 1e3, req.versions, normals))
     if not req.extras or ctx.newer_pending(req.key) or ctx.should_stop():
+        return None
+    ctx.worker._wait_drawn(ctx, req.key, EXTRAS_WAIT_S)
+    if ctx.newer_pending(req.key) or ctx.should_stop():
         return None
     ctx.worker.emit_result(ctx, "extras", _extras(predictor, req, pred, display, ctx.worker.smoother()))
     return None

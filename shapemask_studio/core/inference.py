@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import time
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -48,6 +49,7 @@ class Prediction:
     iou : silhouette IoU of the body's masks against each given input
     repairs : per view, the repair steps applied to the input
     timings_ms : per stage
+    reused : the views whose input and descriptor came from a :class:`ViewCache` (unchanged masks)
     """
 
     coeffs: np.ndarray
@@ -59,6 +61,40 @@ class Prediction:
     iou: dict[str, float] = field(default_factory=dict)
     repairs: dict[str, list] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
+    reused: tuple[str, ...] = ()
+
+
+class ViewCache:
+    """What the last mask of each view led to, so that an unchanged view is not recomputed.
+
+    A live editor changes one view per stroke; with a cache, :meth:`Predictor.predict`
+    prepares and runs the branch of the changed view only, and reuses the other
+    view's framed input, repairs and 512-d descriptor (bit for bit what they would
+    be again: both are deterministic functions of the mask). Keep one cache per
+    subject; it belongs to the Predictor it was first used with and empties itself
+    when used with another (e.g. after the networks are reloaded).
+    """
+
+    def __init__(self):
+        self._owner = None
+        self._views: dict[str, tuple] = {}  # view -> (mask, input, repairs, descriptor)
+
+    def clear(self) -> None:
+        self._views.clear()
+
+    def _bind(self, predictor: "Predictor") -> None:
+        if self._owner is None or self._owner() is not predictor:
+            self._owner = weakref.ref(predictor)
+            self._views.clear()
+
+    def get(self, view: str, mask: np.ndarray):
+        entry = self._views.get(view)
+        if entry is None or entry[0].shape != mask.shape or entry[0].dtype != mask.dtype:
+            return None
+        return entry[1:] if np.array_equal(entry[0], mask) else None
+
+    def put(self, view: str, mask: np.ndarray, framed: np.ndarray, repairs: list, descriptor: torch.Tensor) -> None:
+        self._views[view] = (mask.copy(), framed, repairs, descriptor)
 
 
 def _load_weights(path: Path, kind: str, body_space_sha: str | None) -> dict:
@@ -164,17 +200,31 @@ class Predictor:
         """Framed inputs (B, 128, 128) or (128, 128) float -> (coeffs (B, k) or (k,), net used)."""
         net = self._choose(front is not None, lateral is not None, net)
         single = (front if front is not None else lateral).ndim == 2
-
-        t = self._tensor
-        if net == "frontal":
-            w = self.frontal(t(front), self.bf16_convs)
-        elif net == "lateral":
-            w = self.lateral(t(lateral), self.bf16_convs)
-        else:
-            w = self.joint(self.frontal.descriptor(t(front), self.bf16_convs),
-                           self.lateral.descriptor(t(lateral), self.bf16_convs))
-        c = (w * self._sigma).numpy().astype(np.float32)
+        desc = {v: self.descriptor(v, x) for v, x in (("front", front), ("lateral", lateral))
+                if x is not None and v in self._views_of(net)}
+        c = self._coeffs(net, desc)
         return (c[0] if single else c), net
+
+    @torch.inference_mode()
+    def descriptor(self, view: str, framed: np.ndarray) -> torch.Tensor:
+        """A framed input (128, 128) or (B, 128, 128) -> its branch's (B, 512) descriptor."""
+        branch = self.frontal if view == "front" else self.lateral
+        return branch.descriptor(self._tensor(framed), self.bf16_convs)
+
+    @staticmethod
+    def _views_of(net: str) -> tuple[str, ...]:
+        return {"frontal": ("front",), "lateral": ("lateral",), "joint": ("front", "lateral")}[net]
+
+    @torch.inference_mode()
+    def _coeffs(self, net: str, desc: dict[str, torch.Tensor]) -> np.ndarray:
+        """Descriptors of the views ``net`` uses -> (B, k) coefficients."""
+        if net == "frontal":
+            w = self.frontal.head(desc["front"])
+        elif net == "lateral":
+            w = self.lateral.head(desc["lateral"])
+        else:
+            w = self.joint(desc["front"], desc["lateral"])
+        return (w * self._sigma).numpy().astype(np.float32)
 
     @staticmethod
     def _tensor(x: np.ndarray) -> torch.Tensor:
@@ -197,24 +247,43 @@ class Predictor:
         return net
 
     # ------------------------------------------------------------- predict
-    def predict(self, front=None, lateral=None, net: str = "auto", render: bool = True) -> Prediction:
+    def predict(self, front=None, lateral=None, net: str = "auto", render: bool = True,
+                cache: ViewCache | None = None) -> Prediction:
         """Reconstruct a body from one or two masks of any size (arrays or file paths).
 
         ``render`` also re-renders the body's own masks (for IoU, outlines and
-        the ghost of a missing view).
+        the ghost of a missing view). With a ``cache``, a view whose mask (an
+        array) is the same as in the cache's last call is not prepared or run
+        again (see :class:`ViewCache`); the result is the same.
         """
         t0 = time.perf_counter()
         net = self._choose(front is not None, lateral is not None, net)
-        inputs, repairs = {}, {}
-        if front is not None:
-            inputs["front"], repairs["front"], _ = self.prepare(front, "front")
-        if lateral is not None:
-            inputs["lateral"], repairs["lateral"], _ = self.prepare(lateral, "lateral")
+        if cache is not None:
+            cache._bind(self)
+        inputs, repairs, desc, fresh, reused = {}, {}, {}, {}, []
+        for view, image in (("front", front), ("lateral", lateral)):
+            if image is None:
+                continue
+            hit = None
+            if cache is not None and isinstance(image, np.ndarray):
+                hit = cache.get(view, image)
+            if hit is not None:
+                inputs[view], repairs[view], desc[view] = hit
+                reused.append(view)
+            else:
+                inputs[view], repairs[view], _ = self.prepare(image, view)
+                fresh[view] = image
         t1 = time.perf_counter()
-        coeffs, net = self.predict_inputs(inputs.get("front"), inputs.get("lateral"), net)
+        with torch.inference_mode():
+            for view in fresh:
+                desc[view] = self.descriptor(view, inputs[view])
+                if cache is not None and isinstance(fresh[view], np.ndarray):
+                    cache.put(view, fresh[view], inputs[view], repairs[view], desc[view])
+            coeffs = self._coeffs(net, {v: desc[v] for v in self._views_of(net)})[0]
         t2 = time.perf_counter()
         result = self.from_coeffs(coeffs, net, render=render, inputs=inputs)
         result.repairs = repairs
+        result.reused = tuple(reused)
         result.timings_ms.update(prepare=(t1 - t0) * 1e3, network=(t2 - t1) * 1e3)
         result.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
         return result

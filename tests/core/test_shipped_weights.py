@@ -57,3 +57,33 @@ def test_the_fast_path_gives_nearly_the_fp32_body(samples, monkeypatch):
         b = fast.predict(front=fronts[i], lateral=lats[i], render=False).vertices
         diffs.append(np.linalg.norm(a - b, axis=1).mean() * MM_PER_UNIT)
     assert 0.0 < np.mean(diffs) < 1.0, diffs
+
+
+def test_a_view_cache_reuses_the_unchanged_view_and_gives_the_same_body(samples):
+    """As in the app: a stroke changes one view; the other view's input and descriptor are reused."""
+    from shapemask_studio.core.inference import ViewCache
+
+    p = Predictor.load()
+    fronts, lats, _ = samples
+    cache = ViewCache()
+    first = p.predict(front=fronts[0], lateral=lats[0], render=False, cache=cache)
+    assert first.reused == ()
+    stroke = fronts[0].copy()
+    rows = np.flatnonzero(stroke.any(axis=1))
+    r = rows[len(rows) // 2]
+    edge = np.flatnonzero(stroke[r])[-1]
+    stroke[r - 6:r + 6, edge:edge + 5] = True  # a bump on the frontal outline
+    again = p.predict(front=stroke, lateral=lats[0].copy(), render=False, cache=cache)
+    assert again.reused == ("lateral",)
+    plain = p.predict(front=stroke, lateral=lats[0], render=False)
+    np.testing.assert_array_equal(again.coeffs, plain.coeffs)
+    assert not np.array_equal(again.coeffs, first.coeffs)  # the changed view was run again
+    # Single-view nets use the cached descriptor too; another view's mask is never taken for it.
+    single = p.predict(lateral=lats[0], render=False, cache=cache)
+    assert single.reused == ("lateral",) and single.net == "lateral"
+    np.testing.assert_array_equal(single.coeffs, p.predict(lateral=lats[0], render=False).coeffs)
+    other = p.predict(front=fronts[1], lateral=lats[1], render=False, cache=cache)
+    assert other.reused == ()
+    # A cache belongs to one Predictor: another one (e.g. reloaded weights) starts it afresh.
+    q = Predictor.load()
+    assert q.predict(front=fronts[1], lateral=lats[1], render=False, cache=cache).reused == ()
