@@ -383,8 +383,11 @@ class MainWindow(SessionMixin, QMainWindow):
 
     def _on_prediction(self, job_id: int, result: LiveResult) -> None:
         subj = self.subjects[result.key]
-        if job_id <= subj.shown_id or job_id < subj.min_valid_id:
-            self.dropped_results += 1  # stale: something newer is shown already
+        # Stale: something newer is shown already, or the stroke has ended and its own body (the
+        # release's request) follows within one prediction: drawing a drag's body now would delay it.
+        if (job_id <= subj.shown_id or job_id < subj.min_valid_id
+                or (subj.name == self.active and any(k > job_id for k in self._release_t))):
+            self.dropped_results += 1
             self.worker.body_drawn(job_id)
             return
         subj.shown, subj.shown_id, subj.error = result, job_id, ""
@@ -393,7 +396,8 @@ class MainWindow(SessionMixin, QMainWindow):
             return
         self._latency_t = self._release_t.pop(job_id, None)
         self._undrawn_job = job_id  # its extras wait for the render (Worker.body_drawn)
-        self._show_body(subj)
+        # A stroke's own body (sent at its release) is drawn at once; bodies of a drag give way to the brush.
+        self._show_body(subj, stroke_end=self._latency_t is not None)
         # Older releases whose results were superseded will never render.
         for k in [k for k in self._release_t if k < job_id]:
             self._release_t.pop(k)
@@ -411,7 +415,8 @@ class MainWindow(SessionMixin, QMainWindow):
         """While the user paints, 3D renders (tens of ms on a software GL) give way to the brush.
 
         Bodies are then drawn at most every PAINTING_RENDER_GAP_MS; the body of a
-        stroke that ends after a pause is drawn at once.
+        stroke's end (sent at its release) is drawn at once, unless another stroke
+        has begun.
         """
         painting = any(c.painting for c in self.canvases.values())
         recent = time.perf_counter() - self._last_paint_t < PAINTING_ACTIVE_S
@@ -426,13 +431,13 @@ class MainWindow(SessionMixin, QMainWindow):
             self.latencies_ms.append(self.last_latency_ms)
             self._latency_t = None
 
-    def _show_body(self, subj: Subject) -> None:
+    def _show_body(self, subj: Subject, stroke_end: bool = False) -> None:
         r = subj.shown
         self.body_view.set_message("")
         self.body_view.set_skeleton(r.prediction.joints)
         self._update_heatmap(subj, render=False)
-        self.body_view.show_body(r.display_vertices, r.frame, min_interval_ms=self._render_gap_ms(),
-                                 normals=r.normals)
+        gap = 0.0 if stroke_end and not any(c.painting for c in self.canvases.values()) else self._render_gap_ms()
+        self.body_view.show_body(r.display_vertices, r.frame, min_interval_ms=gap, normals=r.normals)
 
     def _apply_shown(self, subj: Subject) -> None:
         """Show what is known for a subject: its body (the mean body when nothing is drawn), overlays, panels."""

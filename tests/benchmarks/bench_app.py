@@ -8,7 +8,15 @@ Run by hand (not collected by pytest), under an X server::
    new mesh has been rendered in the 3D view (``MainWindow.latencies_ms``,
    measured from the mouse release event to the end of the VTK render).
    Target: p95 <= 40 ms. The worker's share (inference) and the 3D render's
-   are reported beside it.
+   are reported beside it. Two kinds of stroke:
+
+   - *timed* (the headline figure): a press, then a move every 16 ms (a 60 Hz
+     mouse) for about 0.1 s, then the release, with the event loop running in
+     between, as when a hand draws: the app's throttled predictions during the
+     drag run as they do for a user;
+   - *instant*: press, moves and release sent at once, so the release's
+     prediction is the first one after the previous stroke's pause (the worst
+     case: on this VM the weights and code are out of the caches by then).
 2. *Throughput*: strokes (press, 4 moves, release, each followed by the event
    loop's processing and a repaint) as fast as possible for a few seconds,
    while every stroke sends a prediction, so inference runs all the time and
@@ -111,6 +119,20 @@ def main(argv=None) -> int:
                          Qt.KeyboardModifier.NoModifier)
         QApplication.sendEvent(canvas, ev)
 
+    def wait_ms(ms):
+        """Let the event loop run for ``ms`` (timers fire, results land), without a busy loop."""
+        loop = QEventLoop()
+        QTimer.singleShot(int(ms), loop.quit)
+        loop.exec()
+
+    def timed_stroke(points, button, dt_ms=16.0):
+        send(QEvent.Type.MouseButtonPress, *points[0], button, button)
+        for r, c in points[1:]:
+            wait_ms(dt_ms)
+            send(QEvent.Type.MouseMove, r, c, button, button)
+        wait_ms(dt_ms)
+        send(QEvent.Type.MouseButtonRelease, *points[-1], button, Qt.MouseButton.NoButton)
+
     def stroke(points, button=Qt.MouseButton.LeftButton, pump=False):
         send(QEvent.Type.MouseButtonPress, *points[0], button, button)
         if pump:
@@ -130,21 +152,41 @@ def main(argv=None) -> int:
     bump = [(r_mid - 12 + 4 * i, edge + 3) for i in range(7)]
 
     # ------------------------------------------------------------ latency
-    w.latencies_ms.clear()
-    worker_ms, render_ms, parts_ms = [], [], {"prepare": [], "network": [], "vertices": [], "normals": []}
-    for i in range(args.strokes):
-        shown = w.subject.shown_id
-        button = Qt.MouseButton.LeftButton if i % 2 == 0 else Qt.MouseButton.RightButton  # add, then erase
-        stroke(bump, button)
-        spin_until(lambda: w.subject.shown_id > shown and w.subject.shown_id >= w.subject.latest_id)
-        worker_ms.append(w.subject.shown.worker_ms)
-        t = w.subject.shown.prediction.timings_ms
-        for k in ("prepare", "network", "vertices"):
-            parts_ms[k].append(t.get(k, np.nan))
-        parts_ms["normals"].append(w.subject.shown.worker_ms - t.get("total", np.nan))  # and the hand-over
-        render_ms.append(w.body_view.last_render_ms)
-        spin_until(w.settled)  # let the extras land too, so that strokes do not overlap
-    latency = list(w.latencies_ms)
+    def latency_run(timed: bool) -> dict:
+        w.latencies_ms.clear()
+        worker_ms, render_ms = [], []
+        parts_ms = {"prepare": [], "network": [], "vertices": [], "normals": []}
+        reused = 0
+        for i in range(args.strokes):
+            shown = w.subject.shown_id
+            button = Qt.MouseButton.LeftButton if i % 2 == 0 else Qt.MouseButton.RightButton  # add, then erase
+            if timed:
+                timed_stroke(bump, button)
+            else:
+                stroke(bump, button)
+            n_before = len(w.latencies_ms)
+            spin_until(lambda: len(w.latencies_ms) > n_before
+                       or (w.subject.shown_id > shown and w.subject.shown_id >= w.subject.latest_id
+                           and not w.body_view.render_pending))
+            worker_ms.append(w.subject.shown.worker_ms)
+            t = w.subject.shown.prediction.timings_ms
+            reused += "lateral" in w.subject.shown.prediction.reused
+            for k in ("prepare", "network", "vertices"):
+                parts_ms[k].append(t.get(k, np.nan))
+            parts_ms["normals"].append(w.subject.shown.worker_ms - t.get("total", np.nan))  # and the hand-over
+            render_ms.append(w.body_view.last_render_ms)
+            spin_until(w.settled)  # let the extras land too, so that strokes do not overlap
+            wait_ms(150)  # a pause between strokes, as a hand makes
+        return {
+            "latency_release_to_rendered_ms": _pcts(w.latencies_ms),
+            "worker_ms": _pcts(worker_ms),
+            "worker_parts_p50_ms": {k: round(float(np.nanpercentile(v, 50)), 1) for k, v in parts_ms.items()},
+            "render_3d_ms": _pcts(render_ms),
+            "lateral_view_reused": f"{reused}/{args.strokes}",
+        }
+
+    timed = latency_run(timed=True)
+    instant = latency_run(timed=False)
 
     # --------------------------------------------------------- throughput
     n, busy_results = 0, 0
@@ -167,10 +209,8 @@ def main(argv=None) -> int:
         "torch_threads": os.environ.get("SHAPEMASK_TORCH_THREADS", "1"),
         "window_px": [w.width(), w.height()],
         "view3d_px": [w.body_view.plotter.interactor.width(), w.body_view.plotter.interactor.height()],
-        "latency_release_to_rendered_ms": _pcts(latency),
-        "worker_ms": _pcts(worker_ms),
-        "worker_parts_p50_ms": {k: round(float(np.nanpercentile(v, 50)), 1) for k, v in parts_ms.items()},
-        "render_3d_ms": _pcts(render_ms),
+        "timed_strokes": timed,
+        "instant_strokes": instant,
         "throughput_strokes_per_s": round(n / elapsed, 1),
         # Each stroke is a press, 4 moves and a release, each handled (and painted) by the event loop.
         "brush_events_per_s": round(n * 6 / elapsed, 1),
