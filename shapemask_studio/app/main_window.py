@@ -367,7 +367,8 @@ class MainWindow(SessionMixin, QMainWindow):
         self.space = info.space
         parents = np.asarray(self.space.joint_parents)
         b = bones(parents) if len(parents) else np.zeros((0, 2), np.int64)
-        self.body_view.set_topology(self.space.faces, self.space.n_vertices, b, max(len(parents), 1))
+        self.body_view.set_topology(self.space.faces, self.space.n_vertices, b, max(len(parents), 1),
+                                    sample_vertices=self.space.mean)
         for c in self.canvases.values():
             c.set_bones(b)
         if self.reference_coeffs is not None:

@@ -54,6 +54,10 @@ def test_stroke_reconstructs_and_undo_restores(qtbot, window):
     wait_settled(qtbot, window)
     points1 = mesh_points(window)
     assert not np.array_equal(points1, points0), "the mesh did not change"
+    # A stroke on the frontal canvas leaves the lateral mask alone: its input and descriptor are reused.
+    assert window.subject.shown.prediction.reused == ("lateral",)
+    # The body is closed and wound outwards: its back faces are not drawn.
+    assert window.body_view.body.actor.prop.culling == "back"
     assert window.last_latency_ms is not None and window.last_latency_ms > 0
     assert "latency" in window.latency_label.text()
 

@@ -1,0 +1,24 @@
+"""The 3D view's choice of which triangle side to skip (a closed body's inside is never seen)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shapemask_studio.app.view3d import _hidden_side
+
+# A tetrahedron with outward normals by the right-hand rule.
+TETRA_V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+TETRA_F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+
+
+def test_outward_winding_hides_back_faces():
+    assert _hidden_side(TETRA_F, TETRA_V) == "back"
+
+
+def test_inward_winding_hides_front_faces():
+    assert _hidden_side(TETRA_F[:, ::-1], TETRA_V) == "front"
+
+
+def test_open_mesh_or_no_vertices_draws_both_sides():
+    assert _hidden_side(TETRA_F[:3], TETRA_V) is None
+    assert _hidden_side(TETRA_F, None) is None
