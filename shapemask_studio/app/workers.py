@@ -149,6 +149,15 @@ class JobContext:
         """Whether a newer request for ``key`` waits (then optional work is skipped)."""
         return self.worker._has_pending(LIVE, key)
 
+    def final_pending(self, key: str) -> bool:
+        """Whether a newer request for ``key`` that is not a drag's waits (a stroke's end, an undo...).
+
+        A prediction then stops: its body would be superseded at once. (Drag requests
+        do not stop one another: on a slow machine every drag body would be stopped
+        by the next, and the body would not move until the stroke ended.)
+        """
+        return self.worker._has_pending(LIVE, key, final=True)
+
 
 @dataclass
 class _Job:
@@ -159,6 +168,7 @@ class _Job:
     lane: str
     key: str | None = None
     ctx: JobContext | None = None
+    final: bool = True  #: False for a drag's live request (see JobContext.final_pending)
 
 
 class _Lane:
@@ -236,13 +246,14 @@ class Worker(QObject):
             lane.thread.start()
 
     # ------------------------------------------------------------ plumbing
-    def _submit(self, kind: str, fn: Callable, *args, lane: str = JOBS, key: str | None = None) -> int:
+    def _submit(self, kind: str, fn: Callable, *args, lane: str = JOBS, key: str | None = None,
+                final: bool = True) -> int:
         with self._cond:
             if self._stopping.is_set():
                 return 0
             job_id = self._next_id
             self._next_id += 1
-            job = _Job(job_id, kind, fn, args, lane, key)
+            job = _Job(job_id, kind, fn, args, lane, key, final=final)
             job.ctx = JobContext(job_id, self)
             q = self._lanes[lane].queue
             if key is not None:
@@ -253,9 +264,9 @@ class Worker(QObject):
             self._cond.notify_all()
         return job_id
 
-    def _has_pending(self, lane: str, key: str) -> bool:
+    def _has_pending(self, lane: str, key: str, final: bool = False) -> bool:
         with self._cond:
-            return any(j.key == key for j in self._lanes[lane].queue)
+            return any(j.key == key and (not final or j.final) for j in self._lanes[lane].queue)
 
     def body_drawn(self, job_id: int) -> None:
         """The window has drawn prediction ``job_id``'s body, or will not draw it (stale, another subject)."""
@@ -382,7 +393,7 @@ class Worker(QObject):
         return self._submit("model", _job_load_model, self._predictor_loader)
 
     def predict(self, request: LiveRequest) -> int:
-        return self._submit("prediction", _job_predict, request, lane=LIVE, key=request.key)
+        return self._submit("prediction", _job_predict, request, lane=LIVE, key=request.key, final=request.extras)
 
     def read_mask_image(self, path: str, doc_shape: tuple[int, int], view: str) -> int:
         return self._submit("mask_image", _job_read_mask_image, os.fspath(path), doc_shape, view)
@@ -470,13 +481,18 @@ def _job_predict(ctx: JobContext, req: LiveRequest):
     predictor = _require_predictor(ctx)
     t0 = time.perf_counter()
     # A stroke changes one view: the other view's input and descriptor come from the subject's cache.
+    # A newer final request (the stroke's end) stops it: its body would be superseded at once.
     pred = predictor.predict(front=req.front, lateral=req.lateral, net=req.net, render=False,
-                             cache=ctx.worker.view_cache(req.key))
+                             cache=ctx.worker.view_cache(req.key), should_stop=lambda: ctx.final_pending(req.key))
+    if pred is None:
+        return None
     display, frame = pred.vertices, "normalized"
     if req.scan is not None:
         from shapemask_studio.core.scan_import import fit_to_scan
 
         display, frame = np.asarray(fit_to_scan(pred, req.scan), np.float32), "scan"
+    if ctx.final_pending(req.key):
+        return None
     normals = ctx.worker.normals(display)
     ctx.worker.emit_result(ctx, "prediction", LiveResult(req.key, pred, display, frame,
                                                          (time.perf_counter() - t0) * 1e3, req.versions, normals))

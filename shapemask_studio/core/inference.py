@@ -17,6 +17,7 @@ import time
 import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -248,13 +249,15 @@ class Predictor:
 
     # ------------------------------------------------------------- predict
     def predict(self, front=None, lateral=None, net: str = "auto", render: bool = True,
-                cache: ViewCache | None = None) -> Prediction:
+                cache: ViewCache | None = None, should_stop: Callable[[], bool] | None = None) -> Prediction | None:
         """Reconstruct a body from one or two masks of any size (arrays or file paths).
 
         ``render`` also re-renders the body's own masks (for IoU, outlines and
         the ghost of a missing view). With a ``cache``, a view whose mask (an
         array) is the same as in the cache's last call is not prepared or run
         again (see :class:`ViewCache`); the result is the same.
+        ``should_stop() -> bool`` is polled between stages (e.g. "a newer request
+        waits"); when it says True, the call returns None.
         """
         t0 = time.perf_counter()
         net = self._choose(front is not None, lateral is not None, net)
@@ -276,9 +279,13 @@ class Predictor:
         t1 = time.perf_counter()
         with torch.inference_mode():
             for view in fresh:
+                if should_stop is not None and should_stop():
+                    return None
                 desc[view] = self.descriptor(view, inputs[view])
                 if cache is not None and isinstance(fresh[view], np.ndarray):
                     cache.put(view, fresh[view], inputs[view], repairs[view], desc[view])
+            if should_stop is not None and should_stop():
+                return None
             coeffs = self._coeffs(net, {v: desc[v] for v in self._views_of(net)})[0]
         t2 = time.perf_counter()
         result = self.from_coeffs(coeffs, net, render=render, inputs=inputs)

@@ -87,3 +87,13 @@ def test_a_view_cache_reuses_the_unchanged_view_and_gives_the_same_body(samples)
     # A cache belongs to one Predictor: another one (e.g. reloaded weights) starts it afresh.
     q = Predictor.load()
     assert q.predict(front=fronts[1], lateral=lats[1], render=False, cache=cache).reused == ()
+
+
+def test_should_stop_ends_a_prediction_between_stages(samples):
+    p = Predictor.load()
+    fronts, lats, _ = samples
+    polls = []
+    assert p.predict(front=fronts[0], lateral=lats[0], should_stop=lambda: polls.append(1) or len(polls) > 1) is None
+    assert len(polls) == 2  # after the frontal view: stopped before the lateral one ran
+    r = p.predict(front=fronts[0], lateral=lats[0], render=False, should_stop=lambda: False)
+    assert r is not None and r.net == "joint"
