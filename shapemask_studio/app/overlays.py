@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import cv2
+import numba
 import numpy as np
 
 from shapemask_studio.core.body_space import MM_PER_UNIT
@@ -44,8 +45,28 @@ class ViewOverlay:
     iou: float | None = None
 
 
+@numba.njit(cache=True, nogil=True)
+def _vertex_normals(v: np.ndarray, faces: np.ndarray) -> np.ndarray:  # pragma: no cover (compiled)
+    n = np.zeros(v.shape, np.float32)
+    for f in range(faces.shape[0]):
+        i, j, k = faces[f, 0], faces[f, 1], faces[f, 2]
+        ax, ay, az = v[j, 0] - v[i, 0], v[j, 1] - v[i, 1], v[j, 2] - v[i, 2]
+        bx, by, bz = v[k, 0] - v[i, 0], v[k, 1] - v[i, 1], v[k, 2] - v[i, 2]
+        cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+        for m in (i, j, k):
+            n[m, 0] += cx
+            n[m, 1] += cy
+            n[m, 2] += cz
+    for m in range(n.shape[0]):
+        norm = max(np.sqrt(n[m, 0] ** 2 + n[m, 1] ** 2 + n[m, 2] ** 2), 1e-12)
+        n[m, 0] /= norm
+        n[m, 1] /= norm
+        n[m, 2] /= norm
+    return n
+
+
 class VertexNormals:
-    """Area-weighted vertex normals of one topology; ~2 ms per body (a sparse product).
+    """Area-weighted vertex normals of one topology (a compiled loop: ~0.2 ms per body, without the GIL).
 
     Parameters
     ----------
@@ -54,20 +75,15 @@ class VertexNormals:
     """
 
     def __init__(self, faces: np.ndarray, n_vertices: int):
-        from scipy import sparse
-
-        self.faces = np.asarray(faces, np.int64)
-        nf = len(self.faces)
-        self.incidence = sparse.csr_matrix(
-            (np.ones(3 * nf, np.float32), (self.faces.ravel(), np.repeat(np.arange(nf), 3))), shape=(n_vertices, nf))
+        self.faces = np.ascontiguousarray(faces, np.int64)
+        self.n_vertices = int(n_vertices)
 
     def __call__(self, vertices: np.ndarray) -> np.ndarray:
         """(N, 3) vertices -> (N, 3) float32 unit normals."""
-        v = np.asarray(vertices, np.float32)
-        a, b, c = v[self.faces[:, 0]], v[self.faces[:, 1]], v[self.faces[:, 2]]
-        n = self.incidence @ np.cross(b - a, c - a)
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        return n.astype(np.float32, copy=False)
+        v = np.ascontiguousarray(vertices, np.float32)
+        if v.shape != (self.n_vertices, 3):
+            raise ValueError(f"expected ({self.n_vertices}, 3) vertices, got {v.shape}")
+        return _vertex_normals(v, self.faces)
 
 
 class VertexSmoother:

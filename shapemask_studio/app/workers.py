@@ -452,6 +452,7 @@ def _job_load_space(ctx: JobContext, loader, doc_shape) -> SpaceInfo:
     # Framed at the document's resolution (not the network's 128 px) for crisp edges.
     front, lateral = renderer.masks(space.mean, out_px=int(max(doc_shape)))
     ctx.worker.space = space
+    ctx.worker.normals(space.mean)  # compiles (or loads) the normals kernel before the first body
     masks = {"front": resample_mask(front, doc_shape), "lateral": resample_mask(lateral, doc_shape)}
     return SpaceInfo(space, renderer.used_lateral, masks)
 

@@ -22,3 +22,18 @@ def test_inward_winding_hides_front_faces():
 def test_open_mesh_or_no_vertices_draws_both_sides():
     assert _hidden_side(TETRA_F[:3], TETRA_V) is None
     assert _hidden_side(TETRA_F, None) is None
+
+
+def test_vertex_normals_of_a_sphere_point_outwards():
+    import trimesh
+
+    from shapemask_studio.app.overlays import VertexNormals
+
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    v = np.asarray(sphere.vertices, np.float32)
+    n = VertexNormals(sphere.faces, len(v))(v * 2.0 + 1.0)  # scaled and moved: the same directions
+    assert n.dtype == np.float32 and n.shape == v.shape
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
+    assert np.min(np.sum(n * v, axis=1)) > 0.999
+    # The reversed winding gives the opposite normals.
+    np.testing.assert_allclose(VertexNormals(sphere.faces[:, ::-1], len(v))(v), -n, atol=1e-5)
