@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     w = MainWindow(autosave_dir=False, recovery="discard")
     w.show()
 
-    def spin_until(cond, timeout_s=300.0):
+    def spin_until(cond, timeout_s=float(os.environ.get('BENCH_TIMEOUT_S', 300))):
         """Run the event loop until ``cond()``: the GUI thread waits in Qt, as in the real app.
 
         ``cond`` is checked when a job ends or a render is done (signals), with a slow
@@ -101,7 +101,9 @@ def main(argv=None) -> int:
         for sig in signals:
             sig.disconnect(check)
         if not cond():
-            raise TimeoutError("timed out")
+            raise TimeoutError(f"timed out: shown {w.subject.shown_id}, latest {w.subject.latest_id}, "
+                               f"releases waiting {sorted(w._release_t)}, dropped {w.dropped_results}, "
+                               f"worker busy {w.worker.busy()}, render pending {w.body_view.render_pending}")
 
     spin_until(lambda: bool(w.model_ready or w.model_error) and w.space_info is not None)
     if not w.model_ready:
@@ -152,14 +154,18 @@ def main(argv=None) -> int:
     bump = [(r_mid - 12 + 4 * i, edge + 3) for i in range(7)]
 
     # ------------------------------------------------------------ latency
+    bump_added = [False]
+
     def latency_run(timed: bool) -> dict:
         w.latencies_ms.clear()
         worker_ms, render_ms = [], []
         parts_ms = {"prepare": [], "network": [], "vertices": [], "normals": []}
         reused = 0
-        for i in range(args.strokes):
+        for _ in range(args.strokes):
             shown = w.subject.shown_id
-            button = Qt.MouseButton.LeftButton if i % 2 == 0 else Qt.MouseButton.RightButton  # add, then erase
+            # Add the bump, then erase it: every stroke changes the mask (the count runs on across runs).
+            button = Qt.MouseButton.LeftButton if bump_added[0] is False else Qt.MouseButton.RightButton
+            bump_added[0] = not bump_added[0]
             if timed:
                 timed_stroke(bump, button)
             else:
