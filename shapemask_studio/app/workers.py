@@ -7,7 +7,13 @@ GUI thread:
 - the *live* lane runs predictions. Only the latest request per subject runs
   (a newer one replaces a pending one), so painting never queues work up;
   results carry the request id, and the window drops any that is older than
-  what it shows.
+  what it shows. A stroke changes one view, so each subject keeps a
+  :class:`~shapemask_studio.core.inference.ViewCache` and only the changed
+  view is prepared and run. A stroke's end (a *final* request) stops a drag's
+  prediction that is still running. A prediction's extras (own masks,
+  overlays, error maps, measurements) wait until the window has drawn its body
+  (:meth:`Worker.body_drawn`, at most ``EXTRAS_WAIT_S``), so that they do not
+  share the two cores with the 3D render.
 - the *jobs* lane runs everything else in order: loading the body space and
   the networks, importing a scan, refining, swapping, reading and writing
   files. Jobs can report progress and be cancelled.
