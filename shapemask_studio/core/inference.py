@@ -278,7 +278,7 @@ class Predictor:
                 fresh[view] = image
         t1 = time.perf_counter()
         with torch.inference_mode():
-            for view in fresh:
+            for view in (v for v in fresh if v in self._views_of(net)):  # (the other view is for IoU only)
                 if should_stop is not None and should_stop():
                     return None
                 desc[view] = self.descriptor(view, inputs[view])
