@@ -1,0 +1,53 @@
+"""The live lane's policy: which newer request stops a running prediction."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from shapemask_studio.app.workers import LiveRequest, Worker
+
+
+class BlockingPredictor:
+    """Blocks in predict() until released, then records what should_stop() said and returns None (stopped)."""
+
+    def __init__(self):
+        self.started = threading.Event()
+        self.go = threading.Event()
+        self.said: list[bool] = []
+
+    def predict(self, front=None, lateral=None, net="auto", render=True, cache=None, should_stop=None):
+        self.started.set()
+        assert self.go.wait(10)
+        self.said.append(bool(should_stop()))
+        return None
+
+
+@pytest.fixture
+def worker(qapp):
+    w = Worker(predictor_loader=lambda: None, space_loader=lambda: None)
+    w.predictor = BlockingPredictor()
+    yield w
+    w.predictor.go.set()
+    w.shutdown()
+
+
+def _request(key: str, final: bool) -> LiveRequest:
+    return LiveRequest(key, np.ones((8, 8), bool), None, extras=final)
+
+
+@pytest.mark.parametrize("second_key, second_final, stops", [
+    ("A", True, True),    # the stroke's end stops the drag's prediction
+    ("A", False, False),  # a newer drag request does not (a long drag still shows bodies)
+    ("B", True, False),   # another subject's request does not
+])
+def test_what_stops_a_running_drag_prediction(worker, second_key, second_final, stops):
+    p = worker.predictor
+    worker.predict(_request("A", final=False))
+    assert p.started.wait(10)
+    worker.predict(_request(second_key, final=second_final))
+    p.go.set()
+    assert worker.wait_idle(10)
+    assert p.said[0] is stops
