@@ -198,6 +198,9 @@ def main(argv=None) -> int:
     n, busy_results = 0, 0
     stroke_ms = []
     shown0 = w.subject.shown_id
+    renders = [0]
+    count_render = lambda: renders.__setitem__(0, renders[0] + 1)  # noqa: E731
+    w.body_view.rendered.connect(count_render)
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < args.seconds:
         ts = time.perf_counter()
@@ -207,6 +210,7 @@ def main(argv=None) -> int:
         stroke_ms.append((time.perf_counter() - ts) * 1e3)
         n += 1
     elapsed = time.perf_counter() - t0
+    w.body_view.rendered.disconnect(count_render)
     results_during = w.subject.shown_id != shown0
     spin_until(w.settled)
 
@@ -222,6 +226,7 @@ def main(argv=None) -> int:
         "brush_events_per_s": round(n * 6 / elapsed, 1),
         "stroke_processing_ms": _pcts(stroke_ms),
         "bodies_shown_during_throughput": bool(results_during),
+        "renders_3d_per_s_during_throughput": round(renders[0] / elapsed, 1),
         "dropped_stale_results": w.dropped_results,
     }
     w.close()
