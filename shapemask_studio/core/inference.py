@@ -207,10 +207,13 @@ class Predictor:
         return (c[0] if single else c), net
 
     @torch.inference_mode()
-    def descriptor(self, view: str, framed: np.ndarray) -> torch.Tensor:
-        """A framed input (128, 128) or (B, 128, 128) -> its branch's (B, 512) descriptor."""
+    def descriptor(self, view: str, framed: np.ndarray, should_stop: Callable[[], bool] | None = None):
+        """A framed input (128, 128) or (B, 128, 128) -> its branch's (B, 512) descriptor.
+
+        ``should_stop`` is polled after each layer of the trunk (None is then returned when it says True).
+        """
         branch = self.frontal if view == "front" else self.lateral
-        return branch.descriptor(self._tensor(framed), self.bf16_convs)
+        return branch.descriptor(self._tensor(framed), self.bf16_convs, should_stop)
 
     @staticmethod
     def _views_of(net: str) -> tuple[str, ...]:
@@ -281,7 +284,9 @@ class Predictor:
             for view in (v for v in fresh if v in self._views_of(net)):  # (the other view is for IoU only)
                 if should_stop is not None and should_stop():
                     return None
-                desc[view] = self.descriptor(view, inputs[view])
+                desc[view] = self.descriptor(view, inputs[view], should_stop)
+                if desc[view] is None:
+                    return None
                 if cache is not None and isinstance(fresh[view], np.ndarray):
                     cache.put(view, fresh[view], inputs[view], repairs[view], desc[view])
             if should_stop is not None and should_stop():

@@ -24,9 +24,11 @@ The networks regress *whitened* coefficients ``coeffs / sigma``.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Callable
 
 import torch
 from torch import nn
@@ -111,22 +113,32 @@ class Branch(nn.Module):
         )
         self.head = nn.Linear(args.descriptor, args.n_out)
 
-    def descriptor(self, mask: torch.Tensor, bf16_convs: bool = False) -> torch.Tensor:
+    def descriptor(self, mask: torch.Tensor, bf16_convs: bool = False,
+                   should_stop: Callable[[], bool] | None = None) -> torch.Tensor | None:
         """(B, 1, H, W) float coverage in [0, 1] -> (B, 512).
 
         ``bf16_convs`` runs the convolutions under bf16 autocast (as they were
         trained; ~3x faster at batch 1 on a CPU with AMX) and the fully
         connected layers outside it: fp32, or the :class:`Int8Linear` layers
         that the Predictor swaps in (memory-bound, they gain nothing from bf16).
+        ``should_stop() -> bool`` (inference) is polled after each layer of the
+        trunk; when it says True, the call returns None.
         """
         if self.args.crop_cols:
             c0 = (mask.shape[-1] - self.args.crop_cols) // 2
             mask = mask[..., c0:c0 + self.args.crop_cols]
-        if bf16_convs:
-            with torch.autocast(mask.device.type, dtype=torch.bfloat16):
+        # (Not autocast(enabled=False) otherwise: that would switch off a caller's own autocast, as training's.)
+        amp = torch.autocast(mask.device.type, dtype=torch.bfloat16) if bf16_convs else contextlib.nullcontext()
+        with amp:
+            if should_stop is None:
                 x = self.features(mask)
-            return self.fc(x.float())
-        return self.fc(self.features(mask))
+            else:
+                x = mask
+                for layer in self.features:
+                    x = layer(x)
+                    if should_stop():
+                        return None
+        return self.fc(x.float() if bf16_convs else x)
 
     def forward(self, mask: torch.Tensor, bf16_convs: bool = False) -> torch.Tensor:
         """(B, 1, H, W) -> (B, 50) whitened coefficients."""

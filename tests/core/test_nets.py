@@ -135,3 +135,22 @@ def test_fast_bf16_cpu_obeys_the_override(monkeypatch):
     assert fast_bf16_cpu() is False
     monkeypatch.setenv("SHAPEMASK_BF16", "1")
     assert fast_bf16_cpu() is True
+
+
+def test_should_stop_is_polled_per_layer_and_changes_nothing_else():
+    torch.manual_seed(0)
+    net = Branch(branch_args("cpu", "front")).eval()
+    x = torch.rand(2, 1, 128, 128)
+    with torch.inference_mode():
+        plain = net.descriptor(x)
+        polls = []
+        watched = net.descriptor(x, should_stop=lambda: polls.append(1) and False)
+        assert torch.equal(plain, watched) and len(polls) == len(net.features)
+        assert net.descriptor(x, should_stop=lambda: True) is None
+        # A caller's own autocast (training's) still applies to the trunk.
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            feats = []
+            net.features[0].register_forward_hook(lambda m, i, o: feats.append(o.dtype))
+            net.descriptor(x, should_stop=lambda: False)
+            net.descriptor(x)
+        assert feats == [torch.bfloat16, torch.bfloat16]

@@ -94,6 +94,6 @@ def test_should_stop_ends_a_prediction_between_stages(samples):
     fronts, lats, _ = samples
     polls = []
     assert p.predict(front=fronts[0], lateral=lats[0], should_stop=lambda: polls.append(1) or len(polls) > 1) is None
-    assert len(polls) == 2  # after the frontal view: stopped before the lateral one ran
+    assert len(polls) == 2  # stopped inside the frontal trunk, after its first layer
     r = p.predict(front=fronts[0], lateral=lats[0], render=False, should_stop=lambda: False)
     assert r is not None and r.net == "joint"
