@@ -325,6 +325,9 @@ def run_features(cfg: FeatureConfig) -> Path:
     space = BodySpace.load()
     front = load_branch(REPO / cfg.frontal_run, device)
     lateral = load_branch(REPO / cfg.lateral_run, device)
+    if device.type == "cpu" and fast_bf16_cpu():  # as the Predictor runs them on this CPU
+        front.to_bf16_trunk()
+        lateral.to_bf16_trunk()
     arrays = {}
     for split, name in ((0, "train"), (1, "test"), (2, "realworld")):
         copies = [None] + ([cfg.seed + 7 + c for c in range(cfg.perturbed_copies)] if split == 0 else [])

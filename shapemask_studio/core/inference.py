@@ -154,10 +154,13 @@ class Predictor:
         self.frontal = frontal.eval().to(memory_format=torch.channels_last)
         self.lateral = lateral.eval().to(memory_format=torch.channels_last)
         self.joint = joint.eval()
-        # Where the CPU has bf16 units: the convolutions in bf16, as they were trained (Branch.descriptor),
-        # and the fully connected layers with int8 weights (Int8Linear): 13 -> 10.5 ms per prediction.
+        # Where the CPU has bf16 units: the convolution trunks in bf16 (trained under bf16 autocast; converted
+        # once here, Branch.to_bf16_trunk) and the fully connected layers with int8 weights (Int8Linear).
         # Elsewhere, or with SHAPEMASK_BF16=0, everything runs in fp32.
         self.bf16_convs = fast_bf16_cpu()
+        if self.bf16_convs:
+            for branch in (self.frontal, self.lateral):
+                branch.to_bf16_trunk()
         int8 = self.bf16_convs and int8_linear_available()
         if int8:
             for net in (self.frontal, self.lateral, self.joint):

@@ -127,8 +127,12 @@ class Branch(nn.Module):
         if self.args.crop_cols:
             c0 = (mask.shape[-1] - self.args.crop_cols) // 2
             mask = mask[..., c0:c0 + self.args.crop_cols]
-        # (Not autocast(enabled=False) otherwise: that would switch off a caller's own autocast, as training's.)
-        amp = torch.autocast(mask.device.type, dtype=torch.bfloat16) if bf16_convs else contextlib.nullcontext()
+        if self.bf16_trunk:  # its weights are bf16 already (to_bf16_trunk): no autocast casts on every call
+            mask, amp = mask.to(torch.bfloat16), contextlib.nullcontext()
+        elif bf16_convs:
+            amp = torch.autocast(mask.device.type, dtype=torch.bfloat16)
+        else:  # (not autocast(enabled=False): that would switch off a caller's own autocast, as training's)
+            amp = contextlib.nullcontext()
         with amp:
             if should_stop is None:
                 x = self.features(mask)
@@ -138,7 +142,19 @@ class Branch(nn.Module):
                     x = layer(x)
                     if should_stop():
                         return None
-        return self.fc(x.float() if bf16_convs else x)
+        return self.fc(x.float() if (bf16_convs or self.bf16_trunk) else x)
+
+    @property
+    def bf16_trunk(self) -> bool:
+        return self.features[0].weight.dtype == torch.bfloat16
+
+    def to_bf16_trunk(self) -> "Branch":
+        """For inference on a CPU with bf16 units: the convolution trunk's weights (and its batch
+        norms') become bf16, so that no call casts them again. The fully connected layers stay as
+        they are. On the shipped weights the bodies are as accurate as under bf16 autocast (to 0.006 mm
+        of mean vertex error on the 1000 real-world bodies: tests/benchmarks/bench_inference_paths.py)."""
+        self.features.to(torch.bfloat16)
+        return self
 
     def forward(self, mask: torch.Tensor, bf16_convs: bool = False) -> torch.Tensor:
         """(B, 1, H, W) -> (B, 50) whitened coefficients."""

@@ -154,3 +154,18 @@ def test_should_stop_is_polled_per_layer_and_changes_nothing_else():
             net.descriptor(x, should_stop=lambda: False)
             net.descriptor(x)
         assert feats == [torch.bfloat16, torch.bfloat16]
+
+
+def test_a_bf16_trunk_gives_nearly_the_autocast_descriptor():
+    torch.manual_seed(0)
+    net = Branch(branch_args("cpu", "front")).eval()
+    x = (torch.rand(2, 1, 128, 128) > 0.5).float()
+    with torch.inference_mode():
+        ref = net.descriptor(x, bf16_convs=True)
+        assert not net.bf16_trunk
+        net.to_bf16_trunk()
+        assert net.bf16_trunk and net.fc[1].weight.dtype == torch.float32  # the fully connected layers stay
+        out = net.descriptor(x, bf16_convs=True)
+        assert out.dtype == torch.float32
+        assert (out - ref).abs().max() < 0.05 * ref.abs().max() + 1e-3
+        assert torch.equal(net.descriptor(x), out)  # the trunk's dtype decides, whatever the flag
