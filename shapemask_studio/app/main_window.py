@@ -387,7 +387,7 @@ class MainWindow(SessionMixin, QMainWindow):
         # Stale: something newer is shown already, or the stroke has ended and its own body (the
         # release's request) follows within one prediction: drawing a drag's body now would delay it.
         if (job_id <= subj.shown_id or job_id < subj.min_valid_id
-                or (subj.name == self.active and any(k > job_id for k in self._release_t))):
+                or (subj.latest_id > job_id and subj.latest_id in self._release_t)):
             self.dropped_results += 1
             self.worker.body_drawn(job_id)
             return
