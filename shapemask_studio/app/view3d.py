@@ -173,6 +173,7 @@ class BodyView(QWidget):
         self._skeleton_visible = False
         self._overlap = False
         self._heatmap_on = False
+        self._heatmap_key = None  # (values, title, vmax) last uploaded
         self._comparing = False
         self._closed = False
         self.last_render_ms = 0.0
@@ -255,8 +256,13 @@ class BodyView(QWidget):
         """Colour the body by per-vertex values in mm (None: plain colour)."""
         if self.body is None:
             return
+        last = self._heatmap_key
+        # The same array again (a drag's bodies keep the last error map): nothing to upload.
+        same = (values_mm is not None and last is not None and last[0] is values_mm
+                and last[1:] == (title, vmax))
+        self._heatmap_key = (values_mm, title, vmax) if values_mm is not None else None
         self._heatmap_on = values_mm is not None
-        if values_mm is not None:
+        if values_mm is not None and not same:
             v = np.asarray(values_mm, np.float32)
             self.body.set_scalars(np.nan_to_num(v, nan=0.0))
             if vmax is None:

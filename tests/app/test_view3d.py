@@ -37,3 +37,32 @@ def test_vertex_normals_of_a_sphere_point_outwards():
     assert np.min(np.sum(n * v, axis=1)) > 0.999
     # The reversed winding gives the opposite normals.
     np.testing.assert_allclose(VertexNormals(sphere.faces[:, ::-1], len(v))(v), -n, atol=1e-5)
+
+
+def test_the_same_heatmap_again_is_not_uploaded_again(qtbot):
+    from shapemask_studio.app.view3d import BodyView
+
+    faces = trimesh_sphere_faces()
+    view = BodyView()
+    qtbot.addWidget(view)
+    n = int(faces.max()) + 1
+    view.set_topology(faces, n, np.zeros((0, 2), np.int64), 1)
+    uploads = []
+    original = view.body.set_scalars
+    view.body.set_scalars = lambda v: (uploads.append(1), original(v))
+    a = np.linspace(0, 20, n).astype(np.float32)
+    view.set_heatmap(a)
+    view.set_heatmap(a)  # a drag's next body, the same error map
+    assert len(uploads) == 1 and view.body.actor.mapper.scalar_visibility
+    view.set_heatmap(a.copy())  # a new error map (equal values, another array): uploaded
+    view.set_heatmap(None)
+    assert not view.body.actor.mapper.scalar_visibility
+    view.set_heatmap(a)  # shown again after being switched off
+    assert len(uploads) == 3 and view.body.actor.mapper.scalar_visibility
+    view.close_plotter()
+
+
+def trimesh_sphere_faces() -> np.ndarray:
+    import trimesh
+
+    return np.asarray(trimesh.creation.icosphere(subdivisions=2).faces)
