@@ -412,7 +412,7 @@ class MainWindow(SessionMixin, QMainWindow):
         if subj.name == self.active:
             self._apply_extras(subj)
 
-    def _render_gap_ms(self) -> float:
+    def _render_gap_ms(self, stroke_end: bool = False) -> float:
         """While the user paints, 3D renders (tens of ms on a software GL) give way to the brush.
 
         Bodies are then drawn at most every PAINTING_RENDER_GAP_MS; the body of a
@@ -420,7 +420,7 @@ class MainWindow(SessionMixin, QMainWindow):
         has begun.
         """
         painting = any(c.painting for c in self.canvases.values())
-        recent = time.perf_counter() - self._last_paint_t < PAINTING_ACTIVE_S
+        recent = not stroke_end and time.perf_counter() - self._last_paint_t < PAINTING_ACTIVE_S
         return PAINTING_RENDER_GAP_MS if (painting or recent) else 0.0
 
     def _on_rendered(self) -> None:
@@ -437,8 +437,8 @@ class MainWindow(SessionMixin, QMainWindow):
         self.body_view.set_message("")
         self.body_view.set_skeleton(r.prediction.joints)
         self._update_heatmap(subj, render=False)
-        gap = 0.0 if stroke_end and not any(c.painting for c in self.canvases.values()) else self._render_gap_ms()
-        self.body_view.show_body(r.display_vertices, r.frame, min_interval_ms=gap, normals=r.normals)
+        self.body_view.show_body(r.display_vertices, r.frame, min_interval_ms=self._render_gap_ms(stroke_end),
+                                 normals=r.normals)
 
     def _apply_shown(self, subj: Subject) -> None:
         """Show what is known for a subject: its body (the mean body when nothing is drawn), overlays, panels."""

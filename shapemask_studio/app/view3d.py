@@ -18,7 +18,7 @@ from pyvistaqt import QtInteractor
 
 from shapemask_studio.app.canvas import make_native
 from shapemask_studio.app.overlays import VertexNormals
-from shapemask_studio.core.masks import is_closed
+from shapemask_studio.core.masks import is_closed, signed_volume
 
 BODY_RGB = "#d8b59a"
 REFERENCE_RGB = "#5b8fd9"
@@ -49,9 +49,7 @@ def _hidden_side(faces: np.ndarray, vertices: np.ndarray | None) -> str | None:
     right-hand rule, as VTK expects), "front", or None (open mesh, or no vertices to tell)."""
     if vertices is None or not is_closed(faces):
         return None
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces, np.int64)
-    volume = np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum()
+    volume = signed_volume(vertices, faces)
     return "back" if volume > 0 else "front" if volume < 0 else None
 
 

@@ -284,9 +284,8 @@ class Worker(QObject):
     def _wait_drawn(self, ctx: JobContext, key: str, timeout_s: float) -> None:
         """Until the window has drawn ``ctx``'s body, a newer request for ``key`` waits, or ``timeout_s``."""
         with self._cond:
-            self._cond.wait_for(lambda: self._drawn_id >= ctx.job_id or self._stopping.is_set()
-                                or ctx.cancelled.is_set() or any(j.key == key for j in self._lanes[LIVE].queue),
-                                timeout_s)
+            self._cond.wait_for(lambda: self._drawn_id >= ctx.job_id or ctx.should_stop()
+                                or self._has_pending(LIVE, key), timeout_s)
 
     def view_cache(self, key: str):
         """The live lane's :class:`~shapemask_studio.core.inference.ViewCache` for a subject."""

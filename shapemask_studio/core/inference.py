@@ -80,9 +80,6 @@ class ViewCache:
         self._owner = None
         self._views: dict[str, tuple] = {}  # view -> (mask, input, repairs, descriptor)
 
-    def clear(self) -> None:
-        self._views.clear()
-
     def _bind(self, predictor: "Predictor") -> None:
         if self._owner is None or self._owner() is not predictor:
             self._owner = weakref.ref(predictor)

@@ -197,6 +197,13 @@ def is_closed(faces: np.ndarray) -> bool:
     return bool(np.all(counts == 2))
 
 
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Volume enclosed by a closed triangle mesh: positive when its normals (right-hand rule) point outwards."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    return float(np.einsum("ij,ij->", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]]))) / 6.0
+
+
 def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     """Closed loops of boundary edges (edges used by one triangle), as vertex index arrays."""
     f = np.asarray(faces, np.int64)
@@ -252,9 +259,7 @@ class MaskRenderer:
 
     def _front_keep_sign(self, vertices: np.ndarray) -> int:
         if self._front_sign is None:
-            v = np.asarray(vertices, np.float64)
-            f = self.faces
-            volume = np.einsum("ij,ij->", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]]))
+            volume = signed_volume(vertices, self.faces)
             # Outward winding (positive volume) seen from -Y, in image (x right, y down): negative area.
             self._front_sign = 0 if volume == 0 else (-1 if volume > 0 else 1)
         return self._front_sign

@@ -133,15 +133,12 @@ class Branch(nn.Module):
             amp = torch.autocast(mask.device.type, dtype=torch.bfloat16)
         else:  # (not autocast(enabled=False): that would switch off a caller's own autocast, as training's)
             amp = contextlib.nullcontext()
+        x = mask
         with amp:
-            if should_stop is None:
-                x = self.features(mask)
-            else:
-                x = mask
-                for layer in self.features:
-                    x = layer(x)
-                    if should_stop():
-                        return None
+            for layer in self.features:  # what nn.Sequential does, with a stop between layers
+                x = layer(x)
+                if should_stop is not None and should_stop():
+                    return None
         return self.fc(x.float() if (bf16_convs or self.bf16_trunk) else x)
 
     @property

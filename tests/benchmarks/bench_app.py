@@ -127,25 +127,16 @@ def main(argv=None) -> int:
         QTimer.singleShot(int(ms), loop.quit)
         loop.exec()
 
-    def timed_stroke(points, button, dt_ms=16.0):
+    def stroke(points, button=Qt.MouseButton.LeftButton, between=None):
+        """Press, moves and release through ``points``; ``between()`` runs after each event but the release."""
         send(QEvent.Type.MouseButtonPress, *points[0], button, button)
         for r, c in points[1:]:
-            wait_ms(dt_ms)
+            if between:
+                between()
             send(QEvent.Type.MouseMove, r, c, button, button)
-        wait_ms(dt_ms)
+        if between:
+            between()
         send(QEvent.Type.MouseButtonRelease, *points[-1], button, Qt.MouseButton.NoButton)
-
-    def stroke(points, button=Qt.MouseButton.LeftButton, pump=False):
-        send(QEvent.Type.MouseButtonPress, *points[0], button, button)
-        if pump:
-            app.processEvents()
-        for r, c in points[1:]:
-            send(QEvent.Type.MouseMove, r, c, button, button)
-            if pump:
-                app.processEvents()
-        send(QEvent.Type.MouseButtonRelease, *points[-1], button, Qt.MouseButton.NoButton)
-        if pump:
-            app.processEvents()
 
     mask = doc.snapshot()
     rows = np.flatnonzero(mask.any(axis=1))
@@ -166,10 +157,7 @@ def main(argv=None) -> int:
             # Add the bump, then erase it: every stroke changes the mask (the count runs on across runs).
             button = Qt.MouseButton.LeftButton if bump_added[0] is False else Qt.MouseButton.RightButton
             bump_added[0] = not bump_added[0]
-            if timed:
-                timed_stroke(bump, button)
-            else:
-                stroke(bump, button)
+            stroke(bump, button, between=(lambda: wait_ms(16.0)) if timed else None)  # timed: a 60 Hz mouse
             n_before = len(w.latencies_ms)
             spin_until(lambda: len(w.latencies_ms) > n_before
                        or (w.subject.shown_id > shown and w.subject.shown_id >= w.subject.latest_id
@@ -195,7 +183,7 @@ def main(argv=None) -> int:
     instant = latency_run(timed=False)
 
     # --------------------------------------------------------- throughput
-    n, busy_results = 0, 0
+    n = 0
     stroke_ms = []
     shown0 = w.subject.shown_id
     renders = [0]
@@ -205,7 +193,8 @@ def main(argv=None) -> int:
     while time.perf_counter() - t0 < args.seconds:
         ts = time.perf_counter()
         button = Qt.MouseButton.LeftButton if n % 2 == 0 else Qt.MouseButton.RightButton
-        stroke(bump[::2] if n % 4 < 2 else bump[1::2], button, pump=True)
+        stroke(bump[::2] if n % 4 < 2 else bump[1::2], button, between=app.processEvents)
+        app.processEvents()  # the release too
         canvas.repaint()
         stroke_ms.append((time.perf_counter() - ts) * 1e3)
         n += 1
