@@ -24,9 +24,9 @@ import torch
 
 from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.errors import ShapeMaskError
-from shapemask_studio.core.masks import MaskRenderer, binarize, clean_mask, frame_mask, iou, read_mask_image
+from shapemask_studio.core.masks import MASK_PX, MaskRenderer, binarize, clean_mask, frame_mask, iou, read_mask_image
 from shapemask_studio.core.nets import (Branch, BranchArgs, JointArgs, JointMaskNet, fast_bf16_cpu,
-                                        int8_linear_available, quantize_linears)
+                                        freeze_branches, int8_linear_available, quantize_linears)
 from shapemask_studio.core.resources import resource_path, sha256_of
 
 WEIGHTS_FORMAT = "shapemask-weights/1"
@@ -137,6 +137,9 @@ class Predictor:
     On a CPU with bf16 units the networks are changed in place for inference
     (bf16 convolutions, :class:`~shapemask_studio.core.nets.Int8Linear` fully
     connected layers; ``info`` says which); ``SHAPEMASK_BF16=0`` keeps fp32.
+    Then each branch is traced into frozen TorchScript graphs
+    (:meth:`~shapemask_studio.core.nets.Branch.freeze_for_inference`), which
+    run the same layers with less overhead per call.
 
     Everything runs on the calling thread. (Running the lateral view on a second
     thread made a prediction slower on the 2-core development machine, p50 15 ms
@@ -162,8 +165,10 @@ class Predictor:
         if int8:
             for net in (self.frontal, self.lateral, self.joint):
                 quantize_linears(net)
+        frozen = freeze_branches(self.frontal, self.lateral,
+                                 example=self._tensor(np.zeros((MASK_PX, MASK_PX), np.float32)))
         self.info = {**(info or {}), "convs": "bf16" if self.bf16_convs else "fp32",
-                     "fully_connected": "int8 weights" if int8 else "fp32"}
+                     "fully_connected": "int8 weights" if int8 else "fp32", "branches": "frozen TorchScript" if frozen else "modules"}
         self.renderer = MaskRenderer(space.faces, space.parts)
         self._sigma = torch.as_tensor(space.sigma)
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -106,6 +107,12 @@ class Branch(nn.Module):
             layers.append(Transition(c, c))  # the paper gives no compression factor
             rows, cols = rows // 2, cols // 2
         self.features = nn.Sequential(*layers)
+        # The trunk's stages (the stem, then each dense block with its transition), as slices of
+        # ``features``: the units that ``descriptor`` runs between two polls of ``should_stop``.
+        stem, per_block = 4, args.layers_per_block + 1
+        self._stages = [slice(0, stem)] + [slice(stem + b * per_block, stem + (b + 1) * per_block)
+                                           for b in range(args.blocks)]
+        self._frozen: list | None = None  # (stages..., fc) as frozen TorchScript graphs (freeze_for_inference)
         self.fc = nn.Sequential(
             nn.Flatten(), nn.Linear(c * rows * cols, args.fc_hidden), nn.ReLU(inplace=True), nn.Dropout(args.dropout),
             nn.Linear(args.fc_hidden, args.fc_hidden), nn.ReLU(inplace=True), nn.Dropout(args.dropout),
@@ -121,25 +128,73 @@ class Branch(nn.Module):
         trained; ~3x faster at batch 1 on a CPU with AMX) and the fully
         connected layers outside it: fp32, or the :class:`Int8Linear` layers
         that the Predictor swaps in (memory-bound, they gain nothing from bf16).
-        ``should_stop() -> bool`` (inference) is polled after each layer of the
-        trunk; when it says True, the call returns None.
+        ``should_stop() -> bool`` (inference) is polled after each stage of the
+        trunk (the stem and each dense block); when it says True, the call returns None.
         """
-        if self.args.crop_cols:
-            c0 = (mask.shape[-1] - self.args.crop_cols) // 2
-            mask = mask[..., c0:c0 + self.args.crop_cols]
+        x = self._trunk_input(mask)
+        if self._frozen is not None:  # freeze_for_inference: the same layers as TorchScript graphs
+            *stages, fc = self._frozen
+            for stage in stages:
+                x = stage(x)
+                if should_stop is not None and should_stop():
+                    return None
+            return fc(x)
         if self.bf16_trunk:  # its weights are bf16 already (to_bf16_trunk): no autocast casts on every call
-            mask, amp = mask.to(torch.bfloat16), contextlib.nullcontext()
+            amp = contextlib.nullcontext()
         elif bf16_convs:
             amp = torch.autocast(mask.device.type, dtype=torch.bfloat16)
         else:  # (not autocast(enabled=False): that would switch off a caller's own autocast, as training's)
             amp = contextlib.nullcontext()
-        x = mask
         with amp:
-            for layer in self.features:  # what nn.Sequential does, with a stop between layers
-                x = layer(x)
+            for stage in self._stages:
+                for i in range(stage.start, stage.stop):
+                    x = self.features[i](x)
                 if should_stop is not None and should_stop():
                     return None
         return self.fc(x.float() if (bf16_convs or self.bf16_trunk) else x)
+
+    def _trunk_input(self, mask: torch.Tensor) -> torch.Tensor:
+        """The input as the trunk takes it: the central columns (``crop_cols``), in the trunk's dtype."""
+        if self.args.crop_cols:
+            c0 = (mask.shape[-1] - self.args.crop_cols) // 2
+            mask = mask[..., c0:c0 + self.args.crop_cols]
+        return mask.to(torch.bfloat16) if self.bf16_trunk else mask
+
+    def freeze_for_inference(self, example: torch.Tensor) -> "Branch":
+        """Inference only: trace the trunk's stages and the fully connected layers into frozen
+        TorchScript graphs, which ``descriptor`` then runs instead of the modules.
+
+        Call it last (after :meth:`to_bf16_trunk` and :func:`quantize_linears`): the graphs hold
+        the weights as constants and no longer follow the modules. They skip Python's per-layer
+        work and let oneDNN fuse a few ops: the trunk of a branch at batch 1 took 1.3 instead of
+        1.7 ms back to back, 3.6-4.7 instead of 4.4-6.2 ms on a cold core (ad-hoc timing,
+        interleaved). The descriptor moves by a few bf16 rounding steps.
+
+        ``torch.jit.freeze`` is deprecated in favour of ``torch.compile``, which on a CPU needs a
+        C++ compiler at run time and compiles for seconds; the pinned torch runs it, and the
+        Predictor falls back to the modules if tracing fails (:func:`freeze_branches`).
+
+        Parameters
+        ----------
+        example : (1, 1, H, W) channels-last float input of the size the branch will see
+        """
+        self.eval()
+        with torch.inference_mode(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit's (see above)
+            x = self._trunk_input(example)
+            frozen = []
+            for stage in self._stages:
+                module = self.features[stage].eval()  # (a new Sequential starts in training mode)
+                frozen.append(torch.jit.freeze(torch.jit.trace(module, x)))
+                x = module(x)
+            fc = (_FloatFC(self.fc) if self.bf16_trunk else self.fc).eval()
+            frozen.append(torch.jit.freeze(torch.jit.trace(fc, x)))
+            for _ in range(3):  # TorchScript's profiling executor optimizes a graph on its first calls
+                y = self._trunk_input(example)
+                for graph in frozen:
+                    y = graph(y)
+        self._frozen = frozen
+        return self
 
     @property
     def bf16_trunk(self) -> bool:
@@ -156,6 +211,17 @@ class Branch(nn.Module):
     def forward(self, mask: torch.Tensor, bf16_convs: bool = False) -> torch.Tensor:
         """(B, 1, H, W) -> (B, 50) whitened coefficients."""
         return self.head(self.descriptor(mask, bf16_convs))
+
+
+class _FloatFC(nn.Module):
+    """The fully connected layers of a bf16 trunk's branch: its bf16 features in, fp32 out."""
+
+    def __init__(self, fc: nn.Module):
+        super().__init__()
+        self.fc = fc
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc(x.float())
 
 
 FrontalNet = Branch
@@ -255,6 +321,18 @@ def int8_linear_available() -> bool:
         return bool(torch.allclose(y.float(), torch.full((1, 8), 32.0)))
     except (AttributeError, RuntimeError, NotImplementedError):
         return False
+
+
+def freeze_branches(*branches: Branch, example: torch.Tensor) -> bool:
+    """:meth:`Branch.freeze_for_inference` on each branch; False (and the modules kept) if tracing fails."""
+    try:
+        for branch in branches:
+            branch.freeze_for_inference(example)
+    except (RuntimeError, AttributeError, NotImplementedError):  # a torch without torch.jit, or an op it cannot trace
+        for branch in branches:
+            branch._frozen = None
+        return False
+    return True
 
 
 def args_dict(args) -> dict:

@@ -14,6 +14,9 @@ its bounding box), and the loss per view is
 - the mean distance from each input boundary pixel to the nearest projected
   vertex (a one-sided chamfer): pushes the body out to fill the mask;
 
+both against the input's outline at sub-pixel precision (the framed coverage
+upsampled ``target_upsample`` times before thresholding),
+
 plus the prior ``prior_weight * |c / sigma|^2 / k + anchor_weight * |(c - c0) / sigma|^2 / k``
 (``c0`` the network's answer, which also carries what the masks do not show,
 e.g. the depth of the body when only a frontal mask is given). A global 3D
@@ -60,21 +63,34 @@ class RefineConfig:
     max_seconds: float = 0.85  # time budget of the steps (the whole call stays under 1 s); 0 = none
     min_iterations: int = 10  # steps always taken (unless cancelled), whatever the budget says
     patience: int = 15  # stop after this many steps without a lower loss; 0 = never
+    # The input's coverage is upsampled this many times (bilinear) before it is thresholded, so that the
+    # target outline keeps its sub-pixel position. On 60 real-world bodies 4 against 1: JointMaskNet
+    # 10.08 -> 9.31 mm instead of -> 9.98, FrontalNet alone 12.09 -> 11.81 instead of -> 12.12.
+    target_upsample: int = 4
 
 
 class _ViewTarget:
-    """One input mask, ready for the loss: signed distance (px) and boundary pixel centres."""
+    """One input mask, ready for the loss: signed distance and boundary points, in framed px.
 
-    def __init__(self, coverage: np.ndarray):
-        on = np.asarray(coverage) > 0.5
+    The framed input is area coverage, whose grey edge pixels say where the outline runs
+    inside them. Upsampling it ``upsample`` times before thresholding keeps that sub-pixel
+    position (thresholding at the framed resolution would snap the outline to whole pixels,
+    14 mm on a 1.70 m body).
+    """
+
+    def __init__(self, coverage: np.ndarray, upsample: int = 1):
+        cov = np.asarray(coverage, np.float32)
+        if upsample > 1:
+            cov = ndimage.zoom(cov, upsample, order=1, grid_mode=True, mode="nearest")
+        on = cov > 0.5
         if not on.any():
             raise ShapeMaskError("refinement got an empty input mask")
-        # Positive outside, negative inside, zero half a pixel past the boundary pixels' centres.
+        # Positive outside, negative inside, zero half a (fine) pixel past the boundary pixels' centres.
         sdf = np.where(on, -(ndimage.distance_transform_edt(on) - 0.5), ndimage.distance_transform_edt(~on) - 0.5)
-        self.sdf = torch.as_tensor(sdf, dtype=torch.float32)[None, None]
+        self.sdf = torch.as_tensor(sdf / upsample, dtype=torch.float32)[None, None]
         edge = on & ~ndimage.binary_erosion(on, border_value=0)
         r, c = np.nonzero(edge)
-        self.boundary = np.stack([c + 0.5, r + 0.5], axis=1).astype(np.float32)  # (B, 2) x, y
+        self.boundary = (np.stack([c + 0.5, r + 0.5], axis=1) / upsample).astype(np.float32)  # (B, 2) x, y
         self.boundary_t = torch.as_tensor(self.boundary)
 
 
@@ -210,7 +226,7 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
     if iterations < 0:
         raise ShapeMaskError(f"iterations must be >= 0, got {iterations}")
     space = predictor.space
-    targets = {v: _ViewTarget(prediction.inputs[v]) for v in views}
+    targets = {v: _ViewTarget(prediction.inputs[v], config.target_upsample) for v in views}
     used = {"front": predictor.renderer.used_front, "lateral": predictor.renderer.used_lateral}
     basis_rows, mean_t = _basis_rows(space)
     sigma = torch.as_tensor(space.sigma, dtype=torch.float32)

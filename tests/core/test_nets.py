@@ -137,7 +137,7 @@ def test_fast_bf16_cpu_obeys_the_override(monkeypatch):
     assert fast_bf16_cpu() is True
 
 
-def test_should_stop_is_polled_per_layer_and_changes_nothing_else():
+def test_should_stop_is_polled_per_stage_and_changes_nothing_else():
     torch.manual_seed(0)
     net = Branch(branch_args("cpu", "front")).eval()
     x = torch.rand(2, 1, 128, 128)
@@ -145,7 +145,7 @@ def test_should_stop_is_polled_per_layer_and_changes_nothing_else():
         plain = net.descriptor(x)
         polls = []
         watched = net.descriptor(x, should_stop=lambda: polls.append(1) and False)
-        assert torch.equal(plain, watched) and len(polls) == len(net.features)
+        assert torch.equal(plain, watched) and len(polls) == 1 + net.args.blocks  # the stem, each block
         assert net.descriptor(x, should_stop=lambda: True) is None
         # A caller's own autocast (training's) still applies to the trunk.
         with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -169,3 +169,29 @@ def test_a_bf16_trunk_gives_nearly_the_autocast_descriptor():
         assert out.dtype == torch.float32
         assert (out - ref).abs().max() < 0.05 * ref.abs().max() + 1e-3
         assert torch.equal(net.descriptor(x), out)  # the trunk's dtype decides, whatever the flag
+
+
+@pytest.mark.parametrize("view", ["front", "lateral"])
+@pytest.mark.parametrize("bf16", [False, True])
+def test_frozen_graphs_give_the_modules_descriptor_and_still_stop(view, bf16):
+    torch.manual_seed(0)
+    net = Branch(branch_args("cpu", view)).eval()
+    for m in net.modules():  # non-trivial batch-norm statistics, as trained weights have
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.2, 0.2)
+            m.running_var.uniform_(0.5, 2.0)
+    if bf16:
+        net.to_bf16_trunk()
+    x = (torch.rand(3, 1, 128, 128) > 0.5).float().contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        eager = net.descriptor(x)
+        net.freeze_for_inference(x[:1])
+        frozen = net.descriptor(x)  # another batch size than the example's
+        assert frozen.dtype == torch.float32 and frozen.shape == (3, 512)
+        tol = 0.02 if bf16 else 1e-4
+        assert (frozen - eager).abs().max() <= tol * eager.abs().max() + 1e-4
+        polls = []
+        assert net.descriptor(x, should_stop=lambda: polls.append(1) and False) is not None
+        assert len(polls) == 1 + net.args.blocks
+        assert net.descriptor(x, should_stop=lambda: True) is None
+    assert "_frozen" not in str(list(net.state_dict()))  # the graphs are not part of the weights
