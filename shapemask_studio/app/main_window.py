@@ -51,6 +51,7 @@ HEATMAP_TITLES = {"silhouette": "silhouette, mm", "reference": "vs reference, mm
 LIVE_INTERVAL_MS = 50  #: during a drag, masks go to the worker at most this often
 PAINTING_RENDER_GAP_MS = 200  #: while the user paints, 3D renders leave at least this gap for the brush
 PAINTING_ACTIVE_S = 0.3  #: the user counts as painting this long after the last brush dab
+AUTO_REFINE_PAUSE_MS = 400  #: "Refine when I pause": the pause after a stroke's body that starts a refinement
 MESH_SUFFIXES = {".obj", ".ply", ".stl", ".off", ".glb", ".gltf"}
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm"}
 
@@ -97,6 +98,9 @@ class MainWindow(SessionMixin, QMainWindow):
         self._stroke_request: int | None = None
         self._jobs: dict[int, str] = {}
         self._refine_job: int | None = None
+        self._refine_auto = False  # whether the running refinement was started by "Refine when I pause"
+        self._refine_masks: tuple | None = None  # (subject, mask versions) the running refinement fits
+        self._refined_masks: tuple | None = None  # the same, of the last refinement delivered
         self._swap_kind = "lateral"
         self._boxes: list[QMessageBox] = []
         self._closing = False
@@ -122,6 +126,10 @@ class MainWindow(SessionMixin, QMainWindow):
         self._autosave_timer.setSingleShot(True)
         self._autosave_timer.setInterval(AUTOSAVE_DELAY_MS)
         self._autosave_timer.timeout.connect(self.autosave_now)
+        self._auto_refine_timer = QTimer(self)
+        self._auto_refine_timer.setSingleShot(True)
+        self._auto_refine_timer.setInterval(AUTO_REFINE_PAUSE_MS)
+        self._auto_refine_timer.timeout.connect(self._auto_refine)
         if autosave_dir is False:
             self.autosave_path = None
         else:
@@ -294,6 +302,10 @@ class MainWindow(SessionMixin, QMainWindow):
             return None
         if not self.model_ready:
             return None
+        self._auto_refine_timer.stop()
+        if self._refine_job is not None and self._refine_masks != (subj.name, subj.versions()) \
+                and self._refine_masks[0] == subj.name:
+            self.worker.cancel(self._refine_job)  # it fits masks that are gone: free the worker for these
         req = LiveRequest(subj.name, drawn.get("front"), drawn.get("lateral"), net=self.net,
                           height_cm=self.height_cm, scan=self.scan, versions=subj.versions(), extras=extras)
         rid = self.worker.predict(req)
@@ -340,7 +352,8 @@ class MainWindow(SessionMixin, QMainWindow):
             self.refine_panel.set_running(False)
             self.refine_panel.set_progress(0, "cancelled" if message == "cancelled" else "failed")
             if message == "cancelled":
-                self.statusBar().showMessage("Refinement cancelled", 5000)
+                if not self._refine_auto:  # (an automatic one gave way to a stroke: nothing to say)
+                    self.statusBar().showMessage("Refinement cancelled", 5000)
                 return
         if kind == "autosave":
             self.statusBar().showMessage(f"Autosave failed: {message}", 10000)
@@ -411,6 +424,8 @@ class MainWindow(SessionMixin, QMainWindow):
         subj.extras, subj.extras_id = extras, job_id
         if subj.name == self.active:
             self._apply_extras(subj)
+            if self.refine_panel.auto.isChecked():
+                self._auto_refine_timer.start()
 
     def _render_gap_ms(self, stroke_end: bool = False) -> float:
         """While the user paints, 3D renders (tens of ms on a software GL) give way to the brush.
@@ -783,10 +798,12 @@ class MainWindow(SessionMixin, QMainWindow):
         self.statusBar().showMessage("Wrote " + ", ".join(Path(p).name for p in paths), 6000)
 
     # ============================================================ refine
-    def refine(self) -> None:
+    def refine(self, auto: bool = False) -> None:
+        """Refine the shown body to the drawn masks (the Refine button; ``auto``: "Refine when I pause")."""
         subj = self.subject
         if subj.shown is None or not self.model_ready:
-            self.show_error("There is no body to refine yet.", "Refine")
+            if not auto:
+                self.show_error("There is no body to refine yet.", "Refine")
             return
         if self._refine_job is not None:
             return
@@ -795,8 +812,21 @@ class MainWindow(SessionMixin, QMainWindow):
         req = LiveRequest(subj.name, drawn.get("front"), drawn.get("lateral"), net=self.net, height_cm=self.height_cm,
                           scan=self.scan, versions=subj.versions())
         self._refine_job = self.worker.refine(pred, req)
+        self._refine_auto, self._refine_masks = auto, (subj.name, subj.versions())
         self._jobs[self._refine_job] = "refine"
         self.refine_panel.set_running(True)
+
+    def _auto_refine(self) -> None:
+        """The pause after a stroke's body: refine it, once per drawing, if the user still does not paint."""
+        subj = self.subject
+        if not self.refine_panel.auto.isChecked() or subj.shown is None or self._refine_job is not None:
+            return
+        if any(c.painting for c in self.canvases.values()) or self._live_timer.isActive():
+            return  # a stroke is under way: its end starts the timer again
+        masks = (subj.name, subj.versions())
+        if subj.shown.versions != masks[1] or self._refined_masks == masks:
+            return  # the body shown is not of these masks yet, or it is their refinement already
+        self.refine(auto=True)
 
     def cancel_refine(self) -> None:
         if self._refine_job is not None:
@@ -813,8 +843,10 @@ class MainWindow(SessionMixin, QMainWindow):
         self.refine_panel.set_progress(1.0, "stopped: kept the best so far" if stopped else "done")
         subj = self.subjects[result.key]
         if subj.versions() != result.versions:
-            self.statusBar().showMessage("Refinement dropped: the masks changed meanwhile", 5000)
+            if not self._refine_auto:
+                self.statusBar().showMessage("Refinement dropped: the masks changed meanwhile", 5000)
             return
+        self._refined_masks = (subj.name, result.versions)
         # Its id is newer than every prediction of these masks that was asked for before it;
         # its extras follow under the same id.
         subj.shown, subj.shown_id = result, job_id
@@ -867,7 +899,7 @@ class MainWindow(SessionMixin, QMainWindow):
             return False
         if not self.model_ready and not self.model_error:
             return False
-        if self.worker.busy() or self.body_view.render_pending:
+        if self.worker.busy() or self.body_view.render_pending or self._auto_refine_timer.isActive():
             return False
         if self.model_ready:
             subj = self.subject

@@ -9,6 +9,7 @@ from __future__ import annotations
 from PySide6.QtCore import Qt, Signal
 from PySide6.QtWidgets import (
     QButtonGroup,
+    QCheckBox,
     QDoubleSpinBox,
     QFormLayout,
     QGridLayout,
@@ -227,6 +228,9 @@ class RefinePanel(QGroupBox):
         self.bar.setRange(0, 100)
         self.bar.setValue(0)
         self.bar.setTextVisible(True)
+        self.auto = QCheckBox("Refine when I pause", self)
+        self.auto.setToolTip("After a stroke, once you pause, refine the body to the drawn silhouettes "
+                             "(under a second; the next stroke cancels it)")
         self.refine_button.clicked.connect(self.refine_requested.emit)
         self.cancel_button.clicked.connect(self.cancel_requested.emit)
         row = QHBoxLayout()
@@ -234,6 +238,7 @@ class RefinePanel(QGroupBox):
         row.addWidget(self.cancel_button)
         lay = QVBoxLayout(self)
         lay.addLayout(row)
+        lay.addWidget(self.auto)
         lay.addWidget(self.bar)
 
     def set_running(self, running: bool) -> None:

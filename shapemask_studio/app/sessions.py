@@ -46,6 +46,7 @@ class SessionMixin:
             "show_outline": self.act["outline"].isChecked(), "show_joints": self.act["joints"].isChecked(),
             "show_ghost": self.act["ghost"].isChecked(), "show_skeleton": self.act["skeleton"].isChecked(),
             "overlap": self.act["overlap"].isChecked(), "scan": self.scan_name or None,
+            "auto_refine": self.refine_panel.auto.isChecked(),
         }
         subjects = {n: SubjectState(s.docs["front"].snapshot(), s.docs["lateral"].snapshot(), f"Subject {n}")
                     for n, s in self.subjects.items()}
@@ -93,6 +94,8 @@ class SessionMixin:
             v = get(f"show_{key}" if key != "overlap" else key, bool)
             if v is not None:
                 self.act[key].setChecked(v)
+        if get("auto_refine", bool) is not None:
+            self.refine_panel.auto.setChecked(s["auto_refine"])
 
     def save_session(self, path: str | None = None) -> int | None:
         from shapemask_studio.core.session import save_session

@@ -366,6 +366,41 @@ def test_refine_cancelled_midway_keeps_the_best_body_so_far(qtbot, window, predi
         assert "stopped" in window.refine_panel.bar.format()
 
 
+def test_refine_when_i_pause(qtbot, window, predictor):
+    """With "Refine when I pause" the body is refined once the user pauses, once per drawing;
+    the next stroke cancels a refinement still running and its own body is refined in turn."""
+    pytest.importorskip("shapemask_studio.core.refine")
+    from shapemask_studio.app.main_window import AUTO_REFINE_PAUSE_MS
+
+    window.refine_panel.auto.setChecked(True)
+    draw_body(qtbot, window, predictor, seed=3)  # settled: the pause's refinement has run too
+    assert not window.errors, window.errors
+    subj = window.subject
+    first = subj.shown
+    assert "refine" in first.prediction.repairs and first.versions == subj.versions()
+    qtbot.wait(2 * AUTO_REFINE_PAUSE_MS)
+    assert subj.shown is first and window._refine_job is None  # not refined again
+
+    cancels = []
+    cancel = window.worker.cancel
+    window.worker.cancel = lambda job: cancels.append(job) or cancel(job)
+    drag(window.canvases["front"], [(100, 60), (120, 60)])
+    qtbot.waitUntil(lambda: window._refine_job is not None, timeout=SETTLE_TIMEOUT_MS)
+    running = window._refine_job
+    drag(window.canvases["front"], [(100, 190), (120, 190)])
+    if window._refine_job == running:  # still running when the stroke began (it takes up to a second)
+        assert running in cancels
+    wait_settled(qtbot, window)
+    assert not window.errors, window.errors
+    last = subj.shown
+    assert "refine" in last.prediction.repairs and last.versions == subj.versions()
+
+    window.refine_panel.auto.setChecked(False)
+    drag(window.canvases["front"], [(100, 70), (120, 70)])
+    wait_settled(qtbot, window)
+    assert "refine" not in subj.shown.prediction.repairs
+
+
 # -------------------------------------------------------------- drag & drop
 def test_drop_mask_images(qtbot, window, predictor, tmp_path):
     import cv2
