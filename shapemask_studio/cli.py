@@ -188,7 +188,11 @@ def cmd_reconstruct(args) -> dict:
     lines = [f"wrote {out} ({pred.net} net, IoU " + ", ".join(f"{k} {v:.3f}" for k, v in pred.iou.items()) + ")"]
     if "refine" in report:
         r = report["refine"]
-        lines.append(f"refined: IoU {r['iou_before']} -> {r['iou_after']}, kept the {r['kept']} body")
+        if r.get("stopped_early") == "noisy masks":
+            lines.append(f"not refined: the masks' outline is too rough to fit (IoU {r['iou_before']}, under "
+                         f"{r['min_start_iou']}); fitting it would make the body worse")
+        else:
+            lines.append(f"refined: IoU {r['iou_before']} -> {r['iou_after']}, kept the {r['kept']} body")
     if scan is not None:
         d = report["scan"]["distance_to_scan"]
         det = scan.detected

@@ -857,6 +857,13 @@ class MainWindow(SessionMixin, QMainWindow):
             def mean(x):
                 return float(np.mean(list(x.values()))) if isinstance(x, dict) else float(x)
 
+            if rec.get("stopped_early") == "noisy masks":
+                self.refine_panel.set_progress(1.0, "not refined")
+                self.statusBar().showMessage(
+                    f"Not refined: the drawing's outline is too rough to fit (silhouette IoU "
+                    f"{mean(rec['iou_before']):.3f} < {rec.get('min_start_iou', 0):.2f}); fitting it would "
+                    "make the body worse", 8000)
+                return
             how = f"stopped after {rec.get('iterations', '?')} steps, " if stopped else ""
             self.statusBar().showMessage(f"Refined ({how}{rec.get('kept', '')}): silhouette IoU "
                                          f"{mean(rec['iou_before']):.3f} -> {mean(rec['iou_after']):.3f}", 8000)

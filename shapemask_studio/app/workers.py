@@ -602,7 +602,9 @@ def _job_refine(ctx: JobContext, prediction, req: LiveRequest, iterations: int):
     if ctx.worker._stopping.is_set():
         return None
     record = (result.repairs.get("refine") or [{}])[0]
-    if record.get("stopped_early"):  # converged, or out of its time budget, before the last step
+    if record.get("stopped_early") == "noisy masks":
+        ctx.progress(1.0, "not refined: rough outline")
+    elif record.get("stopped_early"):  # converged, or out of its time budget, before the last step
         ctx.progress(1.0, f"refined ({record['stopped_early']})")
     if ctx.cancelled.is_set() and record.get("kept") != "refined":
         return None  # cancelled before it found a better body: nothing changes ("cancelled")

@@ -47,26 +47,40 @@ _AXIS = {"front": 0, "lateral": 1}  # the world axis seen as image x in each vie
 
 @dataclasses.dataclass(frozen=True)
 class RefineConfig:
-    """Weights and step size of the refinement (defaults tuned on held-out body-space bodies)."""
+    """Weights and step size of the refinement.
+
+    The defaults were tuned on held-out bodies of the synthetic test split (60 of its
+    base and anny bodies, clean masks; ``target_upsample``, ``anchor_weight``, ``band_px``
+    and ``prior_weight`` in the last round), not on the real-world test subset that
+    the model card reports.
+    """
 
     lr: float = 0.05  # Adam step on the whitened coefficients c / sigma
-    prior_weight: float = 0.02  # pull towards the mean body, per whitened coefficient
-    anchor_weight: float = 0.05  # pull towards the network's answer, per whitened coefficient
+    prior_weight: float = 0.05  # pull towards the mean body, per whitened coefficient
+    # Pull towards the network's answer, per whitened coefficient. With the sub-pixel target, JointMaskNet's
+    # mean change on the tuning bodies: 0.05 -0.60 mm, 0.1 -0.68, 0.2 -0.78, 0.5 -0.72.
+    anchor_weight: float = 0.2
     # With one mask the other view's extent is free: hold the network's answer harder
     # (on held-out bodies 0.05 raised FrontalNet's error 12.18 -> 12.26 mm, 1.0 lowered it to 11.98).
     single_view_anchor_weight: float = 1.0
     outside_weight: float = 1.0  # mean outside distance of the vertices, px
     chamfer_weight: float = 1.0  # mean distance of input boundary pixels to the body, px
-    band_px: float = 4.0  # vertices within this of the body's own outline take part
+    band_px: float = 2.0  # vertices within this of the body's own outline take part (4: slower, no better)
     band_every: int = 10  # steps between updates of that band (a multiple of nearest_every)
     nearest_every: int = 1  # steps between nearest-vertex searches (2 saves ~20 % time, costs accuracy)
     max_seconds: float = 0.85  # time budget of the steps (the whole call stays under 1 s); 0 = none
     min_iterations: int = 10  # steps always taken (unless cancelled), whatever the budget says
     patience: int = 15  # stop after this many steps without a lower loss; 0 = never
     # The input's coverage is upsampled this many times (bilinear) before it is thresholded, so that the
-    # target outline keeps its sub-pixel position. On 60 real-world bodies 4 against 1: JointMaskNet
-    # 10.08 -> 9.31 mm instead of -> 9.98, FrontalNet alone 12.09 -> 11.81 instead of -> 12.12.
+    # target outline keeps its sub-pixel position. On the tuning bodies 4 against 1 (the earlier code):
+    # JointMaskNet's mean change -0.60 mm against +0.07, FrontalNet's -0.09 against -0.09.
     target_upsample: int = 4
+    # Masks whose outline the network's body misses by more than a clean mask's (mean IoU below this) are
+    # left as predicted: they are hand-made (wobbly, a stroke too wide), and fitting their outline makes
+    # bodies worse. On the tuning bodies with hand-drawn-like masks refinement raised JointMaskNet's error
+    # by 6.4 mm on average without this gate and by 0.09 mm with it, while it kept 0.45 of its 0.48 mm gain
+    # on clean masks (46 of 50 of them pass). 0 = always refine.
+    min_start_iou: float = 0.90
 
 
 class _ViewTarget:
@@ -211,8 +225,10 @@ def refine(predictor, prediction, iterations: int = 60, callback=None, should_st
     go down, else the input body. ``timings_ms["refine"]`` is the time spent;
     ``repairs["refine"]`` holds one record ``{"step": "refine", "iou_before",
     "iou_after", "kept": "refined" | "initial", "iterations", "cancelled",
-    "stopped_early": "" | "converged" | "time budget"}``. The steps stop at
-    ``config.max_seconds`` (the whole call then stays under about 1 s).
+    "stopped_early": "" | "converged" | "time budget" | "noisy masks", "min_start_iou"}``. The steps
+    stop at ``config.max_seconds`` (the whole call then stays under about 1 s). No
+    step is taken ("noisy masks") when the body's mean IoU with the masks is under
+    ``config.min_start_iou`` (see :class:`RefineConfig`).
     """
     with _one_torch_thread():
         return _refine(predictor, prediction, iterations, callback, should_stop, config)
@@ -235,11 +251,15 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
     opt = torch.optim.Adam([w], lr=config.lr)
     k = float(len(w0))
     anchor = config.anchor_weight if len(views) > 1 else config.single_view_anchor_weight
+    before = prediction
+    if not before.iou or set(before.iou) != set(views):
+        before = predictor.from_coeffs(prediction.coeffs, prediction.net, inputs=prediction.inputs)
+    noisy = _mean_iou(before.iou) < config.min_start_iou
 
     best_value, best_w = np.inf, None  # None: the network's own coefficients
     done, cancelled, stopped, since_best = 0, False, "", 0
     nearest: dict[str, torch.Tensor] = {}
-    for i in range(iterations):
+    for i in range(0 if noisy else iterations):
         if should_stop is not None and should_stop():
             cancelled = True
             break
@@ -277,9 +297,8 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
         if callback is not None:
             callback(done, iterations)
 
-    before = prediction
-    if not before.iou or set(before.iou) != set(views):
-        before = predictor.from_coeffs(prediction.coeffs, prediction.net, inputs=prediction.inputs)
+    if noisy:
+        stopped = "noisy masks"
     if best_w is None:
         after = before
     else:
@@ -296,7 +315,8 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
         "kept": kept,
         "iterations": done,
         "cancelled": cancelled,
-        "stopped_early": stopped,  # "", "converged" or "time budget"
+        "stopped_early": stopped,  # "", "converged", "time budget" or "noisy masks"
+        "min_start_iou": config.min_start_iou,
     }]
     result.timings_ms = {key: val for key, val in prediction.timings_ms.items()}
     result.timings_ms[REFINE_KEY] = (time.perf_counter() - t0) * 1e3

@@ -27,7 +27,6 @@ head, torso and left leg, closing the profile. Both masks are repaired with
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 from dataclasses import dataclass, field

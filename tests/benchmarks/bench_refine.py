@@ -10,7 +10,9 @@ data is on this machine, else the 10 bodies of ``resources/samples``. Each
 body is predicted from its clean masks (JointMaskNet with both masks, and
 FrontalNet with the frontal one alone), then refined with the defaults.
 Requirement (issue 5): refinement must not raise the mean vertex error.
-Prints one JSON object.
+``--hand-drawn`` first perturbs every mask as the evaluation's hand-drawn route
+does (``training.evaluate.HAND_DRAWN``: wobble, gaps, specks, holes, another
+resolution; needs the ``train`` extra). Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -58,14 +60,39 @@ def _bodies(n: int):
             [v.astype(np.float32) for v in s["vertices"][:k]], "resources/samples")
 
 
+def _hand_drawn(masks, view: str, seed: int = 0):
+    """The masks as the evaluation's hand-drawn route perturbs them (a perturbation that breaks the body
+    is drawn again, up to 5 times, then the clean mask is kept, as ``training.perturb.make_input`` does)."""
+    from shapemask_studio.core.errors import ShapeMaskError
+    from shapemask_studio.core.masks import clean_mask
+    from training.evaluate import HAND_DRAWN
+    from training.perturb import perturb_mask
+
+    rng, out = np.random.default_rng(seed), []
+    for m in masks:
+        for _ in range(5):
+            hand = perturb_mask(m, rng, HAND_DRAWN)
+            try:
+                clean_mask(hand, view=view)
+                break
+            except ShapeMaskError:
+                hand = m
+        out.append(hand)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bodies", type=int, default=100)
     ap.add_argument("--weights", default=None)
+    ap.add_argument("--hand-drawn", action="store_true", help="perturb the masks as hand-drawn ones first")
     args = ap.parse_args()
     torch.set_num_threads(1)
     predictor = Predictor.load(args.weights)
     fronts, laterals, truths, source = _bodies(args.bodies)
+    if args.hand_drawn:
+        fronts, laterals = _hand_drawn(fronts, "front"), _hand_drawn(laterals, "lateral")
+        source += ", hand-drawn-like masks"
     refine(predictor, predictor.predict(front=fronts[0], lateral=laterals[0]))  # warm-up
     report = {"bodies": len(truths), "source": source, "weights": predictor.info}
     for label, use_lateral in (("joint", True), ("frontal_only", False)):

@@ -64,7 +64,8 @@ def test_projection_lands_on_the_rendered_mask(random_predictor, sampled_bodies,
 def test_refine_moves_the_mean_body_towards_the_masks(random_predictor, sampled_bodies, views):
     target = sampled_bodies[0]
     start = _mean_body_prediction(random_predictor, target, views)
-    unbounded = RefineConfig(max_seconds=0.0, patience=0)  # all 40 steps, however busy the machine
+    # all 40 steps, however busy the machine, and from the mean body (far from the masks: no gate)
+    unbounded = RefineConfig(max_seconds=0.0, patience=0, min_start_iou=0.0)
     out = refine(random_predictor, start, iterations=40, config=unbounded)
     record = out.repairs[REFINE_KEY][0]
     assert record["kept"] == "refined" and record["iterations"] == 40 and not record["cancelled"]
@@ -76,6 +77,20 @@ def test_refine_moves_the_mean_body_towards_the_masks(random_predictor, sampled_
     assert out.coeffs.shape == start.coeffs.shape and out.coeffs.dtype == np.float32
     assert set(out.masks) == {"front", "lateral"}, "both views are rendered, the missing one too"
     assert out.net == start.net
+
+
+def test_masks_far_from_the_body_are_left_as_predicted(random_predictor, sampled_bodies):
+    start = _mean_body_prediction(random_predictor, sampled_bodies[0])
+    iou = np.mean(list(start.iou.values()))
+    assert iou < RefineConfig().min_start_iou  # the mean body misses a sampled body's outline
+    out = refine(random_predictor, start, iterations=40)
+    record = out.repairs[REFINE_KEY][0]
+    assert record["stopped_early"] == "noisy masks" and record["iterations"] == 0 and record["kept"] == "initial"
+    np.testing.assert_array_equal(out.coeffs, start.coeffs)
+    forced = refine(random_predictor, start, iterations=40, config=RefineConfig(min_start_iou=0.0))
+    assert forced.repairs[REFINE_KEY][0]["iterations"] > 0
+    passed = refine(random_predictor, start, iterations=5, config=RefineConfig(min_start_iou=iou - 1e-3))
+    assert passed.repairs[REFINE_KEY][0]["stopped_early"] != "noisy masks"
 
 
 def test_refine_never_returns_a_worse_silhouette(random_predictor, body_space, sampled_bodies):
@@ -92,7 +107,7 @@ def test_refine_never_returns_a_worse_silhouette(random_predictor, body_space, s
 def test_refine_reports_progress_and_cancels(random_predictor, sampled_bodies):
     start = _mean_body_prediction(random_predictor, sampled_bodies[2])
     calls = []
-    unbounded = RefineConfig(max_seconds=0.0, patience=0)
+    unbounded = RefineConfig(max_seconds=0.0, patience=0, min_start_iou=0.0)
     out = refine(random_predictor, start, iterations=12, callback=lambda i, n: calls.append((i, n)), config=unbounded)
     assert calls == [(i, 12) for i in range(1, 13)]
 
@@ -101,7 +116,8 @@ def test_refine_reports_progress_and_cancels(random_predictor, sampled_bodies):
                      should_stop=lambda: len(steps) >= 5, config=unbounded)
     record = stopped.repairs[REFINE_KEY][0]
     assert record["cancelled"] and record["iterations"] == 5
-    budget = refine(random_predictor, start, iterations=10_000, config=RefineConfig(max_seconds=0.05, patience=0))
+    budget = refine(random_predictor, start, iterations=10_000,
+                    config=RefineConfig(max_seconds=0.05, patience=0, min_start_iou=0.0))
     record = budget.repairs[REFINE_KEY][0]
     assert record["stopped_early"] == "time budget" and 10 <= record["iterations"] < 10_000
     assert budget.timings_ms[REFINE_KEY] < 5_000
