@@ -77,10 +77,10 @@ class RefineConfig:
     target_upsample: int = 4
     # Masks whose outline the network's body misses by more than a clean mask's (mean IoU below this) are
     # left as predicted: they are hand-made (wobbly, a stroke too wide), and fitting their outline makes
-    # bodies worse. On the tuning bodies with hand-drawn-like masks refinement raised JointMaskNet's error
-    # by 6.4 mm on average without this gate and by 0.09 mm with it, while it kept 0.45 of its 0.48 mm gain
-    # on clean masks (46 of 50 of them pass). 0 = always refine.
-    min_start_iou: float = 0.90
+    # bodies worse. On the tuning bodies (50, clean and hand-drawn-like masks) JointMaskNet's mean change:
+    # no gate -0.48 mm clean, +6.4 hand-drawn; 0.90: -0.45, +0.09; 0.92: -0.42, +0.02; 0.94: -0.31, -0.02.
+    # 0 = always refine.
+    min_start_iou: float = 0.92
 
 
 class _ViewTarget:
