@@ -61,7 +61,7 @@ class MainWindow(SessionMixin, QMainWindow):
 
     Parameters
     ----------
-    predictor_loader : () -> Predictor, run on the worker (default ``Predictor.load``)
+    predictor_loader : () -> Predictor, run on the worker (default ``Predictor.load(freeze=True)``)
     space_loader : () -> BodySpace (default ``BodySpace.load``)
     autosave_dir : folder of the autosave file (default ``$SHAPEMASK_AUTOSAVE_DIR`` or the per-user data folder);
         ``False`` turns autosave off

@@ -211,7 +211,7 @@ class Worker(QObject):
 
     Parameters
     ----------
-    predictor_loader : () -> core.inference.Predictor (default ``Predictor.load``)
+    predictor_loader : () -> core.inference.Predictor (default ``Predictor.load(freeze=True)``)
     space_loader : () -> core.body_space.BodySpace (default ``BodySpace.load``)
 
     Signals
@@ -467,7 +467,7 @@ def _job_load_model(ctx: JobContext, loader) -> dict:
 
     # The lane's torch thread count is set where the lane starts (_single_threaded_libraries).
     t0 = time.perf_counter()
-    predictor = loader() if loader else Predictor.load()
+    predictor = loader() if loader else Predictor.load(freeze=True)  # long-lived: frozen graphs pay off
     load_ms = (time.perf_counter() - t0) * 1e3
     # Warm up (numba kernels, torch's first call: all three nets' layers) so that the first stroke is fast.
     front, lateral = predictor.renderer.masks(predictor.space.mean)

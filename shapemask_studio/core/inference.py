@@ -133,13 +133,16 @@ class Predictor:
     frontal, lateral : :class:`Branch` networks
     joint : :class:`JointMaskNet`
     info : where the weights came from (shown by the CLI and the app)
+    freeze : trace each branch into frozen TorchScript graphs
+        (:meth:`~shapemask_studio.core.nets.Branch.freeze_for_inference`): the
+        same layers with less overhead per call (a two-mask network p50 6.1
+        instead of 6.9 ms), but 1.5-2.5 s more to load on the development
+        machine. Worth it for a long-lived predictor (the app's worker), not for
+        one CLI call.
 
     On a CPU with bf16 units the networks are changed in place for inference
     (bf16 convolutions, :class:`~shapemask_studio.core.nets.Int8Linear` fully
     connected layers; ``info`` says which); ``SHAPEMASK_BF16=0`` keeps fp32.
-    Then each branch is traced into frozen TorchScript graphs
-    (:meth:`~shapemask_studio.core.nets.Branch.freeze_for_inference`), which
-    run the same layers with less overhead per call.
 
     Everything runs on the calling thread. (Running the lateral view on a second
     thread made a prediction slower on the 2-core development machine, p50 15 ms
@@ -148,7 +151,7 @@ class Predictor:
     """
 
     def __init__(self, space: BodySpace, frontal: Branch, lateral: Branch, joint: JointMaskNet,
-                 info: dict | None = None):
+                 info: dict | None = None, freeze: bool = False):
         self.space = space
         # channels_last: oneDNN's fastest layout for these convolutions (~1.6x at batch 1)
         self.frontal = frontal.eval().to(memory_format=torch.channels_last)
@@ -165,16 +168,20 @@ class Predictor:
         if int8:
             for net in (self.frontal, self.lateral, self.joint):
                 quantize_linears(net)
-        frozen = freeze_branches(self.frontal, self.lateral,
-                                 example=self._tensor(np.zeros((MASK_PX, MASK_PX), np.float32)))
+        frozen = freeze and freeze_branches(self.frontal, self.lateral,
+                                            example=self._tensor(np.zeros((MASK_PX, MASK_PX), np.float32)))
         self.info = {**(info or {}), "convs": "bf16" if self.bf16_convs else "fp32",
-                     "fully_connected": "int8 weights" if int8 else "fp32", "branches": "frozen TorchScript" if frozen else "modules"}
+                     "fully_connected": "int8 weights" if int8 else "fp32",
+                     "branches": "frozen TorchScript" if frozen else "modules"}
         self.renderer = MaskRenderer(space.faces, space.parts)
         self._sigma = torch.as_tensor(space.sigma)
 
     @classmethod
-    def load(cls, weights_dir: str | Path | None = None, body_space: str | Path | None = None) -> "Predictor":
-        """Load the shipped (or given) weights and body space; a clear error if they are missing or mismatched."""
+    def load(cls, weights_dir: str | Path | None = None, body_space: str | Path | None = None,
+             freeze: bool = False) -> "Predictor":
+        """Load the shipped (or given) weights and body space; a clear error if they are missing or mismatched.
+
+        ``freeze``: see the class docstring (the app's worker loads with it)."""
         bs_path = Path(body_space) if body_space else resource_path("body_space.npz")
         space = BodySpace.load(bs_path)
         wdir = Path(weights_dir) if weights_dir else resource_path("weights")
@@ -187,7 +194,7 @@ class Predictor:
                 raise ShapeMaskError(f"{n}.pt predicts {nets[n].head.out_features} coefficients, "
                                      f"the body space has {space.n_components}")
         info = {"weights_dir": str(wdir), "preset": cks["frontal"].get("preset"), "commit": cks["frontal"].get("commit")}
-        return cls(space, nets["frontal"], nets["lateral"], nets["joint"], info)
+        return cls(space, nets["frontal"], nets["lateral"], nets["joint"], info, freeze=freeze)
 
     # -------------------------------------------------------------- inputs
     @staticmethod

@@ -40,7 +40,7 @@ def _load(fast: bool) -> Predictor:
     before = os.environ.get("SHAPEMASK_BF16")
     os.environ["SHAPEMASK_BF16"] = "1" if fast else "0"
     try:
-        return Predictor.load()
+        return Predictor.load(freeze=True)  # as the app's worker loads it
     finally:
         if before is None:
             os.environ.pop("SHAPEMASK_BF16")

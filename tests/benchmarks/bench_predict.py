@@ -60,7 +60,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
 
-    predictor = Predictor.load()
+    predictor = Predictor.load(freeze=True)  # as the app's worker loads it
     space = predictor.space
     coeffs = space.sample(8, np.random.default_rng(0))
     bodies = space.to_vertices(coeffs)

@@ -59,6 +59,18 @@ def test_the_fast_path_gives_nearly_the_fp32_body(samples, monkeypatch):
     assert 0.0 < np.mean(diffs) < 1.0, diffs
 
 
+def test_frozen_branches_give_nearly_the_same_body(samples):
+    fronts, lats, _ = samples
+    modules, frozen = Predictor.load(), Predictor.load(freeze=True)
+    assert modules.info["branches"] == "modules" and frozen.info["branches"] == "frozen TorchScript"
+    for i in range(min(4, len(fronts))):
+        a = modules.predict(front=fronts[i], lateral=lats[i], render=False)
+        b = frozen.predict(front=fronts[i], lateral=lats[i], render=False)
+        assert np.linalg.norm(a.vertices - b.vertices, axis=1).mean() * MM_PER_UNIT < 0.5
+        c = frozen.predict(front=fronts[i], render=False)  # a single view, another net
+        assert c.net == "frontal" and np.isfinite(c.vertices).all()
+
+
 def test_a_view_cache_reuses_the_unchanged_view_and_gives_the_same_body(samples):
     """As in the app: a stroke changes one view; the other view's input and descriptor are reused."""
     from shapemask_studio.core.inference import ViewCache
