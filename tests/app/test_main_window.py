@@ -325,7 +325,7 @@ def test_screenshot_composes_the_3d_view(qtbot, window):
 # ------------------------------------------------------------------ refine
 def test_refine_with_progress(qtbot, window, predictor):
     pytest.importorskip("shapemask_studio.core.refine")
-    draw_body(qtbot, window, predictor, seed=3)
+    draw_body(qtbot, window, predictor, seed=5)  # (its predicted body passes the refinement's gate)
     progress = []
     window.worker.progress.connect(lambda job, f, msg: progress.append(f))
     window.refine()
@@ -337,9 +337,25 @@ def test_refine_with_progress(qtbot, window, predictor):
     assert "refine" in window.subject.shown.prediction.repairs
 
 
-def test_refine_cancel_keeps_the_body(qtbot, window, predictor):
+def test_a_rough_drawing_is_not_refined_and_the_user_is_told(qtbot, window, predictor):
     pytest.importorskip("shapemask_studio.core.refine")
     draw_body(qtbot, window, predictor, seed=3)
+    before = window.subject.shown
+    if np.mean(list(window.subject.extras.prediction.iou.values())) >= 0.92:  # (extras carry the IoU)
+        pytest.skip("these networks' body passes the gate")
+    messages = []
+    window.statusBar().messageChanged.connect(messages.append)
+    window.refine()
+    qtbot.waitUntil(lambda: window._refine_job is None, timeout=SETTLE_TIMEOUT_MS)
+    record = window.subject.shown.prediction.repairs["refine"][0]
+    assert record["stopped_early"] == "noisy masks" and record["iterations"] == 0
+    np.testing.assert_array_equal(window.subject.shown.prediction.coeffs, before.prediction.coeffs)
+    assert any(m.startswith("Not refined") for m in messages), messages
+
+
+def test_refine_cancel_keeps_the_body(qtbot, window, predictor):
+    pytest.importorskip("shapemask_studio.core.refine")
+    draw_body(qtbot, window, predictor, seed=5)
     shown = window.subject.shown
     window.refine()
     window.cancel_refine()
@@ -350,7 +366,7 @@ def test_refine_cancel_keeps_the_body(qtbot, window, predictor):
 
 def test_refine_cancelled_midway_keeps_the_best_body_so_far(qtbot, window, predictor):
     pytest.importorskip("shapemask_studio.core.refine")
-    draw_body(qtbot, window, predictor, seed=4)
+    draw_body(qtbot, window, predictor, seed=5)
     before = window.subject.shown
     window.worker.progress.connect(lambda job, f, msg: f >= 0.2 and window.cancel_refine())
     window.refine()
@@ -360,6 +376,9 @@ def test_refine_cancelled_midway_keeps_the_best_body_so_far(qtbot, window, predi
     if shown is before:  # cancelled before any better body was found: nothing changed
         return
     record = shown.prediction.repairs["refine"][0]
+    if record["stopped_early"] == "noisy masks":  # (networks whose body fails the gate: nothing was refined)
+        np.testing.assert_array_equal(shown.prediction.coeffs, before.prediction.coeffs)
+        return
     assert record["kept"] == "refined"
     if record["cancelled"]:
         assert 0 < record["iterations"] < 60
@@ -373,7 +392,7 @@ def test_refine_when_i_pause(qtbot, window, predictor):
     from shapemask_studio.app.main_window import AUTO_REFINE_PAUSE_MS
 
     window.refine_panel.auto.setChecked(True)
-    draw_body(qtbot, window, predictor, seed=3)  # settled: the pause's refinement has run too
+    draw_body(qtbot, window, predictor, seed=5)  # settled: the pause's refinement has run too
     assert not window.errors, window.errors
     subj = window.subject
     first = subj.shown
@@ -381,12 +400,13 @@ def test_refine_when_i_pause(qtbot, window, predictor):
     qtbot.wait(2 * AUTO_REFINE_PAUSE_MS)
     assert subj.shown is first and window._refine_job is None  # not refined again
 
-    cancels = []
-    cancel = window.worker.cancel
+    cancels, started = [], []
+    cancel, start = window.worker.cancel, window.worker.refine
     window.worker.cancel = lambda job: cancels.append(job) or cancel(job)
+    window.worker.refine = lambda *a, **k: started.append(start(*a, **k)) or started[-1]
     drag(window.canvases["front"], [(100, 60), (120, 60)])
-    qtbot.waitUntil(lambda: window._refine_job is not None, timeout=SETTLE_TIMEOUT_MS)
-    running = window._refine_job
+    qtbot.waitUntil(lambda: bool(started), timeout=SETTLE_TIMEOUT_MS)  # (it may end before the next poll)
+    running = started[-1]
     drag(window.canvases["front"], [(100, 190), (120, 190)])
     if window._refine_job == running:  # still running when the stroke began (it takes up to a second)
         assert running in cancels
