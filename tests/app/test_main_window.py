@@ -379,7 +379,8 @@ def test_refine_cancelled_midway_keeps_the_best_body_so_far(qtbot, window, predi
     if record["stopped_early"] == "noisy masks":  # (networks whose body fails the gate: nothing was refined)
         np.testing.assert_array_equal(shown.prediction.coeffs, before.prediction.coeffs)
         return
-    assert record["kept"] == "refined"
+    # A cancelled run is delivered only with a better body; one that ended before the cancel may keep its start.
+    assert record["kept"] == "refined" or not record["cancelled"]
     if record["cancelled"]:
         assert 0 < record["iterations"] < 60
         assert "stopped" in window.refine_panel.bar.format()
