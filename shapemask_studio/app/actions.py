@@ -24,6 +24,9 @@ STYLE_SHEET = (
     "QProgressBar { border: 1px solid #444c56; border-radius: 3px; text-align: center; }"
     "QProgressBar::chunk { background: #1f6feb; }"
     "QStatusBar { background: #161b22; }"
+    "QCheckBox::indicator { width: 12px; height: 12px; border: 1px solid #768390; border-radius: 2px;"
+    " background: #2d333b; }"
+    "QCheckBox::indicator:checked { background: #1f6feb; border-color: #58a6ff; }"
 )
 
 
