@@ -100,7 +100,6 @@ class MainWindow(SessionMixin, QMainWindow):
         self._refine_job: int | None = None
         self._refine_auto = False  # whether the running refinement was started by "Refine when I pause"
         self._refine_masks: tuple | None = None  # (subject, mask versions) the running refinement fits
-        self._refined_masks: tuple | None = None  # the same, of the last refinement delivered
         self._swap_kind = "lateral"
         self._boxes: list[QMessageBox] = []
         self._closing = False
@@ -303,8 +302,8 @@ class MainWindow(SessionMixin, QMainWindow):
         if not self.model_ready:
             return None
         self._auto_refine_timer.stop()
-        if self._refine_job is not None and self._refine_masks != (subj.name, subj.versions()) \
-                and self._refine_masks[0] == subj.name:
+        if self._refine_job is not None and self._refine_masks[0] == subj.name \
+                and self._refine_masks[1] != subj.versions():
             self.worker.cancel(self._refine_job)  # it fits masks that are gone: free the worker for these
         req = LiveRequest(subj.name, drawn.get("front"), drawn.get("lateral"), net=self.net,
                           height_cm=self.height_cm, scan=self.scan, versions=subj.versions(), extras=extras)
@@ -823,8 +822,7 @@ class MainWindow(SessionMixin, QMainWindow):
             return
         if any(c.painting for c in self.canvases.values()) or self._live_timer.isActive():
             return  # a stroke is under way: its end starts the timer again
-        masks = (subj.name, subj.versions())
-        if subj.shown.versions != masks[1] or self._refined_masks == masks:
+        if subj.shown.versions != subj.versions() or "refine" in subj.shown.prediction.repairs:
             return  # the body shown is not of these masks yet, or it is their refinement already
         self.refine(auto=True)
 
@@ -846,7 +844,6 @@ class MainWindow(SessionMixin, QMainWindow):
             if not self._refine_auto:
                 self.statusBar().showMessage("Refinement dropped: the masks changed meanwhile", 5000)
             return
-        self._refined_masks = (subj.name, result.versions)
         # Its id is newer than every prediction of these masks that was asked for before it;
         # its extras follow under the same id.
         subj.shown, subj.shown_id = result, job_id

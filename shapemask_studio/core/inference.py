@@ -222,7 +222,7 @@ class Predictor:
     def descriptor(self, view: str, framed: np.ndarray, should_stop: Callable[[], bool] | None = None):
         """A framed input (128, 128) or (B, 128, 128) -> its branch's (B, 512) descriptor.
 
-        ``should_stop`` is polled after each layer of the trunk (None is then returned when it says True).
+        ``should_stop`` is polled after each stage of the trunk (None is then returned when it says True).
         """
         branch = self.frontal if view == "front" else self.lateral
         return branch.descriptor(self._tensor(framed), self.bf16_convs, should_stop)

@@ -61,8 +61,10 @@ def _bodies(n: int):
 
 
 def _hand_drawn(masks, view: str, seed: int = 0):
-    """The masks as the evaluation's hand-drawn route perturbs them (a perturbation that breaks the body
-    is drawn again, up to 5 times, then the clean mask is kept, as ``training.perturb.make_input`` does)."""
+    """The masks as the evaluation's hand-drawn route perturbs them. A perturbation that breaks the body
+    (``clean_mask`` refuses it) is drawn again, up to 5 times, then the clean mask is kept
+    (``training.perturb.make_input`` keeps the clean mask at the first failure, and returns framed inputs,
+    where ``predict`` here needs the masks themselves)."""
     from shapemask_studio.core.errors import ShapeMaskError
     from shapemask_studio.core.masks import clean_mask
     from training.evaluate import HAND_DRAWN
