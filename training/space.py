@@ -70,9 +70,9 @@ def vertex_parts(model) -> np.ndarray:
     return bone_part[bone]
 
 
-def _random_rotations(n: int, std_deg: float, gen: torch.Generator) -> torch.Tensor:
-    """(n, 4, 4) homogeneous rotations with a small random rotation vector."""
-    rotvec = torch.randn(n, 3, generator=gen, dtype=torch.float64) * math.radians(std_deg)
+def rotation_matrices(rotvec: torch.Tensor) -> torch.Tensor:
+    """(n, 3) rotation vectors (radians) -> (n, 4, 4) homogeneous rotations (Rodrigues)."""
+    n = len(rotvec)
     angle = rotvec.norm(dim=1, keepdim=True).clamp_min(1e-12)
     axis = rotvec / angle
     k = torch.zeros(n, 3, 3, dtype=torch.float64)
@@ -85,48 +85,75 @@ def _random_rotations(n: int, std_deg: float, gen: torch.Generator) -> torch.Ten
     return out
 
 
+class PopulationSampler:
+    """Draws anny bodies as the base population is drawn (phenotypes, local changes, pose jitter).
+
+    ``draw(n)`` returns anny's inputs and the jitter as rotation vectors, so that a probe can
+    change the pose (``scripts/probes/hidden_pose.py``); ``vertices`` runs anny on them.
+    The random streams are those of :func:`generate_population` (the population is unchanged).
+    """
+
+    def __init__(self, cfg: "SpaceConfig", seed: int | None = None):
+        import anny
+        from anny.shape_distribution import SimpleShapeDistribution
+
+        self.cfg = cfg
+        seed = cfg.seed if seed is None else seed
+        torch.manual_seed(seed)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.model = anny.Anny(local_changes="default", phenotypes="all")
+        age = torch.distributions.Uniform(
+            torch.tensor(cfg.min_age_years, dtype=torch.float64), torch.tensor(cfg.max_age_years, dtype=torch.float64)
+        )
+        self.dist = SimpleShapeDistribution(self.model, morphological_age_distribution=age)
+        self.labels = list(self.model.local_change_labels)
+        self.body = [i for i, l in enumerate(self.labels) if BODY_LOCAL_CHANGES.match(l)]
+        # l-/r- pairs share one value (bodies are near-symmetric) plus a small asymmetry.
+        self.pair_of = {}
+        for i in self.body:
+            l = self.labels[i]
+            if l.startswith("r-") and ("l-" + l[2:]) in self.labels:
+                self.pair_of[i] = self.labels.index("l-" + l[2:])
+
+    def draw(self, n: int) -> tuple[dict, torch.Tensor, dict[str, torch.Tensor]]:
+        """(phenotype kwargs, local changes (n, L), {jittered bone: (n, 3) rotation vector})."""
+        cfg, gen = self.cfg, self.gen
+        _, ph = self.dist.sample(n)
+        lc = torch.zeros(n, len(self.labels), dtype=torch.float64)
+        lc[:, self.body] = torch.randn(n, len(self.body), generator=gen, dtype=torch.float64) * cfg.local_change_std
+        for r, l in self.pair_of.items():
+            lc[:, r] = lc[:, l] + torch.randn(n, generator=gen, dtype=torch.float64) * cfg.local_change_asym_std
+        lc = lc.clamp(-1, 1)
+        rotvecs = {b: torch.randn(n, 3, generator=gen, dtype=torch.float64) * math.radians(cfg.pose_jitter_deg)
+                   for b in POSE_JITTER_BONES}
+        return ph, lc, rotvecs
+
+    def run(self, ph: dict, lc: torch.Tensor, rotvecs: dict[str, torch.Tensor]) -> dict:
+        """anny's output for these inputs (``vertices``, ``bone_poses``, ...)."""
+        pose = {b: rotation_matrices(v) for b, v in rotvecs.items()}
+        with torch.no_grad():
+            return self.model(pose_parameters=pose, phenotype_kwargs=ph, local_changes_kwargs=lc)
+
+
 def generate_population(cfg: SpaceConfig):
     """Sample the base population with anny. Returns a dict of numpy arrays."""
     import anny
-    from anny.shape_distribution import SimpleShapeDistribution
 
-    torch.manual_seed(cfg.seed)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    model = anny.Anny(local_changes="default", phenotypes="all")
-    age = torch.distributions.Uniform(
-        torch.tensor(cfg.min_age_years, dtype=torch.float64), torch.tensor(cfg.max_age_years, dtype=torch.float64)
-    )
-    dist = SimpleShapeDistribution(model, morphological_age_distribution=age)
-    labels = list(model.local_change_labels)
-    body = [i for i, l in enumerate(labels) if BODY_LOCAL_CHANGES.match(l)]
-    # l-/r- pairs share one value (bodies are near-symmetric) plus a small asymmetry.
-    pair_of = {}
-    for i in body:
-        l = labels[i]
-        if l.startswith("r-") and ("l-" + l[2:]) in labels:
-            pair_of[i] = labels.index("l-" + l[2:])
-    bone_idx = [model.bone_labels.index(b) for b in POSE_JITTER_BONES]
+    sampler = PopulationSampler(cfg)
+    model = sampler.model
     joint_bones = [model.bone_labels.index(j.anny_bone) for j in JOINTS]
 
     verts, joints, phen, local, stature = [], [], [], [], []
     for start in tqdm(range(0, cfg.n_bodies, cfg.batch), desc="anny bodies"):
         n = min(cfg.batch, cfg.n_bodies - start)
-        _, ph = dist.sample(n)
-        lc = torch.zeros(n, len(labels), dtype=torch.float64)
-        vals = torch.randn(n, len(body), generator=gen, dtype=torch.float64) * cfg.local_change_std
-        lc[:, body] = vals
-        for r, l in pair_of.items():
-            lc[:, r] = lc[:, l] + torch.randn(n, generator=gen, dtype=torch.float64) * cfg.local_change_asym_std
-        lc = lc.clamp(-1, 1)
-        pose = {model.bone_labels[b]: _random_rotations(n, cfg.pose_jitter_deg, gen) for b in bone_idx}
-        with torch.no_grad():
-            out = model(pose_parameters=pose, phenotype_kwargs=ph, local_changes_kwargs=lc)
+        ph, lc, rotvecs = sampler.draw(n)
+        out = sampler.run(ph, lc, rotvecs)
         v = out["vertices"].numpy()
         j = out["bone_poses"][:, joint_bones, :3, 3].numpy()
         verts.append(v.astype(np.float32))
         joints.append(j.astype(np.float32))
         phen.append(np.stack([ph[k].numpy() for k in model.phenotype_labels], axis=1).astype(np.float32))
-        local.append(lc[:, body].numpy().astype(np.float32))
+        local.append(lc[:, sampler.body].numpy().astype(np.float32))
         stature.append((v[..., 2].max(1) - v[..., 2].min(1)).astype(np.float32))
     return {
         "vertices": np.concatenate(verts),
@@ -134,7 +161,7 @@ def generate_population(cfg: SpaceConfig):
         "phenotypes": np.concatenate(phen),
         "phenotype_labels": np.array(model.phenotype_labels),
         "local_changes": np.concatenate(local),
-        "local_change_labels": np.array([labels[i] for i in body]),
+        "local_change_labels": np.array([sampler.labels[i] for i in sampler.body]),
         "stature_m": np.concatenate(stature),
         "faces": model.get_triangular_faces().numpy().astype(np.int32),
         "parts": vertex_parts(model),
