@@ -13,8 +13,16 @@
 - ``manifest.json``: counts per scheme and split, timings, config.
 
 Real-world bodies are rendered from their exact anny vertices, everything else
-from its body-space coefficients. Rendering uses ``core.masks`` (the app's
-renderer and framing) over both cores (the kernel releases the GIL).
+from its body-space coefficients plus *detail*: what the 50 components leave out
+of a real body (``data/space/detail.npz``, exact minus projected vertices of the
+PCA's own bodies; see ``training.space.DETAIL_FILE``). A base body gets its own;
+every other body the detail of a base body of the training split drawn at random
+(seeded). Without it, every training mask is the silhouette of a smooth PCA body,
+and the real-world bodies' masks, made from exact meshes, are unlike all of them:
+the shipped v3 nets lost 1.3 mm to that. ``--detail=`` renders without it; by default
+(``auto``) the bank beside the population file is used when it is there.
+Rendering uses ``core.masks`` (the app's renderer and framing) over both cores
+(the kernel releases the GIL).
 """
 
 from __future__ import annotations
@@ -31,6 +39,7 @@ from tqdm import tqdm
 from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.masks import MaskRenderer, frame_mask
 from training.config import REPO, write_run_record
+from training.space import DETAIL_FILE
 
 STORE_PX = 256  #: stored masks are framed at twice the network's resolution
 
@@ -44,6 +53,10 @@ class RenderConfig:
     shard_size: int = 4096
     threads: int = 2
     limit: int = 0  # render only the first N bodies (tests); 0 = all
+    # The detail bank added to every body-space body: "auto" = detail.npz beside the population file
+    # if it is there (else none, with a notice); a path (it must exist); "" = none.
+    detail: str = "auto"
+    detail_seed: int = 0
 
 
 def pack(mask: np.ndarray) -> np.ndarray:
@@ -57,6 +70,42 @@ def unpack(bits: np.ndarray, px: int = STORE_PX) -> np.ndarray:
 def _render_one(renderer: MaskRenderer, vertices: np.ndarray, rows: int) -> np.ndarray:
     front, lateral = renderer.render(vertices, rows)
     return np.stack([pack(frame_mask(front, STORE_PX) >= 0.5), pack(frame_mask(lateral, STORE_PX) >= 0.5)])
+
+
+class _Detail:
+    """Which detail (``training.space.DETAIL_FILE``) each body gets: a base body its own, any other body
+    (not real-world) that of a random base body of the training split."""
+
+    def __init__(self, path: Path, bodies, scheme: np.ndarray, split: np.ndarray, seed: int):
+        if not path.exists():
+            raise SystemExit(f"{path} is missing: make it with `python -m training space --detail_only=true` "
+                             "(needs anny), or render without detail with --detail=")
+        bank = np.load(path)
+        self.path, self.seed = path, seed
+        self.residual = bank["residual"]
+        bank_rows = {int(r): i for i, r in enumerate(bank["index"])}
+        names = [str(x) for x in bodies["scheme_names"]]
+        base_index = np.asarray(bodies["base_index"])[: len(scheme)]
+        base = scheme == names.index("base")
+        missing = [int(r) for r in base_index[base] if int(r) not in bank_rows]
+        if missing:
+            raise SystemExit(f"{path} has no detail for {len(missing)} base bodies (e.g. population row {missing[0]})")
+        self.own = np.full(len(scheme), -1, np.int64)
+        self.own[base] = [bank_rows[int(r)] for r in base_index[base]]
+        self.pool = self.own[base & (split == 0)]  # random detail comes from training bodies only
+        self.realworld = split == 2
+
+    def for_rows(self, idx: np.ndarray, shard: int) -> np.ndarray:
+        """(len(idx), N, 3) float32 detail to add to the bodies ``idx`` (zero for real-world bodies)."""
+        rng = np.random.default_rng([self.seed, shard])
+        pick = np.where(self.own[idx] >= 0, self.own[idx], self.pool[rng.integers(0, len(self.pool), len(idx))])
+        out = self.residual[pick].astype(np.float32)
+        out[self.realworld[idx]] = 0.0
+        return out
+
+    def describe(self) -> dict:
+        return {"file": str(self.path.relative_to(REPO)) if self.path.is_relative_to(REPO) else str(self.path),
+                "bank_bodies": int(len(self.residual)), "random_pool": int(len(self.pool)), "seed": self.seed}
 
 
 def run(cfg: RenderConfig) -> dict:
@@ -78,6 +127,14 @@ def run(cfg: RenderConfig) -> dict:
         pop_joints = pop["joints"][pop["realworld_index"]]
         joints[rw_rows] = pop_joints[: len(rw_rows)].astype(np.float16)
 
+    detail_path = (REPO / cfg.population).parent / DETAIL_FILE if cfg.detail == "auto" else REPO / cfg.detail
+    detail = None
+    if cfg.detail and (cfg.detail != "auto" or detail_path.exists()):
+        detail = _Detail(detail_path, bodies, scheme, split, cfg.detail_seed)
+    else:
+        print(f"rendering the body-space bodies without detail ({detail_path} is not there)" if cfg.detail
+              else "rendering the body-space bodies without detail (--detail is empty)")
+
     renderer = MaskRenderer(space.faces, space.parts)
     renderer.render(space.mean, cfg.render_rows)  # compile the kernel once, before the threads
     n_shards = (m + cfg.shard_size - 1) // cfg.shard_size
@@ -90,6 +147,8 @@ def run(cfg: RenderConfig) -> dict:
                 continue  # resumable: finished shards are kept
             idx = np.arange(s * cfg.shard_size, min(m, (s + 1) * cfg.shard_size))
             verts = space.to_vertices(coeffs[idx])
+            if detail is not None:
+                verts += detail.for_rows(idx, s)
             rw = np.isin(idx, rw_rows)
             if rw.any():
                 verts[rw] = rw_vertices[np.searchsorted(rw_rows, idx[rw])]
@@ -111,6 +170,7 @@ def run(cfg: RenderConfig) -> dict:
         "per_split": {k: int((split == i).sum()) for i, k in enumerate(("train", "test", "realworld"))},
         "store_px": STORE_PX,
         "render_rows": cfg.render_rows,
+        "detail": detail.describe() if detail is not None else None,
         "rendered_now": rendered,
         "seconds": round(elapsed, 1),
         "pairs_per_s": round(rendered / elapsed, 1) if rendered else None,

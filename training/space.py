@@ -48,6 +48,26 @@ class SpaceConfig:
     seed: int = 0
     out_dir: str = "data/space"
     resources_dir: str = "resources"
+    # Only (re)write the detail bank (``detail.npz``) from the population and the existing body
+    # space, for data made before the bank existed; the PCA and every other file stay as they are.
+    detail_only: bool = False
+
+
+#: ``data/space/detail.npz``: what the 50 components leave out of each body of the PCA's own
+#: training bodies (``residual (n, N, 3) float16``, exact minus projected, normalized frame;
+#: ``index (n,) int32``, their population rows). The render stage adds it to the bodies it draws,
+#: so that training masks show what masks of real bodies show (fingers, feet, muscle relief).
+DETAIL_FILE = "detail.npz"
+
+
+def save_detail(out_dir: Path, normalized: np.ndarray, coeffs: np.ndarray, space: BodySpace, index: np.ndarray) -> Path:
+    """Write the detail bank of the bodies ``index`` (population rows) of ``normalized`` (their exact vertices)."""
+    residual = normalized - space.to_vertices(coeffs)
+    path = out_dir / DETAIL_FILE
+    tmp = out_dir / "detail.tmp.npz"
+    np.savez(tmp, residual=residual.astype(np.float16), index=np.asarray(index, np.int32))
+    tmp.replace(path)
+    return path
 
 
 def _part_of_bone(label: str) -> str:
@@ -213,6 +233,8 @@ def run(cfg: SpaceConfig) -> dict:
     from shapemask_studio.core import skeleton
 
     out_dir = REPO / cfg.out_dir
+    if cfg.detail_only:
+        return _detail_only(cfg, out_dir)
     write_run_record(out_dir, "space", cfg)
     pop = generate_population(cfg)
     normalized, offset, scale = normalize_vertices(pop["vertices"])
@@ -254,6 +276,7 @@ def run(cfg: SpaceConfig) -> dict:
         stature_m=pop["stature_m"], realworld_index=realworld,
         realworld_vertices=normalized[realworld],
     )
+    save_detail(out_dir, normalized[train], coeffs[train], space, train)
     res = REPO / cfg.resources_dir
     res.mkdir(parents=True, exist_ok=True)
     tmp = res / "body_space.tmp.npz"
@@ -264,6 +287,26 @@ def run(cfg: SpaceConfig) -> dict:
     record_artefact(res, "body_space.npz", "space", cfg, extra={"anny_version": pop["anny_version"],
                                                                 "pca_floor_realworld": floor})
     print(json.dumps({"pca_floor_realworld": floor, "joint_error_mm": report["joint_error_mm"]["mean"]}, indent=2))
+    return report
+
+
+def _detail_only(cfg: SpaceConfig, out_dir: Path) -> dict:
+    """The detail bank for an existing population and body space (the population drawn again: same streams)."""
+    space = BodySpace.load(REPO / cfg.resources_dir / "body_space.npz")
+    stored = np.load(out_dir / "population.npz")
+    if len(stored["coeffs"]) != cfg.n_bodies:
+        raise SystemExit(f"population.npz holds {len(stored['coeffs'])} bodies, the config says {cfg.n_bodies}")
+    normalized, _, _ = normalize_vertices(generate_population(cfg)["vertices"])
+    train = np.flatnonzero(stored["split"] == 0)
+    coeffs = space.project(normalized[train]).astype(np.float32)
+    drift = float(np.abs(coeffs - stored["coeffs"][train]).max())
+    if drift > 1e-3:
+        raise SystemExit(f"the population drawn again differs from population.npz (coefficients {drift:.2g} apart)")
+    path = save_detail(out_dir, normalized[train], coeffs, space, train)
+    residual_mm = np.linalg.norm(np.load(path)["residual"].astype(np.float32), axis=-1) * MM_PER_UNIT
+    report = {"detail": str(path.relative_to(REPO)), "bodies": int(len(train)),
+              "mean_residual_mm": round(float(residual_mm.mean()), 3), "coefficient_drift": drift}
+    print(json.dumps(report, indent=2))
     return report
 
 

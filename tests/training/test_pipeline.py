@@ -47,6 +47,48 @@ def tiny(tmp_path_factory):
     return root, manifest
 
 
+def test_render_adds_each_base_body_its_own_detail_and_others_a_training_bodys(tiny, tmp_path):
+    """The detail bank (exact minus projected vertices of real bodies) is added to the body-space bodies."""
+    from training.dataset import RenderConfig, _render_one, run, unpack
+    from shapemask_studio.core.masks import MaskRenderer
+
+    root, _ = tiny
+    space = BodySpace.load()
+    pop = dict(np.load(root / "population.npz"))
+    bodies = dict(np.load(root / "bodies.npz"))
+    n_base = int((bodies["scheme"] == 0).sum())
+    bodies["base_index"] = np.where(bodies["scheme"] == 0, np.arange(len(bodies["scheme"])), -1).astype(np.int32)
+    np.savez(tmp_path / "population.npz", **pop)
+    np.savez(tmp_path / "bodies.npz", **bodies)
+    # A bold "detail": every bank body's arms pushed outwards by its own amount.
+    arms = np.isin(space.parts, [2, 3])
+    residual = np.zeros((n_base, len(space.parts), 3), np.float16)
+    amount = np.linspace(0.02, 0.06, n_base)
+    residual[:, arms, 0] = (np.sign(space.mean[arms, 0])[None] * amount[:, None]).astype(np.float16)
+    np.savez(tmp_path / "detail.npz", residual=residual, index=np.arange(n_base, dtype=np.int32))
+    common = dict(bodies=str(tmp_path / "bodies.npz"), population=str(tmp_path / "population.npz"),
+                  render_rows=240, shard_size=64, limit=150)
+    with_detail = run(RenderConfig(out_dir=str(tmp_path / "with"), **common))
+    without = run(RenderConfig(out_dir=str(tmp_path / "without"), detail="", **common))
+    assert with_detail["detail"]["bank_bodies"] == n_base and without["detail"] is None
+    a, b = (np.load(tmp_path / d / "masks_000.npy") for d in ("with", "without"))
+    changed = [not np.array_equal(x, y) for x, y in zip(a, b)]
+    assert all(changed), "every body-space body gets some detail"
+    # A base body gets its own.
+    renderer = MaskRenderer(space.faces, space.parts)
+    own = space.to_vertices(bodies["coeffs"][3]) + residual[3].astype(np.float32)
+    np.testing.assert_array_equal(a[3], _render_one(renderer, own, 240))
+    # The same again: seeded.
+    again = run(RenderConfig(out_dir=str(tmp_path / "again"), **common))
+    assert again["rendered_now"] == 150
+    np.testing.assert_array_equal(np.load(tmp_path / "again" / "masks_001.npy"), np.load(tmp_path / "with" / "masks_001.npy"))
+    assert unpack(a[0][0]).any()
+    # A bank that lacks a base body is refused, not skipped.
+    np.savez(tmp_path / "short.npz", residual=residual[:5], index=np.arange(5, dtype=np.int32))
+    with pytest.raises(SystemExit, match="no detail for"):
+        run(RenderConfig(out_dir=str(tmp_path / "short"), detail=str(tmp_path / "short.npz"), **common))
+
+
 def test_render_stage_writes_shards_and_meta(tiny):
     root, manifest = tiny
     assert manifest["bodies"] == 210
