@@ -5,7 +5,10 @@
 #   BODIES=data/augment/bodies.npz scripts/train_cpu.sh
 #
 # Same as `python -m training all --preset full --from=render`, with the bodies
-# file as a parameter. Both branches train side by side, one core each.
+# file as a parameter. The render stage adds a real body's detail to every
+# body-space body from data/space/detail.npz (written by `space`; for data made
+# before it, `python -m training space --detail_only=true`). Both branches train
+# side by side, one core each.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 py="${PYTHON:-.venv/bin/python}"

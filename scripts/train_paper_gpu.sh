@@ -2,6 +2,7 @@
 # The paper's exact preset (stride-1 networks at 128x128) on one GPU.
 #
 #   scripts/train_paper_gpu.sh            # needs data/augment/bodies.npz and data/space/population.npz
+#                                         # (and data/space/detail.npz: masks with detail, as the cpu preset's)
 #
 # Renders the dataset if it is missing (all cores), trains both branches with the
 # `paper` preset one after the other on the GPU, then the joint head, exports the
