@@ -62,22 +62,47 @@ def _mask_files(out_dir: Path, pred) -> dict[Path, bytes]:
     return files
 
 
-def _check_out_file(path: str, suffix: str, flag: str) -> Path:
+def _check_out_file(path: str, suffix: str, flag: str, inputs=()) -> Path:
     p = Path(path)
     if p.suffix.lower() != suffix:
         raise ShapeMaskError(f"{flag} must name a {suffix} file, got {path}")
+    if p.is_dir():
+        raise ShapeMaskError(f"{flag} {path} is a folder, not a file name")
     if not p.parent.is_dir():
         raise ShapeMaskError(f"folder for {flag} does not exist: {p.parent}")
+    for given in inputs:
+        if given is not None and Path(given).exists() and p.exists() and p.samefile(given):
+            raise ShapeMaskError(f"{flag} {path} is one of the inputs: it would be overwritten")
     return p
 
 
-def _check_out_dir(path: str) -> Path:
+def _check_out_dir(path: str, flag: str = "--out-dir") -> Path:
     p = Path(path)
     if p.exists() and not p.is_dir():
-        raise ShapeMaskError(f"--out-dir {path} exists and is not a folder")
+        raise ShapeMaskError(f"{flag} {path} exists and is not a folder")
     if not p.exists() and not p.parent.is_dir():
-        raise ShapeMaskError(f"cannot create {path}: its parent folder does not exist")
+        raise ShapeMaskError(f"cannot create {path} ({flag}): its parent folder does not exist")
     return p
+
+
+#: A body whose own silhouettes overlap the masks less than this (mean IoU) gets a warning.
+POOR_FIT_IOU = 0.8
+
+
+def _fit_warnings(pred) -> list[str]:
+    """Warnings for a body that matches its masks poorly (upside down, cropped, views swapped, ...)."""
+    if not pred.iou:
+        return []
+    mean = float(np.mean(list(pred.iou.values())))
+    if mean >= POOR_FIT_IOU:
+        return []
+    per_view = ", ".join(f"{k} {v:.2f}" for k, v in pred.iou.items())
+    return [f"the body matches the masks poorly (IoU {per_view}): is a mask upside down, cropped, mirrored, "
+            "or are the frontal and lateral masks swapped?"]
+
+
+def _iou_text(iou: dict) -> str:
+    return ", ".join(f"{k} {v:.3f}" for k, v in iou.items())
 
 
 def _write(files: dict, dirs: tuple[Path, ...] = ()) -> None:
@@ -117,9 +142,10 @@ def cmd_reconstruct(args) -> dict:
         raise ShapeMaskError("give a frontal mask (--front), a lateral mask (--lateral), both, or a --scan")
     if not args.scan and any(x is not None for x in (args.unit, args.up, args.facing)):
         raise ShapeMaskError("--unit, --up and --facing apply to --scan only")
-    out = _check_out_file(args.out, ".obj", "--out")
-    skel_path = _check_out_file(args.skeleton, ".json", "--skeleton") if args.skeleton else None
-    masks_dir = _check_out_dir(args.masks_dir) if args.masks_dir else None
+    inputs = (args.scan, args.front, args.lateral)
+    out = _check_out_file(args.out, ".obj", "--out", inputs)
+    skel_path = _check_out_file(args.skeleton, ".json", "--skeleton", inputs) if args.skeleton else None
+    masks_dir = _check_out_dir(args.masks_dir, "--masks-dir") if args.masks_dir else None
     if args.height_cm is not None:
         export.check_height_cm(args.height_cm)
 
@@ -168,6 +194,7 @@ def cmd_reconstruct(args) -> dict:
 
     measurements = measure.measure(pred.vertices, space, height_cm)
     report.update(_prediction_report(pred, measurements))
+    report["warnings"] = _fit_warnings(pred)
     report["height_cm"] = round(float(height_cm), 2)
     files: dict = {out: export.to_obj(vertices, space.faces, colors, header=header)}
     if skel_path is not None:
@@ -185,14 +212,15 @@ def cmd_reconstruct(args) -> dict:
     report["timings_ms"]["cli_total"] = round((time.perf_counter() - t0) * 1e3, 1)
     _write(files, (masks_dir,) if masks_dir is not None else ())
 
-    lines = [f"wrote {out} ({pred.net} net, IoU " + ", ".join(f"{k} {v:.3f}" for k, v in pred.iou.items()) + ")"]
+    lines = [f"wrote {out} ({pred.net} net, IoU {_iou_text(pred.iou)})"]
     if "refine" in report:
         r = report["refine"]
         if r.get("stopped_early") == "noisy masks":
-            lines.append(f"not refined: the masks' outline is too rough to fit (IoU {r['iou_before']}, under "
+            lines.append(f"not refined: the masks' outline is too rough to fit (IoU {_iou_text(r['iou_before'])}, under "
                          f"{r['min_start_iou']}); fitting it would make the body worse")
         else:
-            lines.append(f"refined: IoU {r['iou_before']} -> {r['iou_after']}, kept the {r['kept']} body")
+            lines.append(f"refined: IoU {_iou_text(r['iou_before'])} -> {_iou_text(r['iou_after'])}, "
+                         f"kept the {r['kept']} body")
     if scan is not None:
         d = report["scan"]["distance_to_scan"]
         det = scan.detected
@@ -202,6 +230,7 @@ def cmd_reconstruct(args) -> dict:
         lines.extend(f"notice: {n}" for n in scan.notices)
     lines.extend(f"repair ({view}): {step['step']} {step['changed_px']} px"
                  for view, steps in report["repairs"].items() for step in steps)
+    lines.extend(f"warning: {w}" for w in report["warnings"])
     _print(report, args.json, lines)
     return report
 
@@ -244,7 +273,14 @@ def cmd_swap(args) -> dict:
     pairs = {"a_front_b_lateral": (args.a_front, args.b_lateral), "b_front_a_lateral": (args.b_front, args.a_lateral)}
     report: dict = {"height_cm": height_cm, "bodies": {}}
     files: dict = {}
+    flags = {"a_front_b_lateral": ("--a-front", "--b-lateral"), "b_front_a_lateral": ("--b-front", "--a-lateral")}
     for name, (front, lateral) in pairs.items():
+        for flag, path in zip(flags[name], (front, lateral)):  # say which of the four inputs is bad
+            view = "front" if flag.endswith("front") else "lateral"
+            try:
+                predictor.prepare(path, view)
+            except ShapeMaskError as exc:
+                raise ShapeMaskError(f"{flag}: {exc}") from exc
         pred = predictor.predict(front=front, lateral=lateral, net="joint")
         if args.refine:
             pred = refine(predictor, pred)
@@ -254,10 +290,12 @@ def cmd_swap(args) -> dict:
         files[path] = export.to_obj(export.to_canonical(pred.vertices, height_cm), space.faces, header=header)
         entry = {"front": str(front), "lateral": str(lateral), "obj": str(path)}
         entry.update(_prediction_report(pred, measure.measure(pred.vertices, space, height_cm)))
+        entry["warnings"] = _fit_warnings(pred)
         report["bodies"][name] = entry
     files[out_dir / "swap.json"] = json.dumps(report, indent=1) + "\n"
     _write(files, (out_dir,))
-    _print(report, args.json, [f"wrote {p}" for p in files])
+    _print(report, args.json, [f"wrote {p}" for p in files] + [
+        f"warning ({name}): {w}" for name, entry in report["bodies"].items() for w in entry["warnings"]])
     return report
 
 

@@ -90,6 +90,13 @@ def inputs(tmp_path_factory, body_space):
     for name, img in bad.items():
         files[name] = root / name
         cv2.imwrite(str(files[name]), img)
+    body = cv2.imread(str(files["a_front"]), cv2.IMREAD_GRAYSCALE) > 0
+    files["dim.png"] = root / "dim.png"  # drawn in a dark grey: under half of the range
+    cv2.imwrite(str(files["dim.png"]), body.astype(np.uint8) * 100)
+    files["alpha_only.png"] = root / "alpha_only.png"  # black everywhere, the body in alpha only
+    cv2.imwrite(str(files["alpha_only.png"]), np.dstack([np.zeros(body.shape + (3,), np.uint8), body * 255]))
+    files["upside_down.png"] = root / "upside_down.png"
+    cv2.imwrite(str(files["upside_down.png"]), body[::-1].astype(np.uint8) * 255)
     files["corrupt.png"] = root / "corrupt.png"
     files["corrupt.png"].write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(100))
     files["corrupt.ply"] = root / "corrupt.ply"
@@ -238,14 +245,32 @@ def _error_cases(f, tmp):
                          "not found"),
         "skeleton is a folder": (["reconstruct", "--front", f["a_front"], "--out", tmp / "o.obj",
                                   "--skeleton", tmp / "adir.json"], "folder"),
+        "out is a folder": (["reconstruct", "--front", f["a_front"], "--out", tmp / "adir.obj"], "is a folder"),
+        "a folder as the mask": (["reconstruct", "--front", tmp / "adir.json", "--out", tmp / "o.obj"], "is a folder"),
+        "a folder as the scan": (["reconstruct", "--scan", tmp / "adir.json", "--out", tmp / "o.obj"], "is a folder"),
+        "out is the input": (["reconstruct", "--scan", f["scan"], "--out", f["scan"]], "would be overwritten"),
+        "masks-dir is a file": (["reconstruct", "--front", f["a_front"], "--out", tmp / "o.obj",
+                                 "--masks-dir", f["a_front"]], "--masks-dir"),
+        "a dim drawing": (["reconstruct", "--front", f["dim.png"], "--out", tmp / "o.obj"], "brightest is 100 of 255"),
+        "a body in alpha only": (["reconstruct", "--front", f["alpha_only.png"], "--out", tmp / "o.obj"],
+                                 "alpha channel"),
+        "wrong unit": (["reconstruct", "--scan", f["scan"], "--unit", "m", "--out", tmp / "o.obj"],
+                       "--unit cm would make it 1.68 m"),
+        "masks wrong unit": (["masks", "--scan", f["scan"], "--unit", "mm", "--out-dir", tmp / "d"], "is the unit right"),
+        "swap names the bad input": (["swap", "--a-front", f["a_front"], "--a-lateral", f["a_lateral"],
+                                      "--b-front", f["b_front"], "--b-lateral", f["bar.png"], "--out-dir", tmp / "d"],
+                                     "--b-lateral: "),
+        "a mask file is named": (["reconstruct", "--front", f["bar.png"], "--out", tmp / "o.obj"], "bar.png: front mask"),
     }
 
 
 @pytest.mark.parametrize("case", list(_error_cases({k: Path(k) for k in (
-    "black.png", "white.png", "bar.png", "corrupt.png", "a_front", "a_lateral", "b_front", "scan", "corrupt.ply")},
+    "black.png", "white.png", "bar.png", "corrupt.png", "a_front", "a_lateral", "b_front", "scan", "corrupt.ply",
+    "dim.png", "alpha_only.png")},
     Path("."))))
 def test_bad_input_exits_2_and_writes_nothing(inputs, tmp_path, capsys, case):
     (tmp_path / "adir.json").mkdir()
+    (tmp_path / "adir.obj").mkdir()
     argv, message = _error_cases(inputs, tmp_path)[case]
     before = sorted(p.name for p in tmp_path.iterdir())
     rc, stdout, err = run(argv, capsys)
@@ -253,6 +278,38 @@ def test_bad_input_exits_2_and_writes_nothing(inputs, tmp_path, capsys, case):
     assert err.startswith("error: ") and message in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == before, "nothing written"
     assert list((tmp_path / "adir.json").iterdir()) == []
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG whose header says width x height (8-bit grey) and that holds no pixels."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
+            + chunk(b"IEND", b""))
+
+
+@pytest.mark.parametrize("side", [12000, 30000])
+def test_a_huge_image_in_a_small_file_is_refused_before_decoding(tmp_path, capsys, side):
+    path = tmp_path / "bomb.png"
+    path.write_bytes(_png_header(side, side))
+    rc, _, err = run(["reconstruct", "--front", path, "--out", tmp_path / "o.obj"], capsys)
+    assert rc == 2 and "too large" in err and "megapixels" in err, err
+
+
+def test_a_poor_fit_is_warned_about(inputs, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(cli, "POOR_FIT_IOU", 1.01)  # the test weights are untrained: every fit is poor
+    rc, stdout, err = run(["reconstruct", "--front", inputs["upside_down.png"], "--out", tmp_path / "o.obj",
+                           "--json"], capsys)
+    assert rc == 0, err
+    report = json.loads(stdout)
+    assert len(report["warnings"]) == 1 and "upside down" in report["warnings"][0]
+    monkeypatch.setattr(cli, "POOR_FIT_IOU", 0.0)
+    rc, stdout, _ = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
+    assert rc == 0 and "warning" not in stdout
 
 
 def test_huge_image_is_refused(tmp_path, capsys):
@@ -272,6 +329,11 @@ def test_missing_and_mismatched_weights(inputs, tmp_path, capsys, monkeypatch):
     _write_weights(empty / "weights", "0" * 64)
     rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
     assert rc == 2 and "another body space" in err
+    _write_weights(empty / "weights", sha256_of(resource_path("body_space.npz")))
+    (empty / "weights" / "joint.pt").write_text("garbage")
+    rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
+    # Clear, and without torch's advice to load with weights_only=False (unpickling an untrusted file).
+    assert rc == 2 and "joint.pt" in err and "corrupt" in err and "weights_only" not in err, err
     assert not (tmp_path / "o.obj").exists()
 
 

@@ -101,7 +101,9 @@ class BodySpace:
             with np.load(path, allow_pickle=False) as z:
                 data = {k: z[k] for k in z.files}
         except Exception as exc:  # corrupt zip, truncated file, pickled content
-            raise ShapeMaskError(f"cannot read body space {path}: {exc}") from exc
+            # Not numpy's own text: it suggests allow_pickle=True for pickled content.
+            raise ShapeMaskError(f"cannot read body space {path}: the file is corrupt or not a ShapeMask body "
+                                 f"space ({type(exc).__name__}); restore it from the release or rebuild it") from exc
         missing = {"mean", "basis", "sigma", "faces", "parts"} - set(data)
         if missing:
             raise ShapeMaskError(f"body space {path} lacks keys {sorted(missing)}")

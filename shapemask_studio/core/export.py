@@ -183,9 +183,19 @@ def heatmap_colors(values: np.ndarray, vmax: float | None = None, vmin: float = 
 
 
 # --------------------------------------------------------------- writing
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def _temp_path(path: Path) -> Path:
+    """A temporary file beside ``path``, with the permissions a new file gets (``mkstemp`` makes it 0600)."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    try:
+        os.fchmod(fd, 0o666 & ~_umask())
+    finally:
+        os.close(fd)
     return Path(tmp)
 
 
@@ -200,6 +210,7 @@ def write_all_atomic(files: dict) -> None:
     files : {path: str | bytes}; str is written as UTF-8
     """
     staged: list[tuple[Path, Path]] = []
+    path = None
     try:
         for path, data in files.items():
             path = Path(path)
@@ -216,8 +227,8 @@ def write_all_atomic(files: dict) -> None:
                 os.fsync(fh.fileno())
         for tmp, path in staged:
             os.replace(tmp, path)
-    except OSError as exc:
-        raise ShapeMaskError(f"cannot write {exc.filename or 'output'}: {exc.strerror or exc}") from exc
+    except OSError as exc:  # name the user's file, not the hidden temporary one
+        raise ShapeMaskError(f"cannot write {path or exc.filename or 'output'}: {exc.strerror or exc}") from exc
     finally:
         for tmp, _ in staged:
             if tmp.exists():

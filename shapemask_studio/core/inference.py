@@ -101,7 +101,9 @@ def _load_weights(path: Path, kind: str, body_space_sha: str | None) -> dict:
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise ShapeMaskError(f"cannot read weights {path} (corrupt, or not a ShapeMask weights file): {exc}") from exc
+        # Not torch's own text: it suggests weights_only=False, i.e. unpickling an untrusted file.
+        raise ShapeMaskError(f"cannot read weights {path}: the file is corrupt or not a ShapeMask weights file "
+                             f"({type(exc).__name__}); restore it from the release or retrain") from exc
     if not isinstance(ck, dict) or ck.get("format") != WEIGHTS_FORMAT or ck.get("kind") != kind:
         raise ShapeMaskError(f"{path} is not a ShapeMask {kind} weights file (format {WEIGHTS_FORMAT})")
     if body_space_sha and ck.get("body_space_sha256") not in (None, body_space_sha):
@@ -202,9 +204,12 @@ class Predictor:
         """Image (array of any size/kind, or a file path) -> (network input, repairs, cleaned bool mask)."""
         if isinstance(image, (str, os.PathLike)):
             mask = read_mask_image(image)
+            try:
+                cleaned, report = clean_mask(mask, view=view)
+            except ShapeMaskError as exc:  # say which file
+                raise ShapeMaskError(f"{os.fspath(image)}: {exc}") from exc
         else:
-            mask = binarize(np.asarray(image))
-        cleaned, report = clean_mask(mask, view=view)
+            cleaned, report = clean_mask(binarize(np.asarray(image)), view=view)
         return frame_mask(cleaned), report.steps, cleaned
 
     # ------------------------------------------------------------ networks

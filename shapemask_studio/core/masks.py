@@ -368,7 +368,8 @@ def frame_mask(image: np.ndarray, out_px: int = MASK_PX, return_framing: bool = 
 
 # ------------------------------------------------------------ reading images
 def binarize(image: np.ndarray) -> np.ndarray:
-    """Any image (grey, RGB, RGBA; bool, 8- or 16-bit, float) -> bool mask; non-black is body.
+    """Any image (grey, RGB, RGBA; bool, 8- or 16-bit, float) -> bool mask: a pixel brighter than
+    half of the value range (in its brightest channel) is body.
 
     With an alpha channel that is not uniform, transparent pixels are background.
     """
@@ -406,13 +407,41 @@ def _black_level(img: np.ndarray) -> float:
     return 0.5 if hi <= 1.0 else 127.5
 
 
+def _image_size(path: str) -> tuple[int, int] | None:
+    """(width, height) from the file's header, without decoding it (None: Pillow cannot tell)."""
+    import warnings
+
+    from PIL import Image
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        try:
+            with Image.open(path) as im:
+                return im.size
+        except Image.DecompressionBombError:
+            return (1 << 20, 1 << 20)  # far past the limit: Pillow refuses to say more
+        except Exception:  # not a format Pillow reads: OpenCV decodes it (or says it cannot)
+            return None
+
+
 def read_mask_image(path) -> np.ndarray:
-    """Read a PNG/JPG/... file as a bool mask (any size, downscaled past MAX_IMAGE_PX)."""
+    """Read a PNG/JPG/... file as a bool mask (any size, downscaled past MAX_IMAGE_PX).
+
+    Images past ``_MAX_IMAGE_PIXELS`` are refused from their header, before decoding (a
+    small file can hold a huge image). A light body on black: a pixel brighter than
+    half of the value range is body (see :func:`binarize`)."""
     import os
 
     path = os.fspath(path)
+    if os.path.isdir(path):
+        raise ShapeMaskError(f"{path} is a folder, not a mask image")
     if not os.path.isfile(path):
         raise ShapeMaskError(f"mask image not found: {path}")
+    limit = f"the limit is {_MAX_IMAGE_PIXELS / 1e6:.0f} megapixels; scale it down first"
+    size = _image_size(path)
+    if size is not None and size[0] * size[1] > _MAX_IMAGE_PIXELS:
+        shown = f"{size[0]}x{size[1]} px" if size[0] < (1 << 20) else "over 178 megapixels"
+        raise ShapeMaskError(f"image {path} is too large ({shown}; {limit})")
     data = np.fromfile(path, dtype=np.uint8)
     if data.size == 0:
         raise ShapeMaskError(f"mask image is an empty file: {path}")
@@ -420,13 +449,31 @@ def read_mask_image(path) -> np.ndarray:
     if img is None:
         raise ShapeMaskError(f"cannot decode {path} as an image (corrupt or not an image)")
     if img.shape[0] * img.shape[1] > _MAX_IMAGE_PIXELS:
-        raise ShapeMaskError(f"image {path} is too large ({img.shape[1]}x{img.shape[0]} px)")
+        raise ShapeMaskError(f"image {path} is too large ({img.shape[1]}x{img.shape[0]} px; {limit})")
     if max(img.shape[:2]) > MAX_IMAGE_PX:
         f = MAX_IMAGE_PX / max(img.shape[:2])
         img = cv2.resize(img, (int(img.shape[1] * f), int(img.shape[0] * f)), interpolation=cv2.INTER_AREA)
     if img.ndim == 3 and img.shape[2] >= 3:  # OpenCV decodes BGR(A); binarize takes the max anyway
         img = img[..., [2, 1, 0, *range(3, img.shape[2])]]
-    return binarize(img)
+    mask = binarize(img)
+    if not mask.any():
+        _explain_empty(img, path)
+    return mask
+
+
+def _explain_empty(img: np.ndarray, path: str) -> None:
+    """Say why a file with something in it gives an empty mask (a dim drawing, a body in alpha only)."""
+    top = float(np.iinfo(img.dtype).max) if np.issubdtype(img.dtype, np.integer) else 1.0
+    if img.ndim == 3 and img.shape[2] in (2, 4):
+        colour, alpha = img[..., :-1], img[..., -1]
+        if colour.max() == 0 and alpha.min() != alpha.max():
+            raise ShapeMaskError(f"{path}: the image is black everywhere and the body is only in its alpha "
+                                 "channel; draw the body in white (or any light colour) on black")
+        img = colour
+    brightest = img.max()
+    if brightest > 0:
+        raise ShapeMaskError(f"{path}: no pixel is brighter than half of the value range (the brightest is "
+                             f"{brightest:g} of {top:g}); draw the body in white (or any light colour) on black")
 
 
 def mask_to_png_bytes(mask: np.ndarray) -> bytes:
@@ -456,7 +503,8 @@ class RepairReport:
         return "; ".join(f"{s['step']}: {s['changed_px']} px" for s in self.steps)
 
 
-def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask") -> tuple[np.ndarray, RepairReport]:
+def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask",
+               hint: str = "draw a person, head up") -> tuple[np.ndarray, RepairReport]:
     """Repair a bool mask: keep the body component, drop specks, fill holes, close small gaps.
 
     Raises :class:`ShapeMaskError` for an empty mask, an all-white one, or one
@@ -467,6 +515,7 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
     mask : (H, W) bool
     close_px : radius of the closing; default ~1 px at the network's resolution
     view : name used in error messages ("front", "lateral")
+    hint : what the message for a mask that is not a body tells the user to do
     """
     m = np.asarray(mask, bool)
     report = RepairReport()
@@ -508,7 +557,7 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
     if h < 16 or h < 1.05 * w * (1.0 if view == "lateral" else 0.5) or fill > max_fill:
         raise ShapeMaskError(
             f"{view} mask does not look like a standing body "
-            f"({w}x{h} px, {fill:.0%} of its box filled): draw a person, head up"
+            f"({w}x{h} px, {fill:.0%} of its box filled): {hint}"
         )
     if m.sum() > 0.9 * total:
         raise ShapeMaskError(f"{view} mask is all white: draw the body in white on black")

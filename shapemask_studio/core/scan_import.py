@@ -42,6 +42,7 @@ from shapemask_studio.core.masks import RENDER_BODY_ROWS, clean_mask, frame_mask
 SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}  #: metres per file unit
 PERSON_HEIGHT_M = (1.2, 2.2)  #: heights that identify the unit
+PLAUSIBLE_HEIGHT_M = (0.5, 3.0)  #: heights a given --unit may make (else it is refused as a wrong unit)
 MAX_FILE_BYTES = 2 << 30  #: larger files are refused before reading
 MAX_FACES = 2_000_000  #: larger meshes are decimated
 DECIMATE_TO_FACES = 500_000
@@ -205,6 +206,8 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     import trimesh
 
     path = Path(os.fspath(path))
+    if path.is_dir():
+        raise ShapeMaskError(f"{path} is a folder, not a scan file")
     if not path.is_file():
         raise ShapeMaskError(f"scan not found: {path}")
     suffix = path.suffix.lower()
@@ -219,7 +222,7 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     try:
         mesh = trimesh.load(str(path), file_type=suffix[1:], force="mesh", process=False)
     except Exception as exc:  # trimesh raises many kinds on corrupt input
-        raise ShapeMaskError(f"cannot read scan {path.name} (corrupt or not a {suffix[1:].upper()} mesh): "
+        raise ShapeMaskError(f"cannot read scan {path.name} (corrupt, or not a valid {suffix[1:].upper()} mesh): "
                              f"{type(exc).__name__}: {exc}") from exc
     faces = getattr(mesh, "faces", None)
     vertices = getattr(mesh, "vertices", None)
@@ -255,7 +258,8 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
         f = f[~bad]
     f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
     if len(f) < MIN_FACES:
-        raise ShapeMaskError(f"{name} has only {len(f)} usable faces: is it empty, corrupt or not finite?")
+        raise ShapeMaskError(f"{name} has only {len(f)} usable faces (a body scan has thousands; at least "
+                             f"{MIN_FACES} are needed): is it a body, and not empty, corrupt or not finite?")
     v, f = _compact(v, f)
     # Files that store each triangle's corners apart (STL) would fall into one piece per triangle.
     v, inverse = np.unique(v, axis=0, return_inverse=True)
@@ -418,6 +422,11 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
         detected.update(unit=unit, unit_source="given")
     m_per_unit = UNITS_M[detected["unit"]]
     detected["height_m"] = round(height_units * m_per_unit, 4)
+    if unit is not None and not PLAUSIBLE_HEIGHT_M[0] <= detected["height_m"] <= PLAUSIBLE_HEIGHT_M[1]:
+        fits = [u for u, m in UNITS_M.items() if PERSON_HEIGHT_M[0] <= height_units * m <= PERSON_HEIGHT_M[1]]
+        raise ShapeMaskError(f"with --unit {unit} the scan is {detected['height_m']:g} m tall, not a person's "
+                             f"{PLAUSIBLE_HEIGHT_M[0]}-{PLAUSIBLE_HEIGHT_M[1]} m: is the unit right?"
+                             + (f" (--unit {fits[0]} would make it {height_units * UNITS_M[fits[0]]:.2f} m)" if fits else ""))
 
     if facing is None:
         facing_vec, info = detect_facing(samples_file, up_vec)
@@ -521,6 +530,14 @@ def fit_to_scan(prediction, scan: Scan) -> np.ndarray:
     return np.asarray(prediction.vertices, np.float64) * scale + shift
 
 
+def _clean_scan_view(scan: Scan, raw: np.ndarray, view: str):
+    """:func:`clean_mask` of a scan's rendered view, with errors that speak of the scan, not of a drawing."""
+    try:
+        return clean_mask(raw, view=view, hint="check --up and --facing, or that the scan is one whole standing person")
+    except ShapeMaskError as exc:
+        raise ShapeMaskError(f"scan {Path(scan.path).name or '(in memory)'}: its {exc}") from exc
+
+
 def scan_masks(scan: Scan, predictor, render_rows: int = RENDER_BODY_ROWS) -> ScanMasks:
     """The frontal and lateral masks of a scan (see the module docstring).
 
@@ -536,7 +553,7 @@ def scan_masks(scan: Scan, predictor, render_rows: int = RENDER_BODY_ROWS) -> Sc
     """
     space = predictor.space
     front_raw, _ = render_view(scan.vertices, scan.faces, "front", render_rows, close_profile=False)
-    front_clean, rep_front = clean_mask(front_raw, view="front")
+    front_clean, rep_front = _clean_scan_view(scan, front_raw, "front")
     front = frame_mask(front_clean)
 
     coeffs, _ = predictor.predict_inputs(front, None, "frontal")
@@ -550,7 +567,7 @@ def scan_masks(scan: Scan, predictor, render_rows: int = RENDER_BODY_ROWS) -> Sc
         raise ShapeMaskError("could not find the scan's head, torso and left leg for the lateral mask; "
                              "check --up and --facing")
     lateral_raw, _ = render_view(scan.vertices, lateral_faces, "lateral", render_rows, close_profile=False)
-    lateral_clean, rep_lat = clean_mask(lateral_raw, view="lateral")
+    lateral_clean, rep_lat = _clean_scan_view(scan, lateral_raw, "lateral")
     lateral = frame_mask(lateral_clean)
     detected = dict(scan.detected, lateral_faces=int(len(lateral_faces)), lateral_removed_faces=int(
         len(scan.faces) - len(lateral_faces)))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 
 import numpy as np
 import pytest
@@ -176,3 +177,24 @@ def test_write_atomic_keeps_the_old_file_when_writing_fails(tmp_path, monkeypatc
         export.write_atomic(path, "new")
     assert path.read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["body.obj"]
+
+
+def test_written_files_get_the_usual_permissions(tmp_path):
+    """Not the 0600 of the temporary file they were staged in: other tools and users may read them."""
+    old = os.umask(0o022)
+    try:
+        export.write_all_atomic({tmp_path / "a.obj": "v 0 0 0\n"})
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.obj").stat().st_mode & 0o777 == 0o644
+
+
+def test_a_write_error_names_the_users_file_not_the_temporary_one(tmp_path, monkeypatch):
+    def refuse(src, dst):
+        raise PermissionError(13, "Permission denied", str(src))
+
+    monkeypatch.setattr(export.os, "replace", refuse)
+    with pytest.raises(ShapeMaskError, match=r"cannot write .*body\.obj: Permission denied") as info:
+        export.write_all_atomic({tmp_path / "body.obj": "v 0 0 0\n"})
+    assert ".tmp" not in str(info.value)
+    assert list(tmp_path.iterdir()) == []

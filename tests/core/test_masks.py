@@ -573,7 +573,7 @@ def test_read_bad_files_raise(small_front, tmp_path):
     corrupt.write_bytes(np.random.default_rng(0).integers(0, 256, 5000, dtype=np.uint8).tobytes())
     text = tmp_path / "notes.png"
     text.write_text("not an image\n")
-    for path, match in ((empty, "empty"), (corrupt, "decode"), (text, "decode"), (tmp_path / "missing.png", "not found"), (tmp_path, "not found")):
+    for path, match in ((empty, "empty"), (corrupt, "decode"), (text, "decode"), (tmp_path / "missing.png", "not found"), (tmp_path, "is a folder")):
         with pytest.raises(ShapeMaskError, match=match):
             M.read_mask_image(path)
 

@@ -122,11 +122,18 @@ def test_scan_frame_round_trip(ply_scan):
 def test_overrides_win(tmp_path, body_space, body_coeffs):
     path = tmp_path / "scan.obj"
     make_scan(body_space, body_coeffs, path, unit="cm", up="+z", facing="-x", subdivide=False)
-    scan = scan_import.load_scan(path, unit="mm", up="z", facing="+y")
+    scan = scan_import.load_scan(path, unit="cm", up="z", facing="+y")
     d = scan.detected
-    assert (d["unit"], d["up"], d["facing"]) == ("mm", "+z", "+y")
+    assert (d["unit"], d["up"], d["facing"]) == ("cm", "+z", "+y")
     assert d["unit_source"] == d["up_source"] == d["facing_source"] == "given"
-    assert scan.height_m == pytest.approx(HEIGHT_M / 10, abs=0.002)
+    assert scan.height_m == pytest.approx(HEIGHT_M, rel=0.01)
+
+
+def test_a_given_unit_that_makes_no_person_is_refused_with_the_right_one(tmp_path, body_space, body_coeffs):
+    path = tmp_path / "scan.obj"
+    make_scan(body_space, body_coeffs, path, unit="cm", up="+z", facing="-x", subdivide=False)
+    with pytest.raises(ShapeMaskError, match=r"with --unit mm the scan is 0\.1\d+ m tall.*--unit cm would make it"):
+        scan_import.load_scan(path, unit="mm")
 
 
 @pytest.mark.parametrize("kwargs,match", [
