@@ -95,6 +95,8 @@ def inputs(tmp_path_factory, body_space):
     cv2.imwrite(str(files["dim.png"]), body.astype(np.uint8) * 100)
     files["alpha_only.png"] = root / "alpha_only.png"  # black everywhere, the body in alpha only
     cv2.imwrite(str(files["alpha_only.png"]), np.dstack([np.zeros(body.shape + (3,), np.uint8), body * 255]))
+    files["inverted.png"] = root / "inverted.png"  # a black body on white
+    cv2.imwrite(str(files["inverted.png"]), (~body).astype(np.uint8) * 255)
     files["upside_down.png"] = root / "upside_down.png"
     cv2.imwrite(str(files["upside_down.png"]), body[::-1].astype(np.uint8) * 255)
     files["corrupt.png"] = root / "corrupt.png"
@@ -260,13 +262,14 @@ def _error_cases(f, tmp):
         "swap names the bad input": (["swap", "--a-front", f["a_front"], "--a-lateral", f["a_lateral"],
                                       "--b-front", f["b_front"], "--b-lateral", f["bar.png"], "--out-dir", tmp / "d"],
                                      "--b-lateral: "),
+        "an inverted mask": (["reconstruct", "--front", f["inverted.png"], "--out", tmp / "o.obj"], "inverted"),
         "a mask file is named": (["reconstruct", "--front", f["bar.png"], "--out", tmp / "o.obj"], "bar.png: front mask"),
     }
 
 
 @pytest.mark.parametrize("case", list(_error_cases({k: Path(k) for k in (
     "black.png", "white.png", "bar.png", "corrupt.png", "a_front", "a_lateral", "b_front", "scan", "corrupt.ply",
-    "dim.png", "alpha_only.png")},
+    "dim.png", "alpha_only.png", "inverted.png")},
     Path("."))))
 def test_bad_input_exits_2_and_writes_nothing(inputs, tmp_path, capsys, case):
     (tmp_path / "adir.json").mkdir()
