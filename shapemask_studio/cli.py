@@ -85,16 +85,16 @@ def _check_out_dir(path: str, flag: str = "--out-dir") -> Path:
     return p
 
 
-#: A body whose own silhouettes overlap the masks less than this (mean IoU) gets a warning.
-POOR_FIT_IOU = 0.8
 
 
 def _fit_warnings(pred) -> list[str]:
     """Warnings for a body that matches its masks poorly (upside down, cropped, views swapped, ...)."""
+    from shapemask_studio.core import inference
+
     if not pred.iou:
         return []
     mean = float(np.mean(list(pred.iou.values())))
-    if mean >= POOR_FIT_IOU:
+    if mean >= inference.POOR_FIT_IOU:
         return []
     per_view = ", ".join(f"{k} {v:.2f}" for k, v in pred.iou.items())
     return [f"the body matches the masks poorly (IoU {per_view}): is a mask upside down, cropped, mirrored, "

@@ -304,13 +304,15 @@ def test_a_huge_image_in_a_small_file_is_refused_before_decoding(tmp_path, capsy
 
 
 def test_a_poor_fit_is_warned_about(inputs, tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(cli, "POOR_FIT_IOU", 1.01)  # the test weights are untrained: every fit is poor
+    from shapemask_studio.core import inference
+
+    monkeypatch.setattr(inference, "POOR_FIT_IOU", 1.01)  # the test weights are untrained: every fit is poor
     rc, stdout, err = run(["reconstruct", "--front", inputs["upside_down.png"], "--out", tmp_path / "o.obj",
                            "--json"], capsys)
     assert rc == 0, err
     report = json.loads(stdout)
     assert len(report["warnings"]) == 1 and "upside down" in report["warnings"][0]
-    monkeypatch.setattr(cli, "POOR_FIT_IOU", 0.0)
+    monkeypatch.setattr(inference, "POOR_FIT_IOU", 0.0)
     rc, stdout, _ = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
     assert rc == 0 and "warning" not in stdout
 

@@ -20,6 +20,9 @@ from PySide6.QtWidgets import QSizePolicy, QWidget
 
 from shapemask_studio.app.document import DocumentChange, MaskDocument
 from shapemask_studio.app.overlays import ViewOverlay
+from shapemask_studio.core.inference import POOR_FIT_IOU
+
+POOR_FIT_RGB = "#f85149"  #: the "poor match" note beside a low IoU
 
 BODY_ARGB = 0xFFF2F2F2
 EMPTY_ARGB = 0xFF000000
@@ -383,6 +386,10 @@ class MaskCanvas(QWidget):
             title += "   (ghost: predicted)"
         p.drawText(QRectF(6, 2, self.width() - 12, 18), Qt.AlignmentFlag.AlignLeft | Qt.AlignmentFlag.AlignVCenter,
                    title)
+        if ov is not None and ov.iou is not None and ov.iou < POOR_FIT_IOU:
+            p.setPen(QColor(POOR_FIT_RGB))
+            p.drawText(QRectF(6 + p.fontMetrics().horizontalAdvance(title + "  "), 2, self.width() - 12, 18),
+                       Qt.AlignmentFlag.AlignLeft | Qt.AlignmentFlag.AlignVCenter, "poor match: check the drawing")
         if self.status_text:
             p.setPen(QColor("#f0c674"))
             p.drawText(QRectF(6, 2, self.width() - 12, 18), Qt.AlignmentFlag.AlignRight | Qt.AlignmentFlag.AlignVCenter,

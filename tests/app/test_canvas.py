@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from PySide6.QtGui import QColor
 
-from shapemask_studio.app.canvas import JOINT_RGB, OUTLINE_RGB, MaskCanvas
+from shapemask_studio.app.canvas import JOINT_RGB, OUTLINE_RGB, POOR_FIT_RGB, MaskCanvas
 from shapemask_studio.app.document import MaskDocument
 from shapemask_studio.app.overlays import ViewOverlay
 
@@ -57,3 +57,12 @@ def test_a_dab_repaints_its_region_and_the_outline_stays(qtbot):
     c.resize(400, 420)  # a new size: the layer is redrawn at the new scale
     qtbot.wait(20)
     assert _count(c, OUTLINE_RGB) > before
+
+
+def test_a_low_iou_is_marked_as_a_poor_match(qtbot):
+    c, _ = _canvas(qtbot)
+    square = np.array([[10, 10], [50, 10], [50, 50], [10, 50]], np.float32)
+    c.set_overlay(ViewOverlay(outline=[square], iou=0.95))
+    assert _count(c, POOR_FIT_RGB, tol=30) == 0
+    c.set_overlay(ViewOverlay(outline=[square], iou=0.41))
+    assert _count(c, POOR_FIT_RGB, tol=30) > 20
