@@ -110,6 +110,17 @@ def network_input(mask: np.ndarray, view: str) -> np.ndarray:
     return frame_mask(cleaned)
 
 
+def rendered_inputs(renderer, bodies: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bodies (B, N, 3), rendered with a ``core.masks.MaskRenderer`` -> their clean network inputs
+    ``(fronts, laterals)``, each (B, 128, 128), through the app's path."""
+    fronts, laterals = [], []
+    for v in bodies:
+        f, lat = renderer.render(v)
+        fronts.append(network_input(f, "front"))
+        laterals.append(network_input(lat, "lateral"))
+    return np.stack(fronts), np.stack(laterals)
+
+
 def make_input(mask: np.ndarray, view: str, rng: np.random.Generator | None,
                cfg: PerturbConfig = PerturbConfig()) -> np.ndarray:
     """Stored bool mask -> network input, perturbed when ``rng`` is given (falls back to clean)."""

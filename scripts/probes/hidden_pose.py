@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 
 from shapemask_studio.core.body_space import MM_PER_UNIT, PART_NAMES, normalize_vertices  # noqa: E402
 from shapemask_studio.core.inference import Predictor  # noqa: E402
-from training.perturb import network_input  # noqa: E402
+from training.perturb import rendered_inputs  # noqa: E402
 from training.space import POSE_JITTER_BONES, PopulationSampler, SpaceConfig, vertex_parts  # noqa: E402
 
 #: The jittered bones whose front-back swing neither mask shows, and the part each moves.
@@ -105,12 +105,7 @@ def main() -> None:
     predictor = Predictor.load(args.weights)
     if len(predictor.space.mean) != len(parts):
         raise SystemExit("the weights' body space has another topology than anny's")
-    fronts, laterals = [], []
-    for v in whole:
-        f, lat = predictor.renderer.render(v)
-        fronts.append(network_input(f, "front"))
-        laterals.append(network_input(lat, "lateral"))
-    fronts, laterals = np.stack(fronts), np.stack(laterals)
+    fronts, laterals = rendered_inputs(predictor.renderer, whole)
     h = (seen - whole).reshape(len(whole), -1)
     n_vertices = whole.shape[1]
     for net in ("frontal", "lateral", "joint"):

@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 from shapemask_studio.core.body_space import vertex_error_mm  # noqa: E402
 from shapemask_studio.core.inference import Predictor  # noqa: E402
-from training.perturb import network_input  # noqa: E402
+from training.perturb import rendered_inputs  # noqa: E402
 
 
 def main() -> None:
@@ -42,12 +42,7 @@ def main() -> None:
     exact = np.load(ROOT / "data" / "space" / "population.npz")["realworld_vertices"][: args.bodies]
     projected = p.space.to_vertices(p.space.project(exact))
     for name, bodies in (("exact", exact), ("projected", projected)):
-        fronts, laterals = [], []
-        for v in bodies:
-            f, lat = p.renderer.render(v)
-            fronts.append(network_input(f, "front"))
-            laterals.append(network_input(lat, "lateral"))
-        fronts, laterals = np.stack(fronts), np.stack(laterals)
+        fronts, laterals = rendered_inputs(p.renderer, bodies)
         for net in ("frontal", "lateral", "joint"):
             c, _ = p.predict_inputs(fronts if net != "lateral" else None, laterals if net != "frontal" else None, net)
             pv = p.space.to_vertices(c)
