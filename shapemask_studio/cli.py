@@ -85,8 +85,6 @@ def _check_out_dir(path: str, flag: str = "--out-dir") -> Path:
     return p
 
 
-
-
 def _fit_warnings(pred) -> list[str]:
     """Warnings for a body that matches its masks poorly (upside down, cropped, views swapped, ...)."""
     from shapemask_studio.core import inference
@@ -275,10 +273,10 @@ def cmd_swap(args) -> dict:
     files: dict = {}
     flags = {"a_front_b_lateral": ("--a-front", "--b-lateral"), "b_front_a_lateral": ("--b-front", "--a-lateral")}
     for name, (front, lateral) in pairs.items():
-        for flag, path in zip(flags[name], (front, lateral)):  # say which of the four inputs is bad
+        for flag, given in zip(flags[name], (front, lateral)):  # say which of the four inputs is bad
             view = "front" if flag.endswith("front") else "lateral"
             try:
-                predictor.prepare(path, view)
+                predictor.prepare(given, view)
             except ShapeMaskError as exc:
                 raise ShapeMaskError(f"{flag}: {exc}") from exc
         pred = predictor.predict(front=front, lateral=lateral, net="joint")

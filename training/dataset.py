@@ -93,6 +93,8 @@ class _Detail:
         self.own = np.full(len(scheme), -1, np.int64)
         self.own[base] = [bank_rows[int(r)] for r in base_index[base]]
         self.pool = self.own[base & (split == 0)]  # random detail comes from training bodies only
+        if len(self.pool) == 0 and np.any(~base & (split != 2)):
+            raise SystemExit("no base body in the training split to take detail from; render with --detail=")
         self.realworld = split == 2
 
     def for_rows(self, idx: np.ndarray, shard: int) -> np.ndarray:
