@@ -130,7 +130,7 @@ def _print(report: dict, as_json: bool, lines: list[str]) -> None:
 # ------------------------------------------------------------ reconstruct
 def cmd_reconstruct(args) -> dict:
     from shapemask_studio.core import export, measure, skeleton
-    from shapemask_studio.core.refine import refine
+    from shapemask_studio.core.refine import NOISY_MASKS, refine
 
     t0 = time.perf_counter()
     from_masks = args.front is not None or args.lateral is not None
@@ -213,7 +213,7 @@ def cmd_reconstruct(args) -> dict:
     lines = [f"wrote {out} ({pred.net} net, IoU {_iou_text(pred.iou)})"]
     if "refine" in report:
         r = report["refine"]
-        if r.get("stopped_early") == "noisy masks":
+        if r.get("stopped_early") == NOISY_MASKS:
             lines.append(f"not refined: the masks' outline is too rough to fit (IoU {_iou_text(r['iou_before'])}, under "
                          f"{r['min_start_iou']}); fitting it would make the body worse")
         else:
@@ -273,13 +273,15 @@ def cmd_swap(args) -> dict:
     files: dict = {}
     flags = {"a_front_b_lateral": ("--a-front", "--b-lateral"), "b_front_a_lateral": ("--b-front", "--a-lateral")}
     for name, (front, lateral) in pairs.items():
-        for flag, given in zip(flags[name], (front, lateral)):  # say which of the four inputs is bad
-            view = "front" if flag.endswith("front") else "lateral"
-            try:
-                predictor.prepare(given, view)
-            except ShapeMaskError as exc:
-                raise ShapeMaskError(f"{flag}: {exc}") from exc
-        pred = predictor.predict(front=front, lateral=lateral, net="joint")
+        try:
+            pred = predictor.predict(front=front, lateral=lateral, net="joint")
+        except ShapeMaskError as exc:  # say which of the four inputs is bad (each is read once when all are good)
+            for flag, given, view in zip(flags[name], (front, lateral), ("front", "lateral")):
+                try:
+                    predictor.prepare(given, view)
+                except ShapeMaskError as bad:
+                    raise ShapeMaskError(f"{flag}: {bad}") from exc
+            raise
         if args.refine:
             pred = refine(predictor, pred)
         path = out_dir / f"{name}.obj"

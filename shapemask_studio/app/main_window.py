@@ -42,6 +42,7 @@ from shapemask_studio.app.view3d import BodyView
 from shapemask_studio.app.workers import Extras, LiveRequest, LiveResult, Worker
 from shapemask_studio.core.body_space import MM_PER_UNIT
 from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.refine import NOISY_MASKS
 from shapemask_studio.core.session import SESSION_SUFFIX
 
 APP_NAME = "ShapeMask Studio"
@@ -854,7 +855,7 @@ class MainWindow(SessionMixin, QMainWindow):
             def mean(x):
                 return float(np.mean(list(x.values()))) if isinstance(x, dict) else float(x)
 
-            if rec.get("stopped_early") == "noisy masks":
+            if rec.get("stopped_early") == NOISY_MASKS:
                 self.refine_panel.set_progress(1.0, "not refined")
                 self.statusBar().showMessage(
                     f"Not refined: the drawing's outline is too rough to fit (silhouette IoU "

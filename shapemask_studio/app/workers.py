@@ -585,7 +585,7 @@ def _job_import_scan(ctx: JobContext, path: str, doc_shape) -> ScanResult:
 
 def _job_refine(ctx: JobContext, prediction, req: LiveRequest, iterations: int):
     try:
-        from shapemask_studio.core.refine import refine
+        from shapemask_studio.core.refine import NOISY_MASKS, refine
     except ImportError:
         raise ShapeMaskError("refinement is not available yet (core.refine is missing)") from None
     predictor = _require_predictor(ctx)
@@ -602,7 +602,7 @@ def _job_refine(ctx: JobContext, prediction, req: LiveRequest, iterations: int):
     if ctx.worker._stopping.is_set():
         return None
     record = (result.repairs.get("refine") or [{}])[0]
-    if record.get("stopped_early") == "noisy masks":
+    if record.get("stopped_early") == NOISY_MASKS:
         ctx.progress(1.0, "not refined: rough outline")
     elif record.get("stopped_early"):  # converged, or out of its time budget, before the last step
         ctx.progress(1.0, f"refined ({record['stopped_early']})")

@@ -42,6 +42,8 @@ from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.masks import BODY_ROWS_FRACTION, MASK_PX
 
 REFINE_KEY = "refine"  #: key of the refinement record in ``Prediction.repairs``
+#: the record's ``stopped_early`` when no step was taken: the outline is too rough (``RefineConfig.min_start_iou``)
+NOISY_MASKS = "noisy masks"
 _AXIS = {"front": 0, "lateral": 1}  # the world axis seen as image x in each view
 
 
@@ -298,7 +300,7 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
             callback(done, iterations)
 
     if noisy:
-        stopped = "noisy masks"
+        stopped = NOISY_MASKS
     if best_w is None:
         after = before
     else:
