@@ -226,11 +226,16 @@ def cmd_reconstruct(args) -> dict:
                      f"facing {det['facing']} ({det['facing_source']}), height {det['height_m']} m")
         lines.append(f"distance to the scan: mean {d['mean_mm']} mm, p95 {d['p95_mm']} mm, max {d['max_mm']} mm")
         lines.extend(f"notice: {n}" for n in scan.notices)
-    lines.extend(f"repair ({view}): {step['step']} {step['changed_px']} px"
-                 for view, steps in report["repairs"].items() for step in steps)
+    lines.extend(_repair_lines(report["repairs"]))
     lines.extend(f"warning: {w}" for w in report["warnings"])
     _print(report, args.json, lines)
     return report
+
+
+def _repair_lines(repairs: dict) -> list[str]:
+    """One line per repair step of each view's mask, with its note where it has one."""
+    return [f"repair ({view}): {s['step']} {s['changed_px']} px" + (f" ({s['note']})" if s.get("note") else "")
+            for view, steps in repairs.items() for s in steps]
 
 
 # ------------------------------------------------------------------ masks
@@ -254,7 +259,7 @@ def cmd_masks(args) -> dict:
         f"scan: unit {det['unit']} ({det['unit_source']}), up {det['up']} ({det['up_source']}), "
         f"facing {det['facing']} ({det['facing_source']}), height {det['height_m']} m",
         *(f"notice: {n}" for n in scan.notices),
-        *(f"repair ({view}): {s['step']} {s['changed_px']} px" for view, steps in masks.repairs.items() for s in steps),
+        *_repair_lines(masks.repairs),
     ])
     return report
 

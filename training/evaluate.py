@@ -34,11 +34,9 @@ from shapemask_studio.core.inference import Predictor
 from shapemask_studio.core.masks import frame_mask, lateral_faces
 from training.config import REPO, write_run_record
 from training.dataset import MaskDataset
-from training.perturb import PerturbConfig, make_input, network_input
+from training.perturb import HAND_DRAWN, make_input, network_input
 
 MAX_Z_MM = 1700.0
-HAND_DRAWN = PerturbConfig(p_clean=0.0, p_resample=0.8, min_body_rows=80, p_morph=0.5, max_morph_px=1.5,
-                           p_wobble=0.8, wobble_px=1.0, p_holes=0.5, p_specks=0.5, p_gaps=0.4)
 
 
 @dataclass(frozen=True)

@@ -104,6 +104,28 @@ def perturb_mask(mask: np.ndarray, rng: np.random.Generator, cfg: PerturbConfig 
     return m
 
 
+#: The evaluation's hand-drawn-like route: strong perturbations, never a clean mask.
+HAND_DRAWN = PerturbConfig(p_clean=0.0, p_resample=0.8, min_body_rows=80, p_morph=0.5, max_morph_px=1.5,
+                           p_wobble=0.8, wobble_px=1.0, p_holes=0.5, p_specks=0.5, p_gaps=0.4)
+
+
+def hand_drawn_masks(masks, view: str, seed: int = 0) -> list[np.ndarray]:
+    """Bool masks perturbed as the evaluation's hand-drawn route does (:data:`HAND_DRAWN`), still masks
+    (``make_input`` gives framed inputs). A perturbation that breaks the body (``clean_mask`` refuses
+    it) is drawn again, up to 5 times, then the clean mask is kept."""
+    rng, out = np.random.default_rng(seed), []
+    for m in masks:
+        for _ in range(5):
+            hand = perturb_mask(m, rng, HAND_DRAWN)
+            try:
+                clean_mask(hand, view=view)
+                break
+            except ShapeMaskError:
+                hand = m
+        out.append(hand)
+    return out
+
+
 def network_input(mask: np.ndarray, view: str) -> np.ndarray:
     """The app's path for a bool mask of a view ("front", "lateral"): clean, frame -> (128, 128) float32."""
     cleaned, _ = clean_mask(mask, view=view)

@@ -707,6 +707,7 @@ class MainWindow(SessionMixin, QMainWindow):
         msg = f"Loaded {Path(result['path']).name} as the {VIEW_TITLES[result['view']].lower()} mask"
         if steps:
             msg += " (repaired: " + ", ".join(s["step"].replace("_", " ") for s in steps) + ")"
+            msg += "".join(f". {s['note'].capitalize()}" for s in steps if s.get("note"))
         self.statusBar().showMessage(msg, 6000)
 
     def import_scan(self, path: str | None = None) -> int | None:

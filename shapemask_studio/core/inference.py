@@ -24,7 +24,8 @@ import torch
 
 from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.errors import ShapeMaskError
-from shapemask_studio.core.masks import MASK_PX, MaskRenderer, binarize, clean_mask, frame_mask, iou, read_mask_image
+from shapemask_studio.core.masks import (MASK_PX, MaskRenderer, clean_mask, frame_mask, iou, prepare_mask,
+                                         read_mask_image)
 from shapemask_studio.core.nets import (Branch, BranchArgs, JointArgs, JointMaskNet, fast_bf16_cpu,
                                         freeze_branches, int8_linear_available, quantize_linears)
 from shapemask_studio.core.resources import resource_path, sha256_of
@@ -211,9 +212,9 @@ class Predictor:
                 cleaned, report = clean_mask(mask, view=view)
             except ShapeMaskError as exc:  # say which file
                 raise ShapeMaskError(f"{os.fspath(image)}: {exc}") from exc
-        else:
-            cleaned, report = clean_mask(binarize(np.asarray(image)), view=view)
-        return frame_mask(cleaned), report.steps, cleaned
+            return frame_mask(cleaned), report.steps, cleaned
+        framed, report, cleaned = prepare_mask(image, view)
+        return framed, report.steps, cleaned
 
     # ------------------------------------------------------------ networks
     @torch.inference_mode()

@@ -25,7 +25,11 @@ from shapemask_studio.core.errors import ShapeMaskError
 MASK_PX = 128  #: side of a network mask
 BODY_ROWS_FRACTION = 120 / 128  #: the framed body spans this fraction of the rows
 RENDER_BODY_ROWS = 480  #: rows a rendered body spans before framing (4x the network's)
-MAX_IMAGE_PX = 8192  #: larger images are downscaled first
+#: Masks are worked on with their longer side at most this (larger ones are area-downscaled first):
+#: the network sees 120 body rows, and a 64-megapixel mask took 21 s and 1.4 GB to clean at full size.
+MAX_IMAGE_PX = 2048
+#: a part apart from the body at least this fraction of its area is another figure, not a speck
+OTHER_FIGURE_FRACTION = 0.2
 _MAX_IMAGE_PIXELS = 80_000_000  #: refuse anything larger outright (a decompression bomb)
 
 
@@ -450,15 +454,31 @@ def read_mask_image(path) -> np.ndarray:
         raise ShapeMaskError(f"cannot decode {path} as an image (corrupt or not an image)")
     if img.shape[0] * img.shape[1] > _MAX_IMAGE_PIXELS:
         raise ShapeMaskError(f"image {path} is too large ({img.shape[1]}x{img.shape[0]} px; {limit})")
-    if max(img.shape[:2]) > MAX_IMAGE_PX:
-        f = MAX_IMAGE_PX / max(img.shape[:2])
-        img = cv2.resize(img, (int(img.shape[1] * f), int(img.shape[0] * f)), interpolation=cv2.INTER_AREA)
+    img = _downscale(img)
     if img.ndim == 3 and img.shape[2] >= 3:  # OpenCV decodes BGR(A); binarize takes the max anyway
         img = img[..., [2, 1, 0, *range(3, img.shape[2])]]
     mask = binarize(img)
     if not mask.any():
         _explain_empty(img, path)
     return mask
+
+
+def _downscale(img: np.ndarray) -> np.ndarray:
+    """``img`` with its longer side cut to :data:`MAX_IMAGE_PX` by area averaging (as it is when smaller)."""
+    longer = max(img.shape[:2])
+    if longer <= MAX_IMAGE_PX:
+        return img
+    f = MAX_IMAGE_PX / longer
+    size = (max(1, round(img.shape[1] * f)), max(1, round(img.shape[0] * f)))
+    if img.dtype == bool:
+        return cv2.resize(img.astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA) >= 128
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+
+
+def working_mask(image: np.ndarray) -> np.ndarray:
+    """Any image array -> the bool mask that :func:`clean_mask` works on: binarized and, past
+    :data:`MAX_IMAGE_PX`, downscaled."""
+    return _downscale(binarize(image))
 
 
 def _explain_empty(img: np.ndarray, path: str) -> None:
@@ -543,7 +563,12 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
         sizes = np.bincount(labels.ravel())[1:]
         biggest = int(np.argmax(sizes)) + 1
         kept = labels == biggest
-        report.add("remove_specks", int(m.sum() - kept.sum()), components_removed=int(n - 1))
+        figures = int(np.sum(sizes >= OTHER_FIGURE_FRACTION * sizes[biggest - 1]))
+        if figures > 1:  # not specks: another figure (a second person, a large blob)
+            report.add("keep_largest_figure", int(m.sum() - kept.sum()), components_removed=int(n - 1),
+                       note=f"the {view} mask holds {figures} separate figures; only the largest was kept")
+        else:
+            report.add("remove_specks", int(m.sum() - kept.sum()), components_removed=int(n - 1))
         m = kept
     rows = np.flatnonzero(m.any(axis=1))
     cols = np.flatnonzero(m.any(axis=0))
@@ -569,7 +594,7 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
 
 def prepare_mask(image: np.ndarray, view: str, out_px: int = MASK_PX) -> tuple[np.ndarray, RepairReport, np.ndarray]:
     """Image of any kind -> (network input (out_px, out_px) float32, repairs, cleaned bool mask)."""
-    m, report = clean_mask(binarize(image), view=view)
+    m, report = clean_mask(working_mask(np.asarray(image)), view=view)
     return frame_mask(m, out_px), report, m
 
 

@@ -197,6 +197,15 @@ def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 # --------------------------------------------------------------- loading
+def _ends_mid_line(path: Path, suffix: str) -> bool:
+    """Whether a text mesh file (OBJ, OFF) stops in the middle of a line, as a file cut off in a copy does."""
+    if suffix not in (".obj", ".off"):
+        return False
+    with open(path, "rb") as fh:
+        fh.seek(max(0, path.stat().st_size - 1))
+        return fh.read(1) not in (b"\n", b"\r")
+
+
 def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     """Read a mesh file (OBJ, PLY, STL, OFF, GLB/glTF) -> (vertices (V, 3) float64, faces (F, 3) int64).
 
@@ -219,11 +228,20 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     if size > MAX_FILE_BYTES:
         raise ShapeMaskError(f"scan {path.name} is {size / 2**30:.1f} GiB, too large to load: "
                              f"decimate it below {MAX_FILE_BYTES >> 30} GiB first")
+
+    cut_off = "it looks cut off (its last line is incomplete): copy or export it again"
+
+    def refuse(message: str) -> ShapeMaskError:
+        return ShapeMaskError(f"{message}; {cut_off}" if _ends_mid_line(path, suffix) else message)
+
     try:
         mesh = trimesh.load(str(path), file_type=suffix[1:], force="mesh", process=False)
     except Exception as exc:  # trimesh raises many kinds on corrupt input
-        raise ShapeMaskError(f"cannot read scan {path.name} (corrupt, or not a valid {suffix[1:].upper()} mesh): "
-                             f"{type(exc).__name__}: {exc}") from exc
+        if _ends_mid_line(path, suffix):  # what the reader tripped over says nothing more
+            raise ShapeMaskError(f"cannot read scan {path.name}: {cut_off}") from exc
+        detail = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+        raise ShapeMaskError(f"cannot read scan {path.name} (corrupt, or not a valid {suffix[1:].upper()} mesh; "
+                             f"the reader said: {detail})") from exc
     faces = getattr(mesh, "faces", None)
     vertices = getattr(mesh, "vertices", None)
     if vertices is None or len(vertices) == 0:
@@ -232,10 +250,10 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
         except Exception:
             is_cloud = False
         if is_cloud:
-            raise ShapeMaskError(f"scan {path.name} is a point cloud (no faces): export it as a triangle mesh")
-        raise ShapeMaskError(f"scan {path.name} has no vertices")
+            raise refuse(f"scan {path.name} is a point cloud (no faces): export it as a triangle mesh")
+        raise refuse(f"scan {path.name} has no vertices")
     if faces is None or len(faces) == 0:
-        raise ShapeMaskError(f"scan {path.name} has no faces (a point cloud?): export it as a triangle mesh")
+        raise refuse(f"scan {path.name} has no faces (a point cloud?): export it as a triangle mesh")
     return np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
 
 
@@ -396,6 +414,8 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
     t0 = time.perf_counter()
     v_file, faces = read_mesh(path)
     v_file, faces, notices = clean_mesh(v_file, faces, name=f"scan {Path(path).name}")
+    if _ends_mid_line(Path(os.fspath(path)), Path(path).suffix.lower()):
+        notices.append("the file ends in the middle of a line: it may be cut off, and part of the scan missing")
     samples_file, _ = sample_surface(v_file, faces, N_SAMPLES, seed=0)
     detected: dict = {}
 

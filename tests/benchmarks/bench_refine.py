@@ -11,7 +11,7 @@ body is predicted from its clean masks (JointMaskNet with both masks, and
 FrontalNet with the frontal one alone), then refined with the defaults.
 Requirement (issue 5): refinement must not raise the mean vertex error.
 ``--hand-drawn`` first perturbs every mask as the evaluation's hand-drawn route
-does (``training.evaluate.HAND_DRAWN``: wobble, gaps, specks, holes, another
+does (``training.perturb.HAND_DRAWN``: wobble, gaps, specks, holes, another
 resolution; needs the ``train`` extra). Prints one JSON object.
 """
 
@@ -60,29 +60,6 @@ def _bodies(n: int):
             [v.astype(np.float32) for v in s["vertices"][:k]], "resources/samples")
 
 
-def _hand_drawn(masks, view: str, seed: int = 0):
-    """The masks as the evaluation's hand-drawn route perturbs them. A perturbation that breaks the body
-    (``clean_mask`` refuses it) is drawn again, up to 5 times, then the clean mask is kept
-    (``training.perturb.make_input`` keeps the clean mask at the first failure, and returns framed inputs,
-    where ``predict`` here needs the masks themselves)."""
-    from shapemask_studio.core.errors import ShapeMaskError
-    from shapemask_studio.core.masks import clean_mask
-    from training.evaluate import HAND_DRAWN
-    from training.perturb import perturb_mask
-
-    rng, out = np.random.default_rng(seed), []
-    for m in masks:
-        for _ in range(5):
-            hand = perturb_mask(m, rng, HAND_DRAWN)
-            try:
-                clean_mask(hand, view=view)
-                break
-            except ShapeMaskError:
-                hand = m
-        out.append(hand)
-    return out
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bodies", type=int, default=100)
@@ -93,7 +70,9 @@ def main() -> None:
     predictor = Predictor.load(args.weights)
     fronts, laterals, truths, source = _bodies(args.bodies)
     if args.hand_drawn:
-        fronts, laterals = _hand_drawn(fronts, "front"), _hand_drawn(laterals, "lateral")
+        from training.perturb import hand_drawn_masks
+
+        fronts, laterals = hand_drawn_masks(fronts, "front"), hand_drawn_masks(laterals, "lateral")
         source += ", hand-drawn-like masks"
     refine(predictor, predictor.predict(front=fronts[0], lateral=laterals[0]))  # warm-up
     report = {"bodies": len(truths), "source": source, "weights": predictor.info}

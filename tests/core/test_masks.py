@@ -558,6 +558,30 @@ def test_read_other_formats(small_front, tmp_path):
     assert M.iou(M.read_mask_image(tmp_path / "red.jpg"), small_front) > 0.95
 
 
+def test_two_figures_are_told_apart_from_specks(small_front):
+    """A second person beside the body is not a speck: the report names it and says so."""
+    two = np.concatenate([small_front, small_front[:, 20:108]], axis=1)  # the same body twice, side by side
+    out, report = M.clean_mask(two, view="front")
+    s = steps(report)
+    assert "keep_largest_figure" in s and "remove_specks" not in s
+    assert s["keep_largest_figure"]["components_removed"] == 1
+    assert "2 separate figures" in s["keep_largest_figure"]["note"]
+    assert out.sum() == pytest.approx(small_front.sum(), rel=0.02)
+    specks = small_front.copy()
+    specks[5:9, 5:9] = True  # 16 px is a speck next to the body
+    assert "remove_specks" in steps(M.clean_mask(specks, view="front")[1])
+
+
+def test_a_huge_mask_array_is_worked_on_downscaled(renderer, body_space):
+    """An array past MAX_IMAGE_PX is downscaled before repair, and frames like the same body drawn small."""
+    big, _ = renderer.render(body_space.mean, body_rows=int(M.MAX_IMAGE_PX * 1.6))
+    small, _ = renderer.render(body_space.mean, body_rows=600)
+    net_big, _, cleaned = M.prepare_mask(big, "front")
+    net_small, _, _ = M.prepare_mask(small, "front")
+    assert max(cleaned.shape) <= M.MAX_IMAGE_PX and max(big.shape) > M.MAX_IMAGE_PX
+    assert M.iou(net_big, net_small) > 0.97 and np.abs(net_big - net_small).mean() < 0.01
+
+
 def test_read_large_image_is_downscaled(tmp_path):
     img = np.zeros((M.MAX_IMAGE_PX + 808, 40), np.uint8)
     img[100:-100, 10:30] = 255

@@ -263,6 +263,26 @@ def test_bad_files_raise(tmp_path):
             scan_import.load_scan(path)
 
 
+def test_a_cut_off_obj_says_so(tmp_path):
+    """A text scan that stops mid-line (a copy cut off) is refused with that said, not with numpy's words."""
+    full = tmp_path / "full.obj"
+    trimesh.creation.icosphere(subdivisions=3).export(str(full))
+    text = full.read_bytes()
+    cut = tmp_path / "cut.obj"
+    cut.write_bytes(text[: int(len(text) * 0.3)].rstrip(b"\n").rstrip(b"0123456789. -") + b" 1")  # no face left
+    with pytest.raises(ShapeMaskError, match="cut off") as err:
+        scan_import.load_scan(cut)
+    assert "cut.obj" in str(err.value)
+    cut.write_bytes(text[: int(len(text) * 0.3)].rstrip(b"\n").rstrip(b"0123456789. -") + b" 1 2")  # a bad vertex
+    with pytest.raises(ShapeMaskError, match="cut off") as err:
+        scan_import.load_scan(cut)
+    assert "broadcast" not in str(err.value)
+    cut.write_bytes(text[: int(len(text) * 0.9)].rstrip(b"\n").rstrip(b"0123456789 ") + b" 1")  # among the faces
+    scan = scan_import.load_scan(cut)  # what is there loads, with a notice
+    assert any("cut off" in n for n in scan.notices)
+    assert not any("cut off" in n for n in scan_import.load_scan(full).notices)
+
+
 def test_point_cloud_says_so(tmp_path):
     path = tmp_path / "cloud.ply"
     trimesh.PointCloud(np.random.default_rng(0).normal(size=(100, 3))).export(str(path))

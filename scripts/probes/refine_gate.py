@@ -1,0 +1,157 @@
+"""Probe (not a pipeline stage): which masks should silhouette refinement leave alone?
+
+Refinement fits the body's outline to the input's. On clean masks that helps; on a
+rough, hand-made outline it fits the roughness. ``core.refine`` therefore skips masks
+that the network's body matches badly (``RefineConfig.min_start_iou``, "noisy masks").
+This probe tunes that gate on bodies that the model card's figures never use: the
+base bodies of the *synthetic* test split (real bodies held out of training, their
+masks rendered from their exact meshes, as the real-world ones are).
+
+``collect`` predicts each body from its clean masks and from hand-drawn-like ones
+(``training.perturb.hand_drawn_masks``), with both masks (JointMaskNet) and with the
+frontal one alone (FrontalNet), refines every prediction with the gate off, and
+writes one record per prediction: error before and after (mm at 1.70 m), the mean
+IoU before, the repairs that ``clean_mask`` made and the outline ratio (the input's
+outline length over the body's). ``analyze`` prints, for each gate, the mean change
+of the error per route and net, and how many predictions it would refine.
+
+    .venv/bin/python scripts/probes/refine_gate.py collect [--bodies 200] [--weights DIR] [--out runs/refine_gate.json]
+    .venv/bin/python scripts/probes/refine_gate.py analyze [--out runs/refine_gate.json]
+
+Needs ``data/dataset`` (the render stage) and ``data/space`` (the space stage).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from scipy import ndimage  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from shapemask_studio.core.body_space import vertex_error_mm  # noqa: E402
+from shapemask_studio.core.inference import Predictor  # noqa: E402
+from shapemask_studio.core.refine import REFINE_KEY, RefineConfig, refine  # noqa: E402
+from training.dataset import MaskDataset  # noqa: E402
+from training.perturb import hand_drawn_masks  # noqa: E402
+
+ROUTES = ("clean", "hand_drawn")
+NETS = ("joint", "frontal_only")
+#: repair steps that a rendered (clean) mask never needs
+HAND_MADE_STEPS = ("remove_specks", "fill_holes", "keep_largest_figure")
+
+
+def _outline_px(coverage: np.ndarray, upsample: int = 4) -> int:
+    on = ndimage.zoom(np.asarray(coverage, np.float32), upsample, order=1, grid_mode=True, mode="nearest") > 0.5
+    return int((on & ~ndimage.binary_erosion(on, border_value=0)).sum())
+
+
+def _base_test_bodies(n: int, seed: int):
+    """(front masks, lateral masks, exact vertices) of n base bodies of the synthetic test split."""
+    data, space_dir = ROOT / "data" / "dataset", ROOT / "data" / "space"
+    ds = MaskDataset(data, 1)
+    base = np.flatnonzero(ds.is_base)
+    pick = np.sort(np.random.default_rng(seed).choice(base, min(n, len(base)), replace=False))
+    ds.take(pick)
+    bodies = np.load(ROOT / "data" / "augment" / "bodies.npz")
+    detail = np.load(space_dir / "detail.npz")
+    bank_row = {int(r): i for i, r in enumerate(detail["index"])}
+    from shapemask_studio.core.body_space import BodySpace
+
+    space = BodySpace.load()
+    fronts, laterals, truths = [], [], []
+    for i in range(len(ds)):
+        row = int(ds.index[i])
+        exact = space.to_vertices(ds.coeffs[row]) + detail["residual"][bank_row[int(bodies["base_index"][row])]]
+        fronts.append(ds.mask(i, "front"))
+        laterals.append(ds.mask(i, "lateral"))
+        truths.append(exact.astype(np.float32))
+    return fronts, laterals, truths
+
+
+def collect(args) -> None:
+    torch.set_num_threads(1)
+    predictor = Predictor.load(args.weights)
+    fronts, laterals, truths = _base_test_bodies(args.bodies, args.seed)
+    masks = {"clean": (fronts, laterals),
+             "hand_drawn": (hand_drawn_masks(fronts, "front", args.seed), hand_drawn_masks(laterals, "lateral", args.seed))}
+    ungated = dataclasses.replace(RefineConfig(), min_start_iou=0.0)
+    records, t0 = [], time.perf_counter()
+    for route in ROUTES:
+        for k, true in enumerate(truths):
+            f, lat = masks[route][0][k], masks[route][1][k]
+            for net in NETS:
+                pred = predictor.predict(front=f, lateral=lat if net == "joint" else None)
+                out = refine(predictor, pred, config=ungated)
+                rec = out.repairs[REFINE_KEY][0]
+                records.append({
+                    "route": route, "net": net, "body": k,
+                    "error_before": float(vertex_error_mm(pred.vertices, true).mean()),
+                    "error_after": float(vertex_error_mm(out.vertices, true).mean()),
+                    "iou_before": float(np.mean(list(rec["iou_before"].values()))),
+                    "kept": rec["kept"],
+                    "repairs": sorted({s["step"] for steps in pred.repairs.values() for s in steps}),
+                    "outline_ratio": float(np.mean([_outline_px(pred.inputs[v]) / max(1, _outline_px(pred.masks[v]))
+                                                    for v in pred.inputs])),
+                })
+        print(f"{route}: {len(truths)} bodies, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"weights": predictor.info, "bodies": len(truths), "seed": args.seed,
+                               "source": "data/dataset synthetic test split, base bodies", "records": records}))
+    print(f"wrote {out}", file=sys.stderr)
+
+
+def _gate_table(records: list[dict], gates: dict) -> dict:
+    table = {}
+    for name, keep in gates.items():
+        row = {}
+        for route in ROUTES:
+            for net in NETS:
+                rs = [r for r in records if r["route"] == route and r["net"] == net]
+                change = [(r["error_after"] - r["error_before"]) if keep(r) else 0.0 for r in rs]
+                row[f"{route}/{net}"] = {"mean_change_mm": round(float(np.mean(change)), 4),
+                                         "refined": int(sum(keep(r) for r in rs))}
+        table[name] = row
+    return table
+
+
+def analyze(args) -> None:
+    data = json.loads(Path(args.out).read_text())
+    records = data["records"]
+    gates = {"none": lambda r: True}
+    for g in (0.90, 0.91, 0.92, 0.93, 0.94, 0.95):
+        gates[f"iou>={g}"] = lambda r, g=g: r["iou_before"] >= g
+        gates[f"iou>={g}, no hand-made repairs"] = (
+            lambda r, g=g: r["iou_before"] >= g and not set(r["repairs"]) & set(HAND_MADE_STEPS))
+    for q in (1.05, 1.10, 1.15, 1.20):
+        gates[f"iou>=0.92, outline<={q}"] = lambda r, q=q: r["iou_before"] >= 0.92 and r["outline_ratio"] <= q
+    print(json.dumps({"weights": data["weights"], "bodies": data["bodies"], "source": data["source"],
+                      "gates": _gate_table(records, gates)}, indent=1))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("what", choices=("collect", "analyze"))
+    ap.add_argument("--bodies", type=int, default=200)
+    ap.add_argument("--weights", default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="runs/refine_gate.json")
+    args = ap.parse_args()
+    (collect if args.what == "collect" else analyze)(args)
+
+
+if __name__ == "__main__":
+    main()
