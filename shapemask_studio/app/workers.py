@@ -473,7 +473,7 @@ def _job_load_model(ctx: JobContext, loader) -> dict:
     front, lateral = predictor.renderer.masks(predictor.space.mean)
     predictor.predict(front=front > 0.5, lateral=lateral > 0.5)
     ctx.worker.predictor = predictor
-    return {"info": dict(getattr(predictor, "info", {}) or {}), "load_ms": load_ms, "predictor": predictor}
+    return {"info": dict(predictor.info), "load_ms": load_ms, "predictor": predictor}
 
 
 def _require_predictor(ctx: JobContext):
@@ -536,12 +536,10 @@ def _extras(predictor, req: LiveRequest, pred, display: np.ndarray, smoother=Non
         from shapemask_studio.core.scan_import import distance_to_scan
 
         extras.scan_error_mm = np.asarray(distance_to_scan(display, req.scan), np.float32)
-    try:
-        from shapemask_studio.core.measure import measure
+    from shapemask_studio.core.measure import measure
 
+    try:
         extras.measurements = measure(full.vertices, predictor.space, height_cm=req.height_cm)
-    except ImportError:
-        extras.measure_error = "measurements are not available yet (core.measure is missing)"
     except ShapeMaskError as exc:
         extras.measure_error = str(exc)
     extras.worker_ms = (time.perf_counter() - t1) * 1e3
@@ -561,11 +559,8 @@ def _job_read_mask_image(ctx: JobContext, path: str, doc_shape, view: str) -> di
 
 def _job_import_scan(ctx: JobContext, path: str, doc_shape) -> ScanResult:
     from shapemask_studio.app.overlays import repair_overlay
+    from shapemask_studio.core.scan_import import load_scan, scan_masks
 
-    try:
-        from shapemask_studio.core.scan_import import load_scan, scan_masks
-    except ImportError:
-        raise ShapeMaskError("scan import is not available yet (core.scan_import is missing)") from None
     predictor = _require_predictor(ctx)
     ctx.progress(0.1, "reading the scan")
     scan = load_scan(path, predictor=predictor)
@@ -573,21 +568,16 @@ def _job_import_scan(ctx: JobContext, path: str, doc_shape) -> ScanResult:
         return None
     ctx.progress(0.6, "extracting the masks")
     sm = scan_masks(scan, predictor)
-    repaired = {}
-    for view in ("front", "lateral"):
-        raw, clean = getattr(sm, f"{view}_raw", None), getattr(sm, f"{view}_clean", None)
-        if raw is not None and clean is not None:
-            repaired[view] = repair_overlay(raw, clean, doc_shape)
+    repaired = {"front": repair_overlay(sm.front_raw, sm.front_clean, doc_shape),
+                "lateral": repair_overlay(sm.lateral_raw, sm.lateral_clean, doc_shape)}
     ctx.progress(1.0, "done")
     return ScanResult(path, scan, {"front": np.asarray(sm.front), "lateral": np.asarray(sm.lateral)},
-                      dict(getattr(sm, "repairs", {}) or {}), list(getattr(scan, "notices", []) or []), repaired)
+                      dict(sm.repairs), list(scan.notices), repaired)
 
 
 def _job_refine(ctx: JobContext, prediction, req: LiveRequest, iterations: int):
-    try:
-        from shapemask_studio.core.refine import NOISY_MASKS, refine
-    except ImportError:
-        raise ShapeMaskError("refinement is not available yet (core.refine is missing)") from None
+    from shapemask_studio.core.refine import NOISY_MASKS, refine
+
     predictor = _require_predictor(ctx)
     count = [0]
 
