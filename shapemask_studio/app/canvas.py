@@ -117,6 +117,19 @@ class MaskCanvas(QWidget):
         self._set_ghost(overlay.ghost if overlay is not None else None)
         self.update()
 
+    @property
+    def warning_text(self) -> str:
+        """What the title bar says in red about the shown prediction ("" when all is well)."""
+        ov = self.overlay
+        if ov is None:
+            return ""
+        notes = []
+        if ov.figures > 1:
+            notes.append(f"{ov.figures} separate figures: only the largest is used")
+        if ov.iou is not None and ov.iou < POOR_FIT_IOU:
+            notes.append("poor match: check the drawing")
+        return "; ".join(notes)
+
     def set_bones(self, bones: np.ndarray) -> None:
         self.bones = np.asarray(bones, np.int64).reshape(-1, 2)
 
@@ -386,10 +399,10 @@ class MaskCanvas(QWidget):
             title += "   (ghost: predicted)"
         p.drawText(QRectF(6, 2, self.width() - 12, 18), Qt.AlignmentFlag.AlignLeft | Qt.AlignmentFlag.AlignVCenter,
                    title)
-        if ov is not None and ov.iou is not None and ov.iou < POOR_FIT_IOU:
+        if self.warning_text:
             p.setPen(QColor(POOR_FIT_RGB))
             p.drawText(QRectF(6 + p.fontMetrics().horizontalAdvance(title + "  "), 2, self.width() - 12, 18),
-                       Qt.AlignmentFlag.AlignLeft | Qt.AlignmentFlag.AlignVCenter, "poor match: check the drawing")
+                       Qt.AlignmentFlag.AlignLeft | Qt.AlignmentFlag.AlignVCenter, self.warning_text)
         if self.status_text:
             p.setPen(QColor("#f0c674"))
             p.drawText(QRectF(6, 2, self.width() - 12, 18), Qt.AlignmentFlag.AlignRight | Qt.AlignmentFlag.AlignVCenter,

@@ -37,12 +37,14 @@ class ViewOverlay:
     joints : (J, 2) float32 document (x, y) of the projected skeleton joints
     ghost : (H, W) bool, the predicted silhouette in document pixels, for a view not drawn; else None
     iou : silhouette IoU against the drawn mask (None when not drawn)
+    figures : separate figures found in the drawn mask (only the largest is used); 1 when all is well
     """
 
     outline: list = field(default_factory=list)
     joints: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
     ghost: np.ndarray | None = None
     iou: float | None = None
+    figures: int = 1
 
 
 @numba.njit(cache=True, nogil=True)
@@ -259,6 +261,7 @@ def view_overlays(prediction, drawn: dict, doc_shapes: dict, lateral_vertices: n
             joints=joints,
             ghost=ghost,
             iou=prediction.iou.get(view),
+            figures=max([1, *(s.get("figures", 1) for s in prediction.repairs.get(view, []))]),
         )
     return out
 

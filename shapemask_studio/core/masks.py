@@ -566,7 +566,7 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
         figures = int(np.sum(sizes >= OTHER_FIGURE_FRACTION * sizes[biggest - 1]))
         if figures > 1:  # not specks: another figure (a second person, a large blob)
             report.add("keep_largest_figure", int(m.sum() - kept.sum()), components_removed=int(n - 1),
-                       note=f"the {view} mask holds {figures} separate figures; only the largest was kept")
+                       figures=figures, note=f"the {view} mask holds {figures} separate figures; only the largest was kept")
         else:
             report.add("remove_specks", int(m.sum() - kept.sum()), components_removed=int(n - 1))
         m = kept

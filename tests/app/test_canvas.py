@@ -66,3 +66,13 @@ def test_a_low_iou_is_marked_as_a_poor_match(qtbot):
     assert _count(c, POOR_FIT_RGB, tol=30) == 0
     c.set_overlay(ViewOverlay(outline=[square], iou=0.41))
     assert _count(c, POOR_FIT_RGB, tol=30) > 20
+
+
+def test_a_second_figure_in_the_drawing_is_pointed_out(qtbot):
+    c, _ = _canvas(qtbot)
+    square = np.array([[10, 10], [50, 10], [50, 50], [10, 50]], np.float32)
+    c.set_overlay(ViewOverlay(outline=[square], iou=0.95, figures=2))
+    assert "2 separate figures" in c.warning_text and "poor match" not in c.warning_text
+    assert _count(c, POOR_FIT_RGB, tol=30) > 20
+    c.set_overlay(ViewOverlay(outline=[square], iou=0.95))
+    assert c.warning_text == ""

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 from PySide6.QtCore import Qt
+from scipy import ndimage
 
 from shapemask_studio.core.errors import ShapeMaskError
 
@@ -88,6 +90,22 @@ def test_overlays_and_ghost(qtbot, window, predictor):
     wait_settled(qtbot, window)
     assert window.subject.shown.prediction.net == "joint"
     assert window.canvases["lateral"].ghost is None
+
+
+def test_two_figures_drawn_are_pointed_out_on_the_canvas(qtbot, window, predictor):
+    front, _ = body_masks(predictor)
+    half = cv2.resize(front.astype(np.uint8), (128, 128), interpolation=cv2.INTER_AREA) > 0  # the body at half size
+    two = np.zeros_like(front)
+    two[64:192, :128] = half
+    two[64:192, 128:] = half  # twice, side by side
+    assert ndimage.label(two)[1] == 2
+    window.document("front").set_mask(two)
+    wait_settled(qtbot, window)
+    assert window.canvases["front"].overlay.figures == 2
+    assert "2 separate figures" in window.canvases["front"].warning_text
+    window.document("front").set_mask(front)
+    wait_settled(qtbot, window)
+    assert window.canvases["front"].warning_text == ""
 
 
 def test_brush_keys_wheel_and_mirror(qtbot, window):
