@@ -130,7 +130,7 @@ def _print(report: dict, as_json: bool, lines: list[str]) -> None:
 # ------------------------------------------------------------ reconstruct
 def cmd_reconstruct(args) -> dict:
     from shapemask_studio.core import export, measure, skeleton
-    from shapemask_studio.core.refine import NOISY_MASKS, refine
+    from shapemask_studio.core.refine import NOISY_MASKS, not_refined_reason, refine
 
     t0 = time.perf_counter()
     from_masks = args.front is not None or args.lateral is not None
@@ -214,8 +214,7 @@ def cmd_reconstruct(args) -> dict:
     if "refine" in report:
         r = report["refine"]
         if r.get("stopped_early") == NOISY_MASKS:
-            lines.append(f"not refined: the masks' outline is too rough to fit (IoU {_iou_text(r['iou_before'])}, under "
-                         f"{r['min_start_iou']}); fitting it would make the body worse")
+            lines.append(f"not refined: {not_refined_reason(r)}")
         else:
             lines.append(f"refined: IoU {_iou_text(r['iou_before'])} -> {_iou_text(r['iou_after'])}, "
                          f"kept the {r['kept']} body")

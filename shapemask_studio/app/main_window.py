@@ -42,7 +42,7 @@ from shapemask_studio.app.view3d import BodyView
 from shapemask_studio.app.workers import Extras, LiveRequest, LiveResult, Worker
 from shapemask_studio.core.body_space import MM_PER_UNIT
 from shapemask_studio.core.errors import ShapeMaskError
-from shapemask_studio.core.refine import NOISY_MASKS
+from shapemask_studio.core.refine import NOISY_MASKS, not_refined_reason
 from shapemask_studio.core.session import SESSION_SUFFIX
 
 APP_NAME = "ShapeMask Studio"
@@ -858,10 +858,7 @@ class MainWindow(SessionMixin, QMainWindow):
 
             if rec.get("stopped_early") == NOISY_MASKS:
                 self.refine_panel.set_progress(1.0, "not refined")
-                self.statusBar().showMessage(
-                    f"Not refined: the drawing's outline is too rough to fit (silhouette IoU "
-                    f"{mean(rec['iou_before']):.3f} < {rec.get('min_start_iou', 0):.2f}); fitting it would "
-                    "make the body worse", 8000)
+                self.statusBar().showMessage(f"Not refined: {not_refined_reason(rec)}", 8000)
                 return
             how = f"stopped after {rec.get('iterations', '?')} steps, " if stopped else ""
             self.statusBar().showMessage(f"Refined ({how}{rec.get('kept', '')}): silhouette IoU "

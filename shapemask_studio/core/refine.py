@@ -77,12 +77,19 @@ class RefineConfig:
     # target outline keeps its sub-pixel position. On the tuning bodies 4 against 1 (the earlier code):
     # JointMaskNet's mean change -0.60 mm against +0.07, FrontalNet's -0.09 against -0.09.
     target_upsample: int = 4
-    # Masks whose outline the network's body misses by more than a clean mask's (mean IoU below this) are
-    # left as predicted: they are hand-made (wobbly, a stroke too wide), and fitting their outline makes
-    # bodies worse. On the tuning bodies (50, clean and hand-drawn-like masks) JointMaskNet's mean change:
-    # no gate -0.48 mm clean, +6.4 hand-drawn; 0.90: -0.45, +0.09; 0.92: -0.42, +0.02; 0.94: -0.31, -0.02.
+    # Masks whose outline the network's body misses by more than a clean mask's (mean IoU below this; with
+    # one mask, below ``single_view_min_start_iou``) are left as predicted: they are hand-made (wobbly, a
+    # stroke too wide), and fitting their outline makes bodies worse. So are masks that needed specks, holes
+    # or a second figure removed (``hand_made_repairs``), which a rendered mask never needs. Tuned with
+    # ``scripts/probes/refine_gate.py`` on 150 base bodies of the synthetic test split (the shipped nets):
+    # mean change in mm, clean / hand-drawn-like masks,
+    #   JointMaskNet, repairs rule on: 0.90 -0.61 / -0.04, 0.92 -0.38 / -0.01, 0.93 -0.22 / -0.01
+    #                 (off: 0.92 -0.38 / +0.03, 0.93 -0.22 / -0.01; no gate at all -0.65 / +6.5);
+    #   FrontalNet alone: 0.92 -0.09 / +0.02, 0.93 -0.09 / +0.004, 0.935 -0.03 / -0.001.
     # 0 = always refine.
-    min_start_iou: float = 0.92
+    min_start_iou: float = 0.93
+    single_view_min_start_iou: float = 0.935
+    hand_made_repairs: tuple[str, ...] = ("remove_specks", "fill_holes", "keep_largest_figure")
 
 
 class _ViewTarget:
@@ -190,6 +197,16 @@ def _basis_rows(space) -> tuple[torch.Tensor, torch.Tensor]:
     return hit[1], hit[2]
 
 
+def not_refined_reason(record: dict) -> str:
+    """Why a refinement record with ``stopped_early == NOISY_MASKS`` took no step, in words for the user."""
+    if record.get("hand_made_repairs"):
+        what = ", ".join(s.replace("_", " ") for s in record["hand_made_repairs"])
+        return (f"the masks needed repairs ({what}), as hand-made or noisy masks do; fitting their outline "
+                "exactly would make the body worse")
+    return (f"the masks' outline is too rough to fit (silhouette IoU {_mean_iou(record['iou_before']):.3f}, "
+            f"under {record['min_start_iou']}); fitting it would make the body worse")
+
+
 def _mean_iou(iou: dict) -> float:
     return float(np.mean(list(iou.values()))) if iou else 0.0
 
@@ -227,10 +244,12 @@ def refine(predictor, prediction, iterations: int = 60, callback=None, should_st
     go down, else the input body. ``timings_ms["refine"]`` is the time spent;
     ``repairs["refine"]`` holds one record ``{"step": "refine", "iou_before",
     "iou_after", "kept": "refined" | "initial", "iterations", "cancelled",
-    "stopped_early": "" | "converged" | "time budget" | "noisy masks", "min_start_iou"}``. The steps
-    stop at ``config.max_seconds`` (the whole call then stays under about 1 s). No
-    step is taken ("noisy masks") when the body's mean IoU with the masks is under
-    ``config.min_start_iou`` (see :class:`RefineConfig`).
+    "stopped_early": "" | "converged" | "time budget" | "noisy masks", "min_start_iou",
+    "hand_made_repairs"}``. The steps stop at ``config.max_seconds`` (the whole call then
+    stays under about 1 s). No step is taken ("noisy masks") when the body's mean IoU with
+    the masks is under the gate of :class:`RefineConfig` (``min_start_iou``, or with one mask
+    ``single_view_min_start_iou``), or when the masks needed one of its ``hand_made_repairs``;
+    :func:`not_refined_reason` says which, in words.
     """
     with _one_torch_thread():
         return _refine(predictor, prediction, iterations, callback, should_stop, config)
@@ -256,7 +275,10 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
     before = prediction
     if not before.iou or set(before.iou) != set(views):
         before = predictor.from_coeffs(prediction.coeffs, prediction.net, inputs=prediction.inputs)
-    noisy = _mean_iou(before.iou) < config.min_start_iou
+    gate = config.min_start_iou if len(views) > 1 else config.single_view_min_start_iou
+    hand_made = sorted({step["step"] for v in views for step in prediction.repairs.get(v, [])
+                        if step.get("step") in config.hand_made_repairs})
+    noisy = _mean_iou(before.iou) < gate or bool(hand_made)
 
     best_value, best_w = np.inf, None  # None: the network's own coefficients
     done, cancelled, stopped, since_best = 0, False, "", 0
@@ -318,7 +340,8 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
         "iterations": done,
         "cancelled": cancelled,
         "stopped_early": stopped,  # "", "converged", "time budget" or "noisy masks"
-        "min_start_iou": config.min_start_iou,
+        "min_start_iou": gate,
+        "hand_made_repairs": hand_made,  # the repairs that made the masks count as hand-made ([]: none)
     }]
     result.timings_ms = {key: val for key, val in prediction.timings_ms.items()}
     result.timings_ms[REFINE_KEY] = (time.perf_counter() - t0) * 1e3

@@ -11,6 +11,7 @@ from PySide6.QtCore import Qt
 from scipy import ndimage
 
 from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.refine import RefineConfig
 
 from .conftest import SETTLE_TIMEOUT_MS, body_masks, drag, draw_body, wait_settled
 
@@ -343,7 +344,7 @@ def test_screenshot_composes_the_3d_view(qtbot, window):
 # ------------------------------------------------------------------ refine
 def test_refine_with_progress(qtbot, window, predictor):
     pytest.importorskip("shapemask_studio.core.refine")
-    draw_body(qtbot, window, predictor, seed=5)  # (its predicted body passes the refinement's gate)
+    draw_body(qtbot, window, predictor)  # the mean body: its predicted body passes the refinement's gate
     progress = []
     window.worker.progress.connect(lambda job, f, msg: progress.append(f))
     window.refine()
@@ -352,14 +353,15 @@ def test_refine_with_progress(qtbot, window, predictor):
     assert not window.errors, window.errors
     assert progress and max(progress) == pytest.approx(1.0)
     assert window.refine_panel.refine_button.isEnabled()
-    assert "refine" in window.subject.shown.prediction.repairs
+    record = window.subject.shown.prediction.repairs["refine"][0]
+    assert record["stopped_early"] != "noisy masks" and record["iterations"] > 0, record
 
 
 def test_a_rough_drawing_is_not_refined_and_the_user_is_told(qtbot, window, predictor):
     pytest.importorskip("shapemask_studio.core.refine")
     draw_body(qtbot, window, predictor, seed=3)
     before = window.subject.shown
-    if np.mean(list(window.subject.extras.prediction.iou.values())) >= 0.92:  # (extras carry the IoU)
+    if np.mean(list(window.subject.extras.prediction.iou.values())) >= RefineConfig().min_start_iou:  # (extras: IoU)
         pytest.skip("these networks' body passes the gate")
     messages = []
     window.statusBar().messageChanged.connect(messages.append)
@@ -373,7 +375,7 @@ def test_a_rough_drawing_is_not_refined_and_the_user_is_told(qtbot, window, pred
 
 def test_refine_cancel_keeps_the_body(qtbot, window, predictor):
     pytest.importorskip("shapemask_studio.core.refine")
-    draw_body(qtbot, window, predictor, seed=5)
+    draw_body(qtbot, window, predictor)
     shown = window.subject.shown
     window.refine()
     window.cancel_refine()
@@ -384,7 +386,7 @@ def test_refine_cancel_keeps_the_body(qtbot, window, predictor):
 
 def test_refine_cancelled_midway_keeps_the_best_body_so_far(qtbot, window, predictor):
     pytest.importorskip("shapemask_studio.core.refine")
-    draw_body(qtbot, window, predictor, seed=5)
+    draw_body(qtbot, window, predictor)
     before = window.subject.shown
     window.worker.progress.connect(lambda job, f, msg: f >= 0.2 and window.cancel_refine())
     window.refine()
@@ -411,7 +413,7 @@ def test_refine_when_i_pause(qtbot, window, predictor):
     from shapemask_studio.app.main_window import AUTO_REFINE_PAUSE_MS
 
     window.refine_panel.auto.setChecked(True)
-    draw_body(qtbot, window, predictor, seed=5)  # settled: the pause's refinement has run too
+    draw_body(qtbot, window, predictor)  # settled: the pause's refinement has run too
     assert not window.errors, window.errors
     subj = window.subject
     first = subj.shown

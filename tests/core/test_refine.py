@@ -14,6 +14,8 @@ from shapemask_studio.core.masks import MASK_PX
 from shapemask_studio.core.nets import Branch, JointMaskNet
 from shapemask_studio.core.refine import REFINE_KEY, RefineConfig, project_framed, refine
 
+NO_GATE = dict(min_start_iou=0.0, single_view_min_start_iou=0.0)  #: refine whatever the masks
+
 
 @pytest.fixture(scope="module")
 def random_predictor(body_space):
@@ -65,7 +67,7 @@ def test_refine_moves_the_mean_body_towards_the_masks(random_predictor, sampled_
     target = sampled_bodies[0]
     start = _mean_body_prediction(random_predictor, target, views)
     # all 40 steps, however busy the machine, and from the mean body (far from the masks: no gate)
-    unbounded = RefineConfig(max_seconds=0.0, patience=0, min_start_iou=0.0)
+    unbounded = RefineConfig(max_seconds=0.0, patience=0, **NO_GATE)
     out = refine(random_predictor, start, iterations=40, config=unbounded)
     record = out.repairs[REFINE_KEY][0]
     assert record["kept"] == "refined" and record["iterations"] == 40 and not record["cancelled"]
@@ -87,10 +89,39 @@ def test_masks_far_from_the_body_are_left_as_predicted(random_predictor, sampled
     record = out.repairs[REFINE_KEY][0]
     assert record["stopped_early"] == "noisy masks" and record["iterations"] == 0 and record["kept"] == "initial"
     np.testing.assert_array_equal(out.coeffs, start.coeffs)
-    forced = refine(random_predictor, start, iterations=40, config=RefineConfig(min_start_iou=0.0))
+    forced = refine(random_predictor, start, iterations=40, config=RefineConfig(**NO_GATE))
     assert forced.repairs[REFINE_KEY][0]["iterations"] > 0
     passed = refine(random_predictor, start, iterations=5, config=RefineConfig(min_start_iou=iou - 1e-3))
     assert passed.repairs[REFINE_KEY][0]["stopped_early"] != "noisy masks"
+
+
+def test_one_mask_has_its_own_gate_and_repaired_masks_are_left_as_predicted(random_predictor, body_space,
+                                                                             sampled_bodies):
+    from shapemask_studio.core.refine import not_refined_reason
+
+    true = body_space.project(sampled_bodies[1])
+    masks = dict(zip(("front", "lateral"), random_predictor.renderer.masks(sampled_bodies[1])))
+    one = random_predictor.from_coeffs(true, "frontal", inputs={"front": masks["front"]})
+    iou = one.iou["front"]
+    gated = refine(random_predictor, one, iterations=3, config=RefineConfig(min_start_iou=0.0,
+                                                                            single_view_min_start_iou=iou + 1e-3))
+    assert gated.repairs[REFINE_KEY][0]["stopped_early"] == "noisy masks"
+    assert gated.repairs[REFINE_KEY][0]["min_start_iou"] == pytest.approx(iou + 1e-3)
+    free = refine(random_predictor, one, iterations=3, config=RefineConfig(min_start_iou=1.0,
+                                                                           single_view_min_start_iou=iou - 1e-3))
+    assert free.repairs[REFINE_KEY][0]["stopped_early"] != "noisy masks"
+    # Masks that needed specks or holes removed are hand-made: whatever their IoU, they are not fitted.
+    both = random_predictor.from_coeffs(true, "joint", inputs=masks)
+    both.repairs = {"front": [{"step": "close_gaps", "changed_px": 3}],
+                    "lateral": [{"step": "remove_specks", "changed_px": 9, "components_removed": 2}]}
+    out = refine(random_predictor, both, iterations=3, config=RefineConfig(**NO_GATE))
+    record = out.repairs[REFINE_KEY][0]
+    assert record["stopped_early"] == "noisy masks" and record["hand_made_repairs"] == ["remove_specks"]
+    assert "remove specks" in not_refined_reason(record)
+    np.testing.assert_array_equal(out.coeffs, both.coeffs)
+    both.repairs = {"front": [{"step": "close_gaps", "changed_px": 3}]}  # a rendered mask's only repair
+    assert refine(random_predictor, both, iterations=3, config=RefineConfig(**NO_GATE)).repairs[REFINE_KEY][0][
+        "hand_made_repairs"] == []
 
 
 def test_refine_never_returns_a_worse_silhouette(random_predictor, body_space, sampled_bodies):
@@ -107,7 +138,7 @@ def test_refine_never_returns_a_worse_silhouette(random_predictor, body_space, s
 def test_refine_reports_progress_and_cancels(random_predictor, sampled_bodies):
     start = _mean_body_prediction(random_predictor, sampled_bodies[2])
     calls = []
-    unbounded = RefineConfig(max_seconds=0.0, patience=0, min_start_iou=0.0)
+    unbounded = RefineConfig(max_seconds=0.0, patience=0, **NO_GATE)
     out = refine(random_predictor, start, iterations=12, callback=lambda i, n: calls.append((i, n)), config=unbounded)
     assert calls == [(i, 12) for i in range(1, 13)]
 
@@ -117,7 +148,7 @@ def test_refine_reports_progress_and_cancels(random_predictor, sampled_bodies):
     record = stopped.repairs[REFINE_KEY][0]
     assert record["cancelled"] and record["iterations"] == 5
     budget = refine(random_predictor, start, iterations=10_000,
-                    config=RefineConfig(max_seconds=0.05, patience=0, min_start_iou=0.0))
+                    config=RefineConfig(max_seconds=0.05, patience=0, **NO_GATE))
     record = budget.repairs[REFINE_KEY][0]
     assert record["stopped_early"] == "time budget" and 10 <= record["iterations"] < 10_000
     assert budget.timings_ms[REFINE_KEY] < 5_000
