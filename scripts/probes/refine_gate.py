@@ -15,8 +15,9 @@ IoU before, the repairs that ``clean_mask`` made and the outline ratio (the inpu
 outline length over the body's). ``analyze`` prints, for each gate, the mean change
 of the error per route and net, and how many predictions it would refine.
 
-    .venv/bin/python scripts/probes/refine_gate.py collect [--bodies 200] [--weights DIR] [--out runs/refine_gate.json]
-    .venv/bin/python scripts/probes/refine_gate.py analyze [--out runs/refine_gate.json]
+    .venv/bin/python scripts/probes/refine_gate.py collect [--bodies 200] [--weights DIR] [--routes clean hand_drawn]
+        [--out runs/refine_gate.json]
+    .venv/bin/python scripts/probes/refine_gate.py analyze [--out runs/refine_gate.json[,more.json]]
 
 Needs ``data/dataset`` (the render stage) and ``data/space`` (the space stage).
 """
@@ -85,11 +86,12 @@ def collect(args) -> None:
     torch.set_num_threads(1)
     predictor = Predictor.load(args.weights)
     fronts, laterals, truths = _base_test_bodies(args.bodies, args.seed)
-    masks = {"clean": (fronts, laterals),
-             "hand_drawn": (hand_drawn_masks(fronts, "front", args.seed), hand_drawn_masks(laterals, "lateral", args.seed))}
+    masks = {"clean": (fronts, laterals)}
+    if "hand_drawn" in args.routes:
+        masks["hand_drawn"] = (hand_drawn_masks(fronts, "front", args.seed), hand_drawn_masks(laterals, "lateral", args.seed))
     ungated = dataclasses.replace(RefineConfig(), min_start_iou=0.0)
     records, t0 = [], time.perf_counter()
-    for route in ROUTES:
+    for route in args.routes:
         for k, true in enumerate(truths):
             f, lat = masks[route][0][k], masks[route][1][k]
             for net in NETS:
@@ -129,8 +131,8 @@ def _gate_table(records: list[dict], gates: dict) -> dict:
 
 
 def analyze(args) -> None:
-    data = json.loads(Path(args.out).read_text())
-    records = data["records"]
+    parts = [json.loads(Path(p).read_text()) for p in args.out.split(",")]
+    data, records = parts[0], [r for part in parts for r in part["records"]]
     gates = {"none": lambda r: True}
     for g in (0.90, 0.91, 0.92, 0.93, 0.94, 0.95):
         gates[f"iou>={g}"] = lambda r, g=g: r["iou_before"] >= g
@@ -148,7 +150,9 @@ def main() -> None:
     ap.add_argument("--bodies", type=int, default=200)
     ap.add_argument("--weights", default=None)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="runs/refine_gate.json")
+    ap.add_argument("--routes", nargs="+", default=list(ROUTES), choices=ROUTES,
+                    help="collect: which masks (one process each runs them side by side)")
+    ap.add_argument("--out", default="runs/refine_gate.json", help="collect: the records; analyze: files, comma-separated")
     args = ap.parse_args()
     (collect if args.what == "collect" else analyze)(args)
 

@@ -509,7 +509,8 @@ def mask_to_png_bytes(mask: np.ndarray) -> bytes:
 # ----------------------------------------------------------------- repair
 @dataclass
 class RepairReport:
-    """What :func:`clean_mask` changed, step by step (pixel counts at input resolution)."""
+    """What :func:`clean_mask` changed, step by step (pixel counts at the resolution it worked at: the
+    input's, or past :data:`MAX_IMAGE_PX` the downscaled one)."""
 
     steps: list[dict] = field(default_factory=list)
 

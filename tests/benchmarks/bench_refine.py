@@ -65,6 +65,8 @@ def main() -> None:
     ap.add_argument("--bodies", type=int, default=100)
     ap.add_argument("--weights", default=None)
     ap.add_argument("--hand-drawn", action="store_true", help="perturb the masks as hand-drawn ones first")
+    ap.add_argument("--nets", nargs="+", default=["joint", "frontal_only"], choices=["joint", "frontal_only"],
+                    help="which predictions to refine (one process each runs them side by side)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     predictor = Predictor.load(args.weights)
@@ -76,7 +78,8 @@ def main() -> None:
         source += ", hand-drawn-like masks"
     refine(predictor, predictor.predict(front=fronts[0], lateral=laterals[0]))  # warm-up
     report = {"bodies": len(truths), "source": source, "weights": predictor.info}
-    for label, use_lateral in (("joint", True), ("frontal_only", False)):
+    for label in args.nets:
+        use_lateral = label == "joint"
         before, after, iou0, iou1, secs, kept = [], [], [], [], [], 0
         for f, lat, true in zip(fronts, laterals, truths):
             pred = predictor.predict(front=f, lateral=lat if use_lateral else None)
