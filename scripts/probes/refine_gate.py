@@ -50,8 +50,6 @@ from training.perturb import hand_drawn_masks  # noqa: E402
 
 ROUTES = ("clean", "hand_drawn")
 NETS = ("joint", "frontal_only")
-#: repair steps that a rendered (clean) mask never needs
-HAND_MADE_STEPS = ("remove_specks", "fill_holes", "keep_largest_figure")
 
 
 def _outline_px(coverage: np.ndarray, upsample: int = 4) -> int:
@@ -133,11 +131,17 @@ def _gate_table(records: list[dict], gates: dict) -> dict:
 def analyze(args) -> None:
     parts = [json.loads(Path(p).read_text()) for p in args.out.split(",")]
     data, records = parts[0], [r for part in parts for r in part["records"]]
-    gates = {"none": lambda r: True}
+    cfg = RefineConfig()
+
+    def shipped(r):  # the gate of RefineConfig's defaults
+        gate = cfg.min_start_iou if r["net"] == "joint" else cfg.single_view_min_start_iou
+        return r["iou_before"] >= gate and not set(r["repairs"]) & set(cfg.hand_made_repairs)
+
+    gates = {"none": lambda r: True, "RefineConfig() defaults": shipped}
     for g in (0.90, 0.91, 0.92, 0.93, 0.94, 0.95):
         gates[f"iou>={g}"] = lambda r, g=g: r["iou_before"] >= g
         gates[f"iou>={g}, no hand-made repairs"] = (
-            lambda r, g=g: r["iou_before"] >= g and not set(r["repairs"]) & set(HAND_MADE_STEPS))
+            lambda r, g=g: r["iou_before"] >= g and not set(r["repairs"]) & set(cfg.hand_made_repairs))
     for q in (1.05, 1.10, 1.15, 1.20):
         gates[f"iou>=0.92, outline<={q}"] = lambda r, q=q: r["iou_before"] >= 0.92 and r["outline_ratio"] <= q
     print(json.dumps({"weights": data["weights"], "bodies": data["bodies"], "source": data["source"],
