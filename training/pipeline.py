@@ -4,7 +4,7 @@ Presets
 -------
 smoke : a few hundred bodies and minutes of training; checks the pipeline end to end
         (writes under ``runs/smoke``, ships nothing unless ``--ship=true``).
-full  : the shipped CPU preset: the ~50k dataset, both branches trained side by side
+full  : the shipped CPU preset: the ~104k dataset, both branches trained side by side
         on the two cores (one thread each), then the joint head; <= 2 h here.
 paper : the paper's exact stride-1 networks (for a GPU; ``--ship=true`` to ship).
 """
@@ -35,8 +35,9 @@ PRESETS = {
         "space": {},
         "augment": {},
         "render": {},
-        "branch": {"epochs": 10.0, "workers": 0, "threads": 1},
-        "joint": {"epochs": 30},
+        # 5.9 epochs of the ~88k samples an epoch lists: 8100 steps, as 10 epochs did before the anny scheme grew
+        "branch": {"epochs": 5.9, "workers": 0, "threads": 1},
+        "joint": {"epochs": 20},
         "evaluate": {},
         "root": "runs",
     },
