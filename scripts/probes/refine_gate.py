@@ -87,7 +87,7 @@ def collect(args) -> None:
     masks = {"clean": (fronts, laterals)}
     if "hand_drawn" in args.routes:
         masks["hand_drawn"] = (hand_drawn_masks(fronts, "front", args.seed), hand_drawn_masks(laterals, "lateral", args.seed))
-    ungated = dataclasses.replace(RefineConfig(), min_start_iou=0.0)
+    ungated = dataclasses.replace(RefineConfig(), min_start_iou=0.0, single_view_min_start_iou=0.0, hand_made_repairs=())
     records, t0 = [], time.perf_counter()
     for route in args.routes:
         for k, true in enumerate(truths):
