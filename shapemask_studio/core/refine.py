@@ -81,7 +81,8 @@ class RefineConfig:
     # one mask, below ``single_view_min_start_iou``) are left as predicted: they are hand-made (wobbly, a
     # stroke too wide), and fitting their outline makes bodies worse. So are masks that needed specks, holes
     # or a second figure removed (``hand_made_repairs``), which a rendered mask never needs. Tuned with
-    # ``scripts/probes/refine_gate.py`` on 150 base bodies of the synthetic test split (the shipped nets):
+    # ``scripts/probes/refine_gate.py`` on 150 base bodies of the synthetic test split (the v5 nets; see the
+    # model card for the same with v6, which ship):
     # mean change in mm, clean / hand-drawn-like masks,
     #   JointMaskNet, repairs rule on: 0.90 -0.61 / -0.04, 0.92 -0.38 / -0.01, 0.93 -0.22 / -0.01
     #                 (off: 0.92 -0.38 / +0.03, 0.93 -0.22 / -0.01; no gate at all -0.65 / +6.5);
