@@ -31,8 +31,7 @@ sys.path.insert(0, str(ROOT))
 from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace  # noqa: E402
 from shapemask_studio.core.nets import JointArgs, JointMaskNet  # noqa: E402
 from training.dataset import MaskDataset  # noqa: E402
-from training.perturb import HAND_DRAWN  # noqa: E402
-from training.perturb import make_input, network_input  # noqa: E402
+from training.perturb import HAND_DRAWN, make_input, network_input  # noqa: E402
 from training.train import lr_at, load_branch, shape_loss  # noqa: E402
 
 

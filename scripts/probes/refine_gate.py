@@ -11,8 +11,7 @@ masks rendered from their exact meshes, as the real-world ones are).
 (``training.perturb.hand_drawn_masks``), with both masks (JointMaskNet) and with the
 frontal one alone (FrontalNet), refines every prediction with the gate off, and
 writes one record per prediction: error before and after (mm at 1.70 m), the mean
-IoU before, the repairs that ``clean_mask`` made and the outline ratio (the input's
-outline length over the body's). ``analyze`` prints, for each gate, the mean change
+IoU before and the repairs that ``clean_mask`` made. ``analyze`` prints, for each gate, the mean change
 of the error per route and net, and how many predictions it would refine.
 
     .venv/bin/python scripts/probes/refine_gate.py collect [--bodies 200] [--weights DIR] [--routes clean hand_drawn]
@@ -37,12 +36,11 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from scipy import ndimage  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from shapemask_studio.core.body_space import vertex_error_mm  # noqa: E402
+from shapemask_studio.core.body_space import BodySpace, vertex_error_mm  # noqa: E402
 from shapemask_studio.core.inference import Predictor  # noqa: E402
 from shapemask_studio.core.refine import REFINE_KEY, RefineConfig, refine  # noqa: E402
 from training.dataset import MaskDataset  # noqa: E402
@@ -50,11 +48,6 @@ from training.perturb import hand_drawn_masks  # noqa: E402
 
 ROUTES = ("clean", "hand_drawn")
 NETS = ("joint", "frontal_only")
-
-
-def _outline_px(coverage: np.ndarray, upsample: int = 4) -> int:
-    on = ndimage.zoom(np.asarray(coverage, np.float32), upsample, order=1, grid_mode=True, mode="nearest") > 0.5
-    return int((on & ~ndimage.binary_erosion(on, border_value=0)).sum())
 
 
 def _base_test_bodies(n: int, seed: int):
@@ -67,8 +60,6 @@ def _base_test_bodies(n: int, seed: int):
     bodies = np.load(ROOT / "data" / "augment" / "bodies.npz")
     detail = np.load(space_dir / "detail.npz")
     bank_row = {int(r): i for i, r in enumerate(detail["index"])}
-    from shapemask_studio.core.body_space import BodySpace
-
     space = BodySpace.load()
     fronts, laterals, truths = [], [], []
     for i in range(len(ds)):
@@ -103,8 +94,6 @@ def collect(args) -> None:
                     "iou_before": float(np.mean(list(rec["iou_before"].values()))),
                     "kept": rec["kept"],
                     "repairs": sorted({s["step"] for steps in pred.repairs.values() for s in steps}),
-                    "outline_ratio": float(np.mean([_outline_px(pred.inputs[v]) / max(1, _outline_px(pred.masks[v]))
-                                                    for v in pred.inputs])),
                 })
         print(f"{route}: {len(truths)} bodies, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     out = Path(args.out)
@@ -142,8 +131,6 @@ def analyze(args) -> None:
         gates[f"iou>={g}"] = lambda r, g=g: r["iou_before"] >= g
         gates[f"iou>={g}, no hand-made repairs"] = (
             lambda r, g=g: r["iou_before"] >= g and not set(r["repairs"]) & set(cfg.hand_made_repairs))
-    for q in (1.05, 1.10, 1.15, 1.20):
-        gates[f"iou>=0.92, outline<={q}"] = lambda r, q=q: r["iou_before"] >= 0.92 and r["outline_ratio"] <= q
     print(json.dumps({"weights": data["weights"], "bodies": data["bodies"], "source": data["source"],
                       "gates": _gate_table(records, gates)}, indent=1))
 

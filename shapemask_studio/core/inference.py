@@ -24,8 +24,7 @@ import torch
 
 from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.errors import ShapeMaskError
-from shapemask_studio.core.masks import (MASK_PX, MaskRenderer, clean_mask, frame_mask, iou, prepare_mask,
-                                         read_mask_image)
+from shapemask_studio.core.masks import MASK_PX, MaskRenderer, iou, prepare_mask, read_mask_image
 from shapemask_studio.core.nets import (Branch, BranchArgs, JointArgs, JointMaskNet, fast_bf16_cpu,
                                         freeze_branches, int8_linear_available, quantize_linears)
 from shapemask_studio.core.resources import resource_path, sha256_of
@@ -209,11 +208,11 @@ class Predictor:
         if isinstance(image, (str, os.PathLike)):
             mask = read_mask_image(image)
             try:
-                cleaned, report = clean_mask(mask, view=view)
+                framed, report, cleaned = prepare_mask(mask, view)
             except ShapeMaskError as exc:  # say which file
                 raise ShapeMaskError(f"{os.fspath(image)}: {exc}") from exc
-            return frame_mask(cleaned), report.steps, cleaned
-        framed, report, cleaned = prepare_mask(image, view)
+        else:
+            framed, report, cleaned = prepare_mask(image, view)
         return framed, report.steps, cleaned
 
     # ------------------------------------------------------------ networks

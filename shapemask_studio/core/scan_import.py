@@ -197,9 +197,10 @@ def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 # --------------------------------------------------------------- loading
-def _ends_mid_line(path: Path, suffix: str) -> bool:
+def _ends_mid_line(path) -> bool:
     """Whether a text mesh file (OBJ, OFF) stops in the middle of a line, as a file cut off in a copy does."""
-    if suffix not in (".obj", ".off"):
+    path = Path(os.fspath(path))
+    if path.suffix.lower() not in (".obj", ".off"):
         return False
     with open(path, "rb") as fh:
         fh.seek(max(0, path.stat().st_size - 1))
@@ -229,15 +230,16 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
         raise ShapeMaskError(f"scan {path.name} is {size / 2**30:.1f} GiB, too large to load: "
                              f"decimate it below {MAX_FILE_BYTES >> 30} GiB first")
 
+    cut = _ends_mid_line(path)
     cut_off = "it looks cut off (its last line is incomplete): copy or export it again"
 
     def refuse(message: str) -> ShapeMaskError:
-        return ShapeMaskError(f"{message}; {cut_off}" if _ends_mid_line(path, suffix) else message)
+        return ShapeMaskError(f"{message}; {cut_off}" if cut else message)
 
     try:
         mesh = trimesh.load(str(path), file_type=suffix[1:], force="mesh", process=False)
     except Exception as exc:  # trimesh raises many kinds on corrupt input
-        if _ends_mid_line(path, suffix):  # what the reader tripped over says nothing more
+        if cut:  # what the reader tripped over says nothing more
             raise ShapeMaskError(f"cannot read scan {path.name}: {cut_off}") from exc
         detail = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
         raise ShapeMaskError(f"cannot read scan {path.name} (corrupt, or not a valid {suffix[1:].upper()} mesh; "
@@ -414,7 +416,7 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
     t0 = time.perf_counter()
     v_file, faces = read_mesh(path)
     v_file, faces, notices = clean_mesh(v_file, faces, name=f"scan {Path(path).name}")
-    if _ends_mid_line(Path(os.fspath(path)), Path(path).suffix.lower()):
+    if _ends_mid_line(path):
         notices.append("the file ends in the middle of a line: it may be cut off, and part of the scan missing")
     samples_file, _ = sample_surface(v_file, faces, N_SAMPLES, seed=0)
     detected: dict = {}
