@@ -130,7 +130,7 @@ def _print(report: dict, as_json: bool, lines: list[str]) -> None:
 # ------------------------------------------------------------ reconstruct
 def cmd_reconstruct(args) -> dict:
     from shapemask_studio.core import export, measure, skeleton
-    from shapemask_studio.core.refine import NOISY_MASKS, not_refined_reason, refine
+    from shapemask_studio.core.refine import NOISY_MASKS, kept_initial_reason, not_refined_reason, refine
 
     t0 = time.perf_counter()
     from_masks = args.front is not None or args.lateral is not None
@@ -216,8 +216,9 @@ def cmd_reconstruct(args) -> dict:
         if r.get("stopped_early") == NOISY_MASKS:
             lines.append(f"not refined: {not_refined_reason(r)}")
         else:
+            why = kept_initial_reason(r)
             lines.append(f"refined: IoU {_iou_text(r['iou_before'])} -> {_iou_text(r['iou_after'])}, "
-                         f"kept the {r['kept']} body")
+                         f"kept the {r['kept']} body" + (f" ({why})" if why else ""))
     if scan is not None:
         d = report["scan"]["distance_to_scan"]
         det = scan.detected

@@ -42,7 +42,7 @@ from shapemask_studio.app.view3d import BodyView
 from shapemask_studio.app.workers import Extras, LiveRequest, LiveResult, Worker
 from shapemask_studio.core.body_space import MM_PER_UNIT
 from shapemask_studio.core.errors import ShapeMaskError
-from shapemask_studio.core.refine import NOISY_MASKS, not_refined_reason
+from shapemask_studio.core.refine import NOISY_MASKS, kept_initial_reason, not_refined_reason
 from shapemask_studio.core.session import SESSION_SUFFIX
 
 APP_NAME = "ShapeMask Studio"
@@ -861,8 +861,10 @@ class MainWindow(SessionMixin, QMainWindow):
                 self.statusBar().showMessage(f"Not refined: {not_refined_reason(rec)}", 8000)
                 return
             how = f"stopped after {rec.get('iterations', '?')} steps, " if stopped else ""
+            why = kept_initial_reason(rec)
             self.statusBar().showMessage(f"Refined ({how}{rec.get('kept', '')}): silhouette IoU "
-                                         f"{mean(rec['iou_before']):.3f} -> {mean(rec['iou_after']):.3f}", 8000)
+                                         f"{mean(rec['iou_before']):.3f} -> {mean(rec['iou_after']):.3f}"
+                                         + (f"; kept the network's body: {why}" if why else ""), 8000)
         else:
             self.statusBar().showMessage("Refined to the silhouettes", 5000)
 

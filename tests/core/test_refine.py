@@ -133,6 +133,26 @@ def test_refine_never_returns_a_worse_silhouette(random_predictor, body_space, s
     assert np.mean(list(out.iou.values())) >= np.mean(list(record["iou_before"].values())) - 1e-4  # rounded to 4 places
     if record["kept"] == "initial":
         np.testing.assert_array_equal(out.coeffs, start.coeffs)
+    else:
+        assert np.mean(list(out.iou.values())) >= np.mean(list(record["iou_before"].values())) + 0.01 - 1e-4
+
+
+def test_a_small_iou_gain_keeps_the_network_body(random_predictor, sampled_bodies):
+    from shapemask_studio.core.refine import kept_initial_reason
+
+    start = _mean_body_prediction(random_predictor, sampled_bodies[0])
+    free = dict(max_seconds=0.0, patience=0, **NO_GATE)
+    out = refine(random_predictor, start, iterations=20, config=RefineConfig(min_iou_gain=0.0, **free))
+    record = out.repairs[REFINE_KEY][0]
+    gain = np.mean(list(record["iou_after"].values())) - np.mean(list(record["iou_before"].values()))
+    assert record["kept"] == "refined" and gain > 0.005 and kept_initial_reason(record) == ""
+    # The same steps, but the gain asked for is more than they give: the network's body stays.
+    strict = refine(random_predictor, start, iterations=20, config=RefineConfig(min_iou_gain=gain + 0.01, **free))
+    record = strict.repairs[REFINE_KEY][0]
+    assert record["kept"] == "initial" and record["iterations"] == 20
+    assert record["min_iou_gain"] == pytest.approx(gain + 0.01)
+    np.testing.assert_array_equal(strict.coeffs, start.coeffs)
+    assert f"under {gain + 0.01}" in kept_initial_reason(record)
 
 
 def test_refine_reports_progress_and_cancels(random_predictor, sampled_bodies):
