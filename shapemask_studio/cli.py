@@ -130,7 +130,7 @@ def _print(report: dict, as_json: bool, lines: list[str]) -> None:
 # ------------------------------------------------------------ reconstruct
 def cmd_reconstruct(args) -> dict:
     from shapemask_studio.core import export, measure, skeleton
-    from shapemask_studio.core.refine import NOISY_MASKS, kept_initial_reason, not_refined_reason, refine
+    from shapemask_studio.core.refine import NOT_REFINED, kept_initial_reason, not_refined_reason, refine
 
     t0 = time.perf_counter()
     from_masks = args.front is not None or args.lateral is not None
@@ -213,7 +213,7 @@ def cmd_reconstruct(args) -> dict:
     lines = [f"wrote {out} ({pred.net} net, IoU {_iou_text(pred.iou)})"]
     if "refine" in report:
         r = report["refine"]
-        if r.get("stopped_early") == NOISY_MASKS:
+        if r.get("stopped_early") in NOT_REFINED:
             lines.append(f"not refined: {not_refined_reason(r)}")
         else:
             why = kept_initial_reason(r)

@@ -165,6 +165,13 @@ def test_reconstruct_with_refinement_reports_iou_before_and_after(inputs, tmp_pa
     assert "refine" in report["timings_ms"] and "refine" not in report["repairs"]
 
 
+def test_refinement_with_one_mask_says_why_it_keeps_the_body(inputs, tmp_path, capsys):
+    rc, stdout, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "r.obj", "--refine"],
+                          capsys)
+    assert rc == 0, err
+    assert "not refined: with one mask" in stdout
+
+
 def test_reconstruct_from_a_scan_overlays_it(inputs, tmp_path, capsys):
     out = tmp_path / "fit.obj"
     rc, stdout, err = run(["reconstruct", "--scan", inputs["scan"], "--out", out, "--json", "--heatmap",

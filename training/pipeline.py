@@ -11,13 +11,12 @@ paper : the paper's exact stride-1 networks (for a GPU; ``--ship=true`` to ship)
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import multiprocessing as mp
 import shutil
 from pathlib import Path
 
-from training.config import REPO, parse_overrides
+from training.config import REPO
 
 PRESETS = {
     "smoke": {

@@ -42,7 +42,7 @@ from shapemask_studio.app.view3d import BodyView
 from shapemask_studio.app.workers import Extras, LiveRequest, LiveResult, Worker
 from shapemask_studio.core.body_space import MM_PER_UNIT
 from shapemask_studio.core.errors import ShapeMaskError
-from shapemask_studio.core.refine import NOISY_MASKS, kept_initial_reason, not_refined_reason
+from shapemask_studio.core.refine import NOT_REFINED, kept_initial_reason, not_refined_reason
 from shapemask_studio.core.session import SESSION_SUFFIX
 
 APP_NAME = "ShapeMask Studio"
@@ -856,7 +856,7 @@ class MainWindow(SessionMixin, QMainWindow):
             def mean(x):
                 return float(np.mean(list(x.values()))) if isinstance(x, dict) else float(x)
 
-            if rec.get("stopped_early") == NOISY_MASKS:
+            if rec.get("stopped_early") in NOT_REFINED:
                 self.refine_panel.set_progress(1.0, "not refined")
                 self.statusBar().showMessage(f"Not refined: {not_refined_reason(rec)}", 8000)
                 return

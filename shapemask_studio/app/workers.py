@@ -576,7 +576,7 @@ def _job_import_scan(ctx: JobContext, path: str, doc_shape) -> ScanResult:
 
 
 def _job_refine(ctx: JobContext, prediction, req: LiveRequest, iterations: int):
-    from shapemask_studio.core.refine import NOISY_MASKS, refine
+    from shapemask_studio.core.refine import NOISY_MASKS, ONE_MASK, refine
 
     predictor = _require_predictor(ctx)
     count = [0]
@@ -592,7 +592,9 @@ def _job_refine(ctx: JobContext, prediction, req: LiveRequest, iterations: int):
     if ctx.worker._stopping.is_set():
         return None
     record = (result.repairs.get("refine") or [{}])[0]
-    if record.get("stopped_early") == NOISY_MASKS:
+    if record.get("stopped_early") == ONE_MASK:
+        ctx.progress(1.0, "not refined: one mask")
+    elif record.get("stopped_early") == NOISY_MASKS:
         ctx.progress(1.0, "not refined: " + ("repaired masks" if record.get("hand_made_repairs") else "rough outline"))
     elif record.get("stopped_early"):  # converged, or out of its time budget, before the last step
         ctx.progress(1.0, f"refined ({record['stopped_early']})")

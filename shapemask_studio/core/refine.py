@@ -45,6 +45,10 @@ from shapemask_studio.core.masks import BODY_ROWS_FRACTION, MASK_PX
 REFINE_KEY = "refine"  #: key of the refinement record in ``Prediction.repairs``
 #: the record's ``stopped_early`` when no step was taken: the outline is too rough (``RefineConfig.min_start_iou``)
 NOISY_MASKS = "noisy masks"
+#: the record's ``stopped_early`` when no step was taken because only one mask was given (``RefineConfig.single_view``)
+ONE_MASK = "one mask"
+#: the ``stopped_early`` values of a refinement that took no step on purpose (:func:`not_refined_reason` words them)
+NOT_REFINED = (NOISY_MASKS, ONE_MASK)
 _AXIS = {"front": 0, "lateral": 1}  # the world axis seen as image x in each view
 
 
@@ -88,10 +92,9 @@ class RefineConfig:
     #   JointMaskNet, repairs rule on: 0.90 -0.61 / -0.04, 0.92 -0.38 / -0.01, 0.93 -0.22 / -0.01
     #                 (off: 0.92 -0.38 / +0.03, 0.93 -0.22 / -0.01; no gate at all -0.65 / +6.5);
     #   FrontalNet alone: 0.92 -0.09 / +0.02, 0.93 -0.09 / +0.004, 0.935 -0.03 / -0.001.
-    # With the v6 nets and ``min_iou_gain`` (below), one mask takes the same gate as two (0.935 was its
-    # own until then). 0 = always refine.
+    # 0 = always refine.
     min_start_iou: float = 0.93
-    single_view_min_start_iou: float = 0.93
+    single_view_min_start_iou: float = 0.935
     hand_made_repairs: tuple[str, ...] = ("remove_specks", "fill_holes", "keep_largest_figure")
     # The refined body is kept only if it raised the mean IoU by at least this much; a smaller gain is
     # what fitting a stroke's noise gives. Tuned with the same probe on all 657 base bodies of the v6 test
@@ -100,6 +103,11 @@ class RefineConfig:
     #   FrontalNet alone at 0.93: gain >= 0 +0.004 / +0.0043, 0.005 -0.006 / +0.0005, 0.01 -0.016 / -0.0007
     #   (and at 0.935, the previous one-mask gate: gain >= 0 -0.003 / +0.0018).
     min_iou_gain: float = 0.01
+    # Refine with one mask at all. Off: with the v6 nets it never changed the error by more than noise, and
+    # not reliably for the better (FrontalNet alone, 1000 real-world bodies, clean masks: 10.842 -> 10.841 mm
+    # at the gate of 0.935, 10.842 -> 10.851 at 0.93 with min_iou_gain; the tuning set's figures above said
+    # -0.003 and -0.016). The network's body is then kept, and the record says why (ONE_MASK).
+    single_view: bool = False
 
 
 class _ViewTarget:
@@ -208,7 +216,10 @@ def _basis_rows(space) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def not_refined_reason(record: dict) -> str:
-    """Why a refinement record with ``stopped_early == NOISY_MASKS`` took no step, in words for the user."""
+    """Why a refinement record with ``stopped_early`` in :data:`NOT_REFINED` took no step, in words for the user."""
+    if record.get("stopped_early") == ONE_MASK:
+        return ("with one mask, fitting its outline did not make bodies more accurate in our tests, so the "
+                "network's body is kept; give both masks to refine")
     if record.get("hand_made_repairs"):
         what = ", ".join(s.replace("_", " ") for s in record["hand_made_repairs"])
         return (f"the masks needed repairs ({what}), as hand-made or noisy masks do; fitting their outline "
@@ -265,11 +276,12 @@ def refine(predictor, prediction, iterations: int = 60, callback=None, should_st
     least ``config.min_iou_gain``, else the input body. ``timings_ms["refine"]`` is the time spent;
     ``repairs["refine"]`` holds one record ``{"step": "refine", "iou_before",
     "iou_after", "kept": "refined" | "initial", "iterations", "cancelled",
-    "stopped_early": "" | "converged" | "time budget" | "noisy masks", "min_start_iou",
+    "stopped_early": "" | "converged" | "time budget" | "noisy masks" | "one mask", "min_start_iou",
     "hand_made_repairs", "min_iou_gain"}``. The steps stop at ``config.max_seconds`` (the whole call then
     stays under about 1 s). No step is taken ("noisy masks") when the body's mean IoU with
     the masks is under the gate of :class:`RefineConfig` (``min_start_iou``, or with one mask
-    ``single_view_min_start_iou``), or when the masks needed one of its ``hand_made_repairs``;
+    ``single_view_min_start_iou``), or when the masks needed one of its ``hand_made_repairs``,
+    and ("one mask") when only one mask is given and ``config.single_view`` is off (the default);
     :func:`not_refined_reason` says which, in words.
     """
     with _one_torch_thread():
@@ -299,7 +311,8 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
     gate = config.min_start_iou if len(views) > 1 else config.single_view_min_start_iou
     hand_made = sorted({step["step"] for v in views for step in prediction.repairs.get(v, [])
                         if step.get("step") in config.hand_made_repairs})
-    noisy = _mean_iou(before.iou) < gate or bool(hand_made)
+    one_mask = len(views) == 1 and not config.single_view
+    noisy = one_mask or _mean_iou(before.iou) < gate or bool(hand_made)
 
     best_value, best_w = np.inf, None  # None: the network's own coefficients
     done, cancelled, stopped, since_best = 0, False, "", 0
@@ -343,7 +356,7 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
             callback(done, iterations)
 
     if noisy:
-        stopped = NOISY_MASKS
+        stopped = ONE_MASK if one_mask else NOISY_MASKS
     if best_w is None:
         after = before
     else:
@@ -361,7 +374,7 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
         "kept": kept,
         "iterations": done,
         "cancelled": cancelled,
-        "stopped_early": stopped,  # "", "converged", "time budget" or "noisy masks"
+        "stopped_early": stopped,  # "", "converged", "time budget", "noisy masks" or "one mask"
         "min_start_iou": gate,
         "hand_made_repairs": hand_made,  # the repairs that made the masks count as hand-made ([]: none)
         "min_iou_gain": config.min_iou_gain,  # the refined body is kept only if it raised the mean IoU this much

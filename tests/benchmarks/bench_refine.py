@@ -91,7 +91,7 @@ def main() -> None:
             before.append(float(vertex_error_mm(pred.vertices, true).mean()))
             after.append(float(vertex_error_mm(out.vertices, true).mean()))
             iou0.append(float(np.mean(list(rec["iou_before"].values()))))
-            iou1.append(float(np.mean(list(rec["iou_after"].values()))))
+            iou1.append(float(np.mean([out.iou[v] for v in rec["iou_before"]])))  # the body returned
         report[label] = {
             "mean_vertex_error_mm_before": round(float(np.mean(before)), 3),
             "mean_vertex_error_mm_after": round(float(np.mean(after)), 3),

@@ -14,7 +14,7 @@ from shapemask_studio.core.masks import MASK_PX
 from shapemask_studio.core.nets import Branch, JointMaskNet
 from shapemask_studio.core.refine import REFINE_KEY, RefineConfig, project_framed, refine
 
-NO_GATE = dict(min_start_iou=0.0, single_view_min_start_iou=0.0)  #: refine whatever the masks
+NO_GATE = dict(min_start_iou=0.0, single_view_min_start_iou=0.0, single_view=True)  #: refine whatever the masks
 
 
 @pytest.fixture(scope="module")
@@ -103,11 +103,17 @@ def test_one_mask_has_its_own_gate_and_repaired_masks_are_left_as_predicted(rand
     masks = dict(zip(("front", "lateral"), random_predictor.renderer.masks(sampled_bodies[1])))
     one = random_predictor.from_coeffs(true, "frontal", inputs={"front": masks["front"]})
     iou = one.iou["front"]
-    gated = refine(random_predictor, one, iterations=3, config=RefineConfig(min_start_iou=0.0,
+    # By default one mask is not refined at all, and the record says so.
+    default = refine(random_predictor, one, iterations=3)
+    record = default.repairs[REFINE_KEY][0]
+    assert record["stopped_early"] == "one mask" and record["iterations"] == 0 and record["kept"] == "initial"
+    assert "one mask" in not_refined_reason(record)
+    np.testing.assert_array_equal(default.coeffs, one.coeffs)
+    gated = refine(random_predictor, one, iterations=3, config=RefineConfig(min_start_iou=0.0, single_view=True,
                                                                             single_view_min_start_iou=iou + 1e-3))
     assert gated.repairs[REFINE_KEY][0]["stopped_early"] == "noisy masks"
     assert gated.repairs[REFINE_KEY][0]["min_start_iou"] == pytest.approx(iou + 1e-3)
-    free = refine(random_predictor, one, iterations=3, config=RefineConfig(min_start_iou=1.0,
+    free = refine(random_predictor, one, iterations=3, config=RefineConfig(min_start_iou=1.0, single_view=True,
                                                                            single_view_min_start_iou=iou - 1e-3))
     assert free.repairs[REFINE_KEY][0]["stopped_early"] != "noisy masks"
     # Masks that needed specks or holes removed are hand-made: whatever their IoU, they are not fitted.
