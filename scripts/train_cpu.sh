@@ -13,7 +13,7 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 py="${PYTHON:-.venv/bin/python}"
 bodies="${BODIES:-data/augment/bodies.npz}"
-epochs="${EPOCHS:-5.9}"  # 8100 steps of batch 64 over the ~88k samples an epoch lists
+epochs="${EPOCHS:-4.3223}"  # 8100 steps of batch 64 over the ~120k samples an epoch lists
 minutes="${MAX_MINUTES:-0}"  # 0: no limit; a cut-off run resumes from its checkpoint
 mkdir -p runs/logs
 log() { echo "$(date -u +%H:%M:%S) $*" | tee -a runs/logs/train_cpu.log; }
@@ -28,7 +28,7 @@ wait
 log "features"
 "$py" -m training extract-features > runs/logs/features.log 2>&1
 log "joint head"
-"$py" -m training train-joint --epochs=20 > runs/logs/joint.log 2>&1
+"$py" -m training train-joint --epochs=15 > runs/logs/joint.log 2>&1
 log "export + evaluate"
 "$py" - <<'PY'
 from pathlib import Path

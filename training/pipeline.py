@@ -34,9 +34,9 @@ PRESETS = {
         "space": {},
         "augment": {},
         "render": {},
-        # 5.9 epochs of the ~88k samples an epoch lists: 8100 steps, as 10 epochs did before the anny scheme grew
-        "branch": {"epochs": 5.9, "workers": 0, "threads": 1},
-        "joint": {"epochs": 20},
+        # 4.3223 epochs of the ~120k samples an epoch lists: 8100 steps, as 10 epochs did before the anny scheme grew
+        "branch": {"epochs": 4.3223, "workers": 0, "threads": 1},
+        "joint": {"epochs": 15},
         "evaluate": {},
         "root": "runs",
     },

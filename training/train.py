@@ -123,7 +123,7 @@ class BranchConfig:
     preset: str = "cpu"  # cpu (default, shipped) | paper (the paper's exact stride-1 net, for a GPU)
     data: str = "data/dataset"
     run_dir: str = ""  # default runs/branch_<view>_<preset>
-    epochs: float = 5.9  # 8100 steps over the default dataset (~88k samples an epoch)
+    epochs: float = 4.3223  # 8100 steps over the default dataset (~120k samples an epoch)
     batch: int = 64
     lr: float = 1e-3
     weight_decay: float = 1e-4
@@ -354,7 +354,7 @@ def run_features(cfg: FeatureConfig) -> Path:
 class JointConfig:
     features: str = "runs/features/features.npz"
     run_dir: str = "runs/joint"
-    epochs: int = 20
+    epochs: int = 15  # about 14,000 steps over the default dataset's descriptors (v6: 20 over a smaller one)
     batch: int = 256
     lr: float = 1e-3
     weight_decay: float = 1e-4

@@ -69,9 +69,9 @@ class AugmentConfig:
     n_gauss: int = 10000  # bodies drawn from N(0, sigma^2) (paper: 20k; half of them gave way to n_anny)
     n_segmerge: int = 10000  # segment-and-merge bodies, all subspaces together (paper: 10k)
     n_gan: int = 15000  # GAN bodies (paper: 15k)
-    # fresh anny bodies, projected (beyond the paper; 0 = off, as the paper). 60k (v6) against 15k (v5): the
-    # real-world JointMaskNet error 9.78 -> 8.76 mm for the same number of training steps.
-    n_anny: int = 60000
+    # fresh anny bodies, projected (beyond the paper; 0 = off, as the paper). For the same number of training
+    # steps, the real-world JointMaskNet error: 15k (v5) 9.78 mm, 60k (v6) 8.76, 100k (v7) 8.49.
+    n_anny: int = 100000
     anny_batch: int = 2048  # anny bodies generated at a time (~340 MB of vertices)
     max_abs_sigma: float = 4.0  # a body with any |coeff_i| > max_abs_sigma * sigma_i is dropped
     test_fraction: float = 0.2  # of each scheme's base/synthetic bodies, seeded
