@@ -233,7 +233,7 @@ def kept_initial_reason(record: dict) -> str:
     if record.get("kept") != "initial":
         return ""
     gain = _mean_iou(record["iou_after"]) - _mean_iou(record["iou_before"])
-    if record.get("iterations", 0) == 0 or gain == 0:
+    if record.get("iterations", 0) == 0 or gain <= 0:
         return "the refinement found no better fit"
     return (f"the IoU gain ({gain:+.3f}) is under {record.get('min_iou_gain', 0)}: a gain that small is "
             "more likely the outline's noise than the body")
@@ -312,12 +312,12 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
     hand_made = sorted({step["step"] for v in views for step in prediction.repairs.get(v, [])
                         if step.get("step") in config.hand_made_repairs})
     one_mask = len(views) == 1 and not config.single_view
-    noisy = one_mask or _mean_iou(before.iou) < gate or bool(hand_made)
+    skip = one_mask or _mean_iou(before.iou) < gate or bool(hand_made)  # no step at all
 
     best_value, best_w = np.inf, None  # None: the network's own coefficients
     done, cancelled, stopped, since_best = 0, False, "", 0
     nearest: dict[str, torch.Tensor] = {}
-    for i in range(0 if noisy else iterations):
+    for i in range(0 if skip else iterations):
         if should_stop is not None and should_stop():
             cancelled = True
             break
@@ -355,7 +355,7 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
         if callback is not None:
             callback(done, iterations)
 
-    if noisy:
+    if skip:
         stopped = ONE_MASK if one_mask else NOISY_MASKS
     if best_w is None:
         after = before
