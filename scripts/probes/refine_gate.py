@@ -20,7 +20,7 @@ gates under the screen then mean nothing. ``analyze`` prints, for each gate, the
 of the error per route and net, and how many predictions it would refine.
 
     .venv/bin/python scripts/probes/refine_gate.py collect [--bodies 200] [--weights DIR] [--routes clean hand_drawn]
-        [--draws 1] [--screen 0] [--config key=value ...] [--data data/dataset --augment data/augment]
+        [--nets joint frontal_only] [--draws 1] [--screen 0] [--config key=value ...] [--data data/dataset --augment data/augment]
         [--out runs/refine_gate.json]
     .venv/bin/python scripts/probes/refine_gate.py analyze [--out runs/refine_gate.json[,more.json]]
 
@@ -105,7 +105,7 @@ def collect(args) -> None:
             else:
                 f_all, l_all = fronts, laterals
             for k, true in enumerate(truths):
-                for net in NETS:
+                for net in args.nets:
                     pred = predictor.predict(front=f_all[k], lateral=l_all[k] if net == "joint" else None)
                     before = float(vertex_error_mm(pred.vertices, true).mean())
                     rec = {"route": route, "net": net, "body": k, "draw": draw, "error_before": before,
@@ -136,6 +136,8 @@ def _gate_table(records: list[dict], gates: dict) -> dict:
         for route in ROUTES:
             for net in NETS:
                 rs = [r for r in records if r["route"] == route and r["net"] == net]
+                if not rs:
+                    continue
                 change = [(r["error_after"] - r["error_before"]) if keep(r) else 0.0 for r in rs]
                 row[f"{route}/{net}"] = {"mean_change_mm": round(float(np.mean(change)), 4),
                                          "refined": int(sum(keep(r) for r in rs))}
@@ -184,6 +186,8 @@ def main() -> None:
     ap.add_argument("--data", default="data/dataset", help="collect: the render stage's dataset")
     ap.add_argument("--augment", default="data/augment", help="collect: the augment stage's output that made it")
     ap.add_argument("--config", nargs="*", default=[], help="collect: RefineConfig overrides, key=value")
+    ap.add_argument("--nets", nargs="+", default=list(NETS), choices=NETS,
+                    help="collect: joint (both masks) and/or frontal_only (the frontal mask alone)")
     args = ap.parse_args()
     (collect if args.what == "collect" else analyze)(args)
 
