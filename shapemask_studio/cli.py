@@ -70,10 +70,15 @@ def _check_out_file(path: str, suffix: str, flag: str, inputs=()) -> Path:
         raise ShapeMaskError(f"{flag} {path} is a folder, not a file name")
     if not p.parent.is_dir():
         raise ShapeMaskError(f"folder for {flag} does not exist: {p.parent}")
+    _check_not_input(p, flag, inputs)
+    return p
+
+
+def _check_not_input(p: Path, flag: str, inputs=()) -> None:
+    """Refuse an output file that is one of the input files (it would be overwritten)."""
     for given in inputs:
         if given is not None and Path(given).exists() and p.exists() and p.samefile(given):
-            raise ShapeMaskError(f"{flag} {path} is one of the inputs: it would be overwritten")
-    return p
+            raise ShapeMaskError(f"{flag}: {p} is one of the inputs: it would be overwritten")
 
 
 def _check_out_dir(path: str, flag: str = "--out-dir") -> Path:
@@ -130,7 +135,7 @@ def _print(report: dict, as_json: bool, lines: list[str]) -> None:
 # ------------------------------------------------------------ reconstruct
 def cmd_reconstruct(args) -> dict:
     from shapemask_studio.core import export, measure, skeleton
-    from shapemask_studio.core.refine import NOT_REFINED, kept_initial_reason, not_refined_reason, refine
+    from shapemask_studio.core.refine import NOT_REFINED, REFINE_KEY, kept_initial_reason, not_refined_reason, refine
 
     t0 = time.perf_counter()
     from_masks = args.front is not None or args.lateral is not None
@@ -164,7 +169,10 @@ def cmd_reconstruct(args) -> dict:
     if args.refine:
         pred = refine(predictor, pred)
 
-    header = f"shapemask reconstruct: {pred.net} net" + (", refined" if args.refine else "")
+    header = f"shapemask reconstruct: {pred.net} net"
+    if args.refine:  # say what refinement did: it may have kept the network's body
+        refined = pred.repairs.get(REFINE_KEY, [{}])[0].get("kept") == "refined"
+        header += ", refined to the silhouettes" if refined else ", refinement asked for, the network's body kept"
     if scan is not None:
         height_cm = args.height_cm if args.height_cm is not None else scan.height_m * 100.0
         scale, shift = scan_import.fit_transform(pred, scan)
@@ -205,7 +213,10 @@ def cmd_reconstruct(args) -> dict:
             files[skel_path] = export.skeleton_json(pred.joints, pred.vertices, space.joint_names,
                                                     space.joint_parents, height_cm)
     if masks_dir is not None:
-        files.update(_mask_files(masks_dir, pred))
+        mask_files = _mask_files(masks_dir, pred)
+        for path in mask_files:
+            _check_not_input(path, "--masks-dir", inputs)
+        files.update(mask_files)
     report["outputs"] = [str(p) for p in files]
     report["timings_ms"]["cli_total"] = round((time.perf_counter() - t0) * 1e3, 1)
     _write(files, (masks_dir,) if masks_dir is not None else ())
@@ -321,7 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--json", action="store_true", help="print a JSON report on stdout")
 
     r = sub.add_parser("reconstruct", help="masks or a scan in, a body (OBJ) out")
-    r.add_argument("--front", metavar="PNG", help="frontal mask: any size and framing, non-black is body")
+    r.add_argument("--front", metavar="PNG", help="frontal mask: any size and framing; a light body on black (brighter than half the value range is body)")
     r.add_argument("--lateral", metavar="PNG", help="lateral mask (seen from the body's left, facing image-left)")
     r.add_argument("--scan", metavar="MESH", help="a scan (OBJ, PLY, STL, OFF, GLB, glTF) instead of masks")
     r.add_argument("--out", required=True, metavar="OUT.obj", help="the body; from a scan, in the scan's frame")

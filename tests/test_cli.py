@@ -170,6 +170,19 @@ def test_refinement_with_one_mask_says_why_it_keeps_the_body(inputs, tmp_path, c
                           capsys)
     assert rc == 0, err
     assert "not refined: with one mask" in stdout
+    header = (tmp_path / "r.obj").read_text().splitlines()[0]
+    assert "network's body kept" in header and ", refined" not in header, header
+
+
+def test_masks_dir_never_overwrites_an_input(inputs, tmp_path, capsys):
+    folder = tmp_path / "m"
+    folder.mkdir()
+    src = folder / "input_front.png"  # the name --masks-dir would write the framed frontal input to
+    src.write_bytes(Path(inputs["a_front"]).read_bytes())
+    before = src.read_bytes()
+    rc, _, err = run(["reconstruct", "--front", src, "--out", tmp_path / "o.obj", "--masks-dir", folder], capsys)
+    assert rc == cli.EXIT_BAD_INPUT and "would be overwritten" in err, err
+    assert src.read_bytes() == before and not (tmp_path / "o.obj").exists()
 
 
 def test_reconstruct_from_a_scan_overlays_it(inputs, tmp_path, capsys):
@@ -346,6 +359,17 @@ def test_missing_and_mismatched_weights(inputs, tmp_path, capsys, monkeypatch):
     rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
     # Clear, and without torch's advice to load with weights_only=False (unpickling an untrusted file).
     assert rc == 2 and "joint.pt" in err and "corrupt" in err and "weights_only" not in err, err
+    # A joint head from another training (other output or descriptor sizes), without a body-space hash:
+    # refused at load, not a crash at the first two-mask prediction.
+    from shapemask_studio.core.nets import JointArgs
+
+    for args, words in ((JointArgs(n_out=40), "40 coefficients"), (JointArgs(descriptor=256), "256-d")):
+        joint = JointMaskNet(args)
+        torch.save({"format": WEIGHTS_FORMAT, "kind": "joint", "args": asdict(args),
+                    "state_dict": joint.state_dict(), "preset": "cpu"}, empty / "weights" / "joint.pt")
+        rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--lateral", inputs["a_lateral"],
+                          "--out", tmp_path / "o.obj"], capsys)
+        assert rc == 2 and "joint.pt" in err and words in err, err
     assert not (tmp_path / "o.obj").exists()
 
 

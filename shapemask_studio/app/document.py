@@ -439,8 +439,19 @@ class EditHistory:
     def can_redo(self) -> bool:
         return any(d.can_redo for d in self._undone)
 
+    @property
+    def in_stroke(self) -> bool:
+        """A stroke is in progress on one of the documents (undo and redo wait for its end)."""
+        return any(d.in_stroke for d in self.documents)
+
     def undo(self) -> MaskDocument | None:
-        """Undo the latest step; returns the document it changed (None if nothing to undo)."""
+        """Undo the latest step; returns the document it changed (None if nothing to undo).
+
+        Nothing happens while a stroke is in progress: its document cannot undo then,
+        and skipping it would lose that document's steps from the history.
+        """
+        if self.in_stroke:
+            return None
         while self._done:
             d = self._done.pop()
             if d.undo():
@@ -449,6 +460,9 @@ class EditHistory:
         return None
 
     def redo(self) -> MaskDocument | None:
+        """Redo the latest undone step (None if there is none, or while a stroke is in progress)."""
+        if self.in_stroke:
+            return None
         while self._undone:
             d = self._undone.pop()
             if d.redo():

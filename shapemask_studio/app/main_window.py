@@ -98,10 +98,13 @@ class MainWindow(SessionMixin, QMainWindow):
         self._last_paint_t = 0.0
         self._stroke_request: int | None = None
         self._jobs: dict[int, str] = {}
+        self._mask_target: dict[int, str] = {}  # job (a mask image, a scan) -> the subject its masks go to
+        self._stale_mask_files: dict[int, list[str]] = {}  # export job -> older mask files it leaves (empty views)
         self._refine_job: int | None = None
         self._refine_auto = False  # whether the running refinement was started by "Refine when I pause"
         self._refine_masks: tuple | None = None  # (subject, mask versions) the running refinement fits
         self._swap_kind = "lateral"
+        self._swap_versions: dict[str, tuple] = {}  # the subjects' mask versions the shown swap was made from
         self._boxes: list[QMessageBox] = []
         self._closing = False
         self._autosave_dirty = False
@@ -326,6 +329,8 @@ class MainWindow(SessionMixin, QMainWindow):
 
     def _on_job_failed(self, job_id: int, kind: str, message: str) -> None:
         self._jobs.pop(job_id, None)
+        self._mask_target.pop(job_id, None)
+        self._stale_mask_files.pop(job_id, None)
         if kind == "prediction":
             for subj in self.subjects.values():
                 if job_id == subj.latest_id:
@@ -356,6 +361,7 @@ class MainWindow(SessionMixin, QMainWindow):
                     self.statusBar().showMessage("Refinement cancelled", 5000)
                 return
         if kind == "autosave":
+            self._autosave_dirty = True  # not written: try again (at the latest when the app closes)
             self.statusBar().showMessage(f"Autosave failed: {message}", 10000)
             self.errors.append(message)
             return
@@ -589,12 +595,14 @@ class MainWindow(SessionMixin, QMainWindow):
 
     # ====================================================== edit actions
     def undo(self) -> None:
-        if self.subject.history.undo() is None:
-            self.statusBar().showMessage("Nothing to undo", 2000)
+        history = self.subject.history
+        if history.undo() is None:
+            self.statusBar().showMessage("Finish the stroke to undo" if history.in_stroke else "Nothing to undo", 2000)
 
     def redo(self) -> None:
-        if self.subject.history.redo() is None:
-            self.statusBar().showMessage("Nothing to redo", 2000)
+        history = self.subject.history
+        if history.redo() is None:
+            self.statusBar().showMessage("Finish the stroke to redo" if history.in_stroke else "Nothing to redo", 2000)
 
     def clear_view(self, view: str | None = None) -> None:
         self.document(view or self.current_view).clear()
@@ -650,10 +658,17 @@ class MainWindow(SessionMixin, QMainWindow):
         masks = {n: {v: (None if s.docs[v].is_empty else s.docs[v].snapshot()) for v in VIEWS}
                  for n, s in self.subjects.items()}
         self._swap_kind = which
+        self._swap_versions = {n: s.versions() for n, s in self.subjects.items()}
         self._jobs[self.worker.swap(masks, self.net)] = "swap"
         self.statusBar().showMessage(f"Swapping {which} masks…", 3000)
 
+    def _swap_is_current(self) -> bool:
+        return self._swap_versions == {n: s.versions() for n, s in self.subjects.items()}
+
     def _on_swap(self, job_id: int, result: dict) -> None:
+        if not self._swap_is_current():
+            self.statusBar().showMessage("Swap dropped: the masks changed meanwhile; swap again", 6000)
+            return
         # The originals first, then the exchanged bodies, each under the subject whose masks it keeps most
         # of: its frontal mask after a lateral swap, its lateral mask after a frontal one.
         order = (["A", "B", "A front + B lateral", "B front + A lateral"] if self._swap_kind == "lateral"
@@ -672,13 +687,17 @@ class MainWindow(SessionMixin, QMainWindow):
     def keep_swap(self) -> None:
         """Make the shown swap real: exchange that view's masks between A and B (one undo step each)."""
         view = "lateral" if self._swap_kind == "lateral" else "front"
+        if not self._swap_is_current():  # the bodies shown are of masks that are gone
+            self.end_comparison()
+            self.statusBar().showMessage("Not swapped: the masks changed since the swap was shown; swap again", 6000)
+            return
         a, b = self.subjects["A"].docs[view], self.subjects["B"].docs[view]
         mask_a, mask_b = a.snapshot(), b.snapshot()
         self.end_comparison()
         a.set_mask(mask_b)
         b.set_mask(mask_a)
         self.statusBar().showMessage(f"Swapped the {VIEW_TITLES[view].lower()} masks of A and B "
-                                     "(Ctrl+Z on each canvas undoes it)", 8000)
+                                     "(Ctrl+Z undoes it, in subject A and in subject B)", 8000)
 
     # ============================================================ files
     def _ask_open(self, title: str, filters: str) -> str | None:
@@ -696,12 +715,11 @@ class MainWindow(SessionMixin, QMainWindow):
             return None
         job = self.worker.read_mask_image(path, self.doc_shape, view)
         self._jobs[job] = "mask_image"
-        self._mask_target = getattr(self, "_mask_target", {})
         self._mask_target[job] = self.active
         return job
 
     def _on_mask_image(self, job_id: int, result: dict) -> None:
-        subject = getattr(self, "_mask_target", {}).pop(job_id, self.active)
+        subject = self._mask_target.pop(job_id, self.active)
         self.subjects[subject].docs[result["view"]].set_mask(result["mask"])
         steps = result.get("repairs") or []
         msg = f"Loaded {Path(result['path']).name} as the {VIEW_TITLES[result['view']].lower()} mask"
@@ -719,14 +737,14 @@ class MainWindow(SessionMixin, QMainWindow):
             return None
         job = self.worker.import_scan(path, self.doc_shape)
         self._jobs[job] = "scan"
+        self._mask_target[job] = self.active  # its masks go to this subject, even if another is shown by then
         self.statusBar().showMessage(f"Importing {Path(path).name}…")
         return job
 
     def _on_scan(self, job_id: int, result) -> None:
         self.scan = result.scan
         self.scan_name = Path(result.path).name
-        faces = getattr(self.scan, "faces", None)
-        self.body_view.set_scan(np.asarray(self.scan.vertices), np.asarray(faces))
+        self.body_view.set_scan(*result.display)  # decimated on the worker (a big scan would slow every frame)
         self.scan_panel.show_scan(self.scan_name, len(self.scan.vertices), result.notices, result.repairs)
         height_cm = float(self.scan.height_m) * 100.0 if hasattr(self.scan, "height_m") else None
         if height_cm and 50.0 <= height_cm <= 300.0:
@@ -734,12 +752,13 @@ class MainWindow(SessionMixin, QMainWindow):
             self.export_panel.height_cm.blockSignals(True)
             self.export_panel.height_cm.setValue(round(height_cm, 1))
             self.export_panel.height_cm.blockSignals(False)
-        subj = self.subject
+        subj = self.subjects[self._mask_target.pop(job_id, self.active)]
         for v in VIEWS:
             subj.docs[v].set_mask(resample_mask(result.masks[v], self.doc_shape))
-            if v in result.repaired:
+            if v in result.repaired and subj.name == self.active:
                 self.canvases[v].set_repairs(*result.repaired[v])
-        self.statusBar().showMessage(f"Imported {self.scan_name}: fix the masks with the brush if needed", 8000)
+        self.statusBar().showMessage(f"Imported {self.scan_name} as subject {subj.name}'s masks: fix them with the "
+                                     "brush if needed", 8000)
 
     def remove_scan(self) -> None:
         self.scan = None
@@ -766,9 +785,21 @@ class MainWindow(SessionMixin, QMainWindow):
                 return None
             files = {Path(folder) / f"{v}.png": mask_to_png_bytes(d.snapshot())
                      for v, d in subj.docs.items() if not d.is_empty}
+            # An empty view writes nothing: say so where the folder holds an older file of that view.
+            stale = [f"{v}.png" for v, d in subj.docs.items() if d.is_empty and (Path(folder) / f"{v}.png").exists()]
+            there = [p.name for p in files if p.exists()]
+            if there and path is None and QMessageBox.question(
+                    self, "Save masks", f"{' and '.join(there)} {'is' if len(there) == 1 else 'are'} already in {folder}. Replace?",
+                    QMessageBox.StandardButton.Yes | QMessageBox.StandardButton.No) != QMessageBox.StandardButton.Yes:
+                return None
         else:
             if subj.shown is None or self.space is None:
                 self.show_error("There is no reconstructed body to export yet.", "Export")
+                return None
+            if subj.shown.versions != subj.versions() or subj.error:
+                why = f"the last prediction failed: {subj.error}" if subj.error else "its prediction is still running"
+                self.show_error(f"The body shown is of earlier masks ({why}). Export once it matches the masks.",
+                                "Export")
                 return None
             pred = subj.shown.prediction
             v, faces = pred.vertices.copy(), self.space.faces
@@ -793,10 +824,15 @@ class MainWindow(SessionMixin, QMainWindow):
                 raise ValueError(kind)
         job = self.worker.export(files)
         self._jobs[job] = "export"
+        if kind == "masks" and stale:
+            self._stale_mask_files[job] = stale
         return job
 
     def _on_export(self, job_id: int, paths: list) -> None:
-        self.statusBar().showMessage("Wrote " + ", ".join(Path(p).name for p in paths), 6000)
+        stale = self._stale_mask_files.pop(job_id, [])
+        note = (f" ({' and '.join(stale)} in that folder is older: its view is empty, so it was not written)"
+                if stale else "")
+        self.statusBar().showMessage("Wrote " + ", ".join(Path(p).name for p in paths) + note, 10000 if note else 6000)
 
     # ============================================================ refine
     def refine(self, auto: bool = False) -> None:
@@ -808,7 +844,16 @@ class MainWindow(SessionMixin, QMainWindow):
             return
         if self._refine_job is not None:
             return
-        pred = subj.extras.prediction if subj.extras is not None else subj.shown.prediction
+        if subj.shown.versions != subj.versions() or subj.error:
+            # The body shown is of older masks (the prediction of the last stroke has not arrived, or it
+            # failed): refining it would fit those masks and show the result as if it were of these.
+            if not auto:
+                self.statusBar().showMessage("The body is not up to date with the masks yet: refine once it is",
+                                             5000)
+            return
+        # The extras' prediction (with its own masks) if they are of the body shown, else the body's own.
+        extras_ok = subj.extras is not None and subj.extras_id == subj.shown_id
+        pred = subj.extras.prediction if extras_ok else subj.shown.prediction
         drawn = subj.drawn()
         req = LiveRequest(subj.name, drawn.get("front"), drawn.get("lateral"), net=self.net, height_cm=self.height_cm,
                           scan=self.scan, versions=subj.versions())
@@ -842,9 +887,12 @@ class MainWindow(SessionMixin, QMainWindow):
         stopped = isinstance(rec, dict) and rec.get("cancelled")
         self.refine_panel.set_progress(1.0, "stopped: kept the best so far" if stopped else "done")
         subj = self.subjects[result.key]
-        if subj.versions() != result.versions:
+        if subj.versions() != result.versions or job_id < subj.shown_id:
+            # The masks changed, or a body asked for after the refinement (another net, stature or scan)
+            # is shown already: the refined body is of a state that is gone.
             if not self._refine_auto:
-                self.statusBar().showMessage("Refinement dropped: the masks changed meanwhile", 5000)
+                what = "masks" if subj.versions() != result.versions else "body"
+                self.statusBar().showMessage(f"Refinement dropped: the {what} changed meanwhile", 5000)
             return
         # Its id is newer than every prediction of these masks that was asked for before it;
         # its extras follow under the same id.
@@ -860,11 +908,15 @@ class MainWindow(SessionMixin, QMainWindow):
                 self.refine_panel.set_progress(1.0, "not refined")
                 self.statusBar().showMessage(f"Not refined: {not_refined_reason(rec)}", 8000)
                 return
-            how = f"stopped after {rec.get('iterations', '?')} steps, " if stopped else ""
+            ious = f"{mean(rec['iou_before']):.3f} -> {mean(rec['iou_after']):.3f}"
             why = kept_initial_reason(rec)
-            self.statusBar().showMessage(f"Refined ({how}{rec.get('kept', '')}): silhouette IoU "
-                                         f"{mean(rec['iou_before']):.3f} -> {mean(rec['iou_after']):.3f}"
-                                         + (f"; kept the network's body: {why}" if why else ""), 8000)
+            if why:
+                self.refine_panel.set_progress(1.0, "kept the network's body")
+                self.statusBar().showMessage(f"Kept the network's body: {why} "
+                                             f"(the refined candidate: silhouette IoU {ious})", 8000)
+            else:
+                how = f" (stopped after {rec.get('iterations', '?')} steps)" if stopped else ""
+                self.statusBar().showMessage(f"Refined{how}: silhouette IoU {ious}", 8000)
         else:
             self.statusBar().showMessage("Refined to the silhouettes", 5000)
 
@@ -938,8 +990,12 @@ class MainWindow(SessionMixin, QMainWindow):
         for d in self._all_docs():
             if d.in_stroke:
                 d.commit_stroke()
-        self.autosave_now(sync=True)
+        # An autosave handed to the worker may still wait behind a long job, and shutting the worker
+        # down drops it: stop the worker first, then write the current state here.
+        if "autosave" in self._jobs.values():
+            self._autosave_dirty = True
         self.worker.shutdown()
+        self.autosave_now(sync=True)
         self.body_view.close_plotter()
         for b in list(self._boxes):
             b.close()

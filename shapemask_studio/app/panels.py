@@ -109,7 +109,7 @@ class SubjectsPanel(QGroupBox):
         self.back = QPushButton("Back to one body", self)
         self.back.setEnabled(False)
         self.keep = QPushButton("Keep the swap", self)
-        self.keep.setToolTip("Exchange the swapped masks between A and B for good (Ctrl+Z undoes it, per canvas)")
+        self.keep.setToolTip("Exchange the swapped masks between A and B for good (Ctrl+Z undoes it, in subject A and in subject B)")
         self.keep.setEnabled(False)
         self.keep.clicked.connect(self.swap_kept.emit)
         self.swap_lateral.clicked.connect(lambda: self.swap_requested.emit("lateral"))
@@ -221,7 +221,9 @@ class RefinePanel(QGroupBox):
     def __init__(self, parent: QWidget | None = None):
         super().__init__("Refine", parent)
         self.refine_button = QPushButton("Refine to the silhouettes", self)
-        self.refine_button.setToolTip("Adjust the body so that its silhouettes match the drawn masks better")
+        self.refine_button.setToolTip("Adjust the body so that its silhouettes match the drawn masks better "
+                                      "(both masks; a rough or repaired outline is left as predicted, and the "
+                                      "status bar says why)")
         self.cancel_button = QPushButton("Cancel", self)
         self.cancel_button.setEnabled(False)
         self.bar = QProgressBar(self)
@@ -230,7 +232,8 @@ class RefinePanel(QGroupBox):
         self.bar.setTextVisible(True)
         self.auto = QCheckBox("Refine when I pause", self)
         self.auto.setToolTip("After a stroke, once you pause, refine the body to the drawn silhouettes "
-                             "(under a second; the next stroke cancels it)")
+                             "where their outline is clean enough to fit (under a second; the next stroke "
+                             "cancels it)")
         self.refine_button.clicked.connect(self.refine_requested.emit)
         self.cancel_button.clicked.connect(self.cancel_requested.emit)
         row = QHBoxLayout()

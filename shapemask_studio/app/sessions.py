@@ -54,7 +54,16 @@ class SessionMixin:
                             reference_coeffs=self.reference_coeffs)
 
     def apply_session(self, state) -> None:
-        """Load a session's masks (undoable), settings and reference."""
+        """Load a session's masks (undoable), settings and reference.
+
+        Subjects are matched by name; a session none of whose subjects this app has
+        is refused (nothing changes); one with some unknown subjects loads the others
+        (the status bar of "Open" says which were left out).
+        """
+        unknown = [n for n in state.subjects if n not in self.subjects]
+        if len(unknown) == len(state.subjects):
+            raise ShapeMaskError(f"the session's subjects ({', '.join(unknown)}) are none of this app's "
+                                 f"({', '.join(self.subjects)}); nothing was loaded")
         for name, st in state.subjects.items():
             subj = self.subjects.get(name)
             if subj is None:
@@ -125,8 +134,14 @@ class SessionMixin:
         return job
 
     def _on_session_read(self, job_id: int, result: dict) -> None:
-        self.apply_session(result["state"])
-        self.statusBar().showMessage(f"Opened {Path(result['path']).name}", 6000)
+        try:
+            self.apply_session(result["state"])
+        except ShapeMaskError as exc:
+            self.show_error(str(exc), "Open session")
+            return
+        left_out = [n for n in result["state"].subjects if n not in self.subjects]
+        self.statusBar().showMessage(f"Opened {Path(result['path']).name}"
+                                     + (f" (left out: subjects {', '.join(left_out)})" if left_out else ""), 10000)
 
     # ----------------------------------------------------------- autosave
     def autosave_now(self, sync: bool = False) -> None:

@@ -304,13 +304,17 @@ class BodyView(QWidget):
 
     # ---------------------------------------------------------------- scan
     def set_scan(self, vertices_m: np.ndarray | None, faces: np.ndarray | None = None) -> None:
-        """Show a scan (its own topology: a new actor per scan), or remove it with None."""
+        """Show a scan (its own topology: a new actor per scan), or remove it with None.
+
+        Give a display copy of a big scan (``workers.scan_display_mesh``): this runs on the GUI thread.
+        Flat shading: smooth shading would compute the normals here, on the first frame.
+        """
         if self._scan_actor is not None:
             self.plotter.remove_actor(self._scan_actor, render=False)
             self._scan_actor = None
         if vertices_m is not None:
             mesh = pv.PolyData(np.asarray(vertices_m, np.float32), _vtk_faces(faces))
-            self._scan_actor = self.plotter.add_mesh(mesh, color=SCAN_RGB, opacity=0.45, smooth_shading=True,
+            self._scan_actor = self.plotter.add_mesh(mesh, color=SCAN_RGB, opacity=0.45, smooth_shading=False,
                                                      reset_camera=False, render=False, show_scalar_bar=False)
         self._apply_visibility()
 

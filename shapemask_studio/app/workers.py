@@ -445,6 +445,22 @@ class ScanResult:
     repairs: dict  # {view: [step dicts]}
     notices: list
     repaired: dict = field(default_factory=dict)  # {view: ((H, W) bool added, (H, W) bool removed)} at doc size
+    display: tuple | None = None  # (vertices, faces) the 3D view draws: the scan, decimated past SCAN_DISPLAY_FACES
+
+
+#: the 3D view draws a scan with at most about this many triangles (a decimated copy, made on the worker: a
+#: scan of millions of faces drawn translucent in every frame would slow the brush); masks and distances use all
+SCAN_DISPLAY_FACES = 100_000
+
+
+def scan_display_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices float32, faces int64) of a scan as the 3D view draws it: decimated past SCAN_DISPLAY_FACES."""
+    from shapemask_studio.core.scan_import import cluster_decimate
+
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    if len(f) > SCAN_DISPLAY_FACES:
+        v, f = cluster_decimate(v, f, SCAN_DISPLAY_FACES)
+    return v.astype(np.float32), f
 
 
 def _job_load_space(ctx: JobContext, loader, doc_shape) -> SpaceInfo:
@@ -570,9 +586,10 @@ def _job_import_scan(ctx: JobContext, path: str, doc_shape) -> ScanResult:
     sm = scan_masks(scan, predictor)
     repaired = {"front": repair_overlay(sm.front_raw, sm.front_clean, doc_shape),
                 "lateral": repair_overlay(sm.lateral_raw, sm.lateral_clean, doc_shape)}
+    display = scan_display_mesh(scan.vertices, scan.faces)
     ctx.progress(1.0, "done")
     return ScanResult(path, scan, {"front": np.asarray(sm.front), "lateral": np.asarray(sm.lateral)},
-                      dict(sm.repairs), list(scan.notices), repaired)
+                      dict(sm.repairs), list(scan.notices), repaired, display)
 
 
 def _job_refine(ctx: JobContext, prediction, req: LiveRequest, iterations: int):

@@ -198,6 +198,15 @@ class Predictor:
             if nets[n].head.out_features != space.n_components:
                 raise ShapeMaskError(f"{n}.pt predicts {nets[n].head.out_features} coefficients, "
                                      f"the body space has {space.n_components}")
+        joint_args = nets["joint"].args
+        if joint_args.n_out != space.n_components:
+            raise ShapeMaskError(f"joint.pt predicts {joint_args.n_out} coefficients, "
+                                 f"the body space has {space.n_components}")
+        widths = {n: nets[n].args.descriptor for n in ("frontal", "lateral")}
+        if set(widths.values()) != {joint_args.descriptor}:
+            raise ShapeMaskError(f"joint.pt reads {joint_args.descriptor}-d descriptors, the branches give "
+                                 f"{widths['frontal']} and {widths['lateral']}: the three files are from different "
+                                 "trainings; use one set")
         info = {"weights_dir": str(wdir), "preset": cks["frontal"].get("preset"), "commit": cks["frontal"].get("commit")}
         return cls(space, nets["frontal"], nets["lateral"], nets["joint"], info, freeze=freeze)
 

@@ -446,7 +446,10 @@ def read_mask_image(path) -> np.ndarray:
     if size is not None and size[0] * size[1] > _MAX_IMAGE_PIXELS:
         shown = f"{size[0]}x{size[1]} px" if size[0] < (1 << 20) else "over 178 megapixels"
         raise ShapeMaskError(f"image {path} is too large ({shown}; {limit})")
-    data = np.fromfile(path, dtype=np.uint8)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as exc:  # no permission, a device error
+        raise ShapeMaskError(f"cannot read mask image {path}: {exc.strerror or exc}") from exc
     if data.size == 0:
         raise ShapeMaskError(f"mask image is an empty file: {path}")
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)

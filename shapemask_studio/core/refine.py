@@ -44,6 +44,7 @@ from shapemask_studio.core.masks import BODY_ROWS_FRACTION, MASK_PX
 
 REFINE_KEY = "refine"  #: key of the refinement record in ``Prediction.repairs``
 #: the record's ``stopped_early`` when no step was taken: the outline is too rough (``RefineConfig.min_start_iou``)
+#: or the masks needed hand-made repairs (``RefineConfig.hand_made_repairs``)
 NOISY_MASKS = "noisy masks"
 #: the record's ``stopped_early`` when no step was taken because only one mask was given (``RefineConfig.single_view``)
 ONE_MASK = "one mask"
@@ -56,10 +57,11 @@ _AXIS = {"front": 0, "lateral": 1}  # the world axis seen as image x in each vie
 class RefineConfig:
     """Weights and step size of the refinement.
 
-    The defaults were tuned on held-out bodies of the synthetic test split (60 of its
-    base and anny bodies, clean masks; ``target_upsample``, ``anchor_weight``, ``band_px``
-    and ``prior_weight`` in the last round), not on the real-world test subset that
-    the model card reports.
+    The defaults were tuned on held-out bodies of the synthetic test split, not on the
+    real-world test subset that the model card reports: the loss weights and step on 60
+    of its base and anny bodies with clean masks (``target_upsample``, ``anchor_weight``,
+    ``band_px`` and ``prior_weight`` in the last round), the gates below on all 657 of its
+    base bodies, clean and hand-drawn-like (except ``single_view``, see its comment).
     """
 
     lr: float = 0.05  # Adam step on the whitened coefficients c / sigma
@@ -107,7 +109,7 @@ class RefineConfig:
     # split (clean, and 4 hand-drawn-like draws each), the v6 nets, mean change in mm, clean / hand-drawn:
     #   JointMaskNet at 0.93:     gain >= 0 -0.085 / +0.0005, 0.005 -0.083 / -0.0009, 0.01 -0.060 / -0.0010;
     #   FrontalNet alone at 0.93: gain >= 0 +0.004 / +0.0043, 0.005 -0.006 / +0.0005, 0.01 -0.016 / -0.0007
-    #   (and at 0.935, the previous one-mask gate: gain >= 0 -0.003 / +0.0018).
+    #   (and at 0.935, the one-mask gate, unused while ``single_view`` is off: gain >= 0 -0.003 / +0.0018).
     min_iou_gain: float = 0.01
     # Refine with one mask at all. Off: with the v6 nets it never changed the error by more than noise, and
     # not reliably for the better (FrontalNet alone, 1000 real-world bodies, clean masks: 10.842 -> 10.841 mm
@@ -228,8 +230,8 @@ def not_refined_reason(record: dict) -> str:
                 "network's body is kept; give both masks to refine")
     if record.get("hand_made_repairs"):
         what = ", ".join(s.replace("_", " ") for s in record["hand_made_repairs"])
-        return (f"the masks needed repairs ({what}), as hand-made or noisy masks do; fitting their outline "
-                "exactly would make the body worse")
+        return (f"the masks needed repairs ({what}), as hand-made, noisy or holed (scanned) masks do, and "
+                "fitting a repaired outline exactly made bodies worse in our tests")
     return (f"the masks' outline is too rough to fit (silhouette IoU {_mean_iou(record['iou_before']):.3f}, "
             f"under {record['min_start_iou']}); fitting it would make the body worse")
 

@@ -230,7 +230,10 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
         raise ShapeMaskError(f"scan {path.name} is {size / 2**30:.1f} GiB, too large to load: "
                              f"decimate it below {MAX_FILE_BYTES >> 30} GiB first")
 
-    cut = _ends_mid_line(path)
+    try:
+        cut = _ends_mid_line(path)
+    except OSError as exc:  # no permission, a device error
+        raise ShapeMaskError(f"cannot read scan {path}: {exc.strerror or exc}") from exc
     cut_off = "it looks cut off (its last line is incomplete): copy or export it again"
 
     def refuse(message: str) -> ShapeMaskError:

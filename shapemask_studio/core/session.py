@@ -26,8 +26,10 @@ from __future__ import annotations
 
 import io
 import json
+import lzma
 import struct
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 
@@ -111,8 +113,7 @@ def save_session(state: SessionState) -> bytes:
     subjects = []
     members: dict[str, bytes] = {}
     for name, subj in state.subjects.items():
-        if not isinstance(name, str) or not name.isalnum() or len(name) > 16:
-            raise ShapeMaskError(f"subject name {name!r} must be 1-16 letters or digits")
+        _check_name(name)
         entry = {"name": name, "label": str(subj.label)}
         for view in VIEWS:
             m = np.asarray(getattr(subj, view))
@@ -163,7 +164,7 @@ def load_session(data: bytes) -> SessionState:
         raise ShapeMaskError("the session file is empty")
     try:
         zf = zipfile.ZipFile(io.BytesIO(data))
-    except zipfile.BadZipFile as exc:
+    except (zipfile.BadZipFile, UnicodeDecodeError, ValueError, EOFError, OSError) as exc:
         raise ShapeMaskError("not a ShapeMask session file (not a zip archive, or it is truncated)") from exc
     with zf:
         header = _read_header(zf)
@@ -178,6 +179,7 @@ def load_session(data: bytes) -> SessionState:
             if not isinstance(entry, dict) or not isinstance(entry.get("name"), str):
                 raise ShapeMaskError("session file has a malformed subject entry")
             name = entry["name"]
+            _check_name(name)
             if name in subjects:
                 raise ShapeMaskError(f"session file lists subject {name!r} twice")
             masks = {}
@@ -241,6 +243,12 @@ def _header_shape(header: dict) -> tuple[int, int]:
     return shape
 
 
+def _check_name(name) -> None:
+    """Subject names are 1-16 letters or digits (they name the archive's members), on save and on load."""
+    if not isinstance(name, str) or not name.isalnum() or len(name) > 16:
+        raise ShapeMaskError(f"subject name {name!r} must be 1-16 letters or digits")
+
+
 def _check_shape(shape: tuple[int, ...], what: str) -> None:
     if len(shape) != 2 or not all(MIN_MASK_PX <= s <= MAX_MASK_PX for s in shape):
         raise ShapeMaskError(
@@ -255,7 +263,8 @@ def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> bytes:
     try:
         with zf.open(info) as fh:
             data = fh.read(_MAX_MEMBER_BYTES + 1)
-    except (zipfile.BadZipFile, OSError, EOFError, NotImplementedError, RuntimeError) as exc:
+    except (zipfile.BadZipFile, zlib.error, lzma.LZMAError, OSError, EOFError, ValueError, NotImplementedError,
+            RuntimeError) as exc:  # (a damaged compressed stream raises zlib's or lzma's own error)
         raise ShapeMaskError(f"session file is corrupt ({info.filename}: {exc})") from exc
     if len(data) > _MAX_MEMBER_BYTES:
         raise ShapeMaskError(f"session member {info.filename} is too large")

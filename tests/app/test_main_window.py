@@ -214,6 +214,21 @@ def test_import_scan_gives_masks_and_body(qtbot, window, predictor, tmp_path):
     assert window.scan_panel.repairs.count() >= 1
 
 
+def test_a_scan_import_goes_to_the_subject_that_asked(qtbot, window, predictor, tmp_path):
+    from shapemask_studio.core.export import to_canonical, to_obj
+
+    space = predictor.space
+    path = tmp_path / "scan.obj"
+    path.write_text(to_obj(to_canonical(space.mean, 175.0), space.faces))
+    assert window.active == "A"
+    window.import_scan(str(path))
+    window.subjects_panel.subject_selected.emit("B")  # the user moves on to B while A's scan loads
+    qtbot.waitUntil(lambda: bool(window.scan is not None or window.errors), timeout=SETTLE_TIMEOUT_MS)
+    assert window.scan is not None, window.errors
+    assert not window.document("front", "A").is_empty and window.document("front", "B").is_empty
+    assert window.active == "B"
+
+
 # ------------------------------------------------------------------ export
 def test_export_obj_skeleton_masks(qtbot, window, tmp_path):
     trimesh = pytest.importorskip("trimesh")
@@ -282,6 +297,24 @@ def test_autosave_and_recovery(qtbot, make_window, predictor, autosave_dir):
     again = make_window(recovery="restore")
     assert np.array_equal(again.document("front").mask, front)
     assert np.array_equal(again.document("lateral").mask, lateral)
+
+
+def test_an_autosave_still_queued_at_close_is_written(qtbot, make_window, predictor, autosave_dir):
+    """An autosave handed to the worker but not yet run (it waits behind a long job) is dropped when the
+    worker shuts down: closing must write the drawing itself."""
+    w = make_window()
+    w.worker.write_session = lambda *args, **kwargs: 10 ** 9  # queued, never run
+    front, lateral = body_masks(predictor, seed=8)
+    w.document("front").set_mask(front)
+    w.document("lateral").set_mask(lateral)
+    w.autosave_now()  # "handed to the worker": the drawing now counts as saved
+    path = autosave_dir / "autosave.smsession"
+    assert not path.exists()
+    w.close()
+    from shapemask_studio.core.session import load_session
+
+    state = load_session(path.read_bytes())
+    assert np.array_equal(state.subjects["A"].front, w.document("front").mask)
 
 
 def test_autosave_is_debounced(qtbot, make_window, predictor, autosave_dir):
@@ -371,6 +404,19 @@ def test_a_rough_drawing_is_not_refined_and_the_user_is_told(qtbot, window, pred
     assert record["stopped_early"] == "noisy masks" and record["iterations"] == 0
     np.testing.assert_array_equal(window.subject.shown.prediction.coeffs, before.prediction.coeffs)
     assert any(m.startswith("Not refined") for m in messages), messages
+
+
+def test_refine_and_export_refuse_a_body_of_earlier_masks(qtbot, window, predictor, tmp_path):
+    draw_body(qtbot, window, predictor)
+    messages = []
+    window.statusBar().messageChanged.connect(messages.append)
+    window.subject.error = "lateral mask is empty"  # the masks' latest prediction failed: the older body stays
+    window.refine()
+    assert window._refine_job is None and any("not up to date" in m for m in messages), messages
+    n = len(window.errors)
+    assert window.export("obj", str(tmp_path / "b.obj")) is None
+    assert len(window.errors) == n + 1 and "earlier masks" in window.errors[-1]
+    assert not (tmp_path / "b.obj").exists()
 
 
 def test_refine_cancel_keeps_the_body(qtbot, window, predictor):

@@ -51,3 +51,16 @@ def test_what_stops_a_running_drag_prediction(worker, second_key, second_final, 
     p.go.set()
     assert worker.wait_idle(10)
     assert p.said[0] is stops
+
+
+def test_a_big_scan_is_drawn_from_a_decimated_copy():
+    trimesh = pytest.importorskip("trimesh")
+    from shapemask_studio.app.workers import SCAN_DISPLAY_FACES, scan_display_mesh
+
+    big = trimesh.creation.icosphere(subdivisions=7)  # 327,680 faces
+    v, f = scan_display_mesh(big.vertices, big.faces)
+    assert len(f) <= 1.3 * SCAN_DISPLAY_FACES and v.dtype == np.float32 and f.max() < len(v)
+    assert np.allclose(np.linalg.norm(v, axis=1), 1.0, atol=0.02)  # the same sphere, coarser
+    small = trimesh.creation.icosphere(subdivisions=3)
+    v, f = scan_display_mesh(small.vertices, small.faces)
+    assert np.array_equal(f, small.faces) and np.allclose(v, small.vertices, atol=1e-6)  # small: as it is

@@ -154,6 +154,24 @@ def test_edit_history_orders_documents():
     assert h.undo() is lat and h.undo() is lat and h.undo() is f and h.undo() is None
 
 
+def test_undo_during_a_stroke_waits_and_keeps_the_history():
+    f, lat = MaskDocument((32, 32), "front"), MaskDocument((32, 32), "lateral")
+    h = EditHistory([f, lat])
+    f.paint_stroke([(5, 5)])
+    lat.paint_stroke([(10, 10)])
+    f.paint_stroke([(20, 20)])
+    lat.begin_stroke()  # the mouse is down on the lateral canvas
+    lat.stroke_to(25, 25)
+    assert h.undo() is None and h.redo() is None  # Ctrl+Z mid-drag: nothing happens ...
+    assert f.mask[20, 20] and lat.mask[25, 25]
+    lat.commit_stroke()
+    # ... and no step was lost: the new stroke, then every earlier one, undo in order.
+    assert h.undo() is lat and not lat.mask[25, 25] and lat.mask[10, 10]
+    assert h.undo() is f and not f.mask[20, 20]
+    assert h.undo() is lat and lat.is_empty
+    assert h.undo() is f and f.is_empty and h.undo() is None
+
+
 def test_resample_mask():
     m = np.zeros((100, 50), bool)
     m[10:90, 10:40] = True

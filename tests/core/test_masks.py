@@ -602,6 +602,18 @@ def test_read_bad_files_raise(small_front, tmp_path):
             M.read_mask_image(path)
 
 
+def test_an_unreadable_file_is_a_clear_error(small_front, tmp_path, monkeypatch):
+    path = tmp_path / "front.png"
+    cv2.imwrite(str(path), small_front.astype(np.uint8) * 255)
+
+    def denied(*args, **kwargs):  # what a file without read permission gives (the tests may run as root)
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(M.np, "fromfile", denied)
+    with pytest.raises(ShapeMaskError, match="cannot read mask image .*Permission denied"):
+        M.read_mask_image(path)
+
+
 def test_read_truncated_png_raises_or_reads(small_front, tmp_path):
     """A truncated PNG must not crash: either an error or a mask."""
     data = M.mask_to_png_bytes(small_front)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import struct
 import zipfile
 
 import numpy as np
@@ -99,6 +100,25 @@ BAD = {
     "bad reference": _rewrite(GOOD, lambda h: h.update(reference_coeffs=["x"])),
     "nan reference": _rewrite(GOOD, lambda h: h.update(reference_coeffs=[float("nan")])),
 }
+
+
+def _damaged_header_streams(data: bytes) -> list[bytes]:
+    """Copies of a session whose compressed header has one byte flipped, at several places."""
+    info = zipfile.ZipFile(io.BytesIO(data)).getinfo(HEADER_NAME)
+    assert info.compress_type == zipfile.ZIP_DEFLATED
+    name_len, extra_len = struct.unpack("<HH", data[info.header_offset + 26:info.header_offset + 30])
+    start = info.header_offset + 30 + name_len + extra_len
+    out = []
+    for at in range(start + 2, start + info.compress_size - 2, max(1, info.compress_size // 12)):
+        damaged = bytearray(data)
+        damaged[at] ^= 0xFF
+        out.append(bytes(damaged))
+    return out
+
+
+BAD["foreign subject name"] = _rewrite(GOOD, lambda h: h["subjects"][0].update(name="Alice Smith"))
+for _i, _damaged in enumerate(_damaged_header_streams(GOOD)):
+    BAD[f"damaged header stream {_i}"] = _damaged
 
 
 @pytest.mark.parametrize("name", sorted(BAD))
