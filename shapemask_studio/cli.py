@@ -160,6 +160,13 @@ def cmd_reconstruct(args) -> dict:
         from shapemask_studio.core import scan_import
 
         scan = scan_import.load_scan(args.scan, unit=args.unit, up=args.up, facing=args.facing, predictor=predictor)
+        if args.height_cm is None:  # the body takes the scan's height: check it before the work
+            try:
+                export.check_height_cm(scan.height_m * 100.0)
+            except ShapeMaskError as exc:
+                raise ShapeMaskError(f"the scan is {scan.height_m:g} m tall in {scan.detected['unit']} "
+                                     f"({scan.detected['unit_source']}), not a person's height: pass --unit, or "
+                                     "--height-cm for the body's stature") from exc
         masks = scan_import.scan_masks(scan, predictor)
         pred = scan_import.predict_from_masks(predictor, masks, args.net)
         report["input"] = {"scan": str(args.scan)}

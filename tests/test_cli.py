@@ -174,6 +174,19 @@ def test_refinement_with_one_mask_says_why_it_keeps_the_body(inputs, tmp_path, c
     assert "network's body kept" in header and ", refined" not in header, header
 
 
+def test_a_scan_no_unit_makes_a_person_is_refused_early(tmp_path, capsys):
+    from shapemask_studio.core.body_space import BodySpace
+    from shapemask_studio.core.export import to_obj
+
+    space = BodySpace.load()
+    v = space.mean - space.mean.min(axis=0)
+    path = tmp_path / "doll.obj"  # 40 units tall: 40 m, 0.4 m or 4 cm, none a person
+    path.write_text(to_obj(v * (40.0 / np.ptp(v[:, 2])), space.faces))
+    rc, _, err = run(["reconstruct", "--scan", path, "--out", tmp_path / "o.obj"], capsys)
+    assert rc == cli.EXIT_BAD_INPUT and "not a person's height" in err and "--unit" in err, err
+    assert not (tmp_path / "o.obj").exists()
+
+
 def test_masks_dir_never_overwrites_an_input(inputs, tmp_path, capsys):
     folder = tmp_path / "m"
     folder.mkdir()
