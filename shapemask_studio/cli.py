@@ -111,12 +111,23 @@ def _iou_text(iou: dict) -> str:
 def _write(files: dict, dirs: tuple[Path, ...] = ()) -> None:
     from shapemask_studio.core.export import write_all_atomic
 
+    made = []
     for d in dirs:
         try:
-            d.mkdir(exist_ok=True)
+            if not d.exists():
+                d.mkdir()
+                made.append(d)
         except OSError as exc:
             raise ShapeMaskError(f"cannot create folder {d}: {exc.strerror or exc}") from exc
-    write_all_atomic(files)
+    try:
+        write_all_atomic(files)
+    except ShapeMaskError:
+        for d in made:  # nothing half-written: not even an empty folder
+            try:
+                d.rmdir()
+            except OSError:
+                pass
+        raise
 
 
 def _load_predictor():

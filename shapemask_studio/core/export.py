@@ -12,6 +12,7 @@ stature.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -203,13 +204,15 @@ def write_all_atomic(files: dict) -> None:
     """Write several files so that either all of them appear or none do.
 
     Every file is first written in full to a temporary file in its own folder,
-    then all are renamed into place (``os.replace``, atomic per file).
+    then all are renamed into place (``os.replace``, atomic per file). Should a
+    rename fail midway, the files already replaced are put back as they were.
 
     Parameters
     ----------
     files : {path: str | bytes}; str is written as UTF-8
     """
     staged: list[tuple[Path, Path]] = []
+    placed: list[tuple[Path, Path | None]] = []  # (path, the older file moved aside, or None if it was new)
     path = None
     try:
         for path, data in files.items():
@@ -226,13 +229,34 @@ def write_all_atomic(files: dict) -> None:
                 fh.flush()
                 os.fsync(fh.fileno())
         for tmp, path in staged:
-            os.replace(tmp, path)
+            old = None
+            if len(staged) > 1 and path.exists():  # keep it until every file is in place
+                old = path.with_name(tmp.name + ".old")
+                os.replace(path, old)
+            try:
+                os.replace(tmp, path)
+            except OSError:
+                if old is not None:
+                    with contextlib.suppress(OSError):
+                        os.replace(old, path)
+                raise
+            placed.append((path, old))
     except OSError as exc:  # name the user's file, not the hidden temporary one
+        for done, old in reversed(placed):  # undo the renames made: all files or none
+            with contextlib.suppress(OSError):
+                if old is not None:
+                    os.replace(old, done)
+                else:  # it was new
+                    done.unlink()
         raise ShapeMaskError(f"cannot write {path or exc.filename or 'output'}: {exc.strerror or exc}") from exc
     finally:
         for tmp, _ in staged:
             if tmp.exists():
                 tmp.unlink()
+    for _, old in placed:
+        if old is not None:
+            with contextlib.suppress(OSError):
+                old.unlink()
 
 
 def write_atomic(path, data: str | bytes) -> None:

@@ -198,3 +198,29 @@ def test_a_write_error_names_the_users_file_not_the_temporary_one(tmp_path, monk
         export.write_all_atomic({tmp_path / "body.obj": "v 0 0 0\n"})
     assert ".tmp" not in str(info.value)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_rename_failing_midway_puts_the_replaced_files_back(tmp_path, monkeypatch):
+    """All files or none, even when the second rename fails after the first one replaced a file."""
+    (tmp_path / "a.obj").write_text("old a")
+    (tmp_path / "b.json").write_text("old b")
+    real = os.replace
+    calls = []
+
+    def second_into_place_fails(src, dst):
+        if str(src).endswith(".tmp"):  # a staged file moving into place
+            calls.append(dst)
+            if len(calls) == 2:
+                raise OSError(5, "Input/output error", str(dst))
+        real(src, dst)
+
+    monkeypatch.setattr(export.os, "replace", second_into_place_fails)
+    files = {tmp_path / "a.obj": "new a", tmp_path / "b.json": "new b", tmp_path / "c.png": b"new c"}
+    with pytest.raises(ShapeMaskError, match="Input/output error"):
+        export.write_all_atomic(files)
+    assert (tmp_path / "a.obj").read_text() == "old a" and (tmp_path / "b.json").read_text() == "old b"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.obj", "b.json"]
+    monkeypatch.setattr(export.os, "replace", real)
+    export.write_all_atomic(files)  # and when nothing fails, every file is new and nothing is left over
+    assert (tmp_path / "a.obj").read_text() == "new a" and (tmp_path / "c.png").read_bytes() == b"new c"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.obj", "b.json", "c.png"]
