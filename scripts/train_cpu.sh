@@ -20,11 +20,20 @@ log() { echo "$(date -u +%H:%M:%S) $*" | tee -a runs/logs/train_cpu.log; }
 log "render from $bodies"
 "$py" -m training render --bodies="$bodies" > runs/logs/render.log 2>&1
 log "branches ($epochs epochs)"
+pids=()
 for view in frontal lateral; do
     "$py" -m training train-branch --view=$view --epochs="$epochs" --threads=1 --workers=0 \
         --max_minutes="$minutes" > runs/logs/branch_$view.log 2>&1 &
+    pids+=($!)
 done
-wait
+# Each branch's own status (a bare `wait` returns 0): a failed branch, or one stopped by MAX_MINUTES
+# (exit 75; run the script again to resume), stops here, before anything is exported or shipped.
+for pid in "${pids[@]}"; do
+    if ! wait "$pid"; then
+        log "a branch did not finish (see runs/logs/branch_*.log); run this script again to resume"
+        exit 1
+    fi
+done
 log "features"
 "$py" -m training extract-features > runs/logs/features.log 2>&1
 log "joint head"

@@ -110,6 +110,34 @@ class _Detail:
                 "bank_bodies": int(len(self.residual)), "random_pool": int(len(self.pool)), "seed": self.seed}
 
 
+RENDER_KEY = "render_key.json"  #: what the shards of a dataset folder were rendered from (resuming checks it)
+
+
+def _render_key(cfg: RenderConfig, detail_path: Path | None) -> dict:
+    """What decides the shards' content: the input files (by sha256) and the settings that shape a mask."""
+    from shapemask_studio.core.resources import resource_path, sha256_of
+
+    return {"bodies_sha256": sha256_of(REPO / cfg.bodies), "population_sha256": sha256_of(REPO / cfg.population),
+            "detail_sha256": sha256_of(detail_path) if detail_path is not None else None,
+            "body_space_sha256": sha256_of(resource_path("body_space.npz")),
+            "render_rows": cfg.render_rows, "shard_size": cfg.shard_size, "limit": cfg.limit,
+            "detail_seed": cfg.detail_seed, "store_px": STORE_PX}
+
+
+def _claim_out_dir(out: Path, key: dict) -> None:
+    """Keep the finished shards of an earlier call (resume) only if they were rendered from the same inputs."""
+    path = out / RENDER_KEY
+    shards = sorted(out.glob("masks_[0-9][0-9][0-9].npy"))
+    if shards:
+        old = json.loads(path.read_text()) if path.exists() else None
+        if old != key:
+            what = ("was rendered by an older version, which recorded no inputs" if old is None else
+                    "was rendered from other inputs: " + ", ".join(k for k in key if old.get(k) != key[k]))
+            raise SystemExit(f"{out} holds {len(shards)} shards that would be resumed, but it {what}. "
+                             "Delete the folder, or pass another --out_dir")
+    path.write_text(json.dumps(key, indent=2))
+
+
 def run(cfg: RenderConfig) -> dict:
     out = REPO / cfg.out_dir
     write_run_record(out, "render", cfg)
@@ -137,6 +165,7 @@ def run(cfg: RenderConfig) -> dict:
         print(f"rendering the body-space bodies without detail ({detail_path} is not there)" if cfg.detail
               else "rendering the body-space bodies without detail (--detail is empty)")
 
+    _claim_out_dir(out, _render_key(cfg, detail_path if detail is not None else None))
     renderer = MaskRenderer(space.faces, space.parts)
     renderer.render(space.mean, cfg.render_rows)  # compile the kernel once, before the threads
     n_shards = (m + cfg.shard_size - 1) // cfg.shard_size
@@ -235,6 +264,12 @@ class MaskDataset:
         self.pcfg = PerturbConfig()
         self._shards: dict[int, np.ndarray] = {}
         self._rng = None
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Perturb the next epoch's masks from a stream that depends on (seed, epoch, worker) only."""
+        if int(epoch) != self.epoch:
+            self.epoch, self._rng = int(epoch), None
 
     def __len__(self) -> int:
         return len(self.index)
@@ -268,7 +303,7 @@ class MaskDataset:
                 import torch.utils.data as tud
 
                 info = tud.get_worker_info()
-                self._rng = np.random.default_rng([self.perturb, info.id if info else 0])
+                self._rng = np.random.default_rng([self.perturb, info.id if info else 0, self.epoch])
             rng = self._rng
         out = []
         for v in self.views:

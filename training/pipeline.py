@@ -18,6 +18,7 @@ import shutil
 from pathlib import Path
 
 from training.config import REPO
+from training.train import EXIT_INCOMPLETE
 
 PRESETS = {
     "smoke": {
@@ -47,7 +48,8 @@ PRESETS = {
         "render": None,
         "branch": {"preset": "paper", "epochs": 30.0, "batch": 128, "workers": 8, "threads": 8},
         "joint": {"epochs": 100},
-        "evaluate": {},
+        # its own report and figures: not the shipped (full) preset's runs/eval and docs/figures
+        "evaluate": {"out_dir": "runs/paper/eval", "figures_dir": "runs/paper/eval"},
         "root": "runs/paper",
     },
 }
@@ -70,6 +72,10 @@ def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eva
     if eval_report and eval_report.exists():  # shipped beside the weights it describes
         shutil.copyfile(eval_report, res / "eval_report.json")
         extra["evaluation"] = "resources/eval_report.json"
+    elif (res / "eval_report.json").exists():  # it described the weights just replaced
+        (res / "eval_report.json").unlink()
+        print("ship: no evaluation given; the previous resources/eval_report.json was removed "
+              "(it described the weights replaced)")
     for name in ("frontal", "lateral", "joint"):
         cfg = json.loads((({"frontal": frontal_run, "lateral": lateral_run, "joint": joint_run})[name]
                           / "config.json").read_text())
@@ -131,6 +137,9 @@ def run_all(args: list[str]) -> None:
         pr.start()
     for pr in procs:
         pr.join()
+        if pr.exitcode == EXIT_INCOMPLETE:
+            raise SystemExit("branch training stopped before its end (--max_minutes): run the same command "
+                             "again to resume")
         if pr.exitcode:
             raise SystemExit(f"branch training failed (exit {pr.exitcode})")
     from training.train import FeatureConfig, JointConfig, run_features, run_joint

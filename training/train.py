@@ -83,8 +83,46 @@ def _dist():
 
 def _device() -> torch.device:
     if torch.cuda.is_available():
-        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        torch.cuda.set_device(local)  # (so that NCCL's collectives, e.g. the final barrier, use this GPU too)
+        return torch.device("cuda", local)
     return torch.device("cpu")
+
+
+def _single_process(stage: str) -> None:
+    """Stages other than train-branch are one process: refuse to run as several torchrun ranks (they would
+    all write the same files)."""
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise SystemExit(f"{stage} runs as one process: start it without torchrun")
+
+
+#: BranchConfig keys that a resumed run may change (they do not change what is trained)
+RESUME_FREE = ("run_dir", "workers", "threads", "val_every", "val_limit", "max_minutes", "max_steps")
+#: exit status of a stage stopped before its end (``--max_minutes``, ``--max_steps``): run it again to resume
+EXIT_INCOMPLETE = 75
+
+
+def _fingerprint(cfg, data_dir: Path) -> dict:
+    """What a branch run trains: its config (less RESUME_FREE), its dataset and its body space."""
+    keys = {k: v for k, v in asdict(cfg).items() if k not in RESUME_FREE}
+    meta = data_dir / "meta.npz"
+    return {"config": keys, "data_sha256": sha256_of(meta) if meta.exists() else None,
+            "body_space_sha256": sha256_of(REPO / "resources" / "body_space.npz")}
+
+
+def _check_resume(ck: dict, fingerprint: dict, ckpt_path: Path) -> None:
+    """Refuse to resume a checkpoint of another run (other settings, dataset or body space)."""
+    old = ck.get("fingerprint")
+    if old is None:  # a checkpoint from before fingerprints: compare what it recorded
+        old = {"config": {k: v for k, v in (ck.get("config") or {}).items() if k not in RESUME_FREE}}
+    diffs = [f"{k}: {old['config'].get(k)!r} -> {v!r}" for k, v in fingerprint["config"].items()
+             if k in old["config"] and old["config"][k] != v]
+    for key, what in (("data_sha256", "the dataset"), ("body_space_sha256", "the body space")):
+        if old.get(key) and fingerprint.get(key) and old[key] != fingerprint[key]:
+            diffs.append(f"{what} changed")
+    if diffs:
+        raise SystemExit(f"{ckpt_path} is a checkpoint of another run ({'; '.join(diffs)}): choose another "
+                         "--run_dir, or delete it to start over")
 
 
 def save_atomic(obj, path: Path) -> None:
@@ -139,6 +177,7 @@ class BranchConfig:
     val_limit: int = 1000
     limit: int = 0  # use only the first N training samples (tests)
     max_minutes: float = 0.0  # stop (and checkpoint) after this long; 0 = no limit
+    max_steps: int = 0  # stop (and checkpoint) after this many steps in this call; 0 = no limit
     seed: int = 0
 
 
@@ -158,9 +197,11 @@ def _loader(ds, batch, shuffle, workers, seed, distributed):
     if distributed:
         sampler = torch.utils.data.distributed.DistributedSampler(ds, shuffle=shuffle, seed=seed)
     g = torch.Generator().manual_seed(seed)
+    # Not persistent: each epoch's workers take a fresh copy of the dataset, with its epoch set
+    # (MaskDataset.set_epoch), so that the order and the perturbations of an epoch depend on it alone.
     return torch.utils.data.DataLoader(
         ds, batch_size=batch, shuffle=shuffle and sampler is None, sampler=sampler, num_workers=workers,
-        drop_last=shuffle, generator=g, persistent_workers=workers > 0,
+        drop_last=shuffle, generator=g,
     ), sampler
 
 
@@ -192,8 +233,10 @@ def run_branch(cfg: BranchConfig) -> Path:
     total = int(cfg.epochs * steps_per_epoch)
     step = 0
     ckpt_path = run_dir / "ckpt.pt"
+    fingerprint = _fingerprint(cfg, REPO / cfg.data)
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location=device, weights_only=True)
+        _check_resume(ck, fingerprint, ckpt_path)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optim"])
         step = int(ck["step"])
@@ -207,6 +250,7 @@ def run_branch(cfg: BranchConfig) -> Path:
     if writer and new_log:
         writer.writeheader()
     t0 = time.time()
+    first_step = step
     epoch = step // steps_per_epoch
     bar = tqdm(total=total, initial=step, desc=f"{cfg.view}", disable=rank != 0,
                mininterval=0.1 if sys.stderr.isatty() else 30)
@@ -214,13 +258,18 @@ def run_branch(cfg: BranchConfig) -> Path:
 
     def checkpoint():
         if rank == 0:
-            save_atomic({"model": model.state_dict(), "optim": opt.state_dict(), "step": step,
-                         "args": asdict(args), "config": asdict(cfg)}, ckpt_path)
+            save_atomic({"model": model.state_dict(), "optim": opt.state_dict(), "step": step, "total": total,
+                         "args": asdict(args), "config": asdict(cfg), "fingerprint": fingerprint}, ckpt_path)
 
     stop = False
     while step < total and not stop:
+        # An epoch's order and perturbations depend on (seed, epoch) only: a resumed run sees what an
+        # uncut one would have seen (with workers=0 exactly; with workers, per worker).
         if sampler is not None:
             sampler.set_epoch(epoch)
+        else:
+            loader.generator.manual_seed(cfg.seed + epoch)
+        train_ds.set_epoch(epoch)
         model.train()
         skip = step % steps_per_epoch  # resume mid-epoch at roughly the right place
         for i, (mask, target) in enumerate(loader):
@@ -256,8 +305,14 @@ def run_branch(cfg: BranchConfig) -> Path:
             if row and writer:
                 writer.writerow(row)
                 logf.flush()
-            if cfg.max_minutes and time.time() - t0 > cfg.max_minutes * 60:
+            if cfg.max_steps and step - first_step >= cfg.max_steps:
                 stop = True
+            if cfg.max_minutes:
+                stop = stop or time.time() - t0 > cfg.max_minutes * 60
+                if distributed:  # every rank stops at the same step (one alone would hang the others)
+                    flag = torch.tensor([float(stop)], device=device)
+                    torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+                    stop = bool(flag.item())
             if step >= total or stop:
                 break
         epoch += 1
@@ -268,6 +323,11 @@ def run_branch(cfg: BranchConfig) -> Path:
         plot_curves(log_path, run_dir / "curves.png")
     if distributed:
         torch.distributed.barrier()
+    if step < total:  # stopped early: not a finished branch (later stages must not use it yet)
+        if rank == 0:
+            print(f"{run_dir.name}: stopped at step {step}/{total} (--max_minutes/--max_steps); run it again "
+                  "to resume", file=sys.stderr)
+        raise SystemExit(EXIT_INCOMPLETE)
     return run_dir
 
 
@@ -318,6 +378,7 @@ def _descriptors(model, ds, batch, device):
 def run_features(cfg: FeatureConfig) -> Path:
     from training.dataset import MaskDataset
 
+    _single_process("extract-features")
     torch.set_num_threads(cfg.threads)
     device = _device()
     out = REPO / cfg.out
@@ -367,6 +428,7 @@ class JointConfig:
 
 
 def run_joint(cfg: JointConfig) -> Path:
+    _single_process("train-joint")
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     run_dir = REPO / cfg.run_dir
@@ -429,6 +491,9 @@ def export_weights(frontal_run: Path, lateral_run: Path, joint_run: Path, out_di
     common = {"format": WEIGHTS_FORMAT, "body_space_sha256": bs_sha, "commit": git_commit(), "preset": preset}
     for name, run in (("frontal", frontal_run), ("lateral", lateral_run)):
         ck = torch.load(run / "ckpt.pt", map_location="cpu", weights_only=True)
+        if ck.get("total") is not None and ck["step"] < ck["total"]:
+            raise SystemExit(f"{run} stopped at step {ck['step']} of {ck['total']}: finish its training "
+                             "(run train-branch again) before exporting it")
         save_atomic({**common, "kind": "branch", "view": name, "args": ck["args"], "state_dict": ck["model"],
                      "config": ck["config"], "step": ck["step"]}, out_dir / f"{name}.pt")
     ck = torch.load(joint_run / "ckpt.pt", map_location="cpu", weights_only=True)

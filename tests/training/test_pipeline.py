@@ -116,6 +116,26 @@ def test_render_stage_writes_shards_and_meta(tiny):
     np.testing.assert_array_equal(oversampled(np.array([0, 1], bool), 1), [0, 1])
 
 
+def test_render_resumes_only_shards_of_the_same_inputs(tiny, tmp_path):
+    import shutil
+
+    from training.dataset import RenderConfig, run
+
+    root, _ = tiny
+    out = tmp_path / "dataset"
+    shutil.copytree(root / "dataset", out)
+    same = dict(bodies=str(root / "bodies.npz"), population=str(root / "population.npz"), out_dir=str(out),
+                render_rows=240, shard_size=64)
+    assert run(RenderConfig(**same))["rendered_now"] == 0  # every shard kept: a resume
+    bodies = dict(np.load(root / "bodies.npz"))
+    bodies["coeffs"] = bodies["coeffs"] * 0.9  # other bodies: the kept shards would not match their labels
+    np.savez(tmp_path / "other.npz", **bodies)
+    with pytest.raises(SystemExit, match="other inputs: bodies_sha256"):
+        run(RenderConfig(**{**same, "bodies": str(tmp_path / "other.npz")}))
+    with pytest.raises(SystemExit, match="other inputs: render_rows"):
+        run(RenderConfig(**{**same, "render_rows": 200}))
+
+
 def test_train_evaluate_end_to_end(tiny):
     from training.evaluate import EvalConfig, run as evaluate
     from training.train import (BranchConfig, FeatureConfig, JointConfig, export_weights, run_branch, run_features,
@@ -162,6 +182,29 @@ def test_train_evaluate_end_to_end(tiny):
     assert syn["n_bodies"] == 20
     per_scheme = syn["routes"]["clean"]["joint"]["per_scheme_mm"]
     assert len(per_scheme) >= 2 and all(np.isfinite(v) for v in per_scheme.values())
+
+
+def test_a_cut_off_branch_resumes_to_the_same_weights_and_another_run_is_refused(tiny, tmp_path):
+    from training.train import EXIT_INCOMPLETE, BranchConfig, export_weights, run_branch
+
+    root, _ = tiny
+    cfg = dict(view="frontal", data=str(root / "dataset"), epochs=2, batch=16, val_every=1000, val_limit=8,
+               workers=0, threads=1, warmup_steps=2)
+    full = run_branch(BranchConfig(run_dir=str(tmp_path / "full"), **cfg))
+    cut = tmp_path / "cut"
+    with pytest.raises(SystemExit) as stopped:  # cut off in its first epoch
+        run_branch(BranchConfig(run_dir=str(cut), max_steps=3, **cfg))
+    assert stopped.value.code == EXIT_INCOMPLETE
+    with pytest.raises(SystemExit, match="stopped at step 3"):  # an unfinished branch is not exported
+        export_weights(cut, cut, cut, tmp_path / "w", "cpu")
+    with pytest.raises(SystemExit, match="another run.*lr"):  # nor resumed with other settings
+        run_branch(BranchConfig(run_dir=str(cut), **{**cfg, "lr": 5e-4}))
+    run_branch(BranchConfig(run_dir=str(cut), **cfg))  # resumed: the same data order and perturbations
+    a = torch.load(full / "ckpt.pt", weights_only=True)
+    b = torch.load(cut / "ckpt.pt", weights_only=True)
+    assert a["step"] == b["step"] == a["total"]
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
 
 
 def test_loss_terms():
