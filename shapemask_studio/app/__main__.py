@@ -21,7 +21,8 @@ SETTLE_MS = 400  #: after everything arrived, let the window paint once more
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="shapemask-studio",
                                 description="ShapeMask Studio: paint two masks, get a 3D body.")
-    p.add_argument("--front", metavar="PNG", help="frontal mask image (any size; a light body on black: brighter than half the value range is body)")
+    p.add_argument("--front", metavar="PNG", help="frontal mask image (any size; a light body on black: "
+                                                  "brighter than half the value range is body)")
     p.add_argument("--lateral", metavar="PNG", help="lateral mask image")
     p.add_argument("--scan", metavar="MESH", help="a body scan to import (OBJ, PLY, STL, ...)")
     p.add_argument("--session", metavar="FILE", help="a session file to open")

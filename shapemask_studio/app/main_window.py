@@ -788,10 +788,11 @@ class MainWindow(SessionMixin, QMainWindow):
             # An empty view writes nothing: say so where the folder holds an older file of that view.
             stale = [f"{v}.png" for v, d in subj.docs.items() if d.is_empty and (Path(folder) / f"{v}.png").exists()]
             there = [p.name for p in files if p.exists()]
-            if there and path is None and QMessageBox.question(
-                    self, "Save masks", f"{' and '.join(there)} {'is' if len(there) == 1 else 'are'} already in {folder}. Replace?",
-                    QMessageBox.StandardButton.Yes | QMessageBox.StandardButton.No) != QMessageBox.StandardButton.Yes:
-                return None
+            if there and path is None:  # (a path given by a caller, e.g. a test, means "write there")
+                buttons = QMessageBox.StandardButton.Yes | QMessageBox.StandardButton.No
+                question = f"{' and '.join(there)} {'is' if len(there) == 1 else 'are'} already in {folder}. Replace?"
+                if QMessageBox.question(self, "Save masks", question, buttons) != QMessageBox.StandardButton.Yes:
+                    return None
         else:
             if subj.shown is None or self.space is None:
                 self.show_error("There is no reconstructed body to export yet.", "Export")

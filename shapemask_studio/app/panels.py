@@ -109,7 +109,8 @@ class SubjectsPanel(QGroupBox):
         self.back = QPushButton("Back to one body", self)
         self.back.setEnabled(False)
         self.keep = QPushButton("Keep the swap", self)
-        self.keep.setToolTip("Exchange the swapped masks between A and B for good (Ctrl+Z undoes it, in subject A and in subject B)")
+        self.keep.setToolTip("Exchange the swapped masks between A and B for good "
+                             "(Ctrl+Z undoes it, in subject A and in subject B)")
         self.keep.setEnabled(False)
         self.keep.clicked.connect(self.swap_kept.emit)
         self.swap_lateral.clicked.connect(lambda: self.swap_requested.emit("lateral"))
