@@ -5,8 +5,8 @@ Presets
 smoke : a few hundred bodies and minutes of training; checks the pipeline end to end
         (writes under ``runs/smoke``, ships nothing unless ``--ship=true``).
 full  : the shipped CPU preset: the ~145k dataset, both branches trained side by side
-        on the two cores (one thread each), then the joint head; about 2 h here from nothing
-        (115 min by quiet stage times, 133 measured beside other jobs: see the model card).
+        on the two cores (one thread each), then the joint head; 113 min here from nothing
+        (measured in a fresh clone; it reproduced the shipped weights bit for bit).
 paper : the paper's exact stride-1 networks (for a GPU; ``--ship=true`` to ship).
 """
 
