@@ -53,12 +53,11 @@ class SessionMixin:
         return SessionState(subjects=subjects, active=self.active, settings=settings,
                             reference_coeffs=self.reference_coeffs)
 
-    def apply_session(self, state) -> None:
-        """Load a session's masks (undoable), settings and reference.
+    def apply_session(self, state) -> list[str]:
+        """Load a session's masks (undoable), settings and reference; returns the subjects left out.
 
         Subjects are matched by name; a session none of whose subjects this app has
-        is refused (nothing changes); one with some unknown subjects loads the others
-        (the status bar of "Open" says which were left out).
+        is refused (nothing changes); one with some unknown subjects loads the others.
         """
         unknown = [n for n in state.subjects if n not in self.subjects]
         if len(unknown) == len(state.subjects):
@@ -79,6 +78,7 @@ class SessionMixin:
         if state.active in self.subjects:
             self._show_subject(state.active)
         self._request_all()
+        return unknown
 
     def _apply_settings(self, s: dict) -> None:
         def get(key, typ, default=None):
@@ -135,11 +135,10 @@ class SessionMixin:
 
     def _on_session_read(self, job_id: int, result: dict) -> None:
         try:
-            self.apply_session(result["state"])
+            left_out = self.apply_session(result["state"])
         except ShapeMaskError as exc:
             self.show_error(str(exc), "Open session")
             return
-        left_out = [n for n in result["state"].subjects if n not in self.subjects]
         self.statusBar().showMessage(f"Opened {Path(result['path']).name}"
                                      + (f" (left out: subjects {', '.join(left_out)})" if left_out else ""), 10000)
 
