@@ -15,6 +15,8 @@ from __future__ import annotations
 import os
 import time
 import weakref
+from concurrent import futures
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -36,6 +38,13 @@ NETS = ("auto", "frontal", "lateral", "joint")
 POOR_FIT_IOU = 0.8
 #: rows the body spans in its own re-rendered masks (IoU, outlines, ghost): as in a framed 128 px mask
 IOU_RENDER_ROWS = 120
+
+
+def _usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not on Linux
+        return os.cpu_count() or 1
 
 
 @dataclass
@@ -149,15 +158,24 @@ class Predictor:
     (bf16 convolutions, :class:`~shapemask_studio.core.nets.Int8Linear` fully
     connected layers; ``info`` says which); ``SHAPEMASK_BF16=0`` keeps fp32.
 
-    Everything runs on the calling thread. (Running the lateral view on a second
-    thread made a prediction slower on the 2-core development machine, p50 15 ms
-    against 12-13 ms: the two threads share caches and memory bandwidth; and in
-    the app the GUI thread needs the other core.)
+    parallel_views : with two masks, work on the lateral view (preparing its mask,
+        its branch, re-rendering it) on a second thread while the calling thread does
+        the frontal view's; None (default): where the process may use two cores or
+        more. Each thread runs torch on one core. The result is the same either way.
+        See :attr:`parallel_views`.
     """
 
+    #: Whether two views are worked on side by side (see the class docstring). On the
+    #: 2-core development machine the two-mask prediction took p50 9.5-10.0 ms instead of
+    #: 11.0-12.2 (p95 12.4-13.2 against 14.0) in interleaved blocks of one process; the
+    #: figures of record are ``tests/benchmarks/bench_predict.py`` with and without ``--serial``.
+    parallel_views: bool
+
     def __init__(self, space: BodySpace, frontal: Branch, lateral: Branch, joint: JointMaskNet,
-                 info: dict | None = None, freeze: bool = False):
+                 info: dict | None = None, freeze: bool = False, parallel_views: bool | None = None):
         self.space = space
+        self.parallel_views = _usable_cores() >= 2 if parallel_views is None else bool(parallel_views)
+        self._pool: ThreadPoolExecutor | None = None  # the second thread, started on first use
         # channels_last: oneDNN's fastest layout for these convolutions (~1.6x at batch 1)
         self.frontal = frontal.eval().to(memory_format=torch.channels_last)
         self.lateral = lateral.eval().to(memory_format=torch.channels_last)
@@ -183,10 +201,10 @@ class Predictor:
 
     @classmethod
     def load(cls, weights_dir: str | Path | None = None, body_space: str | Path | None = None,
-             freeze: bool = False) -> "Predictor":
+             freeze: bool = False, parallel_views: bool | None = None) -> "Predictor":
         """Load the shipped (or given) weights and body space; a clear error if they are missing or mismatched.
 
-        ``freeze``: see the class docstring (the app's worker loads with it)."""
+        ``freeze``, ``parallel_views``: see the class docstring (the app's worker loads with ``freeze``)."""
         bs_path = Path(body_space) if body_space else resource_path("body_space.npz")
         space = BodySpace.load(bs_path)
         wdir = Path(weights_dir) if weights_dir else resource_path("weights")
@@ -208,7 +226,26 @@ class Predictor:
                                  f"{widths['frontal']} and {widths['lateral']}: the three files are from different "
                                  "trainings; use one set")
         info = {"weights_dir": str(wdir), "preset": cks["frontal"].get("preset"), "commit": cks["frontal"].get("commit")}
-        return cls(space, nets["frontal"], nets["lateral"], nets["joint"], info, freeze=freeze)
+        return cls(space, nets["frontal"], nets["lateral"], nets["joint"], info, freeze=freeze,
+                   parallel_views=parallel_views)
+
+    # ------------------------------------------------------------ threads
+    def _per_view(self, fn: Callable, items: dict) -> dict:
+        """``{view: fn(view, item)}``; with two views and :attr:`parallel_views`, the second one on the
+        second thread. An error is raised as it would be one view after the other: the first view's first."""
+        if len(items) < 2 or not self.parallel_views:
+            return {view: fn(view, item) for view, item in items.items()}
+        (v0, x0), (v1, x1) = items.items()
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shapemask-view",
+                                            initializer=torch.set_num_threads, initargs=(1,))
+            weakref.finalize(self, self._pool.shutdown, wait=False)
+        second = self._pool.submit(fn, v1, x1)
+        try:
+            first = fn(v0, x0)
+        finally:
+            futures.wait([second])  # never leave it running behind an error or the caller's next step
+        return {v0: first, v1: second.result()}
 
     # -------------------------------------------------------------- inputs
     @staticmethod
@@ -306,20 +343,31 @@ class Predictor:
                 inputs[view], repairs[view], desc[view] = hit
                 reused.append(view)
             else:
-                inputs[view], repairs[view], _ = self.prepare(image, view)
                 fresh[view] = image
+        for view, (framed, steps, _) in self._per_view(lambda v, image: self.prepare(image, v), fresh).items():
+            inputs[view], repairs[view] = framed, steps
         t1 = time.perf_counter()
-        with torch.inference_mode():
-            for view in (v for v in fresh if v in self._views_of(net)):  # (the other view is for IoU only)
-                if should_stop is not None and should_stop():
-                    return None
-                desc[view] = self.descriptor(view, inputs[view], should_stop)
-                if desc[view] is None:
-                    return None
-                if cache is not None and isinstance(fresh[view], np.ndarray):
+        run = {v: inputs[v] for v in fresh if v in self._views_of(net)}  # (the other view is for IoU only)
+        if should_stop is not None and should_stop():
+            return None
+        stopped = []
+
+        def branch(view: str, x: np.ndarray):
+            d = None if stopped else self.descriptor(view, x, should_stop)
+            if d is None:
+                stopped.append(view)
+            return d
+
+        desc.update(self._per_view(branch, run))
+        if stopped:
+            return None
+        if cache is not None:
+            for view in run:
+                if isinstance(fresh[view], np.ndarray):
                     cache.put(view, fresh[view], inputs[view], repairs[view], desc[view])
-            if should_stop is not None and should_stop():
-                return None
+        if should_stop is not None and should_stop():
+            return None
+        with torch.inference_mode():
             coeffs = self._coeffs(net, {v: desc[v] for v in self._views_of(net)})[0]
         t2 = time.perf_counter()
         result = self.from_coeffs(coeffs, net, render=render, inputs=inputs)
@@ -340,8 +388,9 @@ class Predictor:
         t1 = time.perf_counter()
         result.timings_ms["vertices"] = (t1 - t0) * 1e3
         if render:
-            f, lat = self.renderer.masks(vertices, body_rows=IOU_RENDER_ROWS)
-            result.masks = {"front": f, "lateral": lat}
+            self.renderer.prime(vertices)
+            result.masks = self._per_view(lambda view, _: self.renderer.view_mask(vertices, view, IOU_RENDER_ROWS),
+                                          {"front": None, "lateral": None})
             result.iou = {v: iou(result.masks[v], m) for v, m in result.inputs.items()}
             result.timings_ms["render"] = (time.perf_counter() - t1) * 1e3
         return result

@@ -275,20 +275,36 @@ class MaskRenderer:
             return v
         return np.concatenate([v, np.stack([v[loop].mean(axis=0) for loop in self.caps])])
 
+    def prime(self, vertices: np.ndarray) -> None:
+        """Work out, once, what every later view needs (the front view's culling): then
+        :meth:`view` and :meth:`view_mask` only read the renderer, and threads may share it."""
+        self._front_keep_sign(vertices)
+
+    def view(self, vertices: np.ndarray, view: str, body_rows: int = RENDER_BODY_ROWS,
+             jitter_px: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+        """One unframed view ("front" or "lateral") as a bool image; the body spans ``body_rows`` rows."""
+        if view == "front":
+            return render_view(vertices, self.faces, "front", body_rows, jitter_px=jitter_px, used=self.used_front,
+                               keep_sign=self._front_keep_sign(vertices))[0]
+        if view == "lateral":
+            return render_view(self.lateral_vertices(vertices), self.lateral_capped, "lateral", body_rows,
+                               jitter_px=jitter_px, used=self.used_lateral)[0]
+        raise ValueError(f"unknown view {view!r}")
+
+    def view_mask(self, vertices: np.ndarray, view: str, body_rows: int = RENDER_BODY_ROWS,
+                  out_px: int = MASK_PX) -> np.ndarray:
+        """One framed view, (out_px, out_px) float32 coverage in [0, 1]."""
+        return frame_mask(self.view(vertices, view, body_rows), out_px)
+
     def render(self, vertices: np.ndarray, body_rows: int = RENDER_BODY_ROWS,
                jitter_px: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
         """Unframed (front, lateral) bool images; the body spans ``body_rows`` rows."""
-        front, _ = render_view(vertices, self.faces, "front", body_rows, jitter_px=jitter_px, used=self.used_front,
-                               keep_sign=self._front_keep_sign(vertices))
-        lat, _ = render_view(self.lateral_vertices(vertices), self.lateral_capped, "lateral", body_rows,
-                             jitter_px=jitter_px, used=self.used_lateral)
-        return front, lat
+        return tuple(self.view(vertices, v, body_rows, jitter_px) for v in ("front", "lateral"))
 
     def masks(self, vertices: np.ndarray, body_rows: int = RENDER_BODY_ROWS,
               out_px: int = MASK_PX) -> tuple[np.ndarray, np.ndarray]:
         """Framed (front, lateral), each (out_px, out_px) float32 coverage in [0, 1]."""
-        front, lat = self.render(vertices, body_rows)
-        return frame_mask(front, out_px), frame_mask(lat, out_px)
+        return tuple(self.view_mask(vertices, v, body_rows, out_px) for v in ("front", "lateral"))
 
 
 def render_masks(vertices: np.ndarray, faces: np.ndarray, parts: np.ndarray,

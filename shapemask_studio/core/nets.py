@@ -170,6 +170,12 @@ class Branch(nn.Module):
         1.7 ms back to back, 3.6-4.7 instead of 4.4-6.2 ms on a cold core (ad-hoc timing,
         interleaved). The descriptor moves by a few bf16 rounding steps.
 
+        The trunk's graphs are optimized with oneDNN Graph fusion on (:func:`_onednn_fusion`):
+        it fuses each batch norm, ReLU and convolution into one oneDNN kernel, so a branch's
+        trunk has about a third of the kernel launches. That halved the trunk at batch 1
+        (1.75 -> 0.99 ms p50, ad-hoc timing, bf16 on this CPU). The fused graphs keep their own
+        fallback for inputs of other shapes.
+
         ``torch.jit.freeze`` is deprecated in favour of ``torch.compile``, which on a CPU needs a
         C++ compiler at run time and compiles for seconds; the pinned torch runs it, and the
         Predictor falls back to the modules if tracing fails (:func:`freeze_branches`).
@@ -179,7 +185,7 @@ class Branch(nn.Module):
         example : (1, 1, H, W) channels-last float input of the size the branch will see
         """
         self.eval()
-        with torch.inference_mode(), warnings.catch_warnings():
+        with torch.inference_mode(), warnings.catch_warnings(), _onednn_fusion():
             warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit's (see above)
             x = self._trunk_input(example)
             frozen = []
@@ -321,6 +327,24 @@ def int8_linear_available() -> bool:
         return bool(torch.allclose(y.float(), torch.full((1, 8), 32.0)))
     except (AttributeError, RuntimeError, NotImplementedError):
         return False
+
+
+@contextlib.contextmanager
+def _onednn_fusion():
+    """oneDNN Graph fusion on for the TorchScript graphs optimized inside the block (their first
+    calls), then back as it was. Outside the block, graphs already optimized keep their fused
+    kernels; a torch without the switch runs the graphs unfused."""
+    switch = getattr(torch.jit, "enable_onednn_fusion", None)
+    state = getattr(torch.jit, "onednn_fusion_enabled", None)
+    if switch is None or state is None:
+        yield
+        return
+    before = state()
+    switch(True)
+    try:
+        yield
+    finally:
+        switch(before)
 
 
 def freeze_branches(*branches: Branch, example: torch.Tensor) -> bool:

@@ -2,7 +2,7 @@
 
 Run by hand (not collected by pytest)::
 
-    nice -n 15 .venv/bin/python tests/benchmarks/bench_predict.py [--calls 200] [--refines 10] [--threads 1]
+    nice -n 15 .venv/bin/python tests/benchmarks/bench_predict.py [--calls 200] [--refines 10] [--threads 1] [--serial]
 
 Targets on the 2-core development machine: predict p95 <= 15 ms, refine <= 1 s,
 measure < 50 ms. Prints one JSON object.
@@ -56,11 +56,13 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=200, help="predict and measure calls")
     parser.add_argument("--refines", type=int, default=10, help="refine calls (up to 60 iterations each, at most ~1 s)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (0: leave torch's default)")
+    parser.add_argument("--serial", action="store_true",
+                        help="both views on the calling thread (Predictor.parallel_views off)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
 
-    predictor = Predictor.load(freeze=True)  # as the app's worker loads it
+    predictor = Predictor.load(freeze=True, parallel_views=False if args.serial else None)  # as the app's worker
     space = predictor.space
     coeffs = space.sample(8, np.random.default_rng(0))
     bodies = space.to_vertices(coeffs)
@@ -74,7 +76,7 @@ def main() -> None:
     report = {
         "machine": {"cpus": os.cpu_count(), "load_avg_1m": round(os.getloadavg()[0], 2),
                     "python": platform.python_version(), "torch": torch.__version__,
-                    "torch_threads": torch.get_num_threads()},
+                    "torch_threads": torch.get_num_threads(), "parallel_views": predictor.parallel_views},
         "weights": predictor.info,
         "predict_two_masks": _time(predict, args.calls),
         "predict_two_masks_no_render": _time(lambda: predict(render=False), args.calls),

@@ -102,10 +102,40 @@ def test_a_view_cache_reuses_the_unchanged_view_and_gives_the_same_body(samples)
 
 
 def test_should_stop_ends_a_prediction_between_stages(samples):
-    p = Predictor.load()
+    p = Predictor.load(parallel_views=False)
     fronts, lats, _ = samples
     polls = []
     assert p.predict(front=fronts[0], lateral=lats[0], should_stop=lambda: polls.append(1) or len(polls) > 1) is None
-    assert len(polls) == 2  # stopped inside the frontal trunk, after its first layer
+    assert len(polls) == 2  # stopped inside the frontal trunk, after its first stage
+    p.parallel_views = True  # each view's trunk polls on its own thread: the first "stop" ends both
+    polls.clear()
+    assert p.predict(front=fronts[0], lateral=lats[0], should_stop=lambda: polls.append(1) or len(polls) > 1) is None
+    assert len(polls) <= 3
     r = p.predict(front=fronts[0], lateral=lats[0], render=False, should_stop=lambda: False)
     assert r is not None and r.net == "joint"
+
+
+def test_views_side_by_side_give_the_same_result_and_errors(samples):
+    """Predictor.parallel_views works on the lateral view on a second thread: the same bodies,
+    own masks, IoU and repairs as one view after the other, and the same error first."""
+    from shapemask_studio.core.errors import ShapeMaskError
+
+    fronts, lats, _ = samples
+    serial, parallel = Predictor.load(parallel_views=False), Predictor.load(parallel_views=True)
+    for i in range(min(3, len(fronts))):
+        a = serial.predict(front=fronts[i], lateral=lats[i])
+        b = parallel.predict(front=fronts[i], lateral=lats[i])
+        np.testing.assert_array_equal(a.coeffs, b.coeffs)
+        for view in ("front", "lateral"):
+            np.testing.assert_array_equal(a.masks[view], b.masks[view])
+            np.testing.assert_array_equal(a.inputs[view], b.inputs[view])
+        assert a.iou == b.iou and a.repairs == b.repairs
+    one = parallel.predict(front=fronts[0])  # one mask: the ghost of the other view is still drawn
+    assert one.net == "frontal" and set(one.masks) == {"front", "lateral"}
+    empty = np.zeros_like(lats[0])
+    for p in (serial, parallel):
+        with pytest.raises(ShapeMaskError, match="lateral mask is empty"):
+            p.predict(front=fronts[0], lateral=empty)
+        with pytest.raises(ShapeMaskError, match="front mask is empty"):  # the frontal view's error first
+            p.predict(front=np.zeros_like(fronts[0]), lateral=empty)
+    assert parallel.predict(front=fronts[1], lateral=lats[1]).net == "joint"  # usable after an error
