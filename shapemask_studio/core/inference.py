@@ -165,10 +165,11 @@ class Predictor:
         See :attr:`parallel_views`.
     """
 
-    #: Whether two views are worked on side by side (see the class docstring). On the
-    #: 2-core development machine the two-mask prediction took p50 9.5-10.0 ms instead of
-    #: 11.0-12.2 (p95 12.4-13.2 against 14.0) in interleaved blocks of one process; the
-    #: figures of record are ``tests/benchmarks/bench_predict.py`` with and without ``--serial``.
+    #: Whether two views are worked on side by side (see the class docstring). On the 2-core
+    #: development machine it shortened the two-mask prediction most when the VM was slow: p50
+    #: 9.5-10.0 against 11.0-12.2 ms in interleaved blocks of one process; over seven benchmark
+    #: runs of each, the worst p95 was 13.0 against 16.6 ms. Figures of record (README):
+    #: ``tests/benchmarks/bench_predict.py`` with and without ``--serial``.
     parallel_views: bool
 
     def __init__(self, space: BodySpace, frontal: Branch, lateral: Branch, joint: JointMaskNet,
