@@ -448,7 +448,10 @@ def run_joint(cfg: JointConfig) -> Path:
     total = cfg.epochs * steps_per_epoch
     g = torch.Generator().manual_seed(cfg.seed)
     log_path = run_dir / "log.csv"
-    best = (float("inf"), None)
+    # The head kept is the last epoch's (the cosine schedule's end). The synthetic test split's
+    # error is logged per epoch for the curves only: choosing the epoch by it (as until v7, where
+    # the best epoch was the last anyway) would make the evaluation's synthetic figures optimistic.
+    val = float("nan")
     with open(log_path, "w", newline="") as logf:
         writer = csv.DictWriter(logf, ["step", "train_loss", "val_mm"])
         writer.writeheader()
@@ -472,13 +475,10 @@ def run_joint(cfg: JointConfig) -> Path:
                 val = float(mean_vertex_mm(model(vf, vl), vy, space, sigma).mean()) if len(vy) else float("nan")
             writer.writerow({"step": step, "train_loss": f"{tot / steps_per_epoch:.5f}", "val_mm": f"{val:.3f}"})
             logf.flush()
-            if val < best[0] or best[1] is None:
-                best = (val, {k: v.clone() for k, v in model.state_dict().items()})
-    model.load_state_dict(best[1])
     save_atomic({"model": model.state_dict(), "args": asdict(model.args), "config": asdict(cfg),
-                 "val_mm": best[0]}, run_dir / "ckpt.pt")
+                 "val_mm": val}, run_dir / "ckpt.pt")
     plot_curves(log_path, run_dir / "curves.png")
-    print(f"joint head: best test mean vertex error {best[0]:.2f} mm")
+    print(f"joint head: synthetic test mean vertex error {val:.2f} mm (last epoch, which is kept)")
     return run_dir
 
 

@@ -369,3 +369,37 @@ def test_gallery_rows_show_every_scheme(runs):
     for label, picked, caps in rows:
         assert len(picked) == len(caps) == 4, label
         assert np.all(b["split"][picked] == 0), label  # training bodies only
+
+
+def test_no_scheme_is_built_from_a_test_base_body(tmp_path, space, monkeypatch):
+    """The base bodies' split is drawn first: k-means, segment-and-merge and the GAN see only the
+    training base bodies (and the base bodies that failed the check), never a test one."""
+    seen = {}
+    kmeans, merger_init, train_began = (interpolation.kmeans, SegmentMerger.__init__, gan.train_began)
+
+    def spy_kmeans(x, *a, **k):
+        seen["interp"] = np.array(x)
+        return kmeans(x, *a, **k)
+
+    def spy_merger(self, space_, coeffs, *a, **k):
+        seen["segmerge"] = np.array(coeffs)
+        return merger_init(self, space_, coeffs, *a, **k)
+
+    def spy_gan(x_white, *a, **k):
+        seen["gan"] = np.array(x_white) * space.sigma.astype(np.float32)
+        return train_began(x_white, *a, **k)
+
+    monkeypatch.setattr(interpolation, "kmeans", spy_kmeans)
+    monkeypatch.setattr(SegmentMerger, "__init__", spy_merger)
+    monkeypatch.setattr(gan, "train_began", spy_gan)
+    _, pop, _, b = tiny_run(tmp_path, space, "holdout", n_anny=0)
+    base = b["scheme"] == SCHEME_NAMES.index("base")
+    test_rows = b["base_index"][base & (b["split"] == 1)]
+    train_rows = b["base_index"][base & (b["split"] == 0)]
+    assert len(test_rows) == round(0.2 * base.sum())
+    for scheme, donors in seen.items():
+        key = lambda c: {tuple(np.round(r, 4)) for r in c}
+        got = key(donors)
+        assert not got & key(pop["coeffs"][test_rows]), scheme
+        assert key(pop["coeffs"][train_rows]) <= got, scheme
+    assert set(seen) == {"interp", "segmerge", "gan"}

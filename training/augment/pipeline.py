@@ -21,7 +21,12 @@ seeds), projected onto the body space: more bodies like the real ones than the
 4308-body population holds. It needs anny; ``n_anny=0`` switches it off.
 
 The train/test split is seeded and per scheme; the projections of one merged
-body (segment-and-merge) share a split. Rows are grouped by scheme in
+body (segment-and-merge) share a split. The base bodies' split is drawn first,
+and every scheme built from base bodies (the interpolation's k-means centroids,
+segment-and-merge's donors and ratio statistics, the GAN's training set) is built
+from the *training* base bodies only: so a test base body is a clean hold-out,
+nothing in training is made from it. (Until data v8 the schemes were built from
+every base body and the split drawn afterwards.) Rows are grouped by scheme in
 ``scheme_names`` order; the real-world bodies
 come last, in ``population["realworld_index"]`` order (the render stage renders
 their exact vertices, ``population["realworld_vertices"]``, in that order).
@@ -286,9 +291,13 @@ def run(cfg: AugmentConfig) -> dict:
         # -- base: the real training bodies, checked like every other body
         t = time.perf_counter()
         ok, counts = check_bodies(pop["coeffs"][base_idx], sigma, cfg.max_abs_sigma)
-        base_coeffs = pop["coeffs"][base_idx].astype(np.float32)  # all donors: the check is on outputs
-        blocks["base"] = (base_coeffs[ok], {"base_index": base_idx[ok]})
+        blocks["base"] = (pop["coeffs"][base_idx][ok].astype(np.float32), {"base_index": base_idx[ok]})
         drops["base"] = {"generated": int(len(ok)), **counts, "dropped": int((~ok).sum()), "rounds": 1, "unused": 0}
+        # The base bodies' split first; the schemes below are built from the training ones only.
+        base_split = split_indices(np.zeros(int(ok.sum()), np.int8), cfg.test_fraction, rng_split)
+        donors = np.ones(len(base_idx), bool)
+        donors[np.flatnonzero(ok)[base_split == 1]] = False  # (a body that failed the check is still a donor)
+        base_coeffs = pop["coeffs"][base_idx[donors]].astype(np.float32)
 
         # -- interpolation between k-means centroids, and Gaussian samples
         centroids, labels = interpolation.kmeans(base_coeffs, min(cfg.n_clusters, len(base_coeffs)), rng_interp)
@@ -384,6 +393,7 @@ def run(cfg: AugmentConfig) -> dict:
         groups[sm_rows] = blocks["segmerge"][1]["merge_id"]
     split = np.concatenate([split_indices(scheme[:n_syn], cfg.test_fraction, rng_split, groups),
                             np.full(len(rw_coeffs), 2, np.int8)])
+    split[: len(base_split)] = base_split  # (base rows come first; their split was drawn above)
 
     t = time.perf_counter()
     measures = body_measures(space, coeffs, merger.landmarks)
