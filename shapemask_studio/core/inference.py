@@ -160,22 +160,23 @@ class Predictor:
 
     parallel_views : with two masks, work on the lateral view (preparing its mask,
         its branch, re-rendering it) on a second thread while the calling thread does
-        the frontal view's; None (default): where the process may use two cores or
-        more. Each thread runs torch on one core. The result is the same either way.
-        See :attr:`parallel_views`.
+        the frontal view's. None (default): when the process may use two cores or more
+        and torch runs on one thread (``torch.get_num_threads() == 1``, as in the app,
+        the CLI and the benchmarks; with more, torch's own threads already use the
+        cores). The result is the same either way. See :meth:`uses_two_threads`.
     """
 
-    #: Whether two views are worked on side by side (see the class docstring). On the 2-core
-    #: development machine it shortened the two-mask prediction most when the VM was slow: p50
-    #: 9.5-10.0 against 11.0-12.2 ms in interleaved blocks of one process; over seven benchmark
-    #: runs of each, the worst p95 was 13.0 against 16.6 ms. Figures of record (README):
+    #: True, False, or None for "where it helps" (see the class docstring). On the 2-core
+    #: development machine two threads shortened the two-mask prediction most when the VM was
+    #: slow: p50 9.5-10.0 against 11.0-12.2 ms in interleaved blocks of one process; over seven
+    #: benchmark runs of each, the worst p95 was 13.0 against 16.6 ms. Figures of record (README):
     #: ``tests/benchmarks/bench_predict.py`` with and without ``--serial``.
-    parallel_views: bool
+    parallel_views: bool | None
 
     def __init__(self, space: BodySpace, frontal: Branch, lateral: Branch, joint: JointMaskNet,
                  info: dict | None = None, freeze: bool = False, parallel_views: bool | None = None):
         self.space = space
-        self.parallel_views = _usable_cores() >= 2 if parallel_views is None else bool(parallel_views)
+        self.parallel_views = parallel_views
         self._pool: ThreadPoolExecutor | None = None  # the second thread, started on first use
         # channels_last: oneDNN's fastest layout for these convolutions (~1.6x at batch 1)
         self.frontal = frontal.eval().to(memory_format=torch.channels_last)
@@ -231,15 +232,23 @@ class Predictor:
                    parallel_views=parallel_views)
 
     # ------------------------------------------------------------ threads
+    def uses_two_threads(self) -> bool:
+        """Whether a two-mask call now works on the two views side by side (:attr:`parallel_views`)."""
+        if self.parallel_views is not None:
+            return bool(self.parallel_views)
+        return _usable_cores() >= 2 and torch.get_num_threads() == 1
+
     def _per_view(self, fn: Callable, items: dict) -> dict:
-        """``{view: fn(view, item)}``; with two views and :attr:`parallel_views`, the second one on the
+        """``{view: fn(view, item)}``; with two views and :meth:`uses_two_threads`, the second one on the
         second thread. An error is raised as it would be one view after the other: the first view's first."""
-        if len(items) < 2 or not self.parallel_views:
+        if len(items) < 2 or not self.uses_two_threads():
             return {view: fn(view, item) for view, item in items.items()}
         (v0, x0), (v1, x1) = items.items()
         if self._pool is None:
+            # torch's thread count is process-wide: the second thread takes it as it is (its
+            # OpenMP runtime would otherwise start at one thread per core).
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shapemask-view",
-                                            initializer=torch.set_num_threads, initargs=(1,))
+                                            initializer=torch.set_num_threads, initargs=(torch.get_num_threads(),))
             weakref.finalize(self, self._pool.shutdown, wait=False)
         second = self._pool.submit(fn, v1, x1)
         try:

@@ -76,7 +76,7 @@ def main() -> None:
     report = {
         "machine": {"cpus": os.cpu_count(), "load_avg_1m": round(os.getloadavg()[0], 2),
                     "python": platform.python_version(), "torch": torch.__version__,
-                    "torch_threads": torch.get_num_threads(), "parallel_views": predictor.parallel_views},
+                    "torch_threads": torch.get_num_threads(), "two_threads": predictor.uses_two_threads()},
         "weights": predictor.info,
         "predict_two_masks": _time(predict, args.calls),
         "predict_two_masks_no_render": _time(lambda: predict(render=False), args.calls),

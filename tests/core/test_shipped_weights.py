@@ -139,3 +139,24 @@ def test_views_side_by_side_give_the_same_result_and_errors(samples):
         with pytest.raises(ShapeMaskError, match="front mask is empty"):  # the frontal view's error first
             p.predict(front=np.zeros_like(fronts[0]), lateral=empty)
     assert parallel.predict(front=fronts[1], lateral=lats[1]).net == "joint"  # usable after an error
+
+
+def test_views_side_by_side_only_where_torch_runs_on_one_thread(samples):
+    import os
+
+    import torch
+
+    fronts, lats, _ = samples
+    before = torch.get_num_threads()
+    try:
+        auto = Predictor.load()
+        torch.set_num_threads(2)
+        assert not auto.uses_two_threads()  # torch's own threads use the cores
+        torch.set_num_threads(1)
+        assert auto.uses_two_threads() == (len(os.sched_getaffinity(0)) >= 2)
+        auto.parallel_views = True  # forced on, with torch on two threads: the second thread starts here
+        torch.set_num_threads(2)
+        auto.predict(front=fronts[0], lateral=lats[0])
+        assert torch.get_num_threads() == 2  # it leaves the process-wide count as it was
+    finally:
+        torch.set_num_threads(before)
