@@ -62,7 +62,7 @@ class MainWindow(SessionMixin, QMainWindow):
 
     Parameters
     ----------
-    predictor_loader : () -> Predictor, run on the worker (default ``Predictor.load(freeze=True)``)
+    predictor_loader : () -> Predictor, run on the worker (default ``Predictor.load(freeze=True, parallel_views=False)``)
     space_loader : () -> BodySpace (default ``BodySpace.load``)
     autosave_dir : folder of the autosave file (default ``$SHAPEMASK_AUTOSAVE_DIR`` or the per-user data folder);
         ``False`` turns autosave off

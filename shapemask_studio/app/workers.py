@@ -211,7 +211,7 @@ class Worker(QObject):
 
     Parameters
     ----------
-    predictor_loader : () -> core.inference.Predictor (default ``Predictor.load(freeze=True)``)
+    predictor_loader : () -> core.inference.Predictor (default ``Predictor.load(freeze=True, parallel_views=False)``)
     space_loader : () -> core.body_space.BodySpace (default ``BodySpace.load``)
 
     Signals
@@ -483,7 +483,9 @@ def _job_load_model(ctx: JobContext, loader) -> dict:
 
     # The lane's torch thread count is set where the lane starts (_single_threaded_libraries).
     t0 = time.perf_counter()
-    predictor = loader() if loader else Predictor.load(freeze=True)  # long-lived: frozen graphs pay off
+    # Long-lived: frozen graphs pay off. One view at a time: a stroke changes one view (the other comes
+    # from the ViewCache), and the second core is the GUI thread's and the 3D render's.
+    predictor = loader() if loader else Predictor.load(freeze=True, parallel_views=False)
     load_ms = (time.perf_counter() - t0) * 1e3
     # Warm up (numba kernels, torch's first call: all three nets' layers) so that the first stroke is fast.
     front, lateral = predictor.renderer.masks(predictor.space.mean)

@@ -15,8 +15,9 @@ from __future__ import annotations
 import os
 import time
 import weakref
+import queue
+import threading
 from concurrent import futures
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -45,6 +46,47 @@ def _usable_cores() -> int:
         return len(os.sched_getaffinity(0))
     except (AttributeError, OSError):  # not on Linux
         return os.cpu_count() or 1
+
+
+class _ViewThread:
+    """One daemon thread that runs submitted calls in order (a Predictor's second view).
+
+    Not a ``ThreadPoolExecutor``: its thread is joined at interpreter exit and refuses work
+    after that, so a stuck call would hang the app's exit and a late one would fail.
+    The thread starts at the first call and inherits the caller's nice value.
+    """
+
+    def __init__(self):
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+
+    def submit(self, fn: Callable, *args) -> futures.Future:
+        future: futures.Future = futures.Future()
+        with self._lock:
+            if self._thread is None:
+                # torch's thread count is process-wide; the new thread's OpenMP runtime takes it as it is now
+                n = torch.get_num_threads()
+                self._thread = threading.Thread(target=self._run, args=(self._jobs, n), name="shapemask-view",
+                                                daemon=True)
+                self._thread.start()
+        self._jobs.put((future, fn, args))
+        return future
+
+    def close(self) -> None:
+        self._jobs.put(None)
+
+    @staticmethod
+    def _run(jobs: queue.SimpleQueue, torch_threads: int) -> None:
+        torch.set_num_threads(torch_threads)
+        while (job := jobs.get()) is not None:
+            future, fn, args = job
+            if future.set_running_or_notify_cancel():
+                try:
+                    future.set_result(fn(*args))
+                except BaseException as exc:  # handed to the caller, who raises it
+                    future.set_exception(exc)
+            del job, future, fn, args  # hold nothing between calls
 
 
 @dataclass
@@ -177,7 +219,8 @@ class Predictor:
                  info: dict | None = None, freeze: bool = False, parallel_views: bool | None = None):
         self.space = space
         self.parallel_views = parallel_views
-        self._pool: ThreadPoolExecutor | None = None  # the second thread, started on first use
+        self._second = _ViewThread()  # the second view's thread, started on first use
+        weakref.finalize(self, self._second.close)
         # channels_last: oneDNN's fastest layout for these convolutions (~1.6x at batch 1)
         self.frontal = frontal.eval().to(memory_format=torch.channels_last)
         self.lateral = lateral.eval().to(memory_format=torch.channels_last)
@@ -244,13 +287,7 @@ class Predictor:
         if len(items) < 2 or not self.uses_two_threads():
             return {view: fn(view, item) for view, item in items.items()}
         (v0, x0), (v1, x1) = items.items()
-        if self._pool is None:
-            # torch's thread count is process-wide: the second thread takes it as it is (its
-            # OpenMP runtime would otherwise start at one thread per core).
-            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shapemask-view",
-                                            initializer=torch.set_num_threads, initargs=(torch.get_num_threads(),))
-            weakref.finalize(self, self._pool.shutdown, wait=False)
-        second = self._pool.submit(fn, v1, x1)
+        second = self._second.submit(fn, v1, x1)
         try:
             first = fn(v0, x0)
         finally:
@@ -336,7 +373,8 @@ class Predictor:
         array) is the same as in the cache's last call is not prepared or run
         again (see :class:`ViewCache`); the result is the same.
         ``should_stop() -> bool`` is polled between stages (e.g. "a newer request
-        waits"); when it says True, the call returns None.
+        waits"); when it says True, the call returns None. With two views side by side
+        (:meth:`uses_two_threads`) it is polled from both threads, so it must be thread-safe.
         """
         t0 = time.perf_counter()
         net = self._choose(front is not None, lateral is not None, net)
@@ -360,22 +398,27 @@ class Predictor:
         run = {v: inputs[v] for v in fresh if v in self._views_of(net)}  # (the other view is for IoU only)
         if should_stop is not None and should_stop():
             return None
-        stopped = []
+        stopped, done = [], {}
+        stop = None if should_stop is None else (lambda: bool(stopped) or should_stop())  # one stop ends both
 
         def branch(view: str, x: np.ndarray):
-            d = None if stopped else self.descriptor(view, x, should_stop)
+            d = None if stopped else self.descriptor(view, x, stop)
             if d is None:
                 stopped.append(view)
+            else:
+                done[view] = d
             return d
 
-        desc.update(self._per_view(branch, run))
-        if stopped:
-            return None
-        if cache is not None:
-            for view in run:
+        try:
+            desc.update(self._per_view(branch, run))
+        except Exception:
+            if not stopped:
+                raise  # (after a stop the result is not wanted: as one view after the other, nothing is raised)
+        if cache is not None:  # what was computed is kept, also when the call stops
+            for view, d in done.items():
                 if isinstance(fresh[view], np.ndarray):
-                    cache.put(view, fresh[view], inputs[view], repairs[view], desc[view])
-        if should_stop is not None and should_stop():
+                    cache.put(view, fresh[view], inputs[view], repairs[view], d)
+        if stopped or (should_stop is not None and should_stop()):
             return None
         with torch.inference_mode():
             coeffs = self._coeffs(net, {v: desc[v] for v in self._views_of(net)})[0]

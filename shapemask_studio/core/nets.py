@@ -340,7 +340,11 @@ def _onednn_fusion():
         yield
         return
     before = state()
-    switch(True)
+    try:
+        switch(True)
+    except RuntimeError:  # a torch built without oneDNN: the graphs stay unfused
+        yield
+        return
     try:
         yield
     finally:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from shapemask_studio.core.body_space import MM_PER_UNIT
-from shapemask_studio.core.inference import Predictor
+from shapemask_studio.core.inference import Predictor, ViewCache
 from shapemask_studio.core.nets import Int8Linear, int8_linear_available
 from shapemask_studio.core.resources import resource_path
 
@@ -73,8 +73,6 @@ def test_frozen_branches_give_nearly_the_same_body(samples):
 
 def test_a_view_cache_reuses_the_unchanged_view_and_gives_the_same_body(samples):
     """As in the app: a stroke changes one view; the other view's input and descriptor are reused."""
-    from shapemask_studio.core.inference import ViewCache
-
     p = Predictor.load()
     fronts, lats, _ = samples
     cache = ViewCache()
@@ -160,3 +158,16 @@ def test_views_side_by_side_only_where_torch_runs_on_one_thread(samples):
         assert torch.get_num_threads() == 2  # it leaves the process-wide count as it was
     finally:
         torch.set_num_threads(before)
+
+
+def test_a_stopped_prediction_keeps_the_views_it_finished(samples):
+    fronts, lats, _ = samples
+    p = Predictor.load(parallel_views=False)
+    cache = ViewCache()
+    polls = []
+    n_front = 1 + len(p.frontal._stages)  # the poll before the branches, then one after each trunk stage
+    stop_in_lateral = lambda: polls.append(1) or len(polls) > n_front
+    assert p.predict(front=fronts[2], lateral=lats[2], cache=cache, should_stop=stop_in_lateral) is None
+    again = p.predict(front=fronts[2], lateral=lats[2], cache=cache, render=False)
+    assert again.reused == ("front",)  # the frontal branch had finished: it is not run again
+    np.testing.assert_array_equal(again.coeffs, p.predict(front=fronts[2], lateral=lats[2], render=False).coeffs)

@@ -374,6 +374,8 @@ def test_gallery_rows_show_every_scheme(runs):
 def test_no_scheme_is_built_from_a_test_base_body(tmp_path, space, monkeypatch):
     """The base bodies' split is drawn first: k-means, segment-and-merge and the GAN see only the
     training base bodies (and the base bodies that failed the check), never a test one."""
+    from scipy.spatial.distance import cdist
+
     seen = {}
     kmeans, merger_init, train_began = (interpolation.kmeans, SegmentMerger.__init__, gan.train_began)
 
@@ -386,7 +388,7 @@ def test_no_scheme_is_built_from_a_test_base_body(tmp_path, space, monkeypatch):
         return merger_init(self, space_, coeffs, *a, **k)
 
     def spy_gan(x_white, *a, **k):
-        seen["gan"] = np.array(x_white) * space.sigma.astype(np.float32)
+        seen["gan"] = np.array(x_white, np.float64) * space.sigma
         return train_began(x_white, *a, **k)
 
     monkeypatch.setattr(interpolation, "kmeans", spy_kmeans)
@@ -397,9 +399,9 @@ def test_no_scheme_is_built_from_a_test_base_body(tmp_path, space, monkeypatch):
     test_rows = b["base_index"][base & (b["split"] == 1)]
     train_rows = b["base_index"][base & (b["split"] == 0)]
     assert len(test_rows) == round(0.2 * base.sum())
+    white = lambda c: np.asarray(c, np.float64) / space.sigma
     for scheme, donors in seen.items():
-        key = lambda c: {tuple(np.round(r, 4)) for r in c}
-        got = key(donors)
-        assert not got & key(pop["coeffs"][test_rows]), scheme
-        assert key(pop["coeffs"][train_rows]) <= got, scheme
+        nearest = lambda rows: cdist(white(pop["coeffs"][rows]), white(donors)).min(axis=1)
+        assert nearest(test_rows).min() > 1e-2, scheme  # no test base body among the donors
+        assert nearest(train_rows).max() < 1e-4, scheme  # every training one
     assert set(seen) == {"interp", "segmerge", "gan"}

@@ -167,7 +167,7 @@ def plot_ratio_hist(extras: dict, report: dict, path: Path) -> None:
     for j, name in enumerate(("legs/torso", "arms/torso")):
         ax = axes[0, j]
         x = base[:, j]
-        ax.hist(x, bins=50, density=True, color=COLORS["base"], alpha=0.6, label=f"base bodies (n={len(x)})")
+        ax.hist(x, bins=50, density=True, color=COLORS["base"], alpha=0.6, label=f"donor base bodies (n={len(x)})")
         grid = np.linspace(mu[j] - 4.5 * sd[j], mu[j] + 4.5 * sd[j], 300)
         ax.plot(grid, np.exp(-0.5 * ((grid - mu[j]) / sd[j]) ** 2) / (sd[j] * np.sqrt(2 * np.pi)), "k-", lw=1.5,
                 label=f"Gaussian fit: mu = {mu[j]:.3f}, s = {sd[j]:.3f}")

@@ -24,9 +24,10 @@ The train/test split is seeded and per scheme; the projections of one merged
 body (segment-and-merge) share a split. The base bodies' split is drawn first,
 and every scheme built from base bodies (the interpolation's k-means centroids,
 segment-and-merge's donors and ratio statistics, the GAN's training set) is built
-from the *training* base bodies only: so a test base body is a clean hold-out,
-nothing in training is made from it. (Until data v8 the schemes were built from
-every base body and the split drawn afterwards.) Rows are grouped by scheme in
+from the *training* base bodies only (and those that failed the check, which are
+in neither split): no training body is made from a test base body. (The body
+space itself, fitted before, spans every base body.) Until data v8 the schemes
+were built from every base body and the split drawn afterwards. Rows are grouped by scheme in
 ``scheme_names`` order; the real-world bodies
 come last, in ``population["realworld_index"]`` order (the render stage renders
 their exact vertices, ``population["realworld_vertices"]``, in that order).
