@@ -6,7 +6,8 @@ smoke : a few hundred bodies and minutes of training; checks the pipeline end to
         (writes under ``runs/smoke``, ships nothing unless ``--ship=true``).
 full  : the shipped CPU preset: the ~145k dataset, both branches trained side by side
         on the two cores (one thread each), then the joint head; 113 min here from nothing
-        (measured in a fresh clone; it reproduced the shipped weights bit for bit).
+        (measured in a fresh clone of 2c59b36, where it reproduced the shipped v7 weights bit
+        for bit; from data v8 on, the split fix gives other weights).
 paper : the paper's exact stride-1 networks (for a GPU; ``--ship=true`` to ship).
 """
 
