@@ -13,10 +13,10 @@ clean (the repairs are reported), frame; the same path as training.
 from __future__ import annotations
 
 import os
-import time
-import weakref
 import queue
 import threading
+import time
+import weakref
 from concurrent import futures
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -441,7 +441,6 @@ class Predictor:
         t1 = time.perf_counter()
         result.timings_ms["vertices"] = (t1 - t0) * 1e3
         if render:
-            self.renderer.prime(vertices)
             result.masks = self._per_view(lambda view, _: self.renderer.view_mask(vertices, view, IOU_RENDER_ROWS),
                                           {"front": None, "lateral": None})
             result.iou = {v: iou(result.masks[v], m) for v, m in result.inputs.items()}

@@ -275,11 +275,6 @@ class MaskRenderer:
             return v
         return np.concatenate([v, np.stack([v[loop].mean(axis=0) for loop in self.caps])])
 
-    def prime(self, vertices: np.ndarray) -> None:
-        """Work out, once, what every later view needs (the front view's culling): then
-        :meth:`view` and :meth:`view_mask` only read the renderer, and threads may share it."""
-        self._front_keep_sign(vertices)
-
     def view(self, vertices: np.ndarray, view: str, body_rows: int = RENDER_BODY_ROWS,
              jitter_px: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
         """One unframed view ("front" or "lateral") as a bool image; the body spans ``body_rows`` rows."""
