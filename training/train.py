@@ -34,7 +34,8 @@ from tqdm import tqdm
 
 from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace
 from shapemask_studio.core.inference import WEIGHTS_FORMAT
-from shapemask_studio.core.nets import Branch, BranchArgs, JointArgs, JointMaskNet, branch_args, fast_bf16_cpu
+from shapemask_studio.core.nets import (DESCRIPTOR, Branch, BranchArgs, JointArgs, JointMaskNet, branch_args,
+                                        fast_bf16_cpu, front_descriptors)
 from shapemask_studio.core.resources import sha256_of
 from training.config import REPO, git_commit, write_run_record
 from training.dataset import oversampled
@@ -352,6 +353,9 @@ class FeatureConfig:
     lateral_run: str = "runs/branch_lateral_cpu"
     out: str = "runs/features/features.npz"
     perturbed_copies: int = 1  # extra perturbed descriptor copies of each training sample
+    # also the frontal descriptor of each frontal mask mirrored left-right (``<split>_front_mirror``),
+    # for a joint head with ``front_mirror``: the frontal branch at twice the batch
+    mirror_front: bool = True
     batch: int = 256
     threads: int = 2
     limit: int = 0
@@ -366,13 +370,17 @@ def load_branch(run: Path, device="cpu") -> Branch:
 
 
 @torch.no_grad()
-def _descriptors(model, ds, batch, device):
+def _descriptors(model, ds, batch, device, mirror: bool = False):
+    """(n, 512) fp16 descriptors of a one-view dataset, in its order; with ``mirror`` (frontal views),
+    (n, 1024): each mask's and its mirror image's (``core.nets.front_descriptors``, as the Predictor)."""
     out = []
     loader = torch.utils.data.DataLoader(ds, batch_size=batch, num_workers=0)
     bf16 = device.type == "cpu" and fast_bf16_cpu()  # as the Predictor runs them on this CPU
     for mask, _ in tqdm(loader, desc="descriptors", leave=False):
-        out.append(model.descriptor(mask.to(device, memory_format=torch.channels_last), bf16).cpu().half())
-    return torch.cat(out).numpy() if out else np.zeros((0, 512), np.float16)
+        x = mask.to(device, memory_format=torch.channels_last)
+        d = front_descriptors(model, x, bf16) if mirror else model.descriptor(x, bf16)
+        out.append(d.cpu().half())
+    return torch.cat(out).numpy() if out else np.zeros((0, (2 if mirror else 1) * DESCRIPTOR), np.float16)
 
 
 def run_features(cfg: FeatureConfig) -> Path:
@@ -397,11 +405,14 @@ def run_features(cfg: FeatureConfig) -> Path:
             fds = MaskDataset(REPO / cfg.data, split, views=("front",), perturb=seed, sigma=space.sigma, limit=cfg.limit)
             lds = MaskDataset(REPO / cfg.data, split, views=("lateral",), perturb=None if seed is None else seed + 1,
                               sigma=space.sigma, limit=cfg.limit)
-            fs.append(_descriptors(front, fds, cfg.batch, device))
+            fs.append(_descriptors(front, fds, cfg.batch, device, mirror=cfg.mirror_front))
             ls.append(_descriptors(lateral, lds, cfg.batch, device))
             ws.append((fds.coeffs[fds.index] / space.sigma).astype(np.float32))
             bs.append(fds.is_base)
-        arrays[f"{name}_front"] = np.concatenate(fs)
+        front_all = np.concatenate(fs)
+        arrays[f"{name}_front"] = front_all[:, :DESCRIPTOR]
+        if cfg.mirror_front:
+            arrays[f"{name}_front_mirror"] = front_all[:, DESCRIPTOR:]
         arrays[f"{name}_base"] = np.concatenate(bs)
         arrays[f"{name}_lateral"] = np.concatenate(ls)
         arrays[f"{name}_target"] = np.concatenate(ws)
@@ -423,6 +434,9 @@ class JointConfig:
     lam_ramp: float = 0.5
     dropout: float = 0.3  # 0.3 beat 0.1 on the real-world bodies (10.35 vs 10.82 mm from the same descriptors)
     oversample_base: int = 3  # each real (base) body's descriptors are seen this many times an epoch
+    # read the mirrored frontal mask's descriptor too (``JointArgs.front_mirror``; needs features
+    # extracted with ``mirror_front``): v7's descriptors, real-world bodies, 8.48 -> 8.31 mm
+    front_mirror: bool = True
     threads: int = 2
     seed: int = 0
 
@@ -437,11 +451,20 @@ def run_joint(cfg: JointConfig) -> Path:
     sigma = torch.as_tensor(space.sigma)
     sigma2 = sigma ** 2
     f = np.load(REPO / cfg.features)
-    xf, xl, y = (torch.from_numpy(f[f"train_{k}"].astype(np.float32)) for k in ("front", "lateral", "target"))
-    vf, vl, vy = (torch.from_numpy(f[f"test_{k}"].astype(np.float32)) for k in ("front", "lateral", "target"))
+    if cfg.front_mirror and "train_front_mirror" not in f.files:
+        raise SystemExit(f"{cfg.features} has no mirrored frontal descriptors: run extract-features with "
+                         "--mirror_front=true, or train-joint with --front_mirror=false")
+
+    def front(split: str) -> torch.Tensor:
+        keys = (f"{split}_front", f"{split}_front_mirror") if cfg.front_mirror else (f"{split}_front",)
+        return torch.from_numpy(np.concatenate([f[k] for k in keys], axis=1).astype(np.float32))
+
+    xf, vf = front("train"), front("test")
+    xl, y = (torch.from_numpy(f[f"train_{k}"].astype(np.float32)) for k in ("lateral", "target"))
+    vl, vy = (torch.from_numpy(f[f"test_{k}"].astype(np.float32)) for k in ("lateral", "target"))
     is_base = f["train_base"] if "train_base" in f.files else np.zeros(len(y), bool)
     rows = torch.from_numpy(oversampled(is_base, cfg.oversample_base))
-    model = JointMaskNet(JointArgs(dropout=cfg.dropout))
+    model = JointMaskNet(JointArgs(dropout=cfg.dropout, front_mirror=cfg.front_mirror))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     n = len(rows)
     steps_per_epoch = max(1, n // cfg.batch)

@@ -87,6 +87,7 @@ class BodySpace:
     joint_mean: np.ndarray | None = None
     stature_mean_m: float = 1.7
     _torch_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    _mirror_map: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     # ------------------------------------------------------------------ I/O
     @classmethod
@@ -215,6 +216,36 @@ class BodySpace:
         flat = self.basis[:k].reshape(k, -1)
         c = (v2 - self.mean).reshape(v2.shape[0], -1) @ flat.T
         return c[0] if single else c
+
+    def mirror(self, coeffs: np.ndarray) -> np.ndarray:
+        """Coefficients of the mirrored bodies (x -> -x: left and right swapped), projected onto the space.
+
+        The mirror is linear in the coefficients: each vertex goes to its mirror twin, the mean body's
+        vertex nearest to its own mirror image (anny's topology is symmetric; on the shipped space
+        the twins are 0.4 mm apart on average). Used to read a frontal mask a second time, flipped
+        (``core.nets.front_descriptors``).
+
+        Parameters
+        ----------
+        coeffs : (k,) or (B, k) float
+
+        Returns
+        -------
+        the same shape, float32
+        """
+        if not self._mirror_map:
+            from scipy.spatial import cKDTree
+
+            flip = np.array([-1.0, 1.0, 1.0], np.float32)
+            _, twin = cKDTree(self.mean).query(self.mean * flip)
+            basis = self.basis.reshape(self.n_components, -1)
+            mirrored = (self.basis[:, twin] * flip).reshape(self.n_components, -1)
+            self._mirror_map.update(matrix=mirrored @ basis.T,
+                                    offset=(self.mean[twin] * flip - self.mean).reshape(-1) @ basis.T)
+        matrix, offset = self._mirror_map["matrix"], self._mirror_map["offset"]
+        c = np.asarray(coeffs, np.float32)
+        k = c.shape[-1]
+        return (c @ matrix[:k, :k] + offset[:k]).astype(np.float32)
 
     def sample(self, n: int, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
         """(n, k) coefficients drawn from the Gaussian the PCA represents."""

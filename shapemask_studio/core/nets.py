@@ -8,6 +8,14 @@ and LateralNet end in their own 50-output layer; JointMaskNet concatenates the
 two descriptors (1024) into three fully connected layers -> 50 coefficients.
 ReLU everywhere but the last layer. The branches share no parameters.
 
+Beyond the paper, the frontal view is also read mirrored (:func:`front_descriptors`):
+a frontal mask flipped left-right is the mask of the mirrored body, so FrontalNet's
+descriptor of the flipped mask is a second reading of the same body. A head with
+``JointArgs.front_mirror`` reads both frontal descriptors (1536 inputs); FrontalNet
+averages its two readings, the mirrored one mirrored back
+(:meth:`~shapemask_studio.core.body_space.BodySpace.mirror`). The lateral mask has no
+such twin: it shows the left leg only, which mirroring would make the right one.
+
 Presets
 -------
 ``paper``: exactly the above at stride 1 on the 128x128 mask.
@@ -240,22 +248,48 @@ class JointArgs:
     hidden: int = 1024
     n_out: int = N_COEFFS
     dropout: float = 0.1
+    #: the head also reads the frontal branch's descriptor of the mirrored frontal mask
+    #: (:func:`front_descriptors`): 3 x 512 inputs instead of 2 x 512. False in weights made before it.
+    front_mirror: bool = False
+
+    @property
+    def front_width(self) -> int:
+        """Width of the frontal descriptor the head reads: 512, or 1024 with ``front_mirror``."""
+        return (2 if self.front_mirror else 1) * self.descriptor
 
 
 class JointMaskNet(nn.Module):
-    """Two 512-d descriptors -> (B, 50) whitened coefficients."""
+    """The frontal descriptor (512, or 1024 with ``front_mirror``) and the lateral one (512)
+    -> (B, 50) whitened coefficients."""
 
     def __init__(self, args: JointArgs = JointArgs()):
         super().__init__()
         self.args = args
         self.mlp = nn.Sequential(
-            nn.Linear(2 * args.descriptor, args.hidden), nn.ReLU(inplace=True), nn.Dropout(args.dropout),
+            nn.Linear(args.front_width + args.descriptor, args.hidden), nn.ReLU(inplace=True), nn.Dropout(args.dropout),
             nn.Linear(args.hidden, args.descriptor), nn.ReLU(inplace=True), nn.Dropout(args.dropout),
             nn.Linear(args.descriptor, args.n_out),
         )
 
     def forward(self, front_desc: torch.Tensor, lateral_desc: torch.Tensor) -> torch.Tensor:
-        return self.mlp(torch.cat([front_desc, lateral_desc], dim=1))
+        """``front_desc`` (B, 1024) from :func:`front_descriptors`; a head without ``front_mirror``
+        reads only its first 512 columns (the unmirrored mask's), so it takes either."""
+        return self.mlp(torch.cat([front_desc[:, :self.args.front_width], lateral_desc], dim=1))
+
+
+def front_descriptors(branch: Branch, mask: torch.Tensor, bf16_convs: bool = False,
+                      should_stop: Callable[[], bool] | None = None) -> torch.Tensor | None:
+    """FrontalNet's descriptors of frontal masks and of the same masks mirrored left-right.
+
+    (B, 1, H, W) -> (B, 1024): columns 0-511 are the mask's descriptor, 512-1023 the mirrored
+    mask's (its last axis flipped: the mask of the mirrored body, whose left is on the image's
+    left). One call of the trunk at batch 2B. ``should_stop``: see :meth:`Branch.descriptor`.
+    """
+    d = branch.descriptor(torch.cat([mask, mask.flip(-1)]), bf16_convs, should_stop)
+    if d is None:
+        return None
+    b = mask.shape[0]
+    return torch.cat([d[:b], d[b:]], dim=1)
 
 
 def fast_bf16_cpu() -> bool:
