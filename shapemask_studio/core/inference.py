@@ -29,7 +29,8 @@ from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.masks import MASK_PX, MaskRenderer, iou, prepare_mask, read_mask_image
 from shapemask_studio.core.nets import (Branch, BranchArgs, JointArgs, JointMaskNet, fast_bf16_cpu,
-                                        freeze_branches, int8_linear_available, quantize_linears)
+                                        freeze_branches, front_descriptors, int8_linear_available,
+                                        quantize_linears)
 from shapemask_studio.core.resources import resource_path, sha256_of
 
 WEIGHTS_FORMAT = "shapemask-weights/1"
@@ -236,13 +237,16 @@ class Predictor:
         if int8:
             for net in (self.frontal, self.lateral, self.joint):
                 quantize_linears(net)
-        frozen = freeze and freeze_branches(self.frontal, self.lateral,
-                                            example=self._tensor(np.zeros((MASK_PX, MASK_PX), np.float32)))
+        blank = np.zeros((MASK_PX, MASK_PX), np.float32)
+        # (the frontal branch always runs a mask and its mirror image together: front_descriptors)
+        frozen = freeze and freeze_branches((self.frontal, self._tensor(np.stack([blank, blank]))),
+                                            (self.lateral, self._tensor(blank)))
         self.info = {**(info or {}), "convs": "bf16" if self.bf16_convs else "fp32",
                      "fully_connected": "int8 weights" if int8 else "fp32",
                      "branches": "frozen TorchScript" if frozen else "modules"}
         self.renderer = MaskRenderer(space.faces, space.parts)
         self._sigma = torch.as_tensor(space.sigma)
+        space.mirror(np.zeros(space.n_components, np.float32))  # builds its map once (~0.3 s), not on a first stroke
 
     @classmethod
     def load(cls, weights_dir: str | Path | None = None, body_space: str | Path | None = None,
@@ -321,12 +325,15 @@ class Predictor:
 
     @torch.inference_mode()
     def descriptor(self, view: str, framed: np.ndarray, should_stop: Callable[[], bool] | None = None):
-        """A framed input (128, 128) or (B, 128, 128) -> its branch's (B, 512) descriptor.
+        """A framed input (128, 128) or (B, 128, 128) -> its branch's descriptor: (B, 512) for the
+        lateral view, (B, 1024) for the frontal one (the mask's and its mirror image's:
+        :func:`~shapemask_studio.core.nets.front_descriptors`).
 
         ``should_stop`` is polled after each stage of the trunk (None is then returned when it says True).
         """
-        branch = self.frontal if view == "front" else self.lateral
-        return branch.descriptor(self._tensor(framed), self.bf16_convs, should_stop)
+        if view == "front":
+            return front_descriptors(self.frontal, self._tensor(framed), self.bf16_convs, should_stop)
+        return self.lateral.descriptor(self._tensor(framed), self.bf16_convs, should_stop)
 
     @staticmethod
     def _views_of(net: str) -> tuple[str, ...]:
@@ -334,9 +341,17 @@ class Predictor:
 
     @torch.inference_mode()
     def _coeffs(self, net: str, desc: dict[str, torch.Tensor]) -> np.ndarray:
-        """Descriptors of the views ``net`` uses -> (B, k) coefficients."""
+        """Descriptors of the views ``net`` uses -> (B, k) coefficients.
+
+        FrontalNet averages its two readings of the frontal mask: the mask's, and the mirrored
+        mask's mirrored back (:meth:`BodySpace.mirror`). On the 1000 real-world bodies that took
+        the v7 FrontalNet from 10.73 to 10.46 mm (README, "Accuracy")."""
         if net == "frontal":
-            w = self.frontal.head(desc["front"])
+            d = desc["front"]
+            b, h = d.shape[0], d.shape[1] // 2
+            w = self.frontal.head(torch.cat([d[:, :h], d[:, h:]]))
+            c = (w[:b] * self._sigma).numpy()
+            return ((c + self.space.mirror((w[b:] * self._sigma).numpy())) / 2).astype(np.float32)
         elif net == "lateral":
             w = self.lateral.head(desc["lateral"])
         else:

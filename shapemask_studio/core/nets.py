@@ -190,7 +190,7 @@ class Branch(nn.Module):
 
         Parameters
         ----------
-        example : (1, 1, H, W) channels-last float input of the size the branch will see
+        example : (B, 1, H, W) channels-last float input of the size and batch the branch will see
         """
         self.eval()
         with torch.inference_mode(), warnings.catch_warnings(), _onednn_fusion():
@@ -385,13 +385,14 @@ def _onednn_fusion():
         switch(before)
 
 
-def freeze_branches(*branches: Branch, example: torch.Tensor) -> bool:
-    """:meth:`Branch.freeze_for_inference` on each branch; False (and the modules kept) if tracing fails."""
+def freeze_branches(*pairs: tuple[Branch, torch.Tensor]) -> bool:
+    """:meth:`Branch.freeze_for_inference` on each ``(branch, example input)``, the example of the batch
+    size it will run at; False (and the modules kept) if tracing fails."""
     try:
-        for branch in branches:
+        for branch, example in pairs:
             branch.freeze_for_inference(example)
     except (RuntimeError, AttributeError, NotImplementedError):  # a torch without torch.jit, or an op it cannot trace
-        for branch in branches:
+        for branch, _ in pairs:
             branch._frozen = None
         return False
     return True

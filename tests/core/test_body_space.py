@@ -308,3 +308,27 @@ def test_incomplete_or_mismatched_files_raise(body_space, tmp_path):
              faces=body_space.faces, parts=body_space.parts)
     with pytest.raises(ShapeMaskError, match="basis shape"):
         BodySpace.load(mismatched)
+
+
+def test_mirror_swaps_left_and_right(body_space, renderer, rng):
+    """The mirrored coefficients are the projection of the mirrored body, whose frontal mask is the
+    body's flipped left-right (the body's left on the image's right, DESIGN.md); twice is the identity."""
+    coeffs = body_space.sample(3, rng)
+    mirrored = body_space.mirror(coeffs)
+    assert mirrored.shape == coeffs.shape and mirrored.dtype == np.float32
+    assert body_space.mirror(coeffs[0]).shape == coeffs[0].shape
+    np.testing.assert_allclose(body_space.mirror(mirrored), coeffs, atol=0.02 * body_space.sigma.max())
+    assert np.abs(mirrored - coeffs).max() > 0.1 * body_space.sigma.max()  # (it does move bodies)
+    flip = np.array([-1, 1, 1], np.float32)
+    for c, m in zip(coeffs, mirrored):
+        v = body_space.to_vertices(c)
+        vm = body_space.to_vertices(m)
+        # vertex by vertex: the mirrored body's vertex set is the body's, reflected
+        twin = np.argmin(np.linalg.norm(body_space.mean[:, None] - (body_space.mean * flip)[None, ::50], axis=2), axis=0)
+        assert vertex_error_mm(vm[twin], v[::50] * flip).mean() < 1.5
+        fa, fb = renderer.view_mask(v, "front"), renderer.view_mask(vm, "front")[:, ::-1]
+        assert np.abs(fa - fb).mean() < 0.01, np.abs(fa - fb).mean()
+    # the left arm is the mirrored body's right arm
+    left, right = body_space.part_mask("arm_l"), body_space.part_mask("arm_r")
+    v, vm = body_space.to_vertices(coeffs[0]), body_space.to_vertices(mirrored[0])
+    assert abs(v[left, 0].mean() + vm[right, 0].mean()) < 0.01

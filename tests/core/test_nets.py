@@ -5,8 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from shapemask_studio.core.nets import (DESCRIPTOR, N_COEFFS, Branch, BranchArgs, Int8Linear, JointMaskNet, branch_args,
-                                        fast_bf16_cpu, int8_linear_available, quantize_linears)
+from shapemask_studio.core.nets import (DESCRIPTOR, N_COEFFS, Branch, BranchArgs, Int8Linear, JointArgs, JointMaskNet,
+                                        branch_args, fast_bf16_cpu, front_descriptors, int8_linear_available,
+                                        quantize_linears)
 
 
 @pytest.fixture(autouse=True)
@@ -46,6 +47,30 @@ def test_joint_net_shapes_and_branches_share_nothing():
         out = joint(f.descriptor(torch.rand(3, 1, 128, 128)), lat.descriptor(torch.rand(3, 1, 128, 128)))
     assert out.shape == (3, N_COEFFS)
     assert joint.mlp[0].in_features == 2 * DESCRIPTOR
+
+
+def test_front_descriptors_read_the_mask_and_its_mirror_image():
+    net = Branch(branch_args("cpu", "front")).eval()
+    x = torch.rand(3, 1, 128, 128)
+    with torch.no_grad():
+        d = front_descriptors(net, x)
+        assert d.shape == (3, 2 * DESCRIPTOR)
+        torch.testing.assert_close(d[:, :DESCRIPTOR], net.descriptor(x), rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(d[:, DESCRIPTOR:], net.descriptor(x.flip(-1)), rtol=1e-4, atol=1e-5)
+        assert front_descriptors(net, x, should_stop=lambda: True) is None
+
+
+def test_joint_head_with_the_mirrored_front():
+    mirrored = JointMaskNet(JointArgs(front_mirror=True)).eval()
+    plain = JointMaskNet().eval()
+    assert mirrored.mlp[0].in_features == 3 * DESCRIPTOR and plain.mlp[0].in_features == 2 * DESCRIPTOR
+    front, lateral = torch.rand(2, 2 * DESCRIPTOR), torch.rand(2, DESCRIPTOR)
+    with torch.no_grad():
+        assert mirrored(front, lateral).shape == (2, N_COEFFS)
+        # a head without the mirrored front reads only the unmirrored half, so it takes either width
+        torch.testing.assert_close(plain(front, lateral), plain(front[:, :DESCRIPTOR], lateral))
+        with pytest.raises(RuntimeError):
+            mirrored(front[:, :DESCRIPTOR], lateral)
 
 
 @pytest.mark.parametrize("view", ["front", "lateral"])

@@ -171,3 +171,23 @@ def test_a_stopped_prediction_keeps_the_views_it_finished(samples):
     again = p.predict(front=fronts[2], lateral=lats[2], cache=cache, render=False)
     assert again.reused == ("front",)  # the frontal branch had finished: it is not run again
     np.testing.assert_array_equal(again.coeffs, p.predict(front=fronts[2], lateral=lats[2], render=False).coeffs)
+
+
+def test_frontal_net_gives_the_mirrored_body_for_a_mirrored_mask(samples):
+    """FrontalNet reads the mask and its mirror image (core.nets.front_descriptors) and averages the
+    two readings: so a frontal mask flipped left-right gives the mirrored body, to the mirror's own
+    rounding, and each reading alone is a worse body than their average on these held-out masks."""
+    p = Predictor.load()
+    fronts, _, verts = samples
+    err = lambda c, i: np.linalg.norm(p.space.to_vertices(c) - verts[i], axis=1).mean() * MM_PER_UNIT
+    both, single = [], []
+    for i, f in enumerate(fronts):
+        c = p.predict(front=f, render=False).coeffs
+        c_flipped = p.predict(front=f[:, ::-1], render=False).coeffs
+        np.testing.assert_allclose(p.space.mirror(c_flipped), c, atol=0.02 * p.space.sigma.max())
+        d = p.descriptor("front", p.prepare(f, "front")[0])
+        assert d.shape == (1, 2 * p.frontal.args.descriptor)
+        plain = p.frontal.head(d[:, :d.shape[1] // 2])
+        both.append(err(c, i))
+        single.append(err((plain * p._sigma).numpy()[0], i))
+    assert np.mean(both) < np.mean(single), (np.mean(both), np.mean(single))

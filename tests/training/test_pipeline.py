@@ -138,8 +138,10 @@ def test_render_resumes_only_shards_of_the_same_inputs(tiny, tmp_path):
 
 def test_train_evaluate_end_to_end(tiny):
     from training.evaluate import EvalConfig, run as evaluate
-    from training.train import (BranchConfig, FeatureConfig, JointConfig, export_weights, run_branch, run_features,
-                                run_joint)
+    from shapemask_studio.core.nets import fast_bf16_cpu, front_descriptors
+    from training.dataset import MaskDataset
+    from training.train import (BranchConfig, FeatureConfig, JointConfig, export_weights, load_branch, run_branch,
+                                run_features, run_joint)
 
     root, _ = tiny
     data = str(root / "dataset")
@@ -158,10 +160,24 @@ def test_train_evaluate_end_to_end(tiny):
     assert f["train_front"].shape[1] == 512
     n_train = int((np.load(root / "dataset" / "meta.npz")["split"] == 0).sum())
     assert len(f["train_front"]) == 2 * n_train  # clean + one perturbed copy
+    # the mirrored frontal masks' descriptors, row for row: the frontal branch of the flipped mask
+    assert f["train_front_mirror"].shape == f["train_front"].shape
+    assert not np.allclose(f["train_front_mirror"], f["train_front"])
+    branch = load_branch(runs["frontal"])
+    x = MaskDataset(data, 0, views=("front",), limit=2)[1][0][None]  # (1, 1, 128, 128)
+    with torch.no_grad():
+        d = front_descriptors(branch, x.contiguous(memory_format=torch.channels_last), fast_bf16_cpu())
+    np.testing.assert_allclose(f["train_front_mirror"][1], d[0, 512:].numpy(), atol=0.02, rtol=0.02)
+    # a joint head that reads them, and a clear error where they were not extracted
     joint = run_joint(JointConfig(features=str(feats), run_dir=str(root / "joint"), epochs=3, threads=1))
+    assert torch.load(joint / "ckpt.pt", weights_only=True)["args"]["front_mirror"] is True
+    plain = root / "features" / "plain.npz"
+    np.savez(plain, **{k: f[k] for k in f.files if not k.endswith("_front_mirror")})
+    with pytest.raises(SystemExit, match="no mirrored frontal descriptors"):
+        run_joint(JointConfig(features=str(plain), run_dir=str(root / "joint_plain"), epochs=1, threads=1))
     export_weights(runs["frontal"], runs["lateral"], joint, root / "weights", "cpu")
     p = Predictor.load(root / "weights")
-    assert p.info["preset"] == "cpu"
+    assert p.info["preset"] == "cpu" and p.joint.args.front_mirror
     report = evaluate(EvalConfig(weights=str(root / "weights"), data=data, population=str(root / "population.npz"),
                                  out_dir=str(root / "eval"), figures_dir=str(root / "eval"), synthetic_limit=20,
                                  realworld_limit=12, threads=1))
