@@ -191,3 +191,31 @@ def test_frontal_net_gives_the_mirrored_body_for_a_mirrored_mask(samples):
         both.append(err(c, i))
         single.append(err((plain * p._sigma).numpy()[0], i))
     assert np.mean(both) < np.mean(single), (np.mean(both), np.mean(single))
+
+
+def test_a_joint_head_from_before_the_mirrored_front_still_loads_and_predicts(samples, tmp_path):
+    """Weights made before ``JointArgs.front_mirror`` (a head over 2 x 512 inputs, no such key) still
+    work: the head reads the unmirrored half of the frontal descriptor."""
+    import shutil
+
+    import torch
+
+    from shapemask_studio.core.nets import JointArgs, JointMaskNet
+
+    src = resource_path("weights")
+    for name in ("frontal.pt", "lateral.pt"):
+        shutil.copyfile(src / name, tmp_path / name)
+    ck = torch.load(src / "joint.pt", weights_only=True)
+    args = {k: v for k, v in ck["args"].items() if k != "front_mirror"}
+    torch.manual_seed(0)
+    old = JointMaskNet(JointArgs(**args)).eval()
+    torch.save({**ck, "args": args, "state_dict": old.state_dict()}, tmp_path / "joint.pt")
+    p = Predictor.load(tmp_path)
+    assert not p.joint.args.front_mirror and p.joint.mlp[0].in_features == 2 * p.frontal.args.descriptor
+    fronts, lats, _ = samples
+    r = p.predict(front=fronts[0], lateral=lats[0], render=False)
+    d_front = p.descriptor("front", r.inputs["front"])
+    d_lat = p.descriptor("lateral", r.inputs["lateral"])
+    with torch.inference_mode():
+        expected = (p.joint(d_front[:, :p.frontal.args.descriptor], d_lat) * p._sigma).numpy()[0]
+    np.testing.assert_allclose(r.coeffs, expected, rtol=1e-5, atol=1e-5)
