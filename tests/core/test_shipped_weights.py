@@ -177,6 +177,8 @@ def test_frontal_net_gives_the_mirrored_body_for_a_mirrored_mask(samples):
     """FrontalNet reads the mask and its mirror image (core.nets.front_descriptors) and averages the
     two readings: so a frontal mask flipped left-right gives the mirrored body, to the mirror's own
     rounding, and each reading alone is a worse body than their average on these held-out masks."""
+    import torch
+
     p = Predictor.load()
     fronts, _, verts = samples
     err = lambda c, i: np.linalg.norm(p.space.to_vertices(c) - verts[i], axis=1).mean() * MM_PER_UNIT
@@ -187,7 +189,8 @@ def test_frontal_net_gives_the_mirrored_body_for_a_mirrored_mask(samples):
         np.testing.assert_allclose(p.space.mirror(c_flipped), c, atol=0.02 * p.space.sigma.max())
         d = p.descriptor("front", p.prepare(f, "front")[0])
         assert d.shape == (1, 2 * p.frontal.args.descriptor)
-        plain = p.frontal.head(d[:, :d.shape[1] // 2])
+        with torch.inference_mode():
+            plain = p.frontal.head(d[:, :d.shape[1] // 2])
         both.append(err(c, i))
         single.append(err((plain * p._sigma).numpy()[0], i))
     assert np.mean(both) < np.mean(single), (np.mean(both), np.mean(single))
