@@ -125,7 +125,7 @@ class ViewCache:
 
     A live editor changes one view per stroke; with a cache, :meth:`Predictor.predict`
     prepares and runs the branch of the changed view only, and reuses the other
-    view's framed input, repairs and 512-d descriptor (bit for bit what they would
+    view's framed input, repairs and descriptor (bit for bit what they would
     be again: both are deterministic functions of the mask). Keep one cache per
     subject; it belongs to the Predictor it was first used with and empties itself
     when used with another (e.g. after the networks are reloaded).
@@ -237,10 +237,10 @@ class Predictor:
         if int8:
             for net in (self.frontal, self.lateral, self.joint):
                 quantize_linears(net)
-        blank = np.zeros((MASK_PX, MASK_PX), np.float32)
-        # (the frontal branch always runs a mask and its mirror image together: front_descriptors)
-        frozen = freeze and freeze_branches((self.frontal, self._tensor(np.stack([blank, blank]))),
-                                            (self.lateral, self._tensor(blank)))
+        blank = self._tensor(np.zeros((MASK_PX, MASK_PX), np.float32))
+        # (at batch 1: a frontal mask's mirror image runs as a second call, see descriptor)
+        frozen = freeze and freeze_branches((self.frontal, blank), (self.lateral, blank))
+        self._frozen = bool(frozen)
         self.info = {**(info or {}), "convs": "bf16" if self.bf16_convs else "fp32",
                      "fully_connected": "int8 weights" if int8 else "fp32",
                      "branches": "frozen TorchScript" if frozen else "modules"}
@@ -318,22 +318,33 @@ class Predictor:
         """Framed inputs (B, 128, 128) or (128, 128) float -> (coeffs (B, k) or (k,), net used)."""
         net = self._choose(front is not None, lateral is not None, net)
         single = (front if front is not None else lateral).ndim == 2
-        desc = {v: self.descriptor(v, x) for v, x in (("front", front), ("lateral", lateral))
+        desc = {v: self.descriptor(v, x, mirror=self.reads_mirror(net)) for v, x in (("front", front), ("lateral", lateral))
                 if x is not None and v in self._views_of(net)}
         c = self._coeffs(net, desc)
         return (c[0] if single else c), net
 
+    def reads_mirror(self, net: str) -> bool:
+        """Whether ``net`` reads the frontal mask's mirror image too: FrontalNet always (it averages
+        its two readings), JointMaskNet where its head was trained on both (``JointArgs.front_mirror``)."""
+        return net == "frontal" or (net == "joint" and self.joint.args.front_mirror)
+
     @torch.inference_mode()
-    def descriptor(self, view: str, framed: np.ndarray, should_stop: Callable[[], bool] | None = None):
-        """A framed input (128, 128) or (B, 128, 128) -> its branch's descriptor: (B, 512) for the
-        lateral view, (B, 1024) for the frontal one (the mask's and its mirror image's:
-        :func:`~shapemask_studio.core.nets.front_descriptors`).
+    def descriptor(self, view: str, framed: np.ndarray, should_stop: Callable[[], bool] | None = None,
+                   mirror: bool = False):
+        """A framed input (128, 128) or (B, 128, 128) -> its branch's (B, 512) descriptor; with
+        ``mirror`` (frontal view), (B, 1024): the mask's and its mirror image's
+        (:func:`~shapemask_studio.core.nets.front_descriptors`), the mirror image as a second call
+        of a frozen branch (its graphs are optimized for batch 1).
 
         ``should_stop`` is polled after each stage of the trunk (None is then returned when it says True).
         """
-        if view == "front":
-            return front_descriptors(self.frontal, self._tensor(framed), self.bf16_convs, should_stop)
-        return self.lateral.descriptor(self._tensor(framed), self.bf16_convs, should_stop)
+        x = self._tensor(framed)
+        if view == "front" and mirror:
+            return front_descriptors(self.frontal, x, self.bf16_convs, should_stop, together=not self._frozen)
+        return (self.frontal if view == "front" else self.lateral).descriptor(x, self.bf16_convs, should_stop)
+
+    def _desc_width(self, view: str, mirror: bool) -> int:
+        return (2 if view == "front" and mirror else 1) * self.frontal.args.descriptor
 
     @staticmethod
     def _views_of(net: str) -> tuple[str, ...]:
@@ -345,7 +356,8 @@ class Predictor:
 
         FrontalNet averages its two readings of the frontal mask: the mask's, and the mirrored
         mask's mirrored back (:meth:`BodySpace.mirror`). On the 1000 real-world bodies that took
-        the v7 FrontalNet from 10.73 to 10.46 mm (README, "Accuracy")."""
+        the v7 FrontalNet from 10.72 to 10.49 mm (README, "Accuracy"). ``desc["front"]`` must
+        then hold both readings (:meth:`descriptor` with ``mirror``; see :meth:`reads_mirror`)."""
         if net == "frontal":
             d = desc["front"]
             b, h = d.shape[0], d.shape[1] // 2
@@ -393,9 +405,10 @@ class Predictor:
         """
         t0 = time.perf_counter()
         net = self._choose(front is not None, lateral is not None, net)
+        mirror = self.reads_mirror(net)
         if cache is not None:
             cache._bind(self)
-        inputs, repairs, desc, fresh, reused = {}, {}, {}, {}, []
+        inputs, repairs, desc, fresh, rerun, reused = {}, {}, {}, {}, {}, []
         for view, image in (("front", front), ("lateral", lateral)):
             if image is None:
                 continue
@@ -403,12 +416,17 @@ class Predictor:
             if cache is not None and isinstance(image, np.ndarray):
                 hit = cache.get(view, image)
             if hit is not None:
-                inputs[view], repairs[view], desc[view] = hit
-                reused.append(view)
+                inputs[view], repairs[view], d = hit
+                if d.shape[1] >= self._desc_width(view, mirror):
+                    desc[view] = d
+                    reused.append(view)
+                else:  # a frontal descriptor cached without the mirror image's: its branch runs again
+                    rerun[view] = image
             else:
                 fresh[view] = image
         for view, (framed, steps, _) in self._per_view(lambda v, image: self.prepare(image, v), fresh).items():
             inputs[view], repairs[view] = framed, steps
+        fresh.update(rerun)
         t1 = time.perf_counter()
         run = {v: inputs[v] for v in fresh if v in self._views_of(net)}  # (the other view is for IoU only)
         if should_stop is not None and should_stop():
@@ -417,7 +435,7 @@ class Predictor:
         stop = None if should_stop is None else (lambda: bool(stopped) or should_stop())  # one stop ends both
 
         def branch(view: str, x: np.ndarray):
-            d = None if stopped else self.descriptor(view, x, stop)
+            d = None if stopped else self.descriptor(view, x, stop, mirror=mirror)
             if d is None:
                 stopped.append(view)
             else:

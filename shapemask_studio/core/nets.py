@@ -278,18 +278,24 @@ class JointMaskNet(nn.Module):
 
 
 def front_descriptors(branch: Branch, mask: torch.Tensor, bf16_convs: bool = False,
-                      should_stop: Callable[[], bool] | None = None) -> torch.Tensor | None:
+                      should_stop: Callable[[], bool] | None = None, together: bool = True) -> torch.Tensor | None:
     """FrontalNet's descriptors of frontal masks and of the same masks mirrored left-right.
 
     (B, 1, H, W) -> (B, 1024): columns 0-511 are the mask's descriptor, 512-1023 the mirrored
     mask's (its last axis flipped: the mask of the mirrored body, whose left is on the image's
-    left). One call of the trunk at batch 2B. ``should_stop``: see :meth:`Branch.descriptor`.
+    left). ``together``: one call of the trunk at batch 2B (training's batches); else two calls
+    at batch B (a branch frozen at batch B runs its optimized graph only at that batch).
+    ``should_stop``: see :meth:`Branch.descriptor`.
     """
-    d = branch.descriptor(torch.cat([mask, mask.flip(-1)]), bf16_convs, should_stop)
-    if d is None:
-        return None
-    b = mask.shape[0]
-    return torch.cat([d[:b], d[b:]], dim=1)
+    if together:
+        d = branch.descriptor(torch.cat([mask, mask.flip(-1)]), bf16_convs, should_stop)
+        if d is None:
+            return None
+        b = mask.shape[0]
+        return torch.cat([d[:b], d[b:]], dim=1)
+    d = branch.descriptor(mask, bf16_convs, should_stop)
+    m = None if d is None else branch.descriptor(mask.flip(-1), bf16_convs, should_stop)
+    return None if m is None else torch.cat([d, m], dim=1)
 
 
 def fast_bf16_cpu() -> bool:

@@ -81,6 +81,9 @@ def main() -> None:
         "predict_two_masks": _time(predict, args.calls),
         "predict_two_masks_no_render": _time(lambda: predict(render=False), args.calls),
         "network_only": _time(lambda: predictor.predict_inputs(*[m.astype(np.float32) for m in masks[0]]), args.calls),
+        # FrontalNet: the frontal mask and its mirror image (Predictor.reads_mirror), no re-rendering
+        "predict_front_only_no_render": _time(lambda: predictor.predict(front=masks[next(counter) % len(masks)][0],
+                                                                        render=False), args.calls),
         "measure": _time(lambda: measure(bodies[next(counter) % len(bodies)], space), args.calls),
     }
     preds = [predict() for _ in range(args.refines)]

@@ -58,6 +58,11 @@ def test_front_descriptors_read_the_mask_and_its_mirror_image():
         torch.testing.assert_close(d[:, :DESCRIPTOR], net.descriptor(x), rtol=1e-4, atol=1e-5)
         torch.testing.assert_close(d[:, DESCRIPTOR:], net.descriptor(x.flip(-1)), rtol=1e-4, atol=1e-5)
         assert front_descriptors(net, x, should_stop=lambda: True) is None
+        # two calls at batch B (as a branch frozen at that batch runs) give the same descriptors
+        torch.testing.assert_close(front_descriptors(net, x, together=False), d, rtol=1e-4, atol=1e-5)
+        polls = []
+        assert front_descriptors(net, x, should_stop=lambda: polls.append(1) or len(polls) > 4,
+                                 together=False) is None  # a stop in the mirrored mask's call
 
 
 def test_joint_head_with_the_mirrored_front():

@@ -187,7 +187,7 @@ def test_frontal_net_gives_the_mirrored_body_for_a_mirrored_mask(samples):
         c = p.predict(front=f, render=False).coeffs
         c_flipped = p.predict(front=f[:, ::-1], render=False).coeffs
         np.testing.assert_allclose(p.space.mirror(c_flipped), c, atol=0.02 * p.space.sigma.max())
-        d = p.descriptor("front", p.prepare(f, "front")[0])
+        d = p.descriptor("front", p.prepare(f, "front")[0], mirror=True)
         assert d.shape == (1, 2 * p.frontal.args.descriptor)
         with torch.inference_mode():
             plain = p.frontal.head(d[:, :d.shape[1] // 2])
@@ -222,3 +222,22 @@ def test_a_joint_head_from_before_the_mirrored_front_still_loads_and_predicts(sa
     with torch.inference_mode():
         expected = (p.joint(d_front[:, :p.frontal.args.descriptor], d_lat) * p._sigma).numpy()[0]
     np.testing.assert_allclose(r.coeffs, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_the_mirror_image_is_read_only_where_a_net_uses_it(samples):
+    """The shipped joint head reads the frontal mask alone: a two-mask prediction runs no mirrored
+    reading, and FrontalNet, which does, runs the frontal branch again rather than take the cached
+    descriptor without it."""
+    fronts, lats, _ = samples
+    p = Predictor.load()
+    assert p.reads_mirror("frontal") and not p.reads_mirror("lateral")
+    assert p.reads_mirror("joint") == p.joint.args.front_mirror
+    cache = ViewCache()
+    p.predict(front=fronts[3], lateral=lats[3], cache=cache, render=False)
+    width = cache._views["front"][3].shape[1]
+    assert width == (2 if p.joint.args.front_mirror else 1) * p.frontal.args.descriptor
+    alone = p.predict(front=fronts[3], cache=cache, render=False)
+    assert alone.reused == (() if width == p.frontal.args.descriptor else ("front",))
+    np.testing.assert_array_equal(alone.coeffs, p.predict(front=fronts[3], render=False).coeffs)
+    again = p.predict(front=fronts[3], lateral=lats[3], cache=cache, render=False)
+    assert again.reused == ("front", "lateral")  # the descriptor with both readings serves the joint head too
