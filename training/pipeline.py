@@ -7,7 +7,9 @@ smoke : a few hundred bodies and minutes of training; checks the pipeline end to
 full  : the shipped CPU preset: the ~145k dataset, both branches trained side by side
         on the two cores (one thread each), then the joint head; 113 min here from nothing
         (measured in a fresh clone of 2c59b36, where it reproduced the shipped v7 weights bit
-        for bit; from data v8 on, the split fix gives other weights).
+        for bit; from data v8 on, the split fix gives other weights). The descriptors now also
+        read every frontal mask mirrored (the joint head's ``front_mirror``): about 15 min more,
+        estimated, not yet timed; on a CPU without bf16 units every stage is 2-3 times slower.
 paper : the paper's exact stride-1 networks (for a GPU; ``--ship=true`` to ship).
 """
 
