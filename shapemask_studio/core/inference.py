@@ -344,7 +344,10 @@ class Predictor:
         return (self.frontal if view == "front" else self.lateral).descriptor(x, self.bf16_convs, should_stop)
 
     def _desc_width(self, view: str, mirror: bool) -> int:
-        return (2 if view == "front" and mirror else 1) * self.frontal.args.descriptor
+        """Width of the descriptor a view's net needs (:meth:`descriptor`)."""
+        if view == "front":
+            return (2 if mirror else 1) * self.frontal.args.descriptor
+        return self.lateral.args.descriptor
 
     @staticmethod
     def _views_of(net: str) -> tuple[str, ...]:
