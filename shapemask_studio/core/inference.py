@@ -240,13 +240,14 @@ class Predictor:
         blank = self._tensor(np.zeros((MASK_PX, MASK_PX), np.float32))
         # (at batch 1: a frontal mask's mirror image runs as a second call, see descriptor)
         frozen = freeze and freeze_branches((self.frontal, blank), (self.lateral, blank))
-        self._frozen = bool(frozen)
         self.info = {**(info or {}), "convs": "bf16" if self.bf16_convs else "fp32",
                      "fully_connected": "int8 weights" if int8 else "fp32",
                      "branches": "frozen TorchScript" if frozen else "modules"}
         self.renderer = MaskRenderer(space.faces, space.parts)
         self._sigma = torch.as_tensor(space.sigma)
-        space.mirror(np.zeros(space.n_components, np.float32))  # builds its map once (~0.3 s), not on a first stroke
+        if freeze:  # a long-lived predictor (the app's worker): BodySpace.mirror's map is built now (0.3-1 s,
+            # mostly importing scipy.spatial), not on a first frontal stroke; elsewhere on first use
+            space.mirror(np.zeros(space.n_components, np.float32))
 
     @classmethod
     def load(cls, weights_dir: str | Path | None = None, body_space: str | Path | None = None,
@@ -333,14 +334,14 @@ class Predictor:
                    mirror: bool = False):
         """A framed input (128, 128) or (B, 128, 128) -> its branch's (B, 512) descriptor; with
         ``mirror`` (frontal view), (B, 1024): the mask's and its mirror image's
-        (:func:`~shapemask_studio.core.nets.front_descriptors`), the mirror image as a second call
-        of a frozen branch (its graphs are optimized for batch 1).
+        (:func:`~shapemask_studio.core.nets.front_descriptors`; a frozen branch reads the mirror
+        image as a second call at batch 1, the batch its graphs are optimized for).
 
         ``should_stop`` is polled after each stage of the trunk (None is then returned when it says True).
         """
         x = self._tensor(framed)
         if view == "front" and mirror:
-            return front_descriptors(self.frontal, x, self.bf16_convs, should_stop, together=not self._frozen)
+            return front_descriptors(self.frontal, x, self.bf16_convs, should_stop)
         return (self.frontal if view == "front" else self.lateral).descriptor(x, self.bf16_convs, should_stop)
 
     def _desc_width(self, view: str, mirror: bool) -> int:

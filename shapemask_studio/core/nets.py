@@ -278,15 +278,18 @@ class JointMaskNet(nn.Module):
 
 
 def front_descriptors(branch: Branch, mask: torch.Tensor, bf16_convs: bool = False,
-                      should_stop: Callable[[], bool] | None = None, together: bool = True) -> torch.Tensor | None:
+                      should_stop: Callable[[], bool] | None = None, together: bool | None = None) -> torch.Tensor | None:
     """FrontalNet's descriptors of frontal masks and of the same masks mirrored left-right.
 
     (B, 1, H, W) -> (B, 1024): columns 0-511 are the mask's descriptor, 512-1023 the mirrored
     mask's (its last axis flipped: the mask of the mirrored body, whose left is on the image's
     left). ``together``: one call of the trunk at batch 2B (training's batches); else two calls
-    at batch B (a branch frozen at batch B runs its optimized graph only at that batch).
+    at batch B. By default, two calls for a frozen branch (:meth:`Branch.freeze_for_inference`:
+    its graphs are optimized for the batch they were traced at), one call otherwise.
     ``should_stop``: see :meth:`Branch.descriptor`.
     """
+    if together is None:
+        together = branch._frozen is None
     if together:
         d = branch.descriptor(torch.cat([mask, mask.flip(-1)]), bf16_convs, should_stop)
         if d is None:
