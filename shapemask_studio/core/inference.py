@@ -203,7 +203,9 @@ class Predictor:
 
     parallel_views : with two masks, work on the lateral view (preparing its mask,
         its branch, re-rendering it) on a second thread while the calling thread does
-        the frontal view's. None (default): when the process may use two cores or more
+        the frontal view's; and where only the frontal branch runs, twice (the mask and
+        its mirror image, :meth:`reads_mirror`) and frozen, its mirror image's reading.
+        None (default): when the process may use two cores or more
         and torch runs on one thread (``torch.get_num_threads() == 1``, as in the app,
         the CLI and the benchmarks; with more, torch's own threads already use the
         cores). The result is the same either way. See :meth:`uses_two_threads`.
@@ -344,6 +346,22 @@ class Predictor:
             return front_descriptors(self.frontal, x, self.bf16_convs, should_stop)
         return (self.frontal if view == "front" else self.lateral).descriptor(x, self.bf16_convs, should_stop)
 
+    def _reads_halves_apart(self) -> bool:
+        """Whether a frontal mask's two readings (the mask's and its mirror image's) may run side by
+        side, on the calling and the second thread. Only for a frozen frontal branch: it reads them
+        as two calls at batch 1 anyway (:func:`~shapemask_studio.core.nets.front_descriptors`), so the
+        descriptors are the same to the bit either way."""
+        return self.frontal._frozen is not None and self.uses_two_threads()
+
+    def _front_halves(self, framed: np.ndarray, should_stop: Callable[[], bool] | None):
+        """As :meth:`descriptor` of the frontal view with ``mirror``, the mirror image's reading on the
+        second thread (:meth:`_per_view`). None if ``should_stop`` said so."""
+        halves = self._per_view(lambda _, x: self.descriptor("front", x, should_stop),
+                                {"mask": framed, "mirrored": np.ascontiguousarray(framed[..., ::-1])})
+        if halves["mask"] is None or halves["mirrored"] is None:
+            return None
+        return torch.cat([halves["mask"], halves["mirrored"]], dim=1)
+
     def _desc_width(self, view: str, mirror: bool) -> int:
         """Width of the descriptor a view's net needs (:meth:`descriptor`)."""
         if view == "front":
@@ -438,8 +456,16 @@ class Predictor:
         stopped, done = [], {}
         stop = None if should_stop is None else (lambda: bool(stopped) or should_stop())  # one stop ends both
 
+        # Only the frontal branch to run, twice (the mask and its mirror image): the two readings side by side
+        halves = mirror and list(run) == ["front"] and self._reads_halves_apart()
+
         def branch(view: str, x: np.ndarray):
-            d = None if stopped else self.descriptor(view, x, stop, mirror=mirror)
+            if stopped:
+                d = None
+            elif halves:
+                d = self._front_halves(x, stop)
+            else:
+                d = self.descriptor(view, x, stop, mirror=mirror)
             if d is None:
                 stopped.append(view)
             else:

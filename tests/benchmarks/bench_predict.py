@@ -24,7 +24,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from shapemask_studio.core.inference import Predictor  # noqa: E402
+from shapemask_studio.core.inference import Predictor, ViewCache  # noqa: E402
 from shapemask_studio.core.measure import measure  # noqa: E402
 from shapemask_studio.core.refine import refine  # noqa: E402
 
@@ -68,6 +68,7 @@ def main() -> None:
     bodies = space.to_vertices(coeffs)
     masks = [tuple(m > 0.5 for m in predictor.renderer.masks(v)) for v in bodies]  # bool, 128x128
     counter = iter(range(10 ** 9))
+    cache = ViewCache()
 
     def predict(render=True):
         front, lateral = masks[next(counter) % len(masks)]
@@ -84,6 +85,10 @@ def main() -> None:
         # FrontalNet: the frontal mask and its mirror image (Predictor.reads_mirror), no re-rendering
         "predict_front_only_no_render": _time(lambda: predictor.predict(front=masks[next(counter) % len(masks)][0],
                                                                         render=False), args.calls),
+        # a frontal stroke in the app: the lateral view's descriptor comes from the cache (ViewCache)
+        "predict_front_stroke_cached_lateral_no_render": _time(
+            lambda: predictor.predict(front=masks[next(counter) % len(masks)][0], lateral=masks[0][1],
+                                      cache=cache, render=False), args.calls),
         "measure": _time(lambda: measure(bodies[next(counter) % len(bodies)], space), args.calls),
     }
     preds = [predict() for _ in range(args.refines)]

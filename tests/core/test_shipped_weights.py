@@ -139,6 +139,34 @@ def test_views_side_by_side_give_the_same_result_and_errors(samples):
     assert parallel.predict(front=fronts[1], lateral=lats[1]).net == "joint"  # usable after an error
 
 
+def test_a_frozen_frontal_branch_reads_the_mask_and_its_mirror_image_side_by_side(samples):
+    """With only the frontal branch to run (a frontal mask alone, or a frontal stroke beside a cached
+    lateral view), a frozen branch reads the mask on the calling thread and its mirror image on the
+    second: the same bodies to the bit as the two readings one after the other, and a stop ends both."""
+    fronts, lats, _ = samples
+    serial = Predictor.load(freeze=True, parallel_views=False)
+    parallel = Predictor.load(freeze=True, parallel_views=True)
+    assert serial.frontal._frozen is not None and parallel._reads_halves_apart()
+    assert not serial._reads_halves_apart() and not Predictor.load(parallel_views=True)._reads_halves_apart()
+    cache_s, cache_p = ViewCache(), ViewCache()
+    for i in range(min(3, len(fronts))):
+        a, b = serial.predict(front=fronts[i], render=False), parallel.predict(front=fronts[i], render=False)
+        np.testing.assert_array_equal(a.coeffs, b.coeffs)
+        assert parallel._second._thread is not None  # the mirror image was read on the second thread
+        for p, cache in ((serial, cache_s), (parallel, cache_p)):
+            p.predict(front=fronts[i], lateral=lats[i], cache=cache, render=False)
+        stroke = fronts[(i + 1) % len(fronts)]  # a frontal stroke: the lateral view comes from the cache
+        a = serial.predict(front=stroke, lateral=lats[i], cache=cache_s, render=False)
+        b = parallel.predict(front=stroke, lateral=lats[i], cache=cache_p, render=False)
+        assert a.reused == b.reused == ("lateral",)
+        np.testing.assert_array_equal(a.coeffs, b.coeffs)
+        np.testing.assert_array_equal(cache_s._views["front"][3], cache_p._views["front"][3])
+    polls = []
+    assert parallel.predict(front=fronts[0], should_stop=lambda: polls.append(1) or len(polls) > 1) is None
+    assert len(polls) <= 4  # the poll before the branch, then each reading stops at its first stage
+    assert parallel.predict(front=fronts[0], render=False).net == "frontal"  # usable after a stop
+
+
 def test_views_side_by_side_only_where_torch_runs_on_one_thread(samples):
     import os
 
