@@ -58,6 +58,8 @@ def main(argv=None) -> int:
     ap.add_argument("--strokes", type=int, default=40, help="strokes for the latency measurement")
     ap.add_argument("--seconds", type=float, default=4.0, help="duration of the throughput measurement")
     ap.add_argument("--out", help="also write the JSON here")
+    ap.add_argument("--two-threads", action="store_true",
+                    help="the worker's Predictor with parallel_views on (the app's default is off)")
     args = ap.parse_args(argv)
 
     os.environ["QT_QPA_PLATFORM"] = "xcb"
@@ -68,7 +70,12 @@ def main(argv=None) -> int:
     from shapemask_studio.app.main_window import MainWindow
 
     app = QApplication.instance() or QApplication(sys.argv[:1])
-    w = MainWindow(autosave_dir=False, recovery="discard")
+    loader = None
+    if args.two_threads:
+        from shapemask_studio.core.inference import Predictor
+
+        loader = lambda: Predictor.load(freeze=True, parallel_views=True)  # noqa: E731
+    w = MainWindow(predictor_loader=loader, autosave_dir=False, recovery="discard")
     w.show()
 
     def spin_until(cond, timeout_s=float(os.environ.get('BENCH_TIMEOUT_S', 300))):
@@ -206,6 +213,8 @@ def main(argv=None) -> int:
     out = {
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}",
         "torch_threads": os.environ.get("SHAPEMASK_TORCH_THREADS", "1"),
+        "weights": dict(w.worker.predictor.info) if w.worker.predictor is not None else None,
+        "worker_two_threads": bool(args.two_threads),
         "window_px": [w.width(), w.height()],
         "view3d_px": [w.body_view.plotter.interactor.width(), w.body_view.plotter.interactor.height()],
         "timed_strokes": timed,
