@@ -435,8 +435,8 @@ class JointConfig:
     dropout: float = 0.3  # 0.3 beat 0.1 on the real-world bodies (10.35 vs 10.82 mm from the same descriptors)
     oversample_base: int = 3  # each real (base) body's descriptors are seen this many times an epoch
     # read the mirrored frontal mask's descriptor too (``JointArgs.front_mirror``; needs features
-    # extracted with ``mirror_front``): on v7's descriptors, real-world bodies, 8.48 -> 8.31 mm in a probe
-    # (third session, not kept); not yet in shipped weights
+    # extracted with ``mirror_front``): the shipped v9 head, over the v7 branches' descriptors, took JointMaskNet
+    # on the real-world bodies from 8.48 to 8.31 mm (clean masks; MODEL_CARD.md)
     front_mirror: bool = True
     threads: int = 2
     seed: int = 0

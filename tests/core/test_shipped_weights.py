@@ -250,12 +250,20 @@ def test_a_joint_head_from_before_the_mirrored_front_still_loads_and_predicts(sa
     with torch.inference_mode():
         expected = (p.joint(d_front[:, :p.frontal.args.descriptor], d_lat) * p._sigma).numpy()[0]
     np.testing.assert_allclose(r.coeffs, expected, rtol=1e-5, atol=1e-5)
+    # Such a head needs no mirrored reading: the cached frontal descriptor lacks it, so FrontalNet
+    # (which reads the mirror image) runs the frontal branch again, to the same body as without a cache.
+    cache = ViewCache()
+    p.predict(front=fronts[3], lateral=lats[3], cache=cache, render=False)
+    assert cache._views["front"][3].shape[1] == p.frontal.args.descriptor
+    alone = p.predict(front=fronts[3], cache=cache, render=False)
+    assert alone.reused == ()
+    np.testing.assert_array_equal(alone.coeffs, p.predict(front=fronts[3], render=False).coeffs)
 
 
 def test_the_mirror_image_is_read_only_where_a_net_uses_it(samples):
-    """The shipped joint head reads the frontal mask alone: a two-mask prediction runs no mirrored
-    reading, and FrontalNet, which does, runs the frontal branch again rather than take the cached
-    descriptor without it."""
+    """A two-mask prediction reads the frontal mask's mirror image only where the joint head was trained
+    on it (``JointArgs.front_mirror``, as the shipped head since v9); a descriptor cached without it makes
+    FrontalNet run the frontal branch again, and one cached with it serves both nets."""
     fronts, lats, _ = samples
     p = Predictor.load()
     assert p.reads_mirror("frontal") and not p.reads_mirror("lateral")
