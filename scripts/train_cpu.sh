@@ -37,7 +37,7 @@ done
 log "features"
 "$py" -m training extract-features > runs/logs/features.log 2>&1
 log "joint head"
-"$py" -m training train-joint --epochs=15 > runs/logs/joint.log 2>&1
+"$py" -m training train-joint > runs/logs/joint.log 2>&1
 log "export + evaluate"
 "$py" - <<'PY'
 from pathlib import Path

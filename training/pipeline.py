@@ -9,7 +9,9 @@ full  : the shipped CPU preset: the ~145k dataset, both branches trained side by
         (measured in a fresh clone of 2c59b36, where it reproduced the shipped v7 weights bit
         for bit; from data v8 on, the split fix gives other weights). The descriptors now also
         read every frontal mask mirrored (the joint head's ``front_mirror``): about 15 min more,
-        estimated, not yet timed; on a CPU without bf16 units every stage is 2-3 times slower.
+        estimated, not yet timed; the joint head is now a ridge fit (``JointConfig.linear``): about
+        2 min where training the three layers took 9 (an estimate from this CPU's 3 min against
+        26); on a CPU without bf16 units every stage is 2-3 times slower.
 paper : the paper's exact stride-1 networks (for a GPU; ``--ship=true`` to ship).
 """
 
@@ -30,7 +32,7 @@ PRESETS = {
                     "out_dir": "runs/smoke/augment"},
         "render": {"out_dir": "runs/smoke/dataset", "bodies": "runs/smoke/augment/bodies.npz", "limit": 0},
         "branch": {"epochs": 1.0, "val_every": 100, "val_limit": 100, "limit": 400, "workers": 0},
-        "joint": {"epochs": 5},
+        "joint": {},
         "evaluate": {"synthetic_limit": 100, "realworld_limit": 60, "other_renderer": True, "nn_baseline": True,
                      "out_dir": "runs/smoke/eval", "figures_dir": "runs/smoke/eval"},
         "root": "runs/smoke",
@@ -41,7 +43,7 @@ PRESETS = {
         "render": {},
         # 4.3223 epochs of the ~120k samples an epoch lists: 8100 steps, as 10 epochs did before the anny scheme grew
         "branch": {"epochs": 4.3223, "workers": 0, "threads": 1},
-        "joint": {"epochs": 15},
+        "joint": {},  # the ridge head (JointConfig.linear): one closed-form fit
         "evaluate": {},
         "root": "runs",
     },
@@ -50,7 +52,8 @@ PRESETS = {
         "augment": None,
         "render": None,
         "branch": {"preset": "paper", "epochs": 30.0, "batch": 128, "workers": 8, "threads": 8},
-        "joint": {"epochs": 100},
+        # the paper's head: three trained layers over the two plain descriptors
+        "joint": {"linear": False, "profiles": False, "front_mirror": False, "epochs": 100},
         # its own report and figures: not the shipped (full) preset's runs/eval and docs/figures
         "evaluate": {"out_dir": "runs/paper/eval", "figures_dir": "runs/paper/eval"},
         "root": "runs/paper",

@@ -2,7 +2,9 @@
 
 ``python -m training train-branch --view=frontal``  (and ``--view=lateral``)
 ``python -m training extract-features``
-``python -m training train-joint``
+``python -m training train-joint``  (since v10 by default one layer fitted in closed form as a
+ridge regression over the descriptors and both masks' coverage profiles; ``--linear=false`` trains the
+paper's three layers)
 
 Each run directory (``runs/<name>/``) keeps ``config.json`` (config, commit,
 seed), ``ckpt.pt`` (model args, weights, optimizer, step: a cut-off run resumes
@@ -26,6 +28,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -34,8 +37,8 @@ from tqdm import tqdm
 
 from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace
 from shapemask_studio.core.inference import WEIGHTS_FORMAT
-from shapemask_studio.core.nets import (DESCRIPTOR, Branch, BranchArgs, JointArgs, JointMaskNet, branch_args,
-                                        fast_bf16_cpu, front_descriptors)
+from shapemask_studio.core.nets import (DESCRIPTOR, PROFILE, Branch, BranchArgs, JointArgs, JointMaskNet, branch_args,
+                                        fast_bf16_cpu, front_descriptors, mask_profiles)
 from shapemask_studio.core.resources import sha256_of
 from training.config import REPO, git_commit, write_run_record
 from training.dataset import oversampled
@@ -372,15 +375,19 @@ def load_branch(run: Path, device="cpu") -> Branch:
 @torch.no_grad()
 def _descriptors(model, ds, batch, device, mirror: bool = False):
     """(n, 512) fp16 descriptors of a one-view dataset, in its order; with ``mirror`` (frontal views),
-    (n, 1024): each mask's and its mirror image's (``core.nets.front_descriptors``, as the Predictor)."""
-    out = []
+    (n, 1024): each mask's and its mirror image's (``core.nets.front_descriptors``, as the Predictor).
+    Also the inputs' (n, 384) fp16 coverage profiles (``core.nets.mask_profiles``)."""
+    out, profiles = [], []
     loader = torch.utils.data.DataLoader(ds, batch_size=batch, num_workers=0)
     bf16 = device.type == "cpu" and fast_bf16_cpu()  # as the Predictor runs them on this CPU
     for mask, _ in tqdm(loader, desc="descriptors", leave=False):
+        profiles.append(mask_profiles(mask).half())
         x = mask.to(device, memory_format=torch.channels_last)
         d = front_descriptors(model, x, bf16) if mirror else model.descriptor(x, bf16)
         out.append(d.cpu().half())
-    return torch.cat(out).numpy() if out else np.zeros((0, (2 if mirror else 1) * DESCRIPTOR), np.float16)
+    if not out:
+        return np.zeros((0, (2 if mirror else 1) * DESCRIPTOR), np.float16), np.zeros((0, PROFILE), np.float16)
+    return torch.cat(out).numpy(), torch.cat(profiles).numpy()
 
 
 def run_features(cfg: FeatureConfig) -> Path:
@@ -400,13 +407,15 @@ def run_features(cfg: FeatureConfig) -> Path:
     arrays = {}
     for split, name in ((0, "train"), (1, "test"), (2, "realworld")):
         copies = [None] + ([cfg.seed + 7 + c for c in range(cfg.perturbed_copies)] if split == 0 else [])
-        fs, ls, ws, bs = [], [], [], []
+        fs, ls, fp, lp, ws, bs = [], [], [], [], [], []
         for seed in copies:
             fds = MaskDataset(REPO / cfg.data, split, views=("front",), perturb=seed, sigma=space.sigma, limit=cfg.limit)
             lds = MaskDataset(REPO / cfg.data, split, views=("lateral",), perturb=None if seed is None else seed + 1,
                               sigma=space.sigma, limit=cfg.limit)
-            fs.append(_descriptors(front, fds, cfg.batch, device, mirror=cfg.mirror_front))
-            ls.append(_descriptors(lateral, lds, cfg.batch, device))
+            for descs, profiles, (d, prof) in ((fs, fp, _descriptors(front, fds, cfg.batch, device, mirror=cfg.mirror_front)),
+                                               (ls, lp, _descriptors(lateral, lds, cfg.batch, device))):
+                descs.append(d)
+                profiles.append(prof)
             ws.append((fds.coeffs[fds.index] / space.sigma).astype(np.float32))
             bs.append(fds.is_base)
         front_all = np.concatenate(fs)
@@ -415,6 +424,8 @@ def run_features(cfg: FeatureConfig) -> Path:
             arrays[f"{name}_front_mirror"] = front_all[:, DESCRIPTOR:]
         arrays[f"{name}_base"] = np.concatenate(bs)
         arrays[f"{name}_lateral"] = np.concatenate(ls)
+        arrays[f"{name}_front_profile"] = np.concatenate(fp)
+        arrays[f"{name}_lateral_profile"] = np.concatenate(lp)
         arrays[f"{name}_target"] = np.concatenate(ws)
     tmp = out.with_suffix(".tmp.npz")
     np.savez(tmp, **arrays)
@@ -426,20 +437,48 @@ def run_features(cfg: FeatureConfig) -> Path:
 class JointConfig:
     features: str = "runs/features/features.npz"
     run_dir: str = "runs/joint"
-    epochs: int = 15  # about 14,000 steps over the default dataset's descriptors (v6: 20 over a smaller one)
+    # The head: ``linear`` (default since v10) is one fully connected layer fitted in closed form as the
+    # ridge regression of the training rows (``ridge``: its penalty, on standardized inputs); else the
+    # paper's three layers, trained for ``epochs`` with the options below. Over the v7 branches'
+    # descriptors and the profiles, the ridge took JointMaskNet on the real-world bodies to 7.34 mm against
+    # the projections, against 8.06 for the three layers over the descriptors alone (the v9 head); the
+    # three layers trained on what the ridge leaves did not lower the synthetic test error in 4 epochs
+    # (7.093 mm each). MODEL_CARD.md, "The v10 joint head".
+    linear: bool = True
+    ridge: float = 1.0
+    # also read both masks' coverage profiles (``JointArgs.profiles``; features written by extract-features
+    # since it writes them)
+    profiles: bool = True
+    # read the mirrored frontal mask's descriptor too (``JointArgs.front_mirror``; needs features
+    # extracted with ``mirror_front``): the v9 head, over the v7 branches' descriptors, took JointMaskNet
+    # on the real-world bodies from 8.48 to 8.31 mm (clean masks; MODEL_CARD.md)
+    front_mirror: bool = True
+    oversample_base: int = 3  # each real (base) body's descriptors are seen (weighted) this many times
+    epochs: int = 15  # the three layers: about 14,000 steps over the default dataset's descriptors
     batch: int = 256
     lr: float = 1e-3
     weight_decay: float = 1e-4
     lam_max: float = 0.8
     lam_ramp: float = 0.5
     dropout: float = 0.3  # 0.3 beat 0.1 on the real-world bodies (10.35 vs 10.82 mm from the same descriptors)
-    oversample_base: int = 3  # each real (base) body's descriptors are seen this many times an epoch
-    # read the mirrored frontal mask's descriptor too (``JointArgs.front_mirror``; needs features
-    # extracted with ``mirror_front``): the shipped v9 head, over the v7 branches' descriptors, took JointMaskNet
-    # on the real-world bodies from 8.48 to 8.31 mm (clean masks; MODEL_CARD.md)
-    front_mirror: bool = True
     threads: int = 2
     seed: int = 0
+
+
+def _ridge(x: torch.Tensor, y: torch.Tensor, rows: torch.Tensor, lam: float, chunk: int = 16384):
+    """Least squares of ``y[rows]`` on ``x[rows]`` and a constant, penalty ``lam`` on the weights ->
+    (weight (k, d), bias (k,)); accumulated in float64 over chunks of rows (a row listed twice weighs twice)."""
+    d = x.shape[1]
+    xtx = torch.zeros(d + 1, d + 1, dtype=torch.float64)
+    xty = torch.zeros(d + 1, y.shape[1], dtype=torch.float64)
+    for s in range(0, len(rows), chunk):
+        idx = rows[s:s + chunk]
+        xa = torch.cat([x[idx], torch.ones(len(idx), 1)], dim=1).double()
+        xtx += xa.T @ xa
+        xty += xa.T @ y[idx].double()
+    xtx[:d, :d] += lam * torch.eye(d, dtype=torch.float64)
+    w = torch.linalg.solve(xtx, xty)
+    return w[:d].T.float().contiguous(), w[d].float()
 
 
 def run_joint(cfg: JointConfig) -> Path:
@@ -450,28 +489,69 @@ def run_joint(cfg: JointConfig) -> Path:
     write_run_record(run_dir, "train-joint", cfg)
     space = BodySpace.load()
     sigma = torch.as_tensor(space.sigma)
-    sigma2 = sigma ** 2
     f = np.load(REPO / cfg.features)
     if cfg.front_mirror and "train_front_mirror" not in f.files:
         raise SystemExit(f"{cfg.features} has no mirrored frontal descriptors: run extract-features with "
                          "--mirror_front=true, or train-joint with --front_mirror=false")
+    if cfg.profiles and "train_front_profile" not in f.files:
+        raise SystemExit(f"{cfg.features} has no coverage profiles: run extract-features again (it writes them), "
+                         "or train-joint with --profiles=false")
 
-    def front(split: str) -> torch.Tensor:
-        keys = (f"{split}_front", f"{split}_front_mirror") if cfg.front_mirror else (f"{split}_front",)
-        return torch.from_numpy(np.concatenate([f[k] for k in keys], axis=1).astype(np.float32))
+    def inputs(split: str) -> tuple[torch.Tensor, ...]:
+        """The head's inputs of a split, as it reads them: frontal descriptor(s), lateral, profiles."""
+        front = (f"{split}_front", f"{split}_front_mirror") if cfg.front_mirror else (f"{split}_front",)
+        rest = (f"{split}_lateral",) + ((f"{split}_front_profile", f"{split}_lateral_profile") if cfg.profiles else ())
+        return (torch.from_numpy(np.concatenate([f[k] for k in front], axis=1).astype(np.float32)),
+                *(torch.from_numpy(f[k].astype(np.float32)) for k in rest))
 
-    xf, vf = front("train"), front("test")
-    xl, y = (torch.from_numpy(f[f"train_{k}"].astype(np.float32)) for k in ("lateral", "target"))
-    vl, vy = (torch.from_numpy(f[f"test_{k}"].astype(np.float32)) for k in ("lateral", "target"))
+    x, vx = inputs("train"), inputs("test")
+    y, vy = (torch.from_numpy(f[f"{s}_target"].astype(np.float32)) for s in ("train", "test"))
     is_base = f["train_base"] if "train_base" in f.files else np.zeros(len(y), bool)
     rows = torch.from_numpy(oversampled(is_base, cfg.oversample_base))
-    model = JointMaskNet(JointArgs(dropout=cfg.dropout, front_mirror=cfg.front_mirror))
+    model = JointMaskNet(JointArgs(dropout=cfg.dropout, front_mirror=cfg.front_mirror, profiles=cfg.profiles,
+                                   linear=cfg.linear))
+    if cfg.profiles:  # standardize every input by the training rows' mean and spread
+        z = torch.cat(x, dim=1)
+        model.in_shift.copy_(z.mean(0))
+        model.in_scale.copy_(z.std(0).clamp_min(1e-3))
+        del z
+
+    def validate() -> float:
+        model.eval()
+        with torch.no_grad():
+            return float(mean_vertex_mm(model(*vx), vy, space, sigma).mean()) if len(vy) else float("nan")
+
+    log_path = run_dir / "log.csv"
+    if cfg.linear:
+        with torch.no_grad():
+            w, b = _ridge(model.inputs(*x), y, rows, cfg.ridge)
+            model.fc.weight.copy_(w)
+            model.fc.bias.copy_(b)
+        val = validate()
+        with open(log_path, "w", newline="") as logf:
+            writer = csv.DictWriter(logf, ["step", "train_loss", "val_mm"])
+            writer.writeheader()
+            writer.writerow({"step": 0, "train_loss": "", "val_mm": f"{val:.3f}"})
+    else:
+        val = _train_layers(model, cfg, x, y, rows, validate, log_path)
+        plot_curves(log_path, run_dir / "curves.png")
+    save_atomic({"model": model.state_dict(), "args": asdict(model.args), "config": asdict(cfg),
+                 "val_mm": val}, run_dir / "ckpt.pt")
+    print(f"joint head ({'ridge' if cfg.linear else 'three layers, last epoch'}): synthetic test mean vertex "
+          f"error {val:.2f} mm")
+    return run_dir
+
+
+def _train_layers(model: JointMaskNet, cfg: JointConfig, x: tuple, y: torch.Tensor, rows: torch.Tensor,
+                  validate: Callable[[], float], log_path: Path) -> float:
+    """The paper's three layers trained on the descriptors (AdamW, cosine schedule, the shape loss);
+    the last epoch's head is kept -> its synthetic test error."""
+    sigma2 = torch.as_tensor(BodySpace.load().sigma) ** 2
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     n = len(rows)
     steps_per_epoch = max(1, n // cfg.batch)
     total = cfg.epochs * steps_per_epoch
     g = torch.Generator().manual_seed(cfg.seed)
-    log_path = run_dir / "log.csv"
     # The head kept is the last epoch's (the cosine schedule's end). The synthetic test split's
     # error is logged per epoch for the curves only: choosing the epoch by it (as until v7, where
     # the best epoch was the last anyway) would make the evaluation's synthetic figures optimistic.
@@ -488,22 +568,17 @@ def run_joint(cfg: JointConfig) -> Path:
                 idx = perm[b * cfg.batch:(b + 1) * cfg.batch]
                 for pg in opt.param_groups:
                     pg["lr"] = lr_at(step, total, cfg.lr, 100)
-                loss = shape_loss(model(xf[idx], xl[idx]), y[idx], sigma2, lam_at(step, total, cfg.lam_max, cfg.lam_ramp))
+                loss = shape_loss(model(*(t[idx] for t in x)), y[idx], sigma2,
+                                  lam_at(step, total, cfg.lam_max, cfg.lam_ramp))
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
                 step += 1
                 tot += loss.item()
-            model.eval()
-            with torch.no_grad():
-                val = float(mean_vertex_mm(model(vf, vl), vy, space, sigma).mean()) if len(vy) else float("nan")
+            val = validate()
             writer.writerow({"step": step, "train_loss": f"{tot / steps_per_epoch:.5f}", "val_mm": f"{val:.3f}"})
             logf.flush()
-    save_atomic({"model": model.state_dict(), "args": asdict(model.args), "config": asdict(cfg),
-                 "val_mm": val}, run_dir / "ckpt.pt")
-    plot_curves(log_path, run_dir / "curves.png")
-    print(f"joint head: synthetic test mean vertex error {val:.2f} mm (last epoch, which is kept)")
-    return run_dir
+    return val
 
 
 # ------------------------------------------------------------ shipping

@@ -30,7 +30,7 @@ from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.masks import MASK_PX, MaskRenderer, iou, prepare_mask, read_mask_image
 from shapemask_studio.core.nets import (Branch, BranchArgs, JointArgs, JointMaskNet, fast_bf16_cpu,
                                         freeze_branches, front_descriptors, int8_linear_available,
-                                        quantize_linears)
+                                        mask_profiles, quantize_linears)
 from shapemask_studio.core.resources import resource_path, sha256_of
 
 WEIGHTS_FORMAT = "shapemask-weights/1"
@@ -237,7 +237,8 @@ class Predictor:
                 branch.to_bf16_trunk()
         int8 = self.bf16_convs and int8_linear_available()
         if int8:
-            for net in (self.frontal, self.lateral, self.joint):
+            # (a linear joint head, JointArgs.linear, stays fp32: one small layer, which is all of its output)
+            for net in (self.frontal, self.lateral) + (() if self.joint.args.linear else (self.joint,)):
                 quantize_linears(net)
         blank = self._tensor(np.zeros((MASK_PX, MASK_PX), np.float32))
         # (at batch 1: a frontal mask's mirror image runs as a second call, see descriptor)
@@ -323,7 +324,7 @@ class Predictor:
         single = (front if front is not None else lateral).ndim == 2
         desc = {v: self.descriptor(v, x, mirror=self.reads_mirror(net)) for v, x in (("front", front), ("lateral", lateral))
                 if x is not None and v in self._views_of(net)}
-        c = self._coeffs(net, desc)
+        c = self._coeffs(net, desc, {"front": front, "lateral": lateral})
         return (c[0] if single else c), net
 
     def reads_mirror(self, net: str) -> bool:
@@ -373,8 +374,9 @@ class Predictor:
         return {"frontal": ("front",), "lateral": ("lateral",), "joint": ("front", "lateral")}[net]
 
     @torch.inference_mode()
-    def _coeffs(self, net: str, desc: dict[str, torch.Tensor]) -> np.ndarray:
-        """Descriptors of the views ``net`` uses -> (B, k) coefficients.
+    def _coeffs(self, net: str, desc: dict[str, torch.Tensor], inputs: dict[str, np.ndarray]) -> np.ndarray:
+        """Descriptors of the views ``net`` uses (and their framed ``inputs``, whose profiles a head with
+        ``JointArgs.profiles`` reads) -> (B, k) coefficients.
 
         FrontalNet averages its two readings of the frontal mask: the mask's, and the mirrored
         mask's mirrored back (:meth:`BodySpace.mirror`). On the 1000 real-world bodies that took
@@ -389,7 +391,9 @@ class Predictor:
         elif net == "lateral":
             w = self.lateral.head(desc["lateral"])
         else:
-            w = self.joint(desc["front"], desc["lateral"])
+            profiles = ([mask_profiles(self._tensor(inputs[v])) for v in ("front", "lateral")]
+                        if self.joint.args.profiles else [])
+            w = self.joint(desc["front"], desc["lateral"], *profiles)
         return (w * self._sigma).numpy().astype(np.float32)
 
     @staticmethod
@@ -484,7 +488,7 @@ class Predictor:
         if stopped or (should_stop is not None and should_stop()):
             return None
         with torch.inference_mode():
-            coeffs = self._coeffs(net, {v: desc[v] for v in self._views_of(net)})[0]
+            coeffs = self._coeffs(net, {v: desc[v] for v in self._views_of(net)}, inputs)[0]
         t2 = time.perf_counter()
         result = self.from_coeffs(coeffs, net, render=render, inputs=inputs)
         result.repairs = repairs

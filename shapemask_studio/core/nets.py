@@ -16,6 +16,13 @@ averages its two readings, the mirrored one mirrored back
 (:meth:`~shapemask_studio.core.body_space.BodySpace.mirror`). The lateral mask has no
 such twin: it shows the left leg only, which mirroring would make the right one.
 
+Beyond the paper too, a joint head can read both framed inputs' coverage profiles
+(``JointArgs.profiles``, :func:`mask_profiles`: the 128-px input summed along each row, down
+each column and along each row's left half, which the branches' coarse dense blocks do not
+resolve), and be one fully connected layer, fitted in closed form as a ridge regression,
+instead of the paper's three trained ones (``JointArgs.linear``). The shipped head since v10
+does both.
+
 Presets
 -------
 ``paper``: exactly the above at stride 1 on the 128x128 mask.
@@ -44,6 +51,7 @@ from torch import nn
 
 N_COEFFS = 50
 DESCRIPTOR = 512
+PROFILE = 384  #: width of a view's coverage profiles (:func:`mask_profiles`)
 
 
 @dataclass(frozen=True)
@@ -251,30 +259,81 @@ class JointArgs:
     #: the head also reads the frontal branch's descriptor of the mirrored frontal mask
     #: (:func:`front_descriptors`): 3 x 512 inputs instead of 2 x 512. False in weights made before it.
     front_mirror: bool = False
+    #: the head also reads both framed inputs' coverage profiles (:func:`mask_profiles`, 2 x 384),
+    #: and every input is standardized by the training set's mean and spread (``in_shift``,
+    #: ``in_scale``). False in weights made before it.
+    profiles: bool = False
+    #: one fully connected layer (no hidden layers) instead of the paper's three, fitted in closed
+    #: form as the ridge regression of the training set (``training.train.run_joint``). False in
+    #: weights made before it.
+    linear: bool = False
 
     @property
     def front_width(self) -> int:
         """Width of the frontal descriptor the head reads: 512, or 1024 with ``front_mirror``."""
         return (2 if self.front_mirror else 1) * self.descriptor
 
+    @property
+    def in_width(self) -> int:
+        """Width of the head's input: the descriptors it reads, and the two profiles with ``profiles``."""
+        return self.front_width + self.descriptor + (2 * PROFILE if self.profiles else 0)
+
+
+def mask_profiles(x: torch.Tensor) -> torch.Tensor:
+    """Framed inputs (B, 1, 128, 128) or (B, 128, 128) -> (B, 384) coverage profiles: the coverage
+    summed along each row (the body's width there, to a fraction of a pixel), down each column,
+    and along each row's left half (the image's; the body's left and right sides apart).
+
+    The branches' dense blocks run at 32 px and less (the ``cpu`` preset); these sums read the
+    128-px input's outline to the sub-pixel, and a head that reads them too is more accurate
+    (MODEL_CARD.md)."""
+    x = x.reshape(-1, x.shape[-2], x.shape[-1]).float()
+    half = x.shape[-1] // 2
+    return torch.cat([x.sum(2), x.sum(1), x[:, :, :half].sum(2)], dim=1)
+
 
 class JointMaskNet(nn.Module):
     """The frontal descriptor (512, or 1024 with ``front_mirror``) and the lateral one (512)
-    -> (B, 50) whitened coefficients."""
+    -> (B, 50) whitened coefficients; with ``profiles`` also both views' :func:`mask_profiles`.
+
+    The paper's head is three fully connected layers (``mlp``). With ``linear`` it is one
+    (``fc``): the branches' descriptors are read out linearly by their own heads, and over the
+    three descriptors and the profiles a ridge regression beat the three layers trained on the
+    same rows (MODEL_CARD.md, "The v10 joint head")."""
 
     def __init__(self, args: JointArgs = JointArgs()):
         super().__init__()
         self.args = args
-        self.mlp = nn.Sequential(
-            nn.Linear(args.front_width + args.descriptor, args.hidden), nn.ReLU(inplace=True), nn.Dropout(args.dropout),
-            nn.Linear(args.hidden, args.descriptor), nn.ReLU(inplace=True), nn.Dropout(args.dropout),
-            nn.Linear(args.descriptor, args.n_out),
-        )
+        if args.linear:
+            self.fc = nn.Linear(args.in_width, args.n_out)
+        else:
+            self.mlp = nn.Sequential(
+                nn.Linear(args.in_width, args.hidden), nn.ReLU(inplace=True), nn.Dropout(args.dropout),
+                nn.Linear(args.hidden, args.descriptor), nn.ReLU(inplace=True), nn.Dropout(args.dropout),
+                nn.Linear(args.descriptor, args.n_out),
+            )
+        if args.profiles:
+            self.register_buffer("in_shift", torch.zeros(args.in_width))
+            self.register_buffer("in_scale", torch.ones(args.in_width))
 
-    def forward(self, front_desc: torch.Tensor, lateral_desc: torch.Tensor) -> torch.Tensor:
+    def inputs(self, front_desc: torch.Tensor, lateral_desc: torch.Tensor,
+               front_profile: torch.Tensor | None = None, lateral_profile: torch.Tensor | None = None) -> torch.Tensor:
+        """What the layers read: the descriptors side by side, with ``profiles`` also the two profiles,
+        all standardized."""
+        z = [front_desc[:, :self.args.front_width], lateral_desc]
+        if not self.args.profiles:
+            return torch.cat(z, dim=1)
+        if front_profile is None or lateral_profile is None:
+            raise ValueError("this JointMaskNet reads the masks' profiles: pass front_profile and lateral_profile")
+        return (torch.cat(z + [front_profile, lateral_profile], dim=1) - self.in_shift) / self.in_scale
+
+    def forward(self, front_desc: torch.Tensor, lateral_desc: torch.Tensor,
+                front_profile: torch.Tensor | None = None, lateral_profile: torch.Tensor | None = None) -> torch.Tensor:
         """``front_desc`` (B, 1024) from :func:`front_descriptors`; a head without ``front_mirror``
-        reads only its first 512 columns (the unmirrored mask's), so it takes either."""
-        return self.mlp(torch.cat([front_desc[:, :self.args.front_width], lateral_desc], dim=1))
+        reads only its first 512 columns (the unmirrored mask's), so it takes either. A head with
+        ``profiles`` needs both views' :func:`mask_profiles` (B, 384) too."""
+        z = self.inputs(front_desc, lateral_desc, front_profile, lateral_profile)
+        return self.fc(z) if self.args.linear else self.mlp(z)
 
 
 def front_descriptors(branch: Branch, mask: torch.Tensor, bf16_convs: bool = False,

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from shapemask_studio.core.nets import (DESCRIPTOR, N_COEFFS, Branch, BranchArgs, Int8Linear, JointArgs, JointMaskNet,
-                                        branch_args, fast_bf16_cpu, front_descriptors, int8_linear_available,
-                                        quantize_linears)
+from shapemask_studio.core.nets import (DESCRIPTOR, N_COEFFS, PROFILE, Branch, BranchArgs, Int8Linear, JointArgs,
+                                        JointMaskNet, branch_args, fast_bf16_cpu, front_descriptors,
+                                        int8_linear_available, mask_profiles, quantize_linears)
 
 
 @pytest.fixture(autouse=True)
@@ -47,6 +47,44 @@ def test_joint_net_shapes_and_branches_share_nothing():
         out = joint(f.descriptor(torch.rand(3, 1, 128, 128)), lat.descriptor(torch.rand(3, 1, 128, 128)))
     assert out.shape == (3, N_COEFFS)
     assert joint.mlp[0].in_features == 2 * DESCRIPTOR
+
+
+def test_mask_profiles_sum_rows_columns_and_left_halves():
+    x = torch.zeros(2, 1, 128, 128)
+    x[0, 0, 10:20, 40:50] = 1.0  # a 10 x 10 block on the image's left
+    x[1, 0, 30:34, 70:80] = 0.5  # half coverage, on the right
+    p = mask_profiles(x)
+    assert p.shape == (2, PROFILE) == (2, 3 * 128)
+    rows, cols, left = p[:, :128], p[:, 128:256], p[:, 256:]
+    assert rows[0, 10:20].eq(10).all() and rows[0].sum() == 100 and cols[0, 40:50].eq(10).all()
+    torch.testing.assert_close(left[0], rows[0])  # all of it in the left half
+    assert rows[1, 30:34].eq(5).all() and left[1].abs().sum() == 0  # none of it there
+    torch.testing.assert_close(mask_profiles(x[:, 0]), p)  # (B, H, W) alike
+
+
+def test_joint_heads_with_profiles_three_layers_or_one():
+    args = JointArgs(front_mirror=True, profiles=True, linear=True)
+    net = JointMaskNet(args).eval()
+    assert net.fc.in_features == args.in_width == 3 * DESCRIPTOR + 2 * PROFILE and not hasattr(net, "mlp")
+    assert set(net.state_dict()) == {"in_shift", "in_scale", "fc.weight", "fc.bias"}
+    layers = JointMaskNet(JointArgs(front_mirror=True, profiles=True)).eval()
+    assert layers.mlp[0].in_features == args.in_width
+    front, lateral = torch.rand(3, 2 * DESCRIPTOR), torch.rand(3, DESCRIPTOR)
+    fp, lp = mask_profiles(torch.rand(3, 1, 128, 128)), mask_profiles(torch.rand(3, 1, 128, 128))
+    with torch.no_grad():
+        net.in_shift.uniform_(0, 1)
+        net.in_scale.uniform_(1, 2)
+        out = net(front, lateral, fp, lp)
+        assert out.shape == (3, N_COEFFS)
+        # batched as single, and the layer reads the standardized inputs
+        single = torch.cat([net(front[i:i + 1], lateral[i:i + 1], fp[i:i + 1], lp[i:i + 1]) for i in range(3)])
+        torch.testing.assert_close(out, single, rtol=1e-4, atol=1e-5)
+        z = (torch.cat([front, lateral, fp, lp], 1) - net.in_shift) / net.in_scale
+        torch.testing.assert_close(out, net.fc(z))
+        assert layers(front, lateral, fp, lp).shape == (3, N_COEFFS)
+    for head in (net, layers):
+        with pytest.raises(ValueError, match="profiles"):
+            head(front, lateral)
 
 
 def test_front_descriptors_read_the_mask_and_its_mirror_image():

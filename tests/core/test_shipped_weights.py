@@ -50,7 +50,9 @@ def test_the_fast_path_gives_nearly_the_fp32_body(samples, monkeypatch):
     assert fast.info["convs"] == "bf16"
     if int8_linear_available():
         assert fast.info["fully_connected"] == "int8 weights"
-        assert any(isinstance(m, Int8Linear) for m in fast.joint.modules())
+        assert any(isinstance(m, Int8Linear) for m in fast.frontal.modules())
+        # (a linear joint head, JointArgs.linear, stays fp32)
+        assert any(isinstance(m, Int8Linear) for m in fast.joint.modules()) == (not fast.joint.args.linear)
     diffs = []
     for i in range(min(8, len(fronts))):
         a = exact.predict(front=fronts[i], lateral=lats[i], render=False).vertices
@@ -225,8 +227,8 @@ def test_frontal_net_gives_the_mirrored_body_for_a_mirrored_mask(samples):
 
 
 def test_a_joint_head_from_before_the_mirrored_front_still_loads_and_predicts(samples, tmp_path):
-    """Weights made before ``JointArgs.front_mirror`` (a head over 2 x 512 inputs, no such key) still
-    work: the head reads the unmirrored half of the frontal descriptor."""
+    """Weights made before ``JointArgs.front_mirror`` (three layers over 2 x 512 inputs, none of the later
+    keys) still work: the head reads the unmirrored half of the frontal descriptor, and no profiles."""
     import shutil
 
     import torch
@@ -237,7 +239,7 @@ def test_a_joint_head_from_before_the_mirrored_front_still_loads_and_predicts(sa
     for name in ("frontal.pt", "lateral.pt"):
         shutil.copyfile(src / name, tmp_path / name)
     ck = torch.load(src / "joint.pt", weights_only=True)
-    args = {k: v for k, v in ck["args"].items() if k != "front_mirror"}
+    args = {k: v for k, v in ck["args"].items() if k not in ("front_mirror", "profiles", "linear")}  # (later keys)
     torch.manual_seed(0)
     old = JointMaskNet(JointArgs(**args)).eval()
     torch.save({**ck, "args": args, "state_dict": old.state_dict()}, tmp_path / "joint.pt")
@@ -258,6 +260,31 @@ def test_a_joint_head_from_before_the_mirrored_front_still_loads_and_predicts(sa
     alone = p.predict(front=fronts[3], cache=cache, render=False)
     assert alone.reused == ()
     np.testing.assert_array_equal(alone.coeffs, p.predict(front=fronts[3], render=False).coeffs)
+
+
+def test_the_joint_head_reads_the_framed_inputs_profiles(samples):
+    """A head with ``JointArgs.profiles`` (the shipped one since v10) reads both framed inputs'
+    coverage profiles beside the descriptors, the same in one prediction and in a batch."""
+    import torch
+
+    from shapemask_studio.core.nets import mask_profiles
+
+    fronts, lats, _ = samples
+    p = Predictor.load()
+    if not p.joint.args.profiles:
+        pytest.skip("the shipped joint head reads no profiles")
+    r = p.predict(front=fronts[1], lateral=lats[1], render=False)
+    x = {v: r.inputs[v] for v in ("front", "lateral")}
+    d_front = p.descriptor("front", x["front"], mirror=p.reads_mirror("joint"))
+    d_lat = p.descriptor("lateral", x["lateral"])
+    with torch.inference_mode():
+        profiles = [mask_profiles(torch.as_tensor(x[v])[None]) for v in ("front", "lateral")]
+        expected = (p.joint(d_front, d_lat, *profiles) * p._sigma).numpy()[0]
+        without = (p.joint(d_front, d_lat, *[q * 0 for q in profiles]) * p._sigma).numpy()[0]
+    np.testing.assert_allclose(r.coeffs, expected, rtol=1e-5, atol=1e-5)
+    assert not np.allclose(r.coeffs, without, atol=1e-2)  # the profiles matter
+    batch, _ = p.predict_inputs(np.stack([x["front"]] * 2), np.stack([x["lateral"]] * 2), "joint")
+    np.testing.assert_allclose(batch[0], r.coeffs, rtol=1e-4, atol=1e-4)
 
 
 def test_the_mirror_image_is_read_only_where_a_net_uses_it(samples):

@@ -138,7 +138,7 @@ def test_render_resumes_only_shards_of_the_same_inputs(tiny, tmp_path):
 
 def test_train_evaluate_end_to_end(tiny):
     from training.evaluate import EvalConfig, run as evaluate
-    from shapemask_studio.core.nets import fast_bf16_cpu, front_descriptors
+    from shapemask_studio.core.nets import PROFILE, JointArgs, JointMaskNet, fast_bf16_cpu, front_descriptors, mask_profiles
     from training.dataset import MaskDataset
     from training.train import (BranchConfig, FeatureConfig, JointConfig, export_weights, load_branch, run_branch,
                                 run_features, run_joint)
@@ -168,16 +168,40 @@ def test_train_evaluate_end_to_end(tiny):
     with torch.no_grad():
         d = front_descriptors(branch, x.contiguous(memory_format=torch.channels_last), fast_bf16_cpu())
     np.testing.assert_allclose(f["train_front_mirror"][1], d[0, 512:].numpy(), atol=0.02, rtol=0.02)
-    # a joint head that reads them, and a clear error where they were not extracted
-    joint = run_joint(JointConfig(features=str(feats), run_dir=str(root / "joint"), epochs=3, threads=1))
-    assert torch.load(joint / "ckpt.pt", weights_only=True)["args"]["front_mirror"] is True
+    # and both views' coverage profiles, row for row
+    for view in ("front", "lateral"):
+        assert f[f"train_{view}_profile"].shape == (2 * n_train, PROFILE)
+    lat = MaskDataset(data, 0, views=("lateral",), limit=2)[1][0][None]
+    np.testing.assert_allclose(f["train_front_profile"][1], mask_profiles(x)[0].numpy(), atol=0.05)
+    np.testing.assert_allclose(f["train_lateral_profile"][1], mask_profiles(lat)[0].numpy(), atol=0.05)
+    # a joint head that reads them: by default one layer, the ridge regression of the training rows,
+    # which fits them better than the mean does; or the paper's three layers, trained
+    joint = run_joint(JointConfig(features=str(feats), run_dir=str(root / "joint"), threads=1))
+    ck = torch.load(joint / "ckpt.pt", weights_only=True)
+    assert ck["args"]["profiles"] and ck["args"]["linear"] and ck["args"]["front_mirror"] is True
+    head = JointMaskNet(JointArgs(**ck["args"])).eval()
+    head.load_state_dict(ck["model"])
+    front = torch.from_numpy(np.concatenate([f["train_front"], f["train_front_mirror"]], 1).astype(np.float32))
+    rest = [torch.from_numpy(f[k].astype(np.float32)) for k in ("train_lateral", "train_front_profile", "train_lateral_profile")]
+    target = torch.from_numpy(f["train_target"].astype(np.float32))
+    with torch.no_grad():
+        fit = ((head(front, *rest) - target) ** 2).mean()
+    assert fit < 0.5 * ((target - target.mean(0)) ** 2).mean(), fit
+    layers = run_joint(JointConfig(features=str(feats), run_dir=str(root / "layers"), linear=False, epochs=2, threads=1))
+    assert "mlp.6.weight" in torch.load(layers / "ckpt.pt", weights_only=True)["model"]
+    assert (layers / "curves.png").exists()
+    # a clear error where the profiles or the mirrored descriptors were not extracted
+    no_profiles = root / "features" / "no_profiles.npz"
+    np.savez(no_profiles, **{k: f[k] for k in f.files if not k.endswith("_profile")})
+    with pytest.raises(SystemExit, match="no coverage profiles"):
+        run_joint(JointConfig(features=str(no_profiles), run_dir=str(root / "joint_np"), epochs=1, threads=1))
     plain = root / "features" / "plain.npz"
     np.savez(plain, **{k: f[k] for k in f.files if not k.endswith("_front_mirror")})
     with pytest.raises(SystemExit, match="no mirrored frontal descriptors"):
         run_joint(JointConfig(features=str(plain), run_dir=str(root / "joint_plain"), epochs=1, threads=1))
     export_weights(runs["frontal"], runs["lateral"], joint, root / "weights", "cpu")
     p = Predictor.load(root / "weights")
-    assert p.info["preset"] == "cpu" and p.joint.args.front_mirror
+    assert p.info["preset"] == "cpu" and p.joint.args.front_mirror and p.joint.args.profiles
     report = evaluate(EvalConfig(weights=str(root / "weights"), data=data, population=str(root / "population.npz"),
                                  out_dir=str(root / "eval"), figures_dir=str(root / "eval"), synthetic_limit=20,
                                  realworld_limit=12, threads=1))
