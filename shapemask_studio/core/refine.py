@@ -100,8 +100,13 @@ class RefineConfig:
     # 0.94 -0.0012 (29) / 0 (0), 0.95 +0.0022 (1) / 0 (0); with no gate at all +0.0078 / +0.046. The v7 nets
     # leave refinement almost nothing to gain (the error's change is uncorrelated with the IoU's, r = -0.08),
     # so the gate is the one under which it raised the error on neither kind of mask.
+    # The v10 joint head (2026-12-16, sixth session; the same probe, runs/gate10) leaves it nothing: with the
+    # gain rule, clean / hand-drawn, 0.93 +0.0785 (99) / +0.0028 (10), 0.935 +0.0334 (51) / +0.0010 (3),
+    # 0.94 +0.0179 (28) / 0 (0), 0.95 +0.0017 (3) / 0 (0); with no gate at all +0.268 / +0.085. Every gate
+    # raises the error, so it is 0.95, where refinement keeps its body for almost no mask: it makes the
+    # outline follow the drawn one, not the body more accurate (MODEL_CARD.md).
     # 0 = always refine.
-    min_start_iou: float = 0.94
+    min_start_iou: float = 0.95
     single_view_min_start_iou: float = 0.935
     hand_made_repairs: tuple[str, ...] = ("remove_specks", "fill_holes", "keep_largest_figure")
     # The refined body is kept only if it raised the mean IoU by at least this much; a smaller gain is
