@@ -533,7 +533,7 @@ def run_joint(cfg: JointConfig) -> Path:
             writer.writeheader()
             writer.writerow({"step": 0, "train_loss": "", "val_mm": f"{val:.3f}"})
     else:
-        val = _train_layers(model, cfg, x, y, rows, validate, log_path)
+        val = _train_layers(model, cfg, x, y, rows, sigma ** 2, validate, log_path)
         plot_curves(log_path, run_dir / "curves.png")
     save_atomic({"model": model.state_dict(), "args": asdict(model.args), "config": asdict(cfg),
                  "val_mm": val}, run_dir / "ckpt.pt")
@@ -543,10 +543,9 @@ def run_joint(cfg: JointConfig) -> Path:
 
 
 def _train_layers(model: JointMaskNet, cfg: JointConfig, x: tuple, y: torch.Tensor, rows: torch.Tensor,
-                  validate: Callable[[], float], log_path: Path) -> float:
-    """The paper's three layers trained on the descriptors (AdamW, cosine schedule, the shape loss);
-    the last epoch's head is kept -> its synthetic test error."""
-    sigma2 = torch.as_tensor(BodySpace.load().sigma) ** 2
+                  sigma2: torch.Tensor, validate: Callable[[], float], log_path: Path) -> float:
+    """The paper's three layers trained on the descriptors (AdamW, cosine schedule, the shape loss over
+    the body space's ``sigma2``); the last epoch's head is kept -> its synthetic test error."""
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     n = len(rows)
     steps_per_epoch = max(1, n // cfg.batch)
