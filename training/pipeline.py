@@ -53,7 +53,7 @@ PRESETS = {
         "render": None,
         "branch": {"preset": "paper", "epochs": 30.0, "batch": 128, "workers": 8, "threads": 8},
         # the paper's head: three trained layers over the two plain descriptors
-        "joint": {"linear": False, "profiles": False, "front_mirror": False, "epochs": 100},
+        "joint": {"linear": False, "profiles": False, "outline": False, "front_mirror": False, "epochs": 100},
         # its own report and figures: not the shipped (full) preset's runs/eval and docs/figures
         "evaluate": {"out_dir": "runs/paper/eval", "figures_dir": "runs/paper/eval"},
         "root": "runs/paper",

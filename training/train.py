@@ -3,8 +3,8 @@
 ``python -m training train-branch --view=frontal``  (and ``--view=lateral``)
 ``python -m training extract-features``
 ``python -m training train-joint``  (since v10 by default one layer fitted in closed form as a
-ridge regression over the descriptors and both masks' coverage profiles; ``--linear=false`` trains the
-paper's three layers)
+ridge regression over the descriptors and both masks' coverage profiles, since v11 their outline
+readings too; ``--linear=false`` trains the paper's three layers)
 
 Each run directory (``runs/<name>/``) keeps ``config.json`` (config, commit,
 seed), ``ckpt.pt`` (model args, weights, optimizer, step: a cut-off run resumes
@@ -37,8 +37,8 @@ from tqdm import tqdm
 
 from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace
 from shapemask_studio.core.inference import WEIGHTS_FORMAT
-from shapemask_studio.core.nets import (DESCRIPTOR, PROFILE, Branch, BranchArgs, JointArgs, JointMaskNet, branch_args,
-                                        fast_bf16_cpu, front_descriptors, mask_profiles)
+from shapemask_studio.core.nets import (DESCRIPTOR, OUTLINE, PROFILE, Branch, BranchArgs, JointArgs, JointMaskNet,
+                                        branch_args, fast_bf16_cpu, front_descriptors, mask_outline, mask_profiles)
 from shapemask_studio.core.resources import sha256_of
 from training.config import REPO, git_commit, write_run_record
 from training.dataset import oversampled
@@ -376,18 +376,21 @@ def load_branch(run: Path, device="cpu") -> Branch:
 def _descriptors(model, ds, batch, device, mirror: bool = False):
     """(n, 512) fp16 descriptors of a one-view dataset, in its order; with ``mirror`` (frontal views),
     (n, 1024): each mask's and its mirror image's (``core.nets.front_descriptors``, as the Predictor).
-    Also the inputs' (n, 384) fp16 coverage profiles (``core.nets.mask_profiles``)."""
-    out, profiles = [], []
+    Also the inputs' (n, 384) fp16 coverage profiles (``core.nets.mask_profiles``) and (n, 1024) fp16
+    outline readings (``core.nets.mask_outline``)."""
+    out, profiles, outlines = [], [], []
     loader = torch.utils.data.DataLoader(ds, batch_size=batch, num_workers=0)
     bf16 = device.type == "cpu" and fast_bf16_cpu()  # as the Predictor runs them on this CPU
     for mask, _ in tqdm(loader, desc="descriptors", leave=False):
         profiles.append(mask_profiles(mask).half())
+        outlines.append(mask_outline(mask).half())
         x = mask.to(device, memory_format=torch.channels_last)
         d = front_descriptors(model, x, bf16) if mirror else model.descriptor(x, bf16)
         out.append(d.cpu().half())
     if not out:
-        return np.zeros((0, (2 if mirror else 1) * DESCRIPTOR), np.float16), np.zeros((0, PROFILE), np.float16)
-    return torch.cat(out).numpy(), torch.cat(profiles).numpy()
+        return (np.zeros((0, (2 if mirror else 1) * DESCRIPTOR), np.float16), np.zeros((0, PROFILE), np.float16),
+                np.zeros((0, OUTLINE), np.float16))
+    return torch.cat(out).numpy(), torch.cat(profiles).numpy(), torch.cat(outlines).numpy()
 
 
 def run_features(cfg: FeatureConfig) -> Path:
@@ -407,15 +410,17 @@ def run_features(cfg: FeatureConfig) -> Path:
     arrays = {}
     for split, name in ((0, "train"), (1, "test"), (2, "realworld")):
         copies = [None] + ([cfg.seed + 7 + c for c in range(cfg.perturbed_copies)] if split == 0 else [])
-        fs, ls, fp, lp, ws, bs = [], [], [], [], [], []
+        fs, ls, fp, lp, fo, lo, ws, bs = [], [], [], [], [], [], [], []
         for seed in copies:
             fds = MaskDataset(REPO / cfg.data, split, views=("front",), perturb=seed, sigma=space.sigma, limit=cfg.limit)
             lds = MaskDataset(REPO / cfg.data, split, views=("lateral",), perturb=None if seed is None else seed + 1,
                               sigma=space.sigma, limit=cfg.limit)
-            for descs, profiles, (d, prof) in ((fs, fp, _descriptors(front, fds, cfg.batch, device, mirror=cfg.mirror_front)),
-                                               (ls, lp, _descriptors(lateral, lds, cfg.batch, device))):
+            for descs, profiles, outlines, (d, prof, outl) in (
+                    (fs, fp, fo, _descriptors(front, fds, cfg.batch, device, mirror=cfg.mirror_front)),
+                    (ls, lp, lo, _descriptors(lateral, lds, cfg.batch, device))):
                 descs.append(d)
                 profiles.append(prof)
+                outlines.append(outl)
             ws.append((fds.coeffs[fds.index] / space.sigma).astype(np.float32))
             bs.append(fds.is_base)
         front_all = np.concatenate(fs)
@@ -426,6 +431,8 @@ def run_features(cfg: FeatureConfig) -> Path:
         arrays[f"{name}_lateral"] = np.concatenate(ls)
         arrays[f"{name}_front_profile"] = np.concatenate(fp)
         arrays[f"{name}_lateral_profile"] = np.concatenate(lp)
+        arrays[f"{name}_front_outline"] = np.concatenate(fo)
+        arrays[f"{name}_lateral_outline"] = np.concatenate(lo)
         arrays[f"{name}_target"] = np.concatenate(ws)
     tmp = out.with_suffix(".tmp.npz")
     np.savez(tmp, **arrays)
@@ -438,17 +445,26 @@ class JointConfig:
     features: str = "runs/features/features.npz"
     run_dir: str = "runs/joint"
     # The head: ``linear`` (default since v10) is one fully connected layer fitted in closed form as the
-    # ridge regression of the training rows (``ridge``: its penalty, on standardized inputs); else the
+    # ridge regression of the training rows (``ridge``: its penalty per training row, on standardized
+    # inputs, so that it means the same for a dataset of any size); else the
     # paper's three layers, trained for ``epochs`` with the options below. Over the v7 branches'
     # descriptors and the profiles, the ridge took JointMaskNet on the real-world bodies to 7.34 mm against
     # the projections, against 8.06 for the three layers over the descriptors alone (the v9 head); the
     # three layers trained on what the ridge leaves did not lower the synthetic test error in 4 epochs
     # (7.093 mm each). MODEL_CARD.md, "The v10 joint head".
     linear: bool = True
-    ridge: float = 1.0
+    # With the outlines (v11), on the default dataset's 239,768 (weighted) rows, a penalty of 3000 against
+    # 1 (the v10 head's) on the real-world bodies (probe against the projections): clean 7.225 -> 7.227 mm,
+    # hand-drawn-like 13.04 -> 12.75, another rasterizer 7.88 -> 7.88; synthetic test 7.00 -> 6.99
+    # (MODEL_CARD.md, "The v11 joint head").
+    ridge: float = 0.0125
     # also read both masks' coverage profiles (``JointArgs.profiles``; features written by extract-features
     # since it writes them)
     profiles: bool = True
+    # the profiles also hold both masks' outline readings (``JointArgs.outline``; features written by
+    # extract-features since it writes them). Over the v7 branches, the ridge took JointMaskNet on the
+    # real-world bodies from 7.34 to 7.23 mm against the projections (clean masks; MODEL_CARD.md).
+    outline: bool = True
     # read the mirrored frontal mask's descriptor too (``JointArgs.front_mirror``; needs features
     # extracted with ``mirror_front``): the v9 head, over the v7 branches' descriptors, took JointMaskNet
     # on the real-world bodies from 8.48 to 8.31 mm (clean masks; MODEL_CARD.md)
@@ -496,20 +512,28 @@ def run_joint(cfg: JointConfig) -> Path:
     if cfg.profiles and "train_front_profile" not in f.files:
         raise SystemExit(f"{cfg.features} has no coverage profiles: run extract-features again (it writes them), "
                          "or train-joint with --profiles=false")
+    if cfg.outline and "train_front_outline" not in f.files:
+        raise SystemExit(f"{cfg.features} has no outline readings: run extract-features again (it writes them), "
+                         "or train-joint with --outline=false")
+    args = JointArgs(dropout=cfg.dropout, front_mirror=cfg.front_mirror, profiles=cfg.profiles,
+                     outline=cfg.outline and cfg.profiles, linear=cfg.linear)
 
     def inputs(split: str) -> tuple[torch.Tensor, ...]:
         """The head's inputs of a split, as it reads them: frontal descriptor(s), lateral, profiles."""
         front = (f"{split}_front", f"{split}_front_mirror") if cfg.front_mirror else (f"{split}_front",)
-        rest = (f"{split}_lateral",) + ((f"{split}_front_profile", f"{split}_lateral_profile") if cfg.profiles else ())
+        views = []
+        if args.profiles:
+            kinds = ("profile", "outline") if args.outline else ("profile",)
+            views = [np.concatenate([f[f"{split}_{v}_{k}"] for k in kinds], axis=1) for v in ("front", "lateral")]
         return (torch.from_numpy(np.concatenate([f[k] for k in front], axis=1).astype(np.float32)),
-                *(torch.from_numpy(f[k].astype(np.float32)) for k in rest))
+                torch.from_numpy(f[f"{split}_lateral"].astype(np.float32)),
+                *(torch.from_numpy(v.astype(np.float32)) for v in views))
 
     x, vx = inputs("train"), inputs("test")
     y, vy = (torch.from_numpy(f[f"{s}_target"].astype(np.float32)) for s in ("train", "test"))
     is_base = f["train_base"] if "train_base" in f.files else np.zeros(len(y), bool)
     rows = torch.from_numpy(oversampled(is_base, cfg.oversample_base))
-    model = JointMaskNet(JointArgs(dropout=cfg.dropout, front_mirror=cfg.front_mirror, profiles=cfg.profiles,
-                                   linear=cfg.linear))
+    model = JointMaskNet(args)
     if cfg.profiles:  # standardize every input by the training rows' mean and spread
         z = torch.cat(x, dim=1)
         model.in_shift.copy_(z.mean(0))
@@ -524,7 +548,7 @@ def run_joint(cfg: JointConfig) -> Path:
     log_path = run_dir / "log.csv"
     if cfg.linear:
         with torch.no_grad():
-            w, b = _ridge(model.inputs(*x), y, rows, cfg.ridge)
+            w, b = _ridge(model.inputs(*x), y, rows, cfg.ridge * len(rows))
             model.fc.weight.copy_(w)
             model.fc.bias.copy_(b)
         val = validate()

@@ -29,8 +29,8 @@ from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.masks import MASK_PX, MaskRenderer, iou, prepare_mask, read_mask_image
 from shapemask_studio.core.nets import (Branch, BranchArgs, JointArgs, JointMaskNet, fast_bf16_cpu,
-                                        freeze_branches, front_descriptors, int8_linear_available,
-                                        mask_profiles, quantize_linears)
+                                        freeze_branches, front_descriptors, head_profiles,
+                                        int8_linear_available, quantize_linears)
 from shapemask_studio.core.resources import resource_path, sha256_of
 
 WEIGHTS_FORMAT = "shapemask-weights/1"
@@ -391,7 +391,7 @@ class Predictor:
         elif net == "lateral":
             w = self.lateral.head(desc["lateral"])
         else:
-            profiles = ([mask_profiles(self._tensor(inputs[v])) for v in ("front", "lateral")]
+            profiles = ([head_profiles(self._tensor(inputs[v]), self.joint.args) for v in ("front", "lateral")]
                         if self.joint.args.profiles else [])
             w = self.joint(desc["front"], desc["lateral"], *profiles)
         return (w * self._sigma).numpy().astype(np.float32)

@@ -19,9 +19,11 @@ such twin: it shows the left leg only, which mirroring would make the right one.
 Beyond the paper too, a joint head can read both framed inputs' coverage profiles
 (``JointArgs.profiles``, :func:`mask_profiles`: the 128-px input summed along each row, down
 each column and along each row's left half, which the branches' coarse dense blocks do not
-resolve), and be one fully connected layer, fitted in closed form as a ridge regression,
-instead of the paper's three trained ones (``JointArgs.linear``). The shipped head since v10
-does both.
+resolve), also their outline readings (``JointArgs.outline``, :func:`mask_outline`: where each
+row's and column's edges are, and the gaps between the limbs and the torso), and be one fully
+connected layer, fitted in closed form as a ridge regression, instead of the paper's three
+trained ones (``JointArgs.linear``). The shipped head since v10 reads the profiles and is one
+layer; since v11 it reads the outlines too.
 
 Presets
 -------
@@ -46,12 +48,14 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import torch
 from torch import nn
 
 N_COEFFS = 50
 DESCRIPTOR = 512
 PROFILE = 384  #: width of a view's coverage profiles (:func:`mask_profiles`)
+OUTLINE = 1024  #: width of a view's outline readings (:func:`mask_outline`)
 
 
 @dataclass(frozen=True)
@@ -267,6 +271,18 @@ class JointArgs:
     #: form as the ridge regression of the training set (``training.train.run_joint``). False in
     #: weights made before it.
     linear: bool = False
+    #: the profiles also hold the inputs' outline readings (:func:`mask_outline`): each view's
+    #: profile is 384 + 1024 wide. Needs ``profiles``. False in weights made before it.
+    outline: bool = False
+
+    def __post_init__(self):
+        if self.outline and not self.profiles:
+            raise ValueError("JointArgs.outline needs profiles=True")
+
+    @property
+    def profile_width(self) -> int:
+        """Width of a view's profile the head reads: 384, 1408 with ``outline``, 0 without ``profiles``."""
+        return (PROFILE + (OUTLINE if self.outline else 0)) if self.profiles else 0
 
     @property
     def front_width(self) -> int:
@@ -276,7 +292,7 @@ class JointArgs:
     @property
     def in_width(self) -> int:
         """Width of the head's input: the descriptors it reads, and the two profiles with ``profiles``."""
-        return self.front_width + self.descriptor + (2 * PROFILE if self.profiles else 0)
+        return self.front_width + self.descriptor + 2 * self.profile_width
 
 
 def mask_profiles(x: torch.Tensor) -> torch.Tensor:
@@ -292,9 +308,47 @@ def mask_profiles(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([x.sum(2), x.sum(1), x[:, :, :half].sum(2)], dim=1)
 
 
+def mask_outline(x: torch.Tensor) -> torch.Tensor:
+    """Framed inputs (B, 1, 128, 128) or (B, 128, 128) -> (B, 1024) readings of the outline, in pixels
+    and to a fraction of one (coverage counts part of a pixel):
+
+    - per row, the empty pixels before the body from the left and from the right (the outer edges);
+    - per row, from the image's centre outwards on each side, the covered pixels before the first
+      gap (the torso's half width where the arms hang apart) and the empty ones before the first
+      covered (the gap between the legs);
+    - per column, the empty pixels above and below the body.
+
+    Unlike the sums of :func:`mask_profiles`, these tell where each edge is, not just how much is
+    covered: the arms apart from the torso, the legs' inner edges, the lateral view's front and back.
+    """
+    a = x.detach().reshape(-1, x.shape[-2], x.shape[-1]).float().cpu().numpy()
+    half = a.shape[-1] // 2
+
+    # numpy's accumulate: torch's cummax/cummin took 5 ms a 128 px view on these CPUs, numpy 1 ms
+    def empty_before(v: np.ndarray, axis: int) -> np.ndarray:
+        return (1 - np.maximum.accumulate(v, axis)).sum(axis)
+
+    def covered_before(v: np.ndarray, axis: int) -> np.ndarray:
+        return np.minimum.accumulate(v, axis).sum(axis)
+
+    left, right = a[:, :, :half][:, :, ::-1], a[:, :, half:]  # each side read from the centre outwards
+    out = np.concatenate([empty_before(a, 2), empty_before(a[:, :, ::-1], 2),
+                          covered_before(left, 2), covered_before(right, 2), empty_before(left, 2), empty_before(right, 2),
+                          empty_before(a, 1), empty_before(a[:, ::-1], 1)], axis=1)
+    return torch.from_numpy(out.astype(np.float32)).to(x.device)
+
+
+def head_profiles(x: torch.Tensor, args: JointArgs) -> torch.Tensor:
+    """A view's profile as a joint head with ``args`` reads it: :func:`mask_profiles`, followed by
+    :func:`mask_outline` with ``args.outline``."""
+    p = mask_profiles(x)
+    return torch.cat([p, mask_outline(x)], dim=1) if args.outline else p
+
+
 class JointMaskNet(nn.Module):
     """The frontal descriptor (512, or 1024 with ``front_mirror``) and the lateral one (512)
-    -> (B, 50) whitened coefficients; with ``profiles`` also both views' :func:`mask_profiles`.
+    -> (B, 50) whitened coefficients; with ``profiles`` also both views' :func:`head_profiles`
+    (:func:`mask_profiles`, and :func:`mask_outline` with ``outline``).
 
     The paper's head is three fully connected layers (``mlp``). With ``linear`` it is one
     (``fc``): the branches' descriptors are read out linearly by their own heads, and over the
@@ -331,7 +385,7 @@ class JointMaskNet(nn.Module):
                 front_profile: torch.Tensor | None = None, lateral_profile: torch.Tensor | None = None) -> torch.Tensor:
         """``front_desc`` (B, 1024) from :func:`front_descriptors`; a head without ``front_mirror``
         reads only its first 512 columns (the unmirrored mask's), so it takes either. A head with
-        ``profiles`` needs both views' :func:`mask_profiles` (B, 384) too."""
+        ``profiles`` needs both views' :func:`head_profiles` (B, 384 or 1408) too."""
         z = self.inputs(front_desc, lateral_desc, front_profile, lateral_profile)
         return self.fc(z) if self.args.linear else self.mlp(z)
 

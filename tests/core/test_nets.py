@@ -5,9 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from shapemask_studio.core.nets import (DESCRIPTOR, N_COEFFS, PROFILE, Branch, BranchArgs, Int8Linear, JointArgs,
-                                        JointMaskNet, branch_args, fast_bf16_cpu, front_descriptors,
-                                        int8_linear_available, mask_profiles, quantize_linears)
+from shapemask_studio.core.nets import (DESCRIPTOR, N_COEFFS, OUTLINE, PROFILE, Branch, BranchArgs, Int8Linear,
+                                        JointArgs, JointMaskNet, branch_args, fast_bf16_cpu, front_descriptors,
+                                        head_profiles, int8_linear_available, mask_outline, mask_profiles,
+                                        quantize_linears)
 
 
 @pytest.fixture(autouse=True)
@@ -62,6 +63,30 @@ def test_mask_profiles_sum_rows_columns_and_left_halves():
     torch.testing.assert_close(mask_profiles(x[:, 0]), p)  # (B, H, W) alike
 
 
+def test_mask_outline_reads_edges_runs_and_gaps():
+    x = torch.zeros(1, 1, 128, 128)
+    x[0, 0, 10, 20:30] = 1.0  # an arm apart from the torso on the image's left ...
+    x[0, 0, 10, 40:88] = 1.0  # ... the torso across the centre (column 64) ...
+    x[0, 0, 10, 39] = 0.5  # ... with a half-covered edge pixel
+    x[0, 0, 50, 50:60] = 1.0  # a row below the crotch: one leg each side of the centre
+    x[0, 0, 50, 70:78] = 1.0
+    o = mask_outline(x)
+    assert o.shape == (1, OUTLINE) == (1, 6 * 128 + 2 * 128)
+    left, right, run_l, run_r, gap_l, gap_r, top, bottom = o[0].reshape(8, 128)
+    assert left[10] == 20 and right[10] == 128 - 88 and left[50] == 50 and right[50] == 128 - 78
+    assert run_l[10] == 64 - 40 + 0.5 and run_r[10] == 88 - 64 and gap_l[10] == gap_r[10] == 0
+    assert run_l[50] == run_r[50] == 0 and gap_l[50] == 64 - 60 and gap_r[50] == 70 - 64
+    assert left[0] == right[0] == 128  # an empty row
+    assert top[25] == 10 and bottom[25] == 127 - 10 and top[55] == 10 and bottom[55] == 127 - 50 and top[0] == 128
+    torch.testing.assert_close(mask_outline(x[:, 0]), o)  # (B, H, W) alike
+    args = JointArgs(profiles=True, outline=True)
+    assert args.profile_width == PROFILE + OUTLINE and head_profiles(x, args).shape == (1, PROFILE + OUTLINE)
+    torch.testing.assert_close(head_profiles(x, args)[:, PROFILE:], o)
+    torch.testing.assert_close(head_profiles(x, JointArgs(profiles=True)), mask_profiles(x))
+    with pytest.raises(ValueError, match="outline needs profiles"):
+        JointArgs(outline=True)
+
+
 def test_joint_heads_with_profiles_three_layers_or_one():
     args = JointArgs(front_mirror=True, profiles=True, linear=True)
     net = JointMaskNet(args).eval()
@@ -85,6 +110,15 @@ def test_joint_heads_with_profiles_three_layers_or_one():
     for head in (net, layers):
         with pytest.raises(ValueError, match="profiles"):
             head(front, lateral)
+    # with the outline readings too: each view's profile is 384 + 1024 wide
+    wide = JointMaskNet(JointArgs(front_mirror=True, profiles=True, outline=True, linear=True)).eval()
+    assert wide.fc.in_features == 3 * DESCRIPTOR + 2 * (PROFILE + OUTLINE)
+    x = torch.rand(3, 1, 128, 128)
+    fp, lp = (head_profiles(x, wide.args),) * 2
+    with torch.no_grad():
+        out = wide(front, lateral, fp, lp)
+        single = torch.cat([wide(front[i:i + 1], lateral[i:i + 1], fp[i:i + 1], lp[i:i + 1]) for i in range(3)])
+    torch.testing.assert_close(out, single, rtol=1e-4, atol=1e-5)
 
 
 def test_front_descriptors_read_the_mask_and_its_mirror_image():

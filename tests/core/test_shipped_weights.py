@@ -239,7 +239,7 @@ def test_a_joint_head_from_before_the_mirrored_front_still_loads_and_predicts(sa
     for name in ("frontal.pt", "lateral.pt"):
         shutil.copyfile(src / name, tmp_path / name)
     ck = torch.load(src / "joint.pt", weights_only=True)
-    args = {k: v for k, v in ck["args"].items() if k not in ("front_mirror", "profiles", "linear")}  # (later keys)
+    args = {k: v for k, v in ck["args"].items() if k not in ("front_mirror", "profiles", "linear", "outline")}  # (later keys)
     torch.manual_seed(0)
     old = JointMaskNet(JointArgs(**args)).eval()
     torch.save({**ck, "args": args, "state_dict": old.state_dict()}, tmp_path / "joint.pt")
@@ -262,12 +262,42 @@ def test_a_joint_head_from_before_the_mirrored_front_still_loads_and_predicts(sa
     np.testing.assert_array_equal(alone.coeffs, p.predict(front=fronts[3], render=False).coeffs)
 
 
+def test_a_v10_joint_head_without_outlines_still_loads_and_predicts(samples, tmp_path):
+    """Weights made before ``JointArgs.outline`` (the v10 head: profiles, one layer, no ``outline`` key)
+    still work: the head reads the 384-wide profiles only."""
+    import shutil
+
+    import torch
+
+    from shapemask_studio.core.nets import PROFILE, JointArgs, JointMaskNet, mask_profiles
+
+    src = resource_path("weights")
+    for name in ("frontal.pt", "lateral.pt"):
+        shutil.copyfile(src / name, tmp_path / name)
+    ck = torch.load(src / "joint.pt", weights_only=True)
+    args = {k: v for k, v in ck["args"].items() if k != "outline"}
+    torch.manual_seed(0)
+    old = JointMaskNet(JointArgs(**{**args, "profiles": True, "linear": True})).eval()
+    torch.save({**ck, "args": {**args, "profiles": True, "linear": True}, "state_dict": old.state_dict()},
+               tmp_path / "joint.pt")
+    p = Predictor.load(tmp_path)
+    assert not p.joint.args.outline and p.joint.fc.in_features == 3 * p.frontal.args.descriptor + 2 * PROFILE
+    fronts, lats, _ = samples
+    r = p.predict(front=fronts[2], lateral=lats[2], render=False)
+    d_front = p.descriptor("front", r.inputs["front"], mirror=True)
+    d_lat = p.descriptor("lateral", r.inputs["lateral"])
+    with torch.inference_mode():
+        prof = [mask_profiles(torch.as_tensor(r.inputs[v])[None]) for v in ("front", "lateral")]
+        expected = (p.joint(d_front, d_lat, *prof) * p._sigma).numpy()[0]
+    np.testing.assert_allclose(r.coeffs, expected, rtol=1e-5, atol=1e-5)
+
+
 def test_the_joint_head_reads_the_framed_inputs_profiles(samples):
     """A head with ``JointArgs.profiles`` (the shipped one since v10) reads both framed inputs'
     coverage profiles beside the descriptors, the same in one prediction and in a batch."""
     import torch
 
-    from shapemask_studio.core.nets import mask_profiles
+    from shapemask_studio.core.nets import head_profiles
 
     fronts, lats, _ = samples
     p = Predictor.load()
@@ -278,7 +308,7 @@ def test_the_joint_head_reads_the_framed_inputs_profiles(samples):
     d_front = p.descriptor("front", x["front"], mirror=p.reads_mirror("joint"))
     d_lat = p.descriptor("lateral", x["lateral"])
     with torch.inference_mode():
-        profiles = [mask_profiles(torch.as_tensor(x[v])[None]) for v in ("front", "lateral")]
+        profiles = [head_profiles(torch.as_tensor(x[v])[None], p.joint.args) for v in ("front", "lateral")]
         expected = (p.joint(d_front, d_lat, *profiles) * p._sigma).numpy()[0]
         without = (p.joint(d_front, d_lat, *[q * 0 for q in profiles]) * p._sigma).numpy()[0]
     np.testing.assert_allclose(r.coeffs, expected, rtol=1e-5, atol=1e-5)

@@ -138,7 +138,8 @@ def test_render_resumes_only_shards_of_the_same_inputs(tiny, tmp_path):
 
 def test_train_evaluate_end_to_end(tiny):
     from training.evaluate import EvalConfig, run as evaluate
-    from shapemask_studio.core.nets import PROFILE, JointArgs, JointMaskNet, fast_bf16_cpu, front_descriptors, mask_profiles
+    from shapemask_studio.core.nets import (OUTLINE, PROFILE, JointArgs, JointMaskNet, fast_bf16_cpu, front_descriptors,
+                                            mask_outline, mask_profiles)
     from training.dataset import MaskDataset
     from training.train import (BranchConfig, FeatureConfig, JointConfig, export_weights, load_branch, run_branch,
                                 run_features, run_joint)
@@ -168,21 +169,26 @@ def test_train_evaluate_end_to_end(tiny):
     with torch.no_grad():
         d = front_descriptors(branch, x.contiguous(memory_format=torch.channels_last), fast_bf16_cpu())
     np.testing.assert_allclose(f["train_front_mirror"][1], d[0, 512:].numpy(), atol=0.02, rtol=0.02)
-    # and both views' coverage profiles, row for row
+    # and both views' coverage profiles and outline readings, row for row
     for view in ("front", "lateral"):
         assert f[f"train_{view}_profile"].shape == (2 * n_train, PROFILE)
+        assert f[f"train_{view}_outline"].shape == (2 * n_train, OUTLINE)
     lat = MaskDataset(data, 0, views=("lateral",), limit=2)[1][0][None]
     np.testing.assert_allclose(f["train_front_profile"][1], mask_profiles(x)[0].numpy(), atol=0.05)
     np.testing.assert_allclose(f["train_lateral_profile"][1], mask_profiles(lat)[0].numpy(), atol=0.05)
+    np.testing.assert_allclose(f["train_front_outline"][1], mask_outline(x)[0].numpy(), atol=0.07)
+    np.testing.assert_allclose(f["train_lateral_outline"][1], mask_outline(lat)[0].numpy(), atol=0.07)
     # a joint head that reads them: by default one layer, the ridge regression of the training rows,
     # which fits them better than the mean does; or the paper's three layers, trained
     joint = run_joint(JointConfig(features=str(feats), run_dir=str(root / "joint"), threads=1))
     ck = torch.load(joint / "ckpt.pt", weights_only=True)
-    assert ck["args"]["profiles"] and ck["args"]["linear"] and ck["args"]["front_mirror"] is True
+    assert ck["args"]["profiles"] and ck["args"]["outline"] and ck["args"]["linear"] and ck["args"]["front_mirror"]
     head = JointMaskNet(JointArgs(**ck["args"])).eval()
     head.load_state_dict(ck["model"])
     front = torch.from_numpy(np.concatenate([f["train_front"], f["train_front_mirror"]], 1).astype(np.float32))
-    rest = [torch.from_numpy(f[k].astype(np.float32)) for k in ("train_lateral", "train_front_profile", "train_lateral_profile")]
+    rest = [torch.from_numpy(f["train_lateral"].astype(np.float32))] + [
+        torch.from_numpy(np.concatenate([f[f"train_{v}_profile"], f[f"train_{v}_outline"]], 1).astype(np.float32))
+        for v in ("front", "lateral")]
     target = torch.from_numpy(f["train_target"].astype(np.float32))
     with torch.no_grad():
         fit = ((head(front, *rest) - target) ** 2).mean()
@@ -190,18 +196,24 @@ def test_train_evaluate_end_to_end(tiny):
     layers = run_joint(JointConfig(features=str(feats), run_dir=str(root / "layers"), linear=False, epochs=2, threads=1))
     assert "mlp.6.weight" in torch.load(layers / "ckpt.pt", weights_only=True)["model"]
     assert (layers / "curves.png").exists()
-    # a clear error where the profiles or the mirrored descriptors were not extracted
+    # a clear error where the profiles, the outlines or the mirrored descriptors were not extracted
     no_profiles = root / "features" / "no_profiles.npz"
     np.savez(no_profiles, **{k: f[k] for k in f.files if not k.endswith("_profile")})
     with pytest.raises(SystemExit, match="no coverage profiles"):
         run_joint(JointConfig(features=str(no_profiles), run_dir=str(root / "joint_np"), epochs=1, threads=1))
+    no_outlines = root / "features" / "no_outlines.npz"  # as written before the outlines (v10)
+    np.savez(no_outlines, **{k: f[k] for k in f.files if not k.endswith("_outline")})
+    with pytest.raises(SystemExit, match="no outline readings"):
+        run_joint(JointConfig(features=str(no_outlines), run_dir=str(root / "joint_no"), threads=1))
+    v10 = run_joint(JointConfig(features=str(no_outlines), run_dir=str(root / "joint_v10"), outline=False, threads=1))
+    assert not torch.load(v10 / "ckpt.pt", weights_only=True)["args"]["outline"]
     plain = root / "features" / "plain.npz"
     np.savez(plain, **{k: f[k] for k in f.files if not k.endswith("_front_mirror")})
     with pytest.raises(SystemExit, match="no mirrored frontal descriptors"):
         run_joint(JointConfig(features=str(plain), run_dir=str(root / "joint_plain"), epochs=1, threads=1))
     export_weights(runs["frontal"], runs["lateral"], joint, root / "weights", "cpu")
     p = Predictor.load(root / "weights")
-    assert p.info["preset"] == "cpu" and p.joint.args.front_mirror and p.joint.args.profiles
+    assert p.info["preset"] == "cpu" and p.joint.args.front_mirror and p.joint.args.profiles and p.joint.args.outline
     report = evaluate(EvalConfig(weights=str(root / "weights"), data=data, population=str(root / "population.npz"),
                                  out_dir=str(root / "eval"), figures_dir=str(root / "eval"), synthetic_limit=20,
                                  realworld_limit=12, threads=1))
