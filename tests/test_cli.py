@@ -383,6 +383,13 @@ def test_missing_and_mismatched_weights(inputs, tmp_path, capsys, monkeypatch):
         rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--lateral", inputs["a_lateral"],
                           "--out", tmp_path / "o.obj"], capsys)
         assert rc == 2 and "joint.pt" in err and words in err, err
+    # args that no head can have (outline readings without profiles): refused at load, clearly
+    args = {**asdict(JointArgs()), "outline": True}
+    torch.save({"format": WEIGHTS_FORMAT, "kind": "joint", "args": args, "state_dict": JointMaskNet().state_dict(),
+                "preset": "cpu"}, empty / "weights" / "joint.pt")
+    rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--lateral", inputs["a_lateral"],
+                      "--out", tmp_path / "o.obj"], capsys)
+    assert rc == 2 and "joint.pt" in err and "do not match" in err and "outline needs profiles" in err, err
     assert not (tmp_path / "o.obj").exists()
 
 

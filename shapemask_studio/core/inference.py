@@ -176,7 +176,7 @@ def _build(ck: dict, path: Path):
         else:
             model = JointMaskNet(JointArgs(**ck["args"]))
         model.load_state_dict(ck["state_dict"])
-    except (TypeError, KeyError, RuntimeError) as exc:
+    except (TypeError, KeyError, ValueError, RuntimeError) as exc:
         raise ShapeMaskError(f"weights {path} do not match the network they claim to be: {exc}") from exc
     return model.eval()
 
