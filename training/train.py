@@ -512,11 +512,11 @@ def run_joint(cfg: JointConfig) -> Path:
     if cfg.profiles and "train_front_profile" not in f.files:
         raise SystemExit(f"{cfg.features} has no coverage profiles: run extract-features again (it writes them), "
                          "or train-joint with --profiles=false")
-    if cfg.outline and "train_front_outline" not in f.files:
-        raise SystemExit(f"{cfg.features} has no outline readings: run extract-features again (it writes them), "
-                         "or train-joint with --outline=false")
     args = JointArgs(dropout=cfg.dropout, front_mirror=cfg.front_mirror, profiles=cfg.profiles,
                      outline=cfg.outline and cfg.profiles, linear=cfg.linear)
+    if args.outline and "train_front_outline" not in f.files:  # (a head without profiles reads no outlines)
+        raise SystemExit(f"{cfg.features} has no outline readings: run extract-features again (it writes them), "
+                         "or train-joint with --outline=false")
 
     def inputs(split: str) -> tuple[torch.Tensor, ...]:
         """The head's inputs of a split, as it reads them: frontal descriptor(s), lateral, profiles."""
@@ -534,7 +534,7 @@ def run_joint(cfg: JointConfig) -> Path:
     is_base = f["train_base"] if "train_base" in f.files else np.zeros(len(y), bool)
     rows = torch.from_numpy(oversampled(is_base, cfg.oversample_base))
     model = JointMaskNet(args)
-    if cfg.profiles:  # standardize every input by the training rows' mean and spread
+    if args.profiles:  # standardize every input by the training rows' mean and spread
         z = torch.cat(x, dim=1)
         model.in_shift.copy_(z.mean(0))
         model.in_scale.copy_(z.std(0).clamp_min(1e-3))

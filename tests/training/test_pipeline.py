@@ -207,6 +207,12 @@ def test_train_evaluate_end_to_end(tiny):
         run_joint(JointConfig(features=str(no_outlines), run_dir=str(root / "joint_no"), threads=1))
     v10 = run_joint(JointConfig(features=str(no_outlines), run_dir=str(root / "joint_v10"), outline=False, threads=1))
     assert not torch.load(v10 / "ckpt.pt", weights_only=True)["args"]["outline"]
+    # a head without profiles reads no outlines: features from before both (v9) need only --profiles=false
+    v9_feats = root / "features" / "v9.npz"
+    np.savez(v9_feats, **{k: f[k] for k in f.files if not k.endswith(("_profile", "_outline"))})
+    v9 = run_joint(JointConfig(features=str(v9_feats), run_dir=str(root / "joint_v9"), profiles=False, threads=1))
+    v9_args = torch.load(v9 / "ckpt.pt", weights_only=True)["args"]
+    assert not v9_args["profiles"] and not v9_args["outline"]
     plain = root / "features" / "plain.npz"
     np.savez(plain, **{k: f[k] for k in f.files if not k.endswith("_front_mirror")})
     with pytest.raises(SystemExit, match="no mirrored frontal descriptors"):
