@@ -133,7 +133,7 @@ class ViewCache:
 
     def __init__(self):
         self._owner = None
-        self._views: dict[str, tuple] = {}  # view -> (mask, input, repairs, descriptor)
+        self._views: dict[str, tuple] = {}  # view -> (mask, input, repairs, descriptor, head profile or None)
 
     def _bind(self, predictor: "Predictor") -> None:
         if self._owner is None or self._owner() is not predictor:
@@ -146,8 +146,11 @@ class ViewCache:
             return None
         return entry[1:] if np.array_equal(entry[0], mask) else None
 
-    def put(self, view: str, mask: np.ndarray, framed: np.ndarray, repairs: list, descriptor: torch.Tensor) -> None:
-        self._views[view] = (mask.copy(), framed, repairs, descriptor)
+    def put(self, view: str, mask: np.ndarray, framed: np.ndarray, repairs: list, descriptor: torch.Tensor,
+            profile: torch.Tensor | None = None) -> None:
+        """``profile``: the view's :func:`~shapemask_studio.core.nets.head_profiles` for the joint head,
+        where it was computed (a head with ``JointArgs.profiles``)."""
+        self._views[view] = (mask.copy(), framed, repairs, descriptor, profile)
 
 
 def _load_weights(path: Path, kind: str, body_space_sha: str | None) -> dict:
@@ -374,9 +377,11 @@ class Predictor:
         return {"frontal": ("front",), "lateral": ("lateral",), "joint": ("front", "lateral")}[net]
 
     @torch.inference_mode()
-    def _coeffs(self, net: str, desc: dict[str, torch.Tensor], inputs: dict[str, np.ndarray]) -> np.ndarray:
+    def _coeffs(self, net: str, desc: dict[str, torch.Tensor], inputs: dict[str, np.ndarray],
+                profiles: dict[str, torch.Tensor] | None = None) -> np.ndarray:
         """Descriptors of the views ``net`` uses (and their framed ``inputs``, whose profiles a head with
-        ``JointArgs.profiles`` reads) -> (B, k) coefficients.
+        ``JointArgs.profiles`` reads) -> (B, k) coefficients. ``profiles``: views' :meth:`head_profile`
+        computed already (on the views' threads, or kept in a :class:`ViewCache`); the others are computed here.
 
         FrontalNet averages its two readings of the frontal mask: the mask's, and the mirrored
         mask's mirrored back (:meth:`BodySpace.mirror`). On the 1000 real-world bodies that took
@@ -391,10 +396,21 @@ class Predictor:
         elif net == "lateral":
             w = self.lateral.head(desc["lateral"])
         else:
-            profiles = ([head_profiles(self._tensor(inputs[v]), self.joint.args) for v in ("front", "lateral")]
-                        if self.joint.args.profiles else [])
-            w = self.joint(desc["front"], desc["lateral"], *profiles)
+            profiles = profiles or {}
+            heads = ([profiles[v] if v in profiles else self.head_profile(inputs[v]) for v in ("front", "lateral")]
+                     if self.reads_profiles(net) else [])
+            w = self.joint(desc["front"], desc["lateral"], *heads)
         return (w * self._sigma).numpy().astype(np.float32)
+
+    def reads_profiles(self, net: str) -> bool:
+        """Whether ``net`` reads the framed inputs' profiles too (:func:`~shapemask_studio.core.nets.head_profiles`):
+        JointMaskNet where its head was trained on them (``JointArgs.profiles``)."""
+        return net == "joint" and self.joint.args.profiles
+
+    @torch.inference_mode()
+    def head_profile(self, framed: np.ndarray) -> torch.Tensor:
+        """A view's framed input (H, W) or (B, H, W) -> the profile the joint head reads, (B, 384 or 1408)."""
+        return head_profiles(self._tensor(framed), self.joint.args)
 
     @staticmethod
     def _tensor(x: np.ndarray) -> torch.Tensor:
@@ -434,7 +450,8 @@ class Predictor:
         mirror = self.reads_mirror(net)
         if cache is not None:
             cache._bind(self)
-        inputs, repairs, desc, fresh, rerun, reused = {}, {}, {}, {}, {}, []
+        profile = self.reads_profiles(net)
+        inputs, repairs, desc, profiles, fresh, rerun, reused = {}, {}, {}, {}, {}, {}, []
         for view, image in (("front", front), ("lateral", lateral)):
             if image is None:
                 continue
@@ -442,10 +459,12 @@ class Predictor:
             if cache is not None and isinstance(image, np.ndarray):
                 hit = cache.get(view, image)
             if hit is not None:
-                inputs[view], repairs[view], d = hit
+                inputs[view], repairs[view], d, p = hit
                 if d.shape[1] >= self._desc_width(view, mirror):
                     desc[view] = d
                     reused.append(view)
+                    if profile and p is not None:
+                        profiles[view] = p
                 else:  # a frontal descriptor cached without the mirror image's: its branch runs again
                     rerun[view] = image
             else:
@@ -457,7 +476,7 @@ class Predictor:
         run = {v: inputs[v] for v in fresh if v in self._views_of(net)}  # (the other view is for IoU only)
         if should_stop is not None and should_stop():
             return None
-        stopped, done = [], {}
+        stopped, done, done_profiles = [], {}, {}
         stop = None if should_stop is None else (lambda: bool(stopped) or should_stop())  # one stop ends both
 
         # Only the frontal branch to run, twice (the mask and its mirror image): the two readings side by side
@@ -474,6 +493,8 @@ class Predictor:
                 stopped.append(view)
             else:
                 done[view] = d
+                if profile:  # on this view's thread (numpy, without the GIL), not after both
+                    done_profiles[view] = self.head_profile(x)
             return d
 
         try:
@@ -484,11 +505,12 @@ class Predictor:
         if cache is not None:  # what was computed is kept, also when the call stops
             for view, d in done.items():
                 if isinstance(fresh[view], np.ndarray):
-                    cache.put(view, fresh[view], inputs[view], repairs[view], d)
+                    cache.put(view, fresh[view], inputs[view], repairs[view], d, done_profiles.get(view))
         if stopped or (should_stop is not None and should_stop()):
             return None
+        profiles.update(done_profiles)
         with torch.inference_mode():
-            coeffs = self._coeffs(net, {v: desc[v] for v in self._views_of(net)}, inputs)[0]
+            coeffs = self._coeffs(net, {v: desc[v] for v in self._views_of(net)}, inputs, profiles)[0]
         t2 = time.perf_counter()
         result = self.from_coeffs(coeffs, net, render=render, inputs=inputs)
         result.repairs = repairs

@@ -85,8 +85,14 @@ def test_a_view_cache_reuses_the_unchanged_view_and_gives_the_same_body(samples)
     r = rows[len(rows) // 2]
     edge = np.flatnonzero(stroke[r])[-1]
     stroke[r - 6:r + 6, edge:edge + 5] = True  # a bump on the frontal outline
+    # The joint head reads the views' profiles: the cache keeps them too, so only the new frontal one is computed.
+    assert p.joint.args.profiles
+    np.testing.assert_array_equal(cache._views["lateral"][4], p.head_profile(cache._views["lateral"][1]))
+    computed = []
+    p.head_profile = lambda framed, f=p.head_profile: computed.append(1) or f(framed)
     again = p.predict(front=stroke, lateral=lats[0].copy(), render=False, cache=cache)
-    assert again.reused == ("lateral",)
+    assert again.reused == ("lateral",) and len(computed) == 1
+    del p.head_profile
     plain = p.predict(front=stroke, lateral=lats[0], render=False)
     np.testing.assert_array_equal(again.coeffs, plain.coeffs)
     assert not np.array_equal(again.coeffs, first.coeffs)  # the changed view was run again
@@ -96,6 +102,13 @@ def test_a_view_cache_reuses_the_unchanged_view_and_gives_the_same_body(samples)
     np.testing.assert_array_equal(single.coeffs, p.predict(lateral=lats[0], render=False).coeffs)
     other = p.predict(front=fronts[1], lateral=lats[1], render=False, cache=cache)
     assert other.reused == ()
+    # A view cached by a single-view net has no profile kept: the joint head computes it, with the same result.
+    fresh = ViewCache()
+    p.predict(lateral=lats[1], render=False, cache=fresh)
+    assert fresh._views["lateral"][4] is None
+    both = p.predict(front=fronts[1], lateral=lats[1], render=False, cache=fresh)
+    assert both.reused == ("lateral",)
+    np.testing.assert_array_equal(both.coeffs, other.coeffs)
     # A cache belongs to one Predictor: another one (e.g. reloaded weights) starts it afresh.
     q = Predictor.load()
     assert q.predict(front=fronts[1], lateral=lats[1], render=False, cache=cache).reused == ()
