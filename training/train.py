@@ -469,6 +469,12 @@ class JointConfig:
     # extracted with ``mirror_front``): the v9 head, over the v7 branches' descriptors, took JointMaskNet
     # on the real-world bodies from 8.48 to 8.31 mm (clean masks; MODEL_CARD.md)
     front_mirror: bool = True
+    # with the ridge over the outlines: also fit FrontalNet's and LateralNet's readouts (``BranchArgs.readout``:
+    # each view's descriptor(s) and profiles, the same columns of the same normal equations, at no extra
+    # cost); ``export_weights`` writes them into the branches' files. Over the v7 branches, on the
+    # real-world bodies against the projections: FrontalNet 10.30 -> 9.90 mm, LateralNet 18.67 -> 18.51
+    # (clean masks; MODEL_CARD.md, "The v12 readouts").
+    readouts: bool = True
     oversample_base: int = 3  # each real (base) body's descriptors are seen (weighted) this many times
     epochs: int = 15  # the three layers: about 14,000 steps over the default dataset's descriptors
     batch: int = 256
@@ -481,9 +487,9 @@ class JointConfig:
     seed: int = 0
 
 
-def _ridge(x: torch.Tensor, y: torch.Tensor, rows: torch.Tensor, lam: float, chunk: int = 16384):
-    """Least squares of ``y[rows]`` on ``x[rows]`` and a constant, penalty ``lam`` on the weights ->
-    (weight (k, d), bias (k,)); accumulated in float64 over chunks of rows (a row listed twice weighs twice)."""
+def _gram(x: torch.Tensor, y: torch.Tensor, rows: torch.Tensor, chunk: int = 16384):
+    """The normal equations of least squares of ``y[rows]`` on ``x[rows]`` and a constant (its column last)
+    -> (x'x (d+1, d+1), x'y (d+1, k)), accumulated in float64 over chunks of rows (a row listed twice weighs twice)."""
     d = x.shape[1]
     xtx = torch.zeros(d + 1, d + 1, dtype=torch.float64)
     xty = torch.zeros(d + 1, y.shape[1], dtype=torch.float64)
@@ -492,9 +498,19 @@ def _ridge(x: torch.Tensor, y: torch.Tensor, rows: torch.Tensor, lam: float, chu
         xa = torch.cat([x[idx], torch.ones(len(idx), 1)], dim=1).double()
         xtx += xa.T @ xa
         xty += xa.T @ y[idx].double()
-    xtx[:d, :d] += lam * torch.eye(d, dtype=torch.float64)
-    w = torch.linalg.solve(xtx, xty)
-    return w[:d].T.float().contiguous(), w[d].float()
+    return xtx, xty
+
+
+def _solve_ridge(xtx: torch.Tensor, xty: torch.Tensor, lam: float, cols: torch.Tensor | None = None):
+    """The ridge regression of :func:`_gram`'s equations over the columns ``cols`` of x (all by default)
+    and the constant, penalty ``lam`` on the weights -> (weight (k, len(cols)), bias (k,))."""
+    d = xtx.shape[0] - 1
+    cols = torch.arange(d) if cols is None else cols
+    keep = torch.cat([cols, torch.tensor([d])])
+    a = xtx[keep][:, keep].clone()
+    a[:len(cols), :len(cols)] += lam * torch.eye(len(cols), dtype=torch.float64)
+    w = torch.linalg.solve(a, xty[keep])
+    return w[:len(cols)].T.float().contiguous(), w[len(cols)].float()
 
 
 def run_joint(cfg: JointConfig) -> Path:
@@ -546,11 +562,15 @@ def run_joint(cfg: JointConfig) -> Path:
             return float(mean_vertex_mm(model(*vx), vy, space, sigma).mean()) if len(vy) else float("nan")
 
     log_path = run_dir / "log.csv"
+    readouts = {}
     if cfg.linear:
         with torch.no_grad():
-            w, b = _ridge(model.inputs(*x), y, rows, cfg.ridge * len(rows))
+            xtx, xty = _gram(model.inputs(*x), y, rows)
+            w, b = _solve_ridge(xtx, xty, cfg.ridge * len(rows))
             model.fc.weight.copy_(w)
             model.fc.bias.copy_(b)
+            if cfg.readouts and args.outline:
+                readouts = _fit_readouts(model, xtx, xty, cfg.ridge * len(rows), vx, vy, space, sigma)
         val = validate()
         with open(log_path, "w", newline="") as logf:
             writer = csv.DictWriter(logf, ["step", "train_loss", "val_mm"])
@@ -560,10 +580,32 @@ def run_joint(cfg: JointConfig) -> Path:
         val = _train_layers(model, cfg, x, y, rows, sigma ** 2, validate, log_path)
         plot_curves(log_path, run_dir / "curves.png")
     save_atomic({"model": model.state_dict(), "args": asdict(model.args), "config": asdict(cfg),
-                 "val_mm": val}, run_dir / "ckpt.pt")
+                 "val_mm": val, **({"readouts": readouts} if readouts else {})}, run_dir / "ckpt.pt")
     print(f"joint head ({'ridge' if cfg.linear else 'three layers, last epoch'}): synthetic test mean vertex "
           f"error {val:.2f} mm")
     return run_dir
+
+
+def _fit_readouts(model: JointMaskNet, xtx: torch.Tensor, xty: torch.Tensor, lam: float, vx: tuple,
+                  vy: torch.Tensor, space: BodySpace, sigma: torch.Tensor) -> dict:
+    """FrontalNet's and LateralNet's readouts (``BranchArgs.readout``) from the joint ridge's normal
+    equations: each over its view's columns (the frontal descriptor(s) or the lateral one, and the view's
+    profiles with the outlines), standardized as the joint head's inputs -> {view: readout} as
+    :func:`export_weights` writes it into the branch's file."""
+    a = model.args
+    fw, pw = a.front_width, a.profile_width
+    lat0, fp0 = fw, fw + a.descriptor
+    cols = {"frontal": torch.cat([torch.arange(fw), torch.arange(fp0, fp0 + pw)]),
+            "lateral": torch.cat([torch.arange(lat0, lat0 + a.descriptor), torch.arange(fp0 + pw, fp0 + 2 * pw)])}
+    z = model.inputs(*vx)
+    out = {}
+    for view, c in cols.items():
+        w, b = _solve_ridge(xtx, xty, lam, c)
+        val = float(mean_vertex_mm(z[:, c] @ w.T + b, vy, space, sigma).mean()) if len(vy) else float("nan")
+        print(f"{view} readout (ridge): synthetic test mean vertex error {val:.2f} mm")
+        out[view] = {"weight": w, "bias": b, "shift": model.in_shift[c].clone(), "scale": model.in_scale[c].clone(),
+                     "mirror": view == "frontal" and a.front_mirror, "val_mm": val}
+    return out
 
 
 def _train_layers(model: JointMaskNet, cfg: JointConfig, x: tuple, y: torch.Tensor, rows: torch.Tensor,
@@ -607,17 +649,26 @@ def _train_layers(model: JointMaskNet, cfg: JointConfig, x: tuple, y: torch.Tens
 # ------------------------------------------------------------ shipping
 def export_weights(frontal_run: Path, lateral_run: Path, joint_run: Path, out_dir: Path, preset: str,
                    extra: dict | None = None) -> None:
-    """Write ``frontal.pt``, ``lateral.pt``, ``joint.pt`` (plain tensors and primitives only)."""
+    """Write ``frontal.pt``, ``lateral.pt``, ``joint.pt`` (plain tensors and primitives only); the branches'
+    files also hold the readouts fitted with the joint head (``JointConfig.readouts``), where it has them."""
     out_dir.mkdir(parents=True, exist_ok=True)
     bs_sha = sha256_of(REPO / "resources" / "body_space.npz")
     common = {"format": WEIGHTS_FORMAT, "body_space_sha256": bs_sha, "commit": git_commit(), "preset": preset}
+    joint = torch.load(joint_run / "ckpt.pt", map_location="cpu", weights_only=True)
     for name, run in (("frontal", frontal_run), ("lateral", lateral_run)):
         ck = torch.load(run / "ckpt.pt", map_location="cpu", weights_only=True)
         if ck.get("total") is not None and ck["step"] < ck["total"]:
             raise SystemExit(f"{run} stopped at step {ck['step']} of {ck['total']}: finish its training "
                              "(run train-branch again) before exporting it")
-        save_atomic({**common, "kind": "branch", "view": name, "args": ck["args"], "state_dict": ck["model"],
-                     "config": ck["config"], "step": ck["step"]}, out_dir / f"{name}.pt")
-    ck = torch.load(joint_run / "ckpt.pt", map_location="cpu", weights_only=True)
+        args, state = dict(ck["args"]), dict(ck["model"])
+        readout = joint.get("readouts", {}).get(name)
+        if readout is not None:  # the readout fitted with the joint head (run_joint): into the branch's own file
+            args.update(readout=True, readout_mirror=bool(readout["mirror"]))
+            state.update({"readout.weight": readout["weight"], "readout.bias": readout["bias"],
+                          "readout_shift": readout["shift"], "readout_scale": readout["scale"]})
+        save_atomic({**common, "kind": "branch", "view": name, "args": args, "state_dict": state,
+                     "config": ck["config"], "step": ck["step"],
+                     **({"readout_config": joint["config"]} if readout is not None else {})}, out_dir / f"{name}.pt")
+    ck = joint
     save_atomic({**common, "kind": "joint", "args": ck["args"], "state_dict": ck["model"], "config": ck["config"]},
                 out_dir / "joint.pt")

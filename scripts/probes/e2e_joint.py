@@ -11,7 +11,9 @@ building (see resources/MODEL_CARD.md).
     .venv/bin/python scripts/probes/e2e_joint.py eval --model runs/e2e_probe/e2e.pt --bodies 1000
 
 Needs the rendered dataset (`python -m training render`) and the staged run
-directories (`runs/branch_{frontal,lateral}_cpu`, `runs/joint`).
+directories (`runs/branch_{frontal,lateral}_cpu`, `runs/joint`), the joint head being the paper's three
+layers over the two descriptors (the v7 head: `train-joint --linear=false --profiles=false --outline=false
+--front_mirror=false`); it refuses another.
 """
 
 from __future__ import annotations
@@ -46,7 +48,14 @@ class EndToEnd(torch.nn.Module):
 
 def staged_model(runs: Path) -> EndToEnd:
     ck = torch.load(runs / "joint" / "ckpt.pt", weights_only=True)
-    head = JointMaskNet(JointArgs(**ck["args"]))
+    args = JointArgs(**ck["args"])
+    if args.linear or args.profiles or args.front_mirror:
+        # (a ridge head over the profiles, v10 on, has no hidden layers to fine-tune, and reads inputs this
+        # probe's model does not make)
+        raise SystemExit(f"{runs / 'joint'} holds a head this probe cannot drive ({args}): it fine-tunes the paper's "
+                         "three layers over the two descriptors, as `train-joint --linear=false --profiles=false "
+                         "--outline=false --front_mirror=false` trains them (the v7 head)")
+    head = JointMaskNet(args)
     head.load_state_dict(ck["model"])
     return EndToEnd(load_branch(runs / "branch_frontal_cpu"), load_branch(runs / "branch_lateral_cpu"), head)
 

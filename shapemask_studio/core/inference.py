@@ -28,9 +28,9 @@ import torch
 from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.masks import MASK_PX, MaskRenderer, iou, prepare_mask, read_mask_image
-from shapemask_studio.core.nets import (Branch, BranchArgs, JointArgs, JointMaskNet, fast_bf16_cpu,
-                                        freeze_branches, front_descriptors, head_profiles,
-                                        int8_linear_available, quantize_linears)
+from shapemask_studio.core.nets import (OUTLINE, PROFILE, Branch, BranchArgs, JointArgs, JointMaskNet,
+                                        fast_bf16_cpu, flip_view_profiles, freeze_branches, front_descriptors, int8_linear_available,
+                                        mask_profiles, quantize_linears, view_profiles)
 from shapemask_studio.core.resources import resource_path, sha256_of
 
 WEIGHTS_FORMAT = "shapemask-weights/1"
@@ -148,8 +148,8 @@ class ViewCache:
 
     def put(self, view: str, mask: np.ndarray, framed: np.ndarray, repairs: list, descriptor: torch.Tensor,
             profile: torch.Tensor | None = None) -> None:
-        """``profile``: the view's :func:`~shapemask_studio.core.nets.head_profiles` for the joint head,
-        where it was computed (a head with ``JointArgs.profiles``)."""
+        """``profile``: the view's profiles (:meth:`Predictor.head_profile`), where a net that reads
+        them computed them."""
         self._views[view] = (mask.copy(), framed, repairs, descriptor, profile)
 
 
@@ -240,9 +240,10 @@ class Predictor:
                 branch.to_bf16_trunk()
         int8 = self.bf16_convs and int8_linear_available()
         if int8:
-            # (a linear joint head, JointArgs.linear, stays fp32: one small layer, which is all of its output)
+            # (a linear joint head, JointArgs.linear, and a branch's readout stay fp32: one small layer,
+            # which is all of its output)
             for net in (self.frontal, self.lateral) + (() if self.joint.args.linear else (self.joint,)):
-                quantize_linears(net)
+                quantize_linears(net, keep=("readout",))
         blank = self._tensor(np.zeros((MASK_PX, MASK_PX), np.float32))
         # (at batch 1: a frontal mask's mirror image runs as a second call, see descriptor)
         frozen = freeze and freeze_branches((self.frontal, blank), (self.lateral, blank))
@@ -331,9 +332,12 @@ class Predictor:
         return (c[0] if single else c), net
 
     def reads_mirror(self, net: str) -> bool:
-        """Whether ``net`` reads the frontal mask's mirror image too: FrontalNet always (it averages
-        its two readings), JointMaskNet where its head was trained on both (``JointArgs.front_mirror``)."""
-        return net == "frontal" or (net == "joint" and self.joint.args.front_mirror)
+        """Whether ``net`` reads the frontal mask's mirror image too: FrontalNet without a readout (it
+        averages its two readings) or with one that reads both (``BranchArgs.readout_mirror``), JointMaskNet
+        where its head was trained on both (``JointArgs.front_mirror``)."""
+        if net == "frontal":
+            return not self.frontal.args.readout or self.frontal.args.readout_mirror
+        return net == "joint" and self.joint.args.front_mirror
 
     @torch.inference_mode()
     def descriptor(self, view: str, framed: np.ndarray, should_stop: Callable[[], bool] | None = None,
@@ -380,37 +384,65 @@ class Predictor:
     def _coeffs(self, net: str, desc: dict[str, torch.Tensor], inputs: dict[str, np.ndarray],
                 profiles: dict[str, torch.Tensor] | None = None) -> np.ndarray:
         """Descriptors of the views ``net`` uses (and their framed ``inputs``, whose profiles a head with
-        ``JointArgs.profiles`` reads) -> (B, k) coefficients. ``profiles``: views' :meth:`head_profile`
-        computed already (on the views' threads, or kept in a :class:`ViewCache`); the others are computed here.
+        ``JointArgs.profiles`` and a branch with a readout read) -> (B, k) coefficients. ``profiles``: views'
+        :meth:`head_profile` computed already (on the views' threads, or kept in a :class:`ViewCache`); the
+        others are computed here.
 
-        FrontalNet averages its two readings of the frontal mask: the mask's, and the mirrored
-        mask's mirrored back (:meth:`BodySpace.mirror`). On the 1000 real-world bodies that took
-        the v7 FrontalNet from 10.72 to 10.49 mm (README, "Accuracy"). ``desc["front"]`` must
-        then hold both readings (:meth:`descriptor` with ``mirror``; see :meth:`reads_mirror`)."""
-        if net == "frontal":
+        FrontalNet reads the frontal mask and its mirror image, and averages two predictions: the mask's
+        and the mirror image's, mirrored back (:meth:`BodySpace.mirror`), so that a flipped mask gives the
+        mirrored body. Without a readout each is its head's over one descriptor (on the 1000 real-world
+        bodies that took the v7 FrontalNet from 10.72 to 10.49 mm); with one (v12, ``readout_mirror``) each
+        reads both descriptors side by side and the view's profiles, the mirror image's
+        (:func:`~shapemask_studio.core.nets.flip_view_profiles`) with the two descriptors swapped.
+        ``desc["front"]`` must then hold both readings (:meth:`descriptor` with ``mirror``; see
+        :meth:`reads_mirror`)."""
+        width = self.profile_width(net)
+        profiles = profiles or {}
+
+        def profile(view: str) -> torch.Tensor:
+            p = profiles.get(view)
+            return p if p is not None and p.shape[1] >= width else self.head_profile(inputs[view], width)
+
+        if net == "frontal" and self.frontal.args.readout_mirror:
+            # the mask's reading and its mirror image's, mirrored back: a flipped mask gives the mirrored body
+            d, p = desc["front"], profile("front")
+            h = d.shape[1] // 2
+            w = self.frontal.read_out(torch.cat([d, torch.cat([d[:, h:], d[:, :h]], 1)]),
+                                      torch.cat([p, flip_view_profiles(p)]))
+            b = d.shape[0]
+            c = (w[:b] * self._sigma).numpy()
+            return ((c + self.space.mirror((w[b:] * self._sigma).numpy())) / 2).astype(np.float32)
+        elif net == "frontal" and self.frontal.args.readout:
+            w = self.frontal.read_out(desc["front"], profile("front"))
+        elif net == "frontal":
             d = desc["front"]
             b, h = d.shape[0], d.shape[1] // 2
             w = self.frontal.head(torch.cat([d[:, :h], d[:, h:]]))
             c = (w[:b] * self._sigma).numpy()
             return ((c + self.space.mirror((w[b:] * self._sigma).numpy())) / 2).astype(np.float32)
         elif net == "lateral":
-            w = self.lateral.head(desc["lateral"])
+            w = (self.lateral.read_out(desc["lateral"], profile("lateral")) if self.lateral.args.readout
+                 else self.lateral.head(desc["lateral"]))
         else:
-            profiles = profiles or {}
-            heads = ([profiles[v] if v in profiles else self.head_profile(inputs[v]) for v in ("front", "lateral")]
-                     if self.reads_profiles(net) else [])
-            w = self.joint(desc["front"], desc["lateral"], *heads)
+            w = self.joint(desc["front"], desc["lateral"], *((profile("front"), profile("lateral")) if width else ()))
         return (w * self._sigma).numpy().astype(np.float32)
 
-    def reads_profiles(self, net: str) -> bool:
-        """Whether ``net`` reads the framed inputs' profiles too (:func:`~shapemask_studio.core.nets.head_profiles`):
-        JointMaskNet where its head was trained on them (``JointArgs.profiles``)."""
-        return net == "joint" and self.joint.args.profiles
+    def profile_width(self, net: str) -> int:
+        """How much of a view's profiles ``net`` reads (:meth:`head_profile`): JointMaskNet where its head
+        was trained on them (``JointArgs.profiles``), a single-view net with a readout (``BranchArgs.readout``);
+        0 where it reads none."""
+        if net == "joint":
+            return self.joint.args.profile_width
+        branch = {"frontal": self.frontal, "lateral": self.lateral}.get(net)
+        return PROFILE + OUTLINE if branch is not None and branch.args.readout else 0
 
     @torch.inference_mode()
-    def head_profile(self, framed: np.ndarray) -> torch.Tensor:
-        """A view's framed input (H, W) or (B, H, W) -> the profile the joint head reads, (B, 384 or 1408)."""
-        return head_profiles(self._tensor(framed), self.joint.args)
+    def head_profile(self, framed: np.ndarray, width: int = PROFILE + OUTLINE) -> torch.Tensor:
+        """A view's framed input (H, W) or (B, H, W) -> its profiles, (B, ``width``): the coverage sums
+        (:func:`~shapemask_studio.core.nets.mask_profiles`), and with a ``width`` beyond them the outline
+        readings too (:func:`~shapemask_studio.core.nets.view_profiles`)."""
+        x = self._tensor(framed)
+        return view_profiles(x) if width > PROFILE else mask_profiles(x)
 
     @staticmethod
     def _tensor(x: np.ndarray) -> torch.Tensor:
@@ -450,7 +482,7 @@ class Predictor:
         mirror = self.reads_mirror(net)
         if cache is not None:
             cache._bind(self)
-        profile = self.reads_profiles(net)
+        width = self.profile_width(net)
         inputs, repairs, desc, profiles, fresh, rerun, reused = {}, {}, {}, {}, {}, {}, []
         for view, image in (("front", front), ("lateral", lateral)):
             if image is None:
@@ -463,7 +495,7 @@ class Predictor:
                 if d.shape[1] >= self._desc_width(view, mirror):
                     desc[view] = d
                     reused.append(view)
-                    if profile and p is not None:
+                    if width and p is not None and p.shape[1] >= width:
                         profiles[view] = p
                 else:  # a frontal descriptor cached without the mirror image's: its branch runs again
                     rerun[view] = image
@@ -493,8 +525,8 @@ class Predictor:
                 stopped.append(view)
             else:
                 done[view] = d
-                if profile:  # on this view's thread (numpy, without the GIL), not after both
-                    done_profiles[view] = self.head_profile(x)
+                if width:  # on this view's thread (numpy, without the GIL), not after both
+                    done_profiles[view] = self.head_profile(x, width)
             return d
 
         try:

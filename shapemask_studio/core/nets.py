@@ -25,6 +25,12 @@ connected layer, fitted in closed form as a ridge regression, instead of the pap
 trained ones (``JointArgs.linear``). The shipped head since v10 reads the profiles and is one
 layer; since v11 it reads the outlines too.
 
+Since v12 the single-view nets predict the same way: FrontalNet and LateralNet each have a second
+50-output layer, ``readout`` (``BranchArgs.readout``), fitted in closed form with the joint head over the
+view's descriptor (FrontalNet: both readings of the frontal mask, ``readout_mirror``) and the view's
+:func:`view_profiles` (coverage sums and outline readings). ``head`` stays the layer each branch was
+trained with; weights made before v12 have no readout and predict through it.
+
 Presets
 -------
 ``paper``: exactly the above at stride 1 on the 128x128 mask.
@@ -74,10 +80,22 @@ class BranchArgs:
     dropout: float = 0.0
     crop_cols: int = 0  # keep only the central columns of the input; 0 = all
     first_stride_w: int = 0  # horizontal stride of the first convolution; 0 = as the vertical one
+    #: the net's prediction comes from a second 50-output layer, ``readout``, fitted in closed form after
+    #: the branch (``training.train.run_joint``) over the descriptor and the framed input's
+    #: :func:`view_profiles`, standardized; ``head`` stays the layer the branch was trained with.
+    #: False in weights made before it (v12).
+    readout: bool = False
+    #: the readout also reads the mirrored mask's descriptor (the frontal view, :func:`front_descriptors`)
+    readout_mirror: bool = False
 
     @property
     def stem_stride(self) -> int:
         return 1 if self.preset == "paper" else 2
+
+    @property
+    def readout_width(self) -> int:
+        """Width of the readout's input: the descriptor (twice with ``readout_mirror``) and the view's profiles."""
+        return (2 if self.readout_mirror else 1) * self.descriptor + PROFILE + OUTLINE
 
 
 def branch_args(preset: str, view: str) -> BranchArgs:
@@ -139,6 +157,17 @@ class Branch(nn.Module):
             nn.Linear(args.fc_hidden, args.descriptor), nn.ReLU(inplace=True),
         )
         self.head = nn.Linear(args.descriptor, args.n_out)
+        if args.readout:
+            self.readout = nn.Linear(args.readout_width, args.n_out)
+            self.register_buffer("readout_shift", torch.zeros(args.readout_width))
+            self.register_buffer("readout_scale", torch.ones(args.readout_width))
+
+    def read_out(self, desc: torch.Tensor, profile: torch.Tensor) -> torch.Tensor:
+        """With ``args.readout``: the descriptor(s) (B, 512, or 1024 from :func:`front_descriptors` with
+        ``readout_mirror``) and the view's :func:`view_profiles` (B, 1408) -> (B, 50) whitened coefficients."""
+        w = (2 if self.args.readout_mirror else 1) * self.args.descriptor
+        z = torch.cat([desc[:, :w], profile[:, :PROFILE + OUTLINE]], dim=1)
+        return self.readout((z - self.readout_shift) / self.readout_scale)
 
     def descriptor(self, mask: torch.Tensor, bf16_convs: bool = False,
                    should_stop: Callable[[], bool] | None = None) -> torch.Tensor | None:
@@ -341,8 +370,25 @@ def mask_outline(x: torch.Tensor) -> torch.Tensor:
 def head_profiles(x: torch.Tensor, args: JointArgs) -> torch.Tensor:
     """A view's profile as a joint head with ``args`` reads it: :func:`mask_profiles`, followed by
     :func:`mask_outline` with ``args.outline``."""
-    p = mask_profiles(x)
-    return torch.cat([p, mask_outline(x)], dim=1) if args.outline else p
+    return view_profiles(x) if args.outline else mask_profiles(x)
+
+
+def view_profiles(x: torch.Tensor) -> torch.Tensor:
+    """Framed inputs -> (B, 1408): :func:`mask_profiles` followed by :func:`mask_outline`, what a branch's
+    readout (``BranchArgs.readout``) and a joint head with ``outline`` read of a view."""
+    return torch.cat([mask_profiles(x), mask_outline(x)], dim=1)
+
+
+def flip_view_profiles(p: torch.Tensor) -> torch.Tensor:
+    """:func:`view_profiles` of 128-px inputs (B, 1408) -> those of the same inputs flipped left-right,
+    without reading them again: the columns' readings in reverse order, each row's left half what its
+    right half was, and the left and right readings of the outline swapped."""
+    n = p.shape[-1] // 11  # (128: three profiles and eight outline readings)
+    blocks = list(p.split(n, dim=-1))
+    rows, cols, left = blocks[:3]
+    o = blocks[3:]  # from left, from right, covered left, right, empty left, right, from top, from bottom
+    return torch.cat([rows, cols.flip(-1), rows - left,
+                      o[1], o[0], o[3], o[2], o[5], o[4], o[6].flip(-1), o[7].flip(-1)], dim=-1)
 
 
 class JointMaskNet(nn.Module):
@@ -379,7 +425,8 @@ class JointMaskNet(nn.Module):
             return torch.cat(z, dim=1)
         if front_profile is None or lateral_profile is None:
             raise ValueError("this JointMaskNet reads the masks' profiles: pass front_profile and lateral_profile")
-        return (torch.cat(z + [front_profile, lateral_profile], dim=1) - self.in_shift) / self.in_scale
+        w = self.args.profile_width  # (a head without ``outline`` takes view_profiles' first 384 columns too)
+        return (torch.cat(z + [front_profile[:, :w], lateral_profile[:, :w]], dim=1) - self.in_shift) / self.in_scale
 
     def forward(self, front_desc: torch.Tensor, lateral_desc: torch.Tensor,
                 front_profile: torch.Tensor | None = None, lateral_profile: torch.Tensor | None = None) -> torch.Tensor:
@@ -465,9 +512,12 @@ class Int8Linear(nn.Module):
         return torch.ops.aten._weight_int8pack_mm(x.to(torch.bfloat16), self.weight_int8, self.scale).float() + self.bias
 
 
-def quantize_linears(module: nn.Module) -> nn.Module:
-    """Replace every ``nn.Linear`` inside ``module`` that the op supports by an :class:`Int8Linear`, in place."""
+def quantize_linears(module: nn.Module, keep: tuple[str, ...] = ()) -> nn.Module:
+    """Replace every ``nn.Linear`` inside ``module`` that the op supports by an :class:`Int8Linear`, in place;
+    but not ``module``'s own children named in ``keep``."""
     for name, child in module.named_children():
+        if name in keep:
+            continue
         if isinstance(child, nn.Linear) and Int8Linear.supports(child):
             setattr(module, name, Int8Linear(child))
         else:

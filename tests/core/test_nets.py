@@ -8,7 +8,7 @@ import torch
 from shapemask_studio.core.nets import (DESCRIPTOR, N_COEFFS, OUTLINE, PROFILE, Branch, BranchArgs, Int8Linear,
                                         JointArgs, JointMaskNet, branch_args, fast_bf16_cpu, front_descriptors,
                                         head_profiles, int8_linear_available, mask_outline, mask_profiles,
-                                        quantize_linears)
+                                        flip_view_profiles, quantize_linears, view_profiles)
 
 
 @pytest.fixture(autouse=True)
@@ -183,6 +183,40 @@ def test_old_checkpoints_without_the_crop_fields_still_build():
     assert net.args.crop_cols == 0 and net(torch.rand(1, 1, 128, 128)).shape == (1, N_COEFFS)
 
 
+@pytest.mark.parametrize("mirror", [True, False])
+def test_a_branch_readout_reads_its_descriptors_and_the_view_profiles(mirror):
+    args = BranchArgs(readout=True, readout_mirror=mirror)
+    assert args.readout_width == (2 if mirror else 1) * DESCRIPTOR + PROFILE + OUTLINE
+    net = Branch(args).eval()
+    assert {"readout.weight", "readout.bias", "readout_shift", "readout_scale"} <= set(net.state_dict())
+    assert "readout.weight" not in Branch(BranchArgs()).state_dict()  # (files from before it lack these keys)
+    with torch.no_grad():
+        net.readout_shift.uniform_(-1, 1)
+        net.readout_scale.uniform_(0.5, 2)
+    x = torch.rand(3, 1, 128, 128)
+    with torch.no_grad():
+        d = front_descriptors(net, x)
+        prof = view_profiles(x)
+        out = net.read_out(d, prof)
+        single = torch.cat([net.read_out(d[i:i + 1], prof[i:i + 1]) for i in range(3)])
+        z = torch.cat([d if mirror else d[:, :DESCRIPTOR], prof], 1)
+        want = net.readout((z - net.readout_shift) / net.readout_scale)
+    assert out.shape == (3, N_COEFFS)
+    torch.testing.assert_close(out, single)
+    torch.testing.assert_close(out, want)
+    torch.testing.assert_close(prof, torch.cat([mask_profiles(x), mask_outline(x)], 1))
+
+
+def test_flipped_view_profiles_are_those_of_the_flipped_input():
+    x = torch.rand(3, 1, 128, 128)
+    x = torch.where(x > 0.6, 1.0, torch.where(x < 0.3, 0.0, x))  # covered, empty and part-covered pixels
+    x[0, 0, :, :70] = 0  # a body off to one side
+    p = view_profiles(x)
+    torch.testing.assert_close(flip_view_profiles(p), view_profiles(x.flip(-1)), atol=1e-4, rtol=0)
+    assert not torch.allclose(p, view_profiles(x.flip(-1)), atol=1e-2)
+    torch.testing.assert_close(flip_view_profiles(flip_view_profiles(p)), p, atol=1e-4, rtol=0)
+
+
 needs_int8 = pytest.mark.skipif(not int8_linear_available(), reason="this torch build lacks the int8 weight op")
 
 
@@ -220,6 +254,9 @@ def test_quantize_linears_replaces_every_linear_and_keeps_the_output():
         out = joint(d, d)
     assert not [m for m in (*branch.modules(), *joint.modules()) if isinstance(m, torch.nn.Linear)]
     assert sum(isinstance(m, Int8Linear) for m in branch.modules()) == 4
+    # a readout (the net's whole output, one small layer) stays fp32 where asked
+    read = quantize_linears(Branch(BranchArgs(readout=True)), keep=("readout",))
+    assert isinstance(read.readout, torch.nn.Linear) and isinstance(read.head, Int8Linear)
     torch.testing.assert_close(out, ref, rtol=0.05, atol=0.05 * float(ref.abs().max()))
 
 

@@ -89,7 +89,7 @@ def test_a_view_cache_reuses_the_unchanged_view_and_gives_the_same_body(samples)
     assert p.joint.args.profiles
     np.testing.assert_array_equal(cache._views["lateral"][4], p.head_profile(cache._views["lateral"][1]))
     computed = []
-    p.head_profile = lambda framed, f=p.head_profile: computed.append(1) or f(framed)
+    p.head_profile = lambda *a, f=p.head_profile: computed.append(1) or f(*a)
     again = p.predict(front=stroke, lateral=lats[0].copy(), render=False, cache=cache)
     assert again.reused == ("lateral",) and len(computed) == 1
     del p.head_profile
@@ -218,8 +218,9 @@ def test_a_stopped_prediction_keeps_the_views_it_finished(samples):
 
 def test_frontal_net_gives_the_mirrored_body_for_a_mirrored_mask(samples):
     """FrontalNet reads the mask and its mirror image (core.nets.front_descriptors) and averages the
-    two readings: so a frontal mask flipped left-right gives the mirrored body, to the mirror's own
-    rounding, and each reading alone is a worse body than their average on these held-out masks."""
+    two readings (with a readout, v12, each over both descriptors and the view's profiles): so a frontal
+    mask flipped left-right gives the mirrored body, to the mirror's own rounding, and the branch's own
+    head over one reading is a worse body than that on these held-out masks."""
     import torch
 
     p = Predictor.load()

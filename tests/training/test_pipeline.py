@@ -193,6 +193,23 @@ def test_train_evaluate_end_to_end(tiny):
     with torch.no_grad():
         fit = ((head(front, *rest) - target) ** 2).mean()
     assert fit < 0.5 * ((target - target.mean(0)) ** 2).mean(), fit
+    # FrontalNet's and LateralNet's readouts, from the same normal equations: each the ridge of its own
+    # view's columns (descriptor(s), profiles, outlines), as a fit of those columns alone gives it
+    from training.dataset import oversampled
+    from training.train import _gram, _solve_ridge
+    rows = torch.from_numpy(oversampled(f["train_base"], 3))
+    for view, keys in (("frontal", ("front", "front_mirror", "front_profile", "front_outline")),
+                       ("lateral", ("lateral", "lateral_profile", "lateral_outline"))):
+        r = ck["readouts"][view]
+        xv = torch.from_numpy(np.concatenate([f[f"train_{k}"] for k in keys], 1).astype(np.float32))
+        torch.testing.assert_close(r["shift"], xv.mean(0), atol=1e-3, rtol=1e-4)
+        xv = (xv - r["shift"]) / r["scale"]
+        w, b = _solve_ridge(*_gram(xv, target, rows), ck["config"]["ridge"] * len(rows))
+        torch.testing.assert_close(r["weight"], w, atol=1e-4, rtol=1e-3)
+        torch.testing.assert_close(r["bias"], b, atol=1e-4, rtol=1e-3)
+        assert r["mirror"] == (view == "frontal") and np.isfinite(r["val_mm"])
+        fit = ((xv @ w.T + b - target) ** 2).mean()
+        assert fit < 0.7 * ((target - target.mean(0)) ** 2).mean(), (view, fit)
     layers = run_joint(JointConfig(features=str(feats), run_dir=str(root / "layers"), linear=False, epochs=2, threads=1))
     assert "mlp.6.weight" in torch.load(layers / "ckpt.pt", weights_only=True)["model"]
     assert (layers / "curves.png").exists()
@@ -220,6 +237,32 @@ def test_train_evaluate_end_to_end(tiny):
     export_weights(runs["frontal"], runs["lateral"], joint, root / "weights", "cpu")
     p = Predictor.load(root / "weights")
     assert p.info["preset"] == "cpu" and p.joint.args.front_mirror and p.joint.args.profiles and p.joint.args.outline
+    # the branches' files carry the readouts; the single-view nets predict through them
+    assert p.frontal.args.readout and p.frontal.args.readout_mirror and p.lateral.args.readout
+    assert not p.lateral.args.readout_mirror
+    framed = {v: MaskDataset(data, 0, views=(v,), limit=1)[0][0][0].numpy() for v in ("front", "lateral")}
+    with torch.no_grad():
+        for net, view, branch in (("frontal", "front", p.frontal), ("lateral", "lateral", p.lateral)):
+            c, used = p.predict_inputs(framed["front"] if view == "front" else None,
+                                       framed["lateral"] if view == "lateral" else None, net)
+            t = torch.from_numpy(framed[view])[None, None]
+            d = front_descriptors(branch, t) if view == "front" else branch.descriptor(t)
+            z = torch.cat([d, mask_profiles(t), mask_outline(t)], 1)
+            want = (branch.readout((z - branch.readout_shift) / branch.readout_scale) * p._sigma)[0].numpy()
+            if view == "front":  # and the mirror image's reading (its descriptors swapped), mirrored back
+                tm = t.flip(-1)
+                zm = torch.cat([d[:, 512:], d[:, :512], mask_profiles(tm), mask_outline(tm)], 1)
+                wm = (branch.readout((zm - branch.readout_shift) / branch.readout_scale) * p._sigma)[0].numpy()
+                want = (want + p.space.mirror(wm)) / 2
+            assert used == net
+            np.testing.assert_allclose(c, want, atol=1e-4, rtol=1e-4)
+    # a joint run without them (or one from before them): the branches keep their own heads
+    bare = run_joint(JointConfig(features=str(feats), run_dir=str(root / "joint_bare"), readouts=False, threads=1))
+    assert "readouts" not in torch.load(bare / "ckpt.pt", weights_only=True)
+    export_weights(runs["frontal"], runs["lateral"], bare, root / "weights_bare", "cpu")
+    q = Predictor.load(root / "weights_bare")
+    assert not q.frontal.args.readout and not q.lateral.args.readout and not q.reads_mirror("lateral")
+    assert q.predict_inputs(framed["front"], None, "frontal")[0].shape == (50,)
     report = evaluate(EvalConfig(weights=str(root / "weights"), data=data, population=str(root / "population.npz"),
                                  out_dir=str(root / "eval"), figures_dir=str(root / "eval"), synthetic_limit=20,
                                  realworld_limit=12, threads=1))

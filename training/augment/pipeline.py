@@ -394,7 +394,9 @@ def run(cfg: AugmentConfig) -> dict:
         groups[sm_rows] = blocks["segmerge"][1]["merge_id"]
     split = np.concatenate([split_indices(scheme[:n_syn], cfg.test_fraction, rng_split, groups),
                             np.full(len(rw_coeffs), 2, np.int8)])
-    split[: len(base_split)] = base_split  # (base rows come first; their split was drawn above)
+    # (base rows come first; their split was drawn above. split_indices drew one for them again, unused: left
+    # so, since drawing it consumes rng_split's stream, and a seed keeps giving the data it gave)
+    split[: len(base_split)] = base_split
 
     t = time.perf_counter()
     measures = body_measures(space, coeffs, merger.landmarks)
