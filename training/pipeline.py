@@ -69,6 +69,8 @@ def _branch(kwargs: dict) -> None:
 
 def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eval_report: Path | None = None) -> None:
     """Copy the trained nets into ``resources/weights`` and record them in the manifest."""
+    import torch
+
     from training.manifest import record_artefact
     from training.train import export_weights
 
@@ -82,10 +84,15 @@ def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eva
         (res / "eval_report.json").unlink()
         print("ship: no evaluation given; the previous resources/eval_report.json was removed "
               "(it described the weights replaced)")
+    joint_cfg = json.loads((joint_run / "config.json").read_text())
     for name in ("frontal", "lateral", "joint"):
         cfg = json.loads((({"frontal": frontal_run, "lateral": lateral_run, "joint": joint_run})[name]
                           / "config.json").read_text())
-        record_artefact(res, f"weights/{name}.pt", cfg["stage"], cfg["config"], extra)
+        more = dict(extra)
+        if name != "joint" and torch.load(res / "weights" / f"{name}.pt", weights_only=True)["args"].get("readout"):
+            # (its readout was fitted with the joint head: that run's config and commit too)
+            more["readout"] = {"stage": joint_cfg["stage"], "config": joint_cfg["config"], "commit": joint_cfg["commit"]}
+        record_artefact(res, f"weights/{name}.pt", cfg["stage"], cfg["config"], more)
 
 
 def run_all(args: list[str]) -> None:
