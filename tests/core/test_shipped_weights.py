@@ -102,13 +102,21 @@ def test_a_view_cache_reuses_the_unchanged_view_and_gives_the_same_body(samples)
     np.testing.assert_array_equal(single.coeffs, p.predict(lateral=lats[0], render=False).coeffs)
     other = p.predict(front=fronts[1], lateral=lats[1], render=False, cache=cache)
     assert other.reused == ()
-    # A view cached by a single-view net has no profile kept: the joint head computes it, with the same result.
+    # A view cached by LateralNet: with a readout (v12) it read the view's profiles, which the joint head
+    # then reuses; without one there are none, and the joint head computes them; the same body either way.
     fresh = ViewCache()
     p.predict(lateral=lats[1], render=False, cache=fresh)
-    assert fresh._views["lateral"][4] is None
-    both = p.predict(front=fronts[1], lateral=lats[1], render=False, cache=fresh)
-    assert both.reused == ("lateral",)
-    np.testing.assert_array_equal(both.coeffs, other.coeffs)
+    kept = fresh._views["lateral"][4]
+    assert (kept is not None) == p.lateral.args.readout
+    for entry in (fresh._views["lateral"], fresh._views["lateral"][:4] + (None,)):
+        fresh._views["lateral"] = entry
+        fresh._views.pop("front", None)
+        computed.clear()
+        p.head_profile = lambda *a, f=p.head_profile: computed.append(1) or f(*a)
+        both = p.predict(front=fronts[1], lateral=lats[1], render=False, cache=fresh)
+        del p.head_profile
+        assert both.reused == ("lateral",) and len(computed) == (1 if entry[4] is not None else 2)
+        np.testing.assert_array_equal(both.coeffs, other.coeffs)
     # A cache belongs to one Predictor: another one (e.g. reloaded weights) starts it afresh.
     q = Predictor.load()
     assert q.predict(front=fronts[1], lateral=lats[1], render=False, cache=cache).reused == ()
