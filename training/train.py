@@ -4,7 +4,8 @@
 ``python -m training extract-features``
 ``python -m training train-joint``  (since v10 by default one layer fitted in closed form as a
 ridge regression over the descriptors and both masks' coverage profiles, since v11 their outline
-readings too; ``--linear=false`` trains the paper's three layers)
+readings too; ``--linear=false`` trains the paper's three layers; since v12 it also fits FrontalNet's
+and LateralNet's readouts from the same normal equations, ``--readouts=false`` not)
 
 Each run directory (``runs/<name>/``) keeps ``config.json`` (config, commit,
 seed), ``ckpt.pt`` (model args, weights, optimizer, step: a cut-off run resumes
