@@ -91,7 +91,8 @@ def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eva
         more = dict(extra)
         if name != "joint" and torch.load(res / "weights" / f"{name}.pt", weights_only=True)["args"].get("readout"):
             # (its readout was fitted with the joint head: that run's config and commit too)
-            more["readout"] = {"stage": joint_cfg["stage"], "config": joint_cfg["config"], "commit": joint_cfg["commit"]}
+            more["readout"] = {"stage": joint_cfg["stage"], "config": joint_cfg["config"],
+                               "commit": joint_cfg["commit"]}
         record_artefact(res, f"weights/{name}.pt", cfg["stage"], cfg["config"], more)
 
 

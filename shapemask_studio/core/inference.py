@@ -29,8 +29,8 @@ from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.masks import MASK_PX, MaskRenderer, iou, prepare_mask, read_mask_image
 from shapemask_studio.core.nets import (OUTLINE, PROFILE, Branch, BranchArgs, JointArgs, JointMaskNet,
-                                        fast_bf16_cpu, flip_view_profiles, freeze_branches, front_descriptors, int8_linear_available,
-                                        mask_profiles, quantize_linears, view_profiles)
+                                        fast_bf16_cpu, flip_view_profiles, freeze_branches, front_descriptors,
+                                        int8_linear_available, mask_profiles, quantize_linears, view_profiles)
 from shapemask_studio.core.resources import resource_path, sha256_of
 
 WEIGHTS_FORMAT = "shapemask-weights/1"
