@@ -30,7 +30,7 @@ from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.masks import MASK_PX, MaskRenderer, iou, prepare_mask, read_mask_image
 from shapemask_studio.core.nets import (OUTLINE, PROFILE, Branch, BranchArgs, JointArgs, JointMaskNet,
                                         fast_bf16_cpu, flip_view_profiles, freeze_branches, front_descriptors,
-                                        int8_linear_available, mask_profiles, quantize_linears, view_profiles)
+                                        head_profiles, int8_linear_available, quantize_linears)
 from shapemask_studio.core.resources import resource_path, sha256_of
 
 WEIGHTS_FORMAT = "shapemask-weights/1"
@@ -403,23 +403,20 @@ class Predictor:
             p = profiles.get(view)
             return p if p is not None and p.shape[1] >= width else self.head_profile(inputs[view], width)
 
-        if net == "frontal" and self.frontal.args.readout_mirror:
+        if net == "frontal" and self.reads_mirror(net):
             # the mask's reading and its mirror image's, mirrored back: a flipped mask gives the mirrored body
-            d, p = desc["front"], profile("front")
-            h = d.shape[1] // 2
-            w = self.frontal.read_out(torch.cat([d, torch.cat([d[:, h:], d[:, :h]], 1)]),
-                                      torch.cat([p, flip_view_profiles(p)]))
-            b = d.shape[0]
-            c = (w[:b] * self._sigma).numpy()
-            return ((c + self.space.mirror((w[b:] * self._sigma).numpy())) / 2).astype(np.float32)
-        elif net == "frontal" and self.frontal.args.readout:
-            w = self.frontal.read_out(desc["front"], profile("front"))
-        elif net == "frontal":
             d = desc["front"]
             b, h = d.shape[0], d.shape[1] // 2
-            w = self.frontal.head(torch.cat([d[:, :h], d[:, h:]]))
+            if self.frontal.args.readout:
+                p = profile("front")
+                w = self.frontal.read_out(torch.cat([d, torch.cat([d[:, h:], d[:, :h]], 1)]),
+                                          torch.cat([p, flip_view_profiles(p)]))
+            else:
+                w = self.frontal.head(torch.cat([d[:, :h], d[:, h:]]))
             c = (w[:b] * self._sigma).numpy()
             return ((c + self.space.mirror((w[b:] * self._sigma).numpy())) / 2).astype(np.float32)
+        elif net == "frontal":  # (a readout of the mask's descriptor alone)
+            w = self.frontal.read_out(desc["front"], profile("front"))
         elif net == "lateral":
             w = (self.lateral.read_out(desc["lateral"], profile("lateral")) if self.lateral.args.readout
                  else self.lateral.head(desc["lateral"]))
@@ -438,11 +435,9 @@ class Predictor:
 
     @torch.inference_mode()
     def head_profile(self, framed: np.ndarray, width: int = PROFILE + OUTLINE) -> torch.Tensor:
-        """A view's framed input (H, W) or (B, H, W) -> its profiles, (B, ``width``): the coverage sums
-        (:func:`~shapemask_studio.core.nets.mask_profiles`), and with a ``width`` beyond them the outline
-        readings too (:func:`~shapemask_studio.core.nets.view_profiles`)."""
-        x = self._tensor(framed)
-        return view_profiles(x) if width > PROFILE else mask_profiles(x)
+        """A view's framed input (H, W) or (B, H, W) -> its profiles, (B, ``width``): the coverage sums, and
+        with a ``width`` beyond them the outline readings too (:func:`~shapemask_studio.core.nets.head_profiles`)."""
+        return head_profiles(self._tensor(framed), width)
 
     @staticmethod
     def _tensor(x: np.ndarray) -> torch.Tensor:

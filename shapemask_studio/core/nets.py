@@ -367,10 +367,10 @@ def mask_outline(x: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(out.astype(np.float32)).to(x.device)
 
 
-def head_profiles(x: torch.Tensor, args: JointArgs) -> torch.Tensor:
-    """A view's profile as a joint head with ``args`` reads it: :func:`mask_profiles`, followed by
-    :func:`mask_outline` with ``args.outline``."""
-    return view_profiles(x) if args.outline else mask_profiles(x)
+def head_profiles(x: torch.Tensor, width: int) -> torch.Tensor:
+    """A view's profiles as a head that reads ``width`` columns of them takes them (``JointArgs.profile_width``,
+    ``BranchArgs.readout``): :func:`mask_profiles`, and with a ``width`` beyond them :func:`mask_outline` too."""
+    return view_profiles(x) if width > PROFILE else mask_profiles(x)
 
 
 def view_profiles(x: torch.Tensor) -> torch.Tensor:

@@ -80,9 +80,10 @@ def test_mask_outline_reads_edges_runs_and_gaps():
     assert top[25] == 10 and bottom[25] == 127 - 10 and top[55] == 10 and bottom[55] == 127 - 50 and top[0] == 128
     torch.testing.assert_close(mask_outline(x[:, 0]), o)  # (B, H, W) alike
     args = JointArgs(profiles=True, outline=True)
-    assert args.profile_width == PROFILE + OUTLINE and head_profiles(x, args).shape == (1, PROFILE + OUTLINE)
-    torch.testing.assert_close(head_profiles(x, args)[:, PROFILE:], o)
-    torch.testing.assert_close(head_profiles(x, JointArgs(profiles=True)), mask_profiles(x))
+    assert args.profile_width == PROFILE + OUTLINE
+    assert head_profiles(x, args.profile_width).shape == (1, PROFILE + OUTLINE)
+    torch.testing.assert_close(head_profiles(x, args.profile_width)[:, PROFILE:], o)
+    torch.testing.assert_close(head_profiles(x, JointArgs(profiles=True).profile_width), mask_profiles(x))
     with pytest.raises(ValueError, match="outline needs profiles"):
         JointArgs(outline=True)
 
@@ -114,7 +115,7 @@ def test_joint_heads_with_profiles_three_layers_or_one():
     wide = JointMaskNet(JointArgs(front_mirror=True, profiles=True, outline=True, linear=True)).eval()
     assert wide.fc.in_features == 3 * DESCRIPTOR + 2 * (PROFILE + OUTLINE)
     x = torch.rand(3, 1, 128, 128)
-    fp, lp = (head_profiles(x, wide.args),) * 2
+    fp, lp = (head_profiles(x, wide.args.profile_width),) * 2
     with torch.no_grad():
         out = wide(front, lateral, fp, lp)
         single = torch.cat([wide(front[i:i + 1], lateral[i:i + 1], fp[i:i + 1], lp[i:i + 1]) for i in range(3)])

@@ -330,7 +330,7 @@ def test_the_joint_head_reads_the_framed_inputs_profiles(samples):
     d_front = p.descriptor("front", x["front"], mirror=p.reads_mirror("joint"))
     d_lat = p.descriptor("lateral", x["lateral"])
     with torch.inference_mode():
-        profiles = [head_profiles(torch.as_tensor(x[v])[None], p.joint.args) for v in ("front", "lateral")]
+        profiles = [head_profiles(torch.as_tensor(x[v])[None], p.joint.args.profile_width) for v in ("front", "lateral")]
         expected = (p.joint(d_front, d_lat, *profiles) * p._sigma).numpy()[0]
         without = (p.joint(d_front, d_lat, *[q * 0 for q in profiles]) * p._sigma).numpy()[0]
     np.testing.assert_allclose(r.coeffs, expected, rtol=1e-5, atol=1e-5)
