@@ -23,7 +23,8 @@ resampled to 240 rows; and the frontal outline likewise, each part on its own (`
 head and torso together; a little more than a mask shows, where parts overlap), and both
 (``joint_outline_960``). The outline views are read by the same ridge, and by the ridge plus a small
 MLP (two hidden layers of 512) that corrects it, started at zero and kept at its best epoch on the
-validation bodies.
+validation bodies. ``lateral_outline_arms_960`` and ``joint_outline_arms_960`` read the lateral view
+with the arms and the right leg kept: not the paper's layout, but what keeping them would add.
 
     .venv/bin/python scripts/probes/view_floor.py [--train 20000] [--test 2000] [--every 6]
 
@@ -64,30 +65,37 @@ def framed(v: np.ndarray, horizontal: int) -> np.ndarray:
 
 
 VIEWS = ("frontal", "lateral", "lateral_whole_body", "joint", "3d", "lateral_outline_960", "lateral_outline_128",
-         "frontal_outline_960", "joint_outline_960")
+         "frontal_outline_960", "joint_outline_960", "lateral_outline_arms_960", "joint_outline_arms_960")
 OUTLINE_VIEWS = VIEWS[5:]
+#: Views made of two others, side by side.
+JOINED = {"joint": ("frontal", "lateral"), "joint_outline_960": ("frontal_outline_960", "lateral_outline_960"),
+          "joint_outline_arms_960": ("frontal_outline_960", "lateral_outline_arms_960")}
+
+
+def components(names) -> set[str]:
+    """The views that ``names`` need computed (a joined view needs its two parts)."""
+    return {c for n in names for c in JOINED.get(n, (n,))}
 
 
 def views(v: np.ndarray, lateral_sel: np.ndarray, every: int, names) -> dict[str, np.ndarray]:
-    """Per information set, (B, features) float32."""
+    """Per information set that is not a joined one, (B, features) float32."""
     sub = np.arange(v.shape[1]) % every == 0
     out = {}
-    if {"frontal", "joint"} & set(names):
+    if "frontal" in names:
         out["frontal"] = framed(v[:, sub], 0).reshape(len(v), -1)
-    if {"lateral", "joint"} & set(names):
+    if "lateral" in names:
         out["lateral"] = framed(v[:, sub & lateral_sel], 1).reshape(len(v), -1)
     if "lateral_whole_body" in names:
         out["lateral_whole_body"] = framed(v[:, sub], 1).reshape(len(v), -1)
-    if "joint" in names:
-        out["joint"] = np.concatenate([out["frontal"], out["lateral"]], 1)
     if "3d" in names:
         out["3d"] = v[:, sub].reshape(len(v), -1)
-    if set(OUTLINE_VIEWS) & set(names):
-        o = outlines(v)
+    if {"lateral_outline_960", "lateral_outline_128", "frontal_outline_960"} & set(names):
+        o = outlines(v, _outlines)
         n = 2 * OUTLINE_ROWS
         out["lateral_outline_960"], out["lateral_outline_128"] = o[:, :n], o[:, n:2 * n]
         out["frontal_outline_960"] = o[:, 2 * n:]
-        out["joint_outline_960"] = np.concatenate([o[:, 2 * n:], o[:, :n]], 1)
+    if "lateral_outline_arms_960" in names:
+        out["lateral_outline_arms_960"] = outlines(v, _lateral_arms_outlines)
     return {k: out[k] for k in names}
 
 
@@ -157,12 +165,21 @@ def _outlines(bodies: np.ndarray) -> np.ndarray:
     return np.stack(out).astype(np.float32)
 
 
-def outlines(bodies: np.ndarray, processes: int = 2, chunk: int = 250) -> np.ndarray:
+def _lateral_arms_outlines(bodies: np.ndarray) -> np.ndarray:
+    """(B, N, 3) -> (B, 2 * OUTLINE_ROWS): the outline of the exact 960-row lateral render of the whole
+    body, the arms and the right leg kept (not the paper's layout: what keeping them would add)."""
+    from shapemask_studio.core.masks import render_view
+
+    faces = BodySpace.load().faces
+    return np.stack([outline(render_view(v, faces, "lateral", body_rows=960)[0]) for v in bodies])
+
+
+def outlines(bodies: np.ndarray, work=_outlines, processes: int = 2, chunk: int = 250) -> np.ndarray:
     from multiprocessing import get_context
 
     parts = [bodies[i:i + chunk] for i in range(0, len(bodies), chunk)]
     with get_context("fork").Pool(processes) as pool:
-        return np.concatenate(list(tqdm(pool.imap(_outlines, parts), total=len(parts), desc="outlines",
+        return np.concatenate(list(tqdm(pool.imap(work, parts), total=len(parts), desc="outlines",
                                         file=sys.stderr)))
 
 
@@ -271,28 +288,44 @@ def main() -> None:
     if set(names) - set(VIEWS):
         raise SystemExit(f"unknown views {set(names) - set(VIEWS)}")
     cache = Path(args.features) if args.features else None
-    if cache is not None and cache.exists():  # features of an earlier run (same bodies, same views)
+    f_train, f_test, test, y_train = {}, {}, None, None
+    if cache is not None and cache.exists():  # features of an earlier run (the same bodies)
         with np.load(cache) as z:
             test, y_train = z["test"], z["y_train"]
-            f_train = {n: z[f"train_{n}"] for n in names}
-            f_test = {n: z[f"test_{n}"] for n in names}
+            have = {k[len("train_"):] for k in z.files if k.startswith("train_")}
+            f_train = {n: z[f"train_{n}"] for n in components(names) & have}
+            f_test = {n: z[f"test_{n}"] for n in components(names) & have}
         if len(y_train) != args.train:
             raise SystemExit(f"{cache} holds {len(y_train)} training bodies, not --train {args.train}")
-    else:
+    missing = components(names) - set(f_train)
+    if missing:
+        cached_test = test
         with contextlib.redirect_stdout(sys.stderr):  # anny's skinning backend prints its set-up on stdout
             sampler = PopulationSampler(SpaceConfig(), seed=args.seed)
             train = draw(sampler, args.train, args.batch)
             test = draw(sampler, args.test, args.batch)
+        if cached_test is not None and (cached_test.shape != test.shape or not np.allclose(cached_test, test)):
+            raise SystemExit(f"{cache} holds other bodies than --seed {args.seed} draws")
         if train.shape[1] != space.n_vertices:
             raise SystemExit("the body space has another topology than anny's")
         lateral_sel = space.part_mask(*LATERAL_PARTS)
         y_train = space.project(train).astype(np.float64)
-        f_train = views(train, lateral_sel, args.every, names)
-        f_test = views(test, lateral_sel, args.every, names)
+        f_train.update(views(train, lateral_sel, args.every, missing))
+        f_test.update(views(test, lateral_sel, args.every, missing))
         del train
         if cache is not None:
-            np.savez(cache, test=test, y_train=y_train, **{f"train_{n}": v for n, v in f_train.items()},
-                     **{f"test_{n}": v for n, v in f_test.items()})
+            data = {}
+            if cache.exists():
+                with np.load(cache) as z:
+                    data = {k: z[k] for k in z.files}
+            data.update(test=test, y_train=y_train, **{f"train_{n}": v for n, v in f_train.items()},
+                        **{f"test_{n}": v for n, v in f_test.items()})
+            np.savez(cache, **data)
+    for n, (a, b) in JOINED.items():
+        if n in names:
+            f_train[n] = np.concatenate([f_train[a], f_train[b]], 1)
+            f_test[n] = np.concatenate([f_test[a], f_test[b]], 1)
+    f_train, f_test = {n: f_train[n] for n in names}, {n: f_test[n] for n in names}
     floor = float((np.linalg.norm(space.to_vertices(space.project(test)) - test, axis=-1) * MM_PER_UNIT).mean())
     mean_body = float((np.linalg.norm(space.mean - test, axis=-1) * MM_PER_UNIT).mean())
     penalties = [float(p) for p in args.penalties.split(",")]
