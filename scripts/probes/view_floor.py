@@ -47,7 +47,7 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace, normalize_vertices  # noqa: E402
+from shapemask_studio.core.body_space import BodySpace, normalize_vertices, vertex_error_mm  # noqa: E402
 from training.space import PopulationSampler, SpaceConfig  # noqa: E402
 
 #: The parts the lateral mask keeps (DESIGN.md: arms and the right leg removed).
@@ -184,12 +184,12 @@ def outlines(bodies: np.ndarray, work=_outlines, processes: int = 2, chunk: int 
 
 
 def mlp_fit(x: np.ndarray, y: np.ndarray, base: np.ndarray, fit: slice, val: slice, space: BodySpace,
-            epochs: int = 100, seed: int = 0):
+            val_v: np.ndarray, epochs: int = 100, seed: int = 0):
     """A small MLP that corrects a linear map: coefficients = ``base`` (the ridge's, fitted on ``fit``) +
     MLP(x), its last layer zero at the start, so that it begins as the ridge. Trained on ``fit`` with Adam
     and a cosine schedule on the raw coefficients (their squared error is the vertex error's); the epoch
-    best on ``val`` is kept, the ridge itself (epoch 0) included. Returns (predict function (x, base),
-    validation mm kept, the ridge's validation mm)."""
+    best on ``val`` (whose bodies' vertices are ``val_v``) is kept, the ridge itself (epoch 0) included.
+    Returns (predict function (x, base), validation mm kept, the ridge's validation mm)."""
     torch.manual_seed(seed)
     mu, sd = x[fit].mean(0), x[fit].std(0) + 1e-8
     ys = y[fit].std()
@@ -202,13 +202,12 @@ def mlp_fit(x: np.ndarray, y: np.ndarray, base: np.ndarray, fit: slice, val: sli
     n_fit = fit.stop - fit.start
     opt = torch.optim.AdamW(net.parameters(), lr=5e-4, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs * ((n_fit + 255) // 256))
-    val_v = space.to_vertices(y[val])
 
     def val_mm() -> float:
         net.eval()
         with torch.no_grad():
             pred = base[val] + net(xt[val]).numpy() * ys
-        return float((np.linalg.norm(space.to_vertices(pred) - val_v, axis=-1) * MM_PER_UNIT).mean())
+        return float(vertex_error_mm(space.to_vertices(pred), val_v).mean())
 
     ridge_mm = best = val_mm()
     best_state = {k: v.clone() for k, v in net.state_dict().items()}
@@ -326,42 +325,45 @@ def main() -> None:
             f_train[n] = np.concatenate([f_train[a], f_train[b]], 1)
             f_test[n] = np.concatenate([f_test[a], f_test[b]], 1)
     f_train, f_test = {n: f_train[n] for n in names}, {n: f_test[n] for n in names}
-    floor = float((np.linalg.norm(space.to_vertices(space.project(test)) - test, axis=-1) * MM_PER_UNIT).mean())
-    mean_body = float((np.linalg.norm(space.mean - test, axis=-1) * MM_PER_UNIT).mean())
+    floor = float(vertex_error_mm(space.to_vertices(space.project(test)), test).mean())
+    mean_body = float(vertex_error_mm(space.mean, test).mean())
     penalties = [float(p) for p in args.penalties.split(",")]
     fit, val = slice(0, args.train - args.val), slice(args.train - args.val, args.train)
     report = {"train": args.train, "val": args.val, "test": args.test, "every": args.every, "seed": args.seed,
               "pose_jitter_deg": SpaceConfig().pose_jitter_deg, "pca_floor_mm": round(floor, 3),
               "mean_body_mm": round(mean_body, 3), "views": {}}
+    val_v = space.to_vertices(y_train[val])  # the validation bodies' projections
+
+    def per_part(err: np.ndarray) -> dict[str, float]:
+        return {p: round(float(err[:, space.parts == i].mean()), 2) for i, p in enumerate(space.part_names)}
+
     for name, x in f_train.items():
         keep = x[fit].std(0) > 1e-6  # a column constant on the fitted bodies (a part never on that row) says nothing
         x, x_test = x[:, keep], f_test[name][:, keep]
         ridge = Ridge(x[fit], y_train[fit])
-        val_v = space.to_vertices(y_train[val])  # the validation bodies' projections
-        scores = {p: float((np.linalg.norm(space.to_vertices(ridge.predict(w, x[val])) - val_v, axis=-1)
-                            * MM_PER_UNIT).mean()) for p, w in ridge.weights(penalties).items()}
+        fitted = ridge.weights(penalties)
+        scores = {p: float(vertex_error_mm(space.to_vertices(ridge.predict(w, x[val])), val_v).mean())
+                  for p, w in fitted.items()}
         best = min(scores, key=scores.get)
-        w_fit = ridge.weights([best])[best]  # fitted without the validation bodies: the MLP's start
+        w_fit = fitted[best]  # fitted without the validation bodies: the MLP's start
         ridge.add(x[val], y_train[val])
         w = ridge.weights([best])[best]
-        err = np.linalg.norm(space.to_vertices(ridge.predict(w, x_test)) - test, axis=-1) * MM_PER_UNIT
-        per_part = {p: round(float(err[:, space.parts == i].mean()), 2) for i, p in enumerate(space.part_names)}
+        err = vertex_error_mm(space.to_vertices(ridge.predict(w, x_test)), test)
         report["views"][name] = {"features": int(keep.sum()), "penalty": best,
                                  "val_mm_by_penalty": {str(p): round(s, 3) for p, s in scores.items()},
                                  "mean_vertex_error_mm": round(float(err.mean()), 3),
-                                 "median_mm": round(float(np.median(err.mean(1))), 3), "per_part_mm": per_part}
+                                 "median_mm": round(float(np.median(err.mean(1))), 3), "per_part_mm": per_part(err)}
         if name in OUTLINE_VIEWS and args.mlp_epochs:
-            predict_fn, val_mm, ridge_val_mm = mlp_fit(x, y_train, ridge.predict(w_fit, x), fit, val, space,
+            predict_fn, val_mm, ridge_val_mm = mlp_fit(x, y_train, ridge.predict(w_fit, x), fit, val, space, val_v,
                                                        args.mlp_epochs)
             base_test = ridge.predict(w_fit, x_test)
-            err = np.linalg.norm(space.to_vertices(predict_fn(x_test, base_test)) - test, axis=-1) * MM_PER_UNIT
-            base_err = np.linalg.norm(space.to_vertices(base_test) - test, axis=-1) * MM_PER_UNIT
+            err = vertex_error_mm(space.to_vertices(predict_fn(x_test, base_test)), test)
+            base_err = vertex_error_mm(space.to_vertices(base_test), test)
             report["views"][name]["ridge_plus_mlp"] = {
                 "val_mm": round(val_mm, 3), "ridge_val_mm": round(ridge_val_mm, 3),
                 "its_ridge_alone_mm": round(float(base_err.mean()), 3),
                 "mean_vertex_error_mm": round(float(err.mean()), 3),
-                "per_part_mm": {p: round(float(err[:, space.parts == i].mean()), 2)
-                                for i, p in enumerate(space.part_names)}}
+                "per_part_mm": per_part(err)}
         print(name, report["views"][name], file=sys.stderr, flush=True)
     report["seconds"] = round(time.time() - t0, 1)
     print(json.dumps(report, indent=1))
