@@ -57,6 +57,8 @@ class RenderConfig:
     # if it is there (else none, with a notice); a path (it must exist); "" = none.
     detail: str = "auto"
     detail_seed: int = 0
+    # what the lateral masks show (``core.masks.LATERAL_LAYOUTS``): ``paper`` (DESIGN.md) or ``whole``
+    lateral_layout: str = "paper"
 
 
 def pack(mask: np.ndarray) -> np.ndarray:
@@ -121,7 +123,8 @@ def _render_key(cfg: RenderConfig, detail_path: Path | None) -> dict:
             "detail_sha256": sha256_of(detail_path) if detail_path is not None else None,
             "body_space_sha256": sha256_of(resource_path("body_space.npz")),
             "render_rows": cfg.render_rows, "shard_size": cfg.shard_size, "limit": cfg.limit,
-            "detail_seed": cfg.detail_seed, "store_px": STORE_PX}
+            "detail_seed": cfg.detail_seed, "store_px": STORE_PX,
+            **({"lateral_layout": cfg.lateral_layout} if cfg.lateral_layout != "paper" else {})}
 
 
 def _claim_out_dir(out: Path, key: dict) -> None:
@@ -166,7 +169,7 @@ def run(cfg: RenderConfig) -> dict:
               else "rendering the body-space bodies without detail (--detail is empty)")
 
     _claim_out_dir(out, _render_key(cfg, detail_path if detail is not None else None))
-    renderer = MaskRenderer(space.faces, space.parts)
+    renderer = MaskRenderer(space.faces, space.parts, lateral_layout=cfg.lateral_layout)
     renderer.render(space.mean, cfg.render_rows)  # compile the kernel once, before the threads
     n_shards = (m + cfg.shard_size - 1) // cfg.shard_size
     t0 = time.time()
@@ -201,6 +204,7 @@ def run(cfg: RenderConfig) -> dict:
         "per_split": {k: int((split == i).sum()) for i, k in enumerate(("train", "test", "realworld"))},
         "store_px": STORE_PX,
         "render_rows": cfg.render_rows,
+        "lateral_layout": cfg.lateral_layout,
         "detail": detail.describe() if detail is not None else None,
         "rendered_now": rendered,
         "seconds": round(elapsed, 1),
@@ -209,6 +213,13 @@ def run(cfg: RenderConfig) -> dict:
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     print(json.dumps(manifest, indent=2))
     return manifest
+
+
+def lateral_layout_of(root: str | Path) -> str:
+    """What the lateral masks of a rendered dataset show (``core.masks.LATERAL_LAYOUTS``): its manifest's
+    ``lateral_layout``; ``paper`` for a dataset rendered before the option existed."""
+    path = Path(root) / "manifest.json"
+    return json.loads(path.read_text()).get("lateral_layout", "paper") if path.exists() else "paper"
 
 
 def oversampled(is_base: np.ndarray, factor: int) -> np.ndarray:
@@ -259,6 +270,7 @@ class MaskDataset:
         self.shard = meta["shard"]
         self.row = meta["row"]
         self.views = tuple(views)
+        self.lateral_layout = lateral_layout_of(self.root)
         self.perturb = perturb
         self.sigma = sigma if sigma is not None else BodySpace.load().sigma
         self.pcfg = PerturbConfig()

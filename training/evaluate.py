@@ -33,7 +33,7 @@ from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace
 from shapemask_studio.core.inference import Predictor
 from shapemask_studio.core.masks import frame_mask, lateral_faces
 from training.config import REPO, write_run_record
-from training.dataset import MaskDataset
+from training.dataset import MaskDataset, lateral_layout_of
 from training.perturb import HAND_DRAWN, make_input, network_input
 
 MAX_Z_MM = 1700.0
@@ -108,6 +108,9 @@ def run(cfg: EvalConfig) -> dict:
     fig_dir.mkdir(parents=True, exist_ok=True)
     write_run_record(out_dir, "evaluate", cfg)
     p = Predictor.load(REPO / cfg.weights)
+    if lateral_layout_of(REPO / cfg.data) != p.lateral_layout:
+        raise SystemExit(f"{cfg.weights} read lateral masks of the {p.lateral_layout!r} layout, {cfg.data} holds the "
+                         f"{lateral_layout_of(REPO / cfg.data)!r} layout: evaluate on a dataset rendered the same way")
     space = p.space
     rng = np.random.default_rng(cfg.seed)
     pop = np.load(REPO / cfg.population)
@@ -141,7 +144,7 @@ def run(cfg: EvalConfig) -> dict:
         routes["clean"] = (np.stack(clean_f), np.stack(clean_l))
         routes["hand_drawn"] = (np.stack(hand_f), np.stack(hand_l))
         if split == 2 and cfg.other_renderer:
-            lf = lateral_faces(space.faces, space.parts)
+            lf = lateral_faces(space.faces, space.parts, space.part_names, p.lateral_layout)
             of, ol = [], []
             for i in tqdm(range(len(ds)), desc="other renderer"):
                 rows = int(rng.integers(150, 400))

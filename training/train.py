@@ -110,9 +110,13 @@ EXIT_INCOMPLETE = 75
 def _fingerprint(cfg, data_dir: Path) -> dict:
     """What a branch run trains: its config (less RESUME_FREE), its dataset and its body space."""
     keys = {k: v for k, v in asdict(cfg).items() if k not in RESUME_FREE}
+    from training.dataset import lateral_layout_of
+
     meta = data_dir / "meta.npz"
+    layout = lateral_layout_of(data_dir)  # (meta.npz holds the bodies, not what their lateral masks show)
     return {"config": keys, "data_sha256": sha256_of(meta) if meta.exists() else None,
-            "body_space_sha256": sha256_of(REPO / "resources" / "body_space.npz")}
+            "body_space_sha256": sha256_of(REPO / "resources" / "body_space.npz"),
+            **({"lateral_layout": layout} if layout != "paper" else {})}
 
 
 def _check_resume(ck: dict, fingerprint: dict, ckpt_path: Path) -> None:
@@ -183,6 +187,9 @@ class BranchConfig:
     limit: int = 0  # use only the first N training samples (tests)
     max_minutes: float = 0.0  # stop (and checkpoint) after this long; 0 = no limit
     max_steps: int = 0  # stop (and checkpoint) after this many steps in this call; 0 = no limit
+    # start from this branch run's trained weights (its run folder) instead of the paper's random init:
+    # fine-tuning, e.g. a lateral branch of one lateral layout on masks of another. "" = random init.
+    init: str = ""
     seed: int = 0
 
 
@@ -247,6 +254,12 @@ def run_branch(cfg: BranchConfig) -> Path:
         step = int(ck["step"])
         if rank == 0:
             print(f"resuming {run_dir.name} at step {step}/{total}")
+    elif cfg.init:
+        start = torch.load(REPO / cfg.init / "ckpt.pt", map_location=device, weights_only=True)
+        if BranchArgs(**start.get("args", {})) != args:  # (a checkpoint from before a field was added: its default)
+            raise SystemExit(f"{cfg.init} is another network ({start.get('args')}); --init needs a branch of the "
+                             f"same preset and view")
+        model.load_state_dict(start["model"])
     ddp = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
     log_path = run_dir / "log.csv"
     new_log = not log_path.exists() or step == 0
@@ -264,7 +277,8 @@ def run_branch(cfg: BranchConfig) -> Path:
     def checkpoint():
         if rank == 0:
             save_atomic({"model": model.state_dict(), "optim": opt.state_dict(), "step": step, "total": total,
-                         "args": asdict(args), "config": asdict(cfg), "fingerprint": fingerprint}, ckpt_path)
+                         "args": asdict(args), "config": asdict(cfg), "fingerprint": fingerprint,
+                         **({"lateral_layout": train_ds.lateral_layout} if view == "lateral" else {})}, ckpt_path)
 
     stop = False
     while step < total and not stop:
@@ -360,6 +374,10 @@ class FeatureConfig:
     # also the frontal descriptor of each frontal mask mirrored left-right (``<split>_front_mirror``),
     # for a joint head with ``front_mirror``: the frontal branch at twice the batch
     mirror_front: bool = True
+    # take the frontal columns (descriptors, mirrored ones, profiles, outlines) from this earlier features
+    # file of the same bodies instead of running the frontal branch again, e.g. when only the lateral
+    # branch changed (a new lateral layout): a third of the work. Its rows must be this run's rows.
+    reuse_front: str = ""
     batch: int = 256
     threads: int = 2
     limit: int = 0
@@ -394,8 +412,15 @@ def _descriptors(model, ds, batch, device, mirror: bool = False):
     return torch.cat(out).numpy(), torch.cat(profiles).numpy(), torch.cat(outlines).numpy()
 
 
+def _lateral_layout(ckpt: Path | dict) -> str:
+    """The lateral layout (``core.masks.LATERAL_LAYOUTS``) a lateral branch's checkpoint, a joint head's or
+    a features file was made from; ``paper`` for those made before the option existed."""
+    ck = torch.load(ckpt, map_location="cpu", weights_only=True) if isinstance(ckpt, Path) else ckpt
+    return str(ck.get("lateral_layout", "paper"))
+
+
 def run_features(cfg: FeatureConfig) -> Path:
-    from training.dataset import MaskDataset
+    from training.dataset import MaskDataset, lateral_layout_of
 
     _single_process("extract-features")
     torch.set_num_threads(cfg.threads)
@@ -405,10 +430,19 @@ def run_features(cfg: FeatureConfig) -> Path:
     space = BodySpace.load()
     front = load_branch(REPO / cfg.frontal_run, device)
     lateral = load_branch(REPO / cfg.lateral_run, device)
+    layout = _lateral_layout(REPO / cfg.lateral_run / "ckpt.pt")
+    data_layout = lateral_layout_of(REPO / cfg.data)
+    if layout != data_layout:
+        raise SystemExit(f"{cfg.lateral_run} was trained on lateral masks of the {layout!r} layout, {cfg.data} "
+                         f"holds the {data_layout!r} layout: extract with the lateral branch of this dataset")
     if device.type == "cpu" and fast_bf16_cpu():  # as the Predictor runs them on this CPU
         front.to_bf16_trunk()
         lateral.to_bf16_trunk()
-    arrays = {}
+    reused = np.load(REPO / cfg.reuse_front) if cfg.reuse_front else None
+    if reused is not None and cfg.mirror_front and "train_front_mirror" not in reused.files:
+        raise SystemExit(f"{cfg.reuse_front} has no mirrored frontal descriptors (--mirror_front=false, or extract "
+                         "the frontal ones again)")
+    arrays = {"lateral_layout": np.array(layout)}
     for split, name in ((0, "train"), (1, "test"), (2, "realworld")):
         copies = [None] + ([cfg.seed + 7 + c for c in range(cfg.perturbed_copies)] if split == 0 else [])
         fs, ls, fp, lp, fo, lo, ws, bs = [], [], [], [], [], [], [], []
@@ -416,25 +450,35 @@ def run_features(cfg: FeatureConfig) -> Path:
             fds = MaskDataset(REPO / cfg.data, split, views=("front",), perturb=seed, sigma=space.sigma, limit=cfg.limit)
             lds = MaskDataset(REPO / cfg.data, split, views=("lateral",), perturb=None if seed is None else seed + 1,
                               sigma=space.sigma, limit=cfg.limit)
-            for descs, profiles, outlines, (d, prof, outl) in (
-                    (fs, fp, fo, _descriptors(front, fds, cfg.batch, device, mirror=cfg.mirror_front)),
-                    (ls, lp, lo, _descriptors(lateral, lds, cfg.batch, device))):
+            branches = [(ls, lp, lo, lateral, lds, False)]
+            if reused is None:
+                branches.insert(0, (fs, fp, fo, front, fds, cfg.mirror_front))
+            for descs, profiles, outlines, model, ds, mirror in branches:
+                d, prof, outl = _descriptors(model, ds, cfg.batch, device, mirror=mirror)
                 descs.append(d)
                 profiles.append(prof)
                 outlines.append(outl)
             ws.append((fds.coeffs[fds.index] / space.sigma).astype(np.float32))
             bs.append(fds.is_base)
-        front_all = np.concatenate(fs)
-        arrays[f"{name}_front"] = front_all[:, :DESCRIPTOR]
-        if cfg.mirror_front:
-            arrays[f"{name}_front_mirror"] = front_all[:, DESCRIPTOR:]
-        arrays[f"{name}_base"] = np.concatenate(bs)
-        arrays[f"{name}_lateral"] = np.concatenate(ls)
-        arrays[f"{name}_front_profile"] = np.concatenate(fp)
-        arrays[f"{name}_lateral_profile"] = np.concatenate(lp)
-        arrays[f"{name}_front_outline"] = np.concatenate(fo)
-        arrays[f"{name}_lateral_outline"] = np.concatenate(lo)
         arrays[f"{name}_target"] = np.concatenate(ws)
+        arrays[f"{name}_base"] = np.concatenate(bs)
+        if reused is not None:
+            old = reused[f"{name}_target"]
+            if old.shape != arrays[f"{name}_target"].shape or not np.allclose(old, arrays[f"{name}_target"], atol=1e-5):
+                raise SystemExit(f"{cfg.reuse_front} does not hold this run's {name} rows (other bodies, limit or "
+                                 "perturbed copies): extract the frontal descriptors again")
+            for k in ("front", "front_profile", "front_outline") + (("front_mirror",) if cfg.mirror_front else ()):
+                arrays[f"{name}_{k}"] = reused[f"{name}_{k}"]
+        else:
+            front_all = np.concatenate(fs)
+            arrays[f"{name}_front"] = front_all[:, :DESCRIPTOR]
+            if cfg.mirror_front:
+                arrays[f"{name}_front_mirror"] = front_all[:, DESCRIPTOR:]
+            arrays[f"{name}_front_profile"] = np.concatenate(fp)
+            arrays[f"{name}_front_outline"] = np.concatenate(fo)
+        arrays[f"{name}_lateral"] = np.concatenate(ls)
+        arrays[f"{name}_lateral_profile"] = np.concatenate(lp)
+        arrays[f"{name}_lateral_outline"] = np.concatenate(lo)
     tmp = out.with_suffix(".tmp.npz")
     np.savez(tmp, **arrays)
     tmp.replace(out)
@@ -580,8 +624,10 @@ def run_joint(cfg: JointConfig) -> Path:
     else:
         val = _train_layers(model, cfg, x, y, rows, sigma ** 2, validate, log_path)
         plot_curves(log_path, run_dir / "curves.png")
+    layout = str(f["lateral_layout"]) if "lateral_layout" in f.files else "paper"
     save_atomic({"model": model.state_dict(), "args": asdict(model.args), "config": asdict(cfg),
-                 "val_mm": val, **({"readouts": readouts} if readouts else {})}, run_dir / "ckpt.pt")
+                 "val_mm": val, "lateral_layout": layout, **({"readouts": readouts} if readouts else {})},
+                run_dir / "ckpt.pt")
     print(f"joint head ({'ridge' if cfg.linear else 'three layers, last epoch'}): synthetic test mean vertex "
           f"error {val:.2f} mm")
     return run_dir
@@ -654,8 +700,13 @@ def export_weights(frontal_run: Path, lateral_run: Path, joint_run: Path, out_di
     files also hold the readouts fitted with the joint head (``JointConfig.readouts``), where it has them."""
     out_dir.mkdir(parents=True, exist_ok=True)
     bs_sha = sha256_of(REPO / "resources" / "body_space.npz")
-    common = {"format": WEIGHTS_FORMAT, "body_space_sha256": bs_sha, "commit": git_commit(), "preset": preset}
     joint = torch.load(joint_run / "ckpt.pt", map_location="cpu", weights_only=True)
+    layout = _lateral_layout(lateral_run / "ckpt.pt")
+    if _lateral_layout(joint) != layout:
+        raise SystemExit(f"{joint_run} read lateral masks of the {_lateral_layout(joint)!r} layout, {lateral_run} "
+                         f"was trained on the {layout!r} layout: train the joint head on this branch's features")
+    common = {"format": WEIGHTS_FORMAT, "body_space_sha256": bs_sha, "commit": git_commit(), "preset": preset,
+              "lateral_layout": layout}
     for name, run in (("frontal", frontal_run), ("lateral", lateral_run)):
         ck = torch.load(run / "ckpt.pt", map_location="cpu", weights_only=True)
         if ck.get("total") is not None and ck["step"] < ck["total"]:

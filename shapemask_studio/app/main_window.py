@@ -80,6 +80,8 @@ class MainWindow(SessionMixin, QMainWindow):
         self.active = "A"
         self.space = None
         self.space_info = None
+        self._model_mean_masks = None  # the mean body's masks drawn by the loaded weights' renderer
+        self.lateral_layout = None  # what the loaded networks' lateral masks show (core.masks.LATERAL_LAYOUTS)
         self.model_ready = False
         self.model_error = ""
         self.scan = None
@@ -139,7 +141,7 @@ class MainWindow(SessionMixin, QMainWindow):
             self.autosave_path = Path(autosave_dir or default_autosave_dir()) / AUTOSAVE_NAME
 
         self._jobs[self.worker.load_space(self.doc_shape)] = "space"
-        self._jobs[self.worker.load_model()] = "model"
+        self._jobs[self.worker.load_model(self.doc_shape)] = "model"
         self.model_label.setText("Networks: loading…")
         if self.autosave_path is not None:
             self._offer_recovery(recovery)
@@ -395,6 +397,10 @@ class MainWindow(SessionMixin, QMainWindow):
         self._apply_shown(self.subject)
 
     def _on_model(self, job_id: int, info) -> None:
+        # the mean body's masks as these weights read them (their lateral layout; the body space's job
+        # draws the paper's, before any weights are there)
+        self._model_mean_masks = info.get("mean_masks") or self._model_mean_masks
+        self.lateral_layout = info.get("info", {}).get("lateral_layout", "paper")
         self.model_ready = True
         self.model_error = ""
         self.model_label.setText("Networks: ready")
@@ -615,8 +621,9 @@ class MainWindow(SessionMixin, QMainWindow):
         if self.space_info is None:
             self.show_error("The body space is not loaded yet.", "Start from the mean body")
             return
+        masks = self._model_mean_masks or self.space_info.mean_masks
         for v in VIEWS:
-            self.document(v).set_mask(self.space_info.mean_masks[v])
+            self.document(v).set_mask(masks[v])
 
     def use_ghost(self) -> None:
         for v, c in self.canvases.items():
@@ -630,7 +637,7 @@ class MainWindow(SessionMixin, QMainWindow):
         if "model" in self._jobs.values():
             return
         self.model_label.setText("Networks: loading…")
-        self._jobs[self.worker.load_model()] = "model"
+        self._jobs[self.worker.load_model(self.doc_shape)] = "model"
 
     # ======================================================== reference
     def pin_reference(self) -> None:

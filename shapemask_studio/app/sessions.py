@@ -18,6 +18,7 @@ from shapemask_studio.app.actions import HEATMAPS
 from shapemask_studio.app.document import resample_mask
 from shapemask_studio.app.subjects import VIEWS
 from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.masks import LATERAL_LAYOUTS
 from shapemask_studio.core.session import SESSION_SUFFIX
 
 AUTOSAVE_DELAY_MS = 2000  #: autosave this long after the last change
@@ -47,6 +48,8 @@ class SessionMixin:
             "show_ghost": self.act["ghost"].isChecked(), "show_skeleton": self.act["skeleton"].isChecked(),
             "overlap": self.act["overlap"].isChecked(), "scan": self.scan_name or None,
             "auto_refine": self.refine_panel.auto.isChecked(),
+            # what the lateral masks were drawn for: the loaded networks' layout (None before they load)
+            "lateral_layout": self.lateral_layout,
         }
         subjects = {n: SubjectState(s.docs["front"].snapshot(), s.docs["lateral"].snapshot(), f"Subject {n}")
                     for n, s in self.subjects.items()}
@@ -139,8 +142,23 @@ class SessionMixin:
         except ShapeMaskError as exc:
             self.show_error(str(exc), "Open session")
             return
-        self.statusBar().showMessage(f"Opened {Path(result['path']).name}"
-                                     + (f" (left out: subjects {', '.join(left_out)})" if left_out else ""), 10000)
+        message = f"Opened {Path(result['path']).name}" + (f" (left out: subjects {', '.join(left_out)})"
+                                                            if left_out else "")
+        drawn_for = self.layout_mismatch(result["state"].settings)
+        if drawn_for:
+            message += (f". Its lateral masks were drawn for the {drawn_for} lateral layout; these networks read "
+                        f"the {self.lateral_layout} one ({LATERAL_LAYOUTS[self.lateral_layout]}): redraw them for "
+                        "the best body")
+        self.statusBar().showMessage(message, 20000 if drawn_for else 10000)
+
+    def layout_mismatch(self, settings: dict) -> str | None:
+        """The lateral layout a session's masks were drawn for, where it is not the loaded networks' (a
+        session from before the layouts were recorded was drawn for the paper's); else None."""
+        drawn_for = settings.get("lateral_layout")
+        drawn_for = drawn_for if drawn_for in LATERAL_LAYOUTS else "paper"
+        if self.lateral_layout is None or drawn_for == self.lateral_layout:
+            return None
+        return drawn_for
 
     # ----------------------------------------------------------- autosave
     def autosave_now(self, sync: bool = False) -> None:

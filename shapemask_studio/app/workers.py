@@ -394,8 +394,10 @@ class Worker(QObject):
     def load_space(self, doc_shape: tuple[int, int]) -> int:
         return self._submit("space", _job_load_space, self._space_loader, tuple(doc_shape))
 
-    def load_model(self) -> int:
-        return self._submit("model", _job_load_model, self._predictor_loader)
+    def load_model(self, doc_shape: tuple[int, int] | None = None) -> int:
+        """Load the networks; with ``doc_shape``, the result also holds the mean body's masks as these
+        networks' weights draw them (their lateral layout), at the document's resolution."""
+        return self._submit("model", _job_load_model, self._predictor_loader, doc_shape)
 
     def predict(self, request: LiveRequest) -> int:
         return self._submit("prediction", _job_predict, request, lane=LIVE, key=request.key, final=request.extras)
@@ -478,7 +480,7 @@ def _job_load_space(ctx: JobContext, loader, doc_shape) -> SpaceInfo:
     return SpaceInfo(space, renderer.used_lateral, masks)
 
 
-def _job_load_model(ctx: JobContext, loader) -> dict:
+def _job_load_model(ctx: JobContext, loader, doc_shape=None) -> dict:
     from shapemask_studio.core.inference import Predictor
 
     # The lane's torch thread count is set where the lane starts (_single_threaded_libraries).
@@ -491,7 +493,13 @@ def _job_load_model(ctx: JobContext, loader) -> dict:
     front, lateral = predictor.renderer.masks(predictor.space.mean)
     predictor.predict(front=front > 0.5, lateral=lateral > 0.5)
     ctx.worker.predictor = predictor
-    return {"info": dict(predictor.info), "load_ms": load_ms, "predictor": predictor}
+    out = {"info": dict(predictor.info), "load_ms": load_ms, "predictor": predictor}
+    if doc_shape is not None:  # "start from the mean body" as these weights read a lateral mask
+        from shapemask_studio.app.document import resample_mask
+
+        mean = predictor.renderer.masks(predictor.space.mean, out_px=int(max(doc_shape)))
+        out["mean_masks"] = {v: resample_mask(m, doc_shape) for v, m in zip(("front", "lateral"), mean)}
+    return out
 
 
 def _require_predictor(ctx: JobContext):

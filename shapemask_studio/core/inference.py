@@ -27,7 +27,7 @@ import torch
 
 from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.errors import ShapeMaskError
-from shapemask_studio.core.masks import MASK_PX, MaskRenderer, iou, prepare_mask, read_mask_image
+from shapemask_studio.core.masks import LATERAL_LAYOUTS, MASK_PX, MaskRenderer, iou, prepare_mask, read_mask_image
 from shapemask_studio.core.nets import (OUTLINE, PROFILE, Branch, BranchArgs, JointArgs, JointMaskNet,
                                         fast_bf16_cpu, flip_view_profiles, freeze_branches, front_descriptors,
                                         head_profiles, int8_linear_available, quantize_linears)
@@ -193,6 +193,9 @@ class Predictor:
     frontal, lateral : :class:`Branch` networks
     joint : :class:`JointMaskNet`
     info : where the weights came from (shown by the CLI and the app)
+    lateral_layout : what the lateral masks the networks were trained on show
+        (:data:`~shapemask_studio.core.masks.LATERAL_LAYOUTS`; the weights files say which,
+        ``paper`` if they do not); :attr:`renderer` draws a body's lateral mask the same way
     freeze : trace each branch into frozen TorchScript graphs
         (:meth:`~shapemask_studio.core.nets.Branch.freeze_for_inference`): the
         same layers with less overhead per call (a two-mask network p50 6.1
@@ -222,8 +225,10 @@ class Predictor:
     parallel_views: bool | None
 
     def __init__(self, space: BodySpace, frontal: Branch, lateral: Branch, joint: JointMaskNet,
-                 info: dict | None = None, freeze: bool = False, parallel_views: bool | None = None):
+                 info: dict | None = None, freeze: bool = False, parallel_views: bool | None = None,
+                 lateral_layout: str = "paper"):
         self.space = space
+        self.lateral_layout = lateral_layout  # what the lateral masks it reads show (core.masks.LATERAL_LAYOUTS)
         self.parallel_views = parallel_views
         self._second = _ViewThread()  # the second view's thread, started on first use
         weakref.finalize(self, self._second.close)
@@ -249,8 +254,8 @@ class Predictor:
         frozen = freeze and freeze_branches((self.frontal, blank), (self.lateral, blank))
         self.info = {**(info or {}), "convs": "bf16" if self.bf16_convs else "fp32",
                      "fully_connected": "int8 weights" if int8 else "fp32",
-                     "branches": "frozen TorchScript" if frozen else "modules"}
-        self.renderer = MaskRenderer(space.faces, space.parts)
+                     "branches": "frozen TorchScript" if frozen else "modules", "lateral_layout": lateral_layout}
+        self.renderer = MaskRenderer(space.faces, space.parts, lateral_layout=lateral_layout)
         self._sigma = torch.as_tensor(space.sigma)
         if freeze:  # a long-lived predictor (the app's worker): BodySpace.mirror's map is built now (0.3-1 s,
             # mostly importing scipy.spatial), not on a first frontal stroke; elsewhere on first use
@@ -282,9 +287,15 @@ class Predictor:
             raise ShapeMaskError(f"joint.pt reads {joint_args.descriptor}-d descriptors, the branches give "
                                  f"{widths['frontal']} and {widths['lateral']}: the three files are from different "
                                  "trainings; use one set")
+        layouts = {n: str(cks[n].get("lateral_layout", "paper")) for n in ("lateral", "joint")}
+        if layouts["lateral"] not in LATERAL_LAYOUTS:
+            raise ShapeMaskError(f"lateral.pt reads lateral masks of an unknown layout {layouts['lateral']!r}")
+        if layouts["lateral"] != layouts["joint"]:
+            raise ShapeMaskError(f"lateral.pt reads lateral masks of the {layouts['lateral']!r} layout, joint.pt "
+                                 f"of the {layouts['joint']!r} layout: the files are from different trainings; use one set")
         info = {"weights_dir": str(wdir), "preset": cks["frontal"].get("preset"), "commit": cks["frontal"].get("commit")}
         return cls(space, nets["frontal"], nets["lateral"], nets["joint"], info, freeze=freeze,
-                   parallel_views=parallel_views)
+                   parallel_views=parallel_views, lateral_layout=layouts["lateral"])
 
     # ------------------------------------------------------------ threads
     def uses_two_threads(self) -> bool:

@@ -125,8 +125,21 @@ def _project(vertices: np.ndarray, view: str) -> np.ndarray:
     raise ValueError(f"unknown view {view!r}")
 
 
-def lateral_faces(faces: np.ndarray, parts: np.ndarray, part_names=("head", "torso", "arm_l", "arm_r", "leg_l", "leg_r")) -> np.ndarray:
-    """Triangles of the lateral view: everything but the arms and the right leg."""
+#: What a lateral mask shows, by layout name: ``paper`` (DESIGN.md, the paper's layout) everything but the
+#: arms and the right leg, the profile closed; ``whole`` the whole body's side silhouette, as a photo from
+#: the side shows it. The weights say which one their lateral masks were (``Predictor.lateral_layout``).
+LATERAL_LAYOUTS = {"paper": "the arms and the right leg left out, as in the paper",
+                   "whole": "the whole side silhouette, the arms included"}
+
+
+def lateral_faces(faces: np.ndarray, parts: np.ndarray, part_names=("head", "torso", "arm_l", "arm_r", "leg_l", "leg_r"),
+                  layout: str = "paper") -> np.ndarray:
+    """Triangles of the lateral view: everything but the arms and the right leg (``paper``), or all
+    of them (``whole``); see :data:`LATERAL_LAYOUTS`."""
+    if layout not in LATERAL_LAYOUTS:
+        raise ValueError(f"unknown lateral layout {layout!r} (one of {', '.join(LATERAL_LAYOUTS)})")
+    if layout == "whole":
+        return np.asarray(faces)
     removed = np.isin(parts, [part_names.index(n) for n in ("arm_l", "arm_r", "leg_r")])
     return faces[~removed[faces].any(axis=1)]
 
@@ -239,13 +252,16 @@ class MaskRenderer:
     ----------
     faces : (F, 3) int
     parts : (N,) int part index per vertex (``body_space.PART_NAMES`` order)
+    lateral_layout : what the lateral view shows, one of :data:`LATERAL_LAYOUTS`
     """
 
-    def __init__(self, faces: np.ndarray, parts: np.ndarray, part_names=None):
+    def __init__(self, faces: np.ndarray, parts: np.ndarray, part_names=None, lateral_layout: str = "paper"):
         from shapemask_studio.core.body_space import PART_NAMES
 
         self.faces = np.ascontiguousarray(faces, np.int64)
-        self.lateral = np.ascontiguousarray(lateral_faces(self.faces, parts, part_names or PART_NAMES))
+        self.lateral_layout = lateral_layout
+        self.lateral = np.ascontiguousarray(lateral_faces(self.faces, parts, part_names or PART_NAMES,
+                                                          lateral_layout))
         self.used_front = np.unique(self.faces)
         self.used_lateral = np.unique(self.lateral)
         # Removing the arms and the right leg opens holes in the torso; seen from
@@ -282,8 +298,11 @@ class MaskRenderer:
             return render_view(vertices, self.faces, "front", body_rows, jitter_px=jitter_px, used=self.used_front,
                                keep_sign=self._front_keep_sign(vertices))[0]
         if view == "lateral":
+            # The whole closed body seen from +X is the front view turned a quarter about the vertical
+            # (a proper rotation): the same triangles face the camera, culled the same way.
+            keep = self._front_keep_sign(vertices) if self.lateral_layout == "whole" else 0
             return render_view(self.lateral_vertices(vertices), self.lateral_capped, "lateral", body_rows,
-                               jitter_px=jitter_px, used=self.used_lateral)[0]
+                               jitter_px=jitter_px, used=self.used_lateral, keep_sign=keep)[0]
         raise ValueError(f"unknown view {view!r}")
 
     def view_mask(self, vertices: np.ndarray, view: str, body_rows: int = RENDER_BODY_ROWS,

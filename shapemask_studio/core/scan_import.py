@@ -583,11 +583,14 @@ def scan_masks(scan: Scan, predictor, render_rows: int = RENDER_BODY_ROWS) -> Sc
 
     coeffs, _ = predictor.predict_inputs(front, None, "frontal")
     fit = predictor.from_coeffs(coeffs, "frontal", render=False, inputs={"front": front})
-    body = fit_to_scan(fit, scan)
-    centroids = scan.vertices[scan.faces].mean(axis=1)
-    _, nearest = cKDTree(body).query(centroids, k=1)
-    keep_parts = [space.part_names.index(n) for n in ("head", "torso", "leg_l")]
-    lateral_faces = scan.faces[np.isin(space.parts[nearest], keep_parts)]
+    if predictor.lateral_layout == "whole":  # the whole side silhouette: every face
+        lateral_faces = scan.faces
+    else:  # the paper's layout: the faces nearest the fitted body's head, torso and left leg
+        body = fit_to_scan(fit, scan)
+        centroids = scan.vertices[scan.faces].mean(axis=1)
+        _, nearest = cKDTree(body).query(centroids, k=1)
+        keep_parts = [space.part_names.index(n) for n in ("head", "torso", "leg_l")]
+        lateral_faces = scan.faces[np.isin(space.parts[nearest], keep_parts)]
     if len(lateral_faces) < MIN_FACES:
         raise ShapeMaskError("could not find the scan's head, torso and left leg for the lateral mask; "
                              "check --up and --facing")

@@ -148,9 +148,9 @@ def drag(canvas, points, button=Qt.MouseButton.LeftButton):
 def body_masks(predictor, seed=None, shape=(256, 256)):
     """(front, lateral) bool masks of the mean body (seed None) or of a sampled one, at the documents' size."""
     from shapemask_studio.app.document import resample_mask
-    from shapemask_studio.core.masks import MaskRenderer
 
     space = predictor.space
     v = space.mean if seed is None else space.to_vertices(space.sample(1, np.random.default_rng(seed), 1.5)[0])
-    f, lat = MaskRenderer(space.faces, space.parts).masks(v, out_px=shape[0])
+    # (drawn as the networks read them: their lateral layout)
+    f, lat = predictor.renderer.masks(v, out_px=shape[0])
     return resample_mask(f, shape), resample_mask(lat, shape)

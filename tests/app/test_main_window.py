@@ -273,6 +273,45 @@ def test_session_save_and_load(qtbot, make_window, window, predictor, tmp_path):
     assert other.document("front").is_empty
 
 
+def test_networks_of_the_whole_lateral_layout_get_their_mean_body_and_a_word_on_older_sessions(
+        qtbot, make_window, window, predictor, tmp_path):
+    """Weights whose lateral masks are the whole side silhouette: "start from the mean body" draws it so,
+    sessions record the layout, and a session drawn for the paper's layout opens with a word on it."""
+    from shapemask_studio.app.document import resample_mask
+    from shapemask_studio.core.inference import Predictor
+    from shapemask_studio.core.nets import Branch, BranchArgs, JointArgs, JointMaskNet
+
+    space = predictor.space
+    k = space.n_components
+    whole = Predictor(space, Branch(BranchArgs(n_out=k)), Branch(BranchArgs(n_out=k)), JointMaskNet(JointArgs(n_out=k)),
+                      lateral_layout="whole")
+    w = make_window(predictor_loader=lambda: whole)
+    qtbot.waitUntil(lambda: bool(w.model_ready or w.model_error), timeout=SETTLE_TIMEOUT_MS)
+    assert w.model_ready and w.lateral_layout == "whole"
+    start_from_mean(qtbot, w)
+    shape = w.doc_shape
+    want = resample_mask(whole.renderer.masks(space.mean, out_px=int(max(shape)))[1], shape)
+    assert np.array_equal(w.document("lateral").mask, want)
+    assert want.sum() > window.space_info.mean_masks["lateral"].sum()  # the arms, which the paper's leaves out
+
+    front, lateral = body_masks(predictor, seed=5)  # drawn in the window of the paper-layout networks
+    window.document("front").set_mask(front)
+    window.document("lateral").set_mask(lateral)
+    path = tmp_path / "paper.smsession"
+    window.save_session(str(path))
+    qtbot.waitUntil(path.exists, timeout=SETTLE_TIMEOUT_MS)
+    from shapemask_studio.core.session import load_session
+
+    assert load_session(path.read_bytes()).settings["lateral_layout"] == window.lateral_layout
+    w.open_session(str(path))
+    qtbot.waitUntil(lambda: np.array_equal(w.document("front").mask, front), timeout=SETTLE_TIMEOUT_MS)
+    assert np.array_equal(w.document("lateral").mask, lateral)  # loaded as drawn, never dropped
+    if window.lateral_layout == "paper":
+        assert "drawn for the paper lateral layout" in w.statusBar().currentMessage()
+    assert w.layout_mismatch({}) == ("paper" if w.lateral_layout != "paper" else None)  # a session from before
+    assert w.layout_mismatch({"lateral_layout": "whole"}) is None
+
+
 @pytest.mark.parametrize("content", [b"", b"not a zip at all", b"PK\x03\x04broken"])
 def test_bad_session_file_gives_message(qtbot, window, predictor, tmp_path, content):
     front, _ = body_masks(predictor)

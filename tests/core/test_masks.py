@@ -710,6 +710,32 @@ def test_lateral_view_caps_the_holes_left_by_removed_parts(body_space):
         assert (closed & ~capped).sum() < 0.002 * capped.sum()
 
 
+def test_the_whole_lateral_layout_is_the_whole_bodys_side_silhouette(body_space, sampled_bodies):
+    paper = M.MaskRenderer(body_space.faces, body_space.parts)
+    whole = M.MaskRenderer(body_space.faces, body_space.parts, lateral_layout="whole")
+    assert whole.caps == [] and len(whole.lateral) == len(body_space.faces)  # nothing removed, nothing to cap
+    arms = body_space.part_mask("arm_l", "arm_r")
+    for v in sampled_bodies:
+        for rows, jitter in ((120, (0.0, 0.0)), (480, (0.3, 0.7))):
+            side = whole.view(v, "lateral", rows, jitter_px=jitter)
+            # culled as the front view is, and the same as every triangle drawn (holes filled)
+            full, _ = M.render_view(v, body_space.faces, "lateral", rows, jitter_px=jitter)
+            np.testing.assert_array_equal(side, full)
+            # the paper's layout leaves out parts the whole silhouette shows (the arms hang in front of it)
+            cut = paper.view(v, "lateral", rows, jitter_px=jitter)
+            if cut.shape == side.shape:
+                assert side.sum() > cut.sum()
+        # an arm alone, drawn from the side, lies inside the whole silhouette
+        arm_faces = body_space.faces[arms[body_space.faces].all(axis=1)]
+        geo_side, geo = M.render_view(v, body_space.faces, "lateral", 240)
+        xy = np.stack([(v[:, 1] - geo.origin_h) * geo.px_per_unit, (geo.origin_z - v[:, 2]) * geo.px_per_unit], 1)
+        arm = M.rasterize_triangles(xy, arm_faces, geo_side.shape)
+        assert arm.any() and not (arm & ~geo_side).any()
+    np.testing.assert_array_equal(whole.view(sampled_bodies[0], "front"), paper.view(sampled_bodies[0], "front"))
+    with pytest.raises(ValueError, match="unknown lateral layout"):
+        M.MaskRenderer(body_space.faces, body_space.parts, lateral_layout="sideways")
+
+
 def test_back_face_culling_keeps_one_winding():
     xy = np.array([[5.0, 5.0], [40.0, 5.0], [5.0, 40.0]])  # signed area (x1-x0)(y2-y0)-(x2-x0)(y1-y0) > 0
     tri = np.array([[0, 1, 2]])

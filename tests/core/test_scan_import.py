@@ -211,6 +211,19 @@ def test_scan_masks_match_the_bodys_own(ply_scan, random_predictor, body_space, 
     assert masks.detected["lateral_removed_faces"] > 0
 
 
+def test_scan_masks_for_networks_of_the_whole_lateral_layout_keep_every_face(ply_scan, body_space, body_coeffs):
+    whole = Predictor(body_space, Branch(), Branch(), JointMaskNet(), lateral_layout="whole")
+    scan = scan_import.load_scan(ply_scan[0])
+    masks = scan_import.scan_masks(scan, whole)
+    truth_front, truth_lateral = whole.renderer.masks(body_space.to_vertices(body_coeffs))
+    assert iou(masks.front, truth_front) > 0.93
+    assert iou(masks.lateral, truth_lateral) > 0.93, "the whole side silhouette, arms included"
+    assert masks.detected["lateral_removed_faces"] == 0 and masks.detected["lateral_faces"] == len(scan.faces)
+    paper_lateral = Predictor(body_space, Branch(), Branch(), JointMaskNet()).renderer.masks(
+        body_space.to_vertices(body_coeffs))[1]
+    assert iou(masks.lateral, paper_lateral) < iou(masks.lateral, truth_lateral)
+
+
 def test_fit_and_distance_to_the_scan(ply_scan, random_predictor, body_coeffs):
     scan = scan_import.load_scan(ply_scan[0])
     true = random_predictor.from_coeffs(body_coeffs, "truth", render=False)

@@ -308,6 +308,85 @@ def test_a_cut_off_branch_resumes_to_the_same_weights_and_another_run_is_refused
         assert torch.equal(v, b["model"][k]), k
 
 
+def test_a_whole_lateral_layout_goes_from_the_render_to_the_weights_and_is_never_mixed(tiny, tmp_path):
+    """``--lateral_layout=whole``: the dataset, the lateral branch, the features, the joint head and the
+    weights all say which lateral masks they hold or read; a stage refuses another layout's inputs."""
+    from training.dataset import MaskDataset, RenderConfig, lateral_layout_of, run
+    from training.evaluate import EvalConfig, run as evaluate
+    from training.train import BranchConfig, FeatureConfig, JointConfig, export_weights, run_branch, run_features, run_joint
+
+    from shapemask_studio.core.errors import ShapeMaskError
+
+    root, _ = tiny
+    common = dict(bodies=str(root / "bodies.npz"), population=str(root / "population.npz"), render_rows=240,
+                  shard_size=64)
+    whole = tmp_path / "whole"
+    manifest = run(RenderConfig(out_dir=str(whole), lateral_layout="whole", **common))
+    assert manifest["lateral_layout"] == "whole" and lateral_layout_of(whole) == "whole"
+    assert lateral_layout_of(root / "dataset") == "paper"
+    paper_ds, whole_ds = MaskDataset(root / "dataset", 0), MaskDataset(whole, 0)
+    assert whole_ds.lateral_layout == "whole"
+    for i in range(5):  # the same bodies and frontal masks; the side silhouette now holds the arms too
+        np.testing.assert_array_equal(paper_ds.mask(i, "front"), whole_ds.mask(i, "front"))
+        assert whole_ds.mask(i, "lateral").sum() > paper_ds.mask(i, "lateral").sum()
+    with pytest.raises(ValueError, match="unknown lateral layout"):
+        run(RenderConfig(out_dir=str(tmp_path / "bad"), lateral_layout="sideways", **common))
+
+    branch = dict(epochs=1, batch=16, val_every=1000, val_limit=8, workers=0, threads=1, warmup_steps=2)
+    runs = {(view, "paper"): run_branch(BranchConfig(view=view, data=str(root / "dataset"),
+                                                     run_dir=str(tmp_path / f"{view}_paper"), **branch))
+            for view in ("frontal", "lateral")}
+    # the whole layout's lateral branch fine-tuned from the paper layout's (--init), not from random init
+    runs["lateral", "whole"] = run_branch(BranchConfig(view="lateral", data=str(whole), run_dir=str(tmp_path / "lw"),
+                                                       init=str(runs["lateral", "paper"]), **branch))
+    ck = torch.load(runs["lateral", "whole"] / "ckpt.pt", weights_only=True)
+    assert ck["lateral_layout"] == "whole" and ck["config"]["init"] == str(runs["lateral", "paper"])
+    assert "lateral_layout" not in torch.load(runs["frontal", "paper"] / "ckpt.pt", weights_only=True)
+    with pytest.raises(SystemExit, match="another network"):  # a frontal branch cannot start a lateral one
+        run_branch(BranchConfig(view="lateral", data=str(whole), run_dir=str(tmp_path / "bad_init"),
+                                init=str(runs["frontal", "paper"]), **branch))
+    with pytest.raises(SystemExit, match="another run"):  # a paper-layout run is not resumed on whole-layout data
+        run_branch(BranchConfig(view="lateral", data=str(whole), run_dir=str(runs["lateral", "paper"]), **branch))
+    feats = {}
+    for layout, data in (("paper", root / "dataset"), ("whole", whole)):
+        feats[layout] = run_features(FeatureConfig(
+            data=str(data), frontal_run=str(runs["frontal", "paper"]), lateral_run=str(runs["lateral", layout]),
+            out=str(tmp_path / f"features_{layout}.npz"), threads=1,
+            reuse_front=str(tmp_path / "features_paper.npz") if layout == "whole" else ""))
+    with pytest.raises(SystemExit, match="'paper' layout.*holds the 'whole' layout"):
+        run_features(FeatureConfig(data=str(whole), frontal_run=str(runs["frontal", "paper"]),
+                                   lateral_run=str(runs["lateral", "paper"]), out=str(tmp_path / "mixed.npz"), threads=1))
+    fp, fw = np.load(feats["paper"]), np.load(feats["whole"])
+    assert str(fw["lateral_layout"]) == "whole" and str(fp["lateral_layout"]) == "paper"
+    for k in ("train_front", "train_front_mirror", "train_front_outline", "test_front_profile", "realworld_target"):
+        np.testing.assert_array_equal(fw[k], fp[k])  # the frontal columns reused as they were
+    assert not np.array_equal(fw["train_lateral_outline"], fp["train_lateral_outline"])
+    few = tmp_path / "few.npz"  # other rows than this run's: refused, not mixed in
+    np.savez(few, **{k: (fp[k][:3] if fp[k].ndim else fp[k]) for k in fp.files})
+    with pytest.raises(SystemExit, match="does not hold this run's train rows"):
+        run_features(FeatureConfig(data=str(whole), frontal_run=str(runs["frontal", "paper"]),
+                                   lateral_run=str(runs["lateral", "whole"]), out=str(tmp_path / "f.npz"), threads=1,
+                                   reuse_front=str(few)))
+    joints = {layout: run_joint(JointConfig(features=str(feats[layout]), run_dir=str(tmp_path / f"joint_{layout}"),
+                                            threads=1)) for layout in feats}
+    with pytest.raises(SystemExit, match="'paper' layout.*'whole' layout"):
+        export_weights(runs["frontal", "paper"], runs["lateral", "whole"], joints["paper"], tmp_path / "w_mixed", "cpu")
+    export_weights(runs["frontal", "paper"], runs["lateral", "whole"], joints["whole"], tmp_path / "w_whole", "cpu")
+    p = Predictor.load(tmp_path / "w_whole")
+    assert p.lateral_layout == "whole" and p.info["lateral_layout"] == "whole"
+    assert p.renderer.lateral_layout == "whole" and len(p.renderer.lateral) == len(p.space.faces)
+    # hand-mixed files (a paper-layout joint head beside a whole-layout lateral branch): a clear error
+    export_weights(runs["frontal", "paper"], runs["lateral", "paper"], joints["paper"], tmp_path / "w_paper", "cpu")
+    import shutil
+
+    shutil.copy(tmp_path / "w_paper" / "joint.pt", tmp_path / "w_whole" / "joint.pt")
+    with pytest.raises(ShapeMaskError, match="different trainings"):
+        Predictor.load(tmp_path / "w_whole")
+    with pytest.raises(SystemExit, match="'paper' layout, .* holds the 'whole' layout"):
+        evaluate(EvalConfig(weights=str(tmp_path / "w_paper"), data=str(whole), population=str(root / "population.npz"),
+                            out_dir=str(tmp_path / "eval"), figures_dir=str(tmp_path / "eval"), threads=1))
+
+
 def test_loss_terms():
     from training.train import lam_at, shape_loss
 
