@@ -57,8 +57,10 @@ class RenderConfig:
     # if it is there (else none, with a notice); a path (it must exist); "" = none.
     detail: str = "auto"
     detail_seed: int = 0
-    # what the lateral masks show (``core.masks.LATERAL_LAYOUTS``): ``paper`` (DESIGN.md) or ``whole``
-    lateral_layout: str = "paper"
+    # what the lateral masks show (``core.masks.LATERAL_LAYOUTS``): ``whole`` (the whole side silhouette,
+    # the arms included: what ships since v14) or ``paper`` (DESIGN.md and the paper: the arms and the right
+    # leg removed). With the v7 data, the whole layout took JointMaskNet from 7.52 to 5.26 mm (MODEL_CARD.md, v14).
+    lateral_layout: str = "whole"
 
 
 def pack(mask: np.ndarray) -> np.ndarray:

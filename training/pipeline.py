@@ -4,14 +4,16 @@ Presets
 -------
 smoke : a few hundred bodies and minutes of training; checks the pipeline end to end
         (writes under ``runs/smoke``, ships nothing unless ``--ship=true``).
-full  : the shipped CPU preset: the ~145k dataset, both branches trained side by side
+full  : the CPU preset: the ~145k dataset (its lateral masks the whole side silhouette, the render
+        stage's default since v14), both branches trained side by side
         on the two cores (one thread each), then the joint head; 113 min here from nothing
         (measured in a fresh clone of 2c59b36, where it reproduced the shipped v7 weights bit
         for bit; from data v8 on, the split fix gives other weights). The descriptors now also
         read every frontal mask mirrored (the joint head's ``front_mirror``): about 15 min more,
         estimated, not yet timed; the joint head is now a ridge fit (``JointConfig.linear``): about
         2 min where training the three layers took 9 (an estimate from this CPU's 3 min against
-        26); on a CPU without bf16 units every stage is 2-3 times slower.
+        26); on a CPU without bf16 units every stage is 2-3 times slower. The shipped v14 lateral branch
+        was not trained this way: it was fine-tuned from v7's on the whole layout (MODEL_CARD.md, v14).
 paper : the paper's exact stride-1 networks (for a GPU; ``--ship=true`` to ship).
 """
 

@@ -3,7 +3,9 @@
 Conventions (DESIGN.md): masks are 128x128, row 0 at the top. Frontal: a photo
 of a person facing the camera (camera on -Y; the body's left, +X, on the
 image's right). Lateral: seen from the body's left (camera on +X), the body
-facing image-left, arms and right leg removed and the profile closed.
+facing image-left, the profile closed; in the paper's layout the arms and the
+right leg are removed, in the ``whole`` layout (what the shipped weights read
+since v14) nothing is (:data:`LATERAL_LAYOUTS`).
 
 Training masks and the app's masks pass through the same :func:`frame_mask`.
 Network input is the framed *area coverage* (float in [0, 1]), so that masks

@@ -75,7 +75,7 @@ def test_render_adds_each_base_body_its_own_detail_and_others_a_training_bodys(t
     changed = [not np.array_equal(x, y) for x, y in zip(a, b)]
     assert all(changed), "every body-space body gets some detail"
     # A base body gets its own.
-    renderer = MaskRenderer(space.faces, space.parts)
+    renderer = MaskRenderer(space.faces, space.parts, lateral_layout=RenderConfig().lateral_layout)
     own = space.to_vertices(bodies["coeffs"][3]) + residual[3].astype(np.float32)
     np.testing.assert_array_equal(a[3], _render_one(renderer, own, 240))
     # The same again: seeded.
@@ -320,11 +320,14 @@ def test_a_whole_lateral_layout_goes_from_the_render_to_the_weights_and_is_never
     root, _ = tiny
     common = dict(bodies=str(root / "bodies.npz"), population=str(root / "population.npz"), render_rows=240,
                   shard_size=64)
-    whole = tmp_path / "whole"
-    manifest = run(RenderConfig(out_dir=str(whole), lateral_layout="whole", **common))
-    assert manifest["lateral_layout"] == "whole" and lateral_layout_of(whole) == "whole"
-    assert lateral_layout_of(root / "dataset") == "paper"
-    paper_ds, whole_ds = MaskDataset(root / "dataset", 0), MaskDataset(whole, 0)
+    paper, whole = tmp_path / "paper", tmp_path / "whole"
+    for layout, out in (("paper", paper), ("whole", whole)):
+        assert run(RenderConfig(out_dir=str(out), lateral_layout=layout, **common))["lateral_layout"] == layout
+        assert lateral_layout_of(out) == layout
+    (tmp_path / "old").mkdir()  # a dataset rendered before the option: the paper's layout
+    (tmp_path / "old" / "manifest.json").write_text(json.dumps({"bodies": 210, "store_px": 256}))
+    assert lateral_layout_of(tmp_path / "old") == "paper"
+    paper_ds, whole_ds = MaskDataset(paper, 0), MaskDataset(whole, 0)
     assert whole_ds.lateral_layout == "whole"
     for i in range(5):  # the same bodies and frontal masks; the side silhouette now holds the arms too
         np.testing.assert_array_equal(paper_ds.mask(i, "front"), whole_ds.mask(i, "front"))
@@ -333,7 +336,7 @@ def test_a_whole_lateral_layout_goes_from_the_render_to_the_weights_and_is_never
         run(RenderConfig(out_dir=str(tmp_path / "bad"), lateral_layout="sideways", **common))
 
     branch = dict(epochs=1, batch=16, val_every=1000, val_limit=8, workers=0, threads=1, warmup_steps=2)
-    runs = {(view, "paper"): run_branch(BranchConfig(view=view, data=str(root / "dataset"),
+    runs = {(view, "paper"): run_branch(BranchConfig(view=view, data=str(paper),
                                                      run_dir=str(tmp_path / f"{view}_paper"), **branch))
             for view in ("frontal", "lateral")}
     # the whole layout's lateral branch fine-tuned from the paper layout's (--init), not from random init
@@ -348,7 +351,7 @@ def test_a_whole_lateral_layout_goes_from_the_render_to_the_weights_and_is_never
     with pytest.raises(SystemExit, match="another run"):  # a paper-layout run is not resumed on whole-layout data
         run_branch(BranchConfig(view="lateral", data=str(whole), run_dir=str(runs["lateral", "paper"]), **branch))
     feats = {}
-    for layout, data in (("paper", root / "dataset"), ("whole", whole)):
+    for layout, data in (("paper", paper), ("whole", whole)):
         feats[layout] = run_features(FeatureConfig(
             data=str(data), frontal_run=str(runs["frontal", "paper"]), lateral_run=str(runs["lateral", layout]),
             out=str(tmp_path / f"features_{layout}.npz"), threads=1,
