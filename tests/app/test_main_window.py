@@ -414,9 +414,17 @@ def test_screenshot_composes_the_3d_view(qtbot, window):
 
 
 # ------------------------------------------------------------------ refine
-def test_refine_with_progress(qtbot, window, predictor):
-    pytest.importorskip("shapemask_studio.core.refine")
-    draw_body(qtbot, window, predictor)  # the mean body: its predicted body passes the refinement's gate
+def test_refine_with_progress(qtbot, window, predictor, monkeypatch):
+    import functools
+
+    from shapemask_studio.core import refine as refine_module
+
+    # The gate (RefineConfig.min_start_iou) was tuned on the paper's lateral layout; the whole side
+    # silhouette's thin arms keep even a clean mask's IoU under it, so that this test of the plumbing
+    # (progress, buttons, a record of the steps) opens it.
+    monkeypatch.setattr(refine_module, "refine", functools.partial(refine_module.refine,
+                                                                   config=RefineConfig(min_start_iou=0.9)))
+    draw_body(qtbot, window, predictor)  # the mean body: its predicted body passes that gate
     progress = []
     window.worker.progress.connect(lambda job, f, msg: progress.append(f))
     window.refine()
