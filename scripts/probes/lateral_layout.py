@@ -11,7 +11,8 @@ are the same). One set of normal equations holds both, so every variant is a cho
 the lateral descriptor and profiles of either layout, or the profiles alone.
 
 Scored as ``evaluate`` scores the clean masks: the real-world bodies, mean vertex error in mm at 1.70 m
-against their exact vertices (the PCA floor included); also the synthetic test split.
+against their exact vertices (the PCA floor included); also 2000 bodies of the synthetic test split
+(``--synthetic``), which choose each variant's penalty.
 
     .venv/bin/python scripts/probes/lateral_layout.py --features runs/v11/features/features.npz \\
         --whole_features runs/v14/features/features.npz --population data/v7/space/population.npz \\
@@ -62,6 +63,7 @@ def main() -> None:
     ap.add_argument("--population", default="data/v7/space/population.npz")
     ap.add_argument("--ridge", default="0.003,0.0125,0.05", help="penalties per training row")
     ap.add_argument("--oversample_base", type=int, default=3)
+    ap.add_argument("--synthetic", type=int, default=2000, help="synthetic test bodies that choose the penalty")
     args = ap.parse_args()
     torch.set_num_threads(2)
     t0 = time.time()
@@ -97,10 +99,15 @@ def main() -> None:
     print(f"normal equations of {s} columns ({time.time() - t0:.0f} s)", file=sys.stderr)
 
     pop = np.load(REPO / args.population)
-    target = {split: files["paper"][f"{split}_target"] for split in ("test", "realworld")}
+    # a seeded sample of the synthetic test split (as ``evaluate`` scores 2000): all 28,657 bodies' vertices
+    # would take 4.7 GB a solve
+    n_test = len(files["paper"]["test_target"])
+    pick = np.sort(np.random.default_rng(0).choice(n_test, min(args.synthetic, n_test), replace=False))
+    target = {"test": files["paper"]["test_target"][pick], "realworld": files["paper"]["realworld_target"]}
     true_v = {"realworld": pop["realworld_vertices"][: len(target["realworld"])],
               "test": space.to_vertices(target["test"] * space.sigma)}
-    inputs = {split: torch.from_numpy((columns(split) - shift) / scale) for split in ("test", "realworld")}
+    inputs = {"test": torch.from_numpy((columns("test")[pick] - shift) / scale),
+              "realworld": torch.from_numpy((columns("realworld") - shift) / scale)}
     report = {"rows": {"train_weighted": int(len(rows)), **{k: len(v) for k, v in target.items()}},
               "penalties_per_row": [float(r) for r in args.ridge.split(",")], "variants": {}}
     for label, names in VARIANTS.items():
