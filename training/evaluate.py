@@ -108,9 +108,10 @@ def run(cfg: EvalConfig) -> dict:
     fig_dir.mkdir(parents=True, exist_ok=True)
     write_run_record(out_dir, "evaluate", cfg)
     p = Predictor.load(REPO / cfg.weights)
-    if lateral_layout_of(REPO / cfg.data) != p.lateral_layout:
+    data_layout = lateral_layout_of(REPO / cfg.data)
+    if data_layout != p.lateral_layout:
         raise SystemExit(f"{cfg.weights} read lateral masks of the {p.lateral_layout!r} layout, {cfg.data} holds the "
-                         f"{lateral_layout_of(REPO / cfg.data)!r} layout: evaluate on a dataset rendered the same way")
+                         f"{data_layout!r} layout: evaluate on a dataset rendered the same way")
     space = p.space
     rng = np.random.default_rng(cfg.seed)
     pop = np.load(REPO / cfg.population)

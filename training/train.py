@@ -384,8 +384,10 @@ class FeatureConfig:
     seed: int = 0
 
 
-def load_branch(run: Path, device="cpu") -> Branch:
-    ck = torch.load(run / "ckpt.pt", map_location=device, weights_only=True)
+def load_branch(run: Path, device="cpu", ck: dict | None = None) -> Branch:
+    """A branch run's trained network, eval mode; ``ck``: its checkpoint, loaded already."""
+    if ck is None:
+        ck = torch.load(run / "ckpt.pt", map_location=device, weights_only=True)
     model = Branch(BranchArgs(**ck["args"]))
     model.load_state_dict(ck["model"])
     return model.eval().to(device, memory_format=torch.channels_last)
@@ -412,10 +414,9 @@ def _descriptors(model, ds, batch, device, mirror: bool = False):
     return torch.cat(out).numpy(), torch.cat(profiles).numpy(), torch.cat(outlines).numpy()
 
 
-def _lateral_layout(ckpt: Path | dict) -> str:
-    """The lateral layout (``core.masks.LATERAL_LAYOUTS``) a lateral branch's checkpoint, a joint head's or
-    a features file was made from; ``paper`` for those made before the option existed."""
-    ck = torch.load(ckpt, map_location="cpu", weights_only=True) if isinstance(ckpt, Path) else ckpt
+def _lateral_layout(ck: dict) -> str:
+    """The lateral layout (``core.masks.LATERAL_LAYOUTS``) a lateral branch's or a joint head's checkpoint
+    was made from; ``paper`` for those made before the option existed."""
     return str(ck.get("lateral_layout", "paper"))
 
 
@@ -428,17 +429,19 @@ def run_features(cfg: FeatureConfig) -> Path:
     out = REPO / cfg.out
     write_run_record(out.parent, "extract-features", cfg)
     space = BodySpace.load()
-    front = load_branch(REPO / cfg.frontal_run, device)
-    lateral = load_branch(REPO / cfg.lateral_run, device)
-    layout = _lateral_layout(REPO / cfg.lateral_run / "ckpt.pt")
+    lateral_ck = torch.load(REPO / cfg.lateral_run / "ckpt.pt", map_location=device, weights_only=True)
+    layout = _lateral_layout(lateral_ck)
     data_layout = lateral_layout_of(REPO / cfg.data)
     if layout != data_layout:
         raise SystemExit(f"{cfg.lateral_run} was trained on lateral masks of the {layout!r} layout, {cfg.data} "
                          f"holds the {data_layout!r} layout: extract with the lateral branch of this dataset")
-    if device.type == "cpu" and fast_bf16_cpu():  # as the Predictor runs them on this CPU
-        front.to_bf16_trunk()
-        lateral.to_bf16_trunk()
     reused = np.load(REPO / cfg.reuse_front) if cfg.reuse_front else None
+    lateral = load_branch(REPO / cfg.lateral_run, device, lateral_ck)
+    front = load_branch(REPO / cfg.frontal_run, device) if reused is None else None  # (not run when reused)
+    if device.type == "cpu" and fast_bf16_cpu():  # as the Predictor runs them on this CPU
+        for branch in (front, lateral):
+            if branch is not None:
+                branch.to_bf16_trunk()
     if reused is not None and cfg.mirror_front and "train_front_mirror" not in reused.files:
         raise SystemExit(f"{cfg.reuse_front} has no mirrored frontal descriptors (--mirror_front=false, or extract "
                          "the frontal ones again)")
@@ -701,14 +704,16 @@ def export_weights(frontal_run: Path, lateral_run: Path, joint_run: Path, out_di
     out_dir.mkdir(parents=True, exist_ok=True)
     bs_sha = sha256_of(REPO / "resources" / "body_space.npz")
     joint = torch.load(joint_run / "ckpt.pt", map_location="cpu", weights_only=True)
-    layout = _lateral_layout(lateral_run / "ckpt.pt")
-    if _lateral_layout(joint) != layout:
+    runs = {"frontal": frontal_run, "lateral": lateral_run}
+    cks = {name: torch.load(run / "ckpt.pt", map_location="cpu", weights_only=True) for name, run in runs.items()}
+    layout = _lateral_layout(cks["lateral"])
+    if _lateral_layout(joint) != layout:  # (checked before any file is written)
         raise SystemExit(f"{joint_run} read lateral masks of the {_lateral_layout(joint)!r} layout, {lateral_run} "
                          f"was trained on the {layout!r} layout: train the joint head on this branch's features")
     common = {"format": WEIGHTS_FORMAT, "body_space_sha256": bs_sha, "commit": git_commit(), "preset": preset,
               "lateral_layout": layout}
-    for name, run in (("frontal", frontal_run), ("lateral", lateral_run)):
-        ck = torch.load(run / "ckpt.pt", map_location="cpu", weights_only=True)
+    for name, run in runs.items():
+        ck = cks[name]
         if ck.get("total") is not None and ck["step"] < ck["total"]:
             raise SystemExit(f"{run} stopped at step {ck['step']} of {ck['total']}: finish its training "
                              "(run train-branch again) before exporting it")

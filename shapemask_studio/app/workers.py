@@ -489,16 +489,20 @@ def _job_load_model(ctx: JobContext, loader, doc_shape=None) -> dict:
     # from the ViewCache), and the second core is the GUI thread's and the 3D render's.
     predictor = loader() if loader else Predictor.load(freeze=True, parallel_views=False)
     load_ms = (time.perf_counter() - t0) * 1e3
-    # Warm up (numba kernels, torch's first call: all three nets' layers) so that the first stroke is fast.
-    front, lateral = predictor.renderer.masks(predictor.space.mean)
-    predictor.predict(front=front > 0.5, lateral=lateral > 0.5)
-    ctx.worker.predictor = predictor
+    # The mean body's masks as these weights read a lateral mask ("start from the mean body"), at the
+    # document's resolution where it is given.
     out = {"info": dict(predictor.info), "load_ms": load_ms, "predictor": predictor}
-    if doc_shape is not None:  # "start from the mean body" as these weights read a lateral mask
+    if doc_shape is not None:
         from shapemask_studio.app.document import resample_mask
 
         mean = predictor.renderer.masks(predictor.space.mean, out_px=int(max(doc_shape)))
         out["mean_masks"] = {v: resample_mask(m, doc_shape) for v, m in zip(("front", "lateral"), mean)}
+        front, lateral = out["mean_masks"]["front"], out["mean_masks"]["lateral"]
+    else:
+        front, lateral = (m > 0.5 for m in predictor.renderer.masks(predictor.space.mean))
+    # Warm up (numba kernels, torch's first call: all three nets' layers) so that the first stroke is fast.
+    predictor.predict(front=front, lateral=lateral)
+    ctx.worker.predictor = predictor
     return out
 
 
