@@ -25,7 +25,7 @@ done
 "$py" -m training extract-features --frontal_run=runs/paper/branch_frontal_paper \
     --lateral_run=runs/paper/branch_lateral_paper --out=runs/paper/features/features.npz --threads=8
 "$py" -m training train-joint --features=runs/paper/features/features.npz --run_dir=runs/paper/joint \
-    --linear=false --profiles=false --outline=false --front_mirror=false --epochs=100
+    --linear=false --residual=0 --profiles=false --outline=false --front_mirror=false --epochs=100
 "$py" - <<'PY'
 from pathlib import Path
 from training.train import export_weights

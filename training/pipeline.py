@@ -24,7 +24,7 @@ import multiprocessing as mp
 import shutil
 from pathlib import Path
 
-from training.config import REPO
+from training.config import REPO, git_commit
 from training.train import EXIT_INCOMPLETE
 
 PRESETS = {
@@ -55,7 +55,8 @@ PRESETS = {
         "render": None,
         "branch": {"preset": "paper", "epochs": 30.0, "batch": 128, "workers": 8, "threads": 8},
         # the paper's head: three trained layers over the two plain descriptors
-        "joint": {"linear": False, "profiles": False, "outline": False, "front_mirror": False, "epochs": 100},
+        "joint": {"linear": False, "residual": 0, "profiles": False, "outline": False, "front_mirror": False,
+                  "epochs": 100},
         # its own report and figures: not the shipped (full) preset's runs/eval and docs/figures
         "evaluate": {"out_dir": "runs/paper/eval", "figures_dir": "runs/paper/eval"},
         "root": "runs/paper",
@@ -69,16 +70,20 @@ def _branch(kwargs: dict) -> None:
     run_branch(BranchConfig(**kwargs))
 
 
-def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eval_report: Path | None = None) -> None:
-    """Copy the trained nets into ``resources/weights`` and record them in the manifest."""
+def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eval_report: Path | None = None,
+         resources: Path | None = None) -> None:
+    """Copy the trained nets into ``resources/weights`` (``resources``: another folder, for tests) and record
+    them in its manifest."""
     import torch
 
     from training.manifest import record_artefact
     from training.train import export_weights
 
-    res = REPO / "resources"
+    res = resources or REPO / "resources"
+    commit = git_commit()  # (before the files change: the export's commit, as the weights files record it)
     export_weights(frontal_run, lateral_run, joint_run, res / "weights", preset)
-    extra = {"preset": preset, "runs": [str(p.relative_to(REPO)) for p in (frontal_run, lateral_run, joint_run)]}
+    extra = {"preset": preset, "runs": [str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(p)
+                                        for p in (frontal_run, lateral_run, joint_run)]}
     if eval_report and eval_report.exists():  # shipped beside the weights it describes
         shutil.copyfile(eval_report, res / "eval_report.json")
         extra["evaluation"] = "resources/eval_report.json"
@@ -90,12 +95,12 @@ def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eva
     for name in ("frontal", "lateral", "joint"):
         cfg = json.loads((({"frontal": frontal_run, "lateral": lateral_run, "joint": joint_run})[name]
                           / "config.json").read_text())
-        more = dict(extra)
+        more = dict(extra, run_commit=cfg.get("commit", "unknown"))  # the commit the run trained at
         if name != "joint" and torch.load(res / "weights" / f"{name}.pt", weights_only=True)["args"].get("readout"):
             # (its readout was fitted with the joint head: that run's config and commit too)
             more["readout"] = {"stage": joint_cfg["stage"], "config": joint_cfg["config"],
                                "commit": joint_cfg["commit"]}
-        record_artefact(res, f"weights/{name}.pt", cfg["stage"], cfg["config"], more)
+        record_artefact(res, f"weights/{name}.pt", cfg["stage"], cfg["config"], more, commit=commit)
 
 
 def run_all(args: list[str]) -> None:

@@ -4,8 +4,9 @@
 ``python -m training extract-features``
 ``python -m training train-joint``  (since v10 by default one layer fitted in closed form as a
 ridge regression over the descriptors and both masks' coverage profiles, since v11 their outline
-readings too; ``--linear=false`` trains the paper's three layers; since v12 it also fits FrontalNet's
-and LateralNet's readouts from the same normal equations, ``--readouts=false`` not)
+readings too; ``--linear=false --residual=0`` trains the paper's three layers; since v12 it also fits
+FrontalNet's and LateralNet's readouts from the same normal equations, ``--readouts=false`` not; since
+v15 a small MLP trained on what the ridge leaves corrects the joint head, ``--residual=0`` not)
 
 Each run directory (``runs/<name>/``) keeps ``config.json`` (config, commit,
 seed), ``ckpt.pt`` (model args, weights, optimizer, step: a cut-off run resumes
@@ -523,6 +524,14 @@ class JointConfig:
     # real-world bodies against the projections: FrontalNet 10.30 -> 9.90 mm, LateralNet 18.67 -> 18.51
     # (clean masks; MODEL_CARD.md, "The v12 readouts").
     readouts: bool = True
+    # with ``linear``: a small MLP (``JointArgs.residual``: two hidden layers this wide; 0 for none) over the
+    # same standardized inputs, trained on what the ridge leaves for ``residual_epochs`` (the ridge fixed; the
+    # squared vertex error; AdamW, cosine decay; the last epoch kept). Over the v14 features (the whole side
+    # silhouette), on the real-world bodies, clean masks: 5.26 -> 4.61 mm in 12 epochs (probe; MODEL_CARD.md, "v15").
+    residual: int = 512
+    residual_epochs: int = 12
+    residual_lr: float = 1e-3
+    residual_dropout: float = 0.1
     oversample_base: int = 3  # each real (base) body's descriptors are seen (weighted) this many times
     epochs: int = 15  # the three layers: about 14,000 steps over the default dataset's descriptors
     batch: int = 256
@@ -561,6 +570,20 @@ def _solve_ridge(xtx: torch.Tensor, xty: torch.Tensor, lam: float, cols: torch.T
     return w[:len(cols)].T.float().contiguous(), w[len(cols)].float()
 
 
+def joint_inputs(f, split: str, args: JointArgs) -> tuple[torch.Tensor, ...]:
+    """A features file's rows of a split (``train``, ``test``, ``realworld``) as a joint head with ``args``
+    takes them (:meth:`JointMaskNet.inputs`' arguments, float32): the frontal descriptor(s), the lateral one
+    and, with ``profiles``, both views' profiles (with ``outline``, and their outline readings)."""
+    front = (f"{split}_front", f"{split}_front_mirror") if args.front_mirror else (f"{split}_front",)
+    views = []
+    if args.profiles:
+        kinds = ("profile", "outline") if args.outline else ("profile",)
+        views = [np.concatenate([f[f"{split}_{v}_{k}"] for k in kinds], axis=1) for v in ("front", "lateral")]
+    return (torch.from_numpy(np.concatenate([f[k] for k in front], axis=1).astype(np.float32)),
+            torch.from_numpy(f[f"{split}_lateral"].astype(np.float32)),
+            *(torch.from_numpy(v.astype(np.float32)) for v in views))
+
+
 def run_joint(cfg: JointConfig) -> Path:
     _single_process("train-joint")
     torch.set_num_threads(cfg.threads)
@@ -576,54 +599,68 @@ def run_joint(cfg: JointConfig) -> Path:
     if cfg.profiles and "train_front_profile" not in f.files:
         raise SystemExit(f"{cfg.features} has no coverage profiles: run extract-features again (it writes them), "
                          "or train-joint with --profiles=false")
-    args = JointArgs(dropout=cfg.dropout, front_mirror=cfg.front_mirror, profiles=cfg.profiles,
-                     outline=cfg.outline and cfg.profiles, linear=cfg.linear)
+    if cfg.residual and not cfg.linear:
+        raise SystemExit("train-joint --residual corrects the ridge head: use it with --linear=true, "
+                         "or --residual=0 for the paper's three layers")
+    args = JointArgs(dropout=cfg.residual_dropout if cfg.linear else cfg.dropout, front_mirror=cfg.front_mirror,
+                     profiles=cfg.profiles, outline=cfg.outline and cfg.profiles, linear=cfg.linear,
+                     residual=cfg.residual)
     if args.outline and "train_front_outline" not in f.files:  # (a head without profiles reads no outlines)
         raise SystemExit(f"{cfg.features} has no outline readings: run extract-features again (it writes them), "
                          "or train-joint with --outline=false")
 
-    def inputs(split: str) -> tuple[torch.Tensor, ...]:
-        """The head's inputs of a split, as it reads them: frontal descriptor(s), lateral, profiles."""
-        front = (f"{split}_front", f"{split}_front_mirror") if cfg.front_mirror else (f"{split}_front",)
-        views = []
-        if args.profiles:
-            kinds = ("profile", "outline") if args.outline else ("profile",)
-            views = [np.concatenate([f[f"{split}_{v}_{k}"] for k in kinds], axis=1) for v in ("front", "lateral")]
-        return (torch.from_numpy(np.concatenate([f[k] for k in front], axis=1).astype(np.float32)),
-                torch.from_numpy(f[f"{split}_lateral"].astype(np.float32)),
-                *(torch.from_numpy(v.astype(np.float32)) for v in views))
-
-    x, vx = inputs("train"), inputs("test")
+    x, vx = joint_inputs(f, "train", args), joint_inputs(f, "test", args)
     y, vy = (torch.from_numpy(f[f"{s}_target"].astype(np.float32)) for s in ("train", "test"))
     is_base = f["train_base"] if "train_base" in f.files else np.zeros(len(y), bool)
     rows = torch.from_numpy(oversampled(is_base, cfg.oversample_base))
     model = JointMaskNet(args)
+    z = None  # the training rows' standardized inputs, as model.inputs gives them: what the ridge and the MLP read
     if args.profiles:  # standardize every input by the training rows' mean and spread
         z = torch.cat(x, dim=1)
         model.in_shift.copy_(z.mean(0))
         model.in_scale.copy_(z.std(0).clamp_min(1e-3))
-        del z
+        if cfg.linear:  # (in place: the 229k x 4352 rows are not joined a second time)
+            z.sub_(model.in_shift).div_(model.in_scale)
+        else:
+            z = None
 
-    def validate() -> float:
+    # the residual MLP's epochs are scored on a seeded sample of the synthetic test split (its log and
+    # curves); the head kept, on the whole split
+    sample = torch.from_numpy(np.sort(np.random.default_rng(cfg.seed).choice(len(vy), min(2000, len(vy)), replace=False)))
+
+    def validate(rows: torch.Tensor | None = None) -> float:
         model.eval()
-        with torch.no_grad():
-            return float(mean_vertex_mm(model(*vx), vy, space, sigma).mean()) if len(vy) else float("nan")
+        rows = torch.arange(len(vy)) if rows is None else rows
+        if not len(rows):
+            return float("nan")
+        with torch.no_grad():  # (in chunks: a chunk's vertices are 4096 x N x 3 floats)
+            err = [mean_vertex_mm(model(*(t[r] for t in vx)), vy[r], space, sigma) for r in rows.split(4096)]
+        return float(torch.cat(err).mean())
 
     log_path = run_dir / "log.csv"
     readouts = {}
     if cfg.linear:
         with torch.no_grad():
-            xtx, xty = _gram(model.inputs(*x), y, rows)
+            z = model.inputs(*x) if z is None else z
+            del x
+            xtx, xty = _gram(z, y, rows)
             w, b = _solve_ridge(xtx, xty, cfg.ridge * len(rows))
             model.fc.weight.copy_(w)
             model.fc.bias.copy_(b)
             if cfg.readouts and args.outline:
                 readouts = _fit_readouts(model, xtx, xty, cfg.ridge * len(rows), vx, vy, space, sigma)
+            del xtx, xty
         val = validate()
+        print(f"joint head, ridge: synthetic test mean vertex error {val:.2f} mm")
         with open(log_path, "w", newline="") as logf:
             writer = csv.DictWriter(logf, ["step", "train_loss", "val_mm"])
             writer.writeheader()
-            writer.writerow({"step": 0, "train_loss": "", "val_mm": f"{val:.3f}"})
+            writer.writerow({"step": 0, "train_loss": "", "val_mm": f"{validate(sample) if args.residual else val:.3f}"})
+            if args.residual:
+                _train_residual(model, cfg, z, y, rows, sigma ** 2, lambda: validate(sample), writer, logf)
+                val = validate()
+        if args.residual:
+            plot_curves(log_path, run_dir / "curves.png")
     else:
         val = _train_layers(model, cfg, x, y, rows, sigma ** 2, validate, log_path)
         plot_curves(log_path, run_dir / "curves.png")
@@ -631,8 +668,8 @@ def run_joint(cfg: JointConfig) -> Path:
     save_atomic({"model": model.state_dict(), "args": asdict(model.args), "config": asdict(cfg),
                  "val_mm": val, "lateral_layout": layout, **({"readouts": readouts} if readouts else {})},
                 run_dir / "ckpt.pt")
-    print(f"joint head ({'ridge' if cfg.linear else 'three layers, last epoch'}): synthetic test mean vertex "
-          f"error {val:.2f} mm")
+    kind = ("ridge and residual MLP, last epoch" if args.residual else "ridge") if cfg.linear else "three layers, last epoch"
+    print(f"joint head ({kind}): synthetic test mean vertex error {val:.2f} mm")
     return run_dir
 
 
@@ -658,41 +695,71 @@ def _fit_readouts(model: JointMaskNet, xtx: torch.Tensor, xty: torch.Tensor, lam
     return out
 
 
+def _train_residual(model: JointMaskNet, cfg: JointConfig, z: torch.Tensor, y: torch.Tensor, rows: torch.Tensor,
+                    sigma2: torch.Tensor, validate: Callable[[], float], writer: csv.DictWriter, logf) -> float:
+    """The residual MLP (``JointArgs.residual``) trained on what the fitted ridge (``model.fc``, fixed)
+    leaves of the training rows ``rows`` of the standardized inputs ``z``: the squared vertex error
+    (the whitened difference weighted by the body space's variances ``sigma2``), AdamW with cosine decay
+    to 5 %, ``residual_epochs`` epochs, the last one kept. ``validate`` scores each epoch for the log
+    -> the last one's figure."""
+    with torch.no_grad():
+        base = torch.cat([model.fc(z[s:s + 65536]) for s in range(0, len(z), 65536)])
+
+    def loss_of(idx: torch.Tensor, step: int, total: int) -> torch.Tensor:
+        d = base[idx] + model.res(z[idx]) - y[idx]
+        return (d ** 2 * sigma2).sum(1).mean() / sigma2.sum()
+
+    return _fit_epochs(model, model.res.parameters(), cfg, rows, cfg.residual_epochs, cfg.residual_lr, 0, loss_of,
+                       validate, writer, logf, "joint residual")
+
+
 def _train_layers(model: JointMaskNet, cfg: JointConfig, x: tuple, y: torch.Tensor, rows: torch.Tensor,
                   sigma2: torch.Tensor, validate: Callable[[], float], log_path: Path) -> float:
     """The paper's three layers trained on the descriptors (AdamW, cosine schedule, the shape loss over
     the body space's ``sigma2``); the last epoch's head is kept -> its synthetic test error."""
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    n = len(rows)
-    steps_per_epoch = max(1, n // cfg.batch)
-    total = cfg.epochs * steps_per_epoch
-    g = torch.Generator().manual_seed(cfg.seed)
     # The head kept is the last epoch's (the cosine schedule's end). The synthetic test split's
     # error is logged per epoch for the curves only: choosing the epoch by it (as until v7, where
     # the best epoch was the last anyway) would make the evaluation's synthetic figures optimistic.
-    val = float("nan")
+    def loss_of(idx: torch.Tensor, step: int, total: int) -> torch.Tensor:
+        return shape_loss(model(*(t[idx] for t in x)), y[idx], sigma2, lam_at(step, total, cfg.lam_max, cfg.lam_ramp))
+
     with open(log_path, "w", newline="") as logf:
         writer = csv.DictWriter(logf, ["step", "train_loss", "val_mm"])
         writer.writeheader()
-        step = 0
-        for epoch in tqdm(range(cfg.epochs), desc="joint"):
-            model.train()
-            perm = rows[torch.randperm(n, generator=g)]
-            tot = 0.0
-            for b in range(steps_per_epoch):
-                idx = perm[b * cfg.batch:(b + 1) * cfg.batch]
-                for pg in opt.param_groups:
-                    pg["lr"] = lr_at(step, total, cfg.lr, 100)
-                loss = shape_loss(model(*(t[idx] for t in x)), y[idx], sigma2,
-                                  lam_at(step, total, cfg.lam_max, cfg.lam_ramp))
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                step += 1
-                tot += loss.item()
-            val = validate()
-            writer.writerow({"step": step, "train_loss": f"{tot / steps_per_epoch:.5f}", "val_mm": f"{val:.3f}"})
-            logf.flush()
+        return _fit_epochs(model, model.parameters(), cfg, rows, cfg.epochs, cfg.lr, 100, loss_of, validate,
+                           writer, logf, "joint")
+
+
+def _fit_epochs(model: nn.Module, params, cfg: JointConfig, rows: torch.Tensor, epochs: int, lr: float, warmup: int,
+                loss_of: Callable[[torch.Tensor, int, int], torch.Tensor], validate: Callable[[], float],
+                writer: csv.DictWriter, logf, desc: str) -> float:
+    """AdamW over ``params`` for ``epochs`` passes over the (weighted) training ``rows``, shuffled, in
+    batches of ``cfg.batch``; the learning rate warmed up over ``warmup`` steps, then cosine decay to 5 %.
+    ``loss_of(rows of the batch, step, total steps)`` is the batch's loss. Each epoch is validated and
+    logged -> the last epoch's figure."""
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=cfg.weight_decay)
+    n = len(rows)
+    steps_per_epoch = max(1, n // cfg.batch)
+    total = epochs * steps_per_epoch
+    g = torch.Generator().manual_seed(cfg.seed)
+    val, step = float("nan"), 0
+    for _ in tqdm(range(epochs), desc=desc):
+        model.train()
+        perm = rows[torch.randperm(n, generator=g)]
+        tot = 0.0
+        for b in range(steps_per_epoch):
+            idx = perm[b * cfg.batch:(b + 1) * cfg.batch]
+            for pg in opt.param_groups:
+                pg["lr"] = lr_at(step, total, lr, warmup)
+            loss = loss_of(idx, step, total)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            tot += loss.item()
+        val = validate()
+        writer.writerow({"step": step, "train_loss": f"{tot / steps_per_epoch:.5f}", "val_mm": f"{val:.3f}"})
+        logf.flush()
     return val
 
 

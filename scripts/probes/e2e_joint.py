@@ -12,7 +12,7 @@ building (see resources/MODEL_CARD.md).
 
 Needs the rendered dataset (`python -m training render`) and the staged run
 directories (`runs/branch_{frontal,lateral}_cpu`, `runs/joint`), the joint head being the paper's three
-layers over the two descriptors (the v7 head: `train-joint --linear=false --profiles=false --outline=false
+layers over the two descriptors (the v7 head: `train-joint --linear=false --residual=0 --profiles=false --outline=false
 --front_mirror=false`); it refuses another.
 """
 
@@ -53,7 +53,7 @@ def staged_model(runs: Path) -> EndToEnd:
         # (a ridge head over the profiles, v10 on, has no hidden layers to fine-tune, and reads inputs this
         # probe's model does not make)
         raise SystemExit(f"{runs / 'joint'} holds a head this probe cannot drive ({args}): it fine-tunes the paper's "
-                         "three layers over the two descriptors, as `train-joint --linear=false --profiles=false "
+                         "three layers over the two descriptors, as `train-joint --linear=false --residual=0 --profiles=false "
                          "--outline=false --front_mirror=false` trains them (the v7 head)")
     head = JointMaskNet(args)
     head.load_state_dict(ck["model"])

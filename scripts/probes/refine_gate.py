@@ -159,7 +159,7 @@ def analyze(args) -> None:
                 and gain(r) >= cfg.min_iou_gain)
 
     gates = {"none": lambda r: True, "RefineConfig() defaults": shipped}
-    for g in (0.90, 0.91, 0.92, 0.93, 0.935, 0.94, 0.95):
+    for g in (0.85, 0.875, 0.90, 0.91, 0.92, 0.93, 0.935, 0.94, 0.95):
         gates[f"iou>={g}"] = lambda r, g=g: r["iou_before"] >= g
         gates[f"iou>={g}, no hand-made repairs"] = (
             lambda r, g=g: r["iou_before"] >= g and not set(r["repairs"]) & set(cfg.hand_made_repairs))

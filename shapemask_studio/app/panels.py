@@ -223,8 +223,9 @@ class RefinePanel(QGroupBox):
         super().__init__("Refine", parent)
         self.refine_button = QPushButton("Refine to the silhouettes", self)
         self.refine_button.setToolTip("Adjust the body so that its silhouettes match the drawn masks better "
-                                      "(both masks; a rough or repaired outline is left as predicted, and the "
-                                      "status bar says why)")
+                                      "(both masks; where fitting made bodies less accurate in our tests, as on "
+                                      "repaired outlines or under the IoU gate, the body is left as predicted, "
+                                      "and the status bar says why)")
         self.cancel_button = QPushButton("Cancel", self)
         self.cancel_button.setEnabled(False)
         self.bar = QProgressBar(self)

@@ -626,7 +626,7 @@ def _job_refine(ctx: JobContext, prediction, req: LiveRequest, iterations: int):
     if record.get("stopped_early") == ONE_MASK:
         ctx.progress(1.0, "not refined: one mask")
     elif record.get("stopped_early") == NOISY_MASKS:
-        ctx.progress(1.0, "not refined: " + ("repaired masks" if record.get("hand_made_repairs") else "rough outline"))
+        ctx.progress(1.0, "not refined: " + ("repaired masks" if record.get("hand_made_repairs") else "IoU under the gate"))
     elif record.get("stopped_early"):  # converged, or out of its time budget, before the last step
         ctx.progress(1.0, f"refined ({record['stopped_early']})")
     if ctx.cancelled.is_set() and record.get("kept") != "refined":

@@ -246,9 +246,12 @@ class Predictor:
         int8 = self.bf16_convs and int8_linear_available()
         if int8:
             # (a linear joint head, JointArgs.linear, and a branch's readout stay fp32: one small layer,
-            # which is all of its output)
-            for net in (self.frontal, self.lateral) + (() if self.joint.args.linear else (self.joint,)):
+            # which is all of its output; a linear head's residual MLP, JointArgs.residual, is a correction
+            # and gets int8 weights as the branches' layers do)
+            for net in (self.frontal, self.lateral):
                 quantize_linears(net, keep=("readout",))
+            if not self.joint.args.linear or self.joint.args.residual:
+                quantize_linears(self.joint, keep=("fc",))
         blank = self._tensor(np.zeros((MASK_PX, MASK_PX), np.float32))
         # (at batch 1: a frontal mask's mirror image runs as a second call, see descriptor)
         frozen = freeze and freeze_branches((self.frontal, blank), (self.lateral, blank))

@@ -303,10 +303,16 @@ class JointArgs:
     #: the profiles also hold the inputs' outline readings (:func:`mask_outline`): each view's
     #: profile is 384 + 1024 wide. Needs ``profiles``. False in weights made before it.
     outline: bool = False
+    #: with ``linear``: the width of the two hidden layers of a small MLP over the same standardized
+    #: inputs whose output is added to the linear layer's (``res``), trained on what the ridge leaves
+    #: (``training.train._train_residual``). 0 (none) in weights made before it.
+    residual: int = 0
 
     def __post_init__(self):
         if self.outline and not self.profiles:
             raise ValueError("JointArgs.outline needs profiles=True")
+        if self.residual and not self.linear:
+            raise ValueError("JointArgs.residual corrects the linear head: it needs linear=True")
 
     @property
     def profile_width(self) -> int:
@@ -399,13 +405,24 @@ class JointMaskNet(nn.Module):
     The paper's head is three fully connected layers (``mlp``). With ``linear`` it is one
     (``fc``): the branches' descriptors are read out linearly by their own heads, and over the
     three descriptors and the profiles a ridge regression beat the three layers trained on the
-    same rows (MODEL_CARD.md, "The v10 joint head")."""
+    same rows (MODEL_CARD.md, "The v10 joint head"). With ``residual`` a small MLP over the same
+    inputs (``res``) adds its correction: in the whole side silhouette the limbs overlap, and what
+    the outline says of them there is not linear (MODEL_CARD.md, "v15")."""
 
     def __init__(self, args: JointArgs = JointArgs()):
         super().__init__()
         self.args = args
         if args.linear:
             self.fc = nn.Linear(args.in_width, args.n_out)
+            if args.residual:
+                h = args.residual
+                self.res = nn.Sequential(
+                    nn.Linear(args.in_width, h), nn.ReLU(inplace=True), nn.Dropout(args.dropout),
+                    nn.Linear(h, h), nn.ReLU(inplace=True), nn.Dropout(args.dropout),
+                    nn.Linear(h, args.n_out),
+                )
+                nn.init.zeros_(self.res[-1].weight)  # it starts as the linear head
+                nn.init.zeros_(self.res[-1].bias)
         else:
             self.mlp = nn.Sequential(
                 nn.Linear(args.in_width, args.hidden), nn.ReLU(inplace=True), nn.Dropout(args.dropout),
@@ -434,7 +451,9 @@ class JointMaskNet(nn.Module):
         reads only its first 512 columns (the unmirrored mask's), so it takes either. A head with
         ``profiles`` needs both views' :func:`head_profiles` (B, 384 or 1408) too."""
         z = self.inputs(front_desc, lateral_desc, front_profile, lateral_profile)
-        return self.fc(z) if self.args.linear else self.mlp(z)
+        if not self.args.linear:
+            return self.mlp(z)
+        return self.fc(z) + self.res(z) if self.args.residual else self.fc(z)
 
 
 def front_descriptors(branch: Branch, mask: torch.Tensor, bf16_convs: bool = False,

@@ -105,6 +105,10 @@ class RefineConfig:
     # 0.94 +0.0179 (28) / 0 (0), 0.95 +0.0017 (3) / 0 (0); with no gate at all +0.268 / +0.085. Every gate
     # raises the error, so it is 0.95, where refinement keeps its body for almost no mask: it makes the
     # outline follow the drawn one, not the body more accurate (MODEL_CARD.md).
+    # The v15 nets (2026-12-17; the whole side silhouette, the residual joint head; runs/gate15, 657 clean /
+    # 2628 hand-drawn masks), with the gain rule: 0.85 +0.149 (250) / +0.236 (232), 0.90 +0.131 (236) /
+    # +0.034 (68), 0.92 +0.083 (135) / +0.003 (13), 0.93 +0.043 (62) / +0.0004 (3), 0.94 +0.007 (12) / 0 (0),
+    # 0.95 0 (0) / 0 (0); no gate at all +0.241 / +1.33. Every gate raises the error: it stays at 0.95.
     # 0 = always refine.
     min_start_iou: float = 0.95
     single_view_min_start_iou: float = 0.935
@@ -237,8 +241,10 @@ def not_refined_reason(record: dict) -> str:
         what = ", ".join(s.replace("_", " ") for s in record["hand_made_repairs"])
         return (f"the masks needed repairs ({what}), as hand-made, noisy or holed (scanned) masks do, and "
                 "fitting a repaired outline exactly made bodies worse in our tests")
-    return (f"the masks' outline is too rough to fit (silhouette IoU {_mean_iou(record['iou_before']):.3f}, "
-            f"under {record['min_start_iou']}); fitting it would make the body worse")
+    return (f"the body matches the masks' outline to a silhouette IoU of {_mean_iou(record['iou_before']):.3f}, "
+            f"under the gate of {record['min_start_iou']}; from there, fitting the outline made bodies less "
+            "accurate in our tests (on hand-drawn outlines and, with these networks, on clean ones too), so the "
+            "network's body is kept")
 
 
 def kept_initial_reason(record: dict) -> str:

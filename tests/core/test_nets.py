@@ -122,6 +122,29 @@ def test_joint_heads_with_profiles_three_layers_or_one():
     torch.testing.assert_close(out, single, rtol=1e-4, atol=1e-5)
 
 
+def test_a_residual_mlp_adds_its_correction_to_the_linear_head():
+    args = JointArgs(front_mirror=True, profiles=True, outline=True, linear=True, residual=32)
+    net = JointMaskNet(args).eval()
+    assert net.res[0].in_features == args.in_width and net.res[-1].out_features == N_COEFFS
+    front, lateral = torch.rand(3, 2 * DESCRIPTOR), torch.rand(3, DESCRIPTOR)
+    fp, lp = (view_profiles(torch.rand(3, 1, 128, 128)),) * 2
+    with torch.no_grad():
+        z = net.inputs(front, lateral, fp, lp)
+        # it starts at zero: the head is the linear layer alone until it is trained
+        torch.testing.assert_close(net(front, lateral, fp, lp), net.fc(z))
+        for layer in (net.res[0], net.res[3], net.res[6]):
+            layer.weight.normal_(0, 0.1)
+        out = net(front, lateral, fp, lp)
+        torch.testing.assert_close(out, net.fc(z) + net.res(z))
+        assert (out - net.fc(z)).abs().max() > 1e-3
+        single = torch.cat([net(front[i:i + 1], lateral[i:i + 1], fp[i:i + 1], lp[i:i + 1]) for i in range(3)])
+    torch.testing.assert_close(out, single, rtol=1e-4, atol=1e-5)
+    # weights from before it have no such layers; the paper's three layers take none
+    assert not hasattr(JointMaskNet(JointArgs(linear=True)), "res")
+    with pytest.raises(ValueError, match="residual corrects the linear head"):
+        JointArgs(residual=32)
+
+
 def test_front_descriptors_read_the_mask_and_its_mirror_image():
     net = Branch(branch_args("cpu", "front")).eval()
     x = torch.rand(3, 1, 128, 128)

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from shapemask_studio.core.body_space import MM_PER_UNIT
 from shapemask_studio.core.inference import Predictor, ViewCache
@@ -51,8 +52,11 @@ def test_the_fast_path_gives_nearly_the_fp32_body(samples, monkeypatch):
     if int8_linear_available():
         assert fast.info["fully_connected"] == "int8 weights"
         assert any(isinstance(m, Int8Linear) for m in fast.frontal.modules())
-        # (a linear joint head, JointArgs.linear, stays fp32)
-        assert any(isinstance(m, Int8Linear) for m in fast.joint.modules()) == (not fast.joint.args.linear)
+        # (a linear joint head, JointArgs.linear, stays fp32; its residual MLP, JointArgs.residual, does not)
+        a = fast.joint.args
+        assert any(isinstance(m, Int8Linear) for m in fast.joint.modules()) == (not a.linear or bool(a.residual))
+        if a.linear:
+            assert type(fast.joint.fc) is torch.nn.Linear
     diffs = []
     for i in range(min(8, len(fronts))):
         a = exact.predict(front=fronts[i], lateral=lats[i], render=False).vertices
@@ -261,7 +265,8 @@ def test_a_joint_head_from_before_the_mirrored_front_still_loads_and_predicts(sa
     for name in ("frontal.pt", "lateral.pt"):
         shutil.copyfile(src / name, tmp_path / name)
     ck = torch.load(src / "joint.pt", weights_only=True)
-    args = {k: v for k, v in ck["args"].items() if k not in ("front_mirror", "profiles", "linear", "outline")}  # (later keys)
+    args = {k: v for k, v in ck["args"].items()
+            if k not in ("front_mirror", "profiles", "linear", "outline", "residual")}  # (later keys)
     torch.manual_seed(0)
     old = JointMaskNet(JointArgs(**args)).eval()
     torch.save({**ck, "args": args, "state_dict": old.state_dict()}, tmp_path / "joint.pt")
@@ -297,7 +302,7 @@ def test_a_v10_joint_head_without_outlines_still_loads_and_predicts(samples, tmp
     for name in ("frontal.pt", "lateral.pt"):
         shutil.copyfile(src / name, tmp_path / name)
     ck = torch.load(src / "joint.pt", weights_only=True)
-    args = {k: v for k, v in ck["args"].items() if k != "outline"}
+    args = {k: v for k, v in ck["args"].items() if k not in ("outline", "residual")}
     torch.manual_seed(0)
     old = JointMaskNet(JointArgs(**{**args, "profiles": True, "linear": True})).eval()
     torch.save({**ck, "args": {**args, "profiles": True, "linear": True}, "state_dict": old.state_dict()},
@@ -312,6 +317,37 @@ def test_a_v10_joint_head_without_outlines_still_loads_and_predicts(samples, tmp
         prof = [mask_profiles(torch.as_tensor(r.inputs[v])[None]) for v in ("front", "lateral")]
         expected = (p.joint(d_front, d_lat, *prof) * p._sigma).numpy()[0]
     np.testing.assert_allclose(r.coeffs, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_a_v14_joint_head_without_a_residual_mlp_still_loads_and_predicts(samples, tmp_path):
+    """Weights made before ``JointArgs.residual`` (the v14 head: the ridge alone, no ``residual`` key) still
+    work: the head predicts through its linear layer alone."""
+    import shutil
+
+    from shapemask_studio.core.nets import head_profiles
+
+    src = resource_path("weights")
+    for name in ("frontal.pt", "lateral.pt"):
+        shutil.copyfile(src / name, tmp_path / name)
+    ck = torch.load(src / "joint.pt", weights_only=True)
+    args = {k: v for k, v in ck["args"].items() if k != "residual"}
+    state = {k: v for k, v in ck["state_dict"].items() if not k.startswith("res.")}
+    torch.save({**ck, "args": args, "state_dict": state}, tmp_path / "joint.pt")
+    p = Predictor.load(tmp_path)
+    assert p.joint.args.residual == 0 and not hasattr(p.joint, "res")
+    fronts, lats, _ = samples
+    r = p.predict(front=fronts[2], lateral=lats[2], render=False)
+    x = {v: r.inputs[v] for v in ("front", "lateral")}
+    with torch.inference_mode():
+        d_front = p.descriptor("front", x["front"], mirror=True)
+        d_lat = p.descriptor("lateral", x["lateral"])
+        prof = [head_profiles(torch.as_tensor(x[v])[None], p.joint.args.profile_width) for v in ("front", "lateral")]
+        z = p.joint.inputs(d_front, d_lat, *prof)
+        expected = (p.joint.fc(z) * p._sigma).numpy()[0]
+    np.testing.assert_allclose(r.coeffs, expected, rtol=1e-5, atol=1e-5)
+    if ck["args"].get("residual"):  # the shipped head's correction is not zero: its body differs
+        shipped = Predictor.load().predict(front=fronts[2], lateral=lats[2], render=False)
+        assert not np.allclose(r.coeffs, shipped.coeffs, atol=1e-3)
 
 
 def test_the_joint_head_reads_the_framed_inputs_profiles(samples):

@@ -192,7 +192,15 @@ def test_train_evaluate_end_to_end(tiny):
     target = torch.from_numpy(f["train_target"].astype(np.float32))
     with torch.no_grad():
         fit = ((head(front, *rest) - target) ** 2).mean()
+        # the residual MLP, trained on what the ridge leaves, fits the training rows' vertices better still
+        sigma2 = torch.as_tensor(BodySpace.load().sigma, dtype=torch.float32) ** 2
+        ridge_only = ((head.fc(head.inputs(front, *rest)) - target) ** 2 * sigma2).sum(1).mean()
+        with_res = ((head(front, *rest) - target) ** 2 * sigma2).sum(1).mean()
     assert fit < 0.5 * ((target - target.mean(0)) ** 2).mean(), fit
+    assert ck["args"]["residual"] == JointConfig.residual > 0 and head.res[-1].weight.abs().max() > 0
+    assert with_res < ridge_only, (with_res, ridge_only)
+    log = (joint / "log.csv").read_text().splitlines()
+    assert len(log) == 2 + JointConfig.residual_epochs and (joint / "curves.png").exists()  # header, ridge, epochs
     # FrontalNet's and LateralNet's readouts, from the same normal equations: each the ridge of its own
     # view's columns (descriptor(s), profiles, outlines), as a fit of those columns alone gives it
     from training.dataset import oversampled
@@ -210,7 +218,10 @@ def test_train_evaluate_end_to_end(tiny):
         assert r["mirror"] == (view == "frontal") and np.isfinite(r["val_mm"])
         fit = ((xv @ w.T + b - target) ** 2).mean()
         assert fit < 0.7 * ((target - target.mean(0)) ** 2).mean(), (view, fit)
-    layers = run_joint(JointConfig(features=str(feats), run_dir=str(root / "layers"), linear=False, epochs=2, threads=1))
+    layers = run_joint(JointConfig(features=str(feats), run_dir=str(root / "layers"), linear=False, residual=0,
+                                  epochs=2, threads=1))
+    with pytest.raises(SystemExit, match="residual corrects the ridge head"):
+        run_joint(JointConfig(features=str(feats), run_dir=str(root / "layers_res"), linear=False, threads=1))
     assert "mlp.6.weight" in torch.load(layers / "ckpt.pt", weights_only=True)["model"]
     assert (layers / "curves.png").exists()
     # a clear error where the profiles, the outlines or the mirrored descriptors were not extracted
@@ -235,6 +246,18 @@ def test_train_evaluate_end_to_end(tiny):
     with pytest.raises(SystemExit, match="no mirrored frontal descriptors"):
         run_joint(JointConfig(features=str(plain), run_dir=str(root / "joint_plain"), epochs=1, threads=1))
     export_weights(runs["frontal"], runs["lateral"], joint, root / "weights", "cpu")
+    # shipping records, per file, its hash, the run's config and the commit the run trained at
+    from shapemask_studio.core.resources import sha256_of
+    from training.pipeline import ship
+    shipped = root / "shipped"
+    shipped.mkdir()
+    ship(runs["frontal"], runs["lateral"], joint, "cpu", resources=shipped)
+    entries = json.loads((shipped / "manifest.json").read_text())["artefacts"]
+    for name, run in (("frontal", runs["frontal"]), ("lateral", runs["lateral"]), ("joint", joint)):
+        e, rec = entries[f"weights/{name}.pt"], json.loads((run / "config.json").read_text())
+        assert e["sha256"] == sha256_of(shipped / "weights" / f"{name}.pt") and e["config"] == rec["config"]
+        assert e["run_commit"] == rec["commit"] and e["stage"] == rec["stage"]
+    assert entries["weights/frontal.pt"]["readout"]["commit"] == json.loads((joint / "config.json").read_text())["commit"]
     p = Predictor.load(root / "weights")
     assert p.info["preset"] == "cpu" and p.joint.args.front_mirror and p.joint.args.profiles and p.joint.args.outline
     # the branches' files carry the readouts; the single-view nets predict through them
