@@ -1,6 +1,8 @@
-"""``shapemask-studio [--front PNG] [--lateral PNG] [--scan MESH] [--screenshot OUT.png]``.
+"""``shapemask-studio [--front PNG] [--lateral PNG] [--b-front PNG] [--b-lateral PNG] [--swap VIEW]
+[--scan MESH] [--session FILE] [--screenshot OUT.png]``.
 
-Opens the app with what it was given. With ``--screenshot`` it loads that,
+Opens the app with what it was given (``--b-front``, ``--b-lateral``: subject B's masks; ``--swap``: once
+both subjects' masks are in, show that view's masks swapped between them). With ``--screenshot`` it loads that,
 waits until the body is shown (and everything asked for has arrived), saves a
 PNG of the whole window and exits: 0 when all went well, 1 when something
 could not be loaded (the screenshot is still written, the messages go to
@@ -21,9 +23,13 @@ SETTLE_MS = 400  #: after everything arrived, let the window paint once more
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="shapemask-studio",
                                 description="ShapeMask Studio: paint two masks, get a 3D body.")
-    p.add_argument("--front", metavar="PNG", help="frontal mask image (any size; a light body on black: "
-                                                  "brighter than half the value range is body)")
-    p.add_argument("--lateral", metavar="PNG", help="lateral mask image")
+    p.add_argument("--front", metavar="PNG", help="subject A's frontal mask image (any size; a light body on "
+                                                  "black: brighter than half the value range is body)")
+    p.add_argument("--lateral", metavar="PNG", help="subject A's lateral mask image")
+    p.add_argument("--b-front", metavar="PNG", help="subject B's frontal mask image")
+    p.add_argument("--b-lateral", metavar="PNG", help="subject B's lateral mask image")
+    p.add_argument("--swap", choices=("lateral", "front"),
+                   help="once both subjects have masks, show the bodies with this view's masks swapped")
     p.add_argument("--scan", metavar="MESH", help="a body scan to import (OBJ, PLY, STL, ...)")
     p.add_argument("--session", metavar="FILE", help="a session file to open")
     p.add_argument("--screenshot", metavar="OUT.png",
@@ -55,21 +61,28 @@ def main(argv=None) -> int:
     window.show()
     if args.session:
         window.open_session(args.session)
-    for view, path in (("front", args.front), ("lateral", args.lateral)):
+    for view, path, subject in (("front", args.front, "A"), ("lateral", args.lateral, "A"),
+                                ("front", args.b_front, "B"), ("lateral", args.b_lateral, "B")):
         if path:
-            window.load_mask_image(view, path)
+            window.load_mask_image(view, path, subject)
 
-    state = {"scan_sent": False, "t0": time.monotonic(), "settled_at": None, "rc": None}
+    state = {"scan_sent": False, "swap_sent": not args.swap, "t0": time.monotonic(), "settled_at": None, "rc": None}
 
     def step() -> None:
         if args.scan and not state["scan_sent"] and (window.model_ready or window.model_error):
             state["scan_sent"] = True
             window.import_scan(args.scan)
+        if not state["swap_sent"] and (window.model_error or (window.model_ready and window.settled())):
+            state["swap_sent"] = True
+            if window.model_ready:  # (else the load error is the message; the swap job says what mask is missing)
+                window.swap(args.swap)
         if not shot:
             return
         waiting_scan = bool(args.scan) and not state["scan_sent"]
+        waiting_swap = not state["swap_sent"] or (
+            args.swap and window.model_ready and window.swap_result is None and not window.errors)
         timed_out = time.monotonic() - state["t0"] > SCREENSHOT_TIMEOUT_S
-        if not timed_out and (waiting_scan or not window.settled()):
+        if not timed_out and (waiting_scan or waiting_swap or not window.settled()):
             state["settled_at"] = None
             return
         now = time.monotonic()

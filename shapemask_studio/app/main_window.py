@@ -106,6 +106,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self._refine_auto = False  # whether the running refinement was started by "Refine when I pause"
         self._refine_masks: tuple | None = None  # (subject, mask versions) the running refinement fits
         self._swap_kind = "lateral"
+        self.swap_result: dict | None = None  # the bodies of the last swap shown
         self._swap_versions: dict[str, tuple] = {}  # the subjects' mask versions the shown swap was made from
         self._boxes: list[QMessageBox] = []
         self._closing = False
@@ -715,14 +716,15 @@ class MainWindow(SessionMixin, QMainWindow):
         path, _ = QFileDialog.getSaveFileName(self, title, default, filters)
         return path or None
 
-    def load_mask_image(self, view: str, path: str | None = None) -> int | None:
+    def load_mask_image(self, view: str, path: str | None = None, subject: str | None = None) -> int | None:
+        """Read a mask image (in the worker) into ``view`` of ``subject`` (default: the one shown)."""
         path = path or self._ask_open(f"Load {VIEW_TITLES[view].lower()} mask",
                                       "Images (*.png *.jpg *.jpeg *.bmp *.tif *.tiff)")
         if not path:
             return None
         job = self.worker.read_mask_image(path, self.doc_shape, view)
         self._jobs[job] = "mask_image"
-        self._mask_target[job] = self.active
+        self._mask_target[job] = subject or self.active
         return job
 
     def _on_mask_image(self, job_id: int, result: dict) -> None:

@@ -585,3 +585,47 @@ def test_screenshot_command(qtbot, predictor, tmp_path, monkeypatch):
     assert rc == 0
     image = QImage(str(out))
     assert (image.width(), image.height()) == (1200, 800)
+
+
+def test_swap_command_shows_the_swapped_bodies_or_says_what_is_missing(qtbot, predictor, tmp_path, monkeypatch,
+                                                                      capsys):
+    import sys
+
+    import cv2
+
+    from shapemask_studio.app.__main__ import main
+    from shapemask_studio.app.main_window import MainWindow
+    from shapemask_studio.core.inference import Predictor
+
+    try:
+        Predictor.load()
+    except ShapeMaskError:
+        pytest.skip("the shipped weights do not load here")
+    monkeypatch.setattr(sys, "excepthook", sys.excepthook)
+    files = {}
+    for name, seed in (("a", 9), ("b", 11)):
+        for view, m in zip(("f", "l"), body_masks(predictor, seed=seed)):
+            files[name + view] = str(tmp_path / f"{name}{view}.png")
+            cv2.imwrite(files[name + view], m.astype(np.uint8) * 255)
+    shown = []
+    on_swap = MainWindow._on_swap
+
+    def record(self, job_id, result):
+        on_swap(self, job_id, result)
+        shown.append((self.body_view.comparing, {k: v.vertices.copy() for k, v in result.items()}))
+
+    monkeypatch.setattr(MainWindow, "_on_swap", record)
+    rc = main(["--front", files["af"], "--lateral", files["al"], "--b-front", files["bf"], "--b-lateral", files["bl"],
+               "--swap", "lateral", "--screenshot", str(tmp_path / "swap.png"), "--size", "1200x800"])
+    assert rc == 0 and (tmp_path / "swap.png").exists()
+    assert len(shown) == 1 and shown[0][0], "the swap was not shown before the screenshot"
+    bodies = shown[0][1]
+    assert set(bodies) == {"A", "B", "A front + B lateral", "B front + A lateral"}
+    assert not np.allclose(bodies["A"], bodies["A front + B lateral"], atol=1e-4)
+
+    # subject B has nothing drawn: the screenshot is written, the swap's error goes to stderr, rc 1
+    capsys.readouterr()
+    rc = main(["--front", files["af"], "--lateral", files["al"], "--swap", "front",
+               "--screenshot", str(tmp_path / "no_b.png"), "--size", "1200x800"])
+    assert rc == 1 and (tmp_path / "no_b.png").exists() and len(shown) == 1
+    assert "subject B has no front mask" in capsys.readouterr().err
