@@ -262,6 +262,32 @@ def _mean_iou(iou: dict) -> float:
     return float(np.mean(list(iou.values()))) if iou else 0.0
 
 
+class _Adam:
+    """Adam on one tensor, as ``torch.optim.Adam(params, lr)`` steps it (its defaults: betas 0.9 and 0.999,
+    eps 1e-8, no weight decay; its single-tensor update, in its order). ``torch.optim``'s first use in a
+    process imports ``torch._dynamo``: 3 s on a 2-core CPU, more than three times a refinement's whole
+    budget, which a one-shot ``shapemask reconstruct --refine`` paid in full (10 steps instead of 31)."""
+
+    def __init__(self, param: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8):
+        self.param, self.lr, self.betas, self.eps = param, lr, betas, eps
+        self.exp_avg, self.exp_avg_sq = torch.zeros_like(param), torch.zeros_like(param)
+        self.t = 0
+
+    def zero_grad(self) -> None:
+        self.param.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        b1, b2 = self.betas
+        g = self.param.grad
+        self.t += 1
+        self.exp_avg.lerp_(g, 1 - b1)
+        self.exp_avg_sq.mul_(b2).addcmul_(g, g, value=1 - b2)
+        denom = (self.exp_avg_sq.sqrt() / (1 - b2 ** self.t) ** 0.5).add_(self.eps)
+        self.param.addcdiv_(self.exp_avg, denom, value=-self.lr / (1 - b1 ** self.t))
+
+
 @contextlib.contextmanager
 def _one_torch_thread():
     """Run torch on one thread: its ops here are tiny, and extra threads only wait on each
@@ -321,7 +347,7 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
     sigma = torch.as_tensor(space.sigma, dtype=torch.float32)
     w0 = torch.as_tensor(np.asarray(prediction.coeffs, np.float32)) / sigma
     w = w0.clone().requires_grad_(True)
-    opt = torch.optim.Adam([w], lr=config.lr)
+    opt = _Adam(w, config.lr)
     k = float(len(w0))
     anchor = config.anchor_weight if len(views) > 1 else config.single_view_anchor_weight
     before = prediction
@@ -354,7 +380,7 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
             where = {v: torch.as_tensor(np.searchsorted(sel, band[v])) for v in views}
             basis_sel = basis_rows[torch.as_tensor(sel)]  # (n, 3, k)
             mean_sel = mean_t[sel]
-        opt.zero_grad(set_to_none=True)
+        opt.zero_grad()
         vertices = basis_sel @ (w * sigma) + mean_sel
         loss = (config.prior_weight * (w ** 2).sum() + anchor * ((w - w0) ** 2).sum()) / k
         for v in views:

@@ -12,7 +12,7 @@ from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.inference import Predictor
 from shapemask_studio.core.masks import MASK_PX
 from shapemask_studio.core.nets import Branch, JointMaskNet
-from shapemask_studio.core.refine import REFINE_KEY, RefineConfig, project_framed, refine
+from shapemask_studio.core.refine import REFINE_KEY, RefineConfig, _Adam, project_framed, refine
 
 NO_GATE = dict(min_start_iou=0.0, single_view_min_start_iou=0.0, single_view=True)  #: refine whatever the masks
 
@@ -190,6 +190,22 @@ def test_refine_keeps_the_repairs_and_timings(random_predictor, sampled_bodies):
     out = refine(random_predictor, pred, iterations=3)
     assert out.repairs["front"] == pred.repairs["front"]
     assert {"prepare", "network", REFINE_KEY} <= set(out.timings_ms)
+
+
+def test_its_adam_steps_as_torch_optim_adam():
+    # (refine steps its own Adam: torch.optim's first use imports torch._dynamo, seconds on a small CPU)
+    g = torch.Generator().manual_seed(0)
+    start = torch.randn(50, generator=g)
+    ours, theirs = start.clone().requires_grad_(True), start.clone().requires_grad_(True)
+    opt_ours, opt_theirs = _Adam(ours, 0.05), torch.optim.Adam([theirs], lr=0.05)
+    target = torch.randn(50, generator=g)
+    for _ in range(40):
+        for w, opt in ((ours, opt_ours), (theirs, opt_theirs)):
+            opt.zero_grad()
+            ((w - target) ** 4).sum().backward()
+            opt.step()
+    torch.testing.assert_close(ours.detach(), theirs.detach(), rtol=0, atol=1e-7)
+    assert (ours.detach() - start).abs().mean() > 0.1  # (it moved)
 
 
 def test_refine_needs_input_masks(random_predictor):
