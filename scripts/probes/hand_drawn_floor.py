@@ -1,0 +1,169 @@
+"""Probe (not a pipeline stage): what a head that reads the masks' outlines can do on hand-drawn-like masks,
+and what training it on such masks buys.
+
+The joint head reads, beside the branches' descriptors, each view's coverage profiles and outline
+readings (:func:`shapemask_studio.core.nets.view_profiles`, 1408 numbers a view). This probe reads only
+those, with no network: fresh bodies drawn as the real-world ones are (``PopulationSampler``, seed 11, as
+``view_floor.py``), their masks rendered and stored as the dataset stores them (the whole side
+silhouette, 256 px), then made network inputs by the app's path, clean or through the evaluation's
+hand-drawn-like route (``training.perturb.HAND_DRAWN``: re-made at another resolution and threshold,
+wobbled, eroded or dilated, holes, specks and cuts). A standardized ridge (the penalty chosen on
+validation bodies of the route it is fitted on) is fitted on clean inputs, on hand-drawn-like ones
+(``--copies`` draws of each body) or on both, and each is scored on the test bodies' clean and
+hand-drawn-like inputs: mean vertex error in mm at 1.70 m, PCA floor included.
+
+So it says how far a head of the shipped kind falls on hand-drawn masks when fitted on clean ones, and
+how much of that fitting it on hand-drawn ones wins back, and at what cost on clean masks. A linear
+reading of the outline is not the networks: the figures bound nothing, they say which way to go.
+
+    .venv/bin/python scripts/probes/hand_drawn_floor.py [--train 12000] [--val 1500] [--test 1000] [--copies 2]
+
+Needs the ``train`` extra (anny). Prints one JSON object (see resources/MODEL_CARD.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import sys
+import time
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from shapemask_studio.core.body_space import BodySpace, vertex_error_mm  # noqa: E402
+from shapemask_studio.core.nets import view_profiles  # noqa: E402
+from training.perturb import HAND_DRAWN, make_input, network_input  # noqa: E402
+
+#: the hand-drawn-like route, or a part of it (``--route``): which perturbations of HAND_DRAWN are on
+ROUTES = {"hand_drawn": HAND_DRAWN, "no_wobble": dataclasses.replace(HAND_DRAWN, p_wobble=0.0),
+          "wobble_only": dataclasses.replace(HAND_DRAWN, p_resample=0.0, p_morph=0.0, p_holes=0.0, p_specks=0.0,
+                                             p_gaps=0.0)}
+from training.space import PopulationSampler, SpaceConfig  # noqa: E402
+from view_floor import Ridge, draw, mlp_fit  # noqa: E402
+
+
+def _readings(job: tuple[np.ndarray, int, int, str]) -> np.ndarray:
+    """(bodies (B, N, 3), copies, seed, route) -> (B, 1 + copies, 2 * 1408): each body's clean readings,
+    then ``copies`` draws of the route (:data:`ROUTES`), front then lateral."""
+    from shapemask_studio.core.masks import MaskRenderer
+    from training.dataset import STORE_PX, _render_one, unpack
+
+    bodies, copies, seed, route = job
+    torch.set_num_threads(1)
+    space = BodySpace.load()
+    renderer = MaskRenderer(space.faces, space.parts, lateral_layout="whole")
+    rng = np.random.default_rng(seed)
+    out = []
+    for v in bodies:
+        stored = [unpack(b, STORE_PX) for b in _render_one(renderer, v, 480)]
+        inputs = [[network_input(m, view) for m, view in zip(stored, ("front", "lateral"))]]
+        inputs += [[make_input(m, view, rng, ROUTES[route]) for m, view in zip(stored, ("front", "lateral"))]
+                   for _ in range(copies)]
+        x = torch.as_tensor(np.asarray(inputs, np.float32)).reshape(-1, 1, *inputs[0][0].shape)
+        out.append(view_profiles(x).reshape(1 + copies, -1).numpy())
+    return np.stack(out)
+
+
+def readings(bodies: np.ndarray, copies: int, seed: int, route: str, chunk: int = 200) -> np.ndarray:
+    jobs = [(bodies[i:i + chunk], copies, seed + i, route) for i in range(0, len(bodies), chunk)]
+    with get_context("spawn").Pool(2) as pool:  # (forked after anny and torch ran, the workers hang)
+        return np.concatenate(list(tqdm(pool.imap(_readings, jobs), total=len(jobs), desc="masks", file=sys.stderr)))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--train", type=int, default=12000, help="bodies to fit on (the last --val choose the penalty)")
+    ap.add_argument("--val", type=int, default=1500)
+    ap.add_argument("--test", type=int, default=1000)
+    ap.add_argument("--copies", type=int, default=2, help="hand-drawn-like draws of each body")
+    ap.add_argument("--seed", type=int, default=11, help="not the population's (0): fresh bodies")
+    ap.add_argument("--route", choices=tuple(ROUTES), default="hand_drawn",
+                    help="the perturbed inputs: the evaluation's route, or it without the wobble, or the wobble alone")
+    ap.add_argument("--mlp_epochs", type=int, default=0,
+                    help="also a correcting MLP (view_floor.mlp_fit) over the ridge fitted on the route's inputs")
+    ap.add_argument("--penalties", default="1e-4,1e-3,1e-2,3e-2,1e-1,3e-1,1")
+    ap.add_argument("--features", default=None, help="an .npz that keeps the readings: written if absent, else read")
+    args = ap.parse_args()
+    t0 = time.time()
+    space = BodySpace.load()
+    cache = Path(args.features) if args.features else None
+    if cache is not None and cache.exists():
+        with np.load(cache) as z:
+            x_train, x_test, y_train, test = z["x_train"], z["x_test"], z["y_train"], z["test"]
+            route = str(z["route"]) if "route" in z.files else "hand_drawn"
+        if len(x_train) != args.train or x_train.shape[1] != 1 + args.copies or route != args.route:
+            raise SystemExit(f"{cache} holds {x_train.shape[:2]} (bodies, 1 + copies) of route {route}, not "
+                             "--train/--copies/--route")
+    else:
+        with contextlib.redirect_stdout(sys.stderr):  # anny's skinning backend prints its set-up on stdout
+            sampler = PopulationSampler(SpaceConfig(), seed=args.seed)
+            train = draw(sampler, args.train, 500)
+            test = draw(sampler, args.test, 500)
+        y_train = space.project(train).astype(np.float64)
+        x_train = readings(train, args.copies, args.seed * 1000, args.route)
+        x_test = readings(test, args.copies, args.seed * 1000 + 10 ** 6, args.route)
+        del train
+        if cache is not None:
+            np.savez(cache, x_train=x_train, x_test=x_test, y_train=y_train, test=test, route=args.route)
+    print(f"readings: {time.time() - t0:.0f} s", file=sys.stderr)
+
+    penalties = [float(p) for p in args.penalties.split(",")]
+    n_fit = args.train - args.val
+    val_v = space.to_vertices(y_train[n_fit:])
+    copies = range(1, 1 + args.copies)
+    fits = {"clean": [0], args.route: list(copies), "both": [0, *copies]}
+    report = {"route": args.route, "train": args.train, "val": args.val, "test": args.test, "copies": args.copies,
+              "seed": args.seed,
+              "pca_floor_mm": round(float(vertex_error_mm(space.to_vertices(space.project(test)), test).mean()), 3),
+              "mean_body_mm": round(float(vertex_error_mm(space.mean, test).mean()), 3), "fitted_on": {}}
+    keep = x_train[:n_fit, 0].std(0) > 1e-6  # (a reading constant on clean masks says nothing)
+    x_train, x_test = x_train[..., keep], x_test[..., keep]
+    for name, which in fits.items():
+        fit_x = np.concatenate([x_train[:n_fit, c] for c in which])
+        fit_y = np.concatenate([y_train[:n_fit]] * len(which))
+        ridge = Ridge(fit_x, fit_y)
+        fitted = ridge.weights(penalties)
+        # the penalty that does best on the validation bodies' inputs of the same route(s)
+        scores = {p: float(np.mean([vertex_error_mm(space.to_vertices(ridge.predict(w, x_train[n_fit:, c])),
+                                                    val_v).mean() for c in which])) for p, w in fitted.items()}
+        best = min(scores, key=scores.get)
+        w_fit = fitted[best]  # (fitted without the validation bodies: the MLP's start)
+        for c in which:
+            ridge.add(x_train[n_fit:, c], y_train[n_fit:])
+        w = ridge.weights([best])[best]
+        on = {"clean": [0], args.route: list(copies)}
+        report["fitted_on"][name] = {
+            "penalty": best, "val_mm_by_penalty": {str(p): round(s, 3) for p, s in scores.items()},
+            **{f"test_{route}_mm": round(float(np.mean([
+                vertex_error_mm(space.to_vertices(ridge.predict(w, x_test[:, c])), test).mean() for c in cs])), 3)
+               for route, cs in on.items()}}
+        if args.mlp_epochs and name != "clean":
+            # rows: the fitted bodies' inputs of each route fitted on, then the validation bodies' (a perturbed draw)
+            x = np.concatenate([x_train[:n_fit, c] for c in which] + [x_train[n_fit:, which[-1]]])
+            y = np.concatenate([y_train[:n_fit]] * len(which) + [y_train[n_fit:]])
+            fit, val = slice(0, n_fit * len(which)), slice(n_fit * len(which), len(x))
+            predict_fn, val_mm, ridge_val_mm = mlp_fit(x, y, ridge.predict(w_fit, x), fit, val, space, val_v,
+                                                       args.mlp_epochs)
+            del x
+            report["fitted_on"][name]["ridge_plus_mlp"] = {
+                "val_mm": round(val_mm, 3), "ridge_val_mm": round(ridge_val_mm, 3),
+                **{f"test_{route}_mm": round(float(np.mean([vertex_error_mm(space.to_vertices(
+                    predict_fn(x_test[:, c], ridge.predict(w_fit, x_test[:, c]))), test).mean() for c in cs])), 3)
+                   for route, cs in on.items()}}
+        print(name, report["fitted_on"][name], file=sys.stderr, flush=True)
+    report["seconds"] = round(time.time() - t0, 1)
+    print(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
