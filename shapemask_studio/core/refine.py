@@ -266,7 +266,8 @@ class _Adam:
     """Adam on one tensor, as ``torch.optim.Adam(params, lr)`` steps it (its defaults: betas 0.9 and 0.999,
     eps 1e-8, no weight decay; its single-tensor update, in its order). ``torch.optim``'s first use in a
     process imports ``torch._dynamo``: 3 s on a 2-core CPU, more than three times a refinement's whole
-    budget, which a one-shot ``shapemask reconstruct --refine`` paid in full (10 steps instead of 31)."""
+    budget, which a one-shot ``shapemask reconstruct --refine`` paid in full (10 steps, where a warm call takes
+    30 to 50)."""
 
     def __init__(self, param: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999),
                  eps: float = 1e-8):
