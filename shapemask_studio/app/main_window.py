@@ -57,6 +57,11 @@ MESH_SUFFIXES = {".obj", ".ply", ".stl", ".off", ".glb", ".gltf"}
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm"}
 
 
+#: the jobs whose results change what the window shows: it is not settled while one of them is pending
+#: (the worker can be idle before a finished job's result has reached the window)
+_SHOWN_JOBS = frozenset({"space", "model", "mask_image", "scan", "session_read", "swap", "refine"})
+
+
 class MainWindow(SessionMixin, QMainWindow):
     """ShapeMask Studio's window.
 
@@ -962,7 +967,7 @@ class MainWindow(SessionMixin, QMainWindow):
     # ========================================================== closing
     def settled(self) -> bool:
         """Whether everything asked for has arrived (for --screenshot and tests)."""
-        if self.space is None and "space" in self._jobs.values():
+        if _SHOWN_JOBS & set(self._jobs.values()):  # (a job done on the worker whose result is not yet shown)
             return False
         if not self.model_ready and not self.model_error:
             return False
