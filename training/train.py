@@ -39,8 +39,9 @@ from tqdm import tqdm
 
 from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace
 from shapemask_studio.core.inference import WEIGHTS_FORMAT
-from shapemask_studio.core.nets import (DESCRIPTOR, OUTLINE, PROFILE, Branch, BranchArgs, JointArgs, JointMaskNet,
-                                        branch_args, fast_bf16_cpu, front_descriptors, mask_outline, mask_profiles)
+from shapemask_studio.core.nets import (DESCRIPTOR, OUTLINE, PROFILE, STANDARDIZED_CLIP, Branch, BranchArgs, JointArgs,
+                                        JointMaskNet, branch_args, fast_bf16_cpu, front_descriptors, mask_outline,
+                                        mask_profiles)
 from shapemask_studio.core.resources import sha256_of
 from training.config import REPO, git_commit, write_run_record
 from training.dataset import oversampled
@@ -619,8 +620,8 @@ def run_joint(cfg: JointConfig) -> Path:
         z = torch.cat(x, dim=1)
         model.in_shift.copy_(z.mean(0))
         model.in_scale.copy_(z.std(0).clamp_min(1e-3))
-        if cfg.linear:  # (in place: the 229k x 4352 rows are not joined a second time)
-            z.sub_(model.in_shift).div_(model.in_scale)
+        if cfg.linear:  # (in place: the 229k x 4352 rows are not joined a second time; as model.inputs does)
+            z.sub_(model.in_shift).div_(model.in_scale).clamp_(-STANDARDIZED_CLIP, STANDARDIZED_CLIP)
         else:
             z = None
 

@@ -52,32 +52,60 @@ from training.space import PopulationSampler, SpaceConfig  # noqa: E402
 from view_floor import Ridge, draw, mlp_fit  # noqa: E402
 
 
-def _readings(job: tuple[np.ndarray, int, int, str]) -> np.ndarray:
-    """(bodies (B, N, 3), copies, seed, route) -> (B, 1 + copies, 2 * 1408): each body's clean readings,
-    then ``copies`` draws of the route (:data:`ROUTES`), front then lateral."""
+_PREDICTOR = {}  # (per worker process) the weights' Predictor, loaded once
+
+
+def _readings(job: tuple) -> tuple[np.ndarray, np.ndarray | None]:
+    """(bodies (B, N, 3), copies, seed, route, weights) -> the features of each body's clean inputs, then
+    of ``copies`` draws of the route (:data:`ROUTES`), (B, 1 + copies, F), and with ``weights`` the
+    shipped joint head's coefficients of each (B, 1 + copies, 50), else None. The features: without
+    ``weights``, both views' profiles and outline readings (F = 2 * 1408, front then lateral); with them,
+    what the weights' joint head reads (:meth:`JointMaskNet.inputs`, standardized: F = 4352)."""
+    from shapemask_studio.core.inference import Predictor
     from shapemask_studio.core.masks import MaskRenderer
     from training.dataset import STORE_PX, _render_one, unpack
 
-    bodies, copies, seed, route = job
+    bodies, copies, seed, route, weights = job
     torch.set_num_threads(1)
     space = BodySpace.load()
     renderer = MaskRenderer(space.faces, space.parts, lateral_layout="whole")
     rng = np.random.default_rng(seed)
-    out = []
+    fronts, laterals = [], []
     for v in bodies:
         stored = [unpack(b, STORE_PX) for b in _render_one(renderer, v, 480)]
-        inputs = [[network_input(m, view) for m, view in zip(stored, ("front", "lateral"))]]
-        inputs += [[make_input(m, view, rng, ROUTES[route]) for m, view in zip(stored, ("front", "lateral"))]
-                   for _ in range(copies)]
-        x = torch.as_tensor(np.asarray(inputs, np.float32)).reshape(-1, 1, *inputs[0][0].shape)
-        out.append(view_profiles(x).reshape(1 + copies, -1).numpy())
-    return np.stack(out)
+        for k in range(1 + copies):
+            f, lat = ((network_input(m, view) if k == 0 else make_input(m, view, rng, ROUTES[route]))
+                      for m, view in zip(stored, ("front", "lateral")))
+            fronts.append(f)
+            laterals.append(lat)
+    fr, la = np.stack(fronts), np.stack(laterals)
+    shape = (len(bodies), 1 + copies, -1)
+    if weights is None:
+        x = torch.as_tensor(fr)[:, None], torch.as_tensor(la)[:, None]
+        return torch.cat([view_profiles(x[0]), view_profiles(x[1])], 1).numpy().reshape(shape), None
+    if weights not in _PREDICTOR:
+        _PREDICTOR[weights] = Predictor.load(weights)
+    p = _PREDICTOR[weights]
+    if p.lateral_layout != "whole":
+        raise SystemExit(f"{weights} read the {p.lateral_layout!r} lateral layout; this probe renders the whole one")
+    width, sigma = p.profile_width("joint"), torch.as_tensor(p.space.sigma)
+    feats, coeffs = [], []
+    with torch.inference_mode():
+        for s in range(0, len(fr), 64):
+            f, lat = fr[s:s + 64], la[s:s + 64]
+            ins = (p.descriptor("front", f, mirror=p.reads_mirror("joint")), p.descriptor("lateral", lat),
+                   *((p.head_profile(f, width), p.head_profile(lat, width)) if width else ()))
+            feats.append(p.joint.inputs(*ins).numpy())
+            coeffs.append((p.joint(*ins) * sigma).numpy())
+    return np.concatenate(feats).reshape(shape), np.concatenate(coeffs).reshape(shape)
 
 
-def readings(bodies: np.ndarray, copies: int, seed: int, route: str, chunk: int = 200) -> np.ndarray:
-    jobs = [(bodies[i:i + chunk], copies, seed + i, route) for i in range(0, len(bodies), chunk)]
+def readings(bodies: np.ndarray, copies: int, seed: int, route: str, weights: str | None,
+             chunk: int = 200) -> tuple[np.ndarray, np.ndarray | None]:
+    jobs = [(bodies[i:i + chunk], copies, seed + i, route, weights) for i in range(0, len(bodies), chunk)]
     with get_context("spawn").Pool(2) as pool:  # (forked after anny and torch ran, the workers hang)
-        return np.concatenate(list(tqdm(pool.imap(_readings, jobs), total=len(jobs), desc="masks", file=sys.stderr)))
+        parts = list(tqdm(pool.imap(_readings, jobs), total=len(jobs), desc="masks", file=sys.stderr))
+    return np.concatenate([a for a, _ in parts]), (None if weights is None else np.concatenate([c for _, c in parts]))
 
 
 def main() -> None:
@@ -89,6 +117,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=11, help="not the population's (0): fresh bodies")
     ap.add_argument("--route", choices=tuple(ROUTES), default="hand_drawn",
                     help="the perturbed inputs: the evaluation's route, or it without the wobble, or the wobble alone")
+    ap.add_argument("--weights", default=None,
+                    help="read what these weights' joint head reads (descriptors, profiles, outline readings) "
+                         "instead of the readings alone, and score the head itself too (e.g. resources/weights)")
     ap.add_argument("--mlp_epochs", type=int, default=0,
                     help="also a correcting MLP (view_floor.mlp_fit) over the ridge fitted on the route's inputs")
     ap.add_argument("--penalties", default="1e-4,1e-3,1e-2,3e-2,1e-1,3e-1,1")
@@ -101,20 +132,24 @@ def main() -> None:
         with np.load(cache) as z:
             x_train, x_test, y_train, test = z["x_train"], z["x_test"], z["y_train"], z["test"]
             route = str(z["route"]) if "route" in z.files else "hand_drawn"
-        if len(x_train) != args.train or x_train.shape[1] != 1 + args.copies or route != args.route:
-            raise SystemExit(f"{cache} holds {x_train.shape[:2]} (bodies, 1 + copies) of route {route}, not "
-                             "--train/--copies/--route")
+            weights = str(z["weights"]) if "weights" in z.files else ""
+            c_test = z["c_test"] if "c_test" in z.files else None
+        if (len(x_train) != args.train or x_train.shape[1] != 1 + args.copies or route != args.route
+                or weights != (args.weights or "")):
+            raise SystemExit(f"{cache} holds {x_train.shape[:2]} (bodies, 1 + copies) of route {route} read by "
+                             f"{weights or 'no network'}, not --train/--copies/--route/--weights")
     else:
         with contextlib.redirect_stdout(sys.stderr):  # anny's skinning backend prints its set-up on stdout
             sampler = PopulationSampler(SpaceConfig(), seed=args.seed)
             train = draw(sampler, args.train, 500)
             test = draw(sampler, args.test, 500)
         y_train = space.project(train).astype(np.float64)
-        x_train = readings(train, args.copies, args.seed * 1000, args.route)
-        x_test = readings(test, args.copies, args.seed * 1000 + 10 ** 6, args.route)
+        x_train, _ = readings(train, args.copies, args.seed * 1000, args.route, args.weights)
+        x_test, c_test = readings(test, args.copies, args.seed * 1000 + 10 ** 6, args.route, args.weights)
         del train
         if cache is not None:
-            np.savez(cache, x_train=x_train, x_test=x_test, y_train=y_train, test=test, route=args.route)
+            np.savez(cache, x_train=x_train, x_test=x_test, y_train=y_train, test=test, route=args.route,
+                     weights=args.weights or "", **({} if c_test is None else {"c_test": c_test}))
     print(f"readings: {time.time() - t0:.0f} s", file=sys.stderr)
 
     penalties = [float(p) for p in args.penalties.split(",")]
@@ -122,11 +157,20 @@ def main() -> None:
     val_v = space.to_vertices(y_train[n_fit:])
     copies = range(1, 1 + args.copies)
     fits = {"clean": [0], args.route: list(copies), "both": [0, *copies]}
-    report = {"route": args.route, "train": args.train, "val": args.val, "test": args.test, "copies": args.copies,
-              "seed": args.seed,
+    report = {"route": args.route, "reader": args.weights or "profiles and outline readings", "train": args.train,
+              "val": args.val, "test": args.test, "copies": args.copies, "seed": args.seed,
               "pca_floor_mm": round(float(vertex_error_mm(space.to_vertices(space.project(test)), test).mean()), 3),
               "mean_body_mm": round(float(vertex_error_mm(space.mean, test).mean()), 3), "fitted_on": {}}
-    keep = x_train[:n_fit, 0].std(0) > 1e-6  # (a reading constant on clean masks says nothing)
+    if c_test is not None:  # the weights' own head, as shipped
+        report["shipped_head"] = {f"test_{r}_mm": round(float(np.mean([vertex_error_mm(
+            space.to_vertices(c_test[:, c]), test).mean() for c in cs])), 3)
+            for r, cs in (("clean", [0]), (args.route, list(copies)))}
+        print("shipped head", report["shipped_head"], file=sys.stderr, flush=True)
+    # A feature (almost) constant on the fitted bodies' clean masks says nothing, and standardized by its tiny
+    # spread, one other row would swamp the Gram matrix (the nets' standardized inputs have such columns):
+    # kept, those whose spread is over 1e-3 of the median one.
+    sd = x_train[:n_fit, 0].std(0)
+    keep = sd > 1e-3 * np.median(sd)
     x_train, x_test = x_train[..., keep], x_test[..., keep]
     for name, which in fits.items():
         fit_x = np.concatenate([x_train[:n_fit, c] for c in which])

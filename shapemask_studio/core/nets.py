@@ -62,6 +62,12 @@ N_COEFFS = 50
 DESCRIPTOR = 512
 PROFILE = 384  #: width of a view's coverage profiles (:func:`mask_profiles`)
 OUTLINE = 1024  #: width of a view's outline readings (:func:`mask_outline`)
+#: The heads' standardized inputs (the training rows' mean and spread) are clipped to this many spreads. A
+#: reading that barely varied in training (its spread floored at 1e-3) can move by tens of pixels on a
+#: hand-drawn mask, 1e4 spreads, and the body goes wild: with the v15 head 7 of 24,000 hand-drawn-like masks
+#: of fresh bodies gave bodies off by 100-502 mm (scripts/probes/hand_drawn_floor.py's inputs). Clipped at 50,
+#: none is off by more than 51 mm, and clean masks' bodies are the same to 0.001 mm (MODEL_CARD.md, "v15").
+STANDARDIZED_CLIP = 50.0
 
 
 @dataclass(frozen=True)
@@ -167,7 +173,8 @@ class Branch(nn.Module):
         ``readout_mirror``) and the view's :func:`view_profiles` (B, 1408) -> (B, 50) whitened coefficients."""
         w = (2 if self.args.readout_mirror else 1) * self.args.descriptor
         z = torch.cat([desc[:, :w], profile[:, :PROFILE + OUTLINE]], dim=1)
-        return self.readout((z - self.readout_shift) / self.readout_scale)
+        z = (z - self.readout_shift) / self.readout_scale
+        return self.readout(z.clamp(-STANDARDIZED_CLIP, STANDARDIZED_CLIP))
 
     def descriptor(self, mask: torch.Tensor, bf16_convs: bool = False,
                    should_stop: Callable[[], bool] | None = None) -> torch.Tensor | None:
@@ -436,14 +443,15 @@ class JointMaskNet(nn.Module):
     def inputs(self, front_desc: torch.Tensor, lateral_desc: torch.Tensor,
                front_profile: torch.Tensor | None = None, lateral_profile: torch.Tensor | None = None) -> torch.Tensor:
         """What the layers read: the descriptors side by side, with ``profiles`` also the two profiles,
-        all standardized."""
+        all standardized (and clipped to :data:`STANDARDIZED_CLIP` spreads)."""
         z = [front_desc[:, :self.args.front_width], lateral_desc]
         if not self.args.profiles:
             return torch.cat(z, dim=1)
         if front_profile is None or lateral_profile is None:
             raise ValueError("this JointMaskNet reads the masks' profiles: pass front_profile and lateral_profile")
         w = self.args.profile_width  # (a head without ``outline`` takes view_profiles' first 384 columns too)
-        return (torch.cat(z + [front_profile[:, :w], lateral_profile[:, :w]], dim=1) - self.in_shift) / self.in_scale
+        z = (torch.cat(z + [front_profile[:, :w], lateral_profile[:, :w]], dim=1) - self.in_shift) / self.in_scale
+        return z.clamp(-STANDARDIZED_CLIP, STANDARDIZED_CLIP)
 
     def forward(self, front_desc: torch.Tensor, lateral_desc: torch.Tensor,
                 front_profile: torch.Tensor | None = None, lateral_profile: torch.Tensor | None = None) -> torch.Tensor:

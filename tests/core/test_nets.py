@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from shapemask_studio.core.nets import (DESCRIPTOR, N_COEFFS, OUTLINE, PROFILE, Branch, BranchArgs, Int8Linear,
+from shapemask_studio.core.nets import (DESCRIPTOR, N_COEFFS, OUTLINE, PROFILE, STANDARDIZED_CLIP, Branch, BranchArgs, Int8Linear,
                                         JointArgs, JointMaskNet, branch_args, fast_bf16_cpu, front_descriptors,
                                         head_profiles, int8_linear_available, mask_outline, mask_profiles,
                                         flip_view_profiles, quantize_linears, view_profiles)
@@ -105,7 +105,8 @@ def test_joint_heads_with_profiles_three_layers_or_one():
         # batched as single, and the layer reads the standardized inputs
         single = torch.cat([net(front[i:i + 1], lateral[i:i + 1], fp[i:i + 1], lp[i:i + 1]) for i in range(3)])
         torch.testing.assert_close(out, single, rtol=1e-4, atol=1e-5)
-        z = (torch.cat([front, lateral, fp, lp], 1) - net.in_shift) / net.in_scale
+        z = ((torch.cat([front, lateral, fp, lp], 1) - net.in_shift) / net.in_scale).clamp(-STANDARDIZED_CLIP,
+                                                                                          STANDARDIZED_CLIP)
         torch.testing.assert_close(out, net.fc(z))
         assert layers(front, lateral, fp, lp).shape == (3, N_COEFFS)
     for head in (net, layers):
@@ -143,6 +144,32 @@ def test_a_residual_mlp_adds_its_correction_to_the_linear_head():
     assert not hasattr(JointMaskNet(JointArgs(linear=True)), "res")
     with pytest.raises(ValueError, match="residual corrects the linear head"):
         JointArgs(residual=32)
+
+
+def test_a_reading_that_barely_varied_in_training_cannot_throw_the_body():
+    # (a column whose spread was floored at 1e-3 that a hand-drawn mask moves by 40 px: 4e4 spreads)
+    args = JointArgs(front_mirror=True, profiles=True, outline=True, linear=True, residual=16)
+    head = JointMaskNet(args).eval()
+    branch = Branch(BranchArgs(readout=True, readout_mirror=True)).eval()
+    front, lateral = torch.rand(2, 2 * DESCRIPTOR), torch.rand(2, DESCRIPTOR)
+    fp, lp = (view_profiles(torch.rand(2, 1, 128, 128)),) * 2
+    col = 2 * DESCRIPTOR + DESCRIPTOR + 400  # an outline reading of the frontal view
+    with torch.no_grad():
+        head.in_shift.copy_(torch.cat([front, lateral, fp, lp], 1)[0])
+        head.in_scale.fill_(1e-3)
+        branch.readout_shift.copy_(torch.cat([front, fp], 1)[0])
+        branch.readout_scale.fill_(1e-3)
+        for layer in (head.res[0], head.res[3], head.res[6]):
+            layer.weight.normal_(0, 0.1)
+        far, farther = fp.clone(), fp.clone()
+        far[:, col - 3 * DESCRIPTOR] += 40.0
+        farther[:, col - 3 * DESCRIPTOR] += 400.0
+        z = head.inputs(front, lateral, far, lp)
+        assert z.abs().max() <= STANDARDIZED_CLIP and z[:, col].abs().min() == STANDARDIZED_CLIP
+        # past the clip a larger excursion changes nothing: the body stays where the clip holds it
+        torch.testing.assert_close(head(front, lateral, far, lp), head(front, lateral, farther, lp))
+        torch.testing.assert_close(branch.read_out(front, far), branch.read_out(front, farther))
+        assert not torch.allclose(head(front, lateral, fp, lp), head(front, lateral, far, lp))
 
 
 def test_front_descriptors_read_the_mask_and_its_mirror_image():
@@ -224,7 +251,7 @@ def test_a_branch_readout_reads_its_descriptors_and_the_view_profiles(mirror):
         out = net.read_out(d, prof)
         single = torch.cat([net.read_out(d[i:i + 1], prof[i:i + 1]) for i in range(3)])
         z = torch.cat([d if mirror else d[:, :DESCRIPTOR], prof], 1)
-        want = net.readout((z - net.readout_shift) / net.readout_scale)
+        want = net.readout(((z - net.readout_shift) / net.readout_scale).clamp(-STANDARDIZED_CLIP, STANDARDIZED_CLIP))
     assert out.shape == (3, N_COEFFS)
     torch.testing.assert_close(out, single)
     torch.testing.assert_close(out, want)

@@ -138,8 +138,8 @@ def test_render_resumes_only_shards_of_the_same_inputs(tiny, tmp_path):
 
 def test_train_evaluate_end_to_end(tiny):
     from training.evaluate import EvalConfig, run as evaluate
-    from shapemask_studio.core.nets import (OUTLINE, PROFILE, JointArgs, JointMaskNet, fast_bf16_cpu, front_descriptors,
-                                            mask_outline, mask_profiles)
+    from shapemask_studio.core.nets import (OUTLINE, PROFILE, STANDARDIZED_CLIP, JointArgs, JointMaskNet, fast_bf16_cpu,
+                                            front_descriptors, mask_outline, mask_profiles)
     from training.dataset import MaskDataset
     from training.train import (BranchConfig, FeatureConfig, JointConfig, export_weights, load_branch, run_branch,
                                 run_features, run_joint)
@@ -264,6 +264,11 @@ def test_train_evaluate_end_to_end(tiny):
     assert p.frontal.args.readout and p.frontal.args.readout_mirror and p.lateral.args.readout
     assert not p.lateral.args.readout_mirror
     framed = {v: MaskDataset(data, 0, views=(v,), limit=1)[0][0][0].numpy() for v in ("front", "lateral")}
+
+    def read_out(branch, z):  # the readout over its standardized, clipped inputs, written out
+        return branch.readout(((z - branch.readout_shift) / branch.readout_scale).clamp(-STANDARDIZED_CLIP,
+                                                                                        STANDARDIZED_CLIP))
+
     with torch.no_grad():
         for net, view, branch in (("frontal", "front", p.frontal), ("lateral", "lateral", p.lateral)):
             c, used = p.predict_inputs(framed["front"] if view == "front" else None,
@@ -271,11 +276,11 @@ def test_train_evaluate_end_to_end(tiny):
             t = torch.from_numpy(framed[view])[None, None]
             d = front_descriptors(branch, t) if view == "front" else branch.descriptor(t)
             z = torch.cat([d, mask_profiles(t), mask_outline(t)], 1)
-            want = (branch.readout((z - branch.readout_shift) / branch.readout_scale) * p._sigma)[0].numpy()
+            want = (read_out(branch, z) * p._sigma)[0].numpy()
             if view == "front":  # and the mirror image's reading (its descriptors swapped), mirrored back
                 tm = t.flip(-1)
                 zm = torch.cat([d[:, 512:], d[:, :512], mask_profiles(tm), mask_outline(tm)], 1)
-                wm = (branch.readout((zm - branch.readout_shift) / branch.readout_scale) * p._sigma)[0].numpy()
+                wm = (read_out(branch, zm) * p._sigma)[0].numpy()
                 want = (want + p.space.mirror(wm)) / 2
             assert used == net
             np.testing.assert_allclose(c, want, atol=1e-4, rtol=1e-4)
