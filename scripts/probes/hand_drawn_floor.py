@@ -15,8 +15,12 @@ hand-drawn-like inputs: mean vertex error in mm at 1.70 m, PCA floor included.
 So it says how far a head of the shipped kind falls on hand-drawn masks when fitted on clean ones, and
 how much of that fitting it on hand-drawn ones wins back, and at what cost on clean masks. A linear
 reading of the outline is not the networks: the figures bound nothing, they say which way to go.
+With ``--weights`` the features are instead what those weights' joint head reads (the branches'
+descriptors with the profiles and outline readings, standardized), and the head itself is scored too: what
+refitting it on hand-drawn-like masks would buy. ``--route`` takes a part of the route instead of all of it.
 
     .venv/bin/python scripts/probes/hand_drawn_floor.py [--train 12000] [--val 1500] [--test 1000] [--copies 2]
+        [--route hand_drawn|no_wobble|wobble_only] [--weights resources/weights] [--mlp_epochs 30] [--features F]
 
 Needs the ``train`` extra (anny). Prints one JSON object (see resources/MODEL_CARD.md).
 """
@@ -43,16 +47,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from shapemask_studio.core.body_space import BodySpace, vertex_error_mm  # noqa: E402
 from shapemask_studio.core.nets import view_profiles  # noqa: E402
 from training.perturb import HAND_DRAWN, make_input, network_input  # noqa: E402
+from training.space import PopulationSampler, SpaceConfig  # noqa: E402
+from view_floor import Ridge, draw, mlp_fit  # noqa: E402
 
 #: the hand-drawn-like route, or a part of it (``--route``): which perturbations of HAND_DRAWN are on
 ROUTES = {"hand_drawn": HAND_DRAWN, "no_wobble": dataclasses.replace(HAND_DRAWN, p_wobble=0.0),
           "wobble_only": dataclasses.replace(HAND_DRAWN, p_resample=0.0, p_morph=0.0, p_holes=0.0, p_specks=0.0,
                                              p_gaps=0.0)}
-from training.space import PopulationSampler, SpaceConfig  # noqa: E402
-from view_floor import Ridge, draw, mlp_fit  # noqa: E402
 
-
-_PREDICTOR = {}  # (per worker process) the weights' Predictor, loaded once
+_WORKER = {}  # (per worker process) the renderer and the weights' Predictor, made once
 
 
 def _readings(job: tuple) -> tuple[np.ndarray, np.ndarray | None]:
@@ -67,8 +70,10 @@ def _readings(job: tuple) -> tuple[np.ndarray, np.ndarray | None]:
 
     bodies, copies, seed, route, weights = job
     torch.set_num_threads(1)
-    space = BodySpace.load()
-    renderer = MaskRenderer(space.faces, space.parts, lateral_layout="whole")
+    if "renderer" not in _WORKER:
+        space = BodySpace.load()
+        _WORKER["renderer"] = MaskRenderer(space.faces, space.parts, lateral_layout="whole")
+    renderer = _WORKER["renderer"]
     rng = np.random.default_rng(seed)
     fronts, laterals = [], []
     for v in bodies:
@@ -83,9 +88,9 @@ def _readings(job: tuple) -> tuple[np.ndarray, np.ndarray | None]:
     if weights is None:
         x = torch.as_tensor(fr)[:, None], torch.as_tensor(la)[:, None]
         return torch.cat([view_profiles(x[0]), view_profiles(x[1])], 1).numpy().reshape(shape), None
-    if weights not in _PREDICTOR:
-        _PREDICTOR[weights] = Predictor.load(weights)
-    p = _PREDICTOR[weights]
+    if weights not in _WORKER:
+        _WORKER[weights] = Predictor.load(weights)
+    p = _WORKER[weights]
     if p.lateral_layout != "whole":
         raise SystemExit(f"{weights} read the {p.lateral_layout!r} lateral layout; this probe renders the whole one")
     width, sigma = p.profile_width("joint"), torch.as_tensor(p.space.sigma)
@@ -155,16 +160,22 @@ def main() -> None:
     penalties = [float(p) for p in args.penalties.split(",")]
     n_fit = args.train - args.val
     val_v = space.to_vertices(y_train[n_fit:])
-    copies = range(1, 1 + args.copies)
-    fits = {"clean": [0], args.route: list(copies), "both": [0, *copies]}
+    copies = list(range(1, 1 + args.copies))
+    fits = {"clean": [0], args.route: copies, "both": [0, *copies]}
+
+    def scored(coeffs_of) -> dict[str, float]:
+        """``coeffs_of(c)``: the test bodies' coefficients from their inputs ``c`` (0 clean, 1.. the route's
+        draws) -> the mean vertex error in mm on the clean inputs and on the route's (over its draws)."""
+        return {f"test_{r}_mm": round(float(np.mean([vertex_error_mm(space.to_vertices(coeffs_of(c)), test).mean()
+                                                     for c in cs])), 3)
+                for r, cs in (("clean", [0]), (args.route, copies))}
+
     report = {"route": args.route, "reader": args.weights or "profiles and outline readings", "train": args.train,
               "val": args.val, "test": args.test, "copies": args.copies, "seed": args.seed,
               "pca_floor_mm": round(float(vertex_error_mm(space.to_vertices(space.project(test)), test).mean()), 3),
               "mean_body_mm": round(float(vertex_error_mm(space.mean, test).mean()), 3), "fitted_on": {}}
     if c_test is not None:  # the weights' own head, as shipped
-        report["shipped_head"] = {f"test_{r}_mm": round(float(np.mean([vertex_error_mm(
-            space.to_vertices(c_test[:, c]), test).mean() for c in cs])), 3)
-            for r, cs in (("clean", [0]), (args.route, list(copies)))}
+        report["shipped_head"] = scored(lambda c: c_test[:, c])
         print("shipped head", report["shipped_head"], file=sys.stderr, flush=True)
     # A feature (almost) constant on the fitted bodies' clean masks says nothing, and standardized by its tiny
     # spread, one other row would swamp the Gram matrix (the nets' standardized inputs have such columns):
@@ -185,12 +196,9 @@ def main() -> None:
         for c in which:
             ridge.add(x_train[n_fit:, c], y_train[n_fit:])
         w = ridge.weights([best])[best]
-        on = {"clean": [0], args.route: list(copies)}
-        report["fitted_on"][name] = {
-            "penalty": best, "val_mm_by_penalty": {str(p): round(s, 3) for p, s in scores.items()},
-            **{f"test_{route}_mm": round(float(np.mean([
-                vertex_error_mm(space.to_vertices(ridge.predict(w, x_test[:, c])), test).mean() for c in cs])), 3)
-               for route, cs in on.items()}}
+        report["fitted_on"][name] = {"penalty": best,
+                                     "val_mm_by_penalty": {str(p): round(s, 3) for p, s in scores.items()},
+                                     **scored(lambda c: ridge.predict(w, x_test[:, c]))}
         if args.mlp_epochs and name != "clean":
             # rows: the fitted bodies' inputs of each route fitted on, then the validation bodies' (a perturbed draw)
             x = np.concatenate([x_train[:n_fit, c] for c in which] + [x_train[n_fit:, which[-1]]])
@@ -201,9 +209,7 @@ def main() -> None:
             del x
             report["fitted_on"][name]["ridge_plus_mlp"] = {
                 "val_mm": round(val_mm, 3), "ridge_val_mm": round(ridge_val_mm, 3),
-                **{f"test_{route}_mm": round(float(np.mean([vertex_error_mm(space.to_vertices(
-                    predict_fn(x_test[:, c], ridge.predict(w_fit, x_test[:, c]))), test).mean() for c in cs])), 3)
-                   for route, cs in on.items()}}
+                **scored(lambda c: predict_fn(x_test[:, c], ridge.predict(w_fit, x_test[:, c])))}
         print(name, report["fitted_on"][name], file=sys.stderr, flush=True)
     report["seconds"] = round(time.time() - t0, 1)
     print(json.dumps(report, indent=1))
