@@ -250,11 +250,14 @@ class MaskDataset:
     split : 0 train, 1 test, 2 realworld
     views : which masks to return ("front", "lateral" or both)
     perturb : perturb masks (training) with this seed base; None = clean masks
+    hand_drawn_share : with ``perturb``, the share of masks made through the evaluation's hand-drawn-like
+        route (``training.perturb.HAND_DRAWN``) instead of the training perturbations
     oversample_base : list each base (real, PCA-building) body this many times
     """
 
     def __init__(self, root: str | Path, split: int, views=("front", "lateral"), perturb: int | None = None,
-                 sigma: np.ndarray | None = None, limit: int = 0, oversample_base: int = 1):
+                 sigma: np.ndarray | None = None, limit: int = 0, oversample_base: int = 1,
+                 hand_drawn_share: float = 0.0):
         from training.perturb import PerturbConfig
 
         self.root = Path(root)
@@ -276,6 +279,7 @@ class MaskDataset:
         self.perturb = perturb
         self.sigma = sigma if sigma is not None else BodySpace.load().sigma
         self.pcfg = PerturbConfig()
+        self.hand_drawn_share = float(hand_drawn_share)
         self._shards: dict[int, np.ndarray] = {}
         self._rng = None
         self.epoch = 0
@@ -307,7 +311,7 @@ class MaskDataset:
     def __getitem__(self, item: int):
         import torch
 
-        from training.perturb import make_input
+        from training.perturb import HAND_DRAWN, make_input
 
         i = int(self.index[item])
         bits = self._bits(i)
@@ -319,9 +323,12 @@ class MaskDataset:
                 info = tud.get_worker_info()
                 self._rng = np.random.default_rng([self.perturb, info.id if info else 0, self.epoch])
             rng = self._rng
+        # (no draw when the share is 0: the shipped branches' perturbation streams stay as they were)
+        pcfg = HAND_DRAWN if rng is not None and self.hand_drawn_share and rng.random() < self.hand_drawn_share \
+            else self.pcfg
         out = []
         for v in self.views:
             m = unpack(bits[0 if v == "front" else 1])
-            out.append(torch.from_numpy(make_input(m, v, rng, self.pcfg))[None])
+            out.append(torch.from_numpy(make_input(m, v, rng, pcfg))[None])
         target = torch.from_numpy(self.coeffs[i] / self.sigma)
         return (*out, target)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -229,6 +230,58 @@ def fit_joint_regressor(coeffs: np.ndarray, joints: np.ndarray, ridge: float = 1
     return w[0].reshape(j, 3).astype(np.float32), w[1:].T.reshape(j, 3, k).astype(np.float32)
 
 
+#: how far (in the body space's units, the body ~1 high) a rebuilt body space's arrays may be from the
+#: stored one's and still be the same body space: another CPU's floating point, not another build
+SAME_SPACE_ATOL = 1e-6
+
+
+def same_quads(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two triangulations of one mesh differ at most in which diagonal splits a quad, anny's
+    ``get_triangular_faces`` splitting each quad into two consecutive rows along its shorter diagonal (a
+    quad whose diagonals are equally long is split by rounding: another CPU splits it the other way).
+    Where the rows differ they must come in such pairs, each with the same four boundary edges, in the
+    same direction (so the same quad, facing the same way)."""
+    if a.shape != b.shape:
+        return False
+    rows = np.flatnonzero((a != b).any(axis=1))
+    if len(rows) % 2 or np.any(rows[1::2] != rows[::2] + 1):
+        return False
+
+    def boundary(tris: np.ndarray) -> set:
+        edges = {(int(t[i]), int(t[(i + 1) % 3])) for t in tris for i in range(3)}
+        return {e for e in edges if e[::-1] not in edges}
+
+    return all(len(boundary(a[r:r + 2])) == 4 and boundary(a[r:r + 2]) == boundary(b[r:r + 2]) for r in rows[::2])
+
+
+def same_body_space(path: Path, space: BodySpace) -> bool:
+    """Whether the body space stored at ``path`` is ``space`` but for floating-point noise and the
+    split of tied quads (:func:`same_quads`)."""
+    if not path.exists():
+        return False
+    try:
+        with np.load(path) as z:
+            old = {k: z[k] for k in z.files}
+    except (OSError, ValueError):
+        return False
+    new = space.to_arrays()
+    if set(old) != set(new):
+        return False
+    for k, v in new.items():
+        v, o = np.asarray(v), old[k]
+        if v.shape != o.shape:
+            return False
+        if k == "faces":
+            if not same_quads(o, v):
+                return False
+        elif v.dtype.kind == "f":
+            if not np.allclose(o, v, rtol=0, atol=SAME_SPACE_ATOL):
+                return False
+        elif not np.array_equal(o, v):
+            return False
+    return True
+
+
 def run(cfg: SpaceConfig) -> dict:
     from shapemask_studio.core import skeleton
 
@@ -279,13 +332,19 @@ def run(cfg: SpaceConfig) -> dict:
     save_detail(out_dir, normalized[train], coeffs[train], space, train)
     res = REPO / cfg.resources_dir
     res.mkdir(parents=True, exist_ok=True)
-    tmp = res / "body_space.tmp.npz"
-    np.savez_compressed(tmp, **space.to_arrays())
-    tmp.replace(res / "body_space.npz")
-    from training.manifest import record_artefact
+    if same_body_space(res / "body_space.npz", space):
+        # (rebuilt on another CPU: the weights made for the shipped file still load, and the dataset's
+        # fingerprint names it)
+        print(f"space: {res / 'body_space.npz'} holds this body space already (to {SAME_SPACE_ATOL:g}, the same "
+              "quads); kept as it is", file=sys.stderr)
+    else:
+        tmp = res / "body_space.tmp.npz"
+        np.savez_compressed(tmp, **space.to_arrays())
+        tmp.replace(res / "body_space.npz")
+        from training.manifest import record_artefact
 
-    record_artefact(res, "body_space.npz", "space", cfg, extra={"anny_version": pop["anny_version"],
-                                                                "pca_floor_realworld": floor})
+        record_artefact(res, "body_space.npz", "space", cfg, extra={"anny_version": pop["anny_version"],
+                                                                    "pca_floor_realworld": floor})
     print(json.dumps({"pca_floor_realworld": floor, "joint_error_mm": report["joint_error_mm"]["mean"]}, indent=2))
     return report
 

@@ -180,6 +180,9 @@ class BranchConfig:
     lam_max: float = 0.8  # final weight of the vertex term
     lam_ramp: float = 0.5  # fraction of training over which l rises from 0
     perturb: bool = True  # mask perturbation for robustness
+    # the share of training masks made through the evaluation's hand-drawn-like route
+    # (training.perturb.HAND_DRAWN) instead of the training perturbations (0: none, the shipped branches)
+    hand_drawn_share: float = 0.0
     oversample_base: int = 3  # each real (base) body is seen this many times an epoch
     amp: str = "auto"  # bf16 autocast: auto (where the CPU has bf16 units, or on a GPU) | on | off
     workers: int = 1  # DataLoader worker processes
@@ -189,8 +192,9 @@ class BranchConfig:
     limit: int = 0  # use only the first N training samples (tests)
     max_minutes: float = 0.0  # stop (and checkpoint) after this long; 0 = no limit
     max_steps: int = 0  # stop (and checkpoint) after this many steps in this call; 0 = no limit
-    # start from this branch run's trained weights (its run folder) instead of the paper's random init:
-    # fine-tuning, e.g. a lateral branch of one lateral layout on masks of another. "" = random init.
+    # start from trained weights instead of the paper's random init: a branch run's folder, or a shipped
+    # weights file of the view (e.g. resources/weights/frontal.pt; its readout is left out). Fine-tuning,
+    # e.g. a lateral branch of one lateral layout on masks of another. "" = random init.
     init: str = ""
     seed: int = 0
 
@@ -219,6 +223,28 @@ def _loader(ds, batch, shuffle, workers, seed, distributed):
     ), sampler
 
 
+def _init_state(path: Path, args: BranchArgs, view: str) -> dict:
+    """``--init`` for a branch of ``view`` (frontal, lateral): the trained state of a branch run's folder, or of a shipped weights file of the same
+    preset and view, without the readout the joint stage fits onto a shipped branch."""
+    if path.is_dir():
+        start = torch.load(path / "ckpt.pt", map_location="cpu", weights_only=True)
+        found, state = start.get("args", {}), start["model"]
+    else:
+        try:
+            start = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:  # noqa: BLE001 (not a file torch reads safely: say which)
+            raise SystemExit(f"--init {path}: not a branch run folder nor a weights file ({e})") from None
+        if start.get("kind") != "branch" or start.get("view") != view:
+            raise SystemExit(f"--init {path}: not a {view} branch's weights "
+                             f"(kind {start.get('kind')!r}, view {start.get('view')!r})")
+        found = {k: v for k, v in start["args"].items() if k not in ("readout", "readout_mirror")}
+        state = {k: v for k, v in start["state_dict"].items() if not k.startswith("readout")}
+    # (a checkpoint from before a field was added: its default)
+    if BranchArgs(**{**found, "readout": args.readout, "readout_mirror": args.readout_mirror}) != args:
+        raise SystemExit(f"{path} is another network ({found}); --init needs a branch of the same preset and view")
+    return state
+
+
 def run_branch(cfg: BranchConfig) -> Path:
     from training.dataset import MaskDataset
 
@@ -235,8 +261,11 @@ def run_branch(cfg: BranchConfig) -> Path:
     sigma = torch.as_tensor(space.sigma)
     sigma2 = (sigma ** 2).to(device)
     view = VIEW_OF[cfg.view]
+    if not 0.0 <= cfg.hand_drawn_share <= 1.0:
+        raise SystemExit("--hand_drawn_share must be between 0 and 1")
     train_ds = MaskDataset(REPO / cfg.data, 0, views=(view,), perturb=(cfg.seed + 1000 * rank) if cfg.perturb else None,
-                           sigma=space.sigma, limit=cfg.limit, oversample_base=cfg.oversample_base)
+                           sigma=space.sigma, limit=cfg.limit, oversample_base=cfg.oversample_base,
+                           hand_drawn_share=cfg.hand_drawn_share)
     val_ds = MaskDataset(REPO / cfg.data, 1, views=(view,), perturb=None, sigma=space.sigma, limit=cfg.val_limit)
     loader, sampler = _loader(train_ds, cfg.batch, True, cfg.workers, cfg.seed, distributed)
     args = branch_args(cfg.preset, view)
@@ -257,11 +286,7 @@ def run_branch(cfg: BranchConfig) -> Path:
         if rank == 0:
             print(f"resuming {run_dir.name} at step {step}/{total}")
     elif cfg.init:
-        start = torch.load(REPO / cfg.init / "ckpt.pt", map_location=device, weights_only=True)
-        if BranchArgs(**start.get("args", {})) != args:  # (a checkpoint from before a field was added: its default)
-            raise SystemExit(f"{cfg.init} is another network ({start.get('args')}); --init needs a branch of the "
-                             f"same preset and view")
-        model.load_state_dict(start["model"])
+        model.load_state_dict(_init_state(REPO / cfg.init, args, cfg.view))
     ddp = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
     log_path = run_dir / "log.csv"
     new_log = not log_path.exists() or step == 0

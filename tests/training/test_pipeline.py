@@ -336,6 +336,43 @@ def test_a_cut_off_branch_resumes_to_the_same_weights_and_another_run_is_refused
         assert torch.equal(v, b["model"][k]), k
 
 
+def test_a_branch_fine_tunes_from_a_shipped_weights_file_on_hand_drawn_like_masks(tiny, tmp_path):
+    """``--init resources/weights/frontal.pt`` starts from the shipped branch (its readout left out), another
+    view's or the joint head's file is refused; ``--hand_drawn_share`` makes that share of the training masks
+    through the evaluation's hand-drawn-like route, and 0 leaves the training perturbations as they were."""
+    from training.dataset import MaskDataset
+    from training.train import BranchConfig, _init_state, branch_args, run_branch
+
+    root, _ = tiny
+    shipped = torch.load(REPO / "resources/weights/frontal.pt", weights_only=True)
+    state = _init_state(REPO / "resources/weights/frontal.pt", branch_args("cpu", "front"), "frontal")
+    assert state and not any(k.startswith("readout") for k in state)
+    for k, v in state.items():
+        assert torch.equal(v, shipped["state_dict"][k]), k
+    cfg = dict(view="frontal", data=str(root / "dataset"), epochs=1, batch=16, val_every=1000, val_limit=8,
+               workers=0, threads=1, warmup_steps=2, max_steps=2)
+    for bad, why in (("lateral.pt", "not a frontal branch"), ("joint.pt", "not a frontal branch")):
+        with pytest.raises(SystemExit, match=why):
+            run_branch(BranchConfig(run_dir=str(tmp_path / bad), init=f"resources/weights/{bad}", **cfg))
+    (tmp_path / "junk.pt").write_bytes(b"not torch")
+    with pytest.raises(SystemExit, match="not a branch run folder nor a weights file"):
+        run_branch(BranchConfig(run_dir=str(tmp_path / "junk"), init=str(tmp_path / "junk.pt"), **cfg))
+    with pytest.raises(SystemExit, match="hand_drawn_share"):
+        run_branch(BranchConfig(run_dir=str(tmp_path / "share"), hand_drawn_share=1.5, **cfg))
+
+    def inputs(share):
+        ds = MaskDataset(root / "dataset", 0, views=("front",), perturb=7, hand_drawn_share=share)
+        return np.stack([ds[i][0].numpy() for i in range(24)])
+
+    plain = MaskDataset(root / "dataset", 0, views=("front",), perturb=7)
+    np.testing.assert_array_equal(inputs(0.0), np.stack([plain[i][0].numpy() for i in range(24)]))
+    clean = np.stack([MaskDataset(root / "dataset", 0, views=("front",))[i][0].numpy() for i in range(24)])
+    changed = lambda x: (np.abs(x - clean).reshape(len(x), -1).max(axis=1) > 0.5).mean()  # noqa: E731
+    # the route leaves no mask clean (but for the rare draw that changes nothing); the training perturbations
+    # leave a quarter of them clean (p_clean 0.25)
+    assert changed(inputs(1.0)) > 0.9 and changed(inputs(1.0)) > changed(inputs(0.0))
+
+
 def test_a_whole_lateral_layout_goes_from_the_render_to_the_weights_and_is_never_mixed(tiny, tmp_path):
     """``--lateral_layout=whole``: the dataset, the lateral branch, the features, the joint head and the
     weights all say which lateral masks they hold or read; a stage refuses another layout's inputs."""
