@@ -398,6 +398,8 @@ class FeatureConfig:
     lateral_run: str = "runs/branch_lateral_cpu"
     out: str = "runs/features/features.npz"
     perturbed_copies: int = 1  # extra perturbed descriptor copies of each training sample
+    # the share of those copies' masks made through the evaluation's hand-drawn-like route (as train-branch's)
+    hand_drawn_share: float = 0.0
     # also the frontal descriptor of each frontal mask mirrored left-right (``<split>_front_mirror``),
     # for a joint head with ``front_mirror``: the frontal branch at twice the batch
     mirror_front: bool = True
@@ -477,9 +479,10 @@ def run_features(cfg: FeatureConfig) -> Path:
         copies = [None] + ([cfg.seed + 7 + c for c in range(cfg.perturbed_copies)] if split == 0 else [])
         fs, ls, fp, lp, fo, lo, ws, bs = [], [], [], [], [], [], [], []
         for seed in copies:
-            fds = MaskDataset(REPO / cfg.data, split, views=("front",), perturb=seed, sigma=space.sigma, limit=cfg.limit)
+            fds = MaskDataset(REPO / cfg.data, split, views=("front",), perturb=seed, sigma=space.sigma, limit=cfg.limit,
+                              hand_drawn_share=cfg.hand_drawn_share)
             lds = MaskDataset(REPO / cfg.data, split, views=("lateral",), perturb=None if seed is None else seed + 1,
-                              sigma=space.sigma, limit=cfg.limit)
+                              sigma=space.sigma, limit=cfg.limit, hand_drawn_share=cfg.hand_drawn_share)
             branches = [(ls, lp, lo, lateral, lds, False)]
             if reused is None:
                 branches.insert(0, (fs, fp, fo, front, fds, cfg.mirror_front))

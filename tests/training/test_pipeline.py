@@ -341,9 +341,14 @@ def test_a_branch_fine_tunes_from_a_shipped_weights_file_on_hand_drawn_like_mask
     view's or the joint head's file is refused; ``--hand_drawn_share`` makes that share of the training masks
     through the evaluation's hand-drawn-like route, and 0 leaves the training perturbations as they were."""
     from training.dataset import MaskDataset
-    from training.train import BranchConfig, _init_state, branch_args, run_branch
+    from training.train import BranchConfig, FeatureConfig, _init_state, branch_args, run_branch, run_features
 
     root, _ = tiny
+
+    def run_lateral(where):
+        return run_branch(BranchConfig(view="lateral", data=str(root / "dataset"), run_dir=str(where / "lat"),
+                                       epochs=0.2, batch=16, val_every=1000, val_limit=8, workers=0, threads=1))
+
     shipped = torch.load(REPO / "resources/weights/frontal.pt", weights_only=True)
     state = _init_state(REPO / "resources/weights/frontal.pt", branch_args("cpu", "front"), "frontal")
     assert state and not any(k.startswith("readout") for k in state)
@@ -359,6 +364,19 @@ def test_a_branch_fine_tunes_from_a_shipped_weights_file_on_hand_drawn_like_mask
         run_branch(BranchConfig(run_dir=str(tmp_path / "junk"), init=str(tmp_path / "junk.pt"), **cfg))
     with pytest.raises(SystemExit, match="hand_drawn_share"):
         run_branch(BranchConfig(run_dir=str(tmp_path / "share"), hand_drawn_share=1.5, **cfg))
+    # fine-tuned from the shipped file on half hand-drawn-like masks, then its descriptors: the copies'
+    # masks through the route (extract-features --hand_drawn_share), the clean rows the same
+    run = run_branch(BranchConfig(run_dir=str(tmp_path / "ft"), init="resources/weights/frontal.pt",
+                                  hand_drawn_share=0.5, **{**cfg, "max_steps": 0, "epochs": 0.3}))
+    ck = torch.load(run / "ckpt.pt", weights_only=True)
+    assert ck["step"] == ck["total"] > 0 and ck["config"]["hand_drawn_share"] == 0.5
+    feats = {share: np.load(run_features(FeatureConfig(
+        data=str(root / "dataset"), frontal_run=str(run), lateral_run=str(run_lateral(tmp_path)), limit=12,
+        out=str(tmp_path / f"f{share}.npz"), threads=1, hand_drawn_share=share))) for share in (0.0, 1.0)}
+    n = len(feats[0.0]["train_front"]) // 2  # the clean rows, then the perturbed copy's
+    for k in ("train_front", "train_lateral_outline"):
+        np.testing.assert_array_equal(feats[0.0][k][:n], feats[1.0][k][:n])
+        assert not np.array_equal(feats[0.0][k][n:], feats[1.0][k][n:])
 
     def inputs(share):
         ds = MaskDataset(root / "dataset", 0, views=("front",), perturb=7, hand_drawn_share=share)
