@@ -86,6 +86,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self.space = None
         self.space_info = None
         self._model_mean_masks = None  # the mean body's masks drawn by the loaded weights' renderer
+        self._mean_pending = None  # (subject, mask versions) of a "start from the mean body" that waits for them
         self.lateral_layout = None  # what the loaded networks' lateral masks show (core.masks.LATERAL_LAYOUTS)
         self.model_ready = False
         self.model_error = ""
@@ -357,6 +358,7 @@ class MainWindow(SessionMixin, QMainWindow):
                                        "install the weights, then use Body > Reload networks.")
             self.show_error(f"The networks could not be loaded: {message}\n\nYou can keep painting.",
                             "Networks not available")
+            self._start_pending_mean()  # (the body space's mean masks)
             return
         if kind == "refine":
             if job_id != self._refine_job:
@@ -412,6 +414,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self.model_label.setText("Networks: ready")
         self.body_view.set_message("")
         self._request_all()
+        self._start_pending_mean()
 
     def _on_prediction(self, job_id: int, result: LiveResult) -> None:
         subj = self.subjects[result.key]
@@ -627,9 +630,25 @@ class MainWindow(SessionMixin, QMainWindow):
         if self.space_info is None:
             self.show_error("The body space is not loaded yet.", "Start from the mean body")
             return
+        if self._model_mean_masks is None and "model" in self._jobs.values():
+            # The side mask is drawn as the networks read one (their lateral layout): it follows once they
+            # have loaded, unless this subject's masks change before.
+            self._mean_pending = (self.active, self.subject.versions())
+            self.statusBar().showMessage("Start from the mean body: it follows once the networks have loaded", 5000)
+            return
         masks = self._model_mean_masks or self.space_info.mean_masks
         for v in VIEWS:
             self.document(v).set_mask(masks[v])
+
+    def _start_pending_mean(self) -> None:
+        """The mean body asked for while the networks loaded, now that they have (or have failed to)."""
+        if self._mean_pending is None:
+            return
+        (name, versions), self._mean_pending = self._mean_pending, None
+        if name == self.active and self.subject.versions() == versions:
+            self.start_from_mean()
+        else:
+            self.statusBar().showMessage("Start from the mean body: not done, the masks changed meanwhile", 5000)
 
     def use_ghost(self) -> None:
         for v, c in self.canvases.items():

@@ -312,6 +312,41 @@ def test_networks_of_the_whole_lateral_layout_get_their_mean_body_and_a_word_on_
     assert w.layout_mismatch({"lateral_layout": "whole"}) is None
 
 
+def test_the_mean_body_asked_for_while_the_networks_load_comes_as_they_read_it(qtbot, make_window, predictor):
+    """"Start from the mean body" before the networks have loaded waits for them: the side mask is then
+    drawn in their lateral layout, not the body space's (the paper's); masks drawn meanwhile are kept."""
+    import threading
+
+    from shapemask_studio.app.document import resample_mask
+    from shapemask_studio.core.inference import Predictor
+    from shapemask_studio.core.nets import Branch, BranchArgs, JointArgs, JointMaskNet
+
+    space = predictor.space
+    k = space.n_components
+    whole = Predictor(space, Branch(BranchArgs(n_out=k)), Branch(BranchArgs(n_out=k)), JointMaskNet(JointArgs(n_out=k)),
+                      lateral_layout="whole")
+    for edit in (False, True):
+        release = threading.Event()
+        w = make_window(predictor_loader=lambda: release.wait(30) and whole)
+        qtbot.waitUntil(lambda: w.space_info is not None, timeout=SETTLE_TIMEOUT_MS)
+        assert not w.model_ready
+        w.start_from_mean()
+        assert w.document("lateral").is_empty and "once the networks have loaded" in w.statusBar().currentMessage()
+        if edit:
+            front, _ = body_masks(predictor, seed=3)
+            w.document("front").set_mask(front)
+        release.set()
+        wait_settled(qtbot, w)
+        assert w.model_ready and w.lateral_layout == "whole"
+        if edit:  # the user's mask stays, and nothing is put beside it
+            assert np.array_equal(w.document("front").mask, front) and w.document("lateral").is_empty
+            assert "the masks changed meanwhile" in w.statusBar().currentMessage()
+        else:
+            want = resample_mask(whole.renderer.masks(space.mean, out_px=int(max(w.doc_shape)))[1], w.doc_shape)
+            assert np.array_equal(w.document("lateral").mask, want)
+            assert want.sum() > w.space_info.mean_masks["lateral"].sum()  # not the body space's paper layout
+
+
 @pytest.mark.parametrize("content", [b"", b"not a zip at all", b"PK\x03\x04broken"])
 def test_bad_session_file_gives_message(qtbot, window, predictor, tmp_path, content):
     front, _ = body_masks(predictor)
