@@ -68,7 +68,7 @@ def _readings(job: tuple) -> tuple[np.ndarray, np.ndarray | None]:
     from shapemask_studio.core.masks import MaskRenderer
     from training.dataset import STORE_PX, _render_one, unpack
 
-    bodies, copies, seed, route, weights, raw = job
+    bodies, copies, seed, route, weights = job
     torch.set_num_threads(1)
     if "renderer" not in _WORKER:
         space = BodySpace.load()
@@ -100,14 +100,14 @@ def _readings(job: tuple) -> tuple[np.ndarray, np.ndarray | None]:
             f, lat = fr[s:s + 64], la[s:s + 64]
             ins = (p.descriptor("front", f, mirror=p.reads_mirror("joint")), p.descriptor("lateral", lat),
                    *((p.head_profile(f, width), p.head_profile(lat, width)) if width else ()))
-            feats.append((p.joint.raw_inputs if raw else p.joint.inputs)(*ins).numpy())
+            feats.append(p.joint.inputs(*ins).numpy())
             coeffs.append((p.joint(*ins) * sigma).numpy())
     return np.concatenate(feats).reshape(shape), np.concatenate(coeffs).reshape(shape)
 
 
-def readings(bodies: np.ndarray, copies: int, seed: int, route: str, weights: str | None, raw: bool = False,
+def readings(bodies: np.ndarray, copies: int, seed: int, route: str, weights: str | None,
              chunk: int = 200) -> tuple[np.ndarray, np.ndarray | None]:
-    jobs = [(bodies[i:i + chunk], copies, seed + i, route, weights, raw) for i in range(0, len(bodies), chunk)]
+    jobs = [(bodies[i:i + chunk], copies, seed + i, route, weights) for i in range(0, len(bodies), chunk)]
     with get_context("spawn").Pool(2) as pool:  # (forked after anny and torch ran, the workers hang)
         parts = list(tqdm(pool.imap(_readings, jobs), total=len(jobs), desc="masks", file=sys.stderr))
     return np.concatenate([a for a, _ in parts]), (None if weights is None else np.concatenate([c for _, c in parts]))
@@ -125,9 +125,6 @@ def main() -> None:
     ap.add_argument("--weights", default=None,
                     help="read what these weights' joint head reads (descriptors, profiles, outline readings) "
                          "instead of the readings alone, and score the head itself too (e.g. resources/weights)")
-    ap.add_argument("--raw", action="store_true",
-                    help="with --weights: the joint head's inputs before its standardization (JointMaskNet.raw_inputs), "
-                         "for branches the head was not fitted with (its spreads and the clip are theirs)")
     ap.add_argument("--mlp_epochs", type=int, default=0,
                     help="also a correcting MLP (view_floor.mlp_fit) over the ridge fitted on the route's inputs")
     ap.add_argument("--penalties", default="1e-4,1e-3,1e-2,3e-2,1e-1,3e-1,1")
@@ -141,24 +138,23 @@ def main() -> None:
             x_train, x_test, y_train, test = z["x_train"], z["x_test"], z["y_train"], z["test"]
             route = str(z["route"]) if "route" in z.files else "hand_drawn"
             weights = str(z["weights"]) if "weights" in z.files else ""
-            raw = bool(z["raw"]) if "raw" in z.files else False
             c_test = z["c_test"] if "c_test" in z.files else None
         if (len(x_train) != args.train or x_train.shape[1] != 1 + args.copies or route != args.route
-                or weights != (args.weights or "") or raw != args.raw):
+                or weights != (args.weights or "")):
             raise SystemExit(f"{cache} holds {x_train.shape[:2]} (bodies, 1 + copies) of route {route} read by "
-                             f"{weights or 'no network'}{' (raw)' if raw else ''}, not --train/--copies/--route/--weights/--raw")
+                             f"{weights or 'no network'}, not --train/--copies/--route/--weights")
     else:
         with contextlib.redirect_stdout(sys.stderr):  # anny's skinning backend prints its set-up on stdout
             sampler = PopulationSampler(SpaceConfig(), seed=args.seed)
             train = draw(sampler, args.train, 500)
             test = draw(sampler, args.test, 500)
         y_train = space.project(train).astype(np.float64)
-        x_train, _ = readings(train, args.copies, args.seed * 1000, args.route, args.weights, args.raw)
-        x_test, c_test = readings(test, args.copies, args.seed * 1000 + 10 ** 6, args.route, args.weights, args.raw)
+        x_train, _ = readings(train, args.copies, args.seed * 1000, args.route, args.weights)
+        x_test, c_test = readings(test, args.copies, args.seed * 1000 + 10 ** 6, args.route, args.weights)
         del train
         if cache is not None:
             np.savez(cache, x_train=x_train, x_test=x_test, y_train=y_train, test=test, route=args.route,
-                     weights=args.weights or "", raw=args.raw, **({} if c_test is None else {"c_test": c_test}))
+                     weights=args.weights or "", **({} if c_test is None else {"c_test": c_test}))
     print(f"readings: {time.time() - t0:.0f} s", file=sys.stderr)
 
     penalties = [float(p) for p in args.penalties.split(",")]
@@ -174,8 +170,7 @@ def main() -> None:
                                                      for c in cs])), 3)
                 for r, cs in (("clean", [0]), (args.route, copies))}
 
-    report = {"route": args.route, "reader": args.weights or "profiles and outline readings", "raw": args.raw,
-              "train": args.train,
+    report = {"route": args.route, "reader": args.weights or "profiles and outline readings", "train": args.train,
               "val": args.val, "test": args.test, "copies": args.copies, "seed": args.seed,
               "pca_floor_mm": round(float(vertex_error_mm(space.to_vertices(space.project(test)), test).mean()), 3),
               "mean_body_mm": round(float(vertex_error_mm(space.mean, test).mean()), 3), "fitted_on": {}}

@@ -440,26 +440,18 @@ class JointMaskNet(nn.Module):
             self.register_buffer("in_shift", torch.zeros(args.in_width))
             self.register_buffer("in_scale", torch.ones(args.in_width))
 
-    def raw_inputs(self, front_desc: torch.Tensor, lateral_desc: torch.Tensor,
-                   front_profile: torch.Tensor | None = None, lateral_profile: torch.Tensor | None = None) -> torch.Tensor:
-        """The columns the layers read, before :meth:`inputs` standardizes them: the descriptors side by
-        side, with ``profiles`` also the two profiles."""
+    def inputs(self, front_desc: torch.Tensor, lateral_desc: torch.Tensor,
+               front_profile: torch.Tensor | None = None, lateral_profile: torch.Tensor | None = None) -> torch.Tensor:
+        """What the layers read: the descriptors side by side, with ``profiles`` also the two profiles,
+        all standardized (and clipped to :data:`STANDARDIZED_CLIP` spreads)."""
         z = [front_desc[:, :self.args.front_width], lateral_desc]
         if not self.args.profiles:
             return torch.cat(z, dim=1)
         if front_profile is None or lateral_profile is None:
             raise ValueError("this JointMaskNet reads the masks' profiles: pass front_profile and lateral_profile")
         w = self.args.profile_width  # (a head without ``outline`` takes view_profiles' first 384 columns too)
-        return torch.cat(z + [front_profile[:, :w], lateral_profile[:, :w]], dim=1)
-
-    def inputs(self, front_desc: torch.Tensor, lateral_desc: torch.Tensor,
-               front_profile: torch.Tensor | None = None, lateral_profile: torch.Tensor | None = None) -> torch.Tensor:
-        """What the layers read: :meth:`raw_inputs`, with ``profiles`` standardized (and clipped to
-        :data:`STANDARDIZED_CLIP` spreads)."""
-        z = self.raw_inputs(front_desc, lateral_desc, front_profile, lateral_profile)
-        if not self.args.profiles:
-            return z
-        return ((z - self.in_shift) / self.in_scale).clamp(-STANDARDIZED_CLIP, STANDARDIZED_CLIP)
+        z = (torch.cat(z + [front_profile[:, :w], lateral_profile[:, :w]], dim=1) - self.in_shift) / self.in_scale
+        return z.clamp(-STANDARDIZED_CLIP, STANDARDIZED_CLIP)
 
     def forward(self, front_desc: torch.Tensor, lateral_desc: torch.Tensor,
                 front_profile: torch.Tensor | None = None, lateral_profile: torch.Tensor | None = None) -> torch.Tensor:
