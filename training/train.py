@@ -224,8 +224,9 @@ def _loader(ds, batch, shuffle, workers, seed, distributed):
 
 
 def _init_state(path: Path, args: BranchArgs, view: str) -> dict:
-    """``--init`` for a branch of ``view`` (frontal, lateral): the trained state of a branch run's folder, or of a shipped weights file of the same
-    preset and view, without the readout the joint stage fits onto a shipped branch."""
+    """``--init`` for a branch of ``view`` (frontal, lateral): the trained state of a branch run's folder, or
+    of a shipped weights file of the same preset and view, without the readout the joint stage fits onto a
+    shipped branch."""
     if path.is_dir():
         start = torch.load(path / "ckpt.pt", map_location="cpu", weights_only=True)
         found, state = start.get("args", {}), start["model"]
@@ -456,6 +457,8 @@ def run_features(cfg: FeatureConfig) -> Path:
     torch.set_num_threads(cfg.threads)
     device = _device()
     out = REPO / cfg.out
+    if not 0.0 <= cfg.hand_drawn_share <= 1.0:
+        raise SystemExit("--hand_drawn_share must be between 0 and 1")
     write_run_record(out.parent, "extract-features", cfg)
     space = BodySpace.load()
     lateral_ck = torch.load(REPO / cfg.lateral_run / "ckpt.pt", map_location=device, weights_only=True)
@@ -479,8 +482,8 @@ def run_features(cfg: FeatureConfig) -> Path:
         copies = [None] + ([cfg.seed + 7 + c for c in range(cfg.perturbed_copies)] if split == 0 else [])
         fs, ls, fp, lp, fo, lo, ws, bs = [], [], [], [], [], [], [], []
         for seed in copies:
-            fds = MaskDataset(REPO / cfg.data, split, views=("front",), perturb=seed, sigma=space.sigma, limit=cfg.limit,
-                              hand_drawn_share=cfg.hand_drawn_share)
+            fds = MaskDataset(REPO / cfg.data, split, views=("front",), perturb=seed, sigma=space.sigma,
+                              limit=cfg.limit, hand_drawn_share=cfg.hand_drawn_share)
             lds = MaskDataset(REPO / cfg.data, split, views=("lateral",), perturb=None if seed is None else seed + 1,
                               sigma=space.sigma, limit=cfg.limit, hand_drawn_share=cfg.hand_drawn_share)
             branches = [(ls, lp, lo, lateral, lds, False)]
