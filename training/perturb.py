@@ -10,6 +10,7 @@ small holes and specks, and then go through the app's own path:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -109,14 +110,24 @@ HAND_DRAWN = PerturbConfig(p_clean=0.0, p_resample=0.8, min_body_rows=80, p_morp
                            p_wobble=0.8, wobble_px=1.0, p_holes=0.5, p_specks=0.5, p_gaps=0.4)
 
 
-def hand_drawn_masks(masks, view: str, seed: int = 0) -> list[np.ndarray]:
-    """Bool masks perturbed as the evaluation's hand-drawn route does (:data:`HAND_DRAWN`), still masks
-    (``make_input`` gives framed inputs). A perturbation that breaks the body (``clean_mask`` refuses
+#: The hand-drawn-like route and two parts of it (for probes that ask which part costs what): it without
+#: the boundary wobble, and the wobble alone.
+HAND_DRAWN_PARTS = {
+    "hand_drawn": HAND_DRAWN,
+    "no_wobble": dataclasses.replace(HAND_DRAWN, p_wobble=0.0),
+    "wobble_only": dataclasses.replace(HAND_DRAWN, p_resample=0.0, p_morph=0.0, p_holes=0.0, p_specks=0.0,
+                                       p_gaps=0.0),
+}
+
+
+def hand_drawn_masks(masks, view: str, seed: int = 0, cfg: PerturbConfig = HAND_DRAWN) -> list[np.ndarray]:
+    """Bool masks perturbed as the evaluation's hand-drawn route does (:data:`HAND_DRAWN`, or ``cfg``), still
+    masks (``make_input`` gives framed inputs). A perturbation that breaks the body (``clean_mask`` refuses
     it) is drawn again, up to 5 times, then the clean mask is kept."""
     rng, out = np.random.default_rng(seed), []
     for m in masks:
         for _ in range(5):
-            hand = perturb_mask(m, rng, HAND_DRAWN)
+            hand = perturb_mask(m, rng, cfg)
             try:
                 clean_mask(hand, view=view)
                 break
@@ -126,10 +137,11 @@ def hand_drawn_masks(masks, view: str, seed: int = 0) -> list[np.ndarray]:
     return out
 
 
-def network_input(mask: np.ndarray, view: str) -> np.ndarray:
-    """The app's path for a bool mask of a view ("front", "lateral"): clean, frame -> (128, 128) float32."""
+def network_input(mask: np.ndarray, view: str, out_px: int = MASK_PX) -> np.ndarray:
+    """The app's path for a bool mask of a view ("front", "lateral"): clean, frame -> (128, 128) float32
+    (``out_px``: framed at another size, e.g. for a sub-pixel outline)."""
     cleaned, _ = clean_mask(mask, view=view)
-    return frame_mask(cleaned)
+    return frame_mask(cleaned, out_px=out_px)
 
 
 def rendered_inputs(renderer, bodies: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

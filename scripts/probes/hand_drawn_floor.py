@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import json
 import sys
 import time
@@ -46,14 +45,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from shapemask_studio.core.body_space import BodySpace, vertex_error_mm  # noqa: E402
 from shapemask_studio.core.nets import view_profiles  # noqa: E402
-from training.perturb import HAND_DRAWN, make_input, network_input  # noqa: E402
+from training.perturb import HAND_DRAWN_PARTS, make_input, network_input  # noqa: E402
 from training.space import PopulationSampler, SpaceConfig  # noqa: E402
 from view_floor import Ridge, draw, mlp_fit  # noqa: E402
 
 #: the hand-drawn-like route, or a part of it (``--route``): which perturbations of HAND_DRAWN are on
-ROUTES = {"hand_drawn": HAND_DRAWN, "no_wobble": dataclasses.replace(HAND_DRAWN, p_wobble=0.0),
-          "wobble_only": dataclasses.replace(HAND_DRAWN, p_resample=0.0, p_morph=0.0, p_holes=0.0, p_specks=0.0,
-                                             p_gaps=0.0)}
+ROUTES = HAND_DRAWN_PARTS
 
 _WORKER = {}  # (per worker process) the renderer and the weights' Predictor, made once
 

@@ -21,7 +21,6 @@ Prints one JSON object (resources/MODEL_CARD.md).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -33,20 +32,16 @@ from scipy import ndimage
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from shapemask_studio.core.masks import BODY_ROWS_FRACTION, clean_mask, frame_mask  # noqa: E402
-from training.perturb import HAND_DRAWN, PerturbConfig, perturb_mask  # noqa: E402
+from shapemask_studio.core.masks import BODY_ROWS_FRACTION  # noqa: E402
+from training.perturb import HAND_DRAWN_PARTS, PerturbConfig, hand_drawn_masks, network_input  # noqa: E402
 
-ROUTES = {"hand_drawn": HAND_DRAWN, "no_wobble": dataclasses.replace(HAND_DRAWN, p_wobble=0.0),
-          "wobble_only": dataclasses.replace(HAND_DRAWN, p_resample=0.0, p_morph=0.0, p_holes=0.0, p_specks=0.0,
-                                             p_gaps=0.0),
-          "training": PerturbConfig()}
+ROUTES = {**HAND_DRAWN_PARTS, "training": PerturbConfig()}
 STATURE_MM = 1700.0
 
 
 def framed(mask: np.ndarray, view: str, px: int) -> np.ndarray:
     """A bool mask -> the app's clean, framed mask at ``px`` pixels, bool."""
-    cleaned, _ = clean_mask(mask, view=view)
-    return frame_mask(cleaned, out_px=px) > 0.5
+    return network_input(mask, view, out_px=px) > 0.5
 
 
 def outline_shift_px(a: np.ndarray, b: np.ndarray) -> float:
@@ -73,36 +68,27 @@ def main() -> None:
     from shapemask_studio.core.masks import MaskRenderer
     from training.dataset import STORE_PX, MaskDataset, _render_one, unpack
     from training.evaluate import _predict_all
-    from training.perturb import network_input
 
     t0 = time.time()
     torch.set_num_threads(2)
     mm_per_px = STATURE_MM / (BODY_ROWS_FRACTION * args.px)
     ds = MaskDataset(ROOT / args.data, 2, limit=args.bodies)
-    rng = np.random.default_rng(args.seed)
     views = ("front", "lateral")
-    shifts = {r: {v: [] for v in views} for r in ROUTES}
-    clean = {v: [] for v in views}
-    for i in range(len(ds)):
-        for v in views:
-            m = ds.mask(i, v)
-            c = framed(m, v, args.px)
-            clean[v].append(c)
-            for r, cfg in ROUTES.items():
-                for _ in range(5):  # as the evaluation's hand_drawn_masks: a draw that breaks the body, again
-                    try:
-                        shifts[r][v].append(outline_shift_px(c, framed(perturb_mask(m, rng, cfg), v, args.px)))
-                        break
-                    except Exception:  # noqa: BLE001 (ShapeMaskError: no body left)
-                        continue
+    masks = {v: [ds.mask(i, v) for i in range(len(ds))] for v in views}
+    clean = {v: [framed(m, v, args.px) for m in masks[v]] for v in views}
     report = {"bodies": len(ds), "px": args.px, "mm_per_px": round(mm_per_px, 3), "routes": {}}
-    for r in ROUTES:
-        report["routes"][r] = {v: round(float(np.mean(shifts[r][v])) * mm_per_px, 2) for v in views}
+    for k, (r, cfg) in enumerate(ROUTES.items()):
+        # (as the evaluation's route: a draw that breaks the body is drawn again, then the clean mask kept)
+        report["routes"][r] = {
+            v: round(float(np.mean([outline_shift_px(c, framed(m, v, args.px)) for c, m in
+                                    zip(clean[v], hand_drawn_masks(masks[v], v, args.seed + 10 * k + j, cfg))]))
+                     * mm_per_px, 2)
+            for j, v in enumerate(views)}
     # for scale: the body the weights predict from the clean masks, its outline against the true one's
     p = Predictor.load(ROOT / args.weights)
     space = p.space
-    fr = np.stack([network_input(ds.mask(i, "front"), "front") for i in range(len(ds))])
-    la = np.stack([network_input(ds.mask(i, "lateral"), "lateral") for i in range(len(ds))])
+    fr = np.stack([network_input(m, "front") for m in masks["front"]])
+    la = np.stack([network_input(m, "lateral") for m in masks["lateral"]])
     coeffs = _predict_all(p, fr, la)["joint"]
     pred_v = space.to_vertices(coeffs)
     pop = np.load(ROOT / "data/space/population.npz")
