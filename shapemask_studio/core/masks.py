@@ -367,8 +367,7 @@ def frame_mask(image: np.ndarray, out_px: int = MASK_PX, return_framing: bool = 
     img = np.asarray(image)
     if img.ndim != 2:
         raise ShapeMaskError(f"a mask must be a 2D image, got shape {img.shape}")
-    src = np.nan_to_num(img.astype(np.float32), nan=0.0, posinf=1.0, neginf=0.0)
-    on = src > 0.5 if img.dtype != bool else img
+    on = img if img.dtype == bool else np.asarray(img > 0.5)  # (NaN is not body, +inf is)
     rows = np.flatnonzero(on.any(axis=1))
     if rows.size == 0:
         raise ShapeMaskError("mask is empty")
@@ -378,7 +377,7 @@ def frame_mask(image: np.ndarray, out_px: int = MASK_PX, return_framing: bool = 
     body_rows = BODY_ROWS_FRACTION * out_px
     margin = (out_px - body_rows) / 2
     scale = min(body_rows / h, (out_px - 2 * margin) / w)
-    crop = src[r0:r1, c0:c1]
+    crop = np.nan_to_num(img[r0:r1, c0:c1].astype(np.float32), nan=0.0, posinf=1.0, neginf=0.0)
     # Exact (sub-pixel) placement: warp onto a 2x supersampled grid, then area-average.
     # Much larger sources are first reduced by a whole factor n (area averaging).
     k = 2
@@ -576,43 +575,51 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
     m = np.asarray(mask, bool)
     report = RepairReport()
     total = m.size
-    if m.sum() == 0:
+    count = np.count_nonzero(m)
+    if count == 0:
         raise ShapeMaskError(f"{view} mask is empty")
-    if m.mean() > 0.97:
+    if count > 0.97 * total:
         raise ShapeMaskError(f"{view} mask is all white: draw the body in white on black")
     rows = np.flatnonzero(m.any(axis=1))
     cols = np.flatnonzero(m.any(axis=0))
     h = rows[-1] - rows[0] + 1
     if close_px is None:
         close_px = max(1, int(round(h / MASK_PX)))
+    # Every repair below works on the body's bounding box: nothing outside it is body, and none of the
+    # steps can reach beyond it (a closing with a disk adds nothing outside the box; background that touches
+    # the box's edge is the image's outside), so the result is the same as on the whole image, sooner.
+    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    sub = m[box]
     # Close small gaps first, so that a thin cut (a missing scan strip) does not
     # split off a part that the component filter below would then drop.
     if close_px > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_px + 1, 2 * close_px + 1))
         pad = close_px + 1
-        padded = np.pad(m, pad).astype(np.uint8)
+        padded = np.pad(sub, pad).astype(np.uint8)
         closed = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, k)[pad:-pad, pad:-pad].astype(bool)
-        report.add("close_gaps", int(closed.sum() - m.sum()), radius_px=int(close_px))
-        m = closed
-    labels, n = ndimage.label(m)
+        report.add("close_gaps", int(closed.sum() - sub.sum()), radius_px=int(close_px))
+        sub = closed
+    labels, n = ndimage.label(sub)
     if n > 1:
         sizes = np.bincount(labels.ravel())[1:]
         biggest = int(np.argmax(sizes)) + 1
         kept = labels == biggest
         figures = int(np.sum(sizes >= OTHER_FIGURE_FRACTION * sizes[biggest - 1]))
         if figures > 1:  # not specks: another figure (a second person, a large blob)
-            report.add("keep_largest_figure", int(m.sum() - kept.sum()), components_removed=int(n - 1),
+            report.add("keep_largest_figure", int(sub.sum() - kept.sum()), components_removed=int(n - 1),
                        figures=figures, note=f"the {view} mask holds {figures} separate figures; only the largest was kept")
         else:
-            report.add("remove_specks", int(m.sum() - kept.sum()), components_removed=int(n - 1))
-        m = kept
-    rows = np.flatnonzero(m.any(axis=1))
-    cols = np.flatnonzero(m.any(axis=0))
+            report.add("remove_specks", int(sub.sum() - kept.sum()), components_removed=int(n - 1))
+        sub = kept
+    filled = fill_enclosed(sub)
+    report.add("fill_holes", int(filled.sum() - sub.sum()))
+    m = np.zeros_like(m)
+    m[box] = filled
+    rows = np.flatnonzero(filled.any(axis=1))
+    cols = np.flatnonzero(filled.any(axis=0))
     h, w = rows[-1] - rows[0] + 1, cols[-1] - cols[0] + 1
-    filled = fill_enclosed(m)
-    report.add("fill_holes", int(filled.sum() - m.sum()))
-    m = filled
-    fill = m.sum() / float(h * w)
+    count = np.count_nonzero(filled)
+    fill = count / float(h * w)
     # Rendered bodies fill 22-34% of their box seen from the front, 42-63% from the side.
     max_fill = 0.85 if view == "lateral" else 0.65
     if h < 16 or h < 1.05 * w * (1.0 if view == "lateral" else 0.5) or fill > max_fill:
@@ -623,7 +630,7 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
             f"({w}x{h} px, {fill:.0%} of its box filled): "
             + ("is it inverted? The body must be the light part, on black" if inverted else hint)
         )
-    if m.sum() > 0.9 * total:
+    if count > 0.9 * total:
         raise ShapeMaskError(f"{view} mask is all white: draw the body in white on black")
     return m, report
 

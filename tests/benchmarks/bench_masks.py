@@ -12,6 +12,10 @@ uses a ThreadPoolExecutor in one process. ``--threads 1`` pins the process to on
 core (``os.sched_setaffinity``) and OpenCV to one thread, so the figure is per core.
 Target (issue 2): >= 100 pairs/s per core at the default resolution.
 
+``--repair`` also times ``clean_mask`` (the repairs every drawn, loaded and training mask goes through
+before framing), pinned to one core, in ms of CPU per mask: each view's mask framed into a square of
+``--rows`` px as a drawing lies on the app's canvas (256 px) and a training mask in the dataset (256 px).
+
 ``--vtk`` also times VTK's OpenGL rendering (pyvista, off screen: a Plotter under
 Xvfb or EGL, pinned to one core as well) of the same two views and the same
 framing, for comparison, and its IoU against ours.
@@ -29,7 +33,7 @@ import cv2
 import numpy as np
 
 from shapemask_studio.core.body_space import BodySpace
-from shapemask_studio.core.masks import RENDER_BODY_ROWS, MaskRenderer, fill_enclosed, frame_mask, iou
+from shapemask_studio.core.masks import RENDER_BODY_ROWS, MaskRenderer, clean_mask, fill_enclosed, frame_mask, iou
 
 TARGET_PAIRS_PER_S = 100
 
@@ -67,6 +71,21 @@ def time_pairs(renderer, bodies, rows: int, threads: int, seconds: float) -> tup
                 done += chunk
     elapsed = time.perf_counter() - start
     return done / elapsed, done / (time.process_time() - cpu), done
+
+
+def time_repair(renderer, bodies, rows: int, seconds: float) -> dict[str, float]:
+    """CPU ms per ``clean_mask`` call on each view's mask framed into a (rows, rows) square, as the app's
+    canvas and the dataset hold them (made before timing)."""
+    masks = [[frame_mask(m, rows) >= 0.5 for m in renderer.render(v, rows)] for v in bodies]
+    out = {}
+    for i, view in enumerate(("front", "lateral")):
+        clean_mask(masks[0][i], view=view)  # warm caches
+        done, cpu, start = 0, time.process_time(), time.perf_counter()
+        while time.perf_counter() - start < seconds / 2:
+            clean_mask(masks[done % len(masks)][i], view=view)
+            done += 1
+        out[view] = (time.process_time() - cpu) / done * 1e3
+    return out
 
 
 class VtkMasks:
@@ -141,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=3.0, help="wall time per measurement")
     parser.add_argument("--bodies", type=int, default=64, help="distinct bodies cycled through")
     parser.add_argument("--vtk", action="store_true", help="also time VTK off-screen rendering (pyvista)")
+    parser.add_argument("--repair", action="store_true", help="also time clean_mask on each view's mask")
     args = parser.parse_args(argv)
 
     space = BodySpace.load()
@@ -163,6 +183,10 @@ def main(argv: list[str] | None = None) -> int:
             if rows == RENDER_BODY_ROWS and threads == 1 and cpu_rate < TARGET_PAIRS_PER_S:
                 flag, failed = f"  BELOW TARGET {TARGET_PAIRS_PER_S}", True
             print(f"rows {rows:4d}  threads {threads}  {rate:8.1f} pairs/s  {cpu_rate:8.1f} pairs/cpu-s  ({done} pairs){flag}")
+        if args.repair:
+            os.sched_setaffinity(0, {min(all_cpus)})
+            ms = time_repair(renderer, bodies, rows, args.seconds)
+            print(f"rows {rows:4d}  clean_mask  front {ms['front']:.3f} ms  lateral {ms['lateral']:.3f} ms per mask (CPU)")
         if args.vtk:
             # One core too: Mesa's llvmpipe threads inherit the affinity when the context is made.
             os.sched_setaffinity(0, {min(all_cpus)})

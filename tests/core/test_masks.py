@@ -467,6 +467,31 @@ def test_clean_mask_scales_its_closing_with_the_image(renderer, body_space):
     assert radius is None or radius >= 3
 
 
+def test_clean_mask_repairs_a_body_alike_wherever_it_lies(small_front):
+    """The repairs work on the body's bounding box: the same body (with a speck, a hole, a crack and a cut)
+    cleaned at the image's corner, against an edge or in a large canvas gives the same body, moved."""
+    broken = small_front.copy()
+    r0, r1, c0, c1 = bbox(small_front)
+    cy, cx = r0 + (r1 - r0) // 3, (c0 + c1) // 2
+    broken[cy - 2 : cy + 3, cx - 2 : cx + 3] = False  # a hole in the chest
+    broken[r0 + (r1 - r0) // 2, c0 : c1] = False  # a one-pixel cut across the body
+    broken[r0 + 2, c1 + 3] = True  # a speck beside the head, inside no other part's box
+    body = broken[r0:r1, c0 - 1 : c1 + 4]  # the body's box (and the speck's column)
+    reference, reference_report = M.clean_mask(np.pad(body, 40), view="front")
+    reference = reference[40:-40, 40:-40]
+    assert reference.any() and steps(reference_report)["remove_specks"]["components_removed"] == 1
+    h, w = body.shape
+    for top, left, shape in ((0, 0, (h, w)), (0, 5, (h + 3, w + 5)), (7, 0, (h + 7, w + 9)),
+                             (300, 200, (h + 600, w + 500))):
+        canvas = np.zeros(shape, bool)
+        canvas[top : top + h, left : left + w] = body
+        out, report = M.clean_mask(canvas, view="front")
+        assert out.shape == shape
+        np.testing.assert_array_equal(out[top : top + h, left : left + w], reference)
+        assert out.sum() == reference.sum()  # nothing outside the body's place
+        assert report.steps == reference_report.steps
+
+
 @pytest.mark.parametrize("view", ["front", "lateral"])
 def test_clean_mask_rejects_empty_and_white(view):
     with pytest.raises(ShapeMaskError, match="empty"):
