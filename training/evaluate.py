@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import cv2
@@ -32,7 +32,7 @@ from tqdm import tqdm
 from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace
 from shapemask_studio.core.inference import Predictor
 from shapemask_studio.core.masks import frame_mask, lateral_faces
-from training.config import REPO, write_run_record
+from training.config import REPO, git_commit, write_run_record
 from training.dataset import MaskDataset, lateral_layout_of
 from training.perturb import HAND_DRAWN, make_input, network_input
 
@@ -115,7 +115,10 @@ def run(cfg: EvalConfig) -> dict:
     space = p.space
     rng = np.random.default_rng(cfg.seed)
     pop = np.load(REPO / cfg.population)
-    report: dict = {"weights": p.info, "splits": {}}
+    # what evaluated them (the report ships beside the weights: resources/eval_report.json)
+    report: dict = {"weights": p.info, "evaluation": {"commit": git_commit(), "config": asdict(cfg),
+                                                      "date": time.strftime("%Y-%m-%d", time.gmtime())},
+                    "splits": {}}
     t_start = time.time()
     per_vertex_for_heatmap = {}
     for split, name in ((2, "realworld"), (1, "synthetic_test")):

@@ -430,10 +430,10 @@ class Worker(QObject):
 # -------------------------------------------------------------------- jobs
 @dataclass
 class SpaceInfo:
-    """The body space and the mean body's masks (for "start from the mean body")."""
+    """The body space and the mean body's masks (for "start from the mean body" when no networks have
+    loaded: drawn in the paper's lateral layout; the model job draws them as its weights read them)."""
 
     space: Any
-    lateral_vertices: np.ndarray
     mean_masks: dict
 
 
@@ -477,7 +477,7 @@ def _job_load_space(ctx: JobContext, loader, doc_shape) -> SpaceInfo:
     ctx.worker.space = space
     ctx.worker.normals(space.mean)  # compiles (or loads) the normals kernel before the first body
     masks = {"front": resample_mask(front, doc_shape), "lateral": resample_mask(lateral, doc_shape)}
-    return SpaceInfo(space, renderer.used_lateral, masks)
+    return SpaceInfo(space, masks)
 
 
 def _job_load_model(ctx: JobContext, loader, doc_shape=None) -> dict:

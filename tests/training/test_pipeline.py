@@ -306,6 +306,8 @@ def test_train_evaluate_end_to_end(tiny):
     assert "| clean | joint |" in (root / "eval" / "tables.md").read_text()
     saved = json.loads((root / "eval" / "report.json").read_text())
     assert saved["splits"]["realworld"]["n_bodies"] == 12
+    # what evaluated them: the commit and the settings
+    assert saved["evaluation"]["commit"] and saved["evaluation"]["config"]["realworld_limit"] == 12
     # The synthetic sample is drawn across the split's schemes, and reported per scheme.
     syn = saved["splits"]["synthetic_test"]
     assert syn["n_bodies"] == 20
