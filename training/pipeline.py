@@ -13,7 +13,9 @@ full  : the CPU preset: the ~145k dataset (its lateral masks the whole side silh
         estimated, not yet timed; the joint head is now a ridge fit (``JointConfig.linear``): about
         2 min where training the three layers took 9 (an estimate from this CPU's 3 min against
         26); on a CPU without bf16 units every stage is 2-3 times slower. The shipped v14 lateral branch
-        was not trained this way: it was fine-tuned from v7's on the whole layout (MODEL_CARD.md, v14).
+        was not trained this way: it was fine-tuned from v7's on the whole layout (MODEL_CARD.md, v14); this
+        preset's own lateral branch, trained once from random init (fourteenth session, 89 min on a CPU
+        without bf16 units), reads its masks 0.3 mm better (MODEL_CARD.md, "Fourteenth session").
 paper : the paper's exact stride-1 networks (for a GPU; ``--ship=true`` to ship).
 """
 
