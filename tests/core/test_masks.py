@@ -468,7 +468,7 @@ def test_clean_mask_scales_its_closing_with_the_image(renderer, body_space):
 
 
 def test_clean_mask_repairs_a_body_alike_wherever_it_lies(small_front):
-    """The repairs work on the body's bounding box: the same body (with a speck, a hole, a crack and a cut)
+    """The repairs work on the body's bounding box: the same body (with a speck, a hole and a cut)
     cleaned at the image's corner, against an edge or in a large canvas gives the same body, moved."""
     broken = small_front.copy()
     r0, r1, c0, c1 = bbox(small_front)
