@@ -367,7 +367,7 @@ def frame_mask(image: np.ndarray, out_px: int = MASK_PX, return_framing: bool = 
     img = np.asarray(image)
     if img.ndim != 2:
         raise ShapeMaskError(f"a mask must be a 2D image, got shape {img.shape}")
-    on = img if img.dtype == bool else np.asarray(img > 0.5)  # (NaN is not body, +inf is)
+    on = img if img.dtype == bool else img > 0.5  # (NaN is not body, +inf is)
     rows = np.flatnonzero(on.any(axis=1))
     if rows.size == 0:
         raise ShapeMaskError("mask is empty")
