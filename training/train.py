@@ -223,27 +223,36 @@ def _loader(ds, batch, shuffle, workers, seed, distributed):
     ), sampler
 
 
+def branch_checkpoint(path: Path, view: str, option: str = "--init") -> dict:
+    """A ``view`` branch (frontal, lateral) as train-branch's checkpoint holds it (``model``, ``args``,
+    ``config``, ``step``, ``total``, and a lateral branch's ``lateral_layout``): a branch run's folder, or a
+    shipped weights file of that view, less the readout its joint stage fitted onto it (a new joint head
+    fits its own). ``option``: the command-line option that named it, for the errors."""
+    if path.is_dir():
+        return torch.load(path / "ckpt.pt", map_location="cpu", weights_only=True)
+    try:
+        start = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 (not a file torch reads safely: say which)
+        raise SystemExit(f"{option} {path}: not a branch run folder nor a weights file ({e})") from None
+    if not isinstance(start, dict) or start.get("kind") != "branch" or start.get("view") != view:
+        found = start if isinstance(start, dict) else {}
+        raise SystemExit(f"{option} {path}: not a {view} branch's weights "
+                         f"(kind {found.get('kind')!r}, view {found.get('view')!r})")
+    return {"model": {k: v for k, v in start["state_dict"].items() if not k.startswith("readout")},
+            "args": {**start["args"], "readout": False, "readout_mirror": False},
+            "config": start["config"], "step": start["step"], "total": start["step"],
+            **({"lateral_layout": start.get("lateral_layout", "paper")} if view == "lateral" else {})}
+
+
 def _init_state(path: Path, args: BranchArgs, view: str) -> dict:
     """``--init`` for a branch of ``view`` (frontal, lateral): the trained state of a branch run's folder, or
-    of a shipped weights file of the same preset and view, without the readout the joint stage fits onto a
-    shipped branch."""
-    if path.is_dir():
-        start = torch.load(path / "ckpt.pt", map_location="cpu", weights_only=True)
-        found, state = start.get("args", {}), start["model"]
-    else:
-        try:
-            start = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as e:  # noqa: BLE001 (not a file torch reads safely: say which)
-            raise SystemExit(f"--init {path}: not a branch run folder nor a weights file ({e})") from None
-        if start.get("kind") != "branch" or start.get("view") != view:
-            raise SystemExit(f"--init {path}: not a {view} branch's weights "
-                             f"(kind {start.get('kind')!r}, view {start.get('view')!r})")
-        found = {k: v for k, v in start["args"].items() if k not in ("readout", "readout_mirror")}
-        state = {k: v for k, v in start["state_dict"].items() if not k.startswith("readout")}
+    of a shipped weights file of the same preset and view (``branch_checkpoint``)."""
+    start = branch_checkpoint(path, view)
+    found = start.get("args", {})
     # (a checkpoint from before a field was added: its default)
     if BranchArgs(**{**found, "readout": args.readout, "readout_mirror": args.readout_mirror}) != args:
         raise SystemExit(f"{path} is another network ({found}); --init needs a branch of the same preset and view")
-    return state
+    return start["model"]
 
 
 def run_branch(cfg: BranchConfig) -> Path:
@@ -415,7 +424,8 @@ class FeatureConfig:
 
 
 def load_branch(run: Path, device="cpu", ck: dict | None = None) -> Branch:
-    """A branch run's trained network, eval mode; ``ck``: its checkpoint, loaded already."""
+    """A branch run's trained network, eval mode; ``ck``: its checkpoint (``branch_checkpoint``), loaded
+    already."""
     if ck is None:
         ck = torch.load(run / "ckpt.pt", map_location=device, weights_only=True)
     model = Branch(BranchArgs(**ck["args"]))
@@ -461,7 +471,7 @@ def run_features(cfg: FeatureConfig) -> Path:
         raise SystemExit("--hand_drawn_share must be between 0 and 1")
     write_run_record(out.parent, "extract-features", cfg)
     space = BodySpace.load()
-    lateral_ck = torch.load(REPO / cfg.lateral_run / "ckpt.pt", map_location=device, weights_only=True)
+    lateral_ck = branch_checkpoint(REPO / cfg.lateral_run, "lateral", "--lateral_run")
     layout = _lateral_layout(lateral_ck)
     data_layout = lateral_layout_of(REPO / cfg.data)
     if layout != data_layout:
@@ -469,7 +479,9 @@ def run_features(cfg: FeatureConfig) -> Path:
                          f"holds the {data_layout!r} layout: extract with the lateral branch of this dataset")
     reused = np.load(REPO / cfg.reuse_front) if cfg.reuse_front else None
     lateral = load_branch(REPO / cfg.lateral_run, device, lateral_ck)
-    front = load_branch(REPO / cfg.frontal_run, device) if reused is None else None  # (not run when reused)
+    front = (load_branch(REPO / cfg.frontal_run, device, branch_checkpoint(REPO / cfg.frontal_run, "frontal",
+                                                                           "--frontal_run"))
+             if reused is None else None)  # (not run when reused)
     if device.type == "cpu" and fast_bf16_cpu():  # as the Predictor runs them on this CPU
         for branch in (front, lateral):
             if branch is not None:
@@ -804,7 +816,7 @@ def export_weights(frontal_run: Path, lateral_run: Path, joint_run: Path, out_di
     bs_sha = sha256_of(REPO / "resources" / "body_space.npz")
     joint = torch.load(joint_run / "ckpt.pt", map_location="cpu", weights_only=True)
     runs = {"frontal": frontal_run, "lateral": lateral_run}
-    cks = {name: torch.load(run / "ckpt.pt", map_location="cpu", weights_only=True) for name, run in runs.items()}
+    cks = {name: branch_checkpoint(run, name, f"--{name}_run") for name, run in runs.items()}
     layout = _lateral_layout(cks["lateral"])
     if _lateral_layout(joint) != layout:  # (checked before any file is written)
         raise SystemExit(f"{joint_run} read lateral masks of the {_lateral_layout(joint)!r} layout, {lateral_run} "
