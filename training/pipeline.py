@@ -72,10 +72,35 @@ def _branch(kwargs: dict) -> None:
     run_branch(BranchConfig(**kwargs))
 
 
+def _run_record(path: Path, view: str, res: Path) -> tuple[dict, str]:
+    """What made a branch named by a run folder or a shipped weights file: (the run's record: stage, config,
+    the commit it trained at; the run's name). For a weights file that ``res``'s manifest lists (the same
+    hash), the run and commit that entry names; for another, its own config and the commit that exported it."""
+    if path.is_dir():
+        return json.loads((path / "config.json").read_text()), _rel(path)
+    import torch
+
+    from shapemask_studio.core.resources import sha256_of
+
+    ck = torch.load(path, map_location="cpu", weights_only=True)  # (export_weights checked what it is)
+    manifest = res / "manifest.json"
+    entries = json.loads(manifest.read_text())["artefacts"].values() if manifest.exists() else ()
+    entry = next((e for e in entries if e.get("sha256") == sha256_of(path)), None)
+    if entry is not None and entry.get("run_commit") and len(entry.get("runs", ())) == 3:
+        return ({"stage": entry["stage"], "config": entry["config"], "commit": entry["run_commit"]},
+                entry["runs"][("frontal", "lateral").index(view)])
+    return {"stage": "train-branch", "config": ck["config"], "commit": ck.get("commit", "unknown")}, _rel(path)
+
+
+def _rel(path: Path) -> str:
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+
+
 def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eval_report: Path | None = None,
          resources: Path | None = None) -> None:
     """Copy the trained nets into ``resources/weights`` (``resources``: another folder, for tests) and record
-    them in its manifest."""
+    them in its manifest. A branch may be named by its run folder or by a shipped weights file (e.g. the
+    branch shipped already, under a new joint head)."""
     import torch
 
     from training.manifest import record_artefact
@@ -83,9 +108,11 @@ def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eva
 
     res = resources or REPO / "resources"
     commit = git_commit()  # (before the files change: the export's commit, as the weights files record it)
+    # (read before the export, which may replace the very weights file a branch is named by)
+    records = {name: _run_record(run, name, res) for name, run in (("frontal", frontal_run), ("lateral", lateral_run))}
+    records["joint"] = json.loads((joint_run / "config.json").read_text()), _rel(joint_run)
     export_weights(frontal_run, lateral_run, joint_run, res / "weights", preset)
-    extra = {"preset": preset, "runs": [str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(p)
-                                        for p in (frontal_run, lateral_run, joint_run)]}
+    extra = {"preset": preset, "runs": [records[name][1] for name in ("frontal", "lateral", "joint")]}
     if eval_report and eval_report.exists():  # shipped beside the weights it describes
         shutil.copyfile(eval_report, res / "eval_report.json")
         extra["evaluation"] = "resources/eval_report.json"
@@ -93,10 +120,9 @@ def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eva
         (res / "eval_report.json").unlink()
         print("ship: no evaluation given; the previous resources/eval_report.json was removed "
               "(it described the weights replaced)")
-    joint_cfg = json.loads((joint_run / "config.json").read_text())
+    joint_cfg = records["joint"][0]
     for name in ("frontal", "lateral", "joint"):
-        cfg = json.loads((({"frontal": frontal_run, "lateral": lateral_run, "joint": joint_run})[name]
-                          / "config.json").read_text())
+        cfg = records[name][0]
         more = dict(extra, run_commit=cfg.get("commit", "unknown"))  # the commit the run trained at
         if name != "joint" and torch.load(res / "weights" / f"{name}.pt", weights_only=True)["args"].get("readout"):
             # (its readout was fitted with the joint head: that run's config and commit too)

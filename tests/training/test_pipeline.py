@@ -258,6 +258,30 @@ def test_train_evaluate_end_to_end(tiny):
         assert e["sha256"] == sha256_of(shipped / "weights" / f"{name}.pt") and e["config"] == rec["config"]
         assert e["run_commit"] == rec["commit"] and e["stage"] == rec["stage"]
     assert entries["weights/frontal.pt"]["readout"]["commit"] == json.loads((joint / "config.json").read_text())["commit"]
+    # a shipped branch file stands for its run: its descriptors are the run's, and shipped again under
+    # another joint head it keeps its weights and the run and commit its manifest entry names
+    from_files = np.load(run_features(FeatureConfig(
+        data=data, frontal_run=str(shipped / "weights" / "frontal.pt"), lateral_run=str(shipped / "weights" / "lateral.pt"),
+        out=str(root / "features" / "from_files.npz"), threads=1, limit=6)))
+    from_runs = np.load(run_features(FeatureConfig(data=data, frontal_run=str(runs["frontal"]),
+                                                   lateral_run=str(runs["lateral"]), limit=6,
+                                                   out=str(root / "features" / "from_runs.npz"), threads=1)))
+    for k in ("train_front", "train_front_mirror", "test_lateral", "realworld_lateral_outline"):
+        np.testing.assert_array_equal(from_files[k], from_runs[k])
+    with pytest.raises(SystemExit, match="--frontal_run .*not a frontal branch's weights"):
+        run_features(FeatureConfig(data=data, frontal_run=str(shipped / "weights" / "joint.pt"),
+                                   lateral_run=str(runs["lateral"]), out=str(root / "features" / "x.npz"), threads=1))
+    bare_head = run_joint(JointConfig(features=str(feats), run_dir=str(root / "joint_again"), readouts=False,
+                                      threads=1))
+    ship(shipped / "weights" / "frontal.pt", runs["lateral"], bare_head, "cpu", resources=shipped)
+    again = json.loads((shipped / "manifest.json").read_text())["artefacts"]["weights/frontal.pt"]
+    assert again["runs"][0] == entries["weights/frontal.pt"]["runs"][0] == str(runs["frontal"])
+    assert again["run_commit"] == entries["weights/frontal.pt"]["run_commit"] and "readout" not in again
+    refiled = torch.load(shipped / "weights" / "frontal.pt", weights_only=True)
+    assert not refiled["args"]["readout"] and not any(k.startswith("readout") for k in refiled["state_dict"])
+    for k, v in torch.load(runs["frontal"] / "ckpt.pt", weights_only=True)["model"].items():
+        assert torch.equal(refiled["state_dict"][k], v), k
+    ship(runs["frontal"], runs["lateral"], joint, "cpu", resources=shipped)  # (as the rest of the test had it)
     p = Predictor.load(root / "weights")
     assert p.info["preset"] == "cpu" and p.joint.args.front_mirror and p.joint.args.profiles and p.joint.args.outline
     # the branches' files carry the readouts; the single-view nets predict through them
