@@ -244,6 +244,12 @@ def branch_checkpoint(path: Path, view: str, option: str = "--init") -> dict:
             **({"lateral_layout": start.get("lateral_layout", "paper")} if view == "lateral" else {})}
 
 
+def _check_hand_drawn_share(share: float) -> None:
+    """train-branch's and extract-features's ``--hand_drawn_share``: a share of the masks, 0 to 1."""
+    if not 0.0 <= share <= 1.0:
+        raise SystemExit(f"--hand_drawn_share must be between 0 and 1, not {share}")
+
+
 def _init_state(path: Path, args: BranchArgs, view: str) -> dict:
     """``--init`` for a branch of ``view`` (frontal, lateral): the trained state of a branch run's folder, or
     of a shipped weights file of the same preset and view (``branch_checkpoint``)."""
@@ -271,8 +277,7 @@ def run_branch(cfg: BranchConfig) -> Path:
     sigma = torch.as_tensor(space.sigma)
     sigma2 = (sigma ** 2).to(device)
     view = VIEW_OF[cfg.view]
-    if not 0.0 <= cfg.hand_drawn_share <= 1.0:
-        raise SystemExit("--hand_drawn_share must be between 0 and 1")
+    _check_hand_drawn_share(cfg.hand_drawn_share)
     train_ds = MaskDataset(REPO / cfg.data, 0, views=(view,), perturb=(cfg.seed + 1000 * rank) if cfg.perturb else None,
                            sigma=space.sigma, limit=cfg.limit, oversample_base=cfg.oversample_base,
                            hand_drawn_share=cfg.hand_drawn_share)
@@ -467,8 +472,7 @@ def run_features(cfg: FeatureConfig) -> Path:
     torch.set_num_threads(cfg.threads)
     device = _device()
     out = REPO / cfg.out
-    if not 0.0 <= cfg.hand_drawn_share <= 1.0:
-        raise SystemExit("--hand_drawn_share must be between 0 and 1")
+    _check_hand_drawn_share(cfg.hand_drawn_share)
     write_run_record(out.parent, "extract-features", cfg)
     space = BodySpace.load()
     lateral_ck = branch_checkpoint(REPO / cfg.lateral_run, "lateral", "--lateral_run")
