@@ -49,6 +49,8 @@ DECIMATE_TO_FACES = 500_000
 MIN_FACES = 100
 PROBE_FACES = 60_000  #: the facing is scored on a copy decimated to this
 SPECK_AREA_FRACTION = 0.002  #: connected pieces smaller than this share of the area are dropped
+APART_AREA_FRACTION = 0.05  #: pieces under this share of the area are dropped where they lie apart from the body
+APART_DISTANCE = 0.05  #: ... further than this share of the body's extent from its larger pieces
 N_SAMPLES = 40_000  #: area-weighted surface samples for detection and alignment
 N_DISTANCE_SAMPLES = 300_000  #: denser samples for distances
 FACINGS = ("-y", "+y", "-x", "+x", "-z", "+z")
@@ -297,12 +299,35 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
     labels = vertex_components(len(v), f)
     piece_area = np.bincount(labels[f[:, 0]], area, minlength=labels.max() + 1)
     small = piece_area < SPECK_AREA_FRACTION * piece_area.sum()
-    if small.any() and not small.all():
-        keep = ~small[labels[f[:, 0]]]
-        notices.append(f"dropped {int(small.sum())} loose pieces ({int((~keep).sum())} faces, "
-                       f"{piece_area[small].sum() / piece_area.sum():.2%} of the area)")
-        v, f = _compact(v, f[keep])
+    apart = _apart_from_the_body(v, labels, piece_area) & ~small
+    face_piece = labels[f[:, 0]]
+    for dropped, where in ((small, ""), (apart, " apart from the body")):
+        if dropped.any() and not (small | apart).all():
+            n = int(dropped.sum())
+            notices.append(f"dropped {n} loose piece{'s' if n > 1 else ''}{where} ({int(dropped[face_piece].sum())} "
+                           f"faces, {piece_area[dropped].sum() / piece_area.sum():.2%} of the area)")
+    drop = small | apart
+    if drop.any() and not drop.all():
+        v, f = _compact(v, f[~drop[face_piece]])
     return v, f, notices
+
+
+def _apart_from_the_body(v: np.ndarray, labels: np.ndarray, piece_area: np.ndarray) -> np.ndarray:
+    """Per connected piece: whether it is small (under APART_AREA_FRACTION of the area) and lies further than
+    APART_DISTANCE of the body's extent from the body's pieces (the larger ones): a bit of the scanning rig
+    over the head, a stand beside the body, which would otherwise set the scan's height and its framing.
+    A hand or a foot that a hole in the scan cut off lies near the body and stays."""
+    big = piece_area >= APART_AREA_FRACTION * piece_area.sum()
+    if not big.any():
+        big = piece_area == piece_area.max()
+    if big.all():
+        return np.zeros(len(piece_area), bool)
+    on_body = big[labels]
+    body = v[on_body]
+    gap = np.full(len(piece_area), np.inf)
+    d, _ = cKDTree(body).query(v[~on_body], k=1)
+    np.minimum.at(gap, labels[~on_body], d)
+    return (gap > APART_DISTANCE * float(np.ptp(body, axis=0).max())) & ~big
 
 
 def _parse_axis(text: str, what: str) -> np.ndarray:

@@ -163,8 +163,31 @@ def test_cleaning_drops_specks_and_merges_split_corners(tmp_path, body_space, bo
     speck.apply_translation(mesh.vertices.mean(axis=0) + [900.0, 0, 0])
     trimesh.util.concatenate([mesh, speck]).export(str(path))
     scan = scan_import.load_scan(path)
-    assert any("loose pieces" in n for n in scan.notices)
+    assert any("loose pieces (" in n for n in scan.notices), scan.notices
     assert np.ptp(scan.vertices[:, 0]) < 1.2, "the speck is gone"
+
+
+def test_a_piece_apart_from_the_body_is_dropped_and_a_hand_cut_off_is_kept(tmp_path, body_space, body_coeffs):
+    """A bit of the rig 25 cm over the head, too large to be a speck, would set the scan's height (and the
+    body's stature and framing): it is dropped. A hand that a 2 cm gap in the scan cut off stays."""
+    path = tmp_path / "rig.ply"
+    truth = make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0,
+                      noise_mm=0.0, offset=(0.0, 0.0, 0.0))
+    mesh = trimesh.load(str(path), process=False)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    hand = np.flatnonzero(v[:, 0] == v[:, 0].max())[0]  # the outermost finger tip: cut the hand off
+    wrist = np.linalg.norm(v - v[hand], axis=1)
+    f = f[~(((wrist > 0.16) & (wrist < 0.18))[f]).any(axis=1)]
+    rig = trimesh.creation.box((0.12, 0.12, 0.01))  # 0.4 % of the body's area
+    rig.apply_translation([0.0, 0.0, v[:, 2].max() + 0.25])
+    trimesh.util.concatenate([trimesh.Trimesh(v, f, process=False), rig]).export(str(path))
+    scan = scan_import.load_scan(path)
+    assert any(n.startswith("dropped 1 loose piece apart from the body (12 faces") for n in scan.notices), \
+        scan.notices
+    assert abs(scan.height_m - HEIGHT_M) < 0.005, scan.height_m
+    kept = np.isin(np.arange(len(v)), f)
+    assert np.ptp(scan.vertices[:, 0]) == pytest.approx(np.ptp(v[kept, 0]), abs=1e-6), "the hand is kept"
+    assert np.ptp(truth[:, 0]) == pytest.approx(np.ptp(v[:, 0]), abs=1e-6)
 
 
 def test_nan_vertices_are_dropped_with_a_notice(tmp_path, body_space, body_coeffs):
