@@ -82,13 +82,14 @@ def _run_record(path: Path, view: str, res: Path) -> tuple[dict, str]:
 
     from shapemask_studio.core.resources import sha256_of
 
-    ck = torch.load(path, map_location="cpu", weights_only=True)  # (export_weights checked what it is)
     manifest = res / "manifest.json"
     entries = json.loads(manifest.read_text())["artefacts"].values() if manifest.exists() else ()
-    entry = next((e for e in entries if e.get("sha256") == sha256_of(path)), None)
+    sha = sha256_of(path)
+    entry = next((e for e in entries if e.get("sha256") == sha), None)
     if entry is not None and entry.get("run_commit") and len(entry.get("runs", ())) == 3:
         return ({"stage": entry["stage"], "config": entry["config"], "commit": entry["run_commit"]},
                 entry["runs"][("frontal", "lateral").index(view)])
+    ck = torch.load(path, map_location="cpu", weights_only=True)  # (export_weights checked what it is)
     return {"stage": "train-branch", "config": ck["config"], "commit": ck.get("commit", "unknown")}, _rel(path)
 
 

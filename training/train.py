@@ -238,6 +238,9 @@ def branch_checkpoint(path: Path, view: str, option: str = "--init") -> dict:
         found = start if isinstance(start, dict) else {}
         raise SystemExit(f"{option} {path}: not a {view} branch's weights "
                          f"(kind {found.get('kind')!r}, view {found.get('view')!r})")
+    if start.get("body_space_sha256") != sha256_of(REPO / "resources" / "body_space.npz"):
+        raise SystemExit(f"{option} {path} was made for another body space than resources/body_space.npz: "
+                         "its coefficients would mean other bodies")
     return {"model": {k: v for k, v in start["state_dict"].items() if not k.startswith("readout")},
             "args": {**start["args"], "readout": False, "readout_mirror": False},
             "config": start["config"], "step": start["step"], "total": start["step"],

@@ -388,6 +388,9 @@ def test_a_branch_fine_tunes_from_a_shipped_weights_file_on_hand_drawn_like_mask
     (tmp_path / "junk.pt").write_bytes(b"not torch")
     with pytest.raises(SystemExit, match="not a branch run folder nor a weights file"):
         run_branch(BranchConfig(run_dir=str(tmp_path / "junk"), init=str(tmp_path / "junk.pt"), **cfg))
+    torch.save({**shipped, "body_space_sha256": "0" * 64}, tmp_path / "other_space.pt")
+    with pytest.raises(SystemExit, match="another body space"):
+        run_branch(BranchConfig(run_dir=str(tmp_path / "other"), init=str(tmp_path / "other_space.pt"), **cfg))
     with pytest.raises(SystemExit, match="hand_drawn_share"):
         run_branch(BranchConfig(run_dir=str(tmp_path / "share"), hand_drawn_share=1.5, **cfg))
     # fine-tuned from the shipped file on half hand-drawn-like masks, then its descriptors: the copies'
