@@ -12,10 +12,11 @@ full  : the CPU preset: the ~145k dataset (its lateral masks the whole side silh
         read every frontal mask mirrored (the joint head's ``front_mirror``): about 15 min more,
         estimated, not yet timed; the joint head is now a ridge fit (``JointConfig.linear``): about
         2 min where training the three layers took 9 (an estimate from this CPU's 3 min against
-        26); on a CPU without bf16 units every stage is 2-3 times slower. The shipped v14 lateral branch
-        was not trained this way: it was fine-tuned from v7's on the whole layout (MODEL_CARD.md, v14); this
-        preset's own lateral branch, trained once from random init (fourteenth session, 89 min on a CPU
-        without bf16 units), reads its masks 0.3 mm better (MODEL_CARD.md, "Fourteenth session").
+        26); on a CPU without bf16 units every stage is 2-3 times slower. The shipped (v17) lateral
+        branch is this preset's own, trained from random init on the whole layout (fourteenth session,
+        89 min on a CPU without bf16 units; v14's and v15's was v7's fine-tuned for it), and the shipped
+        frontal branch is v7's: the two come from different sessions' data, not from one run of ``all``
+        (MODEL_CARD.md, "Fifteenth session").
 paper : the paper's exact stride-1 networks (for a GPU; ``--ship=true`` to ship).
 """
 

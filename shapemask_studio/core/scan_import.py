@@ -300,14 +300,15 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
     piece_area = np.bincount(labels[f[:, 0]], area, minlength=labels.max() + 1)
     small = piece_area < SPECK_AREA_FRACTION * piece_area.sum()
     apart = _apart_from_the_body(v, labels, piece_area) & ~small
-    face_piece = labels[f[:, 0]]
-    for dropped, where in ((small, ""), (apart, " apart from the body")):
-        if dropped.any() and not (small | apart).all():
-            n = int(dropped.sum())
-            notices.append(f"dropped {n} loose piece{'s' if n > 1 else ''}{where} ({int(dropped[face_piece].sum())} "
-                           f"faces, {piece_area[dropped].sum() / piece_area.sum():.2%} of the area)")
     drop = small | apart
     if drop.any() and not drop.all():
+        face_piece = labels[f[:, 0]]
+        for dropped, where in ((small, ""), (apart, " apart from the body")):
+            if dropped.any():
+                n = int(dropped.sum())
+                notices.append(f"dropped {n} loose piece{'s' if n > 1 else ''}{where} "
+                               f"({int(dropped[face_piece].sum())} faces, "
+                               f"{piece_area[dropped].sum() / piece_area.sum():.2%} of the area)")
         v, f = _compact(v, f[~drop[face_piece]])
     return v, f, notices
 
