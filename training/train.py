@@ -24,6 +24,7 @@ mean body (``sum sigma^2 / N``) so that both terms start near 1.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 import sys
@@ -423,8 +424,11 @@ class FeatureConfig:
     mirror_front: bool = True
     # take the frontal columns (descriptors, mirrored ones, profiles, outlines) from this earlier features
     # file of the same bodies instead of running the frontal branch again, e.g. when only the lateral
-    # branch changed (a new lateral layout): a third of the work. Its rows must be this run's rows.
+    # branch changed (a new lateral layout): a third of the work. Its rows must be this run's rows, and
+    # the settings it was made with (perturbed copies, hand-drawn share, limit, seed) this run's.
     reuse_front: str = ""
+    # the same for the lateral columns, when only the frontal branch changed: two thirds of the work saved
+    reuse_lateral: str = ""
     batch: int = 256
     threads: int = 2
     limit: int = 0
@@ -468,6 +472,37 @@ def _lateral_layout(ck: dict) -> str:
     return str(ck.get("lateral_layout", "paper"))
 
 
+#: the settings of an extract-features run that decide which masks of its bodies its rows hold (a reused file
+#: must match; its dataset may be another rendering of the same bodies, e.g. of another lateral layout, which
+#: the rows' targets and the layout check)
+_ROW_SETTINGS = ("perturbed_copies", "hand_drawn_share", "limit", "seed")
+
+
+def _reused_features(path: str, option: str, cfg: "FeatureConfig"):
+    """An earlier features file whose columns of one view a run takes (``--reuse_front``/``--reuse_lateral``),
+    refused where the settings it was made with (kept in it since ``extract_config``; for older files, its
+    folder's run record where that names the file) would give other masks than this run's."""
+    file = REPO / path
+    if not file.is_file():
+        raise SystemExit(f"{option}: no features file {path}")
+    data = np.load(file)
+    made = None
+    if "extract_config" in data.files:
+        made = json.loads(str(data["extract_config"]))
+    elif (file.parent / "config.json").is_file():
+        record = json.loads((file.parent / "config.json").read_text())
+        if record.get("stage") == "extract-features" and (REPO / record["config"].get("out", "")) == file:
+            made = record["config"]
+    if made is not None:
+        ours = asdict(cfg)
+        differ = [k for k in _ROW_SETTINGS if k in made and made[k] != ours[k]]
+        if differ:
+            raise SystemExit(f"{option}: {path} was extracted with other settings ("
+                             + ", ".join(f"{k} {made[k]!r}, this run {ours[k]!r}" for k in differ)
+                             + "): its rows hold other masks")
+    return data
+
+
 def run_features(cfg: FeatureConfig) -> Path:
     from training.dataset import MaskDataset, lateral_layout_of
 
@@ -484,19 +519,28 @@ def run_features(cfg: FeatureConfig) -> Path:
     if layout != data_layout:
         raise SystemExit(f"{cfg.lateral_run} was trained on lateral masks of the {layout!r} layout, {cfg.data} "
                          f"holds the {data_layout!r} layout: extract with the lateral branch of this dataset")
-    reused = np.load(REPO / cfg.reuse_front) if cfg.reuse_front else None
-    lateral = load_branch(REPO / cfg.lateral_run, device, lateral_ck)
+    reused = {view: _reused_features(path, option, cfg)
+              for view, path, option in (("front", cfg.reuse_front, "--reuse_front"),
+                                         ("lateral", cfg.reuse_lateral, "--reuse_lateral")) if path}
+    if len(reused) == 2:
+        raise SystemExit("--reuse_front and --reuse_lateral together leave nothing to extract: name one of them")
+    if "lateral" in reused and str(reused["lateral"]["lateral_layout"]) != layout:
+        raise SystemExit(f"{cfg.reuse_lateral} holds lateral columns of the "
+                         f"{str(reused['lateral']['lateral_layout'])!r} layout, {cfg.lateral_run} the {layout!r} one")
+    if "front" in reused and cfg.mirror_front and "train_front_mirror" not in reused["front"].files:
+        raise SystemExit(f"{cfg.reuse_front} has no mirrored frontal descriptors (--mirror_front=false, or extract "
+                         "the frontal ones again)")
+    lateral = load_branch(REPO / cfg.lateral_run, device, lateral_ck) if "lateral" not in reused else None
     front = (load_branch(REPO / cfg.frontal_run, device, branch_checkpoint(REPO / cfg.frontal_run, "frontal",
                                                                            "--frontal_run"))
-             if reused is None else None)  # (not run when reused)
+             if "front" not in reused else None)  # (the branches whose columns are reused are not run)
     if device.type == "cpu" and fast_bf16_cpu():  # as the Predictor runs them on this CPU
         for branch in (front, lateral):
             if branch is not None:
                 branch.to_bf16_trunk()
-    if reused is not None and cfg.mirror_front and "train_front_mirror" not in reused.files:
-        raise SystemExit(f"{cfg.reuse_front} has no mirrored frontal descriptors (--mirror_front=false, or extract "
-                         "the frontal ones again)")
-    arrays = {"lateral_layout": np.array(layout)}
+    columns = {"front": ("front", "front_profile", "front_outline") + (("front_mirror",) if cfg.mirror_front else ()),
+               "lateral": ("lateral", "lateral_profile", "lateral_outline")}
+    arrays = {"lateral_layout": np.array(layout), "extract_config": np.array(json.dumps(asdict(cfg)))}
     for split, name in ((0, "train"), (1, "test"), (2, "realworld")):
         copies = [None] + ([cfg.seed + 7 + c for c in range(cfg.perturbed_copies)] if split == 0 else [])
         fs, ls, fp, lp, fo, lo, ws, bs = [], [], [], [], [], [], [], []
@@ -505,9 +549,11 @@ def run_features(cfg: FeatureConfig) -> Path:
                               limit=cfg.limit, hand_drawn_share=cfg.hand_drawn_share)
             lds = MaskDataset(REPO / cfg.data, split, views=("lateral",), perturb=None if seed is None else seed + 1,
                               sigma=space.sigma, limit=cfg.limit, hand_drawn_share=cfg.hand_drawn_share)
-            branches = [(ls, lp, lo, lateral, lds, False)]
-            if reused is None:
-                branches.insert(0, (fs, fp, fo, front, fds, cfg.mirror_front))
+            branches = []
+            if "front" not in reused:
+                branches.append((fs, fp, fo, front, fds, cfg.mirror_front))
+            if "lateral" not in reused:
+                branches.append((ls, lp, lo, lateral, lds, False))
             for descs, profiles, outlines, model, ds, mirror in branches:
                 d, prof, outl = _descriptors(model, ds, cfg.batch, device, mirror=mirror)
                 descs.append(d)
@@ -517,23 +563,24 @@ def run_features(cfg: FeatureConfig) -> Path:
             bs.append(fds.is_base)
         arrays[f"{name}_target"] = np.concatenate(ws)
         arrays[f"{name}_base"] = np.concatenate(bs)
-        if reused is not None:
-            old = reused[f"{name}_target"]
+        for view, old_file in reused.items():
+            old = old_file[f"{name}_target"]
             if old.shape != arrays[f"{name}_target"].shape or not np.allclose(old, arrays[f"{name}_target"], atol=1e-5):
-                raise SystemExit(f"{cfg.reuse_front} does not hold this run's {name} rows (other bodies, limit or "
-                                 "perturbed copies): extract the frontal descriptors again")
-            for k in ("front", "front_profile", "front_outline") + (("front_mirror",) if cfg.mirror_front else ()):
-                arrays[f"{name}_{k}"] = reused[f"{name}_{k}"]
-        else:
+                raise SystemExit(f"{getattr(cfg, 'reuse_' + view)} does not hold this run's {name} rows (other "
+                                 f"bodies, limit or perturbed copies): extract the {view} descriptors again")
+            for k in columns[view]:
+                arrays[f"{name}_{k}"] = old_file[f"{name}_{k}"]
+        if "front" not in reused:
             front_all = np.concatenate(fs)
             arrays[f"{name}_front"] = front_all[:, :DESCRIPTOR]
             if cfg.mirror_front:
                 arrays[f"{name}_front_mirror"] = front_all[:, DESCRIPTOR:]
             arrays[f"{name}_front_profile"] = np.concatenate(fp)
             arrays[f"{name}_front_outline"] = np.concatenate(fo)
-        arrays[f"{name}_lateral"] = np.concatenate(ls)
-        arrays[f"{name}_lateral_profile"] = np.concatenate(lp)
-        arrays[f"{name}_lateral_outline"] = np.concatenate(lo)
+        if "lateral" not in reused:
+            arrays[f"{name}_lateral"] = np.concatenate(ls)
+            arrays[f"{name}_lateral_profile"] = np.concatenate(lp)
+            arrays[f"{name}_lateral_outline"] = np.concatenate(lo)
     tmp = out.with_suffix(".tmp.npz")
     np.savez(tmp, **arrays)
     tmp.replace(out)

@@ -482,6 +482,22 @@ def test_a_whole_lateral_layout_goes_from_the_render_to_the_weights_and_is_never
         run_features(FeatureConfig(data=str(whole), frontal_run=str(runs["frontal", "paper"]),
                                    lateral_run=str(runs["lateral", "whole"]), out=str(tmp_path / "f.npz"), threads=1,
                                    reuse_front=str(few)))
+    # the lateral columns reused where only the frontal branch changed (here the same one: every column as
+    # extracting them all gives); a file of other masks (another seed), of the other layout, or both views
+    # reused: refused
+    whole_run = dict(data=str(whole), frontal_run=str(runs["frontal", "paper"]), lateral_run=str(runs["lateral", "whole"]),
+                     threads=1)
+    fa = np.load(run_features(FeatureConfig(out=str(tmp_path / "again.npz"), reuse_lateral=str(feats["whole"]),
+                                            **whole_run)))
+    assert json.loads(str(fa["extract_config"]))["reuse_lateral"] == str(feats["whole"])
+    for k in set(fw.files) - {"extract_config"}:
+        np.testing.assert_array_equal(fa[k], fw[k])
+    for reuse, match in ((dict(reuse_lateral=str(feats["whole"]), seed=1), r"other settings \(seed 0, this run 1\)"),
+                         (dict(reuse_lateral=str(feats["paper"])), "'paper' layout, .* the 'whole' one"),
+                         (dict(reuse_lateral=str(feats["whole"]), reuse_front=str(feats["whole"])), "nothing to extract"),
+                         (dict(reuse_lateral=str(tmp_path / "none.npz")), "no features file")):
+        with pytest.raises(SystemExit, match=match):
+            run_features(FeatureConfig(out=str(tmp_path / "refused.npz"), **reuse, **whole_run))
     joints = {layout: run_joint(JointConfig(features=str(feats[layout]), run_dir=str(tmp_path / f"joint_{layout}"),
                                             threads=1)) for layout in feats}
     with pytest.raises(SystemExit, match="'paper' layout.*'whole' layout"):
