@@ -110,7 +110,7 @@ class MaskCanvas(QWidget):
         self._refresh_image(None)
         self.overlay = None
         self._set_ghost(None)
-        self.update()
+        self.set_repairs(None)  # a repair highlight belongs to the other subject's mask
 
     def set_overlay(self, overlay: ViewOverlay | None) -> None:
         self.overlay = overlay
@@ -184,7 +184,8 @@ class MaskCanvas(QWidget):
             return
         self._refresh_image(ev.bbox)
         if ev.kind in ("clear", "replace", "undo", "redo") and self.overlay is not None:
-            self.overlay = None  # it described the previous mask
+            self.overlay = None  # it described the previous mask, and so did its ghost
+            self._set_ghost(None)
         if self._repair_image is not None:
             self._repair_argb = self._repair_image = None  # the user is fixing the mask: the highlight is stale
             self.update()

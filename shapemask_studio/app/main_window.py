@@ -36,7 +36,8 @@ from shapemask_studio.app.actions import HEATMAPS, STYLE_SHEET, build_actions
 from shapemask_studio.app.canvas import MaskCanvas, make_native
 from shapemask_studio.app.document import DEFAULT_SHAPE, DocumentChange, MaskDocument, resample_mask
 from shapemask_studio.app.panels import ExportPanel, MeasurementsPanel, RefinePanel, ScanPanel, SubjectsPanel
-from shapemask_studio.app.sessions import AUTOSAVE_DELAY_MS, AUTOSAVE_NAME, SessionMixin, default_autosave_dir
+from shapemask_studio.app.sessions import (AUTOSAVE_DELAY_MS, AUTOSAVE_MAX_WAIT_S, AUTOSAVE_NAME, SessionMixin,
+                                           default_autosave_dir)
 from shapemask_studio.app.subjects import SUBJECTS, VIEWS, Subject
 from shapemask_studio.app.view3d import BodyView
 from shapemask_studio.app.workers import Extras, LiveRequest, LiveResult, Worker
@@ -117,6 +118,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self._boxes: list[QMessageBox] = []
         self._closing = False
         self._autosave_dirty = False
+        self._dirty_since = 0.0  # when the first change not autosaved yet was made (time.monotonic)
 
         self.worker = Worker(predictor_loader, space_loader, parent=self)
         qc = Qt.ConnectionType.QueuedConnection
@@ -159,6 +161,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self.canvases = {v: MaskCanvas(VIEW_TITLES[v], self) for v in VIEWS}
         for v, c in self.canvases.items():
             c.stroke_finished.connect(self._on_stroke_finished)
+            c.activated.connect(self._on_canvas_activated)
             c.files_dropped.connect(self._on_files_dropped)
         left = QWidget(self)
         row = QHBoxLayout(left)
@@ -277,8 +280,6 @@ class MainWindow(SessionMixin, QMainWindow):
         subj = self.subjects[subject]
         if self.body_view.comparing and ev.mask_changed:
             self.end_comparison()
-        if subject == self.active:
-            self._current_view = ev.document.view
         if ev.kind in ("paint", "stroke"):
             self._last_paint_t = time.perf_counter()
         if ev.kind == "paint":
@@ -290,9 +291,16 @@ class MainWindow(SessionMixin, QMainWindow):
         if ev.kind == "stroke":
             self._stroke_request = rid
         if ev.mask_changed:
+            if not self._autosave_dirty:
+                self._dirty_since = time.monotonic()
             self._autosave_dirty = True
-            if self.autosave_path is not None:
+            # 2 s after the last change, but a user who never pauses that long is saved every 30 s
+            if self.autosave_path is not None and (not self._autosave_timer.isActive()
+                                                   or time.monotonic() - self._dirty_since < AUTOSAVE_MAX_WAIT_S):
                 self._autosave_timer.start()
+
+    def _on_canvas_activated(self, view: str) -> None:
+        self._current_view = view  # "Clear" clears the canvas last painted on
 
     def _on_stroke_finished(self, t_release: float) -> None:
         if self._stroke_request:
@@ -792,6 +800,7 @@ class MainWindow(SessionMixin, QMainWindow):
                 self.canvases[v].set_repairs(*result.repaired[v])
         self.statusBar().showMessage(f"Imported {self.scan_name} as subject {subj.name}'s masks: fix them with the "
                                      "brush if needed", 8000)
+        self._request_all()  # every body is fitted to the scan and measured at its stature (as remove_scan)
 
     def remove_scan(self) -> None:
         self.scan = None
@@ -1019,6 +1028,23 @@ class MainWindow(SessionMixin, QMainWindow):
         return image
 
     def closeEvent(self, event) -> None:  # noqa: N802 (Qt)
+        # A save or an export the user asked for may still wait behind a long job (a scan import), and
+        # shutting the worker down would drop it: write it here, now; if that fails, the window stays open.
+        failed = []
+        for job_id, kind, run in self.worker.take_waiting(("session_write", "export")):
+            self._jobs.pop(job_id, None)
+            what = "Save session" if kind == "session_write" else "Export"
+            try:
+                run()
+            except (ShapeMaskError, OSError) as exc:
+                failed.append(f"{what}: {exc}")
+            except Exception as exc:  # a bug: say so rather than close as if it were written
+                traceback.print_exc()
+                failed.append(f"{what}: {type(exc).__name__}: {exc}")
+        if failed:
+            event.ignore()
+            self.show_error("Not written, so the window stays open to try again:\n" + "\n".join(failed))
+            return
         self._closing = True
         self._live_timer.stop()
         for d in self._all_docs():

@@ -22,6 +22,7 @@ from shapemask_studio.core.masks import LATERAL_LAYOUTS
 from shapemask_studio.core.session import SESSION_SUFFIX
 
 AUTOSAVE_DELAY_MS = 2000  #: autosave this long after the last change
+AUTOSAVE_MAX_WAIT_S = 30.0  #: ... or at the latest this long after the first change not autosaved
 AUTOSAVE_ENV = "SHAPEMASK_AUTOSAVE_DIR"
 AUTOSAVE_NAME = "autosave.smsession"
 
@@ -211,7 +212,17 @@ class SessionMixin:
                                           QMessageBox.StandardButton.Yes)
             policy = "restore" if answer == QMessageBox.StandardButton.Yes else "discard"
         if policy == "restore":
-            self.apply_session(state)
+            try:
+                self.apply_session(state)
+            except ShapeMaskError as exc:  # e.g. written by another program: set aside, start empty
+                bad = path.with_suffix(".corrupt")
+                try:
+                    os.replace(path, bad)
+                except OSError:
+                    pass
+                self.show_error(f"The autosaved session could not be restored ({exc}); it was moved to {bad.name}.",
+                                "Recovery", modal_box=False)
+                return
             self.statusBar().showMessage("Restored the autosaved session", 6000)
         else:
             try:

@@ -24,6 +24,7 @@ plain data; they never touch a widget or VTK.
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 import threading
@@ -371,6 +372,19 @@ class Worker(QObject):
                     return False
                 self._cond.wait(left)
         return True
+
+    def take_waiting(self, kinds: tuple[str, ...]) -> list[tuple[int, str, Callable[[], Any]]]:
+        """Take the jobs of these kinds that wait (not the one running) off the queues, oldest first, to run
+        them elsewhere: ``(job id, kind, run)``; ``run()`` does the job's work and returns its result. For
+        the saves and exports the user asked for, which :meth:`shutdown` would drop, when the window closes."""
+        with self._cond:
+            taken = []
+            for lane in self._lanes.values():
+                for job in [j for j in lane.queue if j.kind in kinds]:
+                    lane.queue.remove(job)
+                    taken.append(job)
+        return [(j.job_id, j.kind, functools.partial(j.fn, j.ctx, *j.args))
+                for j in sorted(taken, key=lambda j: j.job_id)]
 
     def shutdown(self, timeout_s: float = 5.0) -> None:
         """Stop both lanes: cancel what runs, drop what waits. Threads are daemons, so a stuck job cannot hang exit."""

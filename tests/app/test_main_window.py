@@ -93,6 +93,21 @@ def test_overlays_and_ghost(qtbot, window, predictor):
     assert window.canvases["lateral"].ghost is None
 
 
+def test_clear_clears_the_canvas_last_painted_on_and_an_undo_takes_the_ghost_away(qtbot, window, predictor,
+                                                                                  tmp_path):
+    front, lateral = body_masks(predictor)
+    window.document("front").set_mask(front)
+    wait_settled(qtbot, window)
+    assert window.canvases["lateral"].ghost is not None
+    drag(window.canvases["front"], [(60, 60), (90, 120)])
+    window.document("lateral").set_mask(lateral)  # loaded, not painted: Clear still means the front canvas
+    # the lateral ghost described the body before this mask, and goes with its outline (not when the next
+    # body comes)
+    assert window.canvases["lateral"].ghost is None and window.canvases["lateral"].overlay is None
+    window.clear_view()
+    assert window.document("front").is_empty and np.array_equal(window.document("lateral").mask, lateral)
+
+
 def test_two_figures_drawn_are_pointed_out_on_the_canvas(qtbot, window, predictor):
     front, _ = body_masks(predictor)
     half = cv2.resize(front.astype(np.uint8), (128, 128), interpolation=cv2.INTER_AREA) > 0  # the body at half size
@@ -227,6 +242,32 @@ def test_a_scan_import_goes_to_the_subject_that_asked(qtbot, window, predictor, 
     assert window.scan is not None, window.errors
     assert not window.document("front", "A").is_empty and window.document("front", "B").is_empty
     assert window.active == "B"
+
+
+def test_a_scan_import_refits_every_subject_even_with_the_same_masks(qtbot, window, predictor, tmp_path):
+    """The other subject's body is drawn in the scan's frame and measured at its stature, and the same scan
+    imported again (the masks unchanged) is fitted again."""
+    from shapemask_studio.core.export import to_canonical, to_obj
+
+    space = predictor.space
+    window.subjects_panel.select("B")
+    front, lateral = body_masks(predictor, seed=3)
+    window.document("front").set_mask(front)
+    window.document("lateral").set_mask(lateral)
+    wait_settled(qtbot, window)
+    window.subjects_panel.select("A")
+    path = tmp_path / "scan.obj"
+    path.write_text(to_obj(to_canonical(space.mean, 180.0), space.faces))
+    for _ in range(2):
+        window.import_scan(str(path))
+        qtbot.waitUntil(lambda: bool(window.scan is not None or window.errors), timeout=SETTLE_TIMEOUT_MS)
+        assert window.scan is not None, window.errors
+        wait_settled(qtbot, window)
+        for name in ("A", "B"):
+            assert window.subjects[name].shown.frame == "scan", name
+        window.remove_scan()
+        wait_settled(qtbot, window)
+        assert window.subjects["B"].shown.frame != "scan"
 
 
 # ------------------------------------------------------------------ export
@@ -391,6 +432,40 @@ def test_an_autosave_still_queued_at_close_is_written(qtbot, make_window, predic
     assert np.array_equal(state.subjects["A"].front, w.document("front").mask)
 
 
+def test_a_save_waiting_behind_a_long_job_is_written_at_close_or_the_window_stays(qtbot, make_window, predictor,
+                                                                                    tmp_path):
+    """Closing while a scan import holds the worker: a session the user saved meanwhile is written, not
+    dropped; one that cannot be written keeps the window open, with the drawing, to try again."""
+    import threading
+
+    w = make_window()
+    started, go = threading.Event(), threading.Event()
+
+    def long_job(ctx):
+        started.set()
+        go.wait(20)
+
+    front, lateral = body_masks(predictor, seed=8)
+    w.document("front").set_mask(front)
+    w.document("lateral").set_mask(lateral)
+    w.worker._submit("scan", long_job)
+    assert started.wait(10)
+    bad = tmp_path / "no such folder" / "s.smsession"
+    w.save_session(str(bad))
+    w.close()
+    assert w.isVisible() and not bad.exists()
+    assert "Not written" in w.errors[-1] and "Save session" in w.errors[-1]
+    assert np.array_equal(w.document("front").mask, front)
+    good = tmp_path / "s.smsession"
+    w.save_session(str(good))
+    w.close()
+    go.set()
+    assert not w.isVisible()
+    from shapemask_studio.core.session import load_session
+
+    assert np.array_equal(load_session(good.read_bytes()).subjects["A"].front, front)
+
+
 def test_autosave_is_debounced(qtbot, make_window, predictor, autosave_dir):
     w = make_window()
     front, _ = body_masks(predictor)
@@ -398,6 +473,42 @@ def test_autosave_is_debounced(qtbot, make_window, predictor, autosave_dir):
     path = autosave_dir / "autosave.smsession"
     assert not path.exists()
     qtbot.waitUntil(path.exists, timeout=15_000)
+
+
+def test_autosave_comes_at_the_latest_30_s_after_the_first_change(qtbot, make_window, predictor, autosave_dir):
+    """A user who never pauses 2 s is still autosaved: once the first change not saved is older than
+    AUTOSAVE_MAX_WAIT_S, a change no longer puts the autosave off."""
+    import time
+
+    w = make_window()
+    front, lateral = body_masks(predictor)
+    w.document("front").set_mask(front)
+    assert w._autosave_timer.isActive()
+    qtbot.wait(600)
+    w.document("lateral").set_mask(lateral)  # within 30 s of the first change: put off again
+    assert w._autosave_timer.remainingTime() > 1700
+    qtbot.wait(600)
+    w._dirty_since = time.monotonic() - 31.0  # as if the user had painted on for 31 s
+    w.document("lateral").clear()
+    assert 0 <= w._autosave_timer.remainingTime() < 1500  # not put off: it fires when first set
+
+
+def test_an_autosave_that_cannot_be_restored_is_set_aside(qtbot, make_window, predictor, autosave_dir, monkeypatch):
+    from shapemask_studio.app.main_window import MainWindow
+
+    w = make_window()
+    w.document("front").set_mask(body_masks(predictor)[0])
+    w.close()
+    assert (autosave_dir / "autosave.smsession").exists()
+
+    def refuse(self, state):
+        raise ShapeMaskError("this session's subjects are not A and B")
+
+    monkeypatch.setattr(MainWindow, "apply_session", refuse)
+    again = make_window(recovery="restore")  # the app starts, empty, and says why
+    assert again.document("front").is_empty
+    assert any("could not be restored" in e for e in again.errors)
+    assert (autosave_dir / "autosave.corrupt").exists()
 
 
 def test_corrupt_autosave_is_set_aside(qtbot, make_window, autosave_dir):

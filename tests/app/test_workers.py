@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from shapemask_studio.app.workers import LiveRequest, Worker
+from shapemask_studio.app.workers import JOBS, LiveRequest, Worker
 
 
 class BlockingPredictor:
@@ -64,3 +64,29 @@ def test_a_big_scan_is_drawn_from_a_decimated_copy():
     small = trimesh.creation.icosphere(subdivisions=3)
     v, f = scan_display_mesh(small.vertices, small.faces)
     assert np.array_equal(f, small.faces) and np.allclose(v, small.vertices, atol=1e-6)  # small: as it is
+
+
+def test_saves_waiting_behind_a_long_job_are_taken_off_to_run_elsewhere(worker, tmp_path):
+    """What the window runs itself when it closes: the waiting saves and exports, oldest first, the
+    running job and the other waiting ones left to the worker."""
+    started, go = threading.Event(), threading.Event()
+
+    def long_job(ctx):
+        started.set()
+        assert go.wait(10)
+
+    worker._submit("scan", long_job)
+    assert started.wait(10)
+    saved = worker.write_session(str(tmp_path / "a.smsession"), b"session bytes")
+    other = worker._submit("swap", lambda ctx: None)
+    exported = worker.export({str(tmp_path / "body.obj"): lambda: "o body\n"})
+    taken = worker.take_waiting(("session_write", "export"))
+    assert [(job_id, kind) for job_id, kind, _ in taken] == [(saved, "session_write"), (exported, "export")]
+    assert not (tmp_path / "a.smsession").exists()
+    assert taken[0][2]() == str(tmp_path / "a.smsession")
+    assert (tmp_path / "a.smsession").read_bytes() == b"session bytes"
+    taken[1][2]()
+    assert (tmp_path / "body.obj").read_text() == "o body\n"
+    assert [j.job_id for j in worker._lanes[JOBS].queue] == [other]  # left where it was
+    assert worker.take_waiting(("session_write", "export")) == []
+    go.set()
