@@ -404,13 +404,17 @@ def frame_mask(image: np.ndarray, out_px: int = MASK_PX, return_framing: bool = 
 # ------------------------------------------------------------ reading images
 def binarize(image: np.ndarray) -> np.ndarray:
     """Any image (grey, RGB, RGBA; bool, 8- or 16-bit, float) -> bool mask: a pixel brighter than
-    half of the value range (in its brightest channel) is body.
+    half of the image's brightest value (in its brightest channel) is body, so any light colour on
+    black is body (a 0/255 mask, a 0/1 label image, a grey drawing, a 16-bit file of 0-255 values),
+    and JPEG noise near black stays background.
 
     With an alpha channel that is not uniform, transparent pixels are background.
     """
     img = np.asarray(image)
     if img.size == 0:
         raise ShapeMaskError("image is empty")
+    if img.dtype.kind not in "biuf":
+        raise ShapeMaskError(f"an image must hold numbers, not {img.dtype} values")
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[..., 0]
     if img.ndim == 3 and img.shape[2] in (2, 4):
@@ -430,20 +434,30 @@ def binarize(image: np.ndarray) -> np.ndarray:
 
 
 def _black_level(img: np.ndarray) -> float:
-    """Threshold under which a pixel counts as black: half of the dtype's range."""
+    """Threshold up to which a pixel counts as black: half of the image's brightest value (0 for an
+    image black everywhere, which gives an empty mask)."""
     if img.dtype == bool:
         return 0.5
     if np.issubdtype(img.dtype, np.integer):
-        return np.iinfo(img.dtype).max / 2.0
+        return max(float(img.max()), 0.0) / 2.0
     finite = img[np.isfinite(img)]
     if finite.size == 0:
         raise ShapeMaskError("image has no finite pixel values")
-    hi = float(finite.max())
-    return 0.5 if hi <= 1.0 else 127.5
+    return max(float(finite.max()), 0.0) / 2.0
 
 
-def _image_size(path: str) -> tuple[int, int] | None:
-    """(width, height) from the file's header, without decoding it (None: Pillow cannot tell)."""
+#: EXIF orientation tag -> the array operation that shows the image upright, as a viewer does
+#: (``PIL.ImageOps.exif_transpose``'s table, on (rows, cols, ...) arrays)
+_EXIF_UPRIGHT = {
+    2: lambda a: a[:, ::-1], 3: lambda a: a[::-1, ::-1], 4: lambda a: a[::-1],
+    5: lambda a: np.swapaxes(a, 0, 1), 6: lambda a: np.rot90(a, -1),
+    7: lambda a: np.swapaxes(a[::-1, ::-1], 0, 1), 8: lambda a: np.rot90(a, 1),
+}
+
+
+def _image_header(path: str) -> tuple[tuple[int, int] | None, int]:
+    """((width, height) from the file's header, without decoding it, or None where Pillow cannot tell; its
+    EXIF orientation, 1 where it has none)."""
     import warnings
 
     from PIL import Image
@@ -452,11 +466,15 @@ def _image_size(path: str) -> tuple[int, int] | None:
         warnings.simplefilter("ignore", Image.DecompressionBombWarning)
         try:
             with Image.open(path) as im:
-                return im.size
+                try:
+                    orientation = int(im.getexif().get(0x0112, 1))
+                except Exception:  # a broken EXIF block: the pixels as they are stored
+                    orientation = 1
+                return im.size, orientation
         except Image.DecompressionBombError:
-            return (1 << 20, 1 << 20)  # far past the limit: Pillow refuses to say more
+            return (1 << 20, 1 << 20), 1  # far past the limit: Pillow refuses to say more
         except Exception:  # not a format Pillow reads: OpenCV decodes it (or says it cannot)
-            return None
+            return None, 1
 
 
 def read_mask_image(path) -> np.ndarray:
@@ -464,7 +482,8 @@ def read_mask_image(path) -> np.ndarray:
 
     Images past ``_MAX_IMAGE_PIXELS`` are refused from their header, before decoding (a
     small file can hold a huge image). A light body on black: a pixel brighter than
-    half of the value range is body (see :func:`binarize`)."""
+    half of the image's brightest value is body (see :func:`binarize`). An EXIF orientation is
+    applied, so the mask is read upright as image viewers show it."""
     import os
 
     path = os.fspath(path)
@@ -473,7 +492,7 @@ def read_mask_image(path) -> np.ndarray:
     if not os.path.isfile(path):
         raise ShapeMaskError(f"mask image not found: {path}")
     limit = f"the limit is {_MAX_IMAGE_PIXELS / 1e6:.0f} megapixels; scale it down first"
-    size = _image_size(path)
+    size, orientation = _image_header(path)
     if size is not None and size[0] * size[1] > _MAX_IMAGE_PIXELS:
         shown = f"{size[0]}x{size[1]} px" if size[0] < (1 << 20) else "over 178 megapixels"
         raise ShapeMaskError(f"image {path} is too large ({shown}; {limit})")
@@ -488,6 +507,8 @@ def read_mask_image(path) -> np.ndarray:
         raise ShapeMaskError(f"cannot decode {path} as an image (corrupt or not an image)")
     if img.shape[0] * img.shape[1] > _MAX_IMAGE_PIXELS:
         raise ShapeMaskError(f"image {path} is too large ({img.shape[1]}x{img.shape[0]} px; {limit})")
+    if orientation in _EXIF_UPRIGHT:  # a photo's mask stored sideways, shown upright by every viewer
+        img = np.ascontiguousarray(_EXIF_UPRIGHT[orientation](img))
     img = _downscale(img)
     if img.ndim == 3 and img.shape[2] >= 3:  # OpenCV decodes BGR(A); binarize takes the max anyway
         img = img[..., [2, 1, 0, *range(3, img.shape[2])]]
@@ -516,18 +537,12 @@ def working_mask(image: np.ndarray) -> np.ndarray:
 
 
 def _explain_empty(img: np.ndarray, path: str) -> None:
-    """Say why a file with something in it gives an empty mask (a dim drawing, a body in alpha only)."""
-    top = float(np.iinfo(img.dtype).max) if np.issubdtype(img.dtype, np.integer) else 1.0
+    """Say why a file with something in it gives an empty mask (a body in alpha only)."""
     if img.ndim == 3 and img.shape[2] in (2, 4):
         colour, alpha = img[..., :-1], img[..., -1]
         if colour.max() == 0 and alpha.min() != alpha.max():
             raise ShapeMaskError(f"{path}: the image is black everywhere and the body is only in its alpha "
                                  "channel; draw the body in white (or any light colour) on black")
-        img = colour
-    brightest = img.max()
-    if brightest > 0:
-        raise ShapeMaskError(f"{path}: no pixel is brighter than half of the value range (the brightest is "
-                             f"{brightest:g} of {top:g}); draw the body in white (or any light colour) on black")
 
 
 def mask_to_png_bytes(mask: np.ndarray) -> bytes:

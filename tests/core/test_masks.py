@@ -364,6 +364,16 @@ def test_binarize_grey_levels_and_dtypes():
         out = M.binarize(img)
         assert out.dtype == bool and out.shape == body.shape
         np.testing.assert_array_equal(out, body, err_msg=f"{np.dtype(dtype)} {on}/{off}")
+    # any light value on black is body, judged against the image's own brightest value: 0/1 label images,
+    # a dim drawing, a 16-bit file of 0-255 values, an int64 array, a list
+    for dtype, on, off in [(np.uint8, 1, 0), (np.uint8, 100, 0), (np.uint16, 255, 0), (np.int64, 255, 0),
+                           (np.float32, 0.2, 0.0)]:
+        np.testing.assert_array_equal(M.binarize(np.where(body, on, off).astype(dtype)), body,
+                                      err_msg=f"{np.dtype(dtype)} {on}/{off}")
+    np.testing.assert_array_equal(M.binarize(body.astype(int).tolist()), body)
+    assert not M.binarize(np.zeros((6, 6), np.uint8)).any()
+    with pytest.raises(ShapeMaskError, match="must hold numbers"):
+        M.binarize(np.array([[None, 1], [1, None]], dtype=object))
     np.testing.assert_array_equal(M.binarize(body), body)
     assert M.binarize(body) is not body
     np.testing.assert_array_equal(M.binarize(body[..., None].astype(np.uint8) * 255), body)
@@ -613,6 +623,35 @@ def test_read_large_image_is_downscaled(tmp_path):
     cv2.imwrite(str(tmp_path / "tall.png"), img)
     out = M.read_mask_image(tmp_path / "tall.png")
     assert max(out.shape) <= M.MAX_IMAGE_PX and out.any()
+
+
+def test_label_images_and_16_bit_files_of_a_0_255_mask_read_as_body(small_front, tmp_path):
+    for name, img in (("labels.png", small_front.astype(np.uint8)), ("deep.png", small_front.astype(np.uint16) * 255),
+                      ("grey.png", small_front.astype(np.uint8) * 90)):
+        cv2.imwrite(str(tmp_path / name), img)
+        np.testing.assert_array_equal(M.read_mask_image(tmp_path / name), small_front, err_msg=name)
+
+
+@pytest.mark.parametrize("suffix", [".png", ".jpg"])
+def test_a_mask_stored_sideways_with_an_exif_orientation_is_read_upright(small_front, tmp_path, suffix):
+    """As a viewer shows it (Pillow's exif_transpose is the reference), for each of the 8 orientations."""
+    from PIL import Image, ImageOps
+
+    img = np.zeros(small_front.shape, np.uint8)
+    img[small_front] = 255
+    img = img[:, : int(img.shape[1] * 0.8)]  # not square, and a block in a corner: no flip or turn leaves it
+    img[:10, :20] = 255
+    stored = Image.fromarray(img)
+    for orientation in range(1, 9):
+        exif = Image.Exif()
+        exif[0x0112] = orientation
+        path = tmp_path / f"o{orientation}{suffix}"
+        stored.save(path, exif=exif, **({"quality": 95} if suffix == ".jpg" else {}))
+        with Image.open(path) as im:
+            upright = np.asarray(ImageOps.exif_transpose(im).convert("L")) > 127
+        out = M.read_mask_image(path)
+        assert out.shape == upright.shape, orientation
+        assert np.mean(out != upright) < 0.002, orientation
 
 
 def test_read_bad_files_raise(small_front, tmp_path):
