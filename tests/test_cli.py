@@ -391,6 +391,24 @@ def test_missing_and_mismatched_weights(inputs, tmp_path, capsys, monkeypatch):
                       "--out", tmp_path / "o.obj"], capsys)
     assert rc == 2 and "joint.pt" in err and "do not match" in err and "outline needs profiles" in err, err
     assert not (tmp_path / "o.obj").exists()
+    # the shipped files swapped, copied over each other, or a branch beside another training's joint head
+    import shutil
+
+    shipped = Path(__file__).resolve().parents[1] / "resources" / "weights"  # (resource_path now points at `empty`)
+    for name, source, words in (("frontal.pt", "lateral.pt", "frontal.pt holds the lateral branch"),
+                                ("lateral.pt", "frontal.pt", "lateral.pt holds the frontal branch"), (None, None, None)):
+        for n in ("frontal.pt", "lateral.pt", "joint.pt"):
+            shutil.copy(shipped / n, empty / "weights" / n)
+        if name:
+            shutil.copy(shipped / source, empty / "weights" / name)
+        else:
+            ck = torch.load(shipped / "joint.pt", weights_only=True)
+            ck["config"] = {**ck["config"], "run_dir": "runs/another_joint"}
+            torch.save(ck, empty / "weights" / "joint.pt")
+            words = "readout was fitted with another joint head"
+        rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
+        assert rc == 2 and words in err, err
+    assert not (tmp_path / "o.obj").exists()
 
 
 def test_the_module_runs_as_a_program(inputs, tmp_path, resources):

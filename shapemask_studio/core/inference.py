@@ -276,6 +276,15 @@ class Predictor:
         sha = sha256_of(bs_path) if bs_path.exists() else None
         cks = {n: _load_weights(wdir / f"{n}.pt", "joint" if n == "joint" else "branch", sha)
                for n in ("frontal", "lateral", "joint")}
+        for n in ("frontal", "lateral"):  # two files swapped or copied over each other: a body of the wrong view
+            if cks[n].get("view") not in (None, n):
+                raise ShapeMaskError(f"{n}.pt holds the {cks[n]['view']} branch, not the {n} one: restore the "
+                                     "shipped files or export the weights again")
+            fitted = cks[n].get("readout_config")  # the readout was fitted with a joint head: that one
+            if fitted is not None and cks["joint"].get("config") not in (None, fitted):
+                raise ShapeMaskError(f"{n}.pt's readout was fitted with another joint head than joint.pt's "
+                                     f"({fitted.get('run_dir')!r}, joint.pt {cks['joint']['config'].get('run_dir')!r}): "
+                                     "the files are from different trainings; use one set")
         nets = {n: _build(ck, wdir / f"{n}.pt") for n, ck in cks.items()}
         for n in ("frontal", "lateral"):
             if nets[n].head.out_features != space.n_components:
