@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -416,6 +417,16 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader of stdout went away (`... --json | head`): nothing more to say
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # (Python flushes stdout at exit and would complain again)
+        return 1
+    except Exception as exc:  # a bug, not bad input: one clear line, the traceback where asked for
+        if os.environ.get("SHAPEMASK_DEBUG"):
+            raise
+        print(f"error: internal error ({type(exc).__name__}: {exc}); this is a bug in ShapeMask Studio: "
+              "run with SHAPEMASK_DEBUG=1 for the traceback and report it", file=sys.stderr)
+        return 1
     return 0
 
 

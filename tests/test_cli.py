@@ -422,6 +422,23 @@ def test_the_module_runs_as_a_program(inputs, tmp_path, resources):
     assert usage.returncode == 2 and "--out" in usage.stderr
 
 
+def test_a_closed_pipe_and_a_bug_end_in_one_line_not_a_traceback(inputs, tmp_path, resources, capsys, monkeypatch):
+    env = dict(os.environ, SHAPEMASK_RESOURCES=str(resources))
+    cmd = (f"{sys.executable} -m shapemask_studio.cli reconstruct --front {inputs['a_front']} "
+           f"--out {tmp_path / 'o.obj'} --json | head -c 1")
+    piped = subprocess.run(cmd, shell=True, capture_output=True, text=True, env=env, cwd=REPO, timeout=300)
+    assert piped.stdout == "{" and "Traceback" not in piped.stderr, piped.stderr
+    assert (tmp_path / "o.obj").exists()  # the body was written before the report
+
+    def bug(args):
+        raise TypeError("unsupported operand")
+
+    monkeypatch.setattr(cli, "cmd_masks", bug)  # (the parser is built at each call, from the module's names)
+    rc, _, err = run(["masks", "--scan", tmp_path / "s.obj", "--out-dir", tmp_path / "m"], capsys)
+    assert rc == 1 and err.startswith("error: internal error (TypeError: unsupported operand)"), err
+    assert "Traceback" not in err and "SHAPEMASK_DEBUG" in err
+
+
 # ----------------------------------------------------------------------- fuzz
 @settings(max_examples=80)
 @given(image=st.one_of(

@@ -217,7 +217,7 @@ def _read_header(zf: zipfile.ZipFile) -> dict:
     raw = _read_member(zf, info)
     try:
         header = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:  # (nested past the limit)
         raise ShapeMaskError(f"session header is not valid JSON (corrupt file): {exc}") from exc
     if not isinstance(header, dict) or header.get("format") != SESSION_FORMAT:
         raise ShapeMaskError(f"not a ShapeMask session file (format is not {SESSION_FORMAT!r})")

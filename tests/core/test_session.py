@@ -116,6 +116,7 @@ def _damaged_header_streams(data: bytes) -> list[bytes]:
     return out
 
 
+BAD["header nested past the recursion limit"] = _rewrite(GOOD, replace={HEADER_NAME: b"[" * 200_000})
 BAD["foreign subject name"] = _rewrite(GOOD, lambda h: h["subjects"][0].update(name="Alice Smith"))
 for _i, _damaged in enumerate(_damaged_header_streams(GOOD)):
     BAD[f"damaged header stream {_i}"] = _damaged
