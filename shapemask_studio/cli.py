@@ -4,7 +4,7 @@
 
     shapemask reconstruct [--front PNG] [--lateral PNG] [--scan MESH] --out OUT.obj
                           [--height-cm H] [--net auto|frontal|lateral|joint] [--refine] [--json]
-                          [--unit m|cm|mm] [--up y|z] [--facing -y|+y|-x|+x|-z|+z]
+                          [--unit m|cm|mm|in] [--up y|z] [--facing -y|+y|-x|+x|-z|+z]
                           [--skeleton OUT.json] [--masks-dir DIR] [--heatmap]
     shapemask masks --scan MESH --out-dir DIR [--unit ...] [--up ...] [--facing ...] [--json]
     shapemask swap --a-front PNG --a-lateral PNG --b-front PNG --b-lateral PNG --out-dir DIR
@@ -91,8 +91,9 @@ def _check_out_dir(path: str, flag: str = "--out-dir") -> Path:
     return p
 
 
-def _fit_warnings(pred) -> list[str]:
-    """Warnings for a body that matches its masks poorly (upside down, cropped, views swapped, ...)."""
+def _fit_warnings(pred, scan=None) -> list[str]:
+    """Warnings for a body that matches its masks poorly (upside down, cropped, views swapped, ...; from a
+    scan: its up axis or facing detected wrong)."""
     from shapemask_studio.core import inference
 
     if not pred.iou:
@@ -101,6 +102,11 @@ def _fit_warnings(pred) -> list[str]:
     if mean >= inference.POOR_FIT_IOU:
         return []
     per_view = ", ".join(f"{k} {v:.2f}" for k, v in pred.iou.items())
+    if scan is not None:
+        det = scan.detected
+        return [f"the body matches the scan's masks poorly (IoU {per_view}): is the up axis ({det['up']}, "
+                f"{det['up_source']}) or the facing ({det['facing']}, {det['facing_source']}) wrong (pass --up, "
+                "--facing), or is more than one person in the scan?"]
     return [f"the body matches the masks poorly (IoU {per_view}): is a mask upside down, cropped, mirrored, "
             "or are the frontal and lateral masks swapped?"]
 
@@ -219,7 +225,7 @@ def cmd_reconstruct(args) -> dict:
 
     measurements = measure.measure(pred.vertices, space, height_cm)
     report.update(_prediction_report(pred, measurements))
-    report["warnings"] = _fit_warnings(pred)
+    report["warnings"] = _fit_warnings(pred, scan)
     report["height_cm"] = round(float(height_cm), 2)
     files: dict = {out: export.to_obj(vertices, space.faces, colors, header=header)}
     if skel_path is not None:
@@ -342,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def scan_frame_options(p):
-        p.add_argument("--unit", choices=("m", "cm", "mm"), help="the scan's unit (default: from its height)")
+        p.add_argument("--unit", choices=("m", "cm", "mm", "in"), help="the scan's unit (default: from its height)")
         p.add_argument("--up", choices=("y", "z"), help="the scan's up axis (default: detected)")
         p.add_argument("--facing", choices=("-y", "+y", "-x", "+x", "-z", "+z"),
                        help="the direction the person faces, in the scan's axes (default: detected)")

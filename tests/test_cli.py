@@ -91,7 +91,7 @@ def inputs(tmp_path_factory, body_space):
         files[name] = root / name
         cv2.imwrite(str(files[name]), img)
     body = cv2.imread(str(files["a_front"]), cv2.IMREAD_GRAYSCALE) > 0
-    files["dim.png"] = root / "dim.png"  # drawn in a dark grey: under half of the range
+    files["dim.png"] = root / "dim.png"  # drawn in a dark grey: under half of the range, a body all the same
     cv2.imwrite(str(files["dim.png"]), body.astype(np.uint8) * 100)
     files["alpha_only.png"] = root / "alpha_only.png"  # black everywhere, the body in alpha only
     cv2.imwrite(str(files["alpha_only.png"]), np.dstack([np.zeros(body.shape + (3,), np.uint8), body * 255]))
@@ -145,6 +145,16 @@ def test_reconstruct_from_two_masks(inputs, tmp_path, capsys):
     assert cv2.imread(str(tmp_path / "masks" / "body_front.png"), cv2.IMREAD_GRAYSCALE).shape == (128, 128)
 
 
+def test_a_mask_drawn_in_dark_grey_gives_the_body_of_the_same_mask_in_white(inputs, tmp_path, capsys):
+    """DESIGN: anything non-black is body."""
+    bodies = []
+    for name in ("dim.png", "a_front"):
+        rc, stdout, err = run(["reconstruct", "--front", inputs[name], "--out", tmp_path / "o.obj", "--json"], capsys)
+        assert rc == 0, err
+        bodies.append(json.loads(stdout)["coeffs"])
+    assert bodies[0] == bodies[1]
+
+
 def test_one_mask_predicts_the_missing_view(inputs, tmp_path, capsys):
     rc, stdout, err = run(["reconstruct", "--front", inputs["b_front"], "--out", tmp_path / "b.obj",
                            "--masks-dir", tmp_path / "m"], capsys)
@@ -180,7 +190,7 @@ def test_a_scan_no_unit_makes_a_person_is_refused_early(tmp_path, capsys):
 
     space = BodySpace.load()
     v = space.mean - space.mean.min(axis=0)
-    path = tmp_path / "doll.obj"  # 40 units tall: 40 m, 0.4 m or 4 cm, none a person
+    path = tmp_path / "doll.obj"  # 40 units tall: 40 m, 0.4 m, 4 cm or 1.02 m in inches, none a person
     path.write_text(to_obj(v * (40.0 / np.ptp(v[:, 2])), space.faces))
     rc, _, err = run(["reconstruct", "--scan", path, "--out", tmp_path / "o.obj"], capsys)
     assert rc == cli.EXIT_BAD_INPUT and "not a person's height" in err and "--unit" in err, err
@@ -286,7 +296,6 @@ def _error_cases(f, tmp):
         "out is the input": (["reconstruct", "--scan", f["scan"], "--out", f["scan"]], "would be overwritten"),
         "masks-dir is a file": (["reconstruct", "--front", f["a_front"], "--out", tmp / "o.obj",
                                  "--masks-dir", f["a_front"]], "--masks-dir"),
-        "a dim drawing": (["reconstruct", "--front", f["dim.png"], "--out", tmp / "o.obj"], "brightest is 100 of 255"),
         "a body in alpha only": (["reconstruct", "--front", f["alpha_only.png"], "--out", tmp / "o.obj"],
                                  "alpha channel"),
         "wrong unit": (["reconstruct", "--scan", f["scan"], "--unit", "m", "--out", tmp / "o.obj"],
@@ -302,7 +311,7 @@ def _error_cases(f, tmp):
 
 @pytest.mark.parametrize("case", list(_error_cases({k: Path(k) for k in (
     "black.png", "white.png", "bar.png", "corrupt.png", "a_front", "a_lateral", "b_front", "scan", "corrupt.ply",
-    "dim.png", "alpha_only.png", "inverted.png")},
+    "alpha_only.png", "inverted.png")},
     Path("."))))
 def test_bad_input_exits_2_and_writes_nothing(inputs, tmp_path, capsys, case):
     (tmp_path / "adir.json").mkdir()
@@ -345,6 +354,10 @@ def test_a_poor_fit_is_warned_about(inputs, tmp_path, capsys, monkeypatch):
     assert rc == 0, err
     report = json.loads(stdout)
     assert len(report["warnings"]) == 1 and "upside down" in report["warnings"][0]
+    rc, stdout, err = run(["reconstruct", "--scan", inputs["scan"], "--out", tmp_path / "o.obj", "--json"], capsys)
+    assert rc == 0, err
+    warnings = json.loads(stdout)["warnings"]  # from a scan: what to pass if its frame was detected wrong
+    assert len(warnings) == 1 and "the scan's masks poorly" in warnings[0] and "--up, --facing" in warnings[0]
     monkeypatch.setattr(inference, "POOR_FIT_IOU", 0.0)
     rc, stdout, _ = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
     assert rc == 0 and "warning" not in stdout

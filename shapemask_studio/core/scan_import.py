@@ -40,8 +40,9 @@ from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.masks import RENDER_BODY_ROWS, clean_mask, frame_mask, render_view
 
 SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
-UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}  #: metres per file unit
+UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}  #: metres per file unit
 PERSON_HEIGHT_M = (1.2, 2.2)  #: heights that identify the unit
+UP_TIE_RATIO = 0.8  #: a second axis this long against the longest: the up axis is told by the spread along them
 PLAUSIBLE_HEIGHT_M = (0.5, 3.0)  #: heights a given --unit may make (else it is refused as a wrong unit)
 MAX_FILE_BYTES = 2 << 30  #: larger files are refused before reading
 MAX_FACES = 2_000_000  #: larger meshes are decimated
@@ -359,10 +360,26 @@ def _spread(points: np.ndarray) -> np.ndarray:
     return hi - lo
 
 
+def _gathered_in_the_middle(values: np.ndarray) -> float:
+    """The share of ``values`` in the middle 40 % of their range."""
+    t = (values - values.min()) / max(float(np.ptp(values)), 1e-12)
+    return float(np.mean(np.abs(t - 0.5) < 0.2))
+
+
 def detect_up(samples: np.ndarray) -> tuple[np.ndarray, dict]:
-    """Up direction of a standing person from surface samples (file frame): (3,) unit vector, info."""
+    """Up direction of a standing person from surface samples (file frame): (3,) unit vector, info.
+
+    The up axis is the longest one, unless another is nearly as long (a T pose's arms, whose span can
+    pass the stature): then it is the one of the two along which the surface is spread out (legs,
+    torso, head: about half of it in the middle 40 % of the height) rather than gathered in the middle
+    (a torso and legs between two thin arms: about 80 %)."""
     extent = np.ptp(samples, axis=0)
-    axis = int(np.argmax(extent))
+    order = [int(i) for i in np.argsort(extent)[::-1]]
+    axis = order[0]
+    by = "extent"
+    if extent[order[1]] >= UP_TIE_RATIO * extent[order[0]]:
+        axis = min(order[:2], key=lambda i: _gathered_in_the_middle(samples[:, i]))
+        by = "spread"
     s = samples[:, axis]
     t = (s - s.min()) / max(np.ptp(s), 1e-12)
     horiz = [i for i in range(3) if i != axis]
@@ -376,7 +393,8 @@ def detect_up(samples: np.ndarray) -> tuple[np.ndarray, dict]:
     score = np.log(wide_hi / wide_lo) + 0.5 * np.log(end_lo / end_hi)  # > 0: +axis is up
     up = np.zeros(3)
     up[axis] = 1.0 if score >= 0 else -1.0
-    return up, {"up_axis_extent_ratio": round(float(extent[axis] / np.sort(extent)[-2]), 3),
+    others = max(extent[i] for i in range(3) if i != axis)
+    return up, {"up_axis_extent_ratio": round(float(extent[axis] / others), 3), "up_by": by,
                 "head_end_score": round(float(abs(score)), 3)}
 
 
@@ -462,7 +480,9 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
     if unit is None:
         candidates = {u: height_units * m for u, m in UNITS_M.items()}
         fitting = [u for u, h in candidates.items() if PERSON_HEIGHT_M[0] <= h <= PERSON_HEIGHT_M[1]]
-        chosen = fitting[0] if fitting else min(candidates, key=lambda u: abs(np.log(candidates[u] / 1.7)))
+        # (inches only where they make a person: a file of 40 units is a doll in cm, not a child in inches)
+        chosen = fitting[0] if fitting else min((u for u in candidates if u != "in"),
+                                                key=lambda u: abs(np.log(candidates[u] / 1.7)))
         if not fitting:
             notices.append(f"no unit makes the height ({height_units:g} file units) a person's "
                            f"{PERSON_HEIGHT_M[0]}-{PERSON_HEIGHT_M[1]} m; assumed {chosen}: pass --unit if wrong")

@@ -34,7 +34,7 @@ FRAMES = {
     ("+y", "+z"): np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0.0]]),
     ("+y", "-z"): np.array([[-1, 0, 0], [0, 0, 1], [0, 1, 0.0]]),
 }
-UNIT_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+UNIT_M = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
 
 
 def make_scan(space, coeffs, path, unit="mm", up="+y", facing="+x", holes=4, noise_mm=2.0, subdivide=True,
@@ -106,6 +106,44 @@ def test_detects_unit_up_and_facing(tmp_path, body_space, body_coeffs, suffix, u
     assert d["height_m"] == pytest.approx(HEIGHT_M, abs=0.01)
     assert scan.vertices[:, 2].min() == pytest.approx(0.0, abs=1e-9)
     assert _orientation_error_m(scan, truth) < 0.01, "canonical frame: Z up, facing -Y, +X the body's left"
+
+
+def test_a_scan_in_inches_is_a_person_of_its_height(tmp_path, body_space, body_coeffs):
+    path = tmp_path / "scan.obj"
+    make_scan(body_space, body_coeffs, path, unit="in", up="+z", facing="-y", subdivide=False)
+    scan = scan_import.load_scan(path)
+    assert scan.detected["unit"] == "in" and scan.height_m == pytest.approx(HEIGHT_M, abs=0.01)
+    assert not any("unit" in n for n in scan.notices)
+
+
+def _t_pose(space, vertices, arm_scale=1.25, lift_deg=60.0):
+    """The arms raised about the shoulders towards the horizontal and lengthened: an arm span past the height."""
+    v = vertices.copy()
+    for name, side in (("arm_l", 1.0), ("arm_r", -1.0)):
+        m = space.part_mask(name)
+        a = v[m]
+        top = a[:, 2].max()
+        pivot = np.array([a[a[:, 2] > top - 0.05, 0].mean(), a[:, 1].mean(), top - 0.03])
+        th = np.radians(lift_deg) * side
+        rot = np.array([[np.cos(th), 0, -np.sin(th)], [0, 1, 0], [np.sin(th), 0, np.cos(th)]])
+        v[m] = arm_scale * (a - pivot) @ rot.T + pivot
+    return v
+
+
+@pytest.mark.parametrize("up,facing", [("+z", "-y"), ("+y", "+x"), ("+z", "+x")])
+def test_a_t_pose_wider_than_tall_is_stood_up_by_its_spread_not_its_longest_axis(body_space, body_coeffs, up,
+                                                                                facing):
+    v = _t_pose(body_space, to_canonical(body_space.to_vertices(body_coeffs), HEIGHT_M * 100))
+    span, height = np.ptp(v[:, 0]), np.ptp(v[:, 2])
+    assert span > 1.05 * height  # the longest axis is the arms'
+    file_v = v @ FRAMES[(up, facing)]
+    samples, _ = scan_import.sample_surface(file_v, body_space.faces, 20000, seed=0)
+    got, info = scan_import.detect_up(samples)
+    assert scan_import._axis_name(got) == up and info["up_by"] == "spread", info
+    # standing with the arms down: the longest axis, as before
+    plain = to_canonical(body_space.to_vertices(body_coeffs), HEIGHT_M * 100) @ FRAMES[(up, facing)]
+    got, info = scan_import.detect_up(scan_import.sample_surface(plain, body_space.faces, 20000, seed=0)[0])
+    assert scan_import._axis_name(got) == up and info["up_by"] == "extent", info
 
 
 def test_scan_frame_round_trip(ply_scan):
