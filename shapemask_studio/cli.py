@@ -182,9 +182,13 @@ def cmd_reconstruct(args) -> dict:
             try:
                 export.check_height_cm(scan.height_m * 100.0)
             except ShapeMaskError as exc:
+                given_up = scan.detected["up_source"] == "given"
                 raise ShapeMaskError(f"the scan is {scan.height_m:g} m tall in {scan.detected['unit']} "
-                                     f"({scan.detected['unit_source']}), not a person's height: pass --unit, or "
-                                     "--height-cm for the body's stature") from exc
+                                     f"({scan.detected['unit_source']}) along "
+                                     f"{'the given' if given_up else 'its'} up axis {scan.detected['up']}, not a "
+                                     "person's height: "
+                                     + ("is --up right? Else pass" if given_up else "pass")
+                                     + " --unit, or --height-cm for the body's stature") from exc
         masks = scan_import.scan_masks(scan, predictor)
         pred = scan_import.predict_from_masks(predictor, masks, args.net)
         report["input"] = {"scan": str(args.scan)}

@@ -194,6 +194,9 @@ def test_a_scan_no_unit_makes_a_person_is_refused_early(tmp_path, capsys):
     path.write_text(to_obj(v * (40.0 / np.ptp(v[:, 2])), space.faces))
     rc, _, err = run(["reconstruct", "--scan", path, "--out", tmp_path / "o.obj"], capsys)
     assert rc == cli.EXIT_BAD_INPUT and "not a person's height" in err and "--unit" in err, err
+    assert "--up right" not in err
+    rc, _, err = run(["reconstruct", "--scan", path, "--up", "z", "--out", tmp_path / "o.obj"], capsys)
+    assert rc == cli.EXIT_BAD_INPUT and "along the given up axis +z" in err and "is --up right?" in err, err
     assert not (tmp_path / "o.obj").exists()
 
 

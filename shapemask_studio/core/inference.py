@@ -561,6 +561,10 @@ class Predictor:
         profiles.update(done_profiles)
         with torch.inference_mode():
             coeffs = self._coeffs(net, {v: desc[v] for v in self._views_of(net)}, inputs, profiles)[0]
+        if not np.isfinite(np.asarray(coeffs, np.float32)).all():  # NaN or inf in a weights file
+            raise ShapeMaskError(f"the {net} network gave no finite body (NaN or infinite coefficients): its weights "
+                                 f"({self.info.get('weights_dir', 'the weights folder')}) are damaged; restore the "
+                                 "shipped files or retrain")
         t2 = time.perf_counter()
         result = self.from_coeffs(coeffs, net, render=render, inputs=inputs)
         result.repairs = repairs

@@ -385,3 +385,17 @@ def test_frozen_graphs_give_the_modules_descriptor_and_still_stop(view, bf16):
         assert len(polls) == 1 + net.args.blocks
         assert net.descriptor(x, should_stop=lambda: True) is None
     assert "_frozen" not in str(list(net.state_dict()))  # the graphs are not part of the weights
+
+
+def test_weights_that_give_nan_are_a_clear_error_not_a_broken_mesh(body_space):
+    from shapemask_studio.core.errors import ShapeMaskError
+    from shapemask_studio.core.inference import Predictor
+
+    torch.manual_seed(0)
+    front = Branch()
+    with torch.no_grad():
+        front.head.bias[3] = float("nan")  # one damaged number in the file
+    p = Predictor(body_space, front, Branch(), JointMaskNet())
+    mask = p.renderer.masks(body_space.mean, out_px=256)[0]
+    with pytest.raises(ShapeMaskError, match="no finite body.*damaged"):
+        p.predict(front=mask, net="frontal")
