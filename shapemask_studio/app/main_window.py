@@ -144,10 +144,11 @@ class MainWindow(SessionMixin, QMainWindow):
         self._auto_refine_timer.setSingleShot(True)
         self._auto_refine_timer.setInterval(AUTO_REFINE_PAUSE_MS)
         self._auto_refine_timer.timeout.connect(self._auto_refine)
+        self._autosave_lock = None
         if autosave_dir is False:
             self.autosave_path = None
         else:
-            self.autosave_path = Path(autosave_dir or default_autosave_dir()) / AUTOSAVE_NAME
+            self.autosave_path = self._claim_autosave(Path(autosave_dir or default_autosave_dir()))
 
         self._jobs[self.worker.load_space(self.doc_shape)] = "space"
         self._jobs[self.worker.load_model(self.doc_shape)] = "model"
@@ -1056,6 +1057,8 @@ class MainWindow(SessionMixin, QMainWindow):
             self._autosave_dirty = True
         self.worker.shutdown()
         self.autosave_now(sync=True)
+        if self._autosave_lock is not None:
+            self._autosave_lock.unlock()
         self.body_view.close_plotter()
         for b in list(self._boxes):
             b.close()

@@ -25,6 +25,7 @@ AUTOSAVE_DELAY_MS = 2000  #: autosave this long after the last change
 AUTOSAVE_MAX_WAIT_S = 30.0  #: ... or at the latest this long after the first change not autosaved
 AUTOSAVE_ENV = "SHAPEMASK_AUTOSAVE_DIR"
 AUTOSAVE_NAME = "autosave.smsession"
+AUTOSAVE_LOCK_NAME = "autosave.lock"  #: held by the window that autosaves there
 
 
 def default_autosave_dir() -> Path:
@@ -162,6 +163,27 @@ class SessionMixin:
         return drawn_for
 
     # ----------------------------------------------------------- autosave
+    def _claim_autosave(self, folder: Path) -> Path | None:
+        """The autosave file in ``folder``, where no other running window holds it (a lock file that a
+        crashed process leaves is taken over); else None: this window does not autosave (two windows would
+        write over each other's drawings, and the second would offer to "recover" the first's), and says so."""
+        from PySide6.QtCore import QLockFile
+
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            self.errors.append(f"autosave folder {folder}: {exc}")
+            self.statusBar().showMessage(f"No autosave: cannot create {folder} ({exc.strerror or exc})", 15000)
+            return None
+        lock = QLockFile(str(folder / AUTOSAVE_LOCK_NAME))
+        lock.setStaleLockTime(0)  # held as long as its process lives, however long that is
+        if not lock.tryLock(200):
+            self.statusBar().showMessage("Another ShapeMask Studio window holds the autosave: this one does not "
+                                         "autosave; save your session (File > Save session) to keep its drawing", 20000)
+            return None
+        self._autosave_lock = lock
+        return folder / AUTOSAVE_NAME
+
     def autosave_now(self, sync: bool = False) -> None:
         """Write the autosave file (on the worker, or here when ``sync``, e.g. while closing)."""
         from shapemask_studio.core.session import save_session

@@ -511,6 +511,26 @@ def test_an_autosave_that_cannot_be_restored_is_set_aside(qtbot, make_window, pr
     assert (autosave_dir / "autosave.corrupt").exists()
 
 
+def test_a_second_window_neither_autosaves_over_the_first_nor_offers_its_drawing(qtbot, make_window, predictor,
+                                                                                 autosave_dir):
+    first = make_window()
+    front, _ = body_masks(predictor)
+    first.document("front").set_mask(front)
+    first.autosave_now(sync=True)
+    second = make_window(recovery="restore")
+    assert second.autosave_path is None and second.document("front").is_empty  # the first's live drawing stays its own
+    assert "does not autosave" in second.statusBar().currentMessage()
+    second.document("front").set_mask(front[:, ::-1].copy())
+    second.close()
+    from shapemask_studio.core.session import load_session
+
+    state = load_session((autosave_dir / "autosave.smsession").read_bytes())
+    assert np.array_equal(state.subjects["A"].front, front)  # not written over
+    first.close()
+    third = make_window(recovery="restore")  # the first closed: the autosave is free again
+    assert third.autosave_path is not None and np.array_equal(third.document("front").mask, front)
+
+
 def test_corrupt_autosave_is_set_aside(qtbot, make_window, autosave_dir):
     autosave_dir.mkdir(parents=True)
     (autosave_dir / "autosave.smsession").write_bytes(b"garbage")
