@@ -208,6 +208,16 @@ class SessionMixin:
     def _on_autosave(self, job_id: int, path: str) -> None:
         pass
 
+    def _set_autosave_aside(self, what: str, exc: Exception) -> None:
+        """An autosave that could not be read or restored: moved to ``.corrupt`` (kept, not offered again)."""
+        bad = self.autosave_path.with_suffix(".corrupt")
+        try:
+            os.replace(self.autosave_path, bad)
+        except OSError:
+            pass
+        self.show_error(f"The autosaved session could not be {what} ({exc}); it was moved to {bad.name}.",
+                        "Recovery", modal_box=False)
+
     def _offer_recovery(self, policy: str) -> None:
         from shapemask_studio.core.session import load_session
 
@@ -217,13 +227,7 @@ class SessionMixin:
         try:
             state = load_session(path.read_bytes())
         except (ShapeMaskError, OSError) as exc:
-            bad = path.with_suffix(".corrupt")
-            try:
-                os.replace(path, bad)
-            except OSError:
-                pass
-            self.show_error(f"The autosaved session could not be read ({exc}); it was moved to {bad.name}.",
-                            "Recovery", modal_box=False)
+            self._set_autosave_aside("read", exc)
             return
         if state.is_empty():
             return
@@ -237,13 +241,7 @@ class SessionMixin:
             try:
                 self.apply_session(state)
             except ShapeMaskError as exc:  # e.g. written by another program: set aside, start empty
-                bad = path.with_suffix(".corrupt")
-                try:
-                    os.replace(path, bad)
-                except OSError:
-                    pass
-                self.show_error(f"The autosaved session could not be restored ({exc}); it was moved to {bad.name}.",
-                                "Recovery", modal_box=False)
+                self._set_autosave_aside("restored", exc)
                 return
             self.statusBar().showMessage("Restored the autosaved session", 6000)
         else:
