@@ -119,6 +119,8 @@ class MainWindow(SessionMixin, QMainWindow):
         self._closing = False
         self._autosave_dirty = False
         self._dirty_since = 0.0  # when the first change not autosaved yet was made (time.monotonic)
+        self._save_versions: dict[int, tuple] = {}  # session write job -> the masks' versions it saves
+        self._saved_versions: tuple | None = None  # the masks' versions the last session written holds
 
         self.worker = Worker(predictor_loader, space_loader, parent=self)
         qc = Qt.ConnectionType.QueuedConnection
@@ -1037,6 +1039,8 @@ class MainWindow(SessionMixin, QMainWindow):
             what = "Save session" if kind == "session_write" else "Export"
             try:
                 run()
+                if kind == "session_write":
+                    self._saved(job_id)
             except (ShapeMaskError, OSError) as exc:
                 failed.append(f"{what}: {exc}")
             except Exception as exc:  # a bug: say so rather than close as if it were written
@@ -1056,7 +1060,7 @@ class MainWindow(SessionMixin, QMainWindow):
         if "autosave" in self._jobs.values():
             self._autosave_dirty = True
         self.worker.shutdown()
-        self.autosave_now(sync=True)
+        self.close_autosave()
         if self._autosave_lock is not None:
             self._autosave_lock.unlock()
         self.body_view.close_plotter()

@@ -125,10 +125,36 @@ class SessionMixin:
             return None
         job = self.worker.write_session(path, data)
         self._jobs[job] = "session_write"
+        self._save_versions[job] = self.mask_versions()
         return job
 
+    def mask_versions(self) -> tuple:
+        """Every subject's masks' versions: what a session file or an autosave holds the drawing of."""
+        return tuple((name, subj.versions()) for name, subj in sorted(self.subjects.items()))
+
     def _on_session_write(self, job_id: int, path: str) -> None:
+        self._saved(job_id)
         self.statusBar().showMessage(f"Session saved to {path}", 6000)
+
+    def _saved(self, job_id: int) -> None:
+        """Session write ``job_id`` is on disk: the masks as they were when it was asked for are saved."""
+        versions = self._save_versions.pop(job_id, None)
+        if versions is not None:
+            self._saved_versions = versions
+
+    def close_autosave(self) -> None:
+        """At a clean close: write the autosave, or, where the user saved the drawing as it is now to a
+        session file, remove it (nothing to recover: the next start does not ask)."""
+        if self.autosave_path is None:
+            return
+        if self._saved_versions == self.mask_versions():
+            self._autosave_timer.stop()
+            try:
+                self.autosave_path.unlink(missing_ok=True)
+            except OSError:
+                self.autosave_now(sync=True)  # (could not remove it: at least it holds the drawing as saved)
+            return
+        self.autosave_now(sync=True)
 
     def open_session(self, path: str | None = None) -> int | None:
         path = path or self._ask_open("Open a session", f"ShapeMask session (*{SESSION_SUFFIX});;All files (*)")

@@ -466,6 +466,27 @@ def test_a_save_waiting_behind_a_long_job_is_written_at_close_or_the_window_stay
     assert np.array_equal(load_session(good.read_bytes()).subjects["A"].front, front)
 
 
+def test_a_drawing_saved_as_it_is_leaves_nothing_to_recover_and_a_later_change_does(qtbot, make_window, predictor,
+                                                                                    autosave_dir, tmp_path):
+    path = autosave_dir / "autosave.smsession"
+    front, lateral = body_masks(predictor, seed=8)
+    for change_after_saving in (False, True):
+        w = make_window()
+        w.document("front").set_mask(front)
+        w.autosave_now(sync=True)
+        assert path.exists()
+        w.save_session(str(tmp_path / "mine.smsession"))
+        qtbot.waitUntil(lambda: "Session saved" in w.statusBar().currentMessage(), timeout=SETTLE_TIMEOUT_MS)
+        if change_after_saving:
+            w.document("lateral").set_mask(lateral)
+        w.close()
+        assert path.exists() is change_after_saving  # saved as it is: the next start has nothing to ask about
+        if change_after_saving:
+            from shapemask_studio.core.session import load_session
+
+            assert np.array_equal(load_session(path.read_bytes()).subjects["A"].lateral, lateral)
+
+
 def test_autosave_is_debounced(qtbot, make_window, predictor, autosave_dir):
     w = make_window()
     front, _ = body_masks(predictor)
