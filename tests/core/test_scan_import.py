@@ -357,6 +357,28 @@ def test_a_cut_off_obj_says_so(tmp_path):
     assert not any("cut off" in n for n in scan_import.load_scan(full).notices)
 
 
+@pytest.mark.parametrize("kept", [0.6, 0.05])
+def test_a_cut_off_binary_stl_says_so(tmp_path, kept):
+    """A binary STL holding fewer triangles than its header counts: refused, or loaded with a notice, but
+    said to be cut off (not "has no vertices"); an ASCII STL and a whole one are not."""
+    full = tmp_path / "full.stl"
+    trimesh.creation.icosphere(subdivisions=4).export(str(full))
+    data = full.read_bytes()
+    cut = tmp_path / "cut.stl"
+    cut.write_bytes(data[: int(len(data) * kept)])
+    try:
+        scan = scan_import.load_scan(cut)
+    except ShapeMaskError as exc:
+        assert "cut off" in str(exc) and "cut.stl" in str(exc), exc
+    else:
+        assert any("cut off" in n for n in scan.notices), scan.notices
+    ascii_stl = tmp_path / "text.stl"
+    ascii_stl.write_bytes(trimesh.exchange.stl.export_stl_ascii(trimesh.creation.icosphere(subdivisions=3)).encode())
+    for whole in (full, ascii_stl):
+        assert not scan_import._ends_mid_line(whole)
+    assert scan_import._ends_mid_line(cut)
+
+
 def test_point_cloud_says_so(tmp_path):
     path = tmp_path / "cloud.ply"
     trimesh.PointCloud(np.random.default_rng(0).normal(size=(100, 3))).export(str(path))
