@@ -473,8 +473,8 @@ def _lateral_layout(ck: dict) -> str:
 
 
 #: the settings of an extract-features run that decide which masks of its bodies its rows hold (a reused file
-#: must match; its dataset may be another rendering of the same bodies, e.g. of another lateral layout, which
-#: the rows' targets and the layout check)
+#: must match them; its dataset may be another rendering of the same bodies, e.g. of another lateral layout:
+#: the rows' targets and the layout check see to that)
 _ROW_SETTINGS = ("perturbed_copies", "hand_drawn_share", "limit", "seed")
 
 
