@@ -370,10 +370,14 @@ def _spread(points: np.ndarray) -> np.ndarray:
     return hi - lo
 
 
+def _along(values: np.ndarray) -> np.ndarray:
+    """Each of ``values`` as a fraction of the way from their lowest (0) to their highest (1)."""
+    return (values - values.min()) / max(float(np.ptp(values)), 1e-12)
+
+
 def _gathered_in_the_middle(values: np.ndarray) -> float:
     """The share of ``values`` in the middle 40 % of their range."""
-    t = (values - values.min()) / max(float(np.ptp(values)), 1e-12)
-    return float(np.mean(np.abs(t - 0.5) < 0.2))
+    return float(np.mean(np.abs(_along(values) - 0.5) < 0.2))
 
 
 def detect_up(samples: np.ndarray) -> tuple[np.ndarray, dict]:
@@ -390,8 +394,7 @@ def detect_up(samples: np.ndarray) -> tuple[np.ndarray, dict]:
     if extent[order[1]] >= UP_TIE_RATIO * extent[order[0]]:
         axis = min(order[:2], key=lambda i: _gathered_in_the_middle(samples[:, i]))
         by = "spread"
-    s = samples[:, axis]
-    t = (s - s.min()) / max(np.ptp(s), 1e-12)
+    t = _along(samples[:, axis])
     horiz = [i for i in range(3) if i != axis]
     eps = 1e-9 * extent[axis]
     # The shoulder band (with the arms) is wider than the shins...
@@ -416,7 +419,7 @@ def detect_facing(samples: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, dict
     """
     axis = int(np.argmax(np.abs(up)))
     h = samples @ up
-    t = (h - h.min()) / max(np.ptp(h), 1e-12)
+    t = _along(h)
     horiz = [i for i in range(3) if i != axis]
     shoulders = samples[_band(t, 0.72, 0.82)][:, horiz]
     width = _spread(shoulders)
