@@ -438,12 +438,10 @@ def _black_level(img: np.ndarray) -> float:
     image black everywhere, which gives an empty mask)."""
     if img.dtype == bool:
         return 0.5
-    if np.issubdtype(img.dtype, np.integer):
-        return max(float(img.max()), 0.0) / 2.0
-    finite = img[np.isfinite(img)]
-    if finite.size == 0:
+    values = img if np.issubdtype(img.dtype, np.integer) else img[np.isfinite(img)]
+    if values.size == 0:
         raise ShapeMaskError("image has no finite pixel values")
-    return max(float(finite.max()), 0.0) / 2.0
+    return max(float(values.max()), 0.0) / 2.0
 
 
 #: EXIF orientation tag -> the array operation that shows the image upright, as a viewer does
