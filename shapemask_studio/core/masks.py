@@ -32,6 +32,9 @@ RENDER_BODY_ROWS = 480  #: rows a rendered body spans before framing (4x the net
 MAX_IMAGE_PX = 2048
 #: a part apart from the body at least this fraction of its area is another figure, not a speck
 OTHER_FIGURE_FRACTION = 0.2
+#: A part of a mask smaller than this fraction of its largest part is a speck, dropped before any other repair
+#: (the parts that a thin cut splits off a body, a hand or a foot, are larger: 1-5% of it)
+SPECK_FRACTION = 0.005
 _MAX_IMAGE_PIXELS = 80_000_000  #: refuse anything larger outright (a decompression bomb)
 
 
@@ -593,6 +596,19 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
         raise ShapeMaskError(f"{view} mask is empty")
     if count > 0.97 * total:
         raise ShapeMaskError(f"{view} mask is all white: draw the body in white on black")
+    # Specks go first: scattered over the image (salt noise, dust on a scan) they would stretch the body's box,
+    # and with it the closing's radius, over the whole image, and the closing would merge them into the body.
+    labels, n = ndimage.label(m)
+    speck_px = speck_n = 0
+    if n > 1:
+        sizes = np.bincount(labels.ravel())
+        sizes[0] = 0
+        keep = sizes >= SPECK_FRACTION * sizes.max()
+        keep[0] = False
+        speck_n = n - int(np.count_nonzero(keep))
+        if speck_n:
+            m = keep[labels]
+            speck_px = count - int(np.count_nonzero(m))
     rows = np.flatnonzero(m.any(axis=1))
     cols = np.flatnonzero(m.any(axis=0))
     h = rows[-1] - rows[0] + 1
@@ -622,8 +638,10 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
             report.add("keep_largest_figure", int(sub.sum() - kept.sum()), components_removed=int(n - 1),
                        figures=figures, note=f"the {view} mask holds {figures} separate figures; only the largest was kept")
         else:
-            report.add("remove_specks", int(sub.sum() - kept.sum()), components_removed=int(n - 1))
+            speck_px += int(sub.sum() - kept.sum())
+            speck_n += n - 1
         sub = kept
+    report.add("remove_specks", speck_px, components_removed=speck_n)
     filled = fill_enclosed(sub)
     report.add("fill_holes", int(filled.sum() - sub.sum()))
     m = np.zeros_like(m)

@@ -433,6 +433,19 @@ def test_clean_mask_removes_specks(small_front):
     np.testing.assert_array_equal(out, clean)
 
 
+@pytest.mark.parametrize("px", [128, 512])
+def test_clean_mask_drops_salt_noise_before_closing(renderer, body_space, px):
+    """10% of the pixels set at random (a noisy scan or photo threshold): the specks are dropped before the
+    closing, so they neither stretch the body's box (and the closing's radius) nor get merged into the body."""
+    for view, rendered in zip(("front", "lateral"), renderer.render(body_space.mean)):
+        body = M.frame_mask(rendered, px) > 0.5
+        noisy = body | (np.random.default_rng(3).random(body.shape) < 0.1)
+        out, report = M.clean_mask(noisy, view=view)
+        assert M.iou(out, body) > 0.95
+        assert steps(report)["remove_specks"]["components_removed"] > 100
+        assert steps(report).get("close_gaps", {"radius_px": 1})["radius_px"] <= px // M.MASK_PX
+
+
 def test_clean_mask_fills_holes(small_front):
     holed = small_front.copy()
     r0, r1, c0, c1 = bbox(small_front)
