@@ -37,7 +37,7 @@ from scipy import sparse
 from scipy.spatial import cKDTree
 
 from shapemask_studio.core.errors import ShapeMaskError
-from shapemask_studio.core.masks import RENDER_BODY_ROWS, clean_mask, frame_mask, render_view
+from shapemask_studio.core.masks import OTHER_FIGURE_FRACTION, RENDER_BODY_ROWS, clean_mask, frame_mask, render_view
 
 SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}  #: metres per file unit
@@ -310,8 +310,23 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
     labels = vertex_components(len(v), f)
     piece_area = np.bincount(labels[f[:, 0]], area, minlength=labels.max() + 1)
     small = piece_area < SPECK_AREA_FRACTION * piece_area.sum()
-    apart = _apart_from_the_body(v, labels, piece_area) & ~small
-    drop = small | apart
+    big = piece_area >= APART_AREA_FRACTION * piece_area.sum()
+    if not big.any():
+        big = piece_area == piece_area.max()
+    figure = _figures(v, labels, big)
+    figure_area = np.bincount(figure[big], piece_area[big])
+    main = int(np.argmax(figure_area))
+    # Another person beside the body (or a figure-sized thing) is not part of it: keep the largest figure, as
+    # clean_mask does with a drawing, and say so (the two would make one wide body and its side view a blur).
+    other = big & (figure != main) & (figure_area[np.maximum(figure, 0)] >= OTHER_FIGURE_FRACTION * figure_area[main])
+    if other.any():
+        n_figures = 1 + len(np.unique(figure[other]))
+        notices.append(f"the scan holds {n_figures} separate figures: kept the largest "
+                       f"({figure_area[main] / piece_area.sum():.0%} of the area) and dropped the other"
+                       f"{'s' if n_figures > 2 else ''} ({int(other[labels[f[:, 0]]].sum())} faces); "
+                       "crop the scan to one person to choose another")
+    apart = _apart_from_the_body(v, labels, big & ~other) & ~small & ~other
+    drop = small | apart | other
     if drop.any() and not drop.all():
         face_piece = labels[f[:, 0]]
         for dropped, where in ((small, ""), (apart, " apart from the body")):
@@ -324,22 +339,40 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
     return v, f, notices
 
 
-def _apart_from_the_body(v: np.ndarray, labels: np.ndarray, piece_area: np.ndarray) -> np.ndarray:
-    """Per connected piece: whether it is small (under APART_AREA_FRACTION of the area) and lies further than
-    APART_DISTANCE of the body's extent from the body's pieces (the larger ones): a bit of the scanning rig
-    over the head, a stand beside the body, which would otherwise set the scan's height and its framing.
-    A hand or a foot that a hole in the scan cut off lies near the body and stays."""
-    big = piece_area >= APART_AREA_FRACTION * piece_area.sum()
-    if not big.any():
-        big = piece_area == piece_area.max()
-    if big.all():
-        return np.zeros(len(piece_area), bool)
-    on_body = big[labels]
+def _figures(v: np.ndarray, labels: np.ndarray, big: np.ndarray) -> np.ndarray:
+    """Per connected piece: which figure it belongs to, for the large pieces (``big``; -1 for the others). Large
+    pieces within APART_DISTANCE of the largest one's extent of each other are one figure (a body that holes in
+    the scan cut apart); a second person standing apart is another."""
+    figure = np.full(len(big), -1)
+    pieces = np.flatnonzero(big)
+    figure[pieces] = np.arange(len(pieces))
+    if len(pieces) > 1:
+        points = [v[labels == p] for p in pieces]
+        reach = APART_DISTANCE * max(float(np.ptp(x, axis=0).max()) for x in points)
+        near = np.zeros((len(pieces), len(pieces)), bool)
+        for i in range(len(pieces)):
+            tree = cKDTree(points[i])
+            for j in range(i + 1, len(pieces)):
+                near[i, j] = np.isfinite(tree.query(points[j], k=1, distance_upper_bound=reach)[0]).any()
+        from scipy.sparse.csgraph import connected_components
+
+        figure[pieces] = connected_components(sparse.csr_matrix(near), directed=False)[1]
+    return figure
+
+
+def _apart_from_the_body(v: np.ndarray, labels: np.ndarray, body_pieces: np.ndarray) -> np.ndarray:
+    """Per connected piece: whether it lies further than APART_DISTANCE of the body's extent from the body's
+    pieces (``body_pieces``, the larger ones): a bit of the scanning rig over the head, a stand beside the body,
+    which would otherwise set the scan's height and its framing. A hand or a foot that a hole in the scan cut off
+    lies near the body and stays."""
+    if body_pieces.all():
+        return np.zeros(len(body_pieces), bool)
+    on_body = body_pieces[labels]
     body = v[on_body]
-    gap = np.full(len(piece_area), np.inf)
+    gap = np.full(len(body_pieces), np.inf)
     d, _ = cKDTree(body).query(v[~on_body], k=1)
     np.minimum.at(gap, labels[~on_body], d)
-    return (gap > APART_DISTANCE * float(np.ptp(body, axis=0).max())) & ~big
+    return (gap > APART_DISTANCE * float(np.ptp(body, axis=0).max())) & ~body_pieces
 
 
 def _parse_axis(text: str, what: str) -> np.ndarray:

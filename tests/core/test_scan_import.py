@@ -228,6 +228,34 @@ def test_a_piece_apart_from_the_body_is_dropped_and_a_hand_cut_off_is_kept(tmp_p
     assert np.ptp(truth[:, 0]) == pytest.approx(np.ptp(v[:, 0]), abs=1e-6)
 
 
+def test_a_second_person_in_the_scan_is_dropped_and_a_body_cut_in_two_is_kept(tmp_path, body_space, body_coeffs):
+    """Two people side by side, the second a bit smaller: the scan keeps the larger one and says so. A body that
+    a missing strip across the waist cut in two large pieces is one figure and stays whole."""
+    path = tmp_path / "two.ply"
+    make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0,
+              noise_mm=0.0, offset=(0.0, 0.0, 0.0))
+    mesh = trimesh.load(str(path), process=False)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    other = v * 0.9 + [1.2, 0.0, 0.0]  # 1.2 m to the side, 10% smaller
+    trimesh.Trimesh(np.vstack([v, other]), np.vstack([f, f + len(v)]), process=False).export(str(path))
+    scan = scan_import.load_scan(path)
+    assert any(n.startswith("the scan holds 2 separate figures: kept the largest") for n in scan.notices), \
+        scan.notices
+    assert abs(scan.height_m - HEIGHT_M) < 0.005, scan.height_m
+    assert np.ptp(scan.vertices[:, 0]) == pytest.approx(np.ptp(v[:, 0]), abs=1e-6), "only the larger body"
+
+    z = v[:, 2]
+    waist = z.min() + 0.55 * np.ptp(z)
+    cut = f[~((np.abs(z - waist) < 0.02)[f]).any(axis=1)]  # a 4 cm strip missing all round
+    trimesh.Trimesh(v, cut, process=False).export(str(path))
+    piece = scan_import.vertex_components(len(v), cut)[cut[:, 0]]
+    area = np.bincount(piece, scan_import.face_areas(v, cut))
+    assert np.sum(area > 0.2 * area.sum()) == 2, "the strip cuts the body in two large pieces"
+    scan = scan_import.load_scan(path)
+    assert not any("figures" in n or "apart" in n for n in scan.notices), scan.notices
+    assert abs(scan.height_m - HEIGHT_M) < 0.005, scan.height_m
+
+
 def test_nan_vertices_are_dropped_with_a_notice(tmp_path, body_space, body_coeffs):
     path = tmp_path / "nan.ply"
     make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0)
