@@ -287,8 +287,10 @@ def cmd_masks(args) -> dict:
     predictor = _load_predictor()
     scan = scan_import.load_scan(args.scan, unit=args.unit, up=args.up, facing=args.facing, predictor=predictor)
     masks = scan_import.scan_masks(scan, predictor)
+    # The body these masks give, only to check them: one that matches them poorly points at a wrong frame.
+    warnings = _fit_warnings(scan_import.predict_from_masks(predictor, masks), scan)
     report = {"scan": str(args.scan), "detected": masks.detected, "notices": scan.notices, "repairs": masks.repairs,
-              "mask_px": list(masks.front.shape)}
+              "mask_px": list(masks.front.shape), "warnings": warnings}
     files = {out_dir / "front.png": mask_to_png_bytes(masks.front),
              out_dir / "lateral.png": mask_to_png_bytes(masks.lateral)}
     files[out_dir / "report.json"] = json.dumps(report, indent=1) + "\n"
@@ -300,6 +302,7 @@ def cmd_masks(args) -> dict:
         f"facing {det['facing']} ({det['facing_source']}), height {det['height_m']} m",
         *(f"notice: {n}" for n in scan.notices),
         *_repair_lines(masks.repairs),
+        *(f"warning: {w}" for w in warnings),
     ])
     return report
 

@@ -249,7 +249,7 @@ def test_masks_from_a_scan(inputs, tmp_path, capsys):
         img = cv2.imread(str(out_dir / name), cv2.IMREAD_GRAYSCALE)
         assert img.shape == (128, 128) and set(np.unique(img)) <= {0, 255}
     report = json.loads((out_dir / "report.json").read_text())
-    assert {"detected", "notices", "repairs"} <= set(report)
+    assert {"detected", "notices", "repairs", "warnings"} <= set(report)
     assert "unit cm" in stdout
 
 
@@ -361,6 +361,9 @@ def test_a_poor_fit_is_warned_about(inputs, tmp_path, capsys, monkeypatch):
     assert rc == 0, err
     warnings = json.loads(stdout)["warnings"]  # from a scan: what to pass if its frame was detected wrong
     assert len(warnings) == 1 and "the scan's masks poorly" in warnings[0] and "--up, --facing" in warnings[0]
+    rc, stdout, err = run(["masks", "--scan", inputs["scan"], "--out-dir", tmp_path / "m"], capsys)
+    assert rc == 0 and "warning: the body matches the scan's masks poorly" in stdout, err  # masks alone, too
+    assert json.loads((tmp_path / "m" / "report.json").read_text())["warnings"] == warnings
     monkeypatch.setattr(inference, "POOR_FIT_IOU", 0.0)
     rc, stdout, _ = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
     assert rc == 0 and "warning" not in stdout
