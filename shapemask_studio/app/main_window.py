@@ -1059,6 +1059,7 @@ class MainWindow(SessionMixin, QMainWindow):
         # down drops it: stop the worker first, then write the current state here.
         if "autosave" in self._jobs.values():
             self._autosave_dirty = True
+        self.hide()  # a long job (a scan import) stops at its next stage, up to seconds: not with a frozen window
         self.worker.shutdown()
         self.close_autosave()
         if self._autosave_lock is not None:

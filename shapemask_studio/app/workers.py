@@ -37,7 +37,7 @@ from typing import Any, Callable
 import numpy as np
 from PySide6.QtCore import QObject, Signal
 
-from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.errors import Cancelled, ShapeMaskError
 
 LIVE, JOBS = "live", "jobs"
 LANE_NICENESS = 5  #: the lanes' threads run this much nicer than the GUI thread, so the brush comes first
@@ -607,7 +607,10 @@ def _job_import_scan(ctx: JobContext, path: str, doc_shape) -> ScanResult:
 
     predictor = _require_predictor(ctx)
     ctx.progress(0.1, "reading the scan")
-    scan = load_scan(path, predictor=predictor)
+    try:
+        scan = load_scan(path, predictor=predictor, should_stop=ctx.should_stop)
+    except Cancelled:
+        return None
     if ctx.should_stop():
         return None
     ctx.progress(0.6, "extracting the masks")

@@ -1,4 +1,4 @@
-"""The one exception type that bad input raises."""
+"""The exception type that bad input raises, and the one a job stopped on request raises."""
 
 
 class ShapeMaskError(Exception):
@@ -7,3 +7,7 @@ class ShapeMaskError(Exception):
     The CLI prints the message and exits non-zero; the app shows it and keeps the
     user's work.
     """
+
+
+class Cancelled(Exception):
+    """A long job stopped because its caller asked it to (``should_stop``): not an error to show."""

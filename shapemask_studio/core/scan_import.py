@@ -36,7 +36,7 @@ import numpy as np
 from scipy import sparse
 from scipy.spatial import cKDTree
 
-from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.errors import Cancelled, ShapeMaskError
 from shapemask_studio.core.masks import OTHER_FIGURE_FRACTION, RENDER_BODY_ROWS, clean_mask, frame_mask, render_view
 
 SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
@@ -488,7 +488,7 @@ def _canonical_scan(v_file: np.ndarray, faces: np.ndarray, m_per_unit: float, ro
 
 
 def load_scan(path, unit: str | None = None, up: str | None = None, facing: str | None = None,
-              predictor=None) -> Scan:
+              predictor=None, should_stop=None) -> Scan:
     """Load a scan file into the canonical frame, detecting its unit, up axis and facing.
 
     Parameters
@@ -501,14 +501,22 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
     predictor : optional :class:`~shapemask_studio.core.inference.Predictor`; with
         it, an undetermined facing is chosen by how well the networks fit each of
         the four (see the module docstring)
+    should_stop : optional callable, asked between the stages (a large scan takes seconds); when it
+        returns true, :class:`~shapemask_studio.core.errors.Cancelled` is raised
 
     Returns
     -------
     :class:`Scan`; ``detected`` says what was found and how, ``notices`` what was changed.
     """
+    def check() -> None:
+        if should_stop is not None and should_stop():
+            raise Cancelled(f"loading {Path(path).name} was stopped")
+
     t0 = time.perf_counter()
     v_file, faces = read_mesh(path)
+    check()
     v_file, faces, notices = clean_mesh(v_file, faces, name=f"scan {Path(path).name}")
+    check()
     if _ends_mid_line(path):
         notices.append("the file ends in the middle of a line: it may be cut off, and part of the scan missing")
     samples_file, _ = sample_surface(v_file, faces, N_SAMPLES, seed=0)
@@ -563,7 +571,8 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
     if facing is None and predictor is not None:
         # Score the four facings on a light copy; big scans cost the same as small ones here.
         light = (v_file, faces) if len(faces) <= PROBE_FACES else cluster_decimate(v_file, faces, PROBE_FACES)
-        best, info = _facing_by_fit(lambda fv: build(fv, *light), up_vec, facing_vec, predictor)
+        check()
+        best, info = _facing_by_fit(lambda fv: build(fv, *light), up_vec, facing_vec, predictor, check)
         detected.update(info)
         facing_vec = best
     scan = build(facing_vec)
@@ -571,12 +580,15 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
     return scan
 
 
-def _facing_by_fit(build, up_vec: np.ndarray, geometric: np.ndarray, predictor) -> tuple[np.ndarray, dict]:
-    """Try the four horizontal facings; return the one whose masks the networks fit best, and the scores."""
+def _facing_by_fit(build, up_vec: np.ndarray, geometric: np.ndarray, predictor, check=lambda: None
+                   ) -> tuple[np.ndarray, dict]:
+    """Try the four horizontal facings; return the one whose masks the networks fit best, and the scores
+    (``check`` is called before each: it may raise to stop)."""
     axis = int(np.argmax(np.abs(up_vec)))
     scores, vectors = {}, {}
     for i in (j for j in range(3) if j != axis):
         for sign in (1.0, -1.0):
+            check()
             fv = np.zeros(3)
             fv[i] = sign
             try:

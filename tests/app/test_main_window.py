@@ -229,6 +229,39 @@ def test_import_scan_gives_masks_and_body(qtbot, window, predictor, tmp_path):
     assert window.scan_panel.repairs.count() >= 1
 
 
+def test_closing_during_a_scan_import_stops_it_at_its_next_stage(qtbot, make_window, predictor, tmp_path,
+                                                                  monkeypatch):
+    """The window closes while a large scan is still being read: the import stops when the reading ends, the
+    later stages (cleaning, the facings) never run, and the window is gone at once rather than frozen."""
+    import threading
+    import time
+
+    from shapemask_studio.core import scan_import
+    from shapemask_studio.core.export import to_canonical, to_obj
+
+    space = predictor.space
+    path = tmp_path / "scan.obj"
+    path.write_text(to_obj(to_canonical(space.mean, 175.0), space.faces))
+    reading, cleaned = threading.Event(), []
+    read_mesh, clean_mesh = scan_import.read_mesh, scan_import.clean_mesh
+
+    def slow_read(p):
+        reading.set()
+        time.sleep(1.0)  # a large file
+        return read_mesh(p)
+
+    monkeypatch.setattr(scan_import, "read_mesh", slow_read)
+    monkeypatch.setattr(scan_import, "clean_mesh", lambda *a, **k: cleaned.append(1) or clean_mesh(*a, **k))
+    window = make_window()
+    qtbot.waitUntil(lambda: window.model_ready, timeout=SETTLE_TIMEOUT_MS)
+    window.import_scan(str(path))
+    assert reading.wait(10)
+    window.close()
+    assert not window.isVisible()
+    assert not any(lane.thread.is_alive() for lane in window.worker._lanes.values())
+    assert not cleaned, "the import went on after the window closed"
+
+
 def test_a_scan_import_goes_to_the_subject_that_asked(qtbot, window, predictor, tmp_path):
     from shapemask_studio.core.export import to_canonical, to_obj
 

@@ -17,7 +17,7 @@ from hypothesis.extra.numpy import arrays
 from scipy.spatial import cKDTree
 
 from shapemask_studio.core import scan_import
-from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.errors import Cancelled, ShapeMaskError
 from shapemask_studio.core.export import to_canonical
 from shapemask_studio.core.inference import Predictor
 from shapemask_studio.core.masks import iou
@@ -155,6 +155,25 @@ def test_scan_frame_round_trip(ply_scan):
     assert dist.max() < 1e-6, "canonical vertices map back onto the file's vertices"
     np.testing.assert_allclose(scan.from_scan_frame(back), scan.vertices, atol=1e-9)
     assert np.isclose(np.linalg.det(scan.rotation), 1.0), "a rotation, never a mirror"
+
+
+def test_loading_stops_between_its_stages_when_asked(ply_scan, random_predictor):
+    """The app's worker asks at each stage whether to stop (the window closes): the load raises Cancelled at
+    the next stage rather than running on for seconds."""
+    path, _ = ply_scan
+    for stop_at in (1, 2, 3, 5):
+        asked = []
+
+        def should_stop():
+            asked.append(True)
+            return len(asked) >= stop_at
+
+        with pytest.raises(Cancelled):
+            scan_import.load_scan(path, predictor=random_predictor, should_stop=should_stop)
+        assert len(asked) == stop_at
+    asked = []
+    scan_import.load_scan(path, predictor=random_predictor, should_stop=lambda: asked.append(True) or False)
+    assert len(asked) == 3 + 4, "after reading, after cleaning, before the facings and before each of the four"
 
 
 def test_overrides_win(tmp_path, body_space, body_coeffs):
