@@ -351,6 +351,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self._jobs.pop(job_id, None)
         self._mask_target.pop(job_id, None)
         self._stale_mask_files.pop(job_id, None)
+        self._save_versions.pop(job_id, None)  # (a session file not written saves nothing)
         if kind == "prediction":
             for subj in self.subjects.values():
                 if job_id == subj.latest_id:

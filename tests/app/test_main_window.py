@@ -327,6 +327,16 @@ def test_export_obj_skeleton_masks(qtbot, window, tmp_path):
 
 
 # ---------------------------------------------------------------- sessions
+def test_a_failed_session_save_says_so_and_leaves_the_drawing_unsaved(qtbot, window, predictor, tmp_path):
+    front, _ = body_masks(predictor, seed=4)
+    window.document("front").set_mask(front)
+    window.save_session(str(tmp_path / "no such folder" / "s.smsession"))
+    qtbot.waitUntil(lambda: bool(window.errors), timeout=SETTLE_TIMEOUT_MS)
+    assert "Save session" in window.errors[-1] or "session" in window.errors[-1].lower(), window.errors
+    assert not window._save_versions, "the failed write's entry is dropped"
+    assert window._saved_versions != window.mask_versions(), "the drawing is not taken as saved"
+
+
 def test_session_save_and_load(qtbot, make_window, window, predictor, tmp_path):
     front, lateral = body_masks(predictor, seed=4)
     window.document("front").set_mask(front)
