@@ -100,6 +100,7 @@ class MaskCanvas(QWidget):
     def set_document(self, doc: MaskDocument) -> None:
         if self.document is doc:
             return
+        self.end_stroke()  # (a stroke belongs to the document it began on)
         if self.document is not None:
             self.document.events.changed.disconnect(self._on_document_changed)
         self.document = doc
@@ -257,6 +258,8 @@ class MaskCanvas(QWidget):
         old = self._cursor_rect(self._cursor)
         self._cursor = event.position()
         self.update(old.united(self._cursor_rect(self._cursor)))
+        if self._painting_button is not None and not event.buttons() & self._painting_button:
+            self.end_stroke()  # released where no release reached us (a message box was open meanwhile)
         if self._painting_button is not None and self.document is not None:
             self._paint_at(event.position())
         event.accept()
@@ -266,10 +269,18 @@ class MaskCanvas(QWidget):
             return super().mouseReleaseEvent(event)
         t = time.perf_counter()
         self._paint_at(event.position())
-        self._painting_button = None
-        self.document.commit_stroke()
-        self.stroke_finished.emit(t)
+        self.end_stroke(t)
         event.accept()
+
+    def end_stroke(self, t_release: float | None = None) -> None:
+        """Finish the stroke in progress, if any, as a release would (a modal box that opens mid-drag takes
+        the release: the stroke must not go on painting with no button held)."""
+        if self._painting_button is None:
+            return
+        self._painting_button = None
+        if self.document is not None and self.document.in_stroke:
+            self.document.commit_stroke()
+            self.stroke_finished.emit(time.perf_counter() if t_release is None else t_release)
 
     def leaveEvent(self, event) -> None:  # noqa: N802 (Qt)
         old = self._cursor_rect(self._cursor)

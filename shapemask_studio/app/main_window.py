@@ -248,6 +248,8 @@ class MainWindow(SessionMixin, QMainWindow):
         self.errors.append(message)
         self.statusBar().showMessage(message, 15000)
         if modal_box and not self._closing:
+            for c in getattr(self, "canvases", {}).values():
+                c.end_stroke()  # the box takes the mouse: its release would never reach the canvas
             box = QMessageBox(QMessageBox.Icon.Warning, title, message, QMessageBox.StandardButton.Ok, self)
             box.setAttribute(Qt.WidgetAttribute.WA_DeleteOnClose)
             box.finished.connect(lambda _r, b=box: b in self._boxes and self._boxes.remove(b))

@@ -38,6 +38,37 @@ def qtbot_stroke(qtbot, canvas, points):
 
 
 # ------------------------------------------------------------------ painting
+def test_a_message_box_mid_stroke_ends_the_stroke(qtbot, window):
+    """A box that opens while the button is held (the networks failed to load, an import failed) takes the
+    release: the stroke ends when the box opens, and the brush does not paint on with no button held."""
+    from PySide6.QtCore import QEvent, QPointF
+    from PySide6.QtGui import QMouseEvent
+    from PySide6.QtWidgets import QApplication
+
+    canvas, doc = window.canvases["front"], window.document("front")
+
+    def send(kind, rc, button, buttons):
+        p = canvas.to_widget(*rc)
+        QApplication.sendEvent(canvas, QMouseEvent(kind, QPointF(p), QPointF(canvas.mapToGlobal(p.toPoint())),
+                                                   button, buttons, Qt.KeyboardModifier.NoModifier))
+
+    left, none = Qt.MouseButton.LeftButton, Qt.MouseButton.NoButton
+    send(QEvent.Type.MouseButtonPress, (100, 100), left, left)
+    assert canvas.painting and doc.in_stroke
+    window.show_error("the networks could not be loaded", "Test")
+    assert not canvas.painting and not doc.in_stroke, "the stroke ended as the box opened"
+    painted = doc.mask.copy()
+    send(QEvent.Type.MouseMove, (100, 160), none, none)
+    assert np.array_equal(doc.mask, painted), "no painting without a button"
+    assert doc.can_undo, "the stroke was committed: it can be undone"
+
+    send(QEvent.Type.MouseButtonPress, (150, 100), left, left)  # a release lost some other way
+    send(QEvent.Type.MouseMove, (150, 130), none, none)
+    assert not canvas.painting and not doc.in_stroke
+    send(QEvent.Type.MouseMove, (150, 180), none, none)
+    assert not doc.mask[150, 170:190].any()
+
+
 def test_stroke_reconstructs_and_undo_restores(qtbot, window):
     start_from_mean(qtbot, window)
     doc = window.document("front")
