@@ -55,6 +55,7 @@ def main(argv=None) -> int:
     shot = args.screenshot
     window = MainWindow(autosave_dir=False if shot else None, recovery="discard" if shot else "ask")
     install_excepthook(window)
+    window.confirm_close_unsaved = not shot  # (a screenshot's masks come from files: nothing to lose)
     if args.size:
         w, h = (int(x) for x in args.size.lower().split("x"))
         window.resize(w, h)

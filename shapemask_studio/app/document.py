@@ -187,6 +187,8 @@ class MaskDocument:
 
     @radius_px.setter
     def radius_px(self, value: float) -> None:
+        if not np.isfinite(value):
+            return  # (a NaN from a foreign session file would break every dab)
         value = float(np.clip(value, MIN_RADIUS_PX, MAX_RADIUS_PX))
         if value != self._radius_px:
             self._radius_px = value

@@ -121,6 +121,11 @@ class MainWindow(SessionMixin, QMainWindow):
         self._dirty_since = 0.0  # when the first change not autosaved yet was made (time.monotonic)
         self._save_versions: dict[int, tuple] = {}  # session write job -> the masks' versions it saves
         self._saved_versions: tuple | None = None  # the masks' versions the last session written holds
+        #: ask before a close that would lose a drawing no file holds (no autosave here, or it fails)
+        self.confirm_close_unsaved = True
+        self._close_confirmed = False  # the user chose "Discard" in that question
+        self._close_when_saved: int | None = None  # the session write whose success closes the window
+        self._close_box: QMessageBox | None = None
 
         self.worker = Worker(predictor_loader, space_loader, parent=self)
         qc = Qt.ConnectionType.QueuedConnection
@@ -132,7 +137,6 @@ class MainWindow(SessionMixin, QMainWindow):
         for subj in self.subjects.values():
             for doc in subj.docs.values():
                 doc.events.changed.connect(lambda ev, s=subj.name: self._on_document_changed(s, ev))
-        self._show_subject(self.active)
 
         self._live_timer = QTimer(self)
         self._live_timer.setSingleShot(True)
@@ -146,6 +150,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self._auto_refine_timer.setSingleShot(True)
         self._auto_refine_timer.setInterval(AUTO_REFINE_PAUSE_MS)
         self._auto_refine_timer.timeout.connect(self._auto_refine)
+        self._show_subject(self.active)
         self._autosave_lock = None
         if autosave_dir is False:
             self.autosave_path = None
@@ -269,6 +274,7 @@ class MainWindow(SessionMixin, QMainWindow):
 
     # ====================================================== subjects/docs
     def _show_subject(self, name: str) -> None:
+        self._auto_refine_timer.stop()  # the pause it waits for was on the other subject's drawing
         self.active = name
         subj = self.subjects[name]
         for v, c in self.canvases.items():
@@ -320,7 +326,8 @@ class MainWindow(SessionMixin, QMainWindow):
         """Send the subject's masks to the worker (latest wins); show the mean body when nothing is drawn."""
         drawn = subj.drawn()
         if not drawn:
-            subj.latest_id = subj.min_valid_id = self.worker.next_id  # drop anything in flight
+            subj.min_valid_id = self.worker.next_id  # drop anything in flight
+            subj.latest_id = -1  # (no job's: next_id is the next request's, maybe another subject's)
             subj.shown, subj.extras, subj.error = None, None, ""
             if subj.name == self.active:
                 self._apply_shown(subj)
@@ -507,7 +514,11 @@ class MainWindow(SessionMixin, QMainWindow):
             self.measurements.set_measurements(None, "Draw a mask (or start from the mean body) to see the body's "
                                                "measurements.")
             self.body_view.caption.setText("mean body")
+            if not self.model_error:
+                self.body_view.set_message("")  # (another subject's error; the networks' own stays)
             self.body_view.render()
+        if subj.error:  # this subject's last prediction failed: say so over its (older) body
+            self.body_view.set_message(subj.error)
         self._update_status(subj)
 
     def _apply_extras(self, subj: Subject) -> None:
@@ -687,6 +698,11 @@ class MainWindow(SessionMixin, QMainWindow):
         self._set_reference_coeffs(shown.prediction.coeffs, shown.prediction.vertices)
         self.statusBar().showMessage("Current body pinned as the reference", 4000)
 
+    def _clear_reference(self) -> None:
+        self.reference_coeffs = self.reference_vertices = None
+        self.body_view.set_reference(None)
+        self._update_heatmap(self.subject)
+
     def _set_reference_coeffs(self, coeffs, vertices=None) -> None:
         self.reference_coeffs = np.asarray(coeffs, np.float32)
         if vertices is None and self.space is not None:
@@ -808,11 +824,12 @@ class MainWindow(SessionMixin, QMainWindow):
                                      "brush if needed", 8000)
         self._request_all()  # every body is fitted to the scan and measured at its stature (as remove_scan)
 
-    def remove_scan(self) -> None:
+    def remove_scan(self, refit: bool = True) -> None:
         self.scan = None
         self.body_view.set_scan(None)
         self.scan_panel.clear_scan()
-        self._request_all()
+        if refit:
+            self._request_all()
 
     def _on_export_requested(self, kind: str) -> None:
         self.export(kind)
@@ -1053,6 +1070,12 @@ class MainWindow(SessionMixin, QMainWindow):
             event.ignore()
             self.show_error("Not written, so the window stays open to try again:\n" + "\n".join(failed))
             return
+        if self.confirm_close_unsaved and not self._close_confirmed:
+            at_risk = self.drawing_at_risk()
+            if at_risk:
+                event.ignore()
+                self._ask_close_unsaved(at_risk)
+                return
         self._closing = True
         self._live_timer.stop()
         for d in self._all_docs():

@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 
 import numpy as np
-from PySide6.QtCore import QStandardPaths
+from PySide6.QtCore import QStandardPaths, Qt
 from PySide6.QtWidgets import QMessageBox
 
 from shapemask_studio.app.actions import HEATMAPS
@@ -78,8 +78,13 @@ class SessionMixin:
                 if not np.array_equal(resample_mask(m, self.doc_shape), subj.docs[v].mask):
                     subj.docs[v].set_mask(m)
         self._apply_settings(state.settings)
+        # What the session does not hold goes: a scan (the file names it only) and a reference it has none of.
+        if self.scan is not None:
+            self.remove_scan(refit=False)
         if state.reference_coeffs is not None:
             self._set_reference_coeffs(state.reference_coeffs)
+        elif self.reference_coeffs is not None:
+            self._clear_reference()
         if state.active in self.subjects:
             self._show_subject(state.active)
         self._request_all()
@@ -91,7 +96,7 @@ class SessionMixin:
             return v if isinstance(v, typ) and not (typ in (int, float) and isinstance(v, bool)) else default
 
         r = get("radius_px", (int, float))
-        if r is not None:
+        if r is not None and np.isfinite(r):
             self.set_radius(float(r))
         if get("tool", str) in ("brush", "eraser"):
             self.set_tool(s["tool"])
@@ -135,6 +140,50 @@ class SessionMixin:
     def _on_session_write(self, job_id: int, path: str) -> None:
         self._saved(job_id)
         self.statusBar().showMessage(f"Session saved to {path}", 6000)
+        if job_id == self._close_when_saved:  # "Save" in the question at close: saved, so close now
+            self._close_when_saved = None
+            self.close()
+
+    def drawing_at_risk(self) -> str | None:
+        """Why closing now would lose the drawing, or None: nothing is drawn, a session file holds it as it
+        is, or the autosave (written here to find out; again once the worker has stopped) does."""
+        from shapemask_studio.core.export import write_atomic
+        from shapemask_studio.core.session import save_session
+
+        if all(d.is_empty for d in self._all_docs()) or self._saved_versions == self.mask_versions():
+            return None
+        if self.autosave_path is None:
+            return "This window does not autosave (another window holds the autosave)"
+        try:
+            self.autosave_path.parent.mkdir(parents=True, exist_ok=True)
+            write_atomic(self.autosave_path, save_session(self.session_state()))
+        except (ShapeMaskError, OSError) as exc:
+            return f"The autosave could not be written ({exc})"
+        return None
+
+    def _ask_close_unsaved(self, why: str) -> None:
+        """Save, discard or keep a drawing that closing would lose (window-modal, not blocking)."""
+        if self._close_box is not None:
+            return
+        box = QMessageBox(QMessageBox.Icon.Warning, "Close ShapeMask Studio",
+                          f"{why}, so closing now loses the drawing. Save it as a session first?",
+                          QMessageBox.StandardButton.Save | QMessageBox.StandardButton.Discard
+                          | QMessageBox.StandardButton.Cancel, self)
+        box.setDefaultButton(QMessageBox.StandardButton.Save)
+        box.setAttribute(Qt.WidgetAttribute.WA_DeleteOnClose)
+        self._close_box = box
+
+        def answered(_result) -> None:
+            self._close_box = None
+            choice = box.standardButton(box.clickedButton()) if box.clickedButton() else None
+            if choice == QMessageBox.StandardButton.Discard:
+                self._close_confirmed = True
+                self.close()
+            elif choice == QMessageBox.StandardButton.Save:
+                self._close_when_saved = self.save_session()  # (None: the user cancelled the file dialog)
+
+        box.finished.connect(answered)
+        box.open()
 
     def _saved(self, job_id: int) -> None:
         """Session write ``job_id`` is on disk: the masks as they were when it was asked for are saved."""
@@ -170,6 +219,7 @@ class SessionMixin:
         except ShapeMaskError as exc:
             self.show_error(str(exc), "Open session")
             return
+        self._saved_versions = self.mask_versions()  # the file holds the drawing as it is now
         message = f"Opened {Path(result['path']).name}" + (f" (left out: subjects {', '.join(left_out)})"
                                                             if left_out else "")
         drawn_for = self.layout_mismatch(result["state"].settings)

@@ -103,6 +103,7 @@ def make_window(qtbot, predictor, autosave_dir):
 
     yield make
     for w in windows:
+        w.confirm_close_unsaved = False  # (a test's drawing is not to be kept)
         w.close()
     QApplication.processEvents()
     leaked = set(_ALL_PLOTTERS) - before

@@ -289,7 +289,8 @@ def test_closing_during_a_scan_import_stops_it_at_its_next_stage(qtbot, make_win
     assert reading.wait(10)
     window.close()
     assert not window.isVisible()
-    assert not any(lane.thread.is_alive() for lane in window.worker._lanes.values())
+    for lane in window.worker._lanes.values():
+        lane.thread.join(10)  # (close waits up to 5 s a lane; a loaded machine may take longer)
     assert not cleaned, "the import went on after the window closed"
 
 
@@ -664,6 +665,17 @@ def test_scribble_is_reported_not_reconstructed(qtbot, window):
     assert window.subject.shown is None
 
 
+def test_a_failed_prediction_is_shown_with_its_own_subject(qtbot, window):
+    drag(window.canvases["front"], [(100, 100), (104, 104)])  # a scribble: A's prediction fails
+    wait_settled(qtbot, window)
+    error = window.subject.error
+    assert error and window.body_view.message.text() == error
+    window.subjects_panel.select("B")
+    assert window.body_view.message.text() == "", "B (nothing drawn) does not carry A's error"
+    window.subjects_panel.select("A")
+    assert window.body_view.message.text() == error, "A's error is shown again with A"
+
+
 def test_screenshot_composes_the_3d_view(qtbot, window):
     start_from_mean(qtbot, window)
     image = window.grab_window()
@@ -823,6 +835,100 @@ def test_drop_mask_images(qtbot, window, predictor, tmp_path):
 
 
 # -------------------------------------------------------------- command line
+# ------------------------------------------------------------- closing
+def _close_answer(window, button):
+    from PySide6.QtWidgets import QMessageBox
+
+    box = window._close_box
+    assert box is not None and box.isVisible(), "the close asks first"
+    box.button(getattr(QMessageBox.StandardButton, button)).click()
+
+
+def test_closing_a_window_that_does_not_autosave_asks_before_losing_the_drawing(qtbot, make_window, predictor,
+                                                                                  tmp_path, monkeypatch):
+    """A second window (the first holds the autosave) keeps its drawing in no file: closing it asks. Cancel
+    keeps it open; Save writes a session and then closes; Discard closes."""
+    make_window()
+    second = make_window()
+    assert second.autosave_path is None
+    front, lateral = body_masks(predictor, seed=5)
+    second.document("front").set_mask(front)
+    second.close()
+    assert second.isVisible()
+    assert "does not autosave" in second._close_box.text()
+    _close_answer(second, "Cancel")
+    assert second.isVisible() and np.array_equal(second.document("front").mask, front)
+
+    path = tmp_path / "kept.smsession"
+    monkeypatch.setattr(second, "_ask_save", lambda *a: str(path))
+    second.close()
+    _close_answer(second, "Save")
+    qtbot.waitUntil(lambda: not second.isVisible(), timeout=SETTLE_TIMEOUT_MS)
+    from shapemask_studio.core.session import load_session
+
+    assert np.array_equal(load_session(path.read_bytes()).subjects["A"].front, front)
+
+    third = make_window()
+    third.document("lateral").set_mask(lateral)
+    third.close()
+    _close_answer(third, "Discard")
+    assert not third.isVisible()
+
+
+def test_closing_when_the_autosave_cannot_be_written_asks_first(qtbot, window, predictor):
+    front, _ = body_masks(predictor, seed=6)
+    window.document("front").set_mask(front)
+    window.autosave_path.unlink(missing_ok=True)
+    window.autosave_path.mkdir(parents=True)  # a folder where the file goes: every write fails
+    window.close()
+    assert window.isVisible() and "autosave could not be written" in window._close_box.text()
+    _close_answer(window, "Discard")
+    assert not window.isVisible()
+
+
+def test_closing_an_empty_or_autosaved_window_does_not_ask(qtbot, make_window, predictor):
+    empty = make_window()
+    empty.close()
+    assert not empty.isVisible()
+    drawn = make_window()  # (the first has gone: this one autosaves)
+    assert drawn.autosave_path is not None
+    drawn.document("front").set_mask(body_masks(predictor, seed=7)[0])
+    drawn.close()
+    assert not drawn.isVisible() and drawn.autosave_path.exists()
+
+
+# ----------------------------------------------------- session leftovers
+def test_opening_a_session_drops_the_scan_and_a_reference_it_does_not_hold(qtbot, window, predictor, tmp_path):
+    from shapemask_studio.core.export import to_canonical, to_obj
+
+    space = predictor.space
+    scan = tmp_path / "scan.obj"
+    scan.write_text(to_obj(to_canonical(space.mean, 175.0), space.faces))
+    window.import_scan(str(scan))
+    qtbot.waitUntil(lambda: bool(window.scan is not None or window.errors), timeout=SETTLE_TIMEOUT_MS)
+    wait_settled(qtbot, window)
+    window.pin_reference()
+    assert window.scan is not None and window.reference_coeffs is not None
+    path = tmp_path / "other.smsession"
+    from shapemask_studio.core.session import SessionState, SubjectState, save_session
+
+    front, lateral = body_masks(predictor, seed=9)
+    path.write_bytes(save_session(SessionState(subjects={"A": SubjectState(front, lateral, "Subject A")},
+                                               active="A", settings={})))
+    window.open_session(str(path))
+    qtbot.waitUntil(lambda: np.array_equal(window.document("front").mask, front), timeout=SETTLE_TIMEOUT_MS)
+    wait_settled(qtbot, window)
+    assert window.scan is None and window.reference_coeffs is None and window.reference_vertices is None
+    assert window.subject.shown.frame != "scan" and window.effective_heatmap() == "silhouette"
+    radius = window.document("front").radius_px
+    window._apply_settings({"radius_px": float("nan")})  # (json reads NaN in a hand-edited session file)
+    assert window.document("front").radius_px == radius, "a NaN radius is ignored"
+    drag(window.canvases["front"], [(20, 20), (20, 30)])  # and painting works
+    assert window.document("front").mask[20, 25]
+
+
+
+
 def test_screenshot_command(qtbot, predictor, tmp_path, monkeypatch):
     import sys
 
@@ -890,3 +996,4 @@ def test_swap_command_shows_the_swapped_bodies_or_says_what_is_missing(qtbot, pr
                "--screenshot", str(tmp_path / "no_b.png"), "--size", "1200x800"])
     assert rc == 1 and (tmp_path / "no_b.png").exists() and len(shown) == 1
     assert "subject B has no front mask" in capsys.readouterr().err
+

@@ -76,6 +76,7 @@ def main(argv=None) -> int:
 
         loader = lambda: Predictor.load(freeze=True, parallel_views=True)  # noqa: E731
     w = MainWindow(predictor_loader=loader, autosave_dir=False, recovery="discard")
+    w.confirm_close_unsaved = False  # (the benchmark's strokes are not to be kept)
     w.show()
 
     def spin_until(cond, timeout_s=float(os.environ.get('BENCH_TIMEOUT_S', 300))):
