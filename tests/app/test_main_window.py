@@ -582,7 +582,7 @@ def test_autosave_comes_at_the_latest_30_s_after_the_first_change(qtbot, make_wi
     assert w._autosave_timer.isActive()
     qtbot.wait(600)
     w.document("lateral").set_mask(lateral)  # within 30 s of the first change: put off again
-    assert w._autosave_timer.remainingTime() > 1700
+    assert w._autosave_timer.remainingTime() > 1500  # (not put off: 1400 at most)
     qtbot.wait(600)
     w._dirty_since = time.monotonic() - 31.0  # as if the user had painted on for 31 s
     w.document("lateral").clear()
@@ -618,6 +618,8 @@ def test_a_second_window_neither_autosaves_over_the_first_nor_offers_its_drawing
     assert "does not autosave" in second.statusBar().currentMessage()
     second.document("front").set_mask(front[:, ::-1].copy())
     second.close()
+    _close_answer(second, "Discard")  # (its drawing is in no file: the close asked first)
+    assert not second.isVisible()
     from shapemask_studio.core.session import load_session
 
     state = load_session((autosave_dir / "autosave.smsession").read_bytes())
