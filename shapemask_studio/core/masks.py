@@ -35,6 +35,7 @@ OTHER_FIGURE_FRACTION = 0.2
 #: A part of a mask smaller than this fraction of its largest part is a speck, dropped before any other repair
 #: (the parts that a thin cut splits off a body, a hand or a foot, are larger: 1-5% of it)
 SPECK_FRACTION = 0.005
+_EIGHT = np.ones((3, 3), bool)  #: parts are 8-connected: a finger tip touching the hand at a corner is the hand's
 _MAX_IMAGE_PIXELS = 80_000_000  #: refuse anything larger outright (a decompression bomb)
 
 
@@ -598,7 +599,7 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
         raise ShapeMaskError(f"{view} mask is all white: draw the body in white on black")
     # Specks go first: scattered over the image (salt noise, dust on a scan) they would stretch the body's box,
     # and with it the closing's radius, over the whole image, and the closing would merge them into the body.
-    labels, n = ndimage.label(m)
+    labels, n = ndimage.label(m, structure=_EIGHT)
     speck_px = speck_n = 0
     if n > 1:
         sizes = np.bincount(labels.ravel())
@@ -628,7 +629,7 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
         closed = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, k)[pad:-pad, pad:-pad].astype(bool)
         report.add("close_gaps", int(closed.sum() - sub.sum()), radius_px=int(close_px))
         sub = closed
-    labels, n = ndimage.label(sub)
+    labels, n = ndimage.label(sub, structure=_EIGHT)
     if n > 1:
         sizes = np.bincount(labels.ravel())[1:]
         biggest = int(np.argmax(sizes)) + 1

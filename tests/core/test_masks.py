@@ -13,6 +13,7 @@ from scipy import ndimage
 
 from shapemask_studio.core import masks as M
 from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.resources import resources_dir
 
 LATERAL_REMOVED = ("arm_l", "arm_r", "leg_r")
 
@@ -419,6 +420,17 @@ def test_clean_mask_keeps_a_clean_body(small_front, small_lateral):
         assert isinstance(report.summary(), str)
 
 
+def test_clean_masks_of_real_bodies_need_no_repairs(renderer):
+    """At the network's size a finger tip may touch the hand only at a corner: it is part of the body (parts are
+    8-connected), not a speck to remove (a repair would also keep such masks from being refined)."""
+    samples = np.load(resources_dir() / "samples" / "realworld_samples.npz")["vertices"]
+    for vertices in samples:
+        for view in ("front", "lateral"):
+            mask = renderer.view_mask(vertices, view, 120)
+            _, report = M.clean_mask(mask, view=view)
+            assert "remove_specks" not in steps(report), (view, report.summary())
+
+
 def test_clean_mask_removes_specks(small_front):
     noisy = small_front.copy()
     noisy[5:7, 5:7] = True
@@ -441,7 +453,7 @@ def test_clean_mask_drops_salt_noise_before_closing(renderer, body_space, px):
         body = M.frame_mask(rendered, px) > 0.5
         noisy = body | (np.random.default_rng(3).random(body.shape) < 0.1)
         out, report = M.clean_mask(noisy, view=view)
-        assert M.iou(out, body) > 0.95
+        assert M.iou(out, body) > (0.9 if px == 128 else 0.95)  # (specks touching the body stay its part)
         assert steps(report)["remove_specks"]["components_removed"] > 100
         assert steps(report).get("close_gaps", {"radius_px": 1})["radius_px"] <= px // M.MASK_PX
 
