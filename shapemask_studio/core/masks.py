@@ -511,31 +511,35 @@ def read_mask_image(path) -> np.ndarray:
         raise ShapeMaskError(f"image {path} is too large ({img.shape[1]}x{img.shape[0]} px; {limit})")
     if orientation in _EXIF_UPRIGHT:  # a photo's mask stored sideways, shown upright by every viewer
         img = np.ascontiguousarray(_EXIF_UPRIGHT[orientation](img))
-    img = _downscale(img)
-    if img.ndim == 3 and img.shape[2] >= 3:  # OpenCV decodes BGR(A); binarize takes the max anyway
-        img = img[..., [2, 1, 0, *range(3, img.shape[2])]]
-    mask = binarize(img)
+    mask = binarize(img)  # (OpenCV's BGR(A) order: binarize takes the colour channels' max)
     if not mask.any():
         _explain_empty(img, path)
-    return mask
+    return _fit(mask)
 
 
-def _downscale(img: np.ndarray) -> np.ndarray:
-    """``img`` with its longer side cut to :data:`MAX_IMAGE_PX` by area averaging (as it is when smaller)."""
-    longer = max(img.shape[:2])
+def _fit(mask: np.ndarray) -> np.ndarray:
+    """A bool mask with its longer side cut to :data:`MAX_IMAGE_PX` (as it is when shorter): cropped first to
+    what is drawn, with a margin, so that a small figure on a large canvas keeps its resolution; then, if still
+    too long, downscaled by area averaging (a pixel is body where at least half of what it covers is)."""
+    if max(mask.shape) <= MAX_IMAGE_PX:
+        return mask
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size:
+        cols = np.flatnonzero(mask.any(axis=0))
+        margin = max(2, int(0.02 * max(rows[-1] - rows[0], cols[-1] - cols[0])))
+        mask = mask[max(rows[0] - margin, 0) : rows[-1] + margin + 1, max(cols[0] - margin, 0) : cols[-1] + margin + 1]
+    longer = max(mask.shape)
     if longer <= MAX_IMAGE_PX:
-        return img
+        return mask
     f = MAX_IMAGE_PX / longer
-    size = (max(1, round(img.shape[1] * f)), max(1, round(img.shape[0] * f)))
-    if img.dtype == bool:
-        return cv2.resize(img.astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA) >= 128
-    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+    size = (max(1, round(mask.shape[1] * f)), max(1, round(mask.shape[0] * f)))
+    return cv2.resize(mask.astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA) >= 128
 
 
 def working_mask(image: np.ndarray) -> np.ndarray:
     """Any image array -> the bool mask that :func:`clean_mask` works on: binarized and, past
-    :data:`MAX_IMAGE_PX`, downscaled."""
-    return _downscale(binarize(image))
+    :data:`MAX_IMAGE_PX`, cropped to what is drawn and downscaled (:func:`_fit`)."""
+    return _fit(binarize(image))
 
 
 def _explain_empty(img: np.ndarray, path: str) -> None:

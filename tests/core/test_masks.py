@@ -642,6 +642,34 @@ def test_a_huge_mask_array_is_worked_on_downscaled(renderer, body_space):
     assert M.iou(net_big, net_small) > 0.97 and np.abs(net_big - net_small).mean() < 0.01
 
 
+def test_a_small_body_on_a_large_canvas_keeps_its_resolution(renderer, body_space, tmp_path):
+    """A 150-row body on a 6000x4000 canvas: the canvas is cropped to the body before any downscaling, so the
+    network sees the body as sharp as drawn alone (downscaled with the canvas, it would span 50 rows)."""
+    body, _ = renderer.render(body_space.mean, body_rows=150)
+    canvas = np.zeros((4000, 6000), bool)
+    canvas[3000 : 3000 + body.shape[0], 4000 : 4000 + body.shape[1]] = body
+    alone = M.frame_mask(body)
+    for given in (canvas, str(tmp_path / "canvas.png")):
+        if isinstance(given, str):
+            cv2.imwrite(given, canvas.astype(np.uint8) * 255)
+            given = M.read_mask_image(given)
+            assert given.shape[0] < body.shape[0] + 20, "cropped to the body, with a margin"
+        net, _, _ = M.prepare_mask(given, "front")
+        assert np.abs(net - alone).mean() < 0.003 and M.iou(net, alone) > 0.99
+
+
+def test_a_large_32_bit_label_image_is_read(small_front, tmp_path):
+    """A 32-bit TIFF (a label image) past MAX_IMAGE_PX: only the bool mask is resized (OpenCV's area resize
+    takes no int32 image)."""
+    from PIL import Image
+
+    big = cv2.resize(small_front.astype(np.uint8), (2100, 2100), interpolation=cv2.INTER_NEAREST).astype(bool)
+    Image.fromarray(big.astype(np.int32) * 70000, mode="I").save(tmp_path / "labels.tiff")
+    mask = M.read_mask_image(tmp_path / "labels.tiff")
+    assert max(mask.shape) <= M.MAX_IMAGE_PX
+    assert M.iou(M.frame_mask(mask), M.frame_mask(small_front)) > 0.95
+
+
 def test_read_large_image_is_downscaled(tmp_path):
     img = np.zeros((M.MAX_IMAGE_PX + 808, 40), np.uint8)
     img[100:-100, 10:30] = 255
