@@ -4,7 +4,7 @@
 
     shapemask reconstruct [--front PNG] [--lateral PNG] [--scan MESH] --out OUT.obj
                           [--height-cm H] [--net auto|frontal|lateral|joint] [--refine] [--json]
-                          [--unit m|cm|mm|in] [--up y|z] [--facing -y|+y|-x|+x|-z|+z]
+                          [--unit m|cm|mm|in] [--up [+-]x|y|z] [--facing -y|+y|-x|+x|-z|+z]
                           [--skeleton OUT.json] [--masks-dir DIR] [--heatmap]
     shapemask masks --scan MESH --out-dir DIR [--unit ...] [--up ...] [--facing ...] [--json]
     shapemask swap --a-front PNG --a-lateral PNG --b-front PNG --b-lateral PNG --out-dir DIR
@@ -356,7 +356,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     def scan_frame_options(p):
         p.add_argument("--unit", choices=("m", "cm", "mm", "in"), help="the scan's unit (default: from its height)")
-        p.add_argument("--up", choices=("y", "z"), help="the scan's up axis (default: detected)")
+        p.add_argument("--up", choices=("y", "z", "x", "+y", "+z", "+x", "-y", "-z", "-x"),
+                       help="the scan's up axis; signed for a scan upside down (-y) (default: detected)")
         p.add_argument("--facing", choices=("-y", "+y", "-x", "+x", "-z", "+z"),
                        help="the direction the person faces, in the scan's axes (default: detected)")
 
@@ -406,8 +407,8 @@ def _join_signed_values(argv: list[str]) -> list[str]:
     """``--facing -x`` -> ``--facing=-x``: argparse would take ``-x`` for an option."""
     out, i = [], 0
     while i < len(argv):
-        if argv[i] == "--facing" and i + 1 < len(argv) and argv[i + 1] in ("-x", "-y", "-z"):
-            out.append(f"--facing={argv[i + 1]}")
+        if argv[i] in ("--facing", "--up") and i + 1 < len(argv) and argv[i + 1] in ("-x", "-y", "-z"):
+            out.append(f"{argv[i]}={argv[i + 1]}")
             i += 2
         else:
             out.append(argv[i])

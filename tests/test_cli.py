@@ -237,6 +237,13 @@ def test_scan_overrides_are_used(inputs, tmp_path, capsys):
     assert rc == 0, err
     det = json.loads(stdout)["scan"]["detected"]
     assert det["unit_source"] == det["up_source"] == det["facing_source"] == "given"
+    # Any axis, signed (a scan stored upside down, an X-up file), as the detection reports them.
+    rc, stdout, err = run(["masks", "--scan", inputs["scan"], "--out-dir", tmp_path / "m", "--json",
+                           "--up", "+z", "--facing", "-x"], capsys)
+    assert rc == 0 and json.loads(stdout)["detected"]["up"] == "+z", err
+    rc, stdout, err = run(["masks", "--scan", inputs["scan"], "--out-dir", tmp_path / "m2", "--up", "-z", "--json"],
+                          capsys)
+    assert "invalid choice" not in err and (rc == 2 or json.loads(stdout)["detected"]["up"] == "-z"), err
 
 
 # --------------------------------------------------------------- masks, swap
