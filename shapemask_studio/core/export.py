@@ -95,7 +95,8 @@ def to_obj(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = 
 
     Parameters
     ----------
-    vertices : (N, 3) float, written with 9 significant digits (float32 round-trips exactly)
+    vertices : (N, 3) float, written with 9 significant digits (float32 round-trips exactly), more for a body
+        far from the origin (to a millionth of its size)
     faces : (F, 3) int, 0-based (written 1-based)
     colors : (N, 3) float in [0, 1], optional per-vertex colours, written as
         ``v x y z r g b`` (read by trimesh, MeshLab, Blender)
@@ -115,7 +116,12 @@ def to_obj(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = 
         raise ShapeMaskError(f"faces must be (F, 3) integers, got {f.dtype} {f.shape}")
     if f.size and (f.min() < 0 or f.max() >= len(v)):
         raise ShapeMaskError("faces reference vertices that do not exist")
-    rows, fmt = v, "%.9g %.9g %.9g"
+    # 9 significant digits round-trip float32; a body far from the origin (a scan's frame: survey coordinates,
+    # an offset in mm) needs more to keep a millionth of its size: up to float64's 17.
+    extent = float(np.ptp(v, axis=0).max()) if len(v) else 0.0
+    far = float(np.abs(v).max()) if len(v) else 0.0
+    digits = 9 if extent <= 0 else int(np.clip(np.ceil(np.log10(far / extent)) + 7, 9, 17))
+    rows, fmt = v, " ".join([f"%.{digits}g"] * 3)
     if colors is not None:
         c = np.asarray(colors, np.float64)
         if c.shape != v.shape:

@@ -72,6 +72,14 @@ def test_obj_float32_vertices_round_trip_exactly(body_space):
     np.testing.assert_array_equal(mesh.vertices.astype(np.float32), v)
 
 
+def test_obj_of_a_body_far_from_the_origin_keeps_its_shape(body_space):
+    """In a scan's frame a body may lie far out (survey coordinates in mm): the file keeps a millionth of its
+    size, not 9 digits of its distance (10 mm steps at 5e9 mm)."""
+    v = body_space.mean.astype(np.float64) * 1700.0 + [5.1e8, 5.4e9, 2.5e5]
+    mesh = _load_obj(export.to_obj(v, body_space.faces))
+    assert np.abs(np.asarray(mesh.vertices) - v).max() < 1e-3 * 1700.0 / 1000
+
+
 def test_obj_with_vertex_colours(body_space):
     v = export.to_canonical(body_space.mean)
     colors = export.heatmap_colors(v[:, 2])
