@@ -52,6 +52,8 @@ PROBE_FACES = 60_000  #: the facing is scored on a copy decimated to this
 SPECK_AREA_FRACTION = 0.002  #: connected pieces smaller than this share of the area are dropped
 APART_AREA_FRACTION = 0.05  #: pieces under this share of the area are dropped where they lie apart from the body
 APART_DISTANCE = 0.05  #: ... further than this share of the body's extent from its larger pieces
+FLAT_RATIO = 0.03  #: a piece thinner than this share of its width is flat ...
+FLAT_MIN_SIZE = 0.5  #: ... and dropped (a floor, a wall) where its width is this share of the body's length
 N_SAMPLES = 40_000  #: area-weighted surface samples for detection and alignment
 N_DISTANCE_SAMPLES = 300_000  #: denser samples for distances
 FACINGS = ("-y", "+y", "-x", "+x", "-z", "+z")
@@ -309,6 +311,16 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
     area = face_areas(v, f)
     labels = vertex_components(len(v), f)
     piece_area = np.bincount(labels[f[:, 0]], area, minlength=labels.max() + 1)
+    flat = _flat_pieces(v, labels, piece_area >= APART_AREA_FRACTION * piece_area.sum())
+    if flat.any() and not flat.all():
+        face_piece = labels[f[:, 0]]
+        n = int(flat.sum())
+        notices.append(f"dropped {n} large flat piece{'s' if n > 1 else ''} (a floor, a wall: "
+                       f"{int(flat[face_piece].sum())} faces)")
+        v, f = _compact(v, f[~flat[face_piece]])
+        area = face_areas(v, f)
+        labels = vertex_components(len(v), f)
+        piece_area = np.bincount(labels[f[:, 0]], area, minlength=labels.max() + 1)
     small = piece_area < SPECK_AREA_FRACTION * piece_area.sum()
     big = piece_area >= APART_AREA_FRACTION * piece_area.sum()
     if not big.any():
@@ -337,6 +349,22 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
                                f"{piece_area[dropped].sum() / piece_area.sum():.2%} of the area)")
         v, f = _compact(v, f[~drop[face_piece]])
     return v, f, notices
+
+
+def _flat_pieces(v: np.ndarray, labels: np.ndarray, large: np.ndarray) -> np.ndarray:
+    """Per connected piece: whether it is one of the ``large`` ones, flat (thinner than FLAT_RATIO of its
+    width) and at least FLAT_MIN_SIZE as wide as the largest of the others is long: the floor a person stands
+    on in a photogrammetry scan, a wall behind them. No part of a body is flat (a patch of skin that holes cut
+    out is curved, and small)."""
+    spread = np.zeros((len(large), 3))  # each piece's spread along its principal axes, widest first
+    for i in np.flatnonzero(large):
+        pts = v[labels == i]
+        if len(pts) >= 4:
+            spread[i] = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False) / np.sqrt(len(pts))
+    flat = large & (spread[:, 2] < FLAT_RATIO * spread[:, 0])
+    if not flat.any() or not (large & ~flat).any():
+        return np.zeros(len(large), bool)
+    return flat & (spread[:, 1] >= FLAT_MIN_SIZE * spread[large & ~flat, 0].max())
 
 
 def _figures(v: np.ndarray, labels: np.ndarray, big: np.ndarray) -> np.ndarray:

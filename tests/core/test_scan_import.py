@@ -275,6 +275,25 @@ def test_a_second_person_in_the_scan_is_dropped_and_a_body_cut_in_two_is_kept(tm
     assert abs(scan.height_m - HEIGHT_M) < 0.005, scan.height_m
 
 
+def test_a_floor_under_the_feet_is_dropped(tmp_path, body_space, body_coeffs):
+    """A photogrammetry scan holds the floor too (here a 3 x 3 m slab, 2 cm thick, 5 mm under the feet): it is
+    flat, so it is dropped, and the body's height, up axis and masks are as without it."""
+    path = tmp_path / "floor.ply"
+    make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0,
+              noise_mm=0.0, offset=(0.0, 0.0, 0.0))
+    alone = scan_import.load_scan(path)
+    mesh = trimesh.load(str(path), process=False)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    floor = trimesh.creation.box((3.0, 3.0, 0.02))
+    floor.apply_translation([v[:, 0].mean(), v[:, 1].mean(), v[:, 2].min() - 0.015])
+    trimesh.util.concatenate([trimesh.Trimesh(v, f, process=False), floor]).export(str(path))
+    scan = scan_import.load_scan(path)
+    assert any(n.startswith("dropped 1 large flat piece (a floor, a wall: 12 faces)") for n in scan.notices), \
+        scan.notices
+    assert scan.detected["up"] == "+z" and abs(scan.height_m - HEIGHT_M) < 0.005, scan.detected
+    assert len(scan.faces) == len(alone.faces) and scan.notices[1:] == alone.notices
+
+
 def test_nan_vertices_are_dropped_with_a_notice(tmp_path, body_space, body_coeffs):
     path = tmp_path / "nan.ply"
     make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0)
