@@ -35,6 +35,7 @@ OTHER_FIGURE_FRACTION = 0.2
 #: A part of a mask smaller than this fraction of its largest part is a speck, dropped before any other repair
 #: (the parts that a thin cut splits off a body, a hand or a foot, are larger: 1-5% of it)
 SPECK_FRACTION = 0.005
+FRAME_FRACTION = 0.1  #: a part along all four borders covering less of the image than this is a frame round it
 _EIGHT = np.ones((3, 3), bool)  #: parts are 8-connected: a finger tip touching the hand at a corner is the hand's
 _MAX_IMAGE_PIXELS = 80_000_000  #: refuse anything larger outright (a decompression bomb)
 
@@ -608,9 +609,18 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
     if n > 1:
         sizes = np.bincount(labels.ravel())
         sizes[0] = 0
+        # A line drawn round the picture (a frame, a scanned page's edge): a thin part along all four borders.
+        # The closing would join it to the body, and the hole filling fill everything inside it.
+        edges = [set(np.unique(e)) for e in (labels[0], labels[-1], labels[:, 0], labels[:, -1])]
+        frame = [int(i) for i in set.intersection(*edges) - {0} if sizes[i] < FRAME_FRACTION * total]
+        if frame:
+            report.add("remove_frame", int(sizes[frame].sum()), components_removed=len(frame))
+            count -= int(sizes[frame].sum())
+            sizes[frame] = 0
+            m = m & ~np.isin(labels, frame)
         keep = sizes >= SPECK_FRACTION * sizes.max()
         keep[0] = False
-        speck_n = n - int(np.count_nonzero(keep))
+        speck_n = n - len(frame) - int(np.count_nonzero(keep))
         if speck_n:
             m = keep[labels]
             speck_px = count - int(np.count_nonzero(m))

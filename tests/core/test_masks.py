@@ -458,6 +458,20 @@ def test_clean_mask_drops_salt_noise_before_closing(renderer, body_space, px):
         assert steps(report).get("close_gaps", {"radius_px": 1})["radius_px"] <= px // M.MASK_PX
 
 
+def test_a_frame_drawn_round_the_picture_is_removed(small_front):
+    """A 1-px line round the image 3 px from the body (a frame, a scanned page's edge): without it being
+    dropped first, the closing would join it to the body and the filling fill the whole picture."""
+    framed = np.pad(small_front, 3)
+    framed[0], framed[-1], framed[:, 0], framed[:, -1] = True, True, True, True
+    out, report = M.clean_mask(framed, view="front")
+    assert steps(report)["remove_frame"]["components_removed"] == 1
+    assert "remove_specks" not in steps(report)
+    np.testing.assert_array_equal(out[3:-3, 3:-3], M.clean_mask(small_front, view="front")[0])
+    inverted = ~np.pad(small_front, 3)  # a dark body on white is still told to be inverted
+    with pytest.raises(ShapeMaskError, match="inverted"):
+        M.clean_mask(inverted, view="front")
+
+
 def test_clean_mask_fills_holes(small_front):
     holed = small_front.copy()
     r0, r1, c0, c1 = bbox(small_front)
