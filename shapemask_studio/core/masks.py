@@ -604,28 +604,33 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
         raise ShapeMaskError(f"{view} mask is all white: draw the body in white on black")
     # Specks go first: scattered over the image (salt noise, dust on a scan) they would stretch the body's box,
     # and with it the closing's radius, over the whole image, and the closing would merge them into the body.
-    labels, n = ndimage.label(m, structure=_EIGHT)
+    rows = np.flatnonzero(m.any(axis=1))
+    cols = np.flatnonzero(m.any(axis=0))
+    drawn = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))  # (labelled there only: sooner)
+    labels, n = ndimage.label(m[drawn], structure=_EIGHT)
     speck_px = speck_n = 0
     if n > 1:
         sizes = np.bincount(labels.ravel())
         sizes[0] = 0
-        # A line drawn round the picture (a frame, a scanned page's edge): a thin part along all four borders.
-        # The closing would join it to the body, and the hole filling fill everything inside it.
-        edges = [set(np.unique(e)) for e in (labels[0], labels[-1], labels[:, 0], labels[:, -1])]
-        frame = [int(i) for i in set.intersection(*edges) - {0} if sizes[i] < FRAME_FRACTION * total]
+        frame = []
+        if labels.shape == m.shape:
+            # A line drawn round the picture (a frame, a scanned page's edge): a thin part along all four
+            # borders. The closing would join it to the body, and the hole filling fill everything inside it.
+            edges = [set(np.unique(e)) for e in (labels[0], labels[-1], labels[:, 0], labels[:, -1])]
+            frame = [int(i) for i in set.intersection(*edges) - {0} if sizes[i] < FRAME_FRACTION * total]
         if frame:
             report.add("remove_frame", int(sizes[frame].sum()), components_removed=len(frame))
             count -= int(sizes[frame].sum())
             sizes[frame] = 0
-            m = m & ~np.isin(labels, frame)
         keep = sizes >= SPECK_FRACTION * sizes.max()
         keep[0] = False
         speck_n = n - len(frame) - int(np.count_nonzero(keep))
-        if speck_n:
-            m = keep[labels]
+        if speck_n or frame:
+            m = np.zeros_like(m)
+            m[drawn] = keep[labels]
             speck_px = count - int(np.count_nonzero(m))
-    rows = np.flatnonzero(m.any(axis=1))
-    cols = np.flatnonzero(m.any(axis=0))
+            rows = np.flatnonzero(m.any(axis=1))
+            cols = np.flatnonzero(m.any(axis=0))
     h = rows[-1] - rows[0] + 1
     if close_px is None:
         close_px = max(1, int(round(h / MASK_PX)))
