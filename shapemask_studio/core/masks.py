@@ -481,7 +481,8 @@ def _image_header(path: str) -> tuple[tuple[int, int] | None, int]:
 
 
 def read_mask_image(path) -> np.ndarray:
-    """Read a PNG/JPG/... file as a bool mask (any size, downscaled past MAX_IMAGE_PX).
+    """Read a PNG/JPG/... file as a bool mask (any size; past MAX_IMAGE_PX cropped to what is drawn and, if still
+    longer, downscaled: :func:`_fit`).
 
     Images past ``_MAX_IMAGE_PIXELS`` are refused from their header, before decoding (a
     small file can hold a huge image). A light body on black: a pixel brighter than
