@@ -146,19 +146,19 @@ class SessionMixin:
 
     def drawing_at_risk(self) -> str | None:
         """Why closing now would lose the drawing, or None: nothing is drawn, a session file holds it as it
-        is, or the autosave (written here to find out; again once the worker has stopped) does."""
+        is, or the autosave (written here to find out; again once the worker has stopped, where an autosave
+        job of the worker's may still write an older one) does."""
         from shapemask_studio.core.export import write_atomic
-        from shapemask_studio.core.session import save_session
 
         if all(d.is_empty for d in self._all_docs()) or self._saved_versions == self.mask_versions():
             return None
         if self.autosave_path is None:
             return "This window does not autosave (another window holds the autosave)"
         try:
-            self.autosave_path.parent.mkdir(parents=True, exist_ok=True)
-            write_atomic(self.autosave_path, save_session(self.session_state()))
+            write_atomic(self.autosave_path, self._autosave_data())
         except (ShapeMaskError, OSError) as exc:
             return f"The autosave could not be written ({exc})"
+        self._autosave_dirty = False
         return None
 
     def _ask_close_unsaved(self, why: str) -> None:
@@ -260,16 +260,20 @@ class SessionMixin:
         self._autosave_lock = lock
         return folder / AUTOSAVE_NAME
 
-    def autosave_now(self, sync: bool = False) -> None:
-        """Write the autosave file (on the worker, or here when ``sync``, e.g. while closing)."""
+    def _autosave_data(self) -> bytes:
+        """The autosave file's bytes, its folder made (raises ShapeMaskError or OSError)."""
         from shapemask_studio.core.session import save_session
 
+        self.autosave_path.parent.mkdir(parents=True, exist_ok=True)
+        return save_session(self.session_state())
+
+    def autosave_now(self, sync: bool = False) -> None:
+        """Write the autosave file (on the worker, or here when ``sync``, e.g. while closing)."""
         self._autosave_timer.stop()
         if self.autosave_path is None or not self._autosave_dirty:
             return
         try:
-            self.autosave_path.parent.mkdir(parents=True, exist_ok=True)
-            data = save_session(self.session_state())
+            data = self._autosave_data()
             if sync:
                 from shapemask_studio.core.export import write_atomic
 

@@ -308,19 +308,14 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
         n0 = len(f)
         v, f = cluster_decimate(v, f, DECIMATE_TO_FACES)
         notices.append(f"decimated from {n0} to {len(f)} faces (vertex clustering) to fit in memory")
-    area = face_areas(v, f)
-    labels = vertex_components(len(v), f)
-    piece_area = np.bincount(labels[f[:, 0]], area, minlength=labels.max() + 1)
+    labels, face_piece, piece_area = _pieces(v, f)
     flat = _flat_pieces(v, labels, piece_area >= APART_AREA_FRACTION * piece_area.sum())
     if flat.any() and not flat.all():
-        face_piece = labels[f[:, 0]]
         n = int(flat.sum())
         notices.append(f"dropped {n} large flat piece{'s' if n > 1 else ''} (a floor, a wall: "
                        f"{int(flat[face_piece].sum())} faces)")
         v, f = _compact(v, f[~flat[face_piece]])
-        area = face_areas(v, f)
-        labels = vertex_components(len(v), f)
-        piece_area = np.bincount(labels[f[:, 0]], area, minlength=labels.max() + 1)
+        labels, face_piece, piece_area = _pieces(v, f)
     small = piece_area < SPECK_AREA_FRACTION * piece_area.sum()
     big = piece_area >= APART_AREA_FRACTION * piece_area.sum()
     if not big.any():
@@ -335,12 +330,11 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
         n_figures = 1 + len(np.unique(figure[other]))
         notices.append(f"the scan holds {n_figures} separate figures: kept the largest "
                        f"({figure_area[main] / piece_area.sum():.0%} of the area) and dropped the other"
-                       f"{'s' if n_figures > 2 else ''} ({int(other[labels[f[:, 0]]].sum())} faces); "
+                       f"{'s' if n_figures > 2 else ''} ({int(other[face_piece].sum())} faces); "
                        "crop the scan to one person to choose another")
     apart = _apart_from_the_body(v, labels, big & ~other) & ~small & ~other
     drop = small | apart | other
     if drop.any() and not drop.all():
-        face_piece = labels[f[:, 0]]
         for dropped, where in ((small, ""), (apart, " apart from the body")):
             if dropped.any():
                 n = int(dropped.sum())
@@ -349,6 +343,13 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
                                f"{piece_area[dropped].sum() / piece_area.sum():.2%} of the area)")
         v, f = _compact(v, f[~drop[face_piece]])
     return v, f, notices
+
+
+def _pieces(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A mesh's connected pieces: each vertex's piece, each face's piece, and each piece's area."""
+    labels = vertex_components(len(v), f)
+    face_piece = labels[f[:, 0]]
+    return labels, face_piece, np.bincount(face_piece, face_areas(v, f), minlength=labels.max() + 1)
 
 
 def _flat_pieces(v: np.ndarray, labels: np.ndarray, large: np.ndarray) -> np.ndarray:
