@@ -68,7 +68,7 @@ class MainWindow(SessionMixin, QMainWindow):
 
     Parameters
     ----------
-    predictor_loader : () -> Predictor, run on the worker (default ``Predictor.load(freeze=True, parallel_views=False)``)
+    predictor_loader : () -> Predictor, run on the worker (default ``Predictor.load(freeze=True)``)
     space_loader : () -> BodySpace (default ``BodySpace.load``)
     autosave_dir : folder of the autosave file (default ``$SHAPEMASK_AUTOSAVE_DIR`` or the per-user data folder);
         ``False`` turns autosave off
@@ -293,6 +293,10 @@ class MainWindow(SessionMixin, QMainWindow):
             self.end_comparison()
         if ev.kind in ("paint", "stroke"):
             self._last_paint_t = time.perf_counter()
+        if ev.kind == "paint":
+            self.worker.brush_down.set()
+        else:  # a stroke's end, a cancelled stroke, an undo...: no stroke is being drawn
+            self.worker.brush_down.clear()
         if ev.kind == "paint":
             if not self._live_timer.isActive():
                 self._live_timer.start()

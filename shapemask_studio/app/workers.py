@@ -212,7 +212,7 @@ class Worker(QObject):
 
     Parameters
     ----------
-    predictor_loader : () -> core.inference.Predictor (default ``Predictor.load(freeze=True, parallel_views=False)``)
+    predictor_loader : () -> core.inference.Predictor (default ``Predictor.load(freeze=True)``)
     space_loader : () -> core.body_space.BodySpace (default ``BodySpace.load``)
 
     Signals
@@ -247,6 +247,8 @@ class Worker(QObject):
         self._drawn_id = 0  # the newest prediction job whose body the window has drawn (or will not draw)
         self._cond = threading.Condition()
         self._stopping = threading.Event()
+        #: set by the window while a stroke is being drawn: the second core is then the brush's (_job_predict)
+        self.brush_down = threading.Event()
         self._next_id = 1
         self._lanes = {LIVE: _Lane(LIVE, self), JOBS: _Lane(JOBS, self)}
         for lane in self._lanes.values():
@@ -499,9 +501,9 @@ def _job_load_model(ctx: JobContext, loader, doc_shape=None) -> dict:
 
     # The lane's torch thread count is set where the lane starts (_single_threaded_libraries).
     t0 = time.perf_counter()
-    # Long-lived: frozen graphs pay off. One view at a time: a stroke changes one view (the other comes
-    # from the ViewCache), and the second core is the GUI thread's and the 3D render's.
-    predictor = loader() if loader else Predictor.load(freeze=True, parallel_views=False)
+    # Long-lived: frozen graphs pay off. Two threads where there are two cores (Predictor.parallel_views'
+    # default), but not for a drag's bodies: see _job_predict.
+    predictor = loader() if loader else Predictor.load(freeze=True)
     load_ms = (time.perf_counter() - t0) * 1e3
     # The mean body's masks as these weights read a lateral mask ("start from the mean body"), at the
     # document's resolution where it is given.
@@ -532,8 +534,13 @@ def _job_predict(ctx: JobContext, req: LiveRequest):
     t0 = time.perf_counter()
     # A stroke changes one view: the other view's input and descriptor come from the subject's cache.
     # A newer final request (the stroke's end) stops it: its body would be superseded at once.
+    # While a stroke is drawn (a drag's request, or the next stroke has begun) the second core is the
+    # brush's: one thread. Otherwise the window waits for the body, and a frontal mask's two readings (the
+    # mask and its mirror image) run side by side where the predictor may use two threads.
+    one_thread = not req.extras or ctx.worker.brush_down.is_set()
     pred = predictor.predict(front=req.front, lateral=req.lateral, net=req.net, render=False,
-                             cache=ctx.worker.view_cache(req.key), should_stop=lambda: ctx.final_pending(req.key))
+                             cache=ctx.worker.view_cache(req.key), should_stop=lambda: ctx.final_pending(req.key),
+                             parallel=False if one_thread else None)
     if pred is None:
         return None
     display, frame = pred.vertices, "normalized"
@@ -560,7 +567,8 @@ def _extras(predictor, req: LiveRequest, pred, display: np.ndarray, smoother=Non
     from shapemask_studio.app.overlays import silhouette_error_mm, view_overlays
 
     t1 = time.perf_counter()
-    full = predictor.from_coeffs(pred.coeffs, pred.net, render=True, inputs=pred.inputs)
+    # (one thread: they run once the body is shown, when the brush may be drawing again)
+    full = predictor.from_coeffs(pred.coeffs, pred.net, render=True, inputs=pred.inputs, parallel=False)
     full.repairs = pred.repairs
     full.timings_ms = {**pred.timings_ms, **{f"extras_{k}": v for k, v in full.timings_ms.items()}}
     lateral_vertices = predictor.renderer.used_lateral

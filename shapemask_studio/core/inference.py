@@ -310,16 +310,18 @@ class Predictor:
                    parallel_views=parallel_views, lateral_layout=layouts["lateral"])
 
     # ------------------------------------------------------------ threads
-    def uses_two_threads(self) -> bool:
-        """Whether a two-mask call now works on the two views side by side (:attr:`parallel_views`)."""
-        if self.parallel_views is not None:
-            return bool(self.parallel_views)
+    def uses_two_threads(self, parallel: bool | None = None) -> bool:
+        """Whether a two-mask call now works on the two views side by side: ``parallel`` (one call's
+        choice, :meth:`predict`) where it is given, else :attr:`parallel_views`."""
+        choice = self.parallel_views if parallel is None else parallel
+        if choice is not None:
+            return bool(choice)
         return _usable_cores() >= 2 and torch.get_num_threads() == 1
 
-    def _per_view(self, fn: Callable, items: dict) -> dict:
+    def _per_view(self, fn: Callable, items: dict, parallel: bool | None = None) -> dict:
         """``{view: fn(view, item)}``; with two views and :meth:`uses_two_threads`, the second one on the
         second thread. An error is raised as it would be one view after the other: the first view's first."""
-        if len(items) < 2 or not self.uses_two_threads():
+        if len(items) < 2 or not self.uses_two_threads(parallel):
             return {view: fn(view, item) for view, item in items.items()}
         (v0, x0), (v1, x1) = items.items()
         second = self._second.submit(fn, v1, x1)
@@ -377,18 +379,18 @@ class Predictor:
             return front_descriptors(self.frontal, x, self.bf16_convs, should_stop)
         return (self.frontal if view == "front" else self.lateral).descriptor(x, self.bf16_convs, should_stop)
 
-    def _reads_halves_apart(self) -> bool:
+    def _reads_halves_apart(self, parallel: bool | None = None) -> bool:
         """Whether a frontal mask's two readings (the mask's and its mirror image's) may run side by
         side, on the calling and the second thread. Only for a frozen frontal branch: it reads them
         as two calls at batch 1 anyway (:func:`~shapemask_studio.core.nets.front_descriptors`), so the
         descriptors are the same to the bit either way."""
-        return self.frontal._frozen is not None and self.uses_two_threads()
+        return self.frontal._frozen is not None and self.uses_two_threads(parallel)
 
     def _front_halves(self, framed: np.ndarray, should_stop: Callable[[], bool] | None):
         """As :meth:`descriptor` of the frontal view with ``mirror``, the mirror image's reading on the
-        second thread (:meth:`_per_view`). None if ``should_stop`` said so."""
+        second thread (:meth:`_per_view`; the caller has chosen two threads). None if ``should_stop`` said so."""
         halves = self._per_view(lambda _, x: self.descriptor("front", x, should_stop),
-                                {"mask": framed, "mirrored": np.ascontiguousarray(framed[..., ::-1])})
+                                {"mask": framed, "mirrored": np.ascontiguousarray(framed[..., ::-1])}, parallel=True)
         if halves["mask"] is None or halves["mirrored"] is None:
             return None
         return torch.cat([halves["mask"], halves["mirrored"]], dim=1)
@@ -484,7 +486,8 @@ class Predictor:
 
     # ------------------------------------------------------------- predict
     def predict(self, front=None, lateral=None, net: str = "auto", render: bool = True,
-                cache: ViewCache | None = None, should_stop: Callable[[], bool] | None = None) -> Prediction | None:
+                cache: ViewCache | None = None, should_stop: Callable[[], bool] | None = None,
+                parallel: bool | None = None) -> Prediction | None:
         """Reconstruct a body from one or two masks of any size (arrays or file paths).
 
         ``render`` also re-renders the body's own masks (for IoU, outlines and
@@ -494,6 +497,9 @@ class Predictor:
         ``should_stop() -> bool`` is polled between stages (e.g. "a newer request
         waits"); when it says True, the call returns None. With two views side by side
         (:meth:`uses_two_threads`) it is polled from both threads, so it must be thread-safe.
+        ``parallel``: two threads (True) or one (False) for this call, whatever :attr:`parallel_views`
+        says; None: as it says. (The app's worker uses one thread while a stroke is being drawn, when the
+        second core is the brush's, and both for the body at the stroke's end.)
         """
         t0 = time.perf_counter()
         net = self._choose(front is not None, lateral is not None, net)
@@ -519,7 +525,7 @@ class Predictor:
                     rerun[view] = image
             else:
                 fresh[view] = image
-        for view, (framed, steps, _) in self._per_view(lambda v, image: self.prepare(image, v), fresh).items():
+        for view, (framed, steps, _) in self._per_view(lambda v, image: self.prepare(image, v), fresh, parallel).items():
             inputs[view], repairs[view] = framed, steps
         fresh.update(rerun)
         t1 = time.perf_counter()
@@ -530,7 +536,7 @@ class Predictor:
         stop = None if should_stop is None else (lambda: bool(stopped) or should_stop())  # one stop ends both
 
         # Only the frontal branch to run, twice (the mask and its mirror image): the two readings side by side
-        halves = mirror and list(run) == ["front"] and self._reads_halves_apart()
+        halves = mirror and list(run) == ["front"] and self._reads_halves_apart(parallel)
 
         def branch(view: str, x: np.ndarray):
             if stopped:
@@ -548,7 +554,7 @@ class Predictor:
             return d
 
         try:
-            desc.update(self._per_view(branch, run))
+            desc.update(self._per_view(branch, run, parallel))
         except Exception:
             if not stopped:
                 raise  # (after a stop the result is not wanted: as one view after the other, nothing is raised)
@@ -566,7 +572,7 @@ class Predictor:
                                  f"({self.info.get('weights_dir', 'the weights folder')}) are damaged; restore the "
                                  "shipped files or retrain")
         t2 = time.perf_counter()
-        result = self.from_coeffs(coeffs, net, render=render, inputs=inputs)
+        result = self.from_coeffs(coeffs, net, render=render, inputs=inputs, parallel=parallel)
         result.repairs = repairs
         result.reused = tuple(reused)
         result.timings_ms.update(prepare=(t1 - t0) * 1e3, network=(t2 - t1) * 1e3)
@@ -574,8 +580,9 @@ class Predictor:
         return result
 
     def from_coeffs(self, coeffs: np.ndarray, net: str = "coeffs", render: bool = True,
-                    inputs: dict | None = None) -> Prediction:
-        """A :class:`Prediction` for given coefficients (vertices, joints, own masks, IoU)."""
+                    inputs: dict | None = None, parallel: bool | None = None) -> Prediction:
+        """A :class:`Prediction` for given coefficients (vertices, joints, own masks, IoU); ``parallel``:
+        as :meth:`predict`'s (the two views' masks are rendered side by side)."""
         t0 = time.perf_counter()
         coeffs = np.asarray(coeffs, np.float32)
         vertices = self.space.to_vertices(coeffs)
@@ -585,7 +592,7 @@ class Predictor:
         result.timings_ms["vertices"] = (t1 - t0) * 1e3
         if render:
             result.masks = self._per_view(lambda view, _: self.renderer.view_mask(vertices, view, IOU_RENDER_ROWS),
-                                          {"front": None, "lateral": None})
+                                          {"front": None, "lateral": None}, parallel)
             result.iou = {v: iou(result.masks[v], m) for v, m in result.inputs.items()}
             result.timings_ms["render"] = (time.perf_counter() - t1) * 1e3
         return result

@@ -55,8 +55,10 @@ def test_a_message_box_mid_stroke_ends_the_stroke(qtbot, window):
     left, none = Qt.MouseButton.LeftButton, Qt.MouseButton.NoButton
     send(QEvent.Type.MouseButtonPress, (100, 100), left, left)
     assert canvas.painting and doc.in_stroke
+    assert window.worker.brush_down.is_set(), "the worker knows a stroke is being drawn (one thread for bodies)"
     window.show_error("the networks could not be loaded", "Test")
     assert not canvas.painting and not doc.in_stroke, "the stroke ended as the box opened"
+    assert not window.worker.brush_down.is_set()
     painted = doc.mask.copy()
     send(QEvent.Type.MouseMove, (100, 160), none, none)
     assert np.array_equal(doc.mask, painted), "no painting without a button"

@@ -17,8 +17,10 @@ class BlockingPredictor:
         self.started = threading.Event()
         self.go = threading.Event()
         self.said: list[bool] = []
+        self.parallel: list = []  # each call's ``parallel``
 
-    def predict(self, front=None, lateral=None, net="auto", render=True, cache=None, should_stop=None):
+    def predict(self, front=None, lateral=None, net="auto", render=True, cache=None, should_stop=None, parallel=None):
+        self.parallel.append(parallel)
         self.started.set()
         assert self.go.wait(10)
         self.said.append(bool(should_stop()))
@@ -51,6 +53,18 @@ def test_what_stops_a_running_drag_prediction(worker, second_key, second_final, 
     p.go.set()
     assert worker.wait_idle(10)
     assert p.said[0] is stops
+
+
+def test_one_thread_while_a_stroke_is_drawn_two_where_the_predictor_may_for_its_end(worker):
+    """A drag's body, or any body while the window says a stroke is being drawn (``brush_down``), is
+    predicted on one thread (the second core is the brush's); a stroke's end as the predictor chooses."""
+    p = worker.predictor
+    p.go.set()
+    for final, brush_down in ((False, False), (True, False), (True, True), (False, True)):
+        (worker.brush_down.set if brush_down else worker.brush_down.clear)()
+        worker.predict(_request("A", final=final))
+        assert worker.wait_idle(10)
+    assert p.parallel == [False, None, False, False]
 
 
 def test_a_big_scan_is_drawn_from_a_decimated_copy():

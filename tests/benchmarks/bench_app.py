@@ -58,8 +58,9 @@ def main(argv=None) -> int:
     ap.add_argument("--strokes", type=int, default=40, help="strokes for the latency measurement")
     ap.add_argument("--seconds", type=float, default=4.0, help="duration of the throughput measurement")
     ap.add_argument("--out", help="also write the JSON here")
-    ap.add_argument("--two-threads", action="store_true",
-                    help="the worker's Predictor with parallel_views on (the app's default is off)")
+    ap.add_argument("--worker-threads", choices=("app", "one", "two"), default="app",
+                    help="the worker's Predictor: as the app loads it (two threads for a stroke's final body, one "
+                         "during the drag), one thread always (parallel_views=False), or two always (True)")
     args = ap.parse_args(argv)
 
     os.environ["QT_QPA_PLATFORM"] = "xcb"
@@ -71,10 +72,11 @@ def main(argv=None) -> int:
 
     app = QApplication.instance() or QApplication(sys.argv[:1])
     loader = None
-    if args.two_threads:
+    if args.worker_threads != "app":
         from shapemask_studio.core.inference import Predictor
 
-        loader = lambda: Predictor.load(freeze=True, parallel_views=True)  # noqa: E731
+        both = args.worker_threads == "two"
+        loader = lambda: Predictor.load(freeze=True, parallel_views=both)  # noqa: E731
     w = MainWindow(predictor_loader=loader, autosave_dir=False, recovery="discard")
     w.confirm_close_unsaved = False  # (the benchmark's strokes are not to be kept)
     w.show()
@@ -215,7 +217,7 @@ def main(argv=None) -> int:
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}",
         "torch_threads": os.environ.get("SHAPEMASK_TORCH_THREADS", "1"),
         "weights": dict(w.worker.predictor.info) if w.worker.predictor is not None else None,
-        "worker_two_threads": bool(args.two_threads),
+        "worker_threads": args.worker_threads,
         "window_px": [w.width(), w.height()],
         "view3d_px": [w.body_view.plotter.interactor.width(), w.body_view.plotter.interactor.height()],
         "timed_strokes": timed,

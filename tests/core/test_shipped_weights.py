@@ -188,6 +188,12 @@ def test_a_frozen_frontal_branch_reads_the_mask_and_its_mirror_image_side_by_sid
         assert a.reused == b.reused == ("lateral",)
         np.testing.assert_array_equal(a.coeffs, b.coeffs)
         np.testing.assert_array_equal(cache_s._views["front"][3], cache_p._views["front"][3])
+    # one call's choice over the predictor's (Predictor.predict's ``parallel``): the same body either way
+    one = Predictor.load(freeze=True, parallel_views=True)
+    a = one.predict(front=fronts[0], render=False, parallel=False)
+    assert one._second._thread is None  # this call read both on the calling thread
+    np.testing.assert_array_equal(a.coeffs, serial.predict(front=fronts[0], render=False, parallel=True).coeffs)
+    assert serial._second._thread is not None  # and this one on two
     polls = []
     assert parallel.predict(front=fronts[0], should_stop=lambda: polls.append(1) or len(polls) > 1) is None
     assert len(polls) <= 4  # the poll before the branch, then each reading stops at its first stage
