@@ -284,6 +284,7 @@ class BodyView(QWidget):
     def set_skeleton_visible(self, on: bool) -> None:
         self._skeleton_visible = bool(on)
         self._apply_visibility()
+        self.request_render()  # (the view shows what it was last rendered with until it renders again)
 
     def set_reference(self, vertices: np.ndarray | None) -> None:
         if self.reference is None:
@@ -292,11 +293,13 @@ class BodyView(QWidget):
         if vertices is not None:
             self.reference.set_points(vertices)
         self._apply_visibility()
+        self.request_render()
 
     def set_overlap(self, on: bool) -> None:
         """Show the pinned reference, translucent, together with the body."""
         self._overlap = bool(on)
         self._apply_visibility()
+        self.request_render()
 
     def set_message(self, text: str) -> None:
         self.message.setText(text)
