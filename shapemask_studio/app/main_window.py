@@ -217,7 +217,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self.scan_panel.import_requested.connect(lambda: self.import_scan())
         self.scan_panel.remove_requested.connect(self.remove_scan)
         self.export_panel.export_requested.connect(self._on_export_requested)
-        self.export_panel.height_changed.connect(lambda _h: self._request_all())
+        self.export_panel.height_changed.connect(lambda _h: self._remeasure_all())
         self.refine_panel.refine_requested.connect(self.refine)
         self.refine_panel.cancel_requested.connect(self.cancel_refine)
 
@@ -465,13 +465,36 @@ class MainWindow(SessionMixin, QMainWindow):
 
     def _on_extras(self, job_id: int, extras: Extras) -> None:
         subj = self.subjects[extras.key]
-        if job_id != subj.shown_id:
-            return  # it belongs to a body no longer shown
+        if job_id != subj.shown_id or subj.shown is None or job_id < subj.min_valid_id:
+            return  # it belongs to a body no longer shown (another body, or the masks were cleared)
         subj.extras, subj.extras_id = extras, job_id
+        if abs(extras.height_cm - self.height_cm) > 1e-6:  # the stature changed while they were made
+            self._remeasure(subj)
         if subj.name == self.active:
             self._apply_extras(subj)
             if self.refine_panel.auto.isChecked():
                 self._auto_refine_timer.start()
+
+    def _remeasure_all(self) -> None:
+        """The stature changed: measure the bodies shown again (the bodies stay as they are, refined or not)."""
+        for subj in self.subjects.values():
+            self._remeasure(subj)
+
+    def _remeasure(self, subj: Subject) -> None:
+        ex = subj.extras
+        if ex is not None and self.model_ready and abs(ex.height_cm - self.height_cm) > 1e-6:
+            self.worker.measure(subj.name, subj.extras_id, ex.prediction.vertices, self.height_cm)
+
+    def _on_measurements(self, job_id: int, result: dict) -> None:
+        subj = self.subjects.get(result["key"])
+        if subj is None or subj.extras is None or subj.extras_id != result["for_id"] \
+                or abs(result["height_cm"] - self.height_cm) > 1e-6:
+            return  # another body is shown now, or the stature changed again (its measurement follows)
+        ex = subj.extras
+        ex.measurements, ex.measure_error, ex.height_cm = (result["measurements"], result["measure_error"],
+                                                          result["height_cm"])
+        if subj.name == self.active:
+            self._show_measurements(ex)
 
     def _render_gap_ms(self, stroke_end: bool = False) -> float:
         """While the user paints, 3D renders (tens of ms on a software GL) give way to the brush.
@@ -531,9 +554,12 @@ class MainWindow(SessionMixin, QMainWindow):
             return
         for v, c in self.canvases.items():
             c.set_overlay(ex.overlays.get(v))
-        note = ex.measure_error or (f"at a stature of {self.height_cm:.0f} cm")
-        self.measurements.set_measurements(ex.measurements, note)
+        self._show_measurements(ex)
         self._update_heatmap(subj)
+
+    def _show_measurements(self, ex: Extras) -> None:
+        note = ex.measure_error or (f"at a stature of {ex.height_cm:.0f} cm")
+        self.measurements.set_measurements(ex.measurements, note)
 
     def _update_status(self, subj: Subject) -> None:
         r = subj.shown
@@ -1034,6 +1060,8 @@ class MainWindow(SessionMixin, QMainWindow):
                 if subj.shown is None or subj.shown_id < subj.latest_id:
                     return False
                 if subj.extras is None or subj.extras_id != subj.shown_id:
+                    return False
+                if abs(subj.extras.height_cm - self.height_cm) > 1e-6:  # measured again at the new stature
                     return False
         return True
 

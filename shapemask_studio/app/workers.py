@@ -112,6 +112,7 @@ class Extras:
     silhouette_error_mm : (N,) float32, vs the drawn masks
     scan_error_mm : (N,) float32 distance to the scan, or None
     measurements : {name: cm} or None; measure_error says why when None
+    height_cm : the stature the measurements are scaled to
     """
 
     key: str
@@ -122,6 +123,7 @@ class Extras:
     measurements: dict | None = None
     measure_error: str | None = None
     worker_ms: float = 0.0
+    height_cm: float = 170.0
 
 
 @dataclass
@@ -418,6 +420,12 @@ class Worker(QObject):
     def predict(self, request: LiveRequest) -> int:
         return self._submit("prediction", _job_predict, request, lane=LIVE, key=request.key, final=request.extras)
 
+    def measure(self, key: str, for_id: int, vertices: np.ndarray, height_cm: float) -> int:
+        """Measure a body shown already at another stature; delivers "measurements" (a dict: ``key``,
+        ``for_id``, ``height_cm``, ``measurements``, ``measure_error``). The latest request per subject wins."""
+        return self._submit("measurements", _job_measure, key, int(for_id), vertices, float(height_cm), lane=LIVE,
+                            key=f"{key}\0measure")
+
     def read_mask_image(self, path: str, doc_shape: tuple[int, int], view: str) -> int:
         return self._submit("mask_image", _job_read_mask_image, os.fspath(path), doc_shape, view)
 
@@ -590,12 +598,25 @@ def _extras(predictor, req: LiveRequest, pred, display: np.ndarray, smoother=Non
         extras.scan_error_mm = np.asarray(distance_to_scan(display, req.scan), np.float32)
     from shapemask_studio.core.measure import measure
 
+    extras.height_cm = float(req.height_cm)
     try:
         extras.measurements = measure(full.vertices, predictor.space, height_cm=req.height_cm)
     except ShapeMaskError as exc:
         extras.measure_error = str(exc)
     extras.worker_ms = (time.perf_counter() - t1) * 1e3
     return extras
+
+
+def _job_measure(ctx: JobContext, key: str, for_id: int, vertices: np.ndarray, height_cm: float) -> dict:
+    from shapemask_studio.core.measure import measure
+
+    predictor = _require_predictor(ctx)
+    out = {"key": key, "for_id": for_id, "height_cm": height_cm, "measurements": None, "measure_error": None}
+    try:
+        out["measurements"] = measure(vertices, predictor.space, height_cm=height_cm)
+    except ShapeMaskError as exc:
+        out["measure_error"] = str(exc)
+    return out
 
 
 def _job_read_mask_image(ctx: JobContext, path: str, doc_shape, view: str) -> dict:

@@ -360,6 +360,34 @@ def test_export_obj_skeleton_masks(qtbot, window, tmp_path):
     assert np.array_equal(read_mask_image(masks / "front.png"), window.document("front").mask)
 
 
+def test_a_new_stature_measures_the_body_shown_again_and_keeps_it(qtbot, window):
+    """The stature scales the measurements, not the body: the body shown (refined or not) stays, and the
+    measurements follow the new stature."""
+    start_from_mean(qtbot, window)
+    subj = window.subject
+    shown, shown_id = subj.shown, subj.shown_id
+    waist = window.measurements.values["waist"]
+    assert "170 cm" in window.measurements.note.text()
+    window.export_panel.height_cm.setValue(187.0)
+    wait_settled(qtbot, window)
+    assert subj.shown is shown and subj.shown_id == shown_id, "not predicted again"
+    assert "187 cm" in window.measurements.note.text() and window.measurements.values["stature"] == 187.0
+    assert window.measurements.values["waist"] == pytest.approx(waist * 187.0 / 170.0, rel=1e-3)
+
+
+def test_extras_that_arrive_after_the_masks_were_cleared_are_dropped(qtbot, window):
+    """A body's overlays and measurements that come after Clear (the body they are of is gone) are not
+    shown: no old outline on the canvases, no ghost to copy, no measurements."""
+    start_from_mean(qtbot, window)
+    subj = window.subject
+    extras = subj.extras
+    window.clear_all()
+    assert subj.shown is None
+    window._on_extras(subj.shown_id, extras)  # as if they had been on their way
+    assert subj.extras is None and window.canvases["front"].overlay is None
+    assert not window.measurements.values
+
+
 # ---------------------------------------------------------------- sessions
 def test_a_failed_session_save_says_so_and_leaves_the_drawing_unsaved(qtbot, window, predictor, tmp_path):
     front, _ = body_masks(predictor, seed=4)
