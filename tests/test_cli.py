@@ -499,3 +499,16 @@ def test_fuzzed_files_through_the_cli(tmp_path, capsys, data):
     assert out.exists() == (rc == 0)
     if rc == 2:
         assert err.startswith("error: ")
+
+
+@pytest.mark.parametrize("size", ["1200", "1200xabc", "10x10", "x"])
+def test_the_app_refuses_a_bad_window_size_with_a_usage_error(size, capsys):
+    """``shapemask-studio --size`` takes WxH in pixels; anything else is argparse's usage error (exit 2), said
+    before any window opens, not a traceback."""
+    from shapemask_studio.app.__main__ import parse_args
+
+    with pytest.raises(SystemExit) as exc:
+        parse_args(["--size", size])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and ("WIDTHxHEIGHT" in err or "100 to 20000" in err), err
+    assert parse_args(["--size", "1560X920"]).size == (1560, 920)

@@ -20,6 +20,18 @@ SCREENSHOT_TIMEOUT_S = 300.0
 SETTLE_MS = 400  #: after everything arrived, let the window paint once more
 
 
+def _window_size(text: str) -> tuple[int, int]:
+    """``WxH`` (e.g. 1560x920) -> (W, H); argparse's usage error otherwise."""
+    parts = text.lower().split("x")
+    try:
+        w, h = (int(x) for x in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not WIDTHxHEIGHT in pixels, e.g. 1560x920") from None
+    if not (100 <= w <= 20000 and 100 <= h <= 20000):
+        raise argparse.ArgumentTypeError(f"{text!r}: width and height from 100 to 20000 pixels")
+    return w, h
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="shapemask-studio",
                                 description="ShapeMask Studio: paint two masks, get a 3D body.")
@@ -34,7 +46,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--session", metavar="FILE", help="a session file to open")
     p.add_argument("--screenshot", metavar="OUT.png",
                    help="save a screenshot of the window once the body is shown, then exit")
-    p.add_argument("--size", metavar="WxH", default=None, help="window size, e.g. 1560x920")
+    p.add_argument("--size", metavar="WxH", type=_window_size, default=None, help="window size, e.g. 1560x920")
     return p.parse_args(argv)
 
 
@@ -57,8 +69,7 @@ def main(argv=None) -> int:
     install_excepthook(window)
     window.confirm_close_unsaved = not shot  # (a screenshot's masks come from files: nothing to lose)
     if args.size:
-        w, h = (int(x) for x in args.size.lower().split("x"))
-        window.resize(w, h)
+        window.resize(*args.size)
     window.show()
     if args.session:
         window.open_session(args.session)
