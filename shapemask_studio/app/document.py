@@ -19,6 +19,7 @@ undo order, so that Ctrl+Z undoes the last stroke wherever it was.
 
 from __future__ import annotations
 
+import contextlib
 from collections import deque
 from dataclasses import dataclass
 from typing import Callable
@@ -413,12 +414,16 @@ class EditHistory:
 
     Records every new step (stroke, clear, replace) of the documents it
     watches; :meth:`undo` undoes the latest one that can still be undone.
+    Edits made inside :meth:`step` (both views replaced by a session, a scan,
+    the mean body, "Clear both") are one step: one undo takes them all back.
     """
 
     def __init__(self, documents, max_steps: int = 1000):
         self.documents = list(documents)
-        self._done: deque[MaskDocument] = deque(maxlen=max_steps)
-        self._undone: list[MaskDocument] = []
+        # each entry: the documents one step changed, in the order it changed them
+        self._done: deque[tuple[MaskDocument, ...]] = deque(maxlen=max_steps)
+        self._undone: list[tuple[MaskDocument, ...]] = []
+        self._group: list[MaskDocument] | None = None
         for d in self.documents:
             d.events.changed.connect(self._on_change)
 
@@ -426,20 +431,37 @@ class EditHistory:
         for d in self.documents:
             d.events.changed.disconnect(self._on_change)
 
+    @contextlib.contextmanager
+    def step(self):
+        """The documents' steps inside the block are one undo step (a block inside another is part of it)."""
+        if self._group is not None:
+            yield
+            return
+        self._group = []
+        try:
+            yield
+        finally:
+            group, self._group = tuple(self._group), None
+            if group:
+                self._done.append(group)
+
     def _on_change(self, ev: DocumentChange) -> None:
         if ev.is_step:
-            self._done.append(ev.document)
+            if self._group is not None:
+                self._group.append(ev.document)
+            else:
+                self._done.append((ev.document,))
             self._undone.clear()
             for d in self.documents:
                 d.clear_redo()
 
     @property
     def can_undo(self) -> bool:
-        return any(d.can_undo for d in self._done)
+        return any(d.can_undo for g in self._done for d in g)
 
     @property
     def can_redo(self) -> bool:
-        return any(d.can_redo for d in self._undone)
+        return any(d.can_redo for g in self._undone for d in g)
 
     @property
     def in_stroke(self) -> bool:
@@ -447,7 +469,7 @@ class EditHistory:
         return any(d.in_stroke for d in self.documents)
 
     def undo(self) -> MaskDocument | None:
-        """Undo the latest step; returns the document it changed (None if nothing to undo).
+        """Undo the latest step; returns the (first) document it changed (None if nothing to undo).
 
         Nothing happens while a stroke is in progress: its document cannot undo then,
         and skipping it would lose that document's steps from the history.
@@ -455,10 +477,10 @@ class EditHistory:
         if self.in_stroke:
             return None
         while self._done:
-            d = self._done.pop()
-            if d.undo():
-                self._undone.append(d)
-                return d
+            undone = tuple(d for d in reversed(self._done.pop()) if d.undo())[::-1]
+            if undone:
+                self._undone.append(undone)
+                return undone[0]
         return None
 
     def redo(self) -> MaskDocument | None:
@@ -466,8 +488,8 @@ class EditHistory:
         if self.in_stroke:
             return None
         while self._undone:
-            d = self._undone.pop()
-            if d.redo():
-                self._done.append(d)
-                return d
+            redone = tuple(d for d in self._undone.pop() if d.redo())
+            if redone:
+                self._done.append(redone)
+                return redone[0]
         return None

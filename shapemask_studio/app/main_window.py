@@ -678,8 +678,9 @@ class MainWindow(SessionMixin, QMainWindow):
         self.document(view or self.current_view).clear()
 
     def clear_all(self) -> None:
-        for d in self.subject.docs.values():
-            d.clear()
+        with self.subject.history.step():  # one undo brings both back
+            for d in self.subject.docs.values():
+                d.clear()
 
     def start_from_mean(self) -> None:
         if self.space_info is None:
@@ -692,8 +693,9 @@ class MainWindow(SessionMixin, QMainWindow):
             self.statusBar().showMessage("Start from the mean body: it follows once the networks have loaded", 5000)
             return
         masks = self._model_mean_masks or self.space_info.mean_masks
-        for v in VIEWS:
-            self.document(v).set_mask(masks[v])
+        with self.subject.history.step():
+            for v in VIEWS:
+                self.document(v).set_mask(masks[v])
 
     def _start_pending_mean(self) -> None:
         """The mean body asked for while the networks loaded, now that they have (or have failed to)."""
@@ -846,10 +848,11 @@ class MainWindow(SessionMixin, QMainWindow):
             self.export_panel.height_cm.setValue(round(height_cm, 1))
             self.export_panel.height_cm.blockSignals(False)
         subj = self.subjects[self._mask_target.pop(job_id, self.active)]
-        for v in VIEWS:
-            subj.docs[v].set_mask(resample_mask(result.masks[v], self.doc_shape))
-            if v in result.repaired and subj.name == self.active:
-                self.canvases[v].set_repairs(*result.repaired[v])
+        with subj.history.step():  # (one undo takes the scan's two masks back)
+            for v in VIEWS:
+                subj.docs[v].set_mask(resample_mask(result.masks[v], self.doc_shape))
+                if v in result.repaired and subj.name == self.active:
+                    self.canvases[v].set_repairs(*result.repaired[v])
         self.statusBar().showMessage(f"Imported {self.scan_name} as subject {subj.name}'s masks: fix them with the "
                                      "brush if needed", 8000)
         self._request_all()  # every body is fitted to the scan and measured at its stature (as remove_scan)

@@ -73,10 +73,11 @@ class SessionMixin:
             if subj is None:
                 continue
             subj.min_valid_id = self.worker.next_id  # results for the old masks are stale
-            for v in VIEWS:
-                m = getattr(st, v)
-                if not np.array_equal(resample_mask(m, self.doc_shape), subj.docs[v].mask):
-                    subj.docs[v].set_mask(m)
+            with subj.history.step():  # one undo per subject takes the session's masks back
+                for v in VIEWS:
+                    m = getattr(st, v)
+                    if not np.array_equal(resample_mask(m, self.doc_shape), subj.docs[v].mask):
+                        subj.docs[v].set_mask(m)
         self._apply_settings(state.settings)
         # What the session does not hold goes: a scan (the file names it only) and a reference it has none of.
         if self.scan is not None:

@@ -375,6 +375,22 @@ def test_a_new_stature_measures_the_body_shown_again_and_keeps_it(qtbot, window)
     assert window.measurements.values["waist"] == pytest.approx(waist * 187.0 / 170.0, rel=1e-3)
 
 
+def test_the_mean_body_and_clear_both_are_one_undo_step_each(qtbot, window):
+    front, lateral = window.document("front"), window.document("lateral")
+    front.paint_stroke([(30, 30)])
+    start_from_mean(qtbot, window)
+    window.clear_all()
+    assert front.is_empty and lateral.is_empty
+    window.undo()  # Clear both, taken back at once
+    mean_front, mean_lateral = front.snapshot(), lateral.snapshot()
+    assert mean_front.sum() > 1000 and mean_lateral.sum() > 1000
+    window.undo()  # the mean body, taken back at once: the stroke before it
+    assert front.mask[30, 30] and front.mask.sum() < 500 and lateral.is_empty
+    window.redo()
+    assert np.array_equal(front.mask, mean_front) and np.array_equal(lateral.mask, mean_lateral)
+    wait_settled(qtbot, window)
+
+
 def test_extras_that_arrive_after_the_masks_were_cleared_are_dropped(qtbot, window):
     """A body's overlays and measurements that come after Clear (the body they are of is gone) are not
     shown: no old outline on the canvases, no ghost to copy, no measurements."""
@@ -409,14 +425,15 @@ def test_session_save_and_load(qtbot, make_window, window, predictor, tmp_path):
     qtbot.waitUntil(path.exists, timeout=SETTLE_TIMEOUT_MS)
 
     other = make_window()
+    other.document("lateral").set_mask(lateral)  # drawn before: the session holds no lateral mask for A
     other.open_session(str(path))
     qtbot.waitUntil(lambda: not other.document("front").is_empty, timeout=SETTLE_TIMEOUT_MS)
     assert np.array_equal(other.document("front").mask, front)
     assert np.array_equal(other.document("lateral", "B").mask, lateral)
     assert other.document("lateral").is_empty
     assert other.document("front").radius_px == pytest.approx(11.0)
-    other.undo()  # loading is one undoable step
-    assert other.document("front").is_empty
+    other.undo()  # loading is one undoable step: both of A's views come back at once
+    assert other.document("front").is_empty and np.array_equal(other.document("lateral").mask, lateral)
 
 
 def test_networks_of_the_whole_lateral_layout_get_their_mean_body_and_a_word_on_older_sessions(

@@ -172,6 +172,29 @@ def test_undo_during_a_stroke_waits_and_keeps_the_history():
     assert h.undo() is f and f.is_empty and h.undo() is None
 
 
+def test_edits_made_in_one_history_step_undo_and_redo_together():
+    """Both views replaced at once (a session, a scan, the mean body, Clear both) are one undo step;
+    a step inside another is part of it, and an empty block records nothing."""
+    f, lat = MaskDocument((32, 32), "front"), MaskDocument((32, 32), "lateral")
+    h = EditHistory([f, lat])
+    f.paint_stroke([(5, 5)])
+    full = np.ones((32, 32), bool)
+    with h.step():
+        f.set_mask(full)
+        with h.step():
+            lat.set_mask(full)
+    with h.step():
+        pass
+    assert f.mask.all() and lat.mask.all()
+    assert h.undo() is f and lat.is_empty and f.mask[5, 5] and not f.mask[20, 20], "one undo, both views"
+    assert h.redo() is f and f.mask.all() and lat.mask.all()
+    assert h.undo() is f and h.undo() is f and f.is_empty and lat.is_empty and h.undo() is None
+    with h.step():  # a view that does not change adds nothing to the step
+        lat.set_mask(np.zeros((32, 32), bool))
+        f.set_mask(full)
+    assert h.undo() is f and f.is_empty and not h.can_undo
+
+
 def test_resample_mask():
     m = np.zeros((100, 50), bool)
     m[10:90, 10:40] = True
