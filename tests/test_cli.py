@@ -512,3 +512,17 @@ def test_the_app_refuses_a_bad_window_size_with_a_usage_error(size, capsys):
     err = capsys.readouterr().err
     assert exc.value.code == 2 and ("WIDTHxHEIGHT" in err or "100 to 20000" in err), err
     assert parse_args(["--size", "1560X920"]).size == (1560, 920)
+
+
+def test_the_app_refuses_a_screenshot_path_that_is_one_of_its_inputs(tmp_path, capsys):
+    """``shapemask-studio --front mine.png --screenshot mine.png`` would write the window over the mask."""
+    from shapemask_studio.app.__main__ import parse_args
+
+    mine = tmp_path / "mine.png"
+    mine.write_bytes(b"a mask")
+    for flag in ("--front", "--lateral", "--b-front", "--b-lateral", "--scan", "--session"):
+        with pytest.raises(SystemExit) as exc:
+            parse_args([flag, str(mine), "--screenshot", str(tmp_path / "." / "mine.png")])
+        assert exc.value.code == 2 and "would be overwritten" in capsys.readouterr().err
+    assert mine.read_bytes() == b"a mask"
+    assert parse_args(["--front", str(mine), "--screenshot", str(tmp_path / "shot.png")]).screenshot

@@ -15,6 +15,7 @@ import argparse
 import os
 import sys
 import time
+from pathlib import Path
 
 SCREENSHOT_TIMEOUT_S = 300.0
 SETTLE_MS = 400  #: after everything arrived, let the window paint once more
@@ -47,7 +48,29 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--screenshot", metavar="OUT.png",
                    help="save a screenshot of the window once the body is shown, then exit")
     p.add_argument("--size", metavar="WxH", type=_window_size, default=None, help="window size, e.g. 1560x920")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.screenshot:
+        shot = Path(args.screenshot)
+        for flag in ("front", "lateral", "b_front", "b_lateral", "scan", "session"):
+            given = getattr(args, flag)
+            if given and shot.exists() and Path(given).exists() and shot.samefile(given):
+                p.error(f"--screenshot {args.screenshot} is the --{flag.replace('_', '-')} file: it would be overwritten")
+    return args
+
+
+def _save_atomically(image, path: str) -> bool:
+    """Write a QImage to ``path`` through a temporary file beside it: an old file there stays whole if it fails."""
+    target = Path(path)
+    tmp = target.with_name(f".{target.stem[:40]}.{os.getpid()}.tmp{target.suffix}")
+    try:
+        if not image.save(os.fspath(tmp)):
+            return False
+        os.replace(tmp, target)
+        return True
+    except OSError:
+        return False
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def main(argv=None) -> int:
@@ -105,7 +128,7 @@ def main(argv=None) -> int:
             return
         timer.stop()
         image = window.grab_window()
-        ok = image.save(os.fspath(shot))
+        ok = _save_atomically(image, shot)
         for message in window.errors:
             print(f"shapemask-studio: {message}", file=sys.stderr)
         if not ok:
