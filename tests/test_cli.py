@@ -27,7 +27,7 @@ from shapemask_studio import cli
 from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.export import to_canonical
 from shapemask_studio.core.inference import WEIGHTS_FORMAT, Predictor
-from shapemask_studio.core.nets import Branch, JointMaskNet
+from shapemask_studio.core.nets import Branch, BranchArgs, JointMaskNet
 from shapemask_studio.core.resources import resource_path, sha256_of
 
 REPO = Path(__file__).resolve().parents[1]
@@ -435,6 +435,28 @@ def test_missing_and_mismatched_weights(inputs, tmp_path, capsys, monkeypatch):
         rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
         assert rc == 2 and words in err, err
     assert not (tmp_path / "o.obj").exists()
+    # a weights file of the right kind whose tables are not tables; one whose tensors are of another net
+    # (one line, not load_state_dict's kilobytes); a plain pickle (no torch warning before the error)
+    import pickle
+
+    for name, change, words in (("joint.pt", {"config": "x"}, "'config' is not a table"),
+                                ("frontal.pt", {"readout_config": [1]}, "'readout_config' is not a table"),
+                                ("frontal.pt", {"args": {**asdict(BranchArgs()), "growth": 8}}, "do not match")):
+        for n in ("frontal.pt", "lateral.pt", "joint.pt"):
+            shutil.copy(shipped / n, empty / "weights" / n)
+        ck = torch.load(shipped / name, weights_only=True)
+        torch.save({**ck, **change}, empty / "weights" / name)
+        rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
+        assert rc == 2 and name in err and words in err and len(err.splitlines()) == 1 and len(err) < 700, err
+    with open(empty / "weights" / "frontal.pt", "wb") as fh:
+        pickle.dump({"format": WEIGHTS_FORMAT, "kind": "branch", "x": {1, 2}}, fh)
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
+    assert rc == 2 and "frontal.pt" in err and "corrupt" in err, err
+    assert not [w for w in caught if "pickle" in str(w.message) or "weights_only" in str(w.message)], caught
 
 
 def test_the_module_runs_as_a_program(inputs, tmp_path, resources):

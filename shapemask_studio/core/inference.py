@@ -16,6 +16,7 @@ import os
 import queue
 import threading
 import time
+import warnings
 import weakref
 from concurrent import futures
 from dataclasses import dataclass, field
@@ -157,13 +158,18 @@ def _load_weights(path: Path, kind: str, body_space_sha: str | None) -> dict:
     if not path.exists():
         raise ShapeMaskError(f"weights file not found: {path}")
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # (torch warns of a plain pickle before it refuses it: the error says it all)
+            warnings.simplefilter("ignore")
+            ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         # Not torch's own text: it suggests weights_only=False, i.e. unpickling an untrusted file.
         raise ShapeMaskError(f"cannot read weights {path}: the file is corrupt or not a ShapeMask weights file "
                              f"({type(exc).__name__}); restore it from the release or retrain") from exc
     if not isinstance(ck, dict) or ck.get("format") != WEIGHTS_FORMAT or ck.get("kind") != kind:
         raise ShapeMaskError(f"{path} is not a ShapeMask {kind} weights file (format {WEIGHTS_FORMAT})")
+    for key in ("config", "readout_config", "args"):  # (read with .get and ** below)
+        if key in ck and not isinstance(ck[key], dict) and not (key != "args" and ck[key] is None):
+            raise ShapeMaskError(f"{path} is not a ShapeMask {kind} weights file (its {key!r} is not a table)")
     if body_space_sha and ck.get("body_space_sha256") not in (None, body_space_sha):
         raise ShapeMaskError(
             f"{path.name} was trained for another body space (sha256 {str(ck.get('body_space_sha256'))[:12]}...); "
@@ -180,7 +186,10 @@ def _build(ck: dict, path: Path):
             model = JointMaskNet(JointArgs(**ck["args"]))
         model.load_state_dict(ck["state_dict"])
     except (TypeError, KeyError, ValueError, RuntimeError) as exc:
-        raise ShapeMaskError(f"weights {path} do not match the network they claim to be: {exc}") from exc
+        # (load_state_dict lists every key and shape, kilobytes of it: its first two lines say what is wrong)
+        said = " ".join(line.strip() for line in str(exc).strip().splitlines()[:2]) or type(exc).__name__
+        said = said if len(said) <= 300 else said[:297] + "..."
+        raise ShapeMaskError(f"weights {path} do not match the network they claim to be: {said}") from exc
     return model.eval()
 
 

@@ -190,7 +190,7 @@ def load_session(data: bytes) -> SessionState:
                 masks[view] = _read_mask(zf, member, shape, f"subject {name} {view} mask")
             subjects[name] = SubjectState(masks["front"], masks["lateral"], str(entry.get("label", "")))
     active = header.get("active")
-    if active not in subjects:
+    if not isinstance(active, str) or active not in subjects:
         active = next(iter(subjects))
     settings = header.get("settings")
     if not isinstance(settings, dict):

@@ -156,3 +156,11 @@ def test_save_refuses_bad_states():
         save_session(SessionState({"A": SubjectState(m, m)}, settings={"x": object()}))
     with pytest.raises(ShapeMaskError):
         save_session(SessionState({"A/../x": SubjectState(m, m)}, active="A/../x"))
+
+
+@pytest.mark.parametrize("active", [["A"], {"A": 1}, 3, None, "Z"])
+def test_an_odd_active_subject_falls_back_to_the_first(active):
+    """A session whose "active" is not one of its subjects' names (another tool's, hand-edited) opens on the
+    first subject; it is not an error and never a TypeError."""
+    state = load_session(_rewrite(GOOD, lambda h: h.update(active=active)))
+    assert state.active == next(iter(state.subjects))
