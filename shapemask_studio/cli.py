@@ -128,7 +128,7 @@ def _write(files: dict, dirs: tuple[Path, ...] = ()) -> None:
             raise ShapeMaskError(f"cannot create folder {d}: {exc.strerror or exc}") from exc
     try:
         write_all_atomic(files)
-    except ShapeMaskError:
+    except BaseException:  # (a ShapeMaskError, or a bug that the caller reports)
         for d in made:  # nothing half-written: not even an empty folder
             try:
                 d.rmdir()

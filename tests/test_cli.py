@@ -548,3 +548,21 @@ def test_the_app_refuses_a_screenshot_path_that_is_one_of_its_inputs(tmp_path, c
         assert exc.value.code == 2 and "would be overwritten" in capsys.readouterr().err
     assert mine.read_bytes() == b"a mask"
     assert parse_args(["--front", str(mine), "--screenshot", str(tmp_path / "shot.png")]).screenshot
+
+
+def test_odd_but_legal_file_names_are_written(inputs, tmp_path, capsys):
+    """An input whose name is not UTF-8 (quoted in the OBJ's header as its own bytes), and an output name near
+    the file system's 255-byte limit (its temporary file beside it gets a shorter name)."""
+    import shutil
+
+    odd = os.fsdecode(os.fsencode(str(tmp_path)) + b"/fr\xff.png")
+    shutil.copy(inputs["a_front"], odd)
+    out = tmp_path / "sw"
+    rc, _, err = run(["swap", "--a-front", odd, "--a-lateral", inputs["a_lateral"], "--b-front", inputs["b_front"],
+                      "--b-lateral", inputs["b_lateral"], "--out-dir", out], capsys)
+    assert rc == 0, err
+    assert b"fr\xff.png" in (out / "a_front_b_lateral.obj").read_bytes().split(b"\n")[0]
+    long = tmp_path / ("a" * 240 + ".obj")
+    rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--out", long], capsys)
+    assert rc == 0 and long.exists(), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["fr\udcff.png", "sw", long.name])

@@ -198,7 +198,8 @@ def _umask() -> int:
 
 def _temp_path(path: Path) -> Path:
     """A temporary file beside ``path``, with the permissions a new file gets (``mkstemp`` makes it 0600)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    # (the name's first 32 characters: a name near the file system's 255-byte limit still gets a temporary one)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name[:32]}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, 0o666 & ~_umask())
     finally:
@@ -229,7 +230,8 @@ def write_all_atomic(files: dict) -> None:
                 raise ShapeMaskError(f"{path} is a folder, not a file name")
             tmp = _temp_path(path)
             staged.append((tmp, path))
-            payload = data.encode("utf-8") if isinstance(data, str) else bytes(data)
+            # (surrogateescape: a file name that is not UTF-8, quoted in a header, is written as its own bytes)
+            payload = data.encode("utf-8", "surrogateescape") if isinstance(data, str) else bytes(data)
             with open(tmp, "wb") as fh:
                 fh.write(payload)
                 fh.flush()
