@@ -566,3 +566,34 @@ def test_odd_but_legal_file_names_are_written(inputs, tmp_path, capsys):
     rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--out", long], capsys)
     assert rc == 0 and long.exists(), err
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["fr\udcff.png", "sw", long.name])
+
+
+def _radiance_hdr(path: Path, width: int, height: int) -> None:
+    """A run-length encoded Radiance .hdr of one colour: a few MB on disk for tens of megapixels (Pillow cannot
+    read its header)."""
+    runs = []
+    for _ in range(4):  # R, G, B, exponent: runs of up to 127 equal bytes
+        left = width
+        while left:
+            n = min(127, left)
+            runs.append(bytes([128 + n, 128]))
+            left -= n
+    line = b"\x02\x02" + width.to_bytes(2, "big") + b"".join(runs)
+    with open(path, "wb") as fh:
+        fh.write(f"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y {height} +X {width}\n".encode())
+        fh.write(line * height)
+
+
+def test_an_image_too_large_for_its_header_to_be_read_is_refused_before_it_is_decoded(tmp_path):
+    """A .hdr past 80 megapixels: OpenCV's own cap refuses it from its header (set by the package before cv2
+    loads), with the same clear message, where decoding it would take gigabytes first."""
+    _radiance_hdr(tmp_path / "huge.hdr", 9000, 9000)
+    _radiance_hdr(tmp_path / "small.hdr", 64, 64)
+    cmd = [sys.executable, "-m", "shapemask_studio.cli", "reconstruct", "--out", str(tmp_path / "o.obj"), "--front"]
+    env = {k: v for k, v in os.environ.items() if k != "OPENCV_IO_MAX_IMAGE_PIXELS"}
+    huge = subprocess.run(cmd + [str(tmp_path / "huge.hdr")], capture_output=True, text=True, cwd=REPO, env=env,
+                          timeout=300)
+    assert huge.returncode == 2 and "too large" in huge.stderr and "megapixels" in huge.stderr, huge.stderr
+    small = subprocess.run(cmd + [str(tmp_path / "small.hdr")], capture_output=True, text=True, cwd=REPO, env=env,
+                           timeout=300)
+    assert small.returncode == 2 and "all white" in small.stderr, small.stderr  # decoded: one colour, no body

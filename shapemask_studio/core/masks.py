@@ -506,7 +506,12 @@ def read_mask_image(path) -> np.ndarray:
         raise ShapeMaskError(f"cannot read mask image {path}: {exc.strerror or exc}") from exc
     if data.size == 0:
         raise ShapeMaskError(f"mask image is an empty file: {path}")
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    try:
+        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:  # OpenCV's own size cap (OPENCV_IO_MAX_IMAGE_PIXELS, shapemask_studio/__init__.py)
+        if "MAX_IMAGE_PIXELS" in str(exc):
+            raise ShapeMaskError(f"image {path} is too large ({limit})") from exc
+        raise ShapeMaskError(f"cannot decode {path} as an image (corrupt or not an image)") from exc
     if img is None:
         raise ShapeMaskError(f"cannot decode {path} as an image (corrupt or not an image)")
     if img.shape[0] * img.shape[1] > _MAX_IMAGE_PIXELS:
