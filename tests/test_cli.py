@@ -591,8 +591,13 @@ def test_an_image_too_large_for_its_header_to_be_read_is_refused_before_it_is_de
     _radiance_hdr(tmp_path / "small.hdr", 64, 64)
     cmd = [sys.executable, "-m", "shapemask_studio.cli", "reconstruct", "--out", str(tmp_path / "o.obj"), "--front"]
     env = {k: v for k, v in os.environ.items() if k != "OPENCV_IO_MAX_IMAGE_PIXELS"}
+    import resource
+
+    def tight():  # decoding 81 megapixels of float RGB would need about 1 GB more than this leaves
+        resource.setrlimit(resource.RLIMIT_DATA, (1_500_000_000, 1_500_000_000))
+
     huge = subprocess.run(cmd + [str(tmp_path / "huge.hdr")], capture_output=True, text=True, cwd=REPO, env=env,
-                          timeout=300)
+                          timeout=300, preexec_fn=tight)
     assert huge.returncode == 2 and "too large" in huge.stderr and "megapixels" in huge.stderr, huge.stderr
     small = subprocess.run(cmd + [str(tmp_path / "small.hdr")], capture_output=True, text=True, cwd=REPO, env=env,
                            timeout=300)
