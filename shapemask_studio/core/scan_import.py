@@ -27,6 +27,7 @@ head, torso and left leg, closing the profile. Both masks are repaired with
 
 from __future__ import annotations
 
+import io
 import os
 import time
 from dataclasses import dataclass, field
@@ -222,6 +223,13 @@ def _ends_mid_line(path) -> bool:
         return fh.read(1) not in (b"\n", b"\r")
 
 
+class _Renamed(io.BufferedReader):
+    """A binary file whose ``name`` is what it is given (trimesh names the mesh after its file's name, and
+    cannot hash a name that is not UTF-8)."""
+
+    name = ""
+
+
 def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     """Read a mesh file (OBJ, PLY, STL, OFF, GLB/glTF) -> (vertices (V, 3) float64, faces (F, 3) int64).
 
@@ -254,8 +262,17 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     def refuse(message: str) -> ShapeMaskError:
         return ShapeMaskError(f"{message}; {cut_off}" if cut else message)
 
+    def load(**kw):
+        try:
+            str(path).encode("utf-8")
+        except UnicodeEncodeError:  # a name that is not UTF-8 (trimesh fails on it): the open file, renamed
+            with _Renamed(io.FileIO(path, "r")) as fh:
+                fh.name = "scan" + suffix
+                return trimesh.load(fh, file_type=suffix[1:], process=False, **kw)
+        return trimesh.load(str(path), file_type=suffix[1:], process=False, **kw)
+
     try:
-        mesh = trimesh.load(str(path), file_type=suffix[1:], force="mesh", process=False)
+        mesh = load(force="mesh")
     except Exception as exc:  # trimesh raises many kinds on corrupt input
         if cut:  # what the reader tripped over says nothing more
             raise ShapeMaskError(f"cannot read scan {path.name}: {cut_off}") from exc
@@ -266,7 +283,7 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     vertices = getattr(mesh, "vertices", None)
     if vertices is None or len(vertices) == 0:
         try:  # force="mesh" empties a point cloud: say what it is
-            is_cloud = isinstance(trimesh.load(str(path), file_type=suffix[1:], process=False), trimesh.PointCloud)
+            is_cloud = isinstance(load(), trimesh.PointCloud)
         except Exception:
             is_cloud = False
         if is_cloud:

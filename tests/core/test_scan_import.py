@@ -483,3 +483,19 @@ def test_fuzzed_meshes_clean_or_raise(vertices, faces):
     except ShapeMaskError:
         return
     assert np.all(np.isfinite(v)) and f.min() >= 0 and f.max() < len(v) and len(f) >= scan_import.MIN_FACES
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".ply", ".stl"])
+def test_a_scan_whose_name_is_not_utf8_is_read_as_any_other(tmp_path, suffix):
+    import os
+
+    box = trimesh.creation.box()
+    plain = tmp_path / f"plain{suffix}"
+    box.export(plain)
+    odd = os.fsdecode(os.fsencode(str(tmp_path)) + b"/sc\xffan" + suffix.encode())
+    with open(odd, "wb") as fh:
+        fh.write(plain.read_bytes())
+    v0, f0 = scan_import.read_mesh(plain)
+    v1, f1 = scan_import.read_mesh(odd)
+    np.testing.assert_array_equal(v0, v1)
+    np.testing.assert_array_equal(f0, f1)
