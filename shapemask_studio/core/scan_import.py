@@ -205,7 +205,8 @@ def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.nd
 # --------------------------------------------------------------- loading
 def _ends_mid_line(path) -> bool:
     """Whether a mesh file looks cut off, as a file cut off in a copy does: a text one (OBJ, OFF) stops in
-    the middle of a line, a binary STL holds fewer triangles than its header counts."""
+    the middle of a line, a text STL has no ``endsolid`` line, a binary STL holds fewer triangles than its
+    header counts."""
     path = Path(os.fspath(path))
     suffix = path.suffix.lower()
     if suffix == ".stl":
@@ -213,7 +214,10 @@ def _ends_mid_line(path) -> bool:
         with open(path, "rb") as fh:
             head = fh.read(84)
             text = head.lstrip().startswith(b"solid") and b"facet" in head + fh.read(1024)
-        if text or len(head) < 84:
+            if text:
+                fh.seek(max(0, size - 512))
+                return b"endsolid" not in fh.read()
+        if len(head) < 84:
             return False
         return size < 84 + 50 * int.from_bytes(head[80:84], "little")
     if suffix not in (".obj", ".off"):

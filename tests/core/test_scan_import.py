@@ -443,6 +443,16 @@ def test_a_cut_off_binary_stl_says_so(tmp_path, kept):
     for whole in (full, ascii_stl):
         assert not scan_import._ends_mid_line(whole)
     assert scan_import._ends_mid_line(cut)
+    text = ascii_stl.read_bytes()  # an ASCII STL cut off: no "endsolid" line at its end
+    cut_text = tmp_path / "cut_text.stl"
+    cut_text.write_bytes(text[: int(len(text) * kept)])
+    assert scan_import._ends_mid_line(cut_text)
+    try:
+        scan = scan_import.load_scan(cut_text)
+    except ShapeMaskError as exc:
+        assert "cut off" in str(exc) and "cut_text.stl" in str(exc), exc
+    else:
+        assert any("cut off" in n for n in scan.notices), scan.notices
 
 
 def test_point_cloud_says_so(tmp_path):
