@@ -375,6 +375,21 @@ def test_a_new_stature_measures_the_body_shown_again_and_keeps_it(qtbot, window)
     assert window.measurements.values["waist"] == pytest.approx(waist * 187.0 / 170.0, rel=1e-3)
 
 
+def test_the_skeleton_and_overlap_toggles_render_the_view_again(qtbot, window):
+    """A toggle that changes what the 3D view shows schedules a render: the view does not stay as it was
+    last drawn until something else renders it."""
+    start_from_mean(qtbot, window)
+    view = window.body_view
+    renders = []
+    plotter_render = view.plotter.render
+    view.plotter.render = lambda: (renders.append(1), plotter_render())
+    for toggle in (lambda: view.set_skeleton_visible(True), lambda: view.set_overlap(True),
+                   lambda: view.set_reference(window.space.mean)):
+        before = len(renders)
+        toggle()
+        qtbot.waitUntil(lambda: len(renders) > before and not view.render_pending, timeout=5000)
+
+
 def test_the_mean_body_and_clear_both_are_one_undo_step_each(qtbot, window):
     front, lateral = window.document("front"), window.document("lateral")
     front.paint_stroke([(30, 30)])

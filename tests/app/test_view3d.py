@@ -67,23 +67,3 @@ def trimesh_sphere_faces() -> np.ndarray:
 
     return np.asarray(trimesh.creation.icosphere(subdivisions=2).faces)
 
-
-def test_the_skeleton_and_overlap_toggles_render_the_view_again(qtbot):
-    """A toggle that changes what the 3D view shows schedules a render: the view does not stay as it was
-    last drawn until something else renders it."""
-    from shapemask_studio.app.view3d import BodyView
-
-    faces = trimesh_sphere_faces()
-    view = BodyView()
-    qtbot.addWidget(view)
-    n = int(faces.max()) + 1
-    view.set_topology(faces, n, np.zeros((0, 2), np.int64), 1)
-    renders = []
-    plotter_render = view.plotter.render
-    view.plotter.render = lambda: (renders.append(1), plotter_render())
-    for toggle in (lambda: view.set_skeleton_visible(True), lambda: view.set_overlap(True),
-                   lambda: view.set_reference(np.zeros((n, 3), np.float32))):
-        before = len(renders)
-        toggle()
-        qtbot.waitUntil(lambda: len(renders) > before and not view.render_pending, timeout=5000)
-    view.close_plotter()
