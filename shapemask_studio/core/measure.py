@@ -43,7 +43,7 @@ DEFINITIONS: dict[str, str] = {
     "upper_arm": "Upper-arm girth: girth perpendicular to the upper arm's axis, midway between the shoulder "
                  "and the elbow joints, mean of both arms.",
     "shoulder_width": "Biacromial breadth: straight distance between the left and right acromion points "
-                      "(the tops of the shoulders above the shoulder joints).",
+                      "(the tops of the shoulders directly above the shoulder joints).",
     "inseam": "Inside leg length: vertical distance from the crotch to the floor.",
     "arm_length": "Arm length: from the acromion via the elbow joint to the wrist joint, mean of both arms.",
 }
@@ -305,8 +305,11 @@ def measure(vertices_norm: np.ndarray, space: BodySpace, height_cm: float = 170.
             region = topo.shoulder_region[s]
             column = region[np.abs(v[region, 0] - shoulder[0]) < 0.01 * stature]
             top = column[np.argmax(v[column, 2])] if column.size else region[np.argmax(v[region, 2])]
-            acromion[s] = v[top]
-            arm_length.append(np.linalg.norm(elbow - v[top]) + np.linalg.norm(wrist - elbow))
+            # The top of the shoulder over the joint: the column's height, at the joint's left-right position.
+            # (The column's highest vertex itself lies at its inner edge, the shoulder sloping down outwards:
+            # on the mean body 0.9 cm inside the joint, so the breadth came out under the joints' distance.)
+            acromion[s] = np.array([shoulder[0], v[top, 1], v[top, 2]])
+            arm_length.append(np.linalg.norm(elbow - acromion[s]) + np.linalg.norm(wrist - elbow))
         out["calf"] = float(np.mean(calf)) * cm
         out["upper_arm"] = float(np.mean(upper_arm)) * cm
         out["arm_length"] = float(np.mean(arm_length)) * cm

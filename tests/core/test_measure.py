@@ -80,6 +80,19 @@ def test_measure_gives_every_measurement_in_a_plausible_range(body_space, sample
         assert m["underbust"] < m["chest"]  # these bodies have no round belly: the bust is larger
 
 
+def test_the_shoulders_are_measured_over_the_joints_not_inside_them(body_space):
+    """The acromion points are the tops of the shoulders over the shoulder joints: the breadth between them
+    is not under the joints' own distance (it was on 87 % of sampled bodies, the points at the inner edge of
+    their search band)."""
+    coeffs = np.concatenate([body_space.sample(20, np.random.default_rng(7)),
+                             np.zeros((1, body_space.n_components), np.float32)])
+    for c in coeffs:
+        v = body_space.to_vertices(c)
+        j = dict(zip(body_space.joint_names, body_space.joints(c)))
+        joints_cm = np.linalg.norm(j["shoulder_l"] - j["shoulder_r"]) / np.ptp(v[:, 2]) * 170.0
+        assert measure.measure(v, body_space)["shoulder_width"] >= joints_cm - 0.05
+
+
 def test_underbust_level_below_the_bust():
     """On profiles of the torso's front: a bust, a flat chest, and a belly further down."""
     stature, levels = 2.0, np.linspace(-0.1, 0.45, 64)  # normalized units, ~0.9 cm apart
