@@ -432,12 +432,7 @@ def test_a_cut_off_binary_stl_says_so(tmp_path, kept):
     data = full.read_bytes()
     cut = tmp_path / "cut.stl"
     cut.write_bytes(data[: int(len(data) * kept)])
-    try:
-        scan = scan_import.load_scan(cut)
-    except ShapeMaskError as exc:
-        assert "cut off" in str(exc) and "cut.stl" in str(exc), exc
-    else:
-        assert any("cut off" in n for n in scan.notices), scan.notices
+    _refused_or_loaded_as_cut_off(cut)
     ascii_stl = tmp_path / "text.stl"
     ascii_stl.write_bytes(trimesh.exchange.stl.export_stl_ascii(trimesh.creation.icosphere(subdivisions=3)).encode())
     for whole in (full, ascii_stl):
@@ -447,10 +442,15 @@ def test_a_cut_off_binary_stl_says_so(tmp_path, kept):
     cut_text = tmp_path / "cut_text.stl"
     cut_text.write_bytes(text[: int(len(text) * kept)])
     assert scan_import._ends_mid_line(cut_text)
+    _refused_or_loaded_as_cut_off(cut_text)
+
+
+def _refused_or_loaded_as_cut_off(path):
+    """A cut-off scan is refused with that said (and its name), or loads with a notice that says it."""
     try:
-        scan = scan_import.load_scan(cut_text)
+        scan = scan_import.load_scan(path)
     except ShapeMaskError as exc:
-        assert "cut off" in str(exc) and "cut_text.stl" in str(exc), exc
+        assert "cut off" in str(exc) and path.name in str(exc), exc
     else:
         assert any("cut off" in n for n in scan.notices), scan.notices
 
