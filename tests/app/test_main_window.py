@@ -993,6 +993,8 @@ def test_opening_a_session_drops_the_scan_and_a_reference_it_does_not_hold(qtbot
 
 
 
+# The two tests below run the app's main() in this process. After them no QTimer fires in later tests (not
+# found why; a plain exec/quit, or a window shown and closed, does not do it): window tests go above them.
 def test_screenshot_command(qtbot, predictor, tmp_path, monkeypatch):
     import sys
 
