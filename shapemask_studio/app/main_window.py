@@ -295,12 +295,10 @@ class MainWindow(SessionMixin, QMainWindow):
             self._last_paint_t = time.perf_counter()
         if ev.kind == "paint":
             self.worker.brush_down.set()
-        else:  # a stroke's end, a cancelled stroke, an undo...: no stroke is being drawn
-            self.worker.brush_down.clear()
-        if ev.kind == "paint":
             if not self._live_timer.isActive():
                 self._live_timer.start()
             return
+        self.worker.brush_down.clear()  # a stroke's end, a cancelled stroke, an undo...: no stroke is being drawn
         self._live_timer.stop()
         rid = self._request(subj)
         if ev.kind == "stroke":
@@ -468,8 +466,7 @@ class MainWindow(SessionMixin, QMainWindow):
         if job_id != subj.shown_id or subj.shown is None or job_id < subj.min_valid_id:
             return  # it belongs to a body no longer shown (another body, or the masks were cleared)
         subj.extras, subj.extras_id = extras, job_id
-        if abs(extras.height_cm - self.height_cm) > 1e-6:  # the stature changed while they were made
-            self._remeasure(subj)
+        self._remeasure(subj)  # (where the stature changed while they were made)
         if subj.name == self.active:
             self._apply_extras(subj)
             if self.refine_panel.auto.isChecked():
@@ -482,13 +479,17 @@ class MainWindow(SessionMixin, QMainWindow):
 
     def _remeasure(self, subj: Subject) -> None:
         ex = subj.extras
-        if ex is not None and self.model_ready and abs(ex.height_cm - self.height_cm) > 1e-6:
+        if ex is not None and self.model_ready and not self._at_this_stature(ex.height_cm):
             self.worker.measure(subj.name, subj.extras_id, ex.prediction.vertices, self.height_cm)
+
+    def _at_this_stature(self, height_cm: float) -> bool:
+        """Whether measurements made at ``height_cm`` are of the stature set now."""
+        return abs(height_cm - self.height_cm) <= 1e-6
 
     def _on_measurements(self, job_id: int, result: dict) -> None:
         subj = self.subjects.get(result["key"])
         if subj is None or subj.extras is None or subj.extras_id != result["for_id"] \
-                or abs(result["height_cm"] - self.height_cm) > 1e-6:
+                or not self._at_this_stature(result["height_cm"]):
             return  # another body is shown now, or the stature changed again (its measurement follows)
         ex = subj.extras
         ex.measurements, ex.measure_error, ex.height_cm = (result["measurements"], result["measure_error"],
@@ -1064,7 +1065,7 @@ class MainWindow(SessionMixin, QMainWindow):
                     return False
                 if subj.extras is None or subj.extras_id != subj.shown_id:
                     return False
-                if abs(subj.extras.height_cm - self.height_cm) > 1e-6:  # measured again at the new stature
+                if not self._at_this_stature(subj.extras.height_cm):  # measured again at the new stature
                     return False
         return True
 

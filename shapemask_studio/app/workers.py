@@ -596,27 +596,26 @@ def _extras(predictor, req: LiveRequest, pred, display: np.ndarray, smoother=Non
         from shapemask_studio.core.scan_import import distance_to_scan
 
         extras.scan_error_mm = np.asarray(distance_to_scan(display, req.scan), np.float32)
-    from shapemask_studio.core.measure import measure
-
     extras.height_cm = float(req.height_cm)
-    try:
-        extras.measurements = measure(full.vertices, predictor.space, height_cm=req.height_cm)
-    except ShapeMaskError as exc:
-        extras.measure_error = str(exc)
+    extras.measurements, extras.measure_error = _measurements(predictor, full.vertices, req.height_cm)
     extras.worker_ms = (time.perf_counter() - t1) * 1e3
     return extras
 
 
-def _job_measure(ctx: JobContext, key: str, for_id: int, vertices: np.ndarray, height_cm: float) -> dict:
+def _measurements(predictor, vertices: np.ndarray, height_cm: float) -> tuple[dict | None, str | None]:
+    """(measurements, None), or (None, why) where the body cannot be measured."""
     from shapemask_studio.core.measure import measure
 
-    predictor = _require_predictor(ctx)
-    out = {"key": key, "for_id": for_id, "height_cm": height_cm, "measurements": None, "measure_error": None}
     try:
-        out["measurements"] = measure(vertices, predictor.space, height_cm=height_cm)
+        return measure(vertices, predictor.space, height_cm=height_cm), None
     except ShapeMaskError as exc:
-        out["measure_error"] = str(exc)
-    return out
+        return None, str(exc)
+
+
+def _job_measure(ctx: JobContext, key: str, for_id: int, vertices: np.ndarray, height_cm: float) -> dict:
+    measurements, error = _measurements(_require_predictor(ctx), vertices, height_cm)
+    return {"key": key, "for_id": for_id, "height_cm": height_cm, "measurements": measurements,
+            "measure_error": error}
 
 
 def _job_read_mask_image(ctx: JobContext, path: str, doc_shape, view: str) -> dict:

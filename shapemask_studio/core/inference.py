@@ -167,8 +167,9 @@ def _load_weights(path: Path, kind: str, body_space_sha: str | None) -> dict:
                              f"({type(exc).__name__}); restore it from the release or retrain") from exc
     if not isinstance(ck, dict) or ck.get("format") != WEIGHTS_FORMAT or ck.get("kind") != kind:
         raise ShapeMaskError(f"{path} is not a ShapeMask {kind} weights file (format {WEIGHTS_FORMAT})")
-    for key in ("config", "readout_config", "args"):  # (read with .get and ** below)
-        if key in ck and not isinstance(ck[key], dict) and not (key != "args" and ck[key] is None):
+    for key, may_be_none in (("config", True), ("readout_config", True), ("args", False)):  # (read with .get, **)
+        value = ck.get(key)
+        if key in ck and not isinstance(value, dict) and not (may_be_none and value is None):
             raise ShapeMaskError(f"{path} is not a ShapeMask {kind} weights file (its {key!r} is not a table)")
     if body_space_sha and ck.get("body_space_sha256") not in (None, body_space_sha):
         raise ShapeMaskError(
@@ -534,7 +535,8 @@ class Predictor:
                     rerun[view] = image
             else:
                 fresh[view] = image
-        for view, (framed, steps, _) in self._per_view(lambda v, image: self.prepare(image, v), fresh, parallel).items():
+        prepared = self._per_view(lambda v, image: self.prepare(image, v), fresh, parallel)
+        for view, (framed, steps, _) in prepared.items():
             inputs[view], repairs[view] = framed, steps
         fresh.update(rerun)
         t1 = time.perf_counter()

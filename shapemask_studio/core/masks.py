@@ -22,6 +22,7 @@ import numba
 import numpy as np
 from scipy import ndimage
 
+from shapemask_studio import MAX_IMAGE_PIXELS
 from shapemask_studio.core.errors import ShapeMaskError
 
 MASK_PX = 128  #: side of a network mask
@@ -37,7 +38,6 @@ OTHER_FIGURE_FRACTION = 0.2
 SPECK_FRACTION = 0.005
 FRAME_FRACTION = 0.1  #: a part along all four borders covering less of the image than this is a frame round it
 _EIGHT = np.ones((3, 3), bool)  #: parts are 8-connected: a finger tip touching the hand at a corner is the hand's
-_MAX_IMAGE_PIXELS = 80_000_000  #: refuse anything larger outright (a decompression bomb)
 
 
 # ----------------------------------------------------------------- rasterizer
@@ -484,7 +484,7 @@ def read_mask_image(path) -> np.ndarray:
     """Read a PNG/JPG/... file as a bool mask (any size; past MAX_IMAGE_PX cropped to what is drawn and, if still
     longer, downscaled: :func:`_fit`).
 
-    Images past ``_MAX_IMAGE_PIXELS`` are refused from their header, before decoding (a
+    Images past ``MAX_IMAGE_PIXELS`` are refused from their header, before decoding (a
     small file can hold a huge image). A light body on black: a pixel brighter than
     half of the image's brightest value is body (see :func:`binarize`). An EXIF orientation is
     applied, so the mask is read upright as image viewers show it."""
@@ -495,9 +495,9 @@ def read_mask_image(path) -> np.ndarray:
         raise ShapeMaskError(f"{path} is a folder, not a mask image")
     if not os.path.isfile(path):
         raise ShapeMaskError(f"mask image not found: {path}")
-    limit = f"the limit is {_MAX_IMAGE_PIXELS / 1e6:.0f} megapixels; scale it down first"
+    limit = f"the limit is {MAX_IMAGE_PIXELS / 1e6:.0f} megapixels; scale it down first"
     size, orientation = _image_header(path)
-    if size is not None and size[0] * size[1] > _MAX_IMAGE_PIXELS:
+    if size is not None and size[0] * size[1] > MAX_IMAGE_PIXELS:
         shown = f"{size[0]}x{size[1]} px" if size[0] < (1 << 20) else "over 178 megapixels"
         raise ShapeMaskError(f"image {path} is too large ({shown}; {limit})")
     try:
@@ -511,10 +511,10 @@ def read_mask_image(path) -> np.ndarray:
     except cv2.error as exc:  # OpenCV's own size cap (OPENCV_IO_MAX_IMAGE_PIXELS, shapemask_studio/__init__.py)
         if "MAX_IMAGE_PIXELS" in str(exc):
             raise ShapeMaskError(f"image {path} is too large ({limit})") from exc
-        raise ShapeMaskError(f"cannot decode {path} as an image (corrupt or not an image)") from exc
+        img = None  # (any other refusal of the decoder's: as an image it cannot decode)
     if img is None:
         raise ShapeMaskError(f"cannot decode {path} as an image (corrupt or not an image)")
-    if img.shape[0] * img.shape[1] > _MAX_IMAGE_PIXELS:
+    if img.shape[0] * img.shape[1] > MAX_IMAGE_PIXELS:
         raise ShapeMaskError(f"image {path} is too large ({img.shape[1]}x{img.shape[0]} px; {limit})")
     if orientation in _EXIF_UPRIGHT:  # a photo's mask stored sideways, shown upright by every viewer
         img = np.ascontiguousarray(_EXIF_UPRIGHT[orientation](img))
