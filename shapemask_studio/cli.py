@@ -4,11 +4,15 @@
 
     shapemask reconstruct [--front PNG] [--lateral PNG] [--scan MESH] --out OUT.obj
                           [--height-cm H] [--net auto|frontal|lateral|joint] [--refine] [--json]
-                          [--unit m|cm|mm|in] [--up [+-]x|y|z] [--facing -y|+y|-x|+x|-z|+z]
+                          [--lateral-layout auto|whole|paper] [--unit m|cm|mm|in] [--up [+-]x|y|z] [--facing -y|+y|-x|+x|-z|+z]
                           [--skeleton OUT.json] [--masks-dir DIR] [--heatmap]
     shapemask masks --scan MESH --out-dir DIR [--unit ...] [--up ...] [--facing ...] [--json]
     shapemask swap --a-front PNG --a-lateral PNG --b-front PNG --b-lateral PNG --out-dir DIR
-                   [--height-cm H] [--refine] [--json]
+                   [--height-cm H] [--refine] [--json] [--lateral-layout auto|whole|paper]
+
+A lateral mask may show the whole side silhouette or, as DESIGN.md and the paper
+draw it, leave the arms and the right leg out: each has its own weights, and
+``auto`` (the default) reads from the mask which one it is (``core.layout``).
 
 Bad input prints ``error: <message>`` on stderr and exits with status 2; nothing
 is written then, because every output is computed first and all files are
@@ -42,6 +46,7 @@ def _prediction_report(pred, measurements: dict | None = None) -> dict:
     repairs = {k: v for k, v in pred.repairs.items() if k != REFINE_KEY}
     out = {
         "net": pred.net,
+        "lateral_layout": pred.lateral_layout,
         "coeffs": [round(float(c), 5) for c in pred.coeffs],
         "iou": _rounded(pred.iou, 4),
         "timings_ms": _rounded(pred.timings_ms, 2),
@@ -153,6 +158,7 @@ def _print(report: dict, as_json: bool, lines: list[str]) -> None:
 # ------------------------------------------------------------ reconstruct
 def cmd_reconstruct(args) -> dict:
     from shapemask_studio.core import export, measure, skeleton
+    from shapemask_studio.core.masks import LATERAL_LAYOUTS
     from shapemask_studio.core.refine import NOT_REFINED, REFINE_KEY, kept_initial_reason, not_refined_reason, refine
 
     t0 = time.perf_counter()
@@ -193,12 +199,15 @@ def cmd_reconstruct(args) -> dict:
         pred = scan_import.predict_from_masks(predictor, masks, args.net)
         report["input"] = {"scan": str(args.scan)}
     else:
-        pred = predictor.predict(front=args.front, lateral=args.lateral, net=args.net)
+        pred = predictor.predict(front=args.front, lateral=args.lateral, net=args.net,
+                                 lateral_layout=args.lateral_layout)
         report["input"] = {k: v for k, v in (("front", args.front), ("lateral", args.lateral)) if v}
     if args.refine:
         pred = refine(predictor, pred)
 
     header = f"shapemask reconstruct: {pred.net} net"
+    if pred.lateral_layout and pred.lateral_layout != predictor.lateral_layout:  # the other layout's weights
+        header += f", lateral mask read in the {pred.lateral_layout} layout ({LATERAL_LAYOUTS[pred.lateral_layout]})"
     if args.refine:  # say what refinement did: it may have kept the network's body
         refined = pred.repairs.get(REFINE_KEY, [{}])[0].get("kept") == "refined"
         header += ", refined to the silhouettes" if refined else ", refinement asked for, the network's body kept"
@@ -322,7 +331,7 @@ def cmd_swap(args) -> dict:
     flags = {"a_front_b_lateral": ("--a-front", "--b-lateral"), "b_front_a_lateral": ("--b-front", "--a-lateral")}
     for name, (front, lateral) in pairs.items():
         try:
-            pred = predictor.predict(front=front, lateral=lateral, net="joint")
+            pred = predictor.predict(front=front, lateral=lateral, net="joint", lateral_layout=args.lateral_layout)
         except ShapeMaskError as exc:  # say which of the four inputs is bad (each is read once when all are good)
             for flag, given, view in zip(flags[name], (front, lateral), ("front", "lateral")):
                 try:
@@ -349,7 +358,7 @@ def cmd_swap(args) -> dict:
 
 # ----------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
-    from shapemask_studio.core.inference import NETS
+    from shapemask_studio.core.inference import LAYOUT_CHOICES, NETS
 
     parser = argparse.ArgumentParser(prog="shapemask", description="Reconstruct 3D human bodies from masks or scans.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -363,6 +372,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     def json_option(p):
         p.add_argument("--json", action="store_true", help="print a JSON report on stdout")
+
+    def layout_option(p):
+        p.add_argument("--lateral-layout", choices=LAYOUT_CHOICES, default="auto",
+                       help="what a lateral mask shows: the whole side silhouette, or the paper's layout (the arms "
+                            "and the right leg left out); each has its own weights (default: read from the mask)")
 
     r = sub.add_parser("reconstruct", help="masks or a scan in, a body (OBJ) out")
     r.add_argument("--front", metavar="PNG", help="frontal mask: any size and framing; a light body on black "
@@ -380,6 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write the network inputs and the body's own masks (both views) as PNG")
     r.add_argument("--heatmap", action="store_true",
                    help="vertex colours: distance to the scan, or from the mean body for masks")
+    layout_option(r)
     scan_frame_options(r)
     json_option(r)
     r.set_defaults(func=cmd_reconstruct)
@@ -398,6 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out-dir", required=True, metavar="DIR")
     s.add_argument("--height-cm", type=float, default=170.0, metavar="H", help="stature of both bodies")
     s.add_argument("--refine", action="store_true")
+    layout_option(s)
     json_option(s)
     s.set_defaults(func=cmd_swap)
     return parser

@@ -429,7 +429,7 @@ def test_missing_and_mismatched_weights(inputs, tmp_path, capsys, monkeypatch):
             shutil.copy(shipped / source, empty / "weights" / name)
         else:
             ck = torch.load(shipped / "joint.pt", weights_only=True)
-            ck["config"] = {**ck["config"], "run_dir": "runs/another_joint"}
+            ck["config"] = {**ck["config"], "features": "runs/another/features.npz"}
             torch.save(ck, empty / "weights" / "joint.pt")
             words = "readout was fitted with another joint head"
         rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
@@ -602,3 +602,37 @@ def test_an_image_too_large_for_its_header_to_be_read_is_refused_before_it_is_de
     small = subprocess.run(cmd + [str(tmp_path / "small.hdr")], capture_output=True, text=True, cwd=REPO, env=env,
                            timeout=300)
     assert small.returncode == 2 and "all white" in small.stderr, small.stderr  # decoded: one colour, no body
+
+
+def test_a_lateral_mask_of_the_papers_layout_is_read_so_and_can_be_told(body_space, tmp_path, capsys, monkeypatch):
+    """With the shipped weights: a lateral mask drawn as DESIGN.md says (no arms, no right leg) goes to the
+    paper layout's weights, and the report and the OBJ say so; ``--lateral-layout`` overrides the reading."""
+    from shapemask_studio.core.masks import MaskRenderer
+
+    monkeypatch.setenv("SHAPEMASK_RESOURCES", str(Path(__file__).resolve().parents[1] / "resources"))
+    v = body_space.to_vertices(body_space.sample(1, np.random.default_rng(3))[0])
+    paper = MaskRenderer(body_space.faces, body_space.parts, lateral_layout="paper")
+    files = {}
+    for view in ("front", "lateral"):
+        files[view] = tmp_path / f"{view}.png"
+        cv2.imwrite(str(files[view]), paper.view(v, view).astype(np.uint8) * 255)
+    out = tmp_path / "body.obj"
+    said = {}
+    for layout in ("auto", "whole", "paper"):
+        rc, stdout, err = run(["reconstruct", "--front", files["front"], "--lateral", files["lateral"], "--out", out,
+                               "--json", "--lateral-layout", layout], capsys)
+        assert rc == 0, err
+        report = json.loads(stdout)
+        said[layout] = report["lateral_layout"], report["iou"]["lateral"]
+        header = out.read_text().splitlines()[0]
+        assert ("read in the paper layout" in header) == (report["lateral_layout"] == "paper")
+    assert said["auto"] == said["paper"] and said["auto"][0] == "paper"
+    assert said["whole"][0] == "whole" and said["whole"][1] < said["paper"][1]
+    rc, stdout, err = run(["reconstruct", "--front", files["front"], "--out", out, "--json"], capsys)
+    assert rc == 0 and json.loads(stdout)["lateral_layout"] is None  # no lateral mask: none read
+    swapped = tmp_path / "swap"
+    rc, stdout, err = run(["swap", "--a-front", files["front"], "--a-lateral", files["lateral"], "--b-front",
+                           files["front"], "--b-lateral", files["lateral"], "--out-dir", swapped, "--json"], capsys)
+    assert rc == 0 and {b["lateral_layout"] for b in json.loads(stdout)["bodies"].values()} == {"paper"}
+    with pytest.raises(SystemExit):
+        cli.main(["reconstruct", "--front", str(files["front"]), "--out", str(out), "--lateral-layout", "sideways"])

@@ -14,6 +14,7 @@ CONFIGURED = {
     "extract-features": ("training.train", "FeatureConfig", "run_features"),
     "train-joint": ("training.train", "JointConfig", "run_joint"),
     "evaluate": ("training.evaluate", "EvalConfig", "run"),
+    "layout": ("training.layout", "LayoutConfig", "run"),
 }
 STAGES = (*CONFIGURED, "ship", "all")
 

@@ -89,6 +89,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self._model_mean_masks = None  # the mean body's masks drawn by the loaded weights' renderer
         self._mean_pending = None  # (subject, mask versions) of a "start from the mean body" that waits for them
         self.lateral_layout = None  # what the loaded networks' lateral masks show (core.masks.LATERAL_LAYOUTS)
+        self.other_layouts: tuple[str, ...] = ()  # the other layouts the loaded weights read (Predictor.for_layout)
         self.model_ready = False
         self.model_error = ""
         self.scan = None
@@ -432,6 +433,8 @@ class MainWindow(SessionMixin, QMainWindow):
         # draws the paper's, before any weights are there)
         self._model_mean_masks = info.get("mean_masks") or self._model_mean_masks
         self.lateral_layout = info.get("info", {}).get("lateral_layout", "paper")
+        # the layouts whose weights are there too (a lateral mask of one of them goes to its own weights)
+        self.other_layouts = tuple(info.get("info", {}).get("other_layouts", ()))
         self.model_ready = True
         self.model_error = ""
         self.model_label.setText("Networks: ready")
@@ -568,6 +571,8 @@ class MainWindow(SessionMixin, QMainWindow):
             self.net_label.setText("Net: —")
             return
         net = NET_LABELS.get(r.prediction.net, r.prediction.net)
+        if r.prediction.lateral_layout and r.prediction.lateral_layout != self.lateral_layout:
+            net += f" ({r.prediction.lateral_layout} lateral layout)"  # the other layout's weights made it
         self.net_label.setText(f"Net: {net}")
         lat = f"{self.last_latency_ms:.0f} ms" if self.last_latency_ms is not None else "—"
         self.latency_label.setText(

@@ -232,10 +232,11 @@ class SessionMixin:
 
     def layout_mismatch(self, settings: dict) -> str | None:
         """The lateral layout a session's masks were drawn for, where it is not the loaded networks' (a
-        session from before the layouts were recorded was drawn for the paper's); else None."""
+        session from before the layouts were recorded was drawn for the paper's) and not one whose weights
+        are there too (``other_layouts``); else None."""
         drawn_for = settings.get("lateral_layout")
         drawn_for = drawn_for if drawn_for in LATERAL_LAYOUTS else "paper"
-        if self.lateral_layout is None or drawn_for == self.lateral_layout:
+        if self.lateral_layout is None or drawn_for == self.lateral_layout or drawn_for in self.other_layouts:
             return None
         return drawn_for
 

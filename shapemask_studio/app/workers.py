@@ -575,9 +575,12 @@ def _extras(predictor, req: LiveRequest, pred, display: np.ndarray, smoother=Non
     from shapemask_studio.app.overlays import silhouette_error_mm, view_overlays
 
     t1 = time.perf_counter()
+    if pred.lateral_layout:  # the weights that read the lateral mask's layout: their renderer draws it so
+        predictor = predictor.for_layout(pred.lateral_layout)
     # (one thread: they run once the body is shown, when the brush may be drawing again)
     full = predictor.from_coeffs(pred.coeffs, pred.net, render=True, inputs=pred.inputs, parallel=False)
     full.repairs = pred.repairs
+    full.lateral_layout = pred.lateral_layout
     full.timings_ms = {**pred.timings_ms, **{f"extras_{k}": v for k, v in full.timings_ms.items()}}
     lateral_vertices = predictor.renderer.used_lateral
     drawn = {}

@@ -28,6 +28,7 @@ import torch
 
 from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.layout import LayoutReader
 from shapemask_studio.core.masks import LATERAL_LAYOUTS, MASK_PX, MaskRenderer, iou, prepare_mask, read_mask_image
 from shapemask_studio.core.nets import (OUTLINE, PROFILE, Branch, BranchArgs, JointArgs, JointMaskNet,
                                         fast_bf16_cpu, flip_view_profiles, freeze_branches, front_descriptors,
@@ -35,6 +36,8 @@ from shapemask_studio.core.nets import (OUTLINE, PROFILE, Branch, BranchArgs, Jo
 from shapemask_studio.core.resources import resource_path, sha256_of
 
 WEIGHTS_FORMAT = "shapemask-weights/1"
+LAYOUT_READER = "layout.npz"  #: beside the weights: the reader of a lateral mask's layout (core.layout)
+LAYOUT_CHOICES = ("auto", *LATERAL_LAYOUTS)  #: ``predict(lateral_layout=...)``: read it from the mask, or say it
 NETS = ("auto", "frontal", "lateral", "joint")
 #: A body whose own silhouettes overlap its masks less than this (IoU) matches them poorly: the CLI
 #: warns, the app marks the canvas (an upside-down, cropped or mirrored mask, or swapped views).
@@ -107,6 +110,8 @@ class Prediction:
     repairs : per view, the repair steps applied to the input
     timings_ms : per stage
     reused : the views whose input and descriptor came from a :class:`ViewCache` (unchanged masks)
+    lateral_layout : the layout the lateral mask was read in (:data:`LATERAL_LAYOUTS`; the weights
+        of that layout made the body), None where no lateral mask was given
     """
 
     coeffs: np.ndarray
@@ -119,6 +124,7 @@ class Prediction:
     repairs: dict[str, list] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
     reused: tuple[str, ...] = ()
+    lateral_layout: str | None = None
 
 
 class ViewCache:
@@ -128,18 +134,35 @@ class ViewCache:
     prepares and runs the branch of the changed view only, and reuses the other
     view's framed input, repairs and descriptor (bit for bit what they would
     be again: both are deterministic functions of the mask). Keep one cache per
-    subject; it belongs to the Predictor it was first used with and empties itself
-    when used with another (e.g. after the networks are reloaded).
+    subject. Its entries are kept per Predictor (the weights of each lateral layout have
+    their own descriptors, :meth:`Predictor.for_layout`); those of a Predictor no longer
+    alive (e.g. after the networks are reloaded) are dropped.
     """
 
     def __init__(self):
-        self._owner = None
-        self._views: dict[str, tuple] = {}  # view -> (mask, input, repairs, descriptor, head profile or None)
+        # id(predictor) -> (weak reference, {view -> (mask, input, repairs, descriptor, head profile or None)})
+        self._owners: dict[int, tuple] = {}
+        self._views: dict[str, tuple] = {}
+        self._layout: tuple[np.ndarray, str] | None = None  # the last lateral mask and the layout it was read in
 
     def _bind(self, predictor: "Predictor") -> None:
-        if self._owner is None or self._owner() is not predictor:
-            self._owner = weakref.ref(predictor)
-            self._views.clear()
+        self._owners = {k: o for k, o in self._owners.items() if o[0]() is not None}
+        owner = self._owners.get(id(predictor))
+        if owner is None or owner[0]() is not predictor:
+            owner = self._owners[id(predictor)] = (weakref.ref(predictor), {})
+        self._views = owner[1]
+
+    def layout_of(self, mask: np.ndarray) -> str | None:
+        """The layout this lateral mask was read in last time, if it is the same mask."""
+        if self._layout is None or not isinstance(mask, np.ndarray):
+            return None
+        last, layout = self._layout
+        same = last.shape == mask.shape and last.dtype == mask.dtype and np.array_equal(last, mask)
+        return layout if same else None
+
+    def put_layout(self, mask: np.ndarray, layout: str) -> None:
+        if isinstance(mask, np.ndarray):
+            self._layout = (mask.copy(), layout)
 
     def get(self, view: str, mask: np.ndarray):
         entry = self._views.get(view)
@@ -194,6 +217,21 @@ def _build(ck: dict, path: Path):
     return model.eval()
 
 
+#: the keys of a joint head's config that do not change what it fits: where its run wrote, and whether the
+#: branches' readouts were fitted beside it (the v12 weights: the readouts from a re-run of the v11 head's fit
+#: into another folder, which gave the same head to the last bit)
+_FIT_BOOKKEEPING = ("run_dir", "readouts")
+
+
+def _same_fit(readout_config: dict, joint_config: dict | None) -> bool:
+    """Whether a branch's readout was fitted with the joint head ``joint_config`` describes: the same
+    features and settings (``_FIT_BOOKKEEPING`` aside); True where the joint file has no config."""
+    if joint_config is None:
+        return True
+    strip = lambda c: {k: v for k, v in c.items() if k not in _FIT_BOOKKEEPING}  # noqa: E731
+    return strip(readout_config) == strip(joint_config)
+
+
 class Predictor:
     """The three networks and the body space, ready to predict.
 
@@ -239,6 +277,13 @@ class Predictor:
                  lateral_layout: str = "paper"):
         self.space = space
         self.lateral_layout = lateral_layout  # what the lateral masks it reads show (core.masks.LATERAL_LAYOUTS)
+        #: which layout a lateral mask shows (core.layout); with it, :meth:`predict` hands a mask of another
+        #: layout to that layout's weights (:meth:`for_layout`), where :attr:`layout_sets` has them
+        self.layout_reader: LayoutReader | None = None
+        self.layout_sets: dict[str, Path] = {}  # other layout -> the folder of its weights (loaded on first use)
+        self._layout_predictors: dict[str, Predictor] = {}
+        self._layout_lock = threading.Lock()
+        self._load_options = {"freeze": freeze, "parallel_views": parallel_views, "body_space": None}
         self.parallel_views = parallel_views
         self._second = _ViewThread()  # the second view's thread, started on first use
         weakref.finalize(self, self._second.close)
@@ -291,7 +336,7 @@ class Predictor:
                 raise ShapeMaskError(f"{n}.pt holds the {cks[n]['view']} branch, not the {n} one: restore the "
                                      "shipped files or export the weights again")
             fitted = cks[n].get("readout_config")  # the readout was fitted with a joint head: that one
-            if fitted is not None and cks["joint"].get("config") not in (None, fitted):
+            if fitted is not None and not _same_fit(fitted, cks["joint"].get("config")):
                 raise ShapeMaskError(f"{n}.pt's readout was fitted with another joint head than joint.pt's "
                                      f"({fitted.get('run_dir')!r}, joint.pt {cks['joint']['config'].get('run_dir')!r}): "
                                      "the files are from different trainings; use one set")
@@ -316,8 +361,49 @@ class Predictor:
             raise ShapeMaskError(f"lateral.pt reads lateral masks of the {layouts['lateral']!r} layout, joint.pt "
                                  f"of the {layouts['joint']!r} layout: the files are from different trainings; use one set")
         info = {"weights_dir": str(wdir), "preset": cks["frontal"].get("preset"), "commit": cks["frontal"].get("commit")}
-        return cls(space, nets["frontal"], nets["lateral"], nets["joint"], info, freeze=freeze,
-                   parallel_views=parallel_views, lateral_layout=layouts["lateral"])
+        p = cls(space, nets["frontal"], nets["lateral"], nets["joint"], info, freeze=freeze,
+                parallel_views=parallel_views, lateral_layout=layouts["lateral"])
+        p._load_options["body_space"] = bs_path
+        # The weights of the other lateral layouts (a folder each, named by the layout), with the reader that
+        # tells the layouts apart: both or neither
+        sets = {lay: wdir / lay for lay in LATERAL_LAYOUTS if lay != p.lateral_layout and (wdir / lay).is_dir()}
+        if sets:
+            if not (wdir / LAYOUT_READER).exists():
+                raise ShapeMaskError(f"{wdir} holds weights for the {', '.join(sets)} lateral layout but no "
+                                     f"{LAYOUT_READER} to tell the layouts apart: restore the shipped files")
+            p.layout_reader = LayoutReader.load(wdir / LAYOUT_READER)
+            p.layout_sets = sets
+            p.info["other_layouts"] = sorted(sets)
+        return p
+
+    # ------------------------------------------------------------ layouts
+    def for_layout(self, layout: str) -> "Predictor":
+        """The predictor whose weights read lateral masks of ``layout``: this one, or the set in
+        :attr:`layout_sets`, loaded on first use (with this one's options)."""
+        if layout == self.lateral_layout:
+            return self
+        if layout not in self.layout_sets:
+            known = ", ".join([self.lateral_layout, *self.layout_sets])
+            raise ShapeMaskError(f"no weights read lateral masks of the {layout!r} layout here (these read: {known})")
+        with self._layout_lock:
+            other = self._layout_predictors.get(layout)
+            if other is None:
+                try:
+                    other = Predictor.load(self.layout_sets[layout], **self._load_options)
+                except ShapeMaskError as exc:
+                    raise ShapeMaskError(f"the weights for the {layout} lateral layout: {exc} (or choose the "
+                                         f"{self.lateral_layout} layout)") from exc
+                if other.lateral_layout != layout:
+                    raise ShapeMaskError(f"{self.layout_sets[layout]} holds weights for the {other.lateral_layout} "
+                                         f"lateral layout, not the {layout} one: restore the shipped files")
+                self._layout_predictors[layout] = other
+        return other
+
+    def _reads_layouts(self, net: str, has_front: bool, has_lateral: bool, layout: str) -> bool:
+        """Whether a call's lateral mask may go to another layout's weights."""
+        if not has_lateral or self._choose(has_front, True, net) == "frontal":
+            return False
+        return layout != "auto" or self.layout_reader is not None
 
     # ------------------------------------------------------------ threads
     def uses_two_threads(self, parallel: bool | None = None) -> bool:
@@ -497,7 +583,8 @@ class Predictor:
     # ------------------------------------------------------------- predict
     def predict(self, front=None, lateral=None, net: str = "auto", render: bool = True,
                 cache: ViewCache | None = None, should_stop: Callable[[], bool] | None = None,
-                parallel: bool | None = None) -> Prediction | None:
+                parallel: bool | None = None, lateral_layout: str = "auto",
+                _prepared: dict | None = None) -> Prediction | None:
         """Reconstruct a body from one or two masks of any size (arrays or file paths).
 
         ``render`` also re-renders the body's own masks (for IoU, outlines and
@@ -510,8 +597,22 @@ class Predictor:
         ``parallel``: two threads (True) or one (False) for this call, whatever :attr:`parallel_views`
         says; None: as it says. (The app's worker uses one thread while a stroke is being drawn, when the
         second core is the brush's, and both for the body at the stroke's end.)
+        ``lateral_layout``: what the lateral mask shows (:data:`LATERAL_LAYOUTS`), or ``auto`` (default):
+        read from the mask by :attr:`layout_reader`. A mask of another layout than these weights' goes to
+        that layout's weights (:meth:`for_layout`); the result says which (``Prediction.lateral_layout``).
         """
         t0 = time.perf_counter()
+        if lateral_layout not in LAYOUT_CHOICES:
+            raise ValueError(f"lateral_layout must be one of {', '.join(LAYOUT_CHOICES)}, not {lateral_layout!r}")
+        _prepared = dict(_prepared or {})
+        if self._reads_layouts(net, front is not None, lateral is not None, lateral_layout):
+            layout = self._layout_of(front, lateral, cache, lateral_layout, _prepared, parallel)
+            if layout != self.lateral_layout:
+                other = self.for_layout(layout)
+                result = other.predict(front, lateral, net, render, cache, should_stop, parallel, layout, _prepared)
+                if result is not None:
+                    result.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
+                return result
         net = self._choose(front is not None, lateral is not None, net)
         mirror = self.reads_mirror(net)
         if cache is not None:
@@ -535,7 +636,9 @@ class Predictor:
                     rerun[view] = image
             else:
                 fresh[view] = image
-        prepared = self._per_view(lambda v, image: self.prepare(image, v), fresh, parallel)
+        prepared = {v: _prepared[v] for v in fresh if v in _prepared}
+        prepared.update(self._per_view(lambda v, image: self.prepare(image, v),
+                                       {v: x for v, x in fresh.items() if v not in prepared}, parallel))
         for view, (framed, steps, _) in prepared.items():
             inputs[view], repairs[view] = framed, steps
         fresh.update(rerun)
@@ -586,9 +689,38 @@ class Predictor:
         result = self.from_coeffs(coeffs, net, render=render, inputs=inputs, parallel=parallel)
         result.repairs = repairs
         result.reused = tuple(reused)
+        result.lateral_layout = self.lateral_layout if "lateral" in inputs else None
         result.timings_ms.update(prepare=(t1 - t0) * 1e3, network=(t2 - t1) * 1e3)
         result.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
         return result
+
+    def _layout_of(self, front, lateral, cache: ViewCache | None, layout: str, prepared: dict,
+                   parallel: bool | None) -> str:
+        """The layout a call's lateral mask shows: ``layout`` where it is given, else as :attr:`layout_reader`
+        reads the framed mask. Where the cache remembers neither the layout nor the framed mask, the call's
+        masks are prepared here (as :meth:`predict` would: the frontal view's error first) and kept in
+        ``prepared`` for the call."""
+        if layout != "auto":
+            return layout
+        known = cache.layout_of(lateral) if cache is not None else None
+        if known is not None:
+            return known
+        if cache is not None:
+            cache._bind(self)
+        todo, framed = {}, None
+        for view, image in (("front", front), ("lateral", lateral)):
+            hit = cache.get(view, image) if cache is not None and isinstance(image, np.ndarray) else None
+            if image is not None and hit is None:
+                todo[view] = image
+            elif view == "lateral":
+                framed = hit[0]
+        if framed is None:
+            prepared.update(self._per_view(lambda v, image: self.prepare(image, v), todo, parallel))
+            framed = prepared["lateral"][0]
+        layout = self.layout_reader.layout(framed)
+        if cache is not None:
+            cache.put_layout(lateral, layout)
+        return layout
 
     def from_coeffs(self, coeffs: np.ndarray, net: str = "coeffs", render: bool = True,
                     inputs: dict | None = None, parallel: bool | None = None) -> Prediction:

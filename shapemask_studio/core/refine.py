@@ -307,7 +307,8 @@ def refine(predictor, prediction, iterations: int = 60, callback=None, should_st
 
     Parameters
     ----------
-    predictor : :class:`~shapemask_studio.core.inference.Predictor` (body space and renderer)
+    predictor : :class:`~shapemask_studio.core.inference.Predictor` (body space and renderer; for a
+        prediction read in another lateral layout, that layout's, :meth:`Predictor.for_layout`)
     prediction : :class:`~shapemask_studio.core.inference.Prediction` with ``inputs``
         (the framed masks it was predicted from)
     iterations : optimizer steps
@@ -330,6 +331,8 @@ def refine(predictor, prediction, iterations: int = 60, callback=None, should_st
     and ("one mask") when only one mask is given and ``config.single_view`` is off (the default);
     :func:`not_refined_reason` says which, in words.
     """
+    if prediction.lateral_layout:  # its lateral mask's layout: that layout's renderer
+        predictor = predictor.for_layout(prediction.lateral_layout)
     with _one_torch_thread():
         return _refine(predictor, prediction, iterations, callback, should_stop, config)
 
@@ -413,6 +416,7 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
     chosen = after if kept == "refined" else before
     result = dataclasses.replace(chosen, inputs=dict(chosen.inputs), masks=dict(chosen.masks), iou=dict(chosen.iou))
     result.repairs = {key: list(val) for key, val in prediction.repairs.items()}
+    result.lateral_layout = prediction.lateral_layout
     result.repairs[REFINE_KEY] = [{
         "step": "refine",
         "iou_before": {v: round(before.iou[v], 4) for v in views},

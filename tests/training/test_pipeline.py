@@ -560,3 +560,24 @@ def test_torchrun_two_process_cpu_training(tiny, tmp_path):
     n_epoch = int(train.sum()) + (ck["config"]["oversample_base"] - 1) * int((train & (meta["scheme"] == 0)).sum())
     assert ck["config"]["oversample_base"] == 3 and n_epoch > train.sum()
     assert ck["step"] == n_epoch // 16
+
+
+def test_the_layout_stage_fits_a_reader_that_tells_the_layouts_apart(tiny, tmp_path):
+    """``python -m training layout``: both layouts of training bodies in, a reader out that loads and reads
+    the real-world bodies' masks; written outside resources/, it leaves the manifest alone."""
+    from shapemask_studio.core.layout import LayoutReader
+    from training.layout import LayoutConfig, run
+
+    root, _ = tiny
+    manifest = (REPO / "resources" / "manifest.json").read_bytes()
+    out = tmp_path / "layout.npz"
+    run(LayoutConfig(data=str(root / "dataset"), population=str(root / "population.npz"), out=str(out),
+                     bodies=60, test=20, threads=1))
+    reader = LayoutReader.load(out)
+    report = json.loads(str(np.load(out)["report"]))
+    assert report["n_train_bodies"] == 60 and report["n_test_bodies"] == 20
+    assert report["test"]["all"] >= 0.9 and report["train"]["all"] >= 0.95, report
+    assert reader.layouts == ("whole", "paper")
+    assert (REPO / "resources" / "manifest.json").read_bytes() == manifest
+    with pytest.raises(SystemExit, match="no training bodies"):
+        run(LayoutConfig(data=str(tmp_path / "empty"), out=str(out)))
