@@ -1,7 +1,8 @@
 """Stage ``layout``: the reader that tells a lateral mask's layout (``core.layout.LayoutReader``).
 
 ``python -m training layout`` renders bodies of the training split in both lateral layouts
-(``core.masks.LATERAL_LAYOUTS``), each mask clean, through the training perturbations or through the
+(``core.masks.LATERAL_LAYOUTS``), each with a real body's detail added as the render stage adds it
+(``--detail``), each mask clean, through the training perturbations or through the
 evaluation's hand-drawn-like route (a third each, drawn at random), makes them network inputs by the
 app's path, and fits a logistic regression over their 4x4-cell coverage. It is scored the same way on
 the real-world bodies (their exact meshes) and written to ``resources/weights/layout.npz``, with its
@@ -33,8 +34,11 @@ LAYOUTS = ("whole", "paper")
 class LayoutConfig:
     data: str = "data/dataset"  # its meta.npz: the training split's coefficients
     population: str = "data/space/population.npz"  # the real-world bodies' exact meshes (the test)
+    # what the 50 components leave out of a real body, added to each training body as the render stage adds
+    # it (a random base body's): "auto" = detail.npz beside the population file where it is there; "" = none
+    detail: str = "auto"
     out: str = "resources/weights/layout.npz"
-    bodies: int = 3000  # training bodies, each rendered in both layouts
+    bodies: int = 6000  # training bodies, each rendered in both layouts
     test: int = 500  # real-world bodies to score it on, both layouts
     ridge: float = 1e-3  # L2 penalty on the standardized weights
     threads: int = 2
@@ -96,6 +100,17 @@ def accuracy(reader: LayoutReader, x: np.ndarray, y: np.ndarray) -> dict:
             **{lay: float((said[y == k] == bool(k)).mean()) for k, lay in enumerate(reader.layouts)}}
 
 
+def _detail_path(cfg: LayoutConfig):
+    if cfg.detail == "auto":
+        path = (REPO / cfg.population).parent / "detail.npz"
+        return path if path.exists() else None
+    if not cfg.detail:
+        return None
+    if not (REPO / cfg.detail).exists():
+        raise SystemExit(f"--detail: no file {cfg.detail}")
+    return REPO / cfg.detail
+
+
 def run(cfg: LayoutConfig) -> None:
     from training.manifest import record_artefact
 
@@ -109,9 +124,15 @@ def run(cfg: LayoutConfig) -> None:
         raise SystemExit(f"{cfg.data} has no training bodies: run `python -m training render` first")
     pick = np.sort(np.random.default_rng(cfg.seed).choice(train, min(cfg.bodies, len(train)), replace=False))
     bodies = [space.to_vertices(meta["coeffs"][i].astype(np.float64)) for i in pick]
+    detail = _detail_path(cfg)
+    if detail is not None:
+        residual = np.load(detail)["residual"]
+        rows = np.random.default_rng(cfg.seed + 1).integers(0, len(residual), len(bodies))
+        bodies = [v + residual[r].astype(np.float64) for v, r in zip(bodies, rows)]
     x, y = _inputs_parallel(space, bodies, cfg.seed, cfg.threads)
     reader = fit(x, y, cfg.ridge)
-    report = {"train": accuracy(reader, x, y), "n_train_bodies": len(bodies)}
+    report = {"train": accuracy(reader, x, y), "n_train_bodies": len(bodies),
+              "detail": None if detail is None else str(detail)}
     pop_path = REPO / cfg.population
     if cfg.test and pop_path.exists():
         test = list(np.load(pop_path)["realworld_vertices"][: cfg.test].astype(np.float64))

@@ -527,7 +527,18 @@ def _job_load_model(ctx: JobContext, loader, doc_shape=None) -> dict:
     # Warm up (numba kernels, torch's first call: all three nets' layers) so that the first stroke is fast.
     predictor.predict(front=front, lateral=lateral)
     ctx.worker.predictor = predictor
+    # The other lateral layouts' weights load on their first mask (Predictor.for_layout): load them now, beside
+    # the first strokes, so that a side mask drawn without the arms does not wait 2-3 s for its first body.
+    for layout in getattr(predictor, "layout_sets", {}):
+        threading.Thread(target=_load_layout, args=(predictor, layout), name="shapemask-layouts", daemon=True).start()
     return out
+
+
+def _load_layout(predictor, layout: str) -> None:
+    try:
+        predictor.for_layout(layout)
+    except ShapeMaskError:  # (said where that layout's first mask asks for it: as the body's error)
+        pass
 
 
 def _require_predictor(ctx: JobContext):

@@ -490,6 +490,31 @@ def test_networks_of_the_whole_lateral_layout_get_their_mean_body_and_a_word_on_
     assert w.layout_mismatch({"lateral_layout": "whole"}) is None
 
 
+def test_a_side_mask_drawn_in_the_papers_layout_gets_its_own_weights_in_the_window(qtbot, window, predictor):
+    """The shipped weights read the whole side silhouette and have the paper layout's set beside them: a
+    side mask without the arms is read so (the status says it, the ghost and outline are drawn so), and a
+    session drawn for the paper's layout opens without a word of redrawing."""
+    if "paper" not in predictor.info.get("other_layouts", ()):
+        pytest.skip("the shipped weights did not load (random networks): no other layout's weights")
+    from shapemask_studio.app.document import resample_mask
+    from shapemask_studio.core.masks import MaskRenderer
+
+    space = predictor.space
+    paper = MaskRenderer(space.faces, space.parts, lateral_layout="paper")
+    shape = window.doc_shape
+    v = space.to_vertices(space.sample(1, np.random.default_rng(4), 1.0)[0])
+    window.document("front").set_mask(resample_mask(predictor.renderer.masks(v, out_px=shape[0])[0], shape))
+    window.document("lateral").set_mask(resample_mask(paper.masks(v, out_px=shape[0])[1], shape))
+    wait_settled(qtbot, window)
+    subj = window.subject
+    assert subj.shown.prediction.lateral_layout == "paper"
+    assert window.net_label.text() == "Net: Joint (paper lateral layout)"
+    qtbot.waitUntil(lambda: subj.extras is not None, timeout=SETTLE_TIMEOUT_MS)
+    assert subj.extras.prediction.lateral_layout == "paper"
+    assert subj.extras.prediction.iou["lateral"] > 0.8  # its own side mask drawn as the input is
+    assert window.layout_mismatch({"lateral_layout": "paper"}) is None and window.layout_mismatch({}) is None
+
+
 def test_the_mean_body_asked_for_while_the_networks_load_comes_as_they_read_it(qtbot, make_window, predictor):
     """"Start from the mean body" before the networks have loaded waits for them: the side mask is then
     drawn in their lateral layout, not the body space's (the paper's); masks drawn meanwhile are kept."""
