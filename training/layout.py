@@ -100,6 +100,10 @@ def accuracy(reader: LayoutReader, x: np.ndarray, y: np.ndarray) -> dict:
             **{lay: float((said[y == k] == bool(k)).mean()) for k, lay in enumerate(reader.layouts)}}
 
 
+def _rel(path) -> str:
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+
+
 def _detail_path(cfg: LayoutConfig):
     if cfg.detail == "auto":
         path = (REPO / cfg.population).parent / "detail.npz"
@@ -132,7 +136,7 @@ def run(cfg: LayoutConfig) -> None:
     x, y = _inputs_parallel(space, bodies, cfg.seed, cfg.threads)
     reader = fit(x, y, cfg.ridge)
     report = {"train": accuracy(reader, x, y), "n_train_bodies": len(bodies),
-              "detail": None if detail is None else str(detail)}
+              "detail": None if detail is None else _rel(detail)}
     pop_path = REPO / cfg.population
     if cfg.test and pop_path.exists():
         test = list(np.load(pop_path)["realworld_vertices"][: cfg.test].astype(np.float64))
