@@ -120,6 +120,7 @@ def run(cfg: LayoutConfig) -> None:
 
     torch.set_num_threads(cfg.threads)
     t0 = time.time()
+    commit = git_commit()  # (before the reader is written: the manifest's commit is the code's, not dirty by it)
     space = BodySpace.load()
     meta_path = REPO / cfg.data / "meta.npz"
     meta = np.load(meta_path) if meta_path.exists() else {"split": np.zeros(0, np.int8)}
@@ -150,4 +151,4 @@ def run(cfg: LayoutConfig) -> None:
     resources = REPO / "resources"
     if out.resolve().is_relative_to(resources.resolve()):
         record_artefact(resources, str(out.resolve().relative_to(resources.resolve())), "layout", asdict(cfg),
-                        {"accuracy": report}, commit=git_commit())
+                        {"accuracy": report}, commit=commit)
