@@ -235,6 +235,11 @@ def _same_fit(readout_config: dict, joint_config: dict | None) -> bool:
 class Predictor:
     """The three networks and the body space, ready to predict.
 
+    :meth:`load` also finds the weights of the other lateral layout beside them (``weights/paper/``
+    beside the shipped whole-silhouette set) with the reader that tells the layouts apart
+    (``weights/layout.npz``, :mod:`~shapemask_studio.core.layout`): :meth:`predict` then reads each
+    lateral mask's layout and hands one of the other layout to those weights (:meth:`for_layout`).
+
     Parameters
     ----------
     space : the body space the networks regress (whitened) coefficients of
@@ -444,7 +449,8 @@ class Predictor:
     # ------------------------------------------------------------ networks
     @torch.inference_mode()
     def predict_inputs(self, front: np.ndarray | None, lateral: np.ndarray | None, net: str = "auto") -> tuple[np.ndarray, str]:
-        """Framed inputs (B, 128, 128) or (128, 128) float -> (coeffs (B, k) or (k,), net used)."""
+        """Framed inputs (B, 128, 128) or (128, 128) float -> (coeffs (B, k) or (k,), net used). These
+        networks' own layout: a lateral input is not read for its layout here (:meth:`predict` does that)."""
         net = self._choose(front is not None, lateral is not None, net)
         single = (front if front is not None else lateral).ndim == 2
         desc = {v: self.descriptor(v, x, mirror=self.reads_mirror(net)) for v, x in (("front", front), ("lateral", lateral))
@@ -606,7 +612,7 @@ class Predictor:
             raise ValueError(f"lateral_layout must be one of {', '.join(LAYOUT_CHOICES)}, not {lateral_layout!r}")
         _prepared = dict(_prepared or {})
         if self._reads_layouts(net, front is not None, lateral is not None, lateral_layout):
-            layout = self._layout_of(front, lateral, cache, lateral_layout, _prepared, parallel)
+            layout = self._layout_of(front, lateral, cache, lateral_layout, _prepared)
             if layout != self.lateral_layout:
                 other = self.for_layout(layout)
                 result = other.predict(front, lateral, net, render, cache, should_stop, parallel, layout, _prepared)
@@ -694,30 +700,27 @@ class Predictor:
         result.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
         return result
 
-    def _layout_of(self, front, lateral, cache: ViewCache | None, layout: str, prepared: dict,
-                   parallel: bool | None) -> str:
+    def _layout_of(self, front, lateral, cache: ViewCache | None, layout: str, prepared: dict) -> str:
         """The layout a call's lateral mask shows: ``layout`` where it is given, else as :attr:`layout_reader`
-        reads the framed mask. Where the cache remembers neither the layout nor the framed mask, the call's
-        masks are prepared here (as :meth:`predict` would: the frontal view's error first) and kept in
-        ``prepared`` for the call."""
+        reads the framed mask. Where the cache remembers neither the layout nor the framed mask, the lateral
+        mask is prepared here and kept in ``prepared`` for the call."""
         if layout != "auto":
             return layout
         known = cache.layout_of(lateral) if cache is not None else None
         if known is not None:
             return known
-        if cache is not None:
+        hit = None
+        if cache is not None and isinstance(lateral, np.ndarray):
             cache._bind(self)
-        todo, framed = {}, None
-        for view, image in (("front", front), ("lateral", lateral)):
-            hit = cache.get(view, image) if cache is not None and isinstance(image, np.ndarray) else None
-            if image is not None and hit is None:
-                todo[view] = image
-            elif view == "lateral":
-                framed = hit[0]
-        if framed is None:
-            prepared.update(self._per_view(lambda v, image: self.prepare(image, v), todo, parallel))
-            framed = prepared["lateral"][0]
-        layout = self.layout_reader.layout(framed)
+            hit = cache.get("lateral", lateral)
+        if hit is None:
+            try:
+                prepared["lateral"] = self.prepare(lateral, "lateral")
+            except ShapeMaskError:
+                if front is not None:  # two bad masks: the frontal view's error first, as predict says them
+                    self.prepare(front, "front")
+                raise
+        layout = self.layout_reader.layout(hit[0] if hit is not None else prepared["lateral"][0])
         if cache is not None:
             cache.put_layout(lateral, layout)
         return layout
