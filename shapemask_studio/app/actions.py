@@ -10,7 +10,10 @@ from PySide6.QtCore import Qt
 from PySide6.QtGui import QAction, QActionGroup, QKeySequence
 from PySide6.QtWidgets import QComboBox, QDoubleSpinBox, QLabel
 
+from shapemask_studio.core.masks import LATERAL_LAYOUTS
+
 HEATMAPS = ("auto", "off", "silhouette", "reference", "scan")
+LAYOUT_CHOICES = ("auto", *LATERAL_LAYOUTS)  #: the "Side" box: read from each mask, or one layout
 
 STYLE_SHEET = (
     "QMainWindow, QWidget { background: #1b1d21; color: #c9d1d9; }"
@@ -160,4 +163,12 @@ def build_actions(w) -> dict:
     w.net_combo.addItems(["auto", "frontal", "lateral", "joint"])
     w.net_combo.currentTextChanged.connect(w.set_net)
     tb.addWidget(w.net_combo)
+    tb.addWidget(QLabel(" Side ", w))
+    w.layout_combo = QComboBox(w)
+    w.layout_combo.addItems(list(LAYOUT_CHOICES))  # (core.inference's, without importing torch here)
+    w.layout_combo.setToolTip("what the side (lateral) mask shows: the whole silhouette with the arms (whole), or the "
+                              "paper's layout without the arms and the right leg (paper); each has its own weights. "
+                              "auto: read from the mask")
+    w.layout_combo.currentTextChanged.connect(w.set_layout_choice)
+    tb.addWidget(w.layout_combo)
     return act

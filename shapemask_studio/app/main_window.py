@@ -98,6 +98,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self.reference_vertices: np.ndarray | None = None
         self.heatmap_mode = "auto"
         self.net = "auto"
+        self.layout_choice = "auto"  # the lateral masks' layout, or "auto": read from each mask (the "Side" box)
         self.errors: list[str] = []  # every error shown to the user, for tests and logs
         self.latencies_ms: list[float] = []  # stroke release -> new mesh rendered
         self.last_latency_ms: float | None = None
@@ -342,7 +343,8 @@ class MainWindow(SessionMixin, QMainWindow):
                 and self._refine_masks[1] != subj.versions():
             self.worker.cancel(self._refine_job)  # it fits masks that are gone: free the worker for these
         req = LiveRequest(subj.name, drawn.get("front"), drawn.get("lateral"), net=self.net,
-                          height_cm=self.height_cm, scan=self.scan, versions=subj.versions(), extras=extras)
+                          height_cm=self.height_cm, scan=self.scan, versions=subj.versions(), extras=extras,
+                          lateral_layout=self.layout_choice)
         rid = self.worker.predict(req)
         subj.latest_id = rid
         return rid
@@ -665,6 +667,13 @@ class MainWindow(SessionMixin, QMainWindow):
             self.net_combo.setCurrentText(net)
         self._request_all()
 
+    def set_layout_choice(self, choice: str) -> None:
+        """What the lateral masks show (``whole``, ``paper``), or ``auto``: read from each mask."""
+        self.layout_choice = choice
+        if self.layout_combo.currentText() != choice:
+            self.layout_combo.setCurrentText(choice)
+        self._request_all()
+
     def _toggle_canvas(self, **kw) -> None:
         for c in self.canvases.values():
             c.set_toggles(**kw)
@@ -759,7 +768,7 @@ class MainWindow(SessionMixin, QMainWindow):
                  for n, s in self.subjects.items()}
         self._swap_kind = which
         self._swap_versions = {n: s.versions() for n, s in self.subjects.items()}
-        self._jobs[self.worker.swap(masks, self.net)] = "swap"
+        self._jobs[self.worker.swap(masks, self.net, self.layout_choice)] = "swap"
         self.statusBar().showMessage(f"Swapping {which} masks…", 3000)
 
     def _swap_is_current(self) -> bool:
@@ -961,7 +970,7 @@ class MainWindow(SessionMixin, QMainWindow):
         pred = subj.extras.prediction if extras_ok else subj.shown.prediction
         drawn = subj.drawn()
         req = LiveRequest(subj.name, drawn.get("front"), drawn.get("lateral"), net=self.net, height_cm=self.height_cm,
-                          scan=self.scan, versions=subj.versions())
+                          scan=self.scan, versions=subj.versions(), lateral_layout=self.layout_choice)
         self._refine_job = self.worker.refine(pred, req)
         self._refine_auto, self._refine_masks = auto, (subj.name, subj.versions())
         self._jobs[self._refine_job] = "refine"

@@ -14,7 +14,7 @@ import numpy as np
 from PySide6.QtCore import QStandardPaths, Qt
 from PySide6.QtWidgets import QMessageBox
 
-from shapemask_studio.app.actions import HEATMAPS
+from shapemask_studio.app.actions import HEATMAPS, LAYOUT_CHOICES
 from shapemask_studio.app.document import resample_mask
 from shapemask_studio.app.subjects import VIEWS
 from shapemask_studio.core.errors import ShapeMaskError
@@ -45,7 +45,7 @@ class SessionMixin:
         d0 = self.subject.docs["front"]
         settings = {
             "radius_px": d0.radius_px, "tool": d0.tool, "mirror": self.act["mirror"].isChecked(),
-            "height_cm": self.height_cm, "net": self.net, "heatmap": self.heatmap_mode,
+            "height_cm": self.height_cm, "net": self.net, "side_layout": self.layout_choice, "heatmap": self.heatmap_mode,
             "show_outline": self.act["outline"].isChecked(), "show_joints": self.act["joints"].isChecked(),
             "show_ghost": self.act["ghost"].isChecked(), "show_skeleton": self.act["skeleton"].isChecked(),
             "overlap": self.act["overlap"].isChecked(), "scan": self.scan_name or None,
@@ -108,6 +108,8 @@ class SessionMixin:
             self.export_panel.height_cm.setValue(float(h))
         if get("net", str) in ("auto", "frontal", "lateral", "joint"):
             self.net_combo.setCurrentText(s["net"])
+        if get("side_layout", str) in LAYOUT_CHOICES:
+            self.layout_combo.setCurrentText(s["side_layout"])
         if get("heatmap", str) in HEATMAPS:
             self.set_heatmap_mode(s["heatmap"])
         for key in ("outline", "joints", "ghost", "skeleton", "overlap"):

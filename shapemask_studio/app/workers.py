@@ -136,6 +136,7 @@ class LiveRequest:
     net: str = "auto"
     height_cm: float = 170.0
     scan: Any = None
+    lateral_layout: str = "auto"  # what the lateral mask shows, or "auto": read from it (Predictor.predict)
     versions: tuple = ()
     extras: bool = True
 
@@ -436,8 +437,8 @@ class Worker(QObject):
         """Refine ``prediction`` (made from ``request``'s masks); delivers "refine", then its "extras"."""
         return self._submit("refine", _job_refine, prediction, request, int(iterations))
 
-    def swap(self, masks: dict, net: str = "auto") -> int:
-        return self._submit("swap", _job_swap, masks, net)
+    def swap(self, masks: dict, net: str = "auto", lateral_layout: str = "auto") -> int:
+        return self._submit("swap", _job_swap, masks, net, lateral_layout)
 
     def export(self, files: dict) -> int:
         """``files``: {path: payload builder () -> str | bytes}; all written atomically together."""
@@ -559,7 +560,7 @@ def _job_predict(ctx: JobContext, req: LiveRequest):
     one_thread = not req.extras or ctx.worker.brush_down.is_set()
     pred = predictor.predict(front=req.front, lateral=req.lateral, net=req.net, render=False,
                              cache=ctx.worker.view_cache(req.key), should_stop=lambda: ctx.final_pending(req.key),
-                             parallel=False if one_thread else None)
+                             parallel=False if one_thread else None, lateral_layout=req.lateral_layout)
     if pred is None:
         return None
     display, frame = pred.vertices, "normalized"
@@ -703,7 +704,7 @@ def _job_refine(ctx: JobContext, prediction, req: LiveRequest, iterations: int):
     return None
 
 
-def _job_swap(ctx: JobContext, masks: dict, net: str) -> dict:
+def _job_swap(ctx: JobContext, masks: dict, net: str, lateral_layout: str = "auto") -> dict:
     """``masks``: {"A": {"front", "lateral"}, "B": {...}} -> the originals and the two exchanged bodies."""
     predictor = _require_predictor(ctx)
     a, b = masks["A"], masks["B"]
@@ -720,7 +721,7 @@ def _job_swap(ctx: JobContext, masks: dict, net: str) -> dict:
     out = {}
     for i, (label, (f, lat)) in enumerate(combos.items()):
         ctx.progress(i / len(combos), f"reconstructing {label}")
-        out[label] = predictor.predict(front=f, lateral=lat, net=net, render=False)
+        out[label] = predictor.predict(front=f, lateral=lat, net=net, render=False, lateral_layout=lateral_layout)
         if ctx.should_stop():
             return None
     return out

@@ -513,6 +513,20 @@ def test_a_side_mask_drawn_in_the_papers_layout_gets_its_own_weights_in_the_wind
     assert subj.extras.prediction.lateral_layout == "paper"
     assert subj.extras.prediction.iou["lateral"] > 0.8  # its own side mask drawn as the input is
     assert window.layout_mismatch({"lateral_layout": "paper"}) is None and window.layout_mismatch({}) is None
+    # the "Side" box says the layout instead of reading it; sessions keep the choice
+    shown = subj.shown_id
+    window.layout_combo.setCurrentText("whole")
+    qtbot.waitUntil(lambda: subj.shown_id != shown, timeout=SETTLE_TIMEOUT_MS)
+    wait_settled(qtbot, window)
+    assert subj.shown.prediction.lateral_layout == "whole" and window.net_label.text() == "Net: Joint"
+    state = window.session_state()
+    assert state.settings["side_layout"] == "whole"
+    window.layout_combo.setCurrentText("auto")
+    window.apply_session(state)
+    assert window.layout_choice == "whole" and window.layout_combo.currentText() == "whole"
+    window.layout_combo.setCurrentText("auto")
+    wait_settled(qtbot, window)
+    assert subj.shown.prediction.lateral_layout == "paper"
 
 
 def test_the_mean_body_asked_for_while_the_networks_load_comes_as_they_read_it(qtbot, make_window, predictor):
