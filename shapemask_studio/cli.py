@@ -169,6 +169,9 @@ def cmd_reconstruct(args) -> dict:
         raise ShapeMaskError("give a frontal mask (--front), a lateral mask (--lateral), both, or a --scan")
     if not args.scan and any(x is not None for x in (args.unit, args.up, args.facing)):
         raise ShapeMaskError("--unit, --up and --facing apply to --scan only")
+    if args.scan and args.lateral_layout != "auto":
+        raise ShapeMaskError("--lateral-layout applies to a lateral mask image: a scan's masks are drawn in the "
+                             "weights' own layout")
     inputs = (args.scan, args.front, args.lateral)
     out = _check_out_file(args.out, ".obj", "--out", inputs)
     skel_path = _check_out_file(args.skeleton, ".json", "--skeleton", inputs) if args.skeleton else None

@@ -634,5 +634,11 @@ def test_a_lateral_mask_of_the_papers_layout_is_read_so_and_can_be_told(body_spa
     rc, stdout, err = run(["swap", "--a-front", files["front"], "--a-lateral", files["lateral"], "--b-front",
                            files["front"], "--b-lateral", files["lateral"], "--out-dir", swapped, "--json"], capsys)
     assert rc == 0 and {b["lateral_layout"] for b in json.loads(stdout)["bodies"].values()} == {"paper"}
+    rc, stdout, err = run(["swap", "--a-front", files["front"], "--a-lateral", files["lateral"], "--b-front",
+                           files["front"], "--b-lateral", files["lateral"], "--out-dir", swapped, "--json",
+                           "--lateral-layout", "whole"], capsys)
+    assert rc == 0 and {b["lateral_layout"] for b in json.loads(stdout)["bodies"].values()} == {"whole"}
+    rc, _, err = run(["reconstruct", "--scan", files["front"], "--out", out, "--lateral-layout", "paper"], capsys)
+    assert rc == 2 and "--lateral-layout applies to a lateral mask image" in err
     with pytest.raises(SystemExit):
         cli.main(["reconstruct", "--front", str(files["front"]), "--out", str(out), "--lateral-layout", "sideways"])

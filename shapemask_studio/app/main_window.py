@@ -845,7 +845,7 @@ class MainWindow(SessionMixin, QMainWindow):
         if not self.model_ready:
             self.show_error("The networks are not loaded: a scan cannot be reconstructed yet.", "Import scan")
             return None
-        job = self.worker.import_scan(path, self.doc_shape)
+        job = self.worker.import_scan(path, self.doc_shape, self.layout_choice)
         self._jobs[job] = "scan"
         self._mask_target[job] = self.active  # its masks go to this subject, even if another is shown by then
         self.statusBar().showMessage(f"Importing {Path(path).name}…")

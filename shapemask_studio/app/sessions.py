@@ -50,8 +50,9 @@ class SessionMixin:
             "show_ghost": self.act["ghost"].isChecked(), "show_skeleton": self.act["skeleton"].isChecked(),
             "overlap": self.act["overlap"].isChecked(), "scan": self.scan_name or None,
             "auto_refine": self.refine_panel.auto.isChecked(),
-            # what the lateral masks were drawn for: the loaded networks' layout (None before they load)
-            "lateral_layout": self.lateral_layout,
+            # what the lateral masks were drawn in: the "Side" box's layout, or the one the shown body's lateral
+            # mask was read in, or the loaded networks' layout (None before they load)
+            "lateral_layout": self._drawn_layout(),
         }
         subjects = {n: SubjectState(s.docs["front"].snapshot(), s.docs["lateral"].snapshot(), f"Subject {n}")
                     for n, s in self.subjects.items()}
@@ -231,6 +232,13 @@ class SessionMixin:
                         f"the {self.lateral_layout} one ({LATERAL_LAYOUTS[self.lateral_layout]}): redraw them for "
                         "the best body")
         self.statusBar().showMessage(message, 20000 if drawn_for else 10000)
+
+    def _drawn_layout(self) -> str | None:
+        if self.layout_choice != "auto":
+            return self.layout_choice
+        shown = self.subject.shown
+        read = shown.prediction.lateral_layout if shown is not None else None
+        return read or self.lateral_layout
 
     def layout_mismatch(self, settings: dict) -> str | None:
         """The lateral layout a session's masks were drawn for, where it is not the loaded networks' (a

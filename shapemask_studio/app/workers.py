@@ -430,8 +430,9 @@ class Worker(QObject):
     def read_mask_image(self, path: str, doc_shape: tuple[int, int], view: str) -> int:
         return self._submit("mask_image", _job_read_mask_image, os.fspath(path), doc_shape, view)
 
-    def import_scan(self, path: str, doc_shape: tuple[int, int] = (256, 256)) -> int:
-        return self._submit("scan", _job_import_scan, os.fspath(path), tuple(doc_shape))
+    def import_scan(self, path: str, doc_shape: tuple[int, int] = (256, 256), lateral_layout: str = "auto") -> int:
+        """``lateral_layout``: the layout to draw the scan's lateral mask in (``auto``: the networks' own)."""
+        return self._submit("scan", _job_import_scan, os.fspath(path), tuple(doc_shape), lateral_layout)
 
     def refine(self, prediction, request: LiveRequest, iterations: int = 60) -> int:
         """Refine ``prediction`` (made from ``request``'s masks); delivers "refine", then its "extras"."""
@@ -536,6 +537,7 @@ def _job_load_model(ctx: JobContext, loader, doc_shape=None) -> dict:
 
 
 def _load_layout(predictor, layout: str) -> None:
+    _single_threaded_libraries()  # (as the lanes: beside the brush, on two cores)
     try:
         predictor.for_layout(layout)
     except ShapeMaskError:  # (said where that layout's first mask asks for it: as the body's error)
@@ -587,14 +589,13 @@ def _extras(predictor, req: LiveRequest, pred, display: np.ndarray, smoother=Non
     from shapemask_studio.app.overlays import silhouette_error_mm, view_overlays
 
     t1 = time.perf_counter()
-    if pred.lateral_layout:  # the weights that read the lateral mask's layout: their renderer draws it so
-        predictor = predictor.for_layout(pred.lateral_layout)
-    # (one thread: they run once the body is shown, when the brush may be drawing again)
-    full = predictor.from_coeffs(pred.coeffs, pred.net, render=True, inputs=pred.inputs, parallel=False)
+    # (one thread: they run once the body is shown, when the brush may be drawing again; the body's own lateral
+    # mask drawn in the layout its lateral mask was read in)
+    full = predictor.from_coeffs(pred.coeffs, pred.net, render=True, inputs=pred.inputs, parallel=False,
+                                 lateral_layout=pred.lateral_layout)
     full.repairs = pred.repairs
-    full.lateral_layout = pred.lateral_layout
     full.timings_ms = {**pred.timings_ms, **{f"extras_{k}": v for k, v in full.timings_ms.items()}}
-    lateral_vertices = predictor.renderer.used_lateral
+    lateral_vertices = predictor.renderer_for(pred.lateral_layout).used_lateral
     drawn = {}
     for view, m in (("front", req.front), ("lateral", req.lateral)):
         if m is not None:
@@ -644,11 +645,13 @@ def _job_read_mask_image(ctx: JobContext, path: str, doc_shape, view: str) -> di
     return {"path": path, "view": view, "mask": resample_mask(framed, doc_shape), "repairs": report.steps}
 
 
-def _job_import_scan(ctx: JobContext, path: str, doc_shape) -> ScanResult:
+def _job_import_scan(ctx: JobContext, path: str, doc_shape, lateral_layout: str = "auto") -> ScanResult:
     from shapemask_studio.app.overlays import repair_overlay
     from shapemask_studio.core.scan_import import load_scan, scan_masks
 
     predictor = _require_predictor(ctx)
+    if lateral_layout != "auto":  # the "Side" box says the layout: the scan's lateral mask is drawn in it
+        predictor = predictor.for_layout(lateral_layout)
     ctx.progress(0.1, "reading the scan")
     try:
         scan = load_scan(path, predictor=predictor, should_stop=ctx.should_stop)

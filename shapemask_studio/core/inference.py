@@ -287,8 +287,12 @@ class Predictor:
         self.layout_reader: LayoutReader | None = None
         self.layout_sets: dict[str, Path] = {}  # other layout -> the folder of its weights (loaded on first use)
         self._layout_predictors: dict[str, Predictor] = {}
+        self._layout_errors: dict[str, str] = {}  # a layout whose weights failed to load: why (not tried again)
+        self._renderers: dict[str, MaskRenderer] = {}  # other layouts' renderers (a frontal body's own masks)
         self._layout_lock = threading.Lock()
-        self._load_options = {"freeze": freeze, "parallel_views": parallel_views, "body_space": None}
+        # (the other layouts' weights are not frozen: tracing is not safe beside inference on other threads,
+        # and the app loads them beside its first strokes; their modules are about 1 ms a branch slower)
+        self._load_options = {"freeze": False, "parallel_views": parallel_views, "body_space": None}
         self.parallel_views = parallel_views
         self._second = _ViewThread()  # the second view's thread, started on first use
         weakref.finalize(self, self._second.close)
@@ -326,10 +330,12 @@ class Predictor:
 
     @classmethod
     def load(cls, weights_dir: str | Path | None = None, body_space: str | Path | None = None,
-             freeze: bool = False, parallel_views: bool | None = None) -> "Predictor":
+             freeze: bool = False, parallel_views: bool | None = None,
+             lateral_layout: str | None = None) -> "Predictor":
         """Load the shipped (or given) weights and body space; a clear error if they are missing or mismatched.
 
-        ``freeze``, ``parallel_views``: see the class docstring (the app's worker loads with ``freeze``)."""
+        ``freeze``, ``parallel_views``: see the class docstring (the app's worker loads with ``freeze``).
+        ``lateral_layout``: refuse weights that read another lateral layout (before the networks are built)."""
         bs_path = Path(body_space) if body_space else resource_path("body_space.npz")
         space = BodySpace.load(bs_path)
         wdir = Path(weights_dir) if weights_dir else resource_path("weights")
@@ -365,6 +371,9 @@ class Predictor:
         if layouts["lateral"] != layouts["joint"]:
             raise ShapeMaskError(f"lateral.pt reads lateral masks of the {layouts['lateral']!r} layout, joint.pt "
                                  f"of the {layouts['joint']!r} layout: the files are from different trainings; use one set")
+        if lateral_layout is not None and layouts["lateral"] != lateral_layout:
+            raise ShapeMaskError(f"{wdir} holds weights for the {layouts['lateral']} lateral layout, not the "
+                                 f"{lateral_layout} one: restore the shipped files")
         info = {"weights_dir": str(wdir), "preset": cks["frontal"].get("preset"), "commit": cks["frontal"].get("commit")}
         p = cls(space, nets["frontal"], nets["lateral"], nets["joint"], info, freeze=freeze,
                 parallel_views=parallel_views, lateral_layout=layouts["lateral"])
@@ -384,7 +393,7 @@ class Predictor:
     # ------------------------------------------------------------ layouts
     def for_layout(self, layout: str) -> "Predictor":
         """The predictor whose weights read lateral masks of ``layout``: this one, or the set in
-        :attr:`layout_sets`, loaded on first use (with this one's options)."""
+        :attr:`layout_sets`, loaded on first use (with this one's options, but not frozen)."""
         if layout == self.lateral_layout:
             return self
         if layout not in self.layout_sets:
@@ -393,22 +402,30 @@ class Predictor:
         with self._layout_lock:
             other = self._layout_predictors.get(layout)
             if other is None:
+                if layout in self._layout_errors:  # (a damaged set is not loaded again on every stroke)
+                    raise ShapeMaskError(self._layout_errors[layout])
                 try:
-                    other = Predictor.load(self.layout_sets[layout], **self._load_options)
+                    other = Predictor.load(self.layout_sets[layout], lateral_layout=layout, **self._load_options)
                 except ShapeMaskError as exc:
-                    raise ShapeMaskError(f"the weights for the {layout} lateral layout: {exc} (or choose the "
-                                         f"{self.lateral_layout} layout)") from exc
-                if other.lateral_layout != layout:
-                    raise ShapeMaskError(f"{self.layout_sets[layout]} holds weights for the {other.lateral_layout} "
-                                         f"lateral layout, not the {layout} one: restore the shipped files")
+                    self._layout_errors[layout] = (f"the weights for the {layout} lateral layout: {exc} (or choose "
+                                                   f"the {self.lateral_layout} layout)")
+                    raise ShapeMaskError(self._layout_errors[layout]) from exc
                 self._layout_predictors[layout] = other
         return other
 
-    def _reads_layouts(self, net: str, has_front: bool, has_lateral: bool, layout: str) -> bool:
-        """Whether a call's lateral mask may go to another layout's weights."""
-        if not has_lateral or self._choose(has_front, True, net) == "frontal":
-            return False
-        return layout != "auto" or self.layout_reader is not None
+    def renderer_for(self, layout: str | None) -> MaskRenderer:
+        """The renderer of a layout's lateral masks (:attr:`renderer` for these weights' own, or None)."""
+        if layout in (None, self.lateral_layout):
+            return self.renderer
+        with self._layout_lock:
+            if layout not in self._renderers:
+                self._renderers[layout] = MaskRenderer(self.space.faces, self.space.parts, lateral_layout=layout)
+            return self._renderers[layout]
+
+    def _reads_layouts(self, has_lateral: bool, layout: str) -> bool:
+        """Whether a call's lateral mask may be of another layout than these weights' (it then goes to that
+        layout's weights; for FrontalNet, its body's own lateral mask is drawn in that layout)."""
+        return has_lateral and (layout != "auto" or self.layout_reader is not None)
 
     # ------------------------------------------------------------ threads
     def uses_two_threads(self, parallel: bool | None = None) -> bool:
@@ -611,9 +628,10 @@ class Predictor:
         if lateral_layout not in LAYOUT_CHOICES:
             raise ValueError(f"lateral_layout must be one of {', '.join(LAYOUT_CHOICES)}, not {lateral_layout!r}")
         _prepared = dict(_prepared or {})
-        if self._reads_layouts(net, front is not None, lateral is not None, lateral_layout):
+        layout = self.lateral_layout if lateral is not None else None  # what the lateral mask shows
+        if self._reads_layouts(lateral is not None, lateral_layout):
             layout = self._layout_of(front, lateral, cache, lateral_layout, _prepared)
-            if layout != self.lateral_layout:
+            if layout != self.lateral_layout and self._choose(front is not None, True, net) != "frontal":
                 other = self.for_layout(layout)
                 result = other.predict(front, lateral, net, render, cache, should_stop, parallel, layout, _prepared)
                 if result is not None:
@@ -692,10 +710,9 @@ class Predictor:
                                  f"({self.info.get('weights_dir', 'the weights folder')}) are damaged; restore the "
                                  "shipped files or retrain")
         t2 = time.perf_counter()
-        result = self.from_coeffs(coeffs, net, render=render, inputs=inputs, parallel=parallel)
+        result = self.from_coeffs(coeffs, net, render=render, inputs=inputs, parallel=parallel, lateral_layout=layout)
         result.repairs = repairs
         result.reused = tuple(reused)
-        result.lateral_layout = self.lateral_layout if "lateral" in inputs else None
         result.timings_ms.update(prepare=(t1 - t0) * 1e3, network=(t2 - t1) * 1e3)
         result.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
         return result
@@ -726,18 +743,24 @@ class Predictor:
         return layout
 
     def from_coeffs(self, coeffs: np.ndarray, net: str = "coeffs", render: bool = True,
-                    inputs: dict | None = None, parallel: bool | None = None) -> Prediction:
+                    inputs: dict | None = None, parallel: bool | None = None,
+                    lateral_layout: str | None = None) -> Prediction:
         """A :class:`Prediction` for given coefficients (vertices, joints, own masks, IoU); ``parallel``:
-        as :meth:`predict`'s (the two views' masks are rendered side by side)."""
+        as :meth:`predict`'s (the two views' masks are rendered side by side). ``lateral_layout``: the
+        layout of the lateral input, in which the body's own lateral mask is drawn (default: these
+        weights'; ``Prediction.lateral_layout``, where a lateral input is given)."""
         t0 = time.perf_counter()
         coeffs = np.asarray(coeffs, np.float32)
         vertices = self.space.to_vertices(coeffs)
         joints = self.space.joints(coeffs) if self.space.joint_coeff_map is not None else np.zeros((0, 3), np.float32)
         result = Prediction(coeffs=coeffs, vertices=vertices, joints=joints, net=net, inputs=dict(inputs or {}))
+        if "lateral" in result.inputs:
+            result.lateral_layout = lateral_layout or self.lateral_layout
         t1 = time.perf_counter()
         result.timings_ms["vertices"] = (t1 - t0) * 1e3
         if render:
-            result.masks = self._per_view(lambda view, _: self.renderer.view_mask(vertices, view, IOU_RENDER_ROWS),
+            renderer = self.renderer_for(lateral_layout)
+            result.masks = self._per_view(lambda view, _: renderer.view_mask(vertices, view, IOU_RENDER_ROWS),
                                           {"front": None, "lateral": None}, parallel)
             result.iou = {v: iou(result.masks[v], m) for v, m in result.inputs.items()}
             result.timings_ms["render"] = (time.perf_counter() - t1) * 1e3

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import threading
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -584,13 +585,20 @@ def _onednn_fusion():
         switch(before)
 
 
+#: tracing switches process-wide settings (oneDNN fusion, the warnings filters): one tracer at a time
+_TRACE_LOCK = threading.Lock()
+
+
 def freeze_branches(*pairs: tuple[Branch, torch.Tensor]) -> bool:
     """:meth:`Branch.freeze_for_inference` on each ``(branch, example input)``, the example of the batch
-    size it will run at; False (and the modules kept) if tracing fails."""
+    size it will run at; False (and the modules kept) if tracing fails. One call at a time in the process
+    (two tracing side by side made each other's graphs differ: ``TracingCheckError``)."""
     try:
-        for branch, example in pairs:
-            branch.freeze_for_inference(example)
-    except (RuntimeError, AttributeError, NotImplementedError):  # a torch without torch.jit, or an op it cannot trace
+        with _TRACE_LOCK:
+            for branch, example in pairs:
+                branch.freeze_for_inference(example)
+    except (RuntimeError, AttributeError, NotImplementedError,  # a torch without torch.jit, or an op it cannot trace
+            torch.jit.TracingCheckError):  # (a trace whose graphs differ between calls: the modules do it right)
         for branch, _ in pairs:
             branch._frozen = None
         return False

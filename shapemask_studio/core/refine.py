@@ -200,11 +200,12 @@ def silhouette_loss(xy: torch.Tensor, target: _ViewTarget, cfg: RefineConfig, ou
     return loss + cfg.chamfer_weight * d.mean(), nearest
 
 
-def _silhouette_band(predictor, coeffs: np.ndarray, views, used: dict, band_px: float) -> dict[str, np.ndarray]:
+def _silhouette_band(predictor, coeffs: np.ndarray, views, used: dict, band_px: float,
+                     layout: str | None = None) -> dict[str, np.ndarray]:
     """Per view, the indices of the vertices whose framed projection lies near the body's own outline."""
     vertices = predictor.space.to_vertices_torch(torch.as_tensor(coeffs)).numpy()
     rows = int(round(BODY_ROWS_FRACTION * MASK_PX))
-    own = dict(zip(("front", "lateral"), predictor.renderer.masks(vertices, body_rows=rows)))
+    own = dict(zip(("front", "lateral"), predictor.renderer_for(layout).masks(vertices, body_rows=rows)))
     out = {}
     for v in views:
         on = own[v] > 0.5
@@ -307,8 +308,8 @@ def refine(predictor, prediction, iterations: int = 60, callback=None, should_st
 
     Parameters
     ----------
-    predictor : :class:`~shapemask_studio.core.inference.Predictor` (body space and renderer; for a
-        prediction read in another lateral layout, that layout's, :meth:`Predictor.for_layout`)
+    predictor : :class:`~shapemask_studio.core.inference.Predictor` (body space and renderer: the renderer
+        of the layout the prediction's lateral mask was read in, :meth:`Predictor.renderer_for`)
     prediction : :class:`~shapemask_studio.core.inference.Prediction` with ``inputs``
         (the framed masks it was predicted from)
     iterations : optimizer steps
@@ -331,8 +332,6 @@ def refine(predictor, prediction, iterations: int = 60, callback=None, should_st
     and ("one mask") when only one mask is given and ``config.single_view`` is off (the default);
     :func:`not_refined_reason` says which, in words.
     """
-    if prediction.lateral_layout:  # its lateral mask's layout: that layout's renderer
-        predictor = predictor.for_layout(prediction.lateral_layout)
     with _one_torch_thread():
         return _refine(predictor, prediction, iterations, callback, should_stop, config)
 
@@ -346,7 +345,9 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
         raise ShapeMaskError(f"iterations must be >= 0, got {iterations}")
     space = predictor.space
     targets = {v: _ViewTarget(prediction.inputs[v], config.target_upsample) for v in views}
-    used = {"front": predictor.renderer.used_front, "lateral": predictor.renderer.used_lateral}
+    layout = prediction.lateral_layout  # the bodies' own lateral masks are drawn in the layout the mask was read in
+    renderer = predictor.renderer_for(layout)
+    used = {"front": renderer.used_front, "lateral": renderer.used_lateral}
     basis_rows, mean_t = _basis_rows(space)
     sigma = torch.as_tensor(space.sigma, dtype=torch.float32)
     w0 = torch.as_tensor(np.asarray(prediction.coeffs, np.float32)) / sigma
@@ -356,7 +357,8 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
     anchor = config.anchor_weight if len(views) > 1 else config.single_view_anchor_weight
     before = prediction
     if not before.iou or set(before.iou) != set(views):
-        before = predictor.from_coeffs(prediction.coeffs, prediction.net, inputs=prediction.inputs)
+        before = predictor.from_coeffs(prediction.coeffs, prediction.net, inputs=prediction.inputs,
+                                       lateral_layout=layout)
     gate = config.min_start_iou if len(views) > 1 else config.single_view_min_start_iou
     hand_made = sorted({step["step"] for v in views for step in prediction.repairs.get(v, [])
                         if step.get("step") in config.hand_made_repairs})
@@ -379,7 +381,7 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
             break
         if i % config.band_every == 0:
             # Only vertices near the body's outline shape its silhouette: work on those alone.
-            band = _silhouette_band(predictor, (w.detach() * sigma).numpy(), views, used, config.band_px)
+            band = _silhouette_band(predictor, (w.detach() * sigma).numpy(), views, used, config.band_px, layout)
             sel = np.unique(np.concatenate(list(band.values())))
             where = {v: torch.as_tensor(np.searchsorted(sel, band[v])) for v in views}
             basis_sel = basis_rows[torch.as_tensor(sel)]  # (n, 3, k)
@@ -410,7 +412,7 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
         after = before
     else:
         after = predictor.from_coeffs((best_w * sigma).numpy().astype(np.float32), prediction.net,
-                                      inputs=prediction.inputs)
+                                      inputs=prediction.inputs, lateral_layout=layout)
     gain = _mean_iou(after.iou) - _mean_iou(before.iou)
     kept = "refined" if best_w is not None and gain >= config.min_iou_gain else "initial"
     chosen = after if kept == "refined" else before

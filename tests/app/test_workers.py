@@ -19,7 +19,8 @@ class BlockingPredictor:
         self.said: list[bool] = []
         self.parallel: list = []  # each call's ``parallel``
 
-    def predict(self, front=None, lateral=None, net="auto", render=True, cache=None, should_stop=None, parallel=None):
+    def predict(self, front=None, lateral=None, net="auto", render=True, cache=None, should_stop=None, parallel=None,
+                lateral_layout="auto"):
         self.parallel.append(parallel)
         self.started.set()
         assert self.go.wait(10)

@@ -70,7 +70,11 @@ def test_a_paper_layout_lateral_mask_goes_to_the_paper_weights(predictor, bodies
         whole.append(_mm(w, v))
         assert predictor.predict(lateral=lp).lateral_layout == "paper"  # LateralNet too
         assert predictor.predict(front=f).lateral_layout is None  # no lateral mask: nothing to read
-        assert predictor.predict(front=f, lateral=lp, net="frontal").lateral_layout == "whole"  # not read
+        # FrontalNet beside a paper-layout mask: the same body as from the front alone (the whole set's
+        # FrontalNet), its own lateral mask drawn in the paper layout for the IoU and the outlines
+        frontal = predictor.predict(front=f, lateral=lp, net="frontal")
+        assert frontal.lateral_layout == "paper" and frontal.iou["lateral"] > 0.8
+        np.testing.assert_array_equal(frontal.coeffs, predictor.predict(front=f).coeffs)
     assert np.mean(routed) < 0.7 * np.mean(forced), (routed, forced)
     assert np.mean(whole) < np.mean(routed)  # the whole silhouette holds more: the shipped set's own layout
     paper = predictor.for_layout("paper")
@@ -139,8 +143,11 @@ def test_missing_or_damaged_layout_files_are_said_clearly(tmp_path, bodies):
     (wdir / "paper" / "joint.pt").write_bytes(b"garbage")
     p = Predictor.load(wdir)
     assert p.predict(front=fronts[0], lateral=laterals["whole"][0]).lateral_layout == "whole"
-    with pytest.raises(ShapeMaskError, match=r"the weights for the paper lateral layout: cannot read weights .*joint\.pt"):
-        p.predict(front=fronts[0], lateral=laterals["paper"][0])
+    for _ in range(2):  # (said again on the next mask, not loaded again)
+        with pytest.raises(ShapeMaskError, match=r"the weights for the paper lateral layout: cannot read weights "
+                                                 r".*joint\.pt.*\(or choose the whole layout\)"):
+            p.predict(front=fronts[0], lateral=laterals["paper"][0])
+    assert list(p._layout_errors) == ["paper"]
     assert p.predict(front=fronts[0], lateral=laterals["paper"][0], lateral_layout="whole").lateral_layout == "whole"
     # the whole set's files where the paper set should be: refused, not read as the paper layout
     for n in ("frontal.pt", "lateral.pt", "joint.pt"):
@@ -148,6 +155,8 @@ def test_missing_or_damaged_layout_files_are_said_clearly(tmp_path, bodies):
     q = Predictor.load(wdir)
     with pytest.raises(ShapeMaskError, match="holds weights for the whole lateral layout, not the paper one"):
         q.predict(front=fronts[0], lateral=laterals["paper"][0])
+    # FrontalNet needs no other weights: its body's own side mask is drawn in the layout read
+    assert q.predict(front=fronts[0], lateral=laterals["paper"][0], net="frontal").lateral_layout == "paper"
     # weights without another set: a layout asked for that none of them reads
     only = tmp_path / "only"
     only.mkdir()

@@ -578,6 +578,13 @@ def test_the_layout_stage_fits_a_reader_that_tells_the_layouts_apart(tiny, tmp_p
     assert report["n_train_bodies"] == 60 and report["n_test_bodies"] == 20
     assert report["test"]["all"] >= 0.9 and report["train"]["all"] >= 0.95, report
     assert reader.layouts == ("whole", "paper")
+    from shapemask_studio.core.masks import MaskRenderer, prepare_mask
+
+    space = BodySpace.load()
+    v = np.load(root / "population.npz")["realworld_vertices"][0]
+    for layout in reader.layouts:  # it names each layout as itself (not the labels swapped)
+        mask = MaskRenderer(space.faces, space.parts, lateral_layout=layout).view(v, "lateral")
+        assert reader.layout(prepare_mask(mask, "lateral")[0]) == layout
     assert (REPO / "resources" / "manifest.json").read_bytes() == manifest
     with pytest.raises(SystemExit, match="no training bodies"):
         run(LayoutConfig(data=str(tmp_path / "empty"), out=str(out)))
