@@ -530,7 +530,7 @@ def _job_load_model(ctx: JobContext, loader, doc_shape=None) -> dict:
     predictor.predict(front=front, lateral=lateral)
     ctx.worker.predictor = predictor
     # The other lateral layouts' weights load on their first mask (Predictor.for_layout): load them now, beside
-    # the first strokes, so that a side mask drawn without the arms does not wait 2-3 s for its first body.
+    # the first strokes, so that a side mask drawn without the arms does not wait for them.
     for layout in getattr(predictor, "layout_sets", {}):
         threading.Thread(target=_load_layout, args=(predictor, layout), name="shapemask-layouts", daemon=True).start()
     return out
