@@ -87,6 +87,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self.space = None
         self.space_info = None
         self._model_mean_masks = None  # the mean body's masks drawn by the loaded weights' renderer
+        self._mean_laterals: dict = {}  # its side mask in the other layouts the weights read
         self._mean_pending = None  # (subject, mask versions) of a "start from the mean body" that waits for them
         self.lateral_layout = None  # what the loaded networks' lateral masks show (core.masks.LATERAL_LAYOUTS)
         self.other_layouts: tuple[str, ...] = ()  # the other layouts the loaded weights read (Predictor.for_layout)
@@ -434,6 +435,7 @@ class MainWindow(SessionMixin, QMainWindow):
         # the mean body's masks as these weights read them (their lateral layout; the body space's job
         # draws the paper's, before any weights are there)
         self._model_mean_masks = info.get("mean_masks") or self._model_mean_masks
+        self._mean_laterals = info.get("mean_laterals") or {}  # other layouts' (the "Side" box)
         self.lateral_layout = info.get("info", {}).get("lateral_layout", "paper")
         # the layouts whose weights are there too (a lateral mask of one of them goes to its own weights)
         self.other_layouts = tuple(info.get("info", {}).get("other_layouts", ()))
@@ -707,7 +709,9 @@ class MainWindow(SessionMixin, QMainWindow):
             self._mean_pending = (self.active, self.subject.versions())
             self.statusBar().showMessage("Start from the mean body: it follows once the networks have loaded", 5000)
             return
-        masks = self._model_mean_masks or self.space_info.mean_masks
+        masks = dict(self._model_mean_masks or self.space_info.mean_masks)
+        if self.layout_choice in self._mean_laterals:  # the "Side" box says another layout: its side mask
+            masks["lateral"] = self._mean_laterals[self.layout_choice]
         with self.subject.history.step():
             for v in VIEWS:
                 self.document(v).set_mask(masks[v])

@@ -521,9 +521,15 @@ def _job_load_model(ctx: JobContext, loader, doc_shape=None) -> dict:
     if doc_shape is not None:
         from shapemask_studio.app.document import resample_mask
 
-        mean = predictor.renderer.masks(predictor.space.mean, out_px=int(max(doc_shape)))
+        px = int(max(doc_shape))
+        mean = predictor.renderer.masks(predictor.space.mean, out_px=px)
         out["mean_masks"] = {v: resample_mask(m, doc_shape) for v, m in zip(("front", "lateral"), mean)}
         front, lateral = out["mean_masks"]["front"], out["mean_masks"]["lateral"]
+        # the mean body's side mask in each other layout whose weights are there (the "Side" box says one)
+        out["mean_laterals"] = {lay: resample_mask(predictor.renderer_for(lay).view_mask(predictor.space.mean,
+                                                                                        "lateral", out_px=px),
+                                                   doc_shape)
+                                for lay in getattr(predictor, "layout_sets", {})}
     else:
         front, lateral = (m > 0.5 for m in predictor.renderer.masks(predictor.space.mean))
     # Warm up (numba kernels, torch's first call: all three nets' layers) so that the first stroke is fast.

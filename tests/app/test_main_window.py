@@ -527,6 +527,16 @@ def test_a_side_mask_drawn_in_the_papers_layout_gets_its_own_weights_in_the_wind
     window.layout_combo.setCurrentText("auto")
     wait_settled(qtbot, window)
     assert subj.shown.prediction.lateral_layout == "paper"
+    # "Start from the mean body" with the Side box on paper draws the side mask in the paper's layout
+    window.layout_combo.setCurrentText("paper")
+    start_from_mean(qtbot, window)
+    want = resample_mask(paper.masks(space.mean, out_px=shape[0])[1], shape)
+    assert np.array_equal(window.document("lateral").mask, want)
+    wait_settled(qtbot, window)
+    assert subj.shown.prediction.lateral_layout == "paper"
+    qtbot.waitUntil(lambda: subj.extras is not None and subj.extras_id == subj.shown_id, timeout=SETTLE_TIMEOUT_MS)
+    assert subj.extras.prediction.iou["lateral"] > 0.8
+    window.layout_combo.setCurrentText("auto")
 
 
 def test_the_mean_body_asked_for_while_the_networks_load_comes_as_they_read_it(qtbot, make_window, predictor):
