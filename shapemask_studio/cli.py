@@ -361,7 +361,8 @@ def cmd_swap(args) -> dict:
 
 # ----------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
-    from shapemask_studio.core.inference import LAYOUT_CHOICES, NETS
+    from shapemask_studio.core.inference import NETS
+    from shapemask_studio.core.masks import LAYOUT_CHOICES
 
     parser = argparse.ArgumentParser(prog="shapemask", description="Reconstruct 3D human bodies from masks or scans.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

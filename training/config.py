@@ -43,6 +43,11 @@ def parse_overrides(cls, args: list[str], base: Any | None = None):
     return cls(**values)
 
 
+def repo_relative(path: Path) -> str:
+    """A path as recorded in run files and manifests: relative to the repository where it lies in it."""
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+
+
 def git_commit() -> str:
     """The current commit (with '+dirty' when the tree has changes), or 'unknown'."""
     try:

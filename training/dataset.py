@@ -38,8 +38,8 @@ from tqdm import tqdm
 
 from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.masks import MaskRenderer, frame_mask
-from training.config import REPO, write_run_record
-from training.space import DETAIL_FILE
+from training.config import REPO, repo_relative, write_run_record
+from training.space import detail_bank
 
 STORE_PX = 256  #: stored masks are framed at twice the network's resolution
 
@@ -110,7 +110,7 @@ class _Detail:
         return out
 
     def describe(self) -> dict:
-        return {"file": str(self.path.relative_to(REPO)) if self.path.is_relative_to(REPO) else str(self.path),
+        return {"file": repo_relative(self.path),
                 "bank_bodies": int(len(self.residual)), "random_pool": int(len(self.pool)), "seed": self.seed}
 
 
@@ -162,7 +162,7 @@ def run(cfg: RenderConfig) -> dict:
         pop_joints = pop["joints"][pop["realworld_index"]]
         joints[rw_rows] = pop_joints[: len(rw_rows)].astype(np.float16)
 
-    detail_path = (REPO / cfg.population).parent / DETAIL_FILE if cfg.detail == "auto" else REPO / cfg.detail
+    detail_path = detail_bank(cfg.population, cfg.detail)
     detail = None
     if cfg.detail and (cfg.detail != "auto" or detail_path.exists()):
         detail = _Detail(detail_path, bodies, scheme, split, cfg.detail_seed)

@@ -23,8 +23,9 @@ from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.layout import LayoutReader, layout_features
 from shapemask_studio.core.masks import MaskRenderer
-from training.config import REPO, git_commit
+from training.config import REPO, git_commit, repo_relative
 from training.perturb import HAND_DRAWN, PerturbConfig, network_input, perturb_mask
+from training.space import detail_bank
 
 #: the layouts the reader tells apart: (negative, positive)
 LAYOUTS = ("whole", "paper")
@@ -100,19 +101,16 @@ def accuracy(reader: LayoutReader, x: np.ndarray, y: np.ndarray) -> dict:
             **{lay: float((said[y == k] == bool(k)).mean()) for k, lay in enumerate(reader.layouts)}}
 
 
-def _rel(path) -> str:
-    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
-
-
 def _detail_path(cfg: LayoutConfig):
-    if cfg.detail == "auto":
-        path = (REPO / cfg.population).parent / "detail.npz"
-        return path if path.exists() else None
+    """The detail bank to add (``detail_bank``, as the render stage finds it), or None."""
     if not cfg.detail:
         return None
-    if not (REPO / cfg.detail).exists():
-        raise SystemExit(f"--detail: no file {cfg.detail}")
-    return REPO / cfg.detail
+    path = detail_bank(cfg.population, cfg.detail)
+    if path.exists():
+        return path
+    if cfg.detail == "auto":
+        return None
+    raise SystemExit(f"--detail: no file {cfg.detail}")
 
 
 def run(cfg: LayoutConfig) -> None:
@@ -137,7 +135,7 @@ def run(cfg: LayoutConfig) -> None:
     x, y = _inputs_parallel(space, bodies, cfg.seed, cfg.threads)
     reader = fit(x, y, cfg.ridge)
     report = {"train": accuracy(reader, x, y), "n_train_bodies": len(bodies),
-              "detail": None if detail is None else _rel(detail)}
+              "detail": None if detail is None else repo_relative(detail)}
     pop_path = REPO / cfg.population
     if cfg.test and pop_path.exists():
         test = list(np.load(pop_path)["realworld_vertices"][: cfg.test].astype(np.float64))

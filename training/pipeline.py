@@ -27,7 +27,7 @@ import multiprocessing as mp
 import shutil
 from pathlib import Path
 
-from training.config import REPO, git_commit
+from training.config import REPO, git_commit, repo_relative
 from training.train import EXIT_INCOMPLETE
 
 PRESETS = {
@@ -78,7 +78,7 @@ def _run_record(path: Path, view: str, res: Path) -> tuple[dict, str]:
     the commit it trained at; the run's name). For a weights file that ``res``'s manifest lists (the same
     hash), the run and commit that entry names; for another, its own config and the commit that exported it."""
     if path.is_dir():
-        return json.loads((path / "config.json").read_text()), _rel(path)
+        return json.loads((path / "config.json").read_text()), repo_relative(path)
     import torch
 
     from shapemask_studio.core.resources import sha256_of
@@ -91,11 +91,7 @@ def _run_record(path: Path, view: str, res: Path) -> tuple[dict, str]:
         return ({"stage": entry["stage"], "config": entry["config"], "commit": entry["run_commit"]},
                 entry["runs"][("frontal", "lateral").index(view)])
     ck = torch.load(path, map_location="cpu", weights_only=True)  # (export_weights checked what it is)
-    return {"stage": "train-branch", "config": ck["config"], "commit": ck.get("commit", "unknown")}, _rel(path)
-
-
-def _rel(path: Path) -> str:
-    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+    return {"stage": "train-branch", "config": ck["config"], "commit": ck.get("commit", "unknown")}, repo_relative(path)
 
 
 def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eval_report: Path | None = None,
@@ -112,7 +108,7 @@ def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eva
     commit = git_commit()  # (before the files change: the export's commit, as the weights files record it)
     # (read before the export, which may replace the very weights file a branch is named by)
     records = {name: _run_record(run, name, res) for name, run in (("frontal", frontal_run), ("lateral", lateral_run))}
-    records["joint"] = json.loads((joint_run / "config.json").read_text()), _rel(joint_run)
+    records["joint"] = json.loads((joint_run / "config.json").read_text()), repo_relative(joint_run)
     export_weights(frontal_run, lateral_run, joint_run, res / "weights", preset)
     extra = {"preset": preset, "runs": [records[name][1] for name in ("frontal", "lateral", "joint")]}
     if eval_report and eval_report.exists():  # shipped beside the weights it describes

@@ -61,6 +61,12 @@ class SpaceConfig:
 DETAIL_FILE = "detail.npz"
 
 
+def detail_bank(population: str, detail: str) -> Path:
+    """The detail bank a stage's ``--detail`` names (``render``, ``layout``): ``auto``, the one beside the
+    population file; otherwise that path (whether it is there is the caller's to check; "" names none)."""
+    return (REPO / population).parent / DETAIL_FILE if detail == "auto" else REPO / detail
+
+
 def save_detail(out_dir: Path, normalized: np.ndarray, coeffs: np.ndarray, space: BodySpace, index: np.ndarray) -> Path:
     """Write the detail bank of the bodies ``index`` (population rows) of ``normalized`` (their exact vertices)."""
     residual = normalized - space.to_vertices(coeffs)

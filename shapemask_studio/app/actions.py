@@ -10,10 +10,9 @@ from PySide6.QtCore import Qt
 from PySide6.QtGui import QAction, QActionGroup, QKeySequence
 from PySide6.QtWidgets import QComboBox, QDoubleSpinBox, QLabel
 
-from shapemask_studio.core.masks import LATERAL_LAYOUTS
+from shapemask_studio.core.masks import LAYOUT_CHOICES
 
 HEATMAPS = ("auto", "off", "silhouette", "reference", "scan")
-LAYOUT_CHOICES = ("auto", *LATERAL_LAYOUTS)  #: the "Side" box: read from each mask, or one layout
 
 STYLE_SHEET = (
     "QMainWindow, QWidget { background: #1b1d21; color: #c9d1d9; }"
@@ -165,7 +164,7 @@ def build_actions(w) -> dict:
     tb.addWidget(w.net_combo)
     tb.addWidget(QLabel(" Side ", w))
     w.layout_combo = QComboBox(w)
-    w.layout_combo.addItems(list(LAYOUT_CHOICES))  # (core.inference's, without importing torch here)
+    w.layout_combo.addItems(list(LAYOUT_CHOICES))
     w.layout_combo.setToolTip("what the side (lateral) mask shows: the whole silhouette with the arms (whole), or the "
                               "paper's layout without the arms and the right leg (paper); each has its own weights. "
                               "auto: read from the mask")

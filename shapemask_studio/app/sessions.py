@@ -14,11 +14,11 @@ import numpy as np
 from PySide6.QtCore import QStandardPaths, Qt
 from PySide6.QtWidgets import QMessageBox
 
-from shapemask_studio.app.actions import HEATMAPS, LAYOUT_CHOICES
+from shapemask_studio.app.actions import HEATMAPS
 from shapemask_studio.app.document import resample_mask
 from shapemask_studio.app.subjects import VIEWS
 from shapemask_studio.core.errors import ShapeMaskError
-from shapemask_studio.core.masks import LATERAL_LAYOUTS
+from shapemask_studio.core.masks import LATERAL_LAYOUTS, LAYOUT_CHOICES
 from shapemask_studio.core.session import SESSION_SUFFIX
 
 AUTOSAVE_DELAY_MS = 2000  #: autosave this long after the last change

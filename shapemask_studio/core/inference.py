@@ -29,7 +29,8 @@ import torch
 from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.layout import LayoutReader
-from shapemask_studio.core.masks import LATERAL_LAYOUTS, MASK_PX, MaskRenderer, iou, prepare_mask, read_mask_image
+from shapemask_studio.core.masks import (LATERAL_LAYOUTS, LAYOUT_CHOICES, MASK_PX, MaskRenderer, iou, prepare_mask,
+                                         read_mask_image)
 from shapemask_studio.core.nets import (OUTLINE, PROFILE, Branch, BranchArgs, JointArgs, JointMaskNet,
                                         fast_bf16_cpu, flip_view_profiles, freeze_branches, front_descriptors,
                                         head_profiles, int8_linear_available, quantize_linears)
@@ -37,7 +38,6 @@ from shapemask_studio.core.resources import resource_path, sha256_of
 
 WEIGHTS_FORMAT = "shapemask-weights/1"
 LAYOUT_READER = "layout.npz"  #: beside the weights: the reader of a lateral mask's layout (core.layout)
-LAYOUT_CHOICES = ("auto", *LATERAL_LAYOUTS)  #: ``predict(lateral_layout=...)``: read it from the mask, or say it
 NETS = ("auto", "frontal", "lateral", "joint")
 #: A body whose own silhouettes overlap its masks less than this (IoU) matches them poorly: the CLI
 #: warns, the app marks the canvas (an upside-down, cropped or mirrored mask, or swapped views).

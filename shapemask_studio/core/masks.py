@@ -137,6 +137,9 @@ def _project(vertices: np.ndarray, view: str) -> np.ndarray:
 #: the side shows it. The weights say which one their lateral masks were (``Predictor.lateral_layout``).
 LATERAL_LAYOUTS = {"paper": "the arms and the right leg left out, as in the paper",
                    "whole": "the whole side silhouette, the arms included"}
+#: what a caller may say of a lateral mask (``Predictor.predict(lateral_layout=...)``, the CLI, the app's
+#: "Side" box): ``auto``, read from the mask (``core.layout``), or one of the layouts
+LAYOUT_CHOICES = ("auto", *LATERAL_LAYOUTS)
 
 
 def lateral_faces(faces: np.ndarray, parts: np.ndarray, part_names=("head", "torso", "arm_l", "arm_r", "leg_l", "leg_r"),
