@@ -61,6 +61,7 @@ IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".p
 #: the jobs whose results change what the window shows: it is not settled while one of them is pending
 #: (the worker can be idle before a finished job's result has reached the window)
 _SHOWN_JOBS = frozenset({"space", "model", "mask_image", "scan", "session_read", "swap", "refine"})
+_MASK_JOBS = frozenset({"mask_image", "scan", "session_read"})  #: jobs whose result replaces masks
 
 
 class MainWindow(SessionMixin, QMainWindow):
@@ -109,6 +110,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self._undrawn_job: int | None = None  # the prediction whose body waits for its render
         self._last_paint_t = 0.0
         self._stroke_request: int | None = None
+        self._after_stroke: list[tuple[int, str, object]] = []  # mask results that wait for a stroke's end
         self._jobs: dict[int, str] = {}
         self._mask_target: dict[int, str] = {}  # job (a mask image, a scan) -> the subject its masks go to
         self._stale_mask_files: dict[int, list[str]] = {}  # export job -> older mask files it leaves (empty views)
@@ -322,6 +324,10 @@ class MainWindow(SessionMixin, QMainWindow):
         if self._stroke_request:
             self._release_t[self._stroke_request] = t_release
         self._stroke_request = None
+        if self._after_stroke and not any(c.painting for c in self.canvases.values()):
+            waiting, self._after_stroke = self._after_stroke, []
+            for job_id, kind, result in waiting:  # (in the order they came)
+                self._guard(f"showing the {kind}", getattr(self, f"_on_{kind}"), job_id, result)
 
     def _send_live(self) -> None:
         # During a drag: the body only; overlays, error maps and measurements follow the stroke's end.
@@ -359,8 +365,14 @@ class MainWindow(SessionMixin, QMainWindow):
         handler = getattr(self, f"_on_{kind}", None)
         if kind != "prediction":  # a prediction job delivers its extras after it
             self._jobs.pop(job_id, None)
-        if handler is not None:
-            self._guard(f"showing the {kind}", handler, job_id, result)
+        if handler is None:
+            return
+        if kind in _MASK_JOBS and any(c.painting for c in self.canvases.values()):
+            # Masks that arrive while the button is held wait for the release: replaced mid-stroke, the mask
+            # would end the stroke in two undo steps and the rest of the drag would paint over the new mask.
+            self._after_stroke.append((job_id, kind, result))
+            return
+        self._guard(f"showing the {kind}", handler, job_id, result)
 
     def _on_job_failed(self, job_id: int, kind: str, message: str) -> None:
         self._jobs.pop(job_id, None)
@@ -1071,6 +1083,8 @@ class MainWindow(SessionMixin, QMainWindow):
     def settled(self) -> bool:
         """Whether everything asked for has arrived (for --screenshot and tests)."""
         if _SHOWN_JOBS & set(self._jobs.values()):  # (a job done on the worker whose result is not yet shown)
+            return False
+        if self._after_stroke:  # (masks that wait for the stroke to end)
             return False
         if not self.model_ready and not self.model_error:
             return False

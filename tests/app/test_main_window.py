@@ -71,6 +71,40 @@ def test_a_message_box_mid_stroke_ends_the_stroke(qtbot, window):
     assert not doc.mask[150, 170:190].any()
 
 
+def test_a_mask_image_that_arrives_mid_stroke_waits_for_the_release(qtbot, window, predictor, tmp_path):
+    """A mask read on the worker that arrives while the button is held is put in at the release: the stroke
+    stays one undo step, and the rest of the drag does not paint over the new mask."""
+    from PySide6.QtCore import QEvent, QPointF
+    from PySide6.QtGui import QMouseEvent
+    from PySide6.QtWidgets import QApplication
+
+    canvas, doc = window.canvases["front"], window.document("front")
+    front, _ = body_masks(predictor, seed=3)
+    path = tmp_path / "front.png"
+    cv2.imwrite(str(path), front.astype(np.uint8) * 255)
+
+    def send(kind, rc, button, buttons):
+        p = canvas.to_widget(*rc)
+        QApplication.sendEvent(canvas, QMouseEvent(kind, QPointF(p), QPointF(canvas.mapToGlobal(p.toPoint())),
+                                                   button, buttons, Qt.KeyboardModifier.NoModifier))
+
+    left = Qt.MouseButton.LeftButton
+    send(QEvent.Type.MouseButtonPress, (20, 20), left, left)
+    window.load_mask_image("front", str(path))
+    qtbot.waitUntil(lambda: "mask_image" not in window._jobs.values(), timeout=SETTLE_TIMEOUT_MS)
+    qtbot.wait(50)
+    assert doc.in_stroke and doc.mask[20, 20] and not doc.mask[front].any(), "nothing replaced mid-stroke"
+    assert not window.settled(), "a mask waits: the window is not settled"
+    send(QEvent.Type.MouseMove, (20, 60), left, left)
+    send(QEvent.Type.MouseButtonRelease, (20, 60), left, Qt.MouseButton.NoButton)
+    assert not doc.in_stroke
+    assert (doc.mask == front).mean() > 0.99 and not doc.mask[20, 20:60].any(), "the image came in at the release"
+    assert window.subject.history.undo() is doc
+    assert doc.mask[20, 20:60].all() and not doc.mask[front].any(), "one undo takes it back to the whole stroke"
+    assert window.subject.history.undo() is doc and doc.is_empty, "a second to the empty canvas"
+    wait_settled(qtbot, window)
+
+
 def test_stroke_reconstructs_and_undo_restores(qtbot, window):
     start_from_mean(qtbot, window)
     doc = window.document("front")
