@@ -16,7 +16,6 @@ import os
 import queue
 import threading
 import time
-import warnings
 import weakref
 from concurrent import futures
 from dataclasses import dataclass, field
@@ -27,7 +26,7 @@ import numpy as np
 import torch
 
 from shapemask_studio.core.body_space import BodySpace
-from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.errors import ShapeMaskError, quiet_warnings
 from shapemask_studio.core.layout import LayoutReader
 from shapemask_studio.core.masks import (LATERAL_LAYOUTS, LAYOUT_CHOICES, MASK_PX, MaskRenderer, iou, prepare_mask,
                                          read_mask_image)
@@ -181,8 +180,7 @@ def _load_weights(path: Path, kind: str, body_space_sha: str | None) -> dict:
     if not path.exists():
         raise ShapeMaskError(f"weights file not found: {path}")
     try:
-        with warnings.catch_warnings():  # (torch warns of a plain pickle before it refuses it: the error says it all)
-            warnings.simplefilter("ignore")
+        with quiet_warnings():  # (torch warns of a plain pickle before it refuses it: the error says it all)
             ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         # Not torch's own text: it suggests weights_only=False, i.e. unpickling an untrusted file.

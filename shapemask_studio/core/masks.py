@@ -23,7 +23,7 @@ import numpy as np
 from scipy import ndimage
 
 from shapemask_studio import MAX_IMAGE_PIXELS
-from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.errors import ShapeMaskError, quiet_warnings
 
 MASK_PX = 128  #: side of a network mask
 BODY_ROWS_FRACTION = 120 / 128  #: the framed body spans this fraction of the rows
@@ -464,12 +464,9 @@ _EXIF_UPRIGHT = {
 def _image_header(path: str) -> tuple[tuple[int, int] | None, int]:
     """((width, height) from the file's header, without decoding it, or None where Pillow cannot tell; its
     EXIF orientation, 1 where it has none)."""
-    import warnings
-
     from PIL import Image
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+    with quiet_warnings(Image.DecompressionBombWarning):
         try:
             with Image.open(path) as im:
                 try:

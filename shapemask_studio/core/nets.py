@@ -50,7 +50,6 @@ from __future__ import annotations
 import contextlib
 import os
 import threading
-import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -58,6 +57,8 @@ from typing import Callable
 import numpy as np
 import torch
 from torch import nn
+
+from shapemask_studio.core.errors import quiet_warnings
 
 N_COEFFS = 50
 DESCRIPTOR = 512
@@ -242,8 +243,7 @@ class Branch(nn.Module):
         example : (B, 1, H, W) channels-last float input of the size and batch the branch will see
         """
         self.eval()
-        with torch.inference_mode(), warnings.catch_warnings(), _onednn_fusion():
-            warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit's (see above)
+        with torch.inference_mode(), quiet_warnings(DeprecationWarning), _onednn_fusion():  # torch.jit's (see above)
             x = self._trunk_input(example)
             frozen = []
             for stage in self._stages:
