@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     # small; idle pool threads spinning on two cores slow the brush and the worker).
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-    from PySide6.QtCore import QTimer
+    from PySide6.QtCore import QCoreApplication, QEvent, QTimer
     from PySide6.QtWidgets import QApplication
 
     from shapemask_studio.app.main_window import APP_NAME, MainWindow, install_excepthook
@@ -142,6 +142,9 @@ def main(argv=None) -> int:
     timer.timeout.connect(step)
     timer.start()
     rc = app.exec()
+    # Closing the last window posts a Quit of its own beside app.quit()'s: the one left over would end the next
+    # event loop of a process that goes on (the tests, an app that embeds this one) before it starts, for good.
+    QCoreApplication.removePostedEvents(app, QEvent.Type.Quit)
     return state["rc"] if state["rc"] is not None else rc
 
 

@@ -1076,8 +1076,19 @@ def test_opening_a_session_drops_the_scan_and_a_reference_it_does_not_hold(qtbot
 
 
 
-# The two tests below run the app's main() in this process. After them no QTimer fires in later tests (not
-# found why; a plain exec/quit, or a window shown and closed, does not do it): window tests go above them.
+def _event_loops_run() -> None:
+    """Event loops still run after main(): it left no Quit event posted. One left over, taken by the events
+    processed between two tests (outside any event loop), made every later event loop end at once: no timer
+    fired in the tests that followed."""
+    from PySide6.QtCore import QEventLoop, QTimer
+    from PySide6.QtWidgets import QApplication
+
+    QApplication.processEvents()  # (as pytest-qt does after each test)
+    loop = QEventLoop()
+    QTimer.singleShot(10, loop.quit)
+    assert loop.exec() == 0, "the event loop ended before it ran (-1): a Quit event was left over"
+
+
 def test_screenshot_command(qtbot, predictor, tmp_path, monkeypatch):
     import sys
 
@@ -1101,6 +1112,7 @@ def test_screenshot_command(qtbot, predictor, tmp_path, monkeypatch):
     assert rc == 0
     image = QImage(str(out))
     assert (image.width(), image.height()) == (1200, 800)
+    _event_loops_run()
 
 
 def test_swap_command_shows_the_swapped_bodies_or_says_what_is_missing(qtbot, predictor, tmp_path, monkeypatch,
@@ -1145,4 +1157,5 @@ def test_swap_command_shows_the_swapped_bodies_or_says_what_is_missing(qtbot, pr
                "--screenshot", str(tmp_path / "no_b.png"), "--size", "1200x800"])
     assert rc == 1 and (tmp_path / "no_b.png").exists() and len(shown) == 1
     assert "subject B has no front mask" in capsys.readouterr().err
+    _event_loops_run()
 
