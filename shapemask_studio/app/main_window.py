@@ -926,10 +926,10 @@ class MainWindow(SessionMixin, QMainWindow):
             if subj.shown is None or self.space is None:
                 self.show_error("There is no reconstructed body to export yet.", "Export")
                 return None
-            if subj.shown.versions != subj.versions() or subj.error:
+            if not subj.body_is_current():
                 why = f"the last prediction failed: {subj.error}" if subj.error else "its prediction is still running"
-                self.show_error(f"The body shown is of earlier masks ({why}). Export once it matches the masks.",
-                                "Export")
+                self.show_error(f"The body shown is of earlier masks or settings ({why}). Export once it matches "
+                                "them.", "Export")
                 return None
             pred = subj.shown.prediction
             v, faces = pred.vertices.copy(), self.space.faces
@@ -974,11 +974,12 @@ class MainWindow(SessionMixin, QMainWindow):
             return
         if self._refine_job is not None:
             return
-        if subj.shown.versions != subj.versions() or subj.error:
-            # The body shown is of older masks (the prediction of the last stroke has not arrived, or it
-            # failed): refining it would fit those masks and show the result as if it were of these.
+        if not subj.body_is_current():
+            # The body shown is of older masks or settings (the prediction of the last stroke, or of another
+            # net or layout, has not arrived, or it failed): refining it would fit those masks and show the
+            # result as if it were of these, and the newer body would then be dropped as older than it.
             if not auto:
-                self.statusBar().showMessage("The body is not up to date with the masks yet: refine once it is",
+                self.statusBar().showMessage("The body is not up to date with the masks and settings yet: refine once it is",
                                              5000)
             return
         # The extras' prediction (with its own masks) if they are of the body shown, else the body's own.
@@ -999,8 +1000,8 @@ class MainWindow(SessionMixin, QMainWindow):
             return
         if any(c.painting for c in self.canvases.values()) or self._live_timer.isActive():
             return  # a stroke is under way: its end starts the timer again
-        if subj.shown.versions != subj.versions() or "refine" in subj.shown.prediction.repairs:
-            return  # the body shown is not of these masks yet, or it is their refinement already
+        if not subj.body_is_current() or "refine" in subj.shown.prediction.repairs:
+            return  # the body shown is not of these masks and settings yet, or it is their refinement already
         self.refine(auto=True)
 
     def cancel_refine(self) -> None:

@@ -37,3 +37,9 @@ class Subject:
 
     def versions(self) -> tuple:
         return tuple(self.docs[v].version for v in VIEWS)
+
+    def body_is_current(self) -> bool:
+        """The body shown is of these masks and answers the latest request (a body asked for since, for
+        another net, lateral layout, scan or session, makes it an older one), and that request did not fail."""
+        return (self.shown is not None and self.shown.versions == self.versions() and not self.error
+                and self.shown_id >= self.latest_id)

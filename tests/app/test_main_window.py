@@ -886,6 +886,25 @@ def test_refine_and_export_refuse_a_body_of_earlier_masks(qtbot, window, predict
     assert not (tmp_path / "b.obj").exists()
 
 
+def test_refine_and_export_wait_for_the_body_of_another_net(qtbot, window, predictor, tmp_path):
+    """After a change of net (or layout, scan, session) the body shown is an older one until the new one
+    arrives: refining or exporting it then would give the old net's body (and the new one would be dropped as
+    older than the refinement)."""
+    draw_body(qtbot, window, predictor)
+    messages = []
+    window.statusBar().messageChanged.connect(messages.append)
+    window.set_net("frontal")  # (its body arrives through the event loop: not before the calls below)
+    window.refine()
+    assert window._refine_job is None and any("not up to date" in m for m in messages), messages
+    assert window.export("obj", str(tmp_path / "b.obj")) is None and "earlier masks" in window.errors[-1]
+    wait_settled(qtbot, window)
+    assert window.subject.shown.prediction.net == "frontal"
+    job = window.export("obj", str(tmp_path / "b.obj"))
+    assert job is not None
+    qtbot.waitUntil(lambda: (tmp_path / "b.obj").exists(), timeout=SETTLE_TIMEOUT_MS)
+    assert "net frontal" in (tmp_path / "b.obj").read_text()[:300]
+
+
 def test_refine_cancel_keeps_the_body(qtbot, window, predictor):
     pytest.importorskip("shapemask_studio.core.refine")
     draw_body(qtbot, window, predictor)
