@@ -484,12 +484,27 @@ class MainWindow(SessionMixin, QMainWindow):
         subj = self.subjects[extras.key]
         if job_id != subj.shown_id or subj.shown is None or job_id < subj.min_valid_id:
             return  # it belongs to a body no longer shown (another body, or the masks were cleared)
-        subj.extras, subj.extras_id = extras, job_id
+        subj.extras, subj.extras_id, subj.extras_error = extras, job_id, ""
         self._remeasure(subj)  # (where the stature changed while they were made)
         if subj.name == self.active:
             self._apply_extras(subj)
             if self.refine_panel.auto.isChecked():
                 self._auto_refine_timer.start()
+
+    def _on_extras_failed(self, job_id: int, result: dict) -> None:
+        """The body is shown but what follows it could not be made: say so, and show none of an older body's."""
+        subj = self.subjects[result["key"]]
+        if job_id != subj.shown_id or subj.shown is None or job_id < subj.min_valid_id:
+            return
+        subj.extras, subj.extras_id, subj.extras_error = None, job_id, result["message"]
+        message = f"The body is shown, but its overlays and measurements could not be made: {result['message']}"
+        self.errors.append(message)
+        if subj.name == self.active:
+            for c in self.canvases.values():
+                c.set_overlay(None)
+            self.body_view.set_heatmap(None)
+            self.measurements.set_measurements(None, "Not measured: " + result["message"])
+            self.statusBar().showMessage(message, 10000)
 
     def _remeasure_all(self) -> None:
         """The stature changed: measure the bodies shown again (the bodies stay as they are, refined or not)."""
@@ -1096,10 +1111,10 @@ class MainWindow(SessionMixin, QMainWindow):
             if subj.drawn() and not subj.error:
                 if subj.shown is None or subj.shown_id < subj.latest_id:
                     return False
-                if subj.extras is None or subj.extras_id != subj.shown_id:
+                if subj.extras_id != subj.shown_id or (subj.extras is None and not subj.extras_error):
                     return False
-                if not self._at_this_stature(subj.extras.height_cm):  # measured again at the new stature
-                    return False
+                if subj.extras is not None and not self._at_this_stature(subj.extras.height_cm):
+                    return False  # (measured again at the new stature)
         return True
 
     def grab_window(self) -> QImage:

@@ -22,6 +22,7 @@ class Subject:
     shown_id: int = 0
     extras: Extras | None = None
     extras_id: int = 0
+    extras_error: str = ""  #: why the extras of body ``extras_id`` could not be made (``extras`` is None then)
     latest_id: int = 0
     min_valid_id: int = 0
     error: str = ""

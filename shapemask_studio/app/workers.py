@@ -586,7 +586,15 @@ def _job_predict(ctx: JobContext, req: LiveRequest):
     ctx.worker._wait_drawn(ctx, req.key, EXTRAS_WAIT_S)
     if ctx.newer_pending(req.key) or ctx.should_stop():
         return None
-    ctx.worker.emit_result(ctx, "extras", _extras(predictor, req, pred, display, ctx.worker.smoother()))
+    try:
+        extras = _extras(predictor, req, pred, display, ctx.worker.smoother())
+    except Exception as exc:  # the body stands: what follows it (overlays, error maps, measurements) failed
+        if not isinstance(exc, ShapeMaskError):
+            traceback.print_exc()
+        message = str(exc) if isinstance(exc, ShapeMaskError) else f"{type(exc).__name__}: {exc}"
+        ctx.worker.emit_result(ctx, "extras_failed", {"key": req.key, "message": message})
+        return None
+    ctx.worker.emit_result(ctx, "extras", extras)
     return None
 
 

@@ -905,6 +905,27 @@ def test_refine_and_export_wait_for_the_body_of_another_net(qtbot, window, predi
     assert "net frontal" in (tmp_path / "b.obj").read_text()[:300]
 
 
+def test_a_failure_in_what_follows_the_body_does_not_fail_the_body(qtbot, window, predictor, tmp_path, monkeypatch):
+    """The overlays, error maps and measurements failing (a bug, a library's error) leave the body shown and
+    exportable, and say so; they do not make it the subject's failed prediction."""
+    from shapemask_studio.app import workers
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("overlay bug")
+
+    monkeypatch.setattr(workers, "_extras", broken)
+    draw_body(qtbot, window, predictor)  # (waits until settled: a body whose extras failed is settled)
+    subj = window.subject
+    assert subj.shown is not None and subj.error == "" and subj.extras is None
+    assert "could not be made: RuntimeError: overlay bug" in window.errors[-1]
+    assert window.export("obj", str(tmp_path / "b.obj")) is not None
+    qtbot.waitUntil(lambda: (tmp_path / "b.obj").exists(), timeout=SETTLE_TIMEOUT_MS)
+    monkeypatch.undo()
+    drag(window.canvases["front"], [(40, 40), (40, 44)])
+    wait_settled(qtbot, window)
+    assert subj.extras is not None and subj.extras_error == "", "the next body's extras are made again"
+
+
 def test_refine_cancel_keeps_the_body(qtbot, window, predictor):
     pytest.importorskip("shapemask_studio.core.refine")
     draw_body(qtbot, window, predictor)
