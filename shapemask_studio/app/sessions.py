@@ -148,13 +148,17 @@ class SessionMixin:
             self._close_when_saved = None
             self.close()
 
+    def _unsaved(self) -> bool:
+        """Something is drawn that no session file holds as it is now."""
+        return not all(d.is_empty for d in self._all_docs()) and self._saved_versions != self.mask_versions()
+
     def drawing_at_risk(self) -> str | None:
         """Why closing now would lose the drawing, or None: nothing is drawn, a session file holds it as it
         is, or the autosave (written here to find out; again once the worker has stopped, where an autosave
         job of the worker's may still write an older one) does."""
         from shapemask_studio.core.export import write_atomic
 
-        if all(d.is_empty for d in self._all_docs()) or self._saved_versions == self.mask_versions():
+        if not self._unsaved():
             return None
         if self.autosave_path is None:
             return "This window does not autosave (another window holds the autosave)"
@@ -218,14 +222,22 @@ class SessionMixin:
         return job
 
     def _on_session_read(self, job_id: int, result: dict) -> None:
+        unsaved = self._unsaved()
         try:
             left_out = self.apply_session(result["state"])
         except ShapeMaskError as exc:
             self.show_error(str(exc), "Open session")
             return
-        self._saved_versions = self.mask_versions()  # the file holds the drawing as it is now
+        kept = [n for n in self.subjects if n not in result["state"].subjects and not self.subjects[n].is_empty()]
+        if not kept:
+            self._saved_versions = self.mask_versions()  # the file holds the drawing as it is now
+        # (else a subject the file does not hold keeps its drawing, which no file holds: closing asks, or autosaves)
         message = f"Opened {Path(result['path']).name}" + (f" (left out: subjects {', '.join(left_out)})"
                                                             if left_out else "")
+        if kept:
+            message += f"; subject {', '.join(kept)} kept {'its' if len(kept) == 1 else 'their'} own masks"
+        if unsaved:
+            message += ". The unsaved drawing it replaced is one Undo (Ctrl+Z) away in each subject"
         drawn_for = self.layout_mismatch(result["state"].settings)
         if drawn_for:
             message += (f". Its lateral masks were drawn for the {drawn_for} lateral layout; these networks read "

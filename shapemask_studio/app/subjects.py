@@ -36,6 +36,9 @@ class Subject:
         """{view: (H, W) bool copy} of the views that have anything drawn."""
         return {v: d.snapshot() for v, d in self.docs.items() if not d.is_empty}
 
+    def is_empty(self) -> bool:
+        return all(d.is_empty for d in self.docs.values())
+
     def versions(self) -> tuple:
         return tuple(self.docs[v].version for v in VIEWS)
 

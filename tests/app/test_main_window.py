@@ -485,6 +485,30 @@ def test_session_save_and_load(qtbot, make_window, window, predictor, tmp_path):
     assert other.document("front").is_empty and np.array_equal(other.document("lateral").mask, lateral)
 
 
+def test_a_session_of_one_subject_leaves_the_others_drawing_unsaved(qtbot, window, predictor, tmp_path):
+    """Opening a file that holds subject A only keeps B's drawing, which no file holds: the window must not take
+    the whole drawing as saved (closing would then neither ask nor keep an autosave of B)."""
+    from shapemask_studio.core.session import SessionState, SubjectState, save_session
+
+    front, lateral = body_masks(predictor, seed=5)
+    window.document("lateral", "B").set_mask(lateral)
+    window.document("front").set_mask(front)
+    messages = []
+    window.statusBar().messageChanged.connect(messages.append)
+    path = tmp_path / "a_only.smsession"
+    path.write_bytes(save_session(SessionState(subjects={"A": SubjectState(front, lateral, "Subject A")},
+                                               active="A", settings={})))
+    window.open_session(str(path))
+    qtbot.waitUntil(lambda: not window.document("lateral").is_empty, timeout=SETTLE_TIMEOUT_MS)
+    assert window._saved_versions != window.mask_versions(), "B's drawing is in no file"
+    assert any("subject B kept its own masks" in m and "Undo" in m for m in messages), messages
+    window.document("lateral", "B").clear()
+    window.open_session(str(path))  # (B is empty now: the file holds the whole drawing)
+    qtbot.waitUntil(lambda: "session_read" not in window._jobs.values(), timeout=SETTLE_TIMEOUT_MS)
+    qtbot.waitUntil(lambda: window._saved_versions == window.mask_versions(), timeout=SETTLE_TIMEOUT_MS)
+    wait_settled(qtbot, window)
+
+
 def test_networks_of_the_whole_lateral_layout_get_their_mean_body_and_a_word_on_older_sessions(
         qtbot, make_window, window, predictor, tmp_path):
     """Weights whose lateral masks are the whole side silhouette: "start from the mean body" draws it so,
