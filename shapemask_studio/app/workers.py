@@ -603,13 +603,15 @@ def _extras(predictor, req: LiveRequest, pred, display: np.ndarray, smoother=Non
     from shapemask_studio.app.overlays import silhouette_error_mm, view_overlays
 
     t1 = time.perf_counter()
-    # (one thread: they run once the body is shown, when the brush may be drawing again; the body's own lateral
-    # mask drawn in the layout its lateral mask was read in)
+    # The body's own lateral mask is drawn in the layout its lateral mask was read in; with none drawn, in the one
+    # the "Side" box names (its ghost is what "Use ghost" puts in as the side mask). (One thread: these run once
+    # the body is shown, when the brush may be drawing again.)
+    layout = pred.lateral_layout or (req.lateral_layout if req.lateral_layout != "auto" else None)
     full = predictor.from_coeffs(pred.coeffs, pred.net, render=True, inputs=pred.inputs, parallel=False,
-                                 lateral_layout=pred.lateral_layout)
+                                 lateral_layout=layout)
     full.repairs = pred.repairs
     full.timings_ms = {**pred.timings_ms, **{f"extras_{k}": v for k, v in full.timings_ms.items()}}
-    lateral_vertices = predictor.renderer_for(pred.lateral_layout).used_lateral
+    lateral_vertices = predictor.renderer_for(layout).used_lateral
     drawn = {}
     for view, m in (("front", req.front), ("lateral", req.lateral)):
         if m is not None:

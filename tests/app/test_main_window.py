@@ -594,7 +594,18 @@ def test_a_side_mask_drawn_in_the_papers_layout_gets_its_own_weights_in_the_wind
     assert subj.shown.prediction.lateral_layout == "paper"
     qtbot.waitUntil(lambda: subj.extras is not None and subj.extras_id == subj.shown_id, timeout=SETTLE_TIMEOUT_MS)
     assert subj.extras.prediction.iou["lateral"] > 0.8
+    # a frontal mask alone with the Side box on paper: the side ghost ("Use ghost" takes it) is in that layout
+    from shapemask_studio.core.inference import IOU_RENDER_ROWS
+
+    window.document("lateral").clear()
+    wait_settled(qtbot, window)
+    own = subj.extras.prediction
+    assert "lateral" not in own.inputs
+    assert np.array_equal(own.masks["lateral"], paper.view_mask(own.vertices, "lateral", IOU_RENDER_ROWS))
     window.layout_combo.setCurrentText("auto")
+    wait_settled(qtbot, window)
+    own = subj.extras.prediction
+    assert np.array_equal(own.masks["lateral"], predictor.renderer.view_mask(own.vertices, "lateral", IOU_RENDER_ROWS))
 
 
 def test_the_mean_body_asked_for_while_the_networks_load_comes_as_they_read_it(qtbot, make_window, predictor):
