@@ -217,7 +217,7 @@ class SessionMixin:
         path = path or self._ask_open("Open a session", f"ShapeMask session (*{SESSION_SUFFIX});;All files (*)")
         if not path:
             return None
-        job = self.worker.read_session(path)
+        job = self.worker.read_session(path, self.doc_shape)  # (resampled there: off the GUI thread)
         self._jobs[job] = "session_read"
         return job
 

@@ -445,8 +445,9 @@ class Worker(QObject):
         """``files``: {path: payload builder () -> str | bytes}; all written atomically together."""
         return self._submit("export", _job_export, files)
 
-    def read_session(self, path: str) -> int:
-        return self._submit("session_read", _job_read_session, os.fspath(path))
+    def read_session(self, path: str, doc_shape: tuple[int, int] | None = None) -> int:
+        """``doc_shape``: the masks are resampled to it here (a session's masks may be up to 4096 px)."""
+        return self._submit("session_read", _job_read_session, os.fspath(path), doc_shape)
 
     def write_session(self, path: str, data: bytes, kind: str = "session_write") -> int:
         return self._submit(kind, _job_write_bytes, os.fspath(path), data,
@@ -754,8 +755,12 @@ def _job_export(ctx: JobContext, files: dict) -> list:
     return [str(p) for p in ready]
 
 
-def _job_read_session(ctx: JobContext, path: str):
+def _job_read_session(ctx: JobContext, path: str, doc_shape: tuple[int, int] | None = None):
+    import dataclasses
+
     from shapemask_studio.core.session import load_session
+
+    from shapemask_studio.app.document import resample_mask
 
     try:
         with open(path, "rb") as fh:
@@ -763,6 +768,10 @@ def _job_read_session(ctx: JobContext, path: str):
     except OSError as exc:
         raise ShapeMaskError(f"cannot read {path}: {exc.strerror or exc}") from exc
     state = load_session(data)
+    if doc_shape is not None:
+        state.subjects = {name: dataclasses.replace(st, front=resample_mask(st.front, doc_shape),
+                                                    lateral=resample_mask(st.lateral, doc_shape))
+                          for name, st in state.subjects.items()}
     return {"path": path, "state": state}
 
 

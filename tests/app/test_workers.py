@@ -105,3 +105,21 @@ def test_saves_waiting_behind_a_long_job_are_taken_off_to_run_elsewhere(worker, 
     assert [j.job_id for j in worker._lanes[JOBS].queue] == [other]  # left where it was
     assert worker.take_waiting(("session_write", "export")) == []
     go.set()
+
+
+def test_a_sessions_masks_come_resampled_to_the_canvas_from_the_worker(worker, qtbot, tmp_path):
+    """A session's masks may be up to 4096 px: the worker resamples them to the canvas, not the GUI thread."""
+    from shapemask_studio.core.session import SessionState, SubjectState, save_session
+
+    big = np.zeros((1024, 1024), bool)
+    big[100:900, 400:600] = True
+    path = tmp_path / "big.smsession"
+    path.write_bytes(save_session(SessionState(subjects={"A": SubjectState(big, big, "A")}, active="A",
+                                               settings={})))
+    results = []
+    worker.finished.connect(lambda job_id, kind, result: results.append(result))
+    worker.read_session(str(path), (256, 256))
+    qtbot.waitUntil(lambda: bool(results), timeout=10_000)
+    st = results[0]["state"].subjects["A"]
+    assert st.front.shape == st.lateral.shape == (256, 256) and st.front.dtype == bool
+    assert st.front[25:225, 100:150].all() and not st.front[:, :95].any()
