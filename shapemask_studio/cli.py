@@ -384,7 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("reconstruct", help="masks or a scan in, a body (OBJ) out")
     r.add_argument("--front", metavar="PNG", help="frontal mask: any size and framing; a light body on black "
-                                                  "(brighter than half the image's brightest value is body)")
+                                                  "(anything not black is body: a 0/255 mask, a label image, a grey drawing)")
     r.add_argument("--lateral", metavar="PNG", help="lateral mask (seen from the body's left, facing image-left)")
     r.add_argument("--scan", metavar="MESH", help="a scan (OBJ, PLY, STL, OFF, GLB, glTF) instead of masks")
     r.add_argument("--out", required=True, metavar="OUT.obj", help="the body; from a scan, in the scan's frame")

@@ -37,7 +37,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="shapemask-studio",
                                 description="ShapeMask Studio: paint two masks, get a 3D body.")
     p.add_argument("--front", metavar="PNG", help="subject A's frontal mask image (any size; a light body on "
-                                                  "black: brighter than half the image's brightest value is body)")
+                                                  "black: anything not black is body)")
     p.add_argument("--lateral", metavar="PNG", help="subject A's lateral mask image")
     p.add_argument("--b-front", metavar="PNG", help="subject B's frontal mask image")
     p.add_argument("--b-lateral", metavar="PNG", help="subject B's lateral mask image")

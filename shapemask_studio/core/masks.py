@@ -411,10 +411,10 @@ def frame_mask(image: np.ndarray, out_px: int = MASK_PX, return_framing: bool = 
 
 # ------------------------------------------------------------ reading images
 def binarize(image: np.ndarray) -> np.ndarray:
-    """Any image (grey, RGB, RGBA; bool, 8- or 16-bit, float) -> bool mask: a pixel brighter than
-    half of the image's brightest value (in its brightest channel) is body, so any light colour on
-    black is body (a 0/255 mask, a 0/1 label image, a grey drawing, a 16-bit file of 0-255 values),
-    and JPEG noise near black stays background.
+    """Any image (grey, RGB, RGBA; bool, 8- or 16-bit, float) -> bool mask: anything not black (in the
+    brightest channel) is body (:func:`_black_level`): a 0/255 mask, a 0/1 or part-label image, a grey
+    drawing (with a white mark on it or not), a 16-bit file of 0-255 values; JPEG noise near black stays
+    background.
 
     With an alpha channel that is not uniform, transparent pixels are background.
     """
@@ -441,15 +441,52 @@ def binarize(image: np.ndarray) -> np.ndarray:
     return img > _black_level(img)
 
 
+#: an integer image of at most this many levels, none above LABEL_MAX, is a label image (0 the background, each
+#: part its own small number): every level but the darkest is body
+LABEL_LEVELS, LABEL_MAX = 16, 64
+
+
 def _black_level(img: np.ndarray) -> float:
-    """Threshold up to which a pixel counts as black: half of the image's brightest value (0 for an
-    image black everywhere, which gives an empty mask)."""
+    """Threshold up to which a pixel counts as black, so that what is not black is body:
+
+    - a label image (a few small integer levels: 0/1, or 0..6 for the parts): every level above the darkest;
+    - any other image: the middle of the range of thresholds that split it best into a dark and a bright class
+      (Otsu's criterion: between a 0/255 mask's two levels, 127; between a JPEG's noise near black and its
+      body, the middle of the gap), or half of the brightest value where that is lower. So noise near black
+      stays background, and a grey body with a white mark on it is still body;
+    - an image of one level: half of it (black everywhere: an empty mask).
+    """
+    from skimage.filters import threshold_otsu
+
     if img.dtype == bool:
         return 0.5
     values = img if np.issubdtype(img.dtype, np.integer) else img[np.isfinite(img)]
     if values.size == 0:
         raise ShapeMaskError("image has no finite pixel values")
-    return max(float(values.max()), 0.0) / 2.0
+    values = values.ravel()
+    top, darkest = float(values.max()), float(values.min())
+    half = max(top, 0.0) / 2.0
+    if top == darkest:
+        return half
+    if values.dtype in (np.uint8, np.uint16) or (np.issubdtype(values.dtype, np.integer) and top - darkest < 65536):
+        # the exact histogram, level by level (OpenCV's, for 8- and 16-bit images: no copy of a large one)
+        if values.dtype in (np.uint8, np.uint16):
+            n = 256 if values.dtype == np.uint8 else 65536
+            counts = cv2.calcHist([values.reshape(1, -1)], [0], None, [n], [0, n]).ravel()
+            counts = counts[int(darkest):int(top) + 1]
+        else:
+            counts = np.bincount((values - values.min()).astype(np.intp))
+        centers = darkest + np.arange(counts.size, dtype=np.float64)
+        if top <= LABEL_MAX and np.count_nonzero(counts) <= LABEL_LEVELS:
+            return darkest
+    else:
+        counts, edges = np.histogram(values, bins=256)
+        centers = (edges[:-1] + edges[1:]) / 2
+    # Otsu's best threshold is the lowest of a range where no pixel lies between (skimage returns that one):
+    # the same criterion on the histogram reversed gives its highest; the middle of the two stays clear of both.
+    low = float(threshold_otsu(hist=(counts, centers)))
+    high = -float(threshold_otsu(hist=(counts[::-1], -centers[::-1])))
+    return min(half, (low + high) / 2.0)
 
 
 #: EXIF orientation tag -> the array operation that shows the image upright, as a viewer does
@@ -485,8 +522,8 @@ def read_mask_image(path) -> np.ndarray:
     longer, downscaled: :func:`_fit`).
 
     Images past ``MAX_IMAGE_PIXELS`` are refused from their header, before decoding (a
-    small file can hold a huge image). A light body on black: a pixel brighter than
-    half of the image's brightest value is body (see :func:`binarize`). An EXIF orientation is
+    small file can hold a huge image). A light body on black: anything not black is body (see
+    :func:`binarize`). An EXIF orientation is
     applied, so the mask is read upright as image viewers show it."""
     import os
 

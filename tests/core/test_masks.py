@@ -380,6 +380,29 @@ def test_binarize_grey_levels_and_dtypes():
     np.testing.assert_array_equal(M.binarize(body[..., None].astype(np.uint8) * 255), body)
 
 
+def test_anything_not_black_is_body(small_front, tmp_path):
+    """DESIGN.md: anything non-black is body. A part-label image (0 background, 1..6 the parts), a grey drawing
+    with a white mark on it, and the same saved as a JPEG (whose noise near black stays background)."""
+    from PIL import Image
+
+    labels = np.zeros(small_front.shape, np.uint8)
+    rows = np.flatnonzero(small_front.any(axis=1))
+    for part, band in enumerate(np.array_split(rows, 6), start=1):
+        labels[band] = np.where(small_front[band], part, 0)
+    np.testing.assert_array_equal(M.binarize(labels), small_front)
+    grey = small_front.astype(np.uint8) * 60
+    grey[5, 5] = 255  # a white mark that used to set the threshold at half its brightness
+    want = small_front.copy()
+    want[5, 5] = True
+    np.testing.assert_array_equal(M.binarize(grey), want)
+    for quality in (95, 30):
+        Image.fromarray(grey).save(tmp_path / "grey.jpg", quality=quality)
+        read = M.read_mask_image(tmp_path / "grey.jpg")
+        assert np.mean(read != want) < 0.01, quality
+    Image.fromarray(small_front.astype(np.uint8) * 255).save(tmp_path / "mask.jpg", quality=95)
+    np.testing.assert_array_equal(M.read_mask_image(tmp_path / "mask.jpg"), small_front)
+
+
 def test_binarize_colour_and_alpha():
     body = np.zeros((6, 6), bool)
     body[1:5, 2:4] = True
