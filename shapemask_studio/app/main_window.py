@@ -336,6 +336,8 @@ class MainWindow(SessionMixin, QMainWindow):
     def _request(self, subj: Subject, extras: bool = True) -> int | None:
         """Send the subject's masks to the worker (latest wins); show the mean body when nothing is drawn."""
         drawn = subj.drawn()
+        if not drawn and self._refine_job is not None and self._refine_masks[0] == subj.name:
+            self.worker.cancel(self._refine_job)  # (it fits masks that are gone)
         if not drawn:
             subj.min_valid_id = self.worker.next_id  # drop anything in flight
             subj.latest_id = -1  # (no job's: next_id is the next request's, maybe another subject's)
@@ -988,6 +990,9 @@ class MainWindow(SessionMixin, QMainWindow):
                 self.show_error("There is no body to refine yet.", "Refine")
             return
         if self._refine_job is not None:
+            if not auto and self._refine_masks[0] != subj.name:
+                self.statusBar().showMessage(f"Subject {self._refine_masks[0]}'s body is being refined: refine "
+                                             f"this one once it is done (or cancel it)", 5000)
             return
         if not subj.body_is_current():
             # The body shown is of older masks or settings (the prediction of the last stroke, or of another
@@ -1036,8 +1041,9 @@ class MainWindow(SessionMixin, QMainWindow):
         if subj.versions() != result.versions or job_id < subj.shown_id:
             # The masks changed, or a body asked for after the refinement (another net, stature or scan)
             # is shown already: the refined body is of a state that is gone.
+            what = "masks" if subj.versions() != result.versions else "body"
+            self.refine_panel.set_progress(1.0, f"dropped: the {what} changed")
             if not self._refine_auto:
-                what = "masks" if subj.versions() != result.versions else "body"
                 self.statusBar().showMessage(f"Refinement dropped: the {what} changed meanwhile", 5000)
             return
         # Its id is newer than every prediction of these masks that was asked for before it;

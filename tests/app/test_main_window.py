@@ -994,6 +994,33 @@ def test_refine_cancelled_midway_keeps_the_best_body_so_far(qtbot, window, predi
         assert "stopped" in window.refine_panel.bar.format()
 
 
+def test_a_refinement_of_one_subject_is_said_to_the_other_and_cancelled_by_clearing(qtbot, window, predictor):
+    """Refine on B while A's body is being refined says why nothing starts; clearing A's masks cancels A's
+    refinement (it fits masks that are gone), and the panel does not call its result kept."""
+    pytest.importorskip("shapemask_studio.core.refine")
+    draw_body(qtbot, window, predictor)
+    window.subjects_panel.select("B")
+    draw_body(qtbot, window, predictor, seed=2)
+    window.subjects_panel.select("A")
+    cancelled = []
+    cancel = window.worker.cancel
+    window.worker.cancel = lambda job: (cancelled.append(job), cancel(job))
+    window.refine()
+    job = window._refine_job
+    assert job is not None
+    messages = []
+    window.statusBar().messageChanged.connect(messages.append)
+    window.subjects_panel.select("B")
+    window.refine()
+    assert window._refine_job == job and any("Subject A's body is being refined" in m for m in messages), messages
+    window.subjects_panel.select("A")
+    window.clear_all()
+    assert job in cancelled
+    qtbot.waitUntil(lambda: window._refine_job is None, timeout=SETTLE_TIMEOUT_MS)
+    assert "kept" not in window.refine_panel.bar.format()
+    wait_settled(qtbot, window)
+
+
 def test_refine_when_i_pause(qtbot, window, predictor):
     """With "Refine when I pause" the body is refined once the user pauses, once per drawing;
     the next stroke cancels a refinement still running and its own body is refined in turn."""
