@@ -16,14 +16,16 @@ def resources_dir() -> Path:
     """Return the folder that holds ``body_space.npz`` and ``weights/``.
 
     Order: ``$SHAPEMASK_RESOURCES``, the repository's top-level ``resources/``
-    (source checkout or editable install), then the copy inside the wheel.
+    (source checkout or editable install: the folder beside ``pyproject.toml``), then the copy inside the
+    wheel. (Installed, the package's parent is site-packages, where a ``resources/`` folder may be another
+    package's.)
     """
     env = os.environ.get(ENV_VAR)
     if env:
         return Path(env)
-    repo = Path(__file__).resolve().parents[2] / "resources"
-    if repo.is_dir():
-        return repo
+    root = Path(__file__).resolve().parents[2]
+    if (root / "resources").is_dir() and (root / "pyproject.toml").is_file():
+        return root / "resources"
     try:
         return Path(str(_ilr.files("shapemask_studio.resources")))
     except ModuleNotFoundError as exc:  # pragma: no cover - broken install
