@@ -46,6 +46,7 @@ PERSON_HEIGHT_M = (1.2, 2.2)  #: heights that identify the unit
 UP_TIE_RATIO = 0.8  #: a second axis this long against the longest: the up axis is told by the spread along them
 PLAUSIBLE_HEIGHT_M = (0.5, 3.0)  #: heights a given --unit may make (else it is refused as a wrong unit)
 MAX_FILE_BYTES = 2 << 30  #: larger files are refused before reading
+MIN_EXTENT, MAX_EXTENT = 1e-6, 1e9  #: a scan's largest extent in its own units (a body in km is 1.8e-3, in microns 1.8e6)
 MAX_FACES = 2_000_000  #: larger meshes are decimated
 DECIMATE_TO_FACES = 500_000
 MIN_FACES = 100
@@ -323,8 +324,12 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
     # Files that store each triangle's corners apart (STL) would fall into one piece per triangle.
     v, inverse = np.unique(v, axis=0, return_inverse=True)
     f = inverse.ravel()[f]
-    if np.ptp(v, axis=0).max() <= 0:
+    extent = float(np.ptp(v, axis=0).max())
+    if extent <= 0:
         raise ShapeMaskError(f"{name} has no extent (all vertices at one point)")
+    if not MIN_EXTENT <= extent <= MAX_EXTENT:  # (past these its areas overflow or vanish in floating point)
+        raise ShapeMaskError(f"{name} spans {extent:.3g} units: in no unit of length is that a body (about 1.8 m, "
+                             "1800 mm or 71 in tall); check the file's scale")
     if len(f) > MAX_FACES:
         n0 = len(f)
         v, f = cluster_decimate(v, f, DECIMATE_TO_FACES)

@@ -306,6 +306,18 @@ def test_nan_vertices_are_dropped_with_a_notice(tmp_path, body_space, body_coeff
     assert any("non-finite" in n for n in scan.notices)
 
 
+@pytest.mark.parametrize("scale", [1e200, 1e-9])
+def test_a_scan_in_no_plausible_unit_is_refused_clearly(tmp_path, body_space, body_coeffs, scale):
+    """Coordinates so large that its areas overflow (or so small that they vanish) are a clear error, not an
+    internal one."""
+    made, path = tmp_path / "made.ply", tmp_path / "scaled.obj"  # (OBJ: text, float64, as such files come)
+    make_scan(body_space, body_coeffs, made, unit="m", up="+z", facing="-y", subdivide=False, holes=0)
+    mesh = trimesh.load(str(made), process=False)
+    trimesh.Trimesh(np.array(mesh.vertices) * scale, mesh.faces, process=False).export(str(path))
+    with pytest.raises(ShapeMaskError, match="check the file's scale"):
+        scan_import.load_scan(path)
+
+
 def test_huge_scans_are_decimated(tmp_path, body_space, body_coeffs, monkeypatch):
     path = tmp_path / "big.ply"
     make_scan(body_space, body_coeffs, path, unit="mm", up="+y", facing="+x")
