@@ -293,16 +293,18 @@ def _repair_lines(repairs: dict) -> list[str]:
 # ------------------------------------------------------------------ masks
 def cmd_masks(args) -> dict:
     from shapemask_studio.core import scan_import
-    from shapemask_studio.core.masks import mask_to_png_bytes
+    from shapemask_studio.core.masks import LATERAL_LAYOUTS, mask_to_png_bytes
 
     out_dir = _check_out_dir(args.out_dir)
     predictor = _load_predictor()
+    layout = args.lateral_layout or predictor.lateral_layout
+    drawn_by = predictor.for_layout(layout)  # (that layout's weights: they check the masks below)
     scan = scan_import.load_scan(args.scan, unit=args.unit, up=args.up, facing=args.facing, predictor=predictor)
-    masks = scan_import.scan_masks(scan, predictor)
+    masks = scan_import.scan_masks(scan, drawn_by)
     # The body these masks give, only to check them: one that matches them poorly points at a wrong frame.
-    warnings = _fit_warnings(scan_import.predict_from_masks(predictor, masks), scan)
+    warnings = _fit_warnings(scan_import.predict_from_masks(drawn_by, masks), scan)
     report = {"scan": str(args.scan), "detected": masks.detected, "notices": scan.notices, "repairs": masks.repairs,
-              "mask_px": list(masks.front.shape), "warnings": warnings}
+              "mask_px": list(masks.front.shape), "lateral_layout": layout, "warnings": warnings}
     files = {out_dir / "front.png": mask_to_png_bytes(masks.front),
              out_dir / "lateral.png": mask_to_png_bytes(masks.lateral)}
     files[out_dir / "report.json"] = json.dumps(report, indent=1) + "\n"
@@ -310,6 +312,7 @@ def cmd_masks(args) -> dict:
     det = scan.detected
     _print(report, args.json, [
         f"wrote {out_dir / 'front.png'}, {out_dir / 'lateral.png'}, {out_dir / 'report.json'}",
+        f"lateral.png: the {layout} layout ({LATERAL_LAYOUTS[layout]})",
         f"scan: unit {det['unit']} ({det['unit_source']}), up {det['up']} ({det['up_source']}), "
         f"facing {det['facing']} ({det['facing_source']}), height {det['height_m']} m",
         *(f"notice: {n}" for n in scan.notices),
@@ -384,7 +387,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("reconstruct", help="masks or a scan in, a body (OBJ) out")
     r.add_argument("--front", metavar="PNG", help="frontal mask: any size and framing; a light body on black "
-                                                  "(anything not black is body: a 0/255 mask, a label image, a grey drawing)")
+                                                  "(anything not black is body: a 0/255 mask, a label image, "
+                                                  "a grey drawing)")
     r.add_argument("--lateral", metavar="PNG", help="lateral mask (seen from the body's left, facing image-left)")
     r.add_argument("--scan", metavar="MESH", help="a scan (OBJ, PLY, STL, OFF, GLB, glTF) instead of masks")
     r.add_argument("--out", required=True, metavar="OUT.obj", help="the body; from a scan, in the scan's frame")
@@ -392,7 +396,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stature of the body (default 170 cm); with a scan, the stature for the "
                         "measurements only (default: the scan's height), the body keeps the scan's size")
     r.add_argument("--net", choices=NETS, default="auto", help="network (default: joint with two masks)")
-    r.add_argument("--refine", action="store_true", help="refine the body against the masks' silhouettes")
+    r.add_argument("--refine", action="store_true",
+                   help="refine the body against the masks' silhouettes (needs both masks; a body whose "
+                        "silhouette IoU is under the gate is kept as the network made it)")
     r.add_argument("--skeleton", metavar="OUT.json", help="also write the skeleton (joints, parents, positions)")
     r.add_argument("--masks-dir", metavar="DIR",
                    help="also write the network inputs and the body's own masks (both views) as PNG")
@@ -406,6 +412,9 @@ def build_parser() -> argparse.ArgumentParser:
     m = sub.add_parser("masks", help="a scan's frontal and lateral masks (PNG) and a report")
     m.add_argument("--scan", required=True, metavar="MESH")
     m.add_argument("--out-dir", required=True, metavar="DIR")
+    m.add_argument("--lateral-layout", choices=LAYOUT_CHOICES[1:], default=None,
+                   help="the layout lateral.png is drawn in: whole (the whole side silhouette) or paper (DESIGN.md's: "
+                        "the arms and the right leg left out); default: the shipped networks' own")
     scan_frame_options(m)
     json_option(m)
     m.set_defaults(func=cmd_masks)
@@ -416,7 +425,7 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument(f"--{who}-{view}", required=True, metavar="PNG")
     s.add_argument("--out-dir", required=True, metavar="DIR")
     s.add_argument("--height-cm", type=float, default=170.0, metavar="H", help="stature of both bodies")
-    s.add_argument("--refine", action="store_true")
+    s.add_argument("--refine", action="store_true", help="refine each body as reconstruct --refine does")
     layout_option(s)
     json_option(s)
     s.set_defaults(func=cmd_swap)

@@ -258,6 +258,8 @@ def test_masks_from_a_scan(inputs, tmp_path, capsys):
     report = json.loads((out_dir / "report.json").read_text())
     assert {"detected", "notices", "repairs", "warnings"} <= set(report)
     assert "unit cm" in stdout
+    assert report["lateral_layout"] in ("whole", "paper") and f"lateral.png: the {report['lateral_layout']} layout" \
+        in stdout, "the report says which layout lateral.png is in"
 
 
 def test_swap(inputs, tmp_path, capsys):
@@ -640,5 +642,15 @@ def test_a_lateral_mask_of_the_papers_layout_is_read_so_and_can_be_told(body_spa
     assert rc == 0 and {b["lateral_layout"] for b in json.loads(stdout)["bodies"].values()} == {"whole"}
     rc, _, err = run(["reconstruct", "--scan", files["front"], "--out", out, "--lateral-layout", "paper"], capsys)
     assert rc == 2 and "--lateral-layout applies to a lateral mask image" in err
+    # a scan's masks in either layout: the paper's leaves the arms and the right leg out of lateral.png
+    scan = tmp_path / "scan.obj"
+    trimesh.Trimesh(to_canonical(v, 170.0), body_space.faces, process=False).export(str(scan))
+    area = {}
+    for layout in ("whole", "paper"):
+        rc, stdout, err = run(["masks", "--scan", scan, "--out-dir", tmp_path / layout, "--json",
+                               "--lateral-layout", layout], capsys)
+        assert rc == 0 and json.loads(stdout)["lateral_layout"] == layout, err
+        area[layout] = (cv2.imread(str(tmp_path / layout / "lateral.png"), cv2.IMREAD_GRAYSCALE) > 0).mean()
+    assert area["paper"] < area["whole"]
     with pytest.raises(SystemExit):
         cli.main(["reconstruct", "--front", str(files["front"]), "--out", str(out), "--lateral-layout", "sideways"])

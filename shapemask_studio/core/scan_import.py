@@ -45,7 +45,9 @@ UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}  #: metres per file 
 PERSON_HEIGHT_M = (1.2, 2.2)  #: heights that identify the unit
 UP_TIE_RATIO = 0.8  #: a second axis this long against the longest: the up axis is told by the spread along them
 PLAUSIBLE_HEIGHT_M = (0.5, 3.0)  #: heights a given --unit may make (else it is refused as a wrong unit)
-MAX_FILE_BYTES = 2 << 30  #: larger files are refused before reading
+#: larger files are refused before reading: loading takes up to about 30 times a file's size in memory (a
+#: 54 MB binary PLY of 2.6 M faces peaked at 1.5 GB), so a 2 GiB one would need some 50 GB
+MAX_FILE_BYTES = 512 << 20
 MIN_EXTENT, MAX_EXTENT = 1e-6, 1e9  #: a scan's largest extent in its own units (a body in km is 1.8e-3, in microns 1.8e6)
 MAX_FACES = 2_000_000  #: larger meshes are decimated
 DECIMATE_TO_FACES = 500_000
@@ -256,7 +258,8 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
         raise ShapeMaskError(f"scan is an empty file: {path}")
     if size > MAX_FILE_BYTES:
         raise ShapeMaskError(f"scan {path.name} is {size / 2**30:.1f} GiB, too large to load: "
-                             f"decimate it below {MAX_FILE_BYTES >> 30} GiB first")
+                             f"decimate it below {MAX_FILE_BYTES >> 20} MiB first (loading takes some 30 times "
+                             "a file's size in memory)")
 
     try:
         cut = _ends_mid_line(path)
