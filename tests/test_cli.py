@@ -552,6 +552,17 @@ def test_the_app_refuses_a_screenshot_path_that_is_one_of_its_inputs(tmp_path, c
     assert parse_args(["--front", str(mine), "--screenshot", str(tmp_path / "shot.png")]).screenshot
 
 
+@pytest.mark.parametrize("name, said", [("no_folder/shot.png", "no folder"), ("shot", "name a .png"),
+                                         ("shot.gif", "name a .png")])
+def test_the_app_refuses_a_screenshot_it_could_not_write_before_it_loads_anything(tmp_path, capsys, name, said):
+    from shapemask_studio.app.__main__ import parse_args
+
+    with pytest.raises(SystemExit) as exc:
+        parse_args(["--screenshot", str(tmp_path / name)])
+    assert exc.value.code == 2 and said in capsys.readouterr().err
+    assert parse_args(["--screenshot", str(tmp_path / "shot.JPG")]).screenshot
+
+
 def test_odd_but_legal_file_names_are_written(inputs, tmp_path, capsys):
     """An input whose name is not UTF-8 (quoted in the OBJ's header as its own bytes), and an output name near
     the file system's 255-byte limit (its temporary file beside it gets a shorter name)."""

@@ -19,6 +19,7 @@ from pathlib import Path
 
 SCREENSHOT_TIMEOUT_S = 300.0
 SETTLE_MS = 400  #: after everything arrived, let the window paint once more
+SCREENSHOT_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")  #: what the screenshot can be written as
 
 
 def _window_size(text: str) -> tuple[int, int]:
@@ -51,6 +52,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.screenshot:
         shot = Path(args.screenshot)
+        # (said now, not after loading everything and waiting for the body)
+        if shot.suffix.lower() not in SCREENSHOT_SUFFIXES:
+            p.error(f"--screenshot {args.screenshot}: name a {', '.join(SCREENSHOT_SUFFIXES)} file")
+        if not shot.resolve().parent.is_dir():
+            p.error(f"--screenshot {args.screenshot}: no folder {shot.resolve().parent}")
         for flag in ("front", "lateral", "b_front", "b_lateral", "scan", "session"):
             given = getattr(args, flag)
             if given and shot.exists() and Path(given).exists() and shot.samefile(given):
