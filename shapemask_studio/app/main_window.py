@@ -853,7 +853,7 @@ class MainWindow(SessionMixin, QMainWindow):
     def load_mask_image(self, view: str, path: str | None = None, subject: str | None = None) -> int | None:
         """Read a mask image (in the worker) into ``view`` of ``subject`` (default: the one shown)."""
         path = path or self._ask_open(f"Load {VIEW_TITLES[view].lower()} mask",
-                                      "Images (*.png *.jpg *.jpeg *.bmp *.tif *.tiff)")
+                                      "Images (*.png *.jpg *.jpeg *.bmp *.tif *.tiff *.webp *.tga *.gif)")
         if not path:
             return None
         job = self.worker.read_mask_image(path, self.doc_shape, view)

@@ -549,8 +549,11 @@ def read_mask_image(path) -> np.ndarray:
         if "MAX_IMAGE_PIXELS" in str(exc):
             raise ShapeMaskError(f"image {path} is too large ({limit})") from exc
         img = None  # (any other refusal of the decoder's: as an image it cannot decode)
+    if img is None and size is not None:  # a format Pillow reads and OpenCV does not (TGA, GIF, ICO, PCX, ...)
+        img = _pillow_decode(path)
     if img is None:
-        raise ShapeMaskError(f"cannot decode {path} as an image (corrupt or not an image)")
+        raise ShapeMaskError(f"cannot decode {path} as an image (corrupt or not an image; PNG, JPG, BMP, TIFF, "
+                             "WebP and the formats Pillow reads are)")
     if img.shape[0] * img.shape[1] > MAX_IMAGE_PIXELS:
         raise ShapeMaskError(f"image {path} is too large ({img.shape[1]}x{img.shape[0]} px; {limit})")
     if orientation in _EXIF_UPRIGHT:  # a photo's mask stored sideways, shown upright by every viewer
@@ -559,6 +562,19 @@ def read_mask_image(path) -> np.ndarray:
     if not mask.any():
         _explain_empty(img, path)
     return _fit(mask)
+
+
+def _pillow_decode(path: str) -> np.ndarray | None:
+    """An image file decoded by Pillow (its first frame), as an array binarize takes; None where it cannot."""
+    from PIL import Image
+
+    try:
+        with quiet_warnings(Image.DecompressionBombWarning), Image.open(path) as im:
+            if im.mode not in ("1", "L", "LA", "RGB", "RGBA", "I", "I;16", "F"):
+                im = im.convert("RGBA" if "transparency" in im.info or im.mode.endswith("A") else "RGB")
+            return np.asarray(im)
+    except Exception:  # a truncated or corrupt file
+        return None
 
 
 def _fit(mask: np.ndarray) -> np.ndarray:

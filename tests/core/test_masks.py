@@ -403,6 +403,15 @@ def test_anything_not_black_is_body(small_front, tmp_path):
     np.testing.assert_array_equal(M.read_mask_image(tmp_path / "mask.jpg"), small_front)
 
 
+@pytest.mark.parametrize("suffix", [".tga", ".gif", ".pcx"])
+def test_formats_that_pillow_reads_and_opencv_does_not_are_read(small_front, tmp_path, suffix):
+    from PIL import Image
+
+    path = tmp_path / f"mask{suffix}"
+    Image.fromarray(small_front.astype(np.uint8) * 255).save(path)
+    np.testing.assert_array_equal(M.read_mask_image(path), small_front)
+
+
 def test_binarize_colour_and_alpha():
     body = np.zeros((6, 6), bool)
     body[1:5, 2:4] = True
