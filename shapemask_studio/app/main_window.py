@@ -55,7 +55,7 @@ PAINTING_RENDER_GAP_MS = 200  #: while the user paints, 3D renders leave at leas
 PAINTING_ACTIVE_S = 0.3  #: the user counts as painting this long after the last brush dab
 AUTO_REFINE_PAUSE_MS = 400  #: "Refine when I pause": the pause after a stroke's body that starts a refinement
 MESH_SUFFIXES = {".obj", ".ply", ".stl", ".off", ".glb", ".gltf"}
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm"}
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".tga", ".gif"}
 
 
 #: the jobs whose results change what the window shows: it is not settled while one of them is pending
@@ -853,7 +853,7 @@ class MainWindow(SessionMixin, QMainWindow):
     def load_mask_image(self, view: str, path: str | None = None, subject: str | None = None) -> int | None:
         """Read a mask image (in the worker) into ``view`` of ``subject`` (default: the one shown)."""
         path = path or self._ask_open(f"Load {VIEW_TITLES[view].lower()} mask",
-                                      "Images (*.png *.jpg *.jpeg *.bmp *.tif *.tiff *.webp *.tga *.gif)")
+                                      "Images (" + " ".join(f"*{s}" for s in sorted(IMAGE_SUFFIXES)) + ")")
         if not path:
             return None
         job = self.worker.read_mask_image(path, self.doc_shape, view)
