@@ -720,8 +720,9 @@ def fit_to_scan(prediction, scan: Scan) -> np.ndarray:
 def _clean_scan_view(scan: Scan, raw: np.ndarray, view: str):
     """:func:`clean_mask` of a scan's rendered view, with errors that speak of the scan, not of a drawing."""
     try:
-        return clean_mask(raw, view=view, hint="check --up and --facing, that the scan is one whole standing person, and that no floor or wall "
-                           "is joined to it (crop it off: only a floor apart from the body is dropped)")
+        return clean_mask(raw, view=view, hint="check --up and --facing, that the scan is one whole standing person, "
+                          "and that no floor or wall is joined to it (crop it off: only a floor apart from the body "
+                          "is dropped)")
     except ShapeMaskError as exc:
         raise ShapeMaskError(f"scan {Path(scan.path).name or '(in memory)'}: its {exc}") from exc
 
