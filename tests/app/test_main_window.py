@@ -756,14 +756,18 @@ def test_autosave_comes_at_the_latest_30_s_after_the_first_change(qtbot, make_wi
     AUTOSAVE_MAX_WAIT_S, a change no longer puts the autosave off."""
     import time
 
+    def wait_s(seconds):  # (by the clock: an event loop that something quits returns early from qtbot.wait)
+        t = time.monotonic()
+        qtbot.waitUntil(lambda: time.monotonic() - t >= seconds, timeout=int(seconds * 1000) + 5000)
+
     w = make_window()
     front, lateral = body_masks(predictor)
     w.document("front").set_mask(front)
     assert w._autosave_timer.isActive()
-    qtbot.wait(600)
+    wait_s(0.6)
     w.document("lateral").set_mask(lateral)  # within 30 s of the first change: put off again
     assert w._autosave_timer.remainingTime() > 1500  # (not put off: 1400 at most)
-    qtbot.wait(600)
+    wait_s(0.6)
     w._dirty_since = time.monotonic() - 31.0  # as if the user had painted on for 31 s
     w.document("lateral").clear()
     assert 0 <= w._autosave_timer.remainingTime() < 1500  # not put off: it fires when first set
