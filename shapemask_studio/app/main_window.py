@@ -12,10 +12,12 @@ autosave live in :mod:`sessions`, a subject's model in :mod:`subjects`.
 
 from __future__ import annotations
 
+import functools
 import sys
 import time
 import traceback
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from PySide6.QtCore import QPoint, QRectF, Qt, QTimer
@@ -110,7 +112,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self._undrawn_job: int | None = None  # the prediction whose body waits for its render
         self._last_paint_t = 0.0
         self._stroke_request: int | None = None
-        self._after_stroke: list[tuple[int, str, object]] = []  # mask results that wait for a stroke's end
+        self._after_stroke: list[Callable[[], None]] = []  # what replaces masks, waiting for a stroke's end
         self._jobs: dict[int, str] = {}
         self._mask_target: dict[int, str] = {}  # job (a mask image, a scan) -> the subject its masks go to
         self._stale_mask_files: dict[int, list[str]] = {}  # export job -> older mask files it leaves (empty views)
@@ -324,10 +326,14 @@ class MainWindow(SessionMixin, QMainWindow):
         if self._stroke_request:
             self._release_t[self._stroke_request] = t_release
         self._stroke_request = None
-        if self._after_stroke and not any(c.painting for c in self.canvases.values()):
+        if self._after_stroke and not self._painting():
             waiting, self._after_stroke = self._after_stroke, []
-            for job_id, kind, result in waiting:  # (in the order they came)
-                self._guard(f"showing the {kind}", getattr(self, f"_on_{kind}"), job_id, result)
+            for then in waiting:  # (in the order they came)
+                then()
+
+    def _painting(self) -> bool:
+        """A mouse button is held on a canvas: a stroke is being drawn."""
+        return any(c.painting for c in self.canvases.values())
 
     def _send_live(self) -> None:
         # During a drag: the body only; overlays, error maps and measurements follow the stroke's end.
@@ -369,12 +375,13 @@ class MainWindow(SessionMixin, QMainWindow):
             self._jobs.pop(job_id, None)
         if handler is None:
             return
-        if kind in _MASK_JOBS and any(c.painting for c in self.canvases.values()):
+        show = functools.partial(self._guard, f"showing the {kind}", handler, job_id, result)
+        if kind in _MASK_JOBS and self._painting():
             # Masks that arrive while the button is held wait for the release: replaced mid-stroke, the mask
             # would end the stroke in two undo steps and the rest of the drag would paint over the new mask.
-            self._after_stroke.append((job_id, kind, result))
+            self._after_stroke.append(show)
             return
-        self._guard(f"showing the {kind}", handler, job_id, result)
+        show()
 
     def _on_job_failed(self, job_id: int, kind: str, message: str) -> None:
         self._jobs.pop(job_id, None)
@@ -540,7 +547,7 @@ class MainWindow(SessionMixin, QMainWindow):
         stroke's end (sent at its release) is drawn at once, unless another stroke
         has begun.
         """
-        painting = any(c.painting for c in self.canvases.values())
+        painting = self._painting()
         recent = not stroke_end and time.perf_counter() - self._last_paint_t < PAINTING_ACTIVE_S
         return PAINTING_RENDER_GAP_MS if (painting or recent) else 0.0
 
@@ -748,6 +755,9 @@ class MainWindow(SessionMixin, QMainWindow):
     def _start_pending_mean(self) -> None:
         """The mean body asked for while the networks loaded, now that they have (or have failed to)."""
         if self._mean_pending is None:
+            return
+        if self._painting():  # (at the stroke's end, as masks that arrive: the stroke then changed them)
+            self._after_stroke.append(self._start_pending_mean)
             return
         (name, versions), self._mean_pending = self._mean_pending, None
         if name == self.active and self.subject.versions() == versions:
@@ -1018,7 +1028,7 @@ class MainWindow(SessionMixin, QMainWindow):
         subj = self.subject
         if not self.refine_panel.auto.isChecked() or subj.shown is None or self._refine_job is not None:
             return
-        if any(c.painting for c in self.canvases.values()) or self._live_timer.isActive():
+        if self._painting() or self._live_timer.isActive():
             return  # a stroke is under way: its end starts the timer again
         if not subj.body_is_current() or "refine" in subj.shown.prediction.repairs:
             return  # the body shown is not of these masks and settings yet, or it is their refinement already
