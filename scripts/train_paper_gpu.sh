@@ -9,8 +9,11 @@
 # weights to runs/paper/weights and evaluates them (runs/paper/eval). It ships
 # nothing: compare runs/paper/eval/tables.md with resources/MODEL_CARD.md and ship
 # with `python -m training ship --frontal_run=runs/paper/branch_frontal_paper
-# --lateral_run=runs/paper/branch_lateral_paper --joint_run=runs/paper/joint --preset=paper`
-# only if it is better. A cut-off run resumes from its run directories.
+# --lateral_run=runs/paper/branch_lateral_paper --joint_run=runs/paper/joint --preset=paper
+# --eval_report=runs/paper/eval/report.json`
+# only if it is better. Cut off, run it again: the branches resume from their run directories; the
+# descriptors and the joint head are made again (minutes on a GPU). The dataset is the default render
+# (the whole side silhouette, as the shipped cpu weights read), so the two compare.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 py="${PYTHON:-.venv/bin/python}"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 #: stage -> (module, config class, function): the function runs the config built from ``--key=value`` args
@@ -15,20 +16,9 @@ CONFIGURED = {
     "train-joint": ("training.train", "JointConfig", "run_joint"),
     "evaluate": ("training.evaluate", "EvalConfig", "run"),
     "layout": ("training.layout", "LayoutConfig", "run"),
+    "ship": ("training.pipeline", "ShipConfig", "run_ship"),
 }
-STAGES = (*CONFIGURED, "ship", "all")
-
-
-def _ship(args: list[str]) -> None:
-    from pathlib import Path
-
-    from training.pipeline import ship
-
-    kv = dict(a[2:].split("=", 1) for a in args if a.startswith("--") and "=" in a)
-    ship(*(Path(kv.get(k, d)).resolve() for k, d in (("frontal_run", "runs/branch_frontal_cpu"),
-                                                       ("lateral_run", "runs/branch_lateral_cpu"),
-                                                       ("joint_run", "runs/joint"))),
-         kv.get("preset", "cpu"), Path(kv["eval_report"]).resolve() if "eval_report" in kv else None)
+STAGES = (*CONFIGURED, "all")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,18 +28,27 @@ def main(argv: list[str] | None = None) -> int:
         print("stages:", ", ".join(STAGES))
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     stage, args = argv[0], argv[1:]
-    if stage in CONFIGURED:
-        from training.config import parse_overrides
+    if stage != "train-branch" and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        # (every rank would write the same files; `all` would start branch trainers that share one rank)
+        print(f"training {stage}: runs as one process; only train-branch runs under torchrun", file=sys.stderr)
+        return 2
+    from shapemask_studio.core.errors import ShapeMaskError
 
-        module, config, fn = CONFIGURED[stage]
-        mod = importlib.import_module(module)
-        getattr(mod, fn)(parse_overrides(getattr(mod, config), args))
-    elif stage == "ship":
-        _ship(args)
-    else:
-        from training.pipeline import run_all
+    try:
+        if stage in CONFIGURED:
+            from training.config import parse_overrides
 
-        run_all(args)
+            module, config, fn = CONFIGURED[stage]
+            mod = importlib.import_module(module)
+            getattr(mod, fn)(parse_overrides(getattr(mod, config), args))
+        else:
+            from training.pipeline import run_all
+
+            run_all(args)
+    except (ShapeMaskError, OSError) as exc:  # a missing or unreadable input: say which, not a traceback
+        what = f"{exc.strerror}: {exc.filename}" if isinstance(exc, OSError) and exc.filename else str(exc)
+        print(f"training {stage}: error: {what}", file=sys.stderr)
+        return 2
     return 0
 
 

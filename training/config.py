@@ -63,8 +63,9 @@ def git_commit() -> str:
         return "unknown"
 
 
-def write_run_record(run_dir: Path, stage: str, config: Any) -> None:
-    """Write ``config.json`` (config, stage, commit, python) into a run directory."""
+def write_run_record(run_dir: Path, stage: str, config: Any, resumed: bool = False) -> None:
+    """Write ``config.json`` (config, stage, commit, python) into a run directory. ``resumed``: the run goes on
+    from its checkpoint: ``commit`` stays the one it began at, and this commit is added to ``resumed_at``."""
     run_dir.mkdir(parents=True, exist_ok=True)
     record = {
         "stage": stage,
@@ -72,4 +73,13 @@ def write_run_record(run_dir: Path, stage: str, config: Any) -> None:
         "commit": git_commit(),
         "python": sys.version.split()[0],
     }
+    old_path = run_dir / "config.json"
+    if resumed and old_path.is_file():
+        try:
+            old = json.loads(old_path.read_text())
+        except (OSError, ValueError):
+            old = {}
+        if isinstance(old, dict) and old.get("commit"):
+            record["resumed_at"] = [*old.get("resumed_at", []), record["commit"]]
+            record["commit"] = old["commit"]
     (run_dir / "config.json").write_text(json.dumps(record, indent=2, default=str))

@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 from training.config import REPO, git_commit, repo_relative
@@ -92,6 +93,22 @@ def _run_record(path: Path, view: str, res: Path) -> tuple[dict, str]:
                 entry["runs"][("frontal", "lateral").index(view)])
     ck = torch.load(path, map_location="cpu", weights_only=True)  # (export_weights checked what it is)
     return {"stage": "train-branch", "config": ck["config"], "commit": ck.get("commit", "unknown")}, repo_relative(path)
+
+
+@dataclass(frozen=True)
+class ShipConfig:
+    """``python -m training ship``: the runs (or shipped weights files) to export into ``resources/``."""
+
+    frontal_run: str = "runs/branch_frontal_cpu"
+    lateral_run: str = "runs/branch_lateral_cpu"
+    joint_run: str = "runs/joint"
+    preset: str = "cpu"
+    eval_report: str = ""  # the evaluation of these weights, shipped beside them (none: the old one is removed)
+
+
+def run_ship(cfg: ShipConfig) -> None:
+    ship(*(Path(p).resolve() for p in (cfg.frontal_run, cfg.lateral_run, cfg.joint_run)), cfg.preset,
+         Path(cfg.eval_report).resolve() if cfg.eval_report else None)
 
 
 def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eval_report: Path | None = None,

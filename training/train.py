@@ -24,6 +24,7 @@ mean body (``sum sigma^2 / N``) so that both terms start near 1.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import os
@@ -110,20 +111,24 @@ RESUME_FREE = ("run_dir", "workers", "threads", "val_every", "val_limit", "max_m
 EXIT_INCOMPLETE = 75
 
 
-def _fingerprint(cfg, data_dir: Path) -> dict:
-    """What a branch run trains: its config (less RESUME_FREE), its dataset and its body space."""
+def _fingerprint(cfg, data_dir: Path, world: int = 1) -> dict:
+    """What a branch run trains: its config (less RESUME_FREE), its dataset (its bodies, and how their masks were
+    rendered: ``render_key.json``), its body space, and the number of processes (a step is a batch per process)."""
     keys = {k: v for k, v in asdict(cfg).items() if k not in RESUME_FREE}
-    from training.dataset import lateral_layout_of
+    from training.dataset import RENDER_KEY, lateral_layout_of
 
     meta = data_dir / "meta.npz"
     layout = lateral_layout_of(data_dir)  # (meta.npz holds the bodies, not what their lateral masks show)
+    render_key = data_dir / RENDER_KEY
     return {"config": keys, "data_sha256": sha256_of(meta) if meta.exists() else None,
-            "body_space_sha256": sha256_of(REPO / "resources" / "body_space.npz"),
+            "render_key": json.loads(render_key.read_text()) if render_key.exists() else None,
+            "body_space_sha256": sha256_of(REPO / "resources" / "body_space.npz"), "world_size": int(world),
             **({"lateral_layout": layout} if layout != "paper" else {})}
 
 
 def _check_resume(ck: dict, fingerprint: dict, ckpt_path: Path) -> None:
-    """Refuse to resume a checkpoint of another run (other settings, dataset or body space)."""
+    """Refuse to resume a checkpoint of another run (other settings, dataset, masks, body space or number of
+    processes)."""
     old = ck.get("fingerprint")
     if old is None:  # a checkpoint from before fingerprints: compare what it recorded
         old = {"config": {k: v for k, v in (ck.get("config") or {}).items() if k not in RESUME_FREE}}
@@ -132,9 +137,31 @@ def _check_resume(ck: dict, fingerprint: dict, ckpt_path: Path) -> None:
     for key, what in (("data_sha256", "the dataset"), ("body_space_sha256", "the body space")):
         if old.get(key) and fingerprint.get(key) and old[key] != fingerprint[key]:
             diffs.append(f"{what} changed")
+    was, now = old.get("render_key"), fingerprint.get("render_key")
+    if was and now and was != now:
+        diffs.append("how the dataset's masks were rendered changed ("
+                     + ", ".join(k for k in sorted({*was, *now}) if was.get(k) != now.get(k)) + ")")
+    if old.get("lateral_layout", "paper") != fingerprint.get("lateral_layout", "paper"):
+        diffs.append(f"lateral layout {old.get('lateral_layout', 'paper')!r} -> "
+                     f"{fingerprint.get('lateral_layout', 'paper')!r}")
+    if int(old.get("world_size", 1)) != fingerprint.get("world_size", 1):  # (before it was recorded: one process)
+        diffs.append(f"processes {old.get('world_size', 1)} -> {fingerprint.get('world_size', 1)} (a step is a "
+                     "batch per process: the schedule would change)")
     if diffs:
         raise SystemExit(f"{ckpt_path} is a checkpoint of another run ({'; '.join(diffs)}): choose another "
                          "--run_dir, or delete it to start over")
+
+
+def _load_checkpoint(path: Path, device="cpu", keys=("model", "step")) -> dict:
+    """A run's ``ckpt.pt`` (tensors and plain data only), or a clear error where it is cut off or not one."""
+    try:
+        ck = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # (a truncated file, another format: torch raises several kinds)
+        raise SystemExit(f"{path} cannot be read as a checkpoint ({type(exc).__name__}): it is cut off or not one; "
+                         "delete it to start that run over") from exc
+    if not isinstance(ck, dict) or any(k not in ck for k in keys):
+        raise SystemExit(f"{path} is not a checkpoint of this pipeline's")
+    return ck
 
 
 def save_atomic(obj, path: Path) -> None:
@@ -230,7 +257,11 @@ def branch_checkpoint(path: Path, view: str, option: str = "--init") -> dict:
     shipped weights file of that view, less the readout its joint stage fitted onto it (a new joint head
     fits its own). ``option``: the command-line option that named it, for the errors."""
     if path.is_dir():
-        return torch.load(path / "ckpt.pt", map_location="cpu", weights_only=True)
+        if not (path / "ckpt.pt").is_file():
+            raise SystemExit(f"{option} {path}: a folder without a ckpt.pt (not a train-branch run, or not begun)")
+        return _load_checkpoint(path / "ckpt.pt")
+    if not path.exists():
+        raise SystemExit(f"{option} {path}: no such run folder or weights file")
     try:
         start = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 (not a file torch reads safely: say which)
@@ -246,6 +277,25 @@ def branch_checkpoint(path: Path, view: str, option: str = "--init") -> dict:
             "args": {**start["args"], "readout": False, "readout_mirror": False},
             "config": start["config"], "step": start["step"], "total": start["step"],
             **({"lateral_layout": start.get("lateral_layout", "paper")} if view == "lateral" else {})}
+
+
+def _require_finished(ck: dict, run, option: str) -> None:
+    """Refuse a branch run stopped before its end (``--max_steps``, ``--max_minutes``, cut off) as a later
+    stage's input: its descriptors are of a half-trained branch."""
+    if ck.get("total") is not None and ck["step"] < ck["total"]:
+        raise SystemExit(f"{option} {run} stopped at step {ck['step']} of {ck['total']}: finish its training "
+                         "(run train-branch again) first")
+
+
+def branch_identity(ck: dict) -> str:
+    """A digest of a branch's trained tensors (``branch_checkpoint``'s ``model``, its readout left out): which
+    branch the descriptors of a features file, and so a joint head, were made by."""
+    digest = hashlib.sha256()
+    for key in sorted(ck["model"]):
+        if not key.startswith("readout"):
+            digest.update(key.encode())
+            digest.update(ck["model"][key].detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
 
 
 def _check_hand_drawn_share(share: float) -> None:
@@ -275,8 +325,6 @@ def run_branch(cfg: BranchConfig) -> Path:
     torch.manual_seed(cfg.seed)
     device = _device()
     run_dir = REPO / (cfg.run_dir or f"runs/branch_{cfg.view}_{cfg.preset}")
-    if rank == 0:
-        write_run_record(run_dir, "train-branch", cfg)
     space = BodySpace.load()
     sigma = torch.as_tensor(space.sigma)
     sigma2 = (sigma ** 2).to(device)
@@ -291,13 +339,17 @@ def run_branch(cfg: BranchConfig) -> Path:
     model = Branch(args).to(device, memory_format=torch.channels_last)
     bf16 = use_bf16(cfg.amp, device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    steps_per_epoch = max(1, len(loader))
+    if len(loader) == 0:  # (every batch dropped as incomplete: the loop would never take a step)
+        raise SystemExit(f"{cfg.data}: {len(train_ds)} training samples{' per process' if distributed else ''}, "
+                         f"fewer than one batch of {cfg.batch}: use a smaller --batch or more data")
+    steps_per_epoch = len(loader)
     total = int(cfg.epochs * steps_per_epoch)
     step = 0
     ckpt_path = run_dir / "ckpt.pt"
-    fingerprint = _fingerprint(cfg, REPO / cfg.data)
+    fingerprint = _fingerprint(cfg, REPO / cfg.data, world)
+    ck = None
     if ckpt_path.exists():
-        ck = torch.load(ckpt_path, map_location=device, weights_only=True)
+        ck = _load_checkpoint(ckpt_path, device)
         _check_resume(ck, fingerprint, ckpt_path)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optim"])
@@ -306,6 +358,8 @@ def run_branch(cfg: BranchConfig) -> Path:
             print(f"resuming {run_dir.name} at step {step}/{total}")
     elif cfg.init:
         model.load_state_dict(_init_state(REPO / cfg.init, args, cfg.view))
+    if rank == 0 and step < total:  # (after the check: a run refused, or finished already, keeps its record)
+        write_run_record(run_dir, "train-branch", cfg, resumed=ck is not None)
     ddp = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
     log_path = run_dir / "log.csv"
     new_log = not log_path.exists() or step == 0
@@ -439,7 +493,7 @@ def load_branch(run: Path, device="cpu", ck: dict | None = None) -> Branch:
     """A branch run's trained network, eval mode; ``ck``: its checkpoint (``branch_checkpoint``), loaded
     already."""
     if ck is None:
-        ck = torch.load(run / "ckpt.pt", map_location=device, weights_only=True)
+        ck = _load_checkpoint(run / "ckpt.pt", device)
     model = Branch(BranchArgs(**ck["args"]))
     model.load_state_dict(ck["model"])
     return model.eval().to(device, memory_format=torch.channels_last)
@@ -514,6 +568,7 @@ def run_features(cfg: FeatureConfig) -> Path:
     write_run_record(out.parent, "extract-features", cfg)
     space = BodySpace.load()
     lateral_ck = branch_checkpoint(REPO / cfg.lateral_run, "lateral", "--lateral_run")
+    _require_finished(lateral_ck, cfg.lateral_run, "--lateral_run")
     layout = _lateral_layout(lateral_ck)
     data_layout = lateral_layout_of(REPO / cfg.data)
     if layout != data_layout:
@@ -530,17 +585,27 @@ def run_features(cfg: FeatureConfig) -> Path:
     if "front" in reused and cfg.mirror_front and "train_front_mirror" not in reused["front"].files:
         raise SystemExit(f"{cfg.reuse_front} has no mirrored frontal descriptors (--mirror_front=false, or extract "
                          "the frontal ones again)")
+    front_ck = (branch_checkpoint(REPO / cfg.frontal_run, "frontal", "--frontal_run") if "front" not in reused
+                else None)  # (the branches whose columns are reused are not run)
+    identity = {}
+    for view, ck, run, option in (("front", front_ck, cfg.frontal_run, "--frontal_run"),
+                                  ("lateral", lateral_ck, cfg.lateral_run, "--lateral_run")):
+        if view in reused:
+            old_id = reused[view][f"{view}_branch"] if f"{view}_branch" in reused[view].files else ""
+            identity[view] = str(old_id)
+            continue
+        _require_finished(ck, run, option)
+        identity[view] = branch_identity(ck)
     lateral = load_branch(REPO / cfg.lateral_run, device, lateral_ck) if "lateral" not in reused else None
-    front = (load_branch(REPO / cfg.frontal_run, device, branch_checkpoint(REPO / cfg.frontal_run, "frontal",
-                                                                           "--frontal_run"))
-             if "front" not in reused else None)  # (the branches whose columns are reused are not run)
+    front = load_branch(REPO / cfg.frontal_run, device, front_ck) if front_ck is not None else None
     if device.type == "cpu" and fast_bf16_cpu():  # as the Predictor runs them on this CPU
         for branch in (front, lateral):
             if branch is not None:
                 branch.to_bf16_trunk()
     columns = {"front": ("front", "front_profile", "front_outline") + (("front_mirror",) if cfg.mirror_front else ()),
                "lateral": ("lateral", "lateral_profile", "lateral_outline")}
-    arrays = {"lateral_layout": np.array(layout), "extract_config": np.array(json.dumps(asdict(cfg)))}
+    arrays = {"lateral_layout": np.array(layout), "extract_config": np.array(json.dumps(asdict(cfg))),
+              "front_branch": np.array(identity["front"]), "lateral_branch": np.array(identity["lateral"])}
     for split, name in ((0, "train"), (1, "test"), (2, "realworld")):
         copies = [None] + ([cfg.seed + 7 + c for c in range(cfg.perturbed_copies)] if split == 0 else [])
         fs, ls, fp, lp, fo, lo, ws, bs = [], [], [], [], [], [], [], []
@@ -687,9 +752,10 @@ def run_joint(cfg: JointConfig) -> Path:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     run_dir = REPO / cfg.run_dir
-    write_run_record(run_dir, "train-joint", cfg)
     space = BodySpace.load()
     sigma = torch.as_tensor(space.sigma)
+    if not (REPO / cfg.features).is_file():
+        raise SystemExit(f"--features {cfg.features}: no such file (run extract-features first)")
     f = np.load(REPO / cfg.features)
     if cfg.front_mirror and "train_front_mirror" not in f.files:
         raise SystemExit(f"{cfg.features} has no mirrored frontal descriptors: run extract-features with "
@@ -706,6 +772,7 @@ def run_joint(cfg: JointConfig) -> Path:
     if args.outline and "train_front_outline" not in f.files:  # (a head without profiles reads no outlines)
         raise SystemExit(f"{cfg.features} has no outline readings: run extract-features again (it writes them), "
                          "or train-joint with --outline=false")
+    write_run_record(run_dir, "train-joint", cfg)  # (after the checks: a run refused leaves the last record)
 
     x, vx = joint_inputs(f, "train", args), joint_inputs(f, "test", args)
     y, vy = (torch.from_numpy(f[f"{s}_target"].astype(np.float32)) for s in ("train", "test"))
@@ -763,9 +830,11 @@ def run_joint(cfg: JointConfig) -> Path:
         val = _train_layers(model, cfg, x, y, rows, sigma ** 2, validate, log_path)
         plot_curves(log_path, run_dir / "curves.png")
     layout = str(f["lateral_layout"]) if "lateral_layout" in f.files else "paper"
+    branches = {name: str(f[f"{view}_branch"]) for name, view in (("frontal", "front"), ("lateral", "lateral"))
+                if f"{view}_branch" in f.files and str(f[f"{view}_branch"])}  # (which branches made its inputs)
     save_atomic({"model": model.state_dict(), "args": asdict(model.args), "config": asdict(cfg),
-                 "val_mm": val, "lateral_layout": layout, **({"readouts": readouts} if readouts else {})},
-                run_dir / "ckpt.pt")
+                 "val_mm": val, "lateral_layout": layout, **({"readouts": readouts} if readouts else {}),
+                 **({"branches": branches} if branches else {})}, run_dir / "ckpt.pt")
     kind = ("ridge and residual MLP, last epoch" if args.residual else "ridge") if cfg.linear else "three layers, last epoch"
     print(f"joint head ({kind}): synthetic test mean vertex error {val:.2f} mm")
     return run_dir
@@ -868,13 +937,19 @@ def export_weights(frontal_run: Path, lateral_run: Path, joint_run: Path, out_di
     files also hold the readouts fitted with the joint head (``JointConfig.readouts``), where it has them."""
     out_dir.mkdir(parents=True, exist_ok=True)
     bs_sha = sha256_of(REPO / "resources" / "body_space.npz")
-    joint = torch.load(joint_run / "ckpt.pt", map_location="cpu", weights_only=True)
+    if not (joint_run / "ckpt.pt").is_file():
+        raise SystemExit(f"{joint_run}: no ckpt.pt (not a train-joint run, or not finished)")
+    joint = _load_checkpoint(joint_run / "ckpt.pt", keys=("model", "args"))
     runs = {"frontal": frontal_run, "lateral": lateral_run}
     cks = {name: branch_checkpoint(run, name, f"--{name}_run") for name, run in runs.items()}
     layout = _lateral_layout(cks["lateral"])
     if _lateral_layout(joint) != layout:  # (checked before any file is written)
         raise SystemExit(f"{joint_run} read lateral masks of the {_lateral_layout(joint)!r} layout, {lateral_run} "
                          f"was trained on the {layout!r} layout: train the joint head on this branch's features")
+    for name, made_by in joint.get("branches", {}).items():  # (joint heads from before it was recorded: unchecked)
+        if branch_identity(cks[name]) != made_by:
+            raise SystemExit(f"{joint_run} was fitted on the descriptors of another {name} branch than {runs[name]}: "
+                             "extract its features and fit the joint head again with this branch")
     common = {"format": WEIGHTS_FORMAT, "body_space_sha256": bs_sha, "commit": git_commit(), "preset": preset,
               "lateral_layout": layout}
     for name, run in runs.items():

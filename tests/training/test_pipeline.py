@@ -362,6 +362,56 @@ def test_a_cut_off_branch_resumes_to_the_same_weights_and_another_run_is_refused
         assert torch.equal(v, b["model"][k]), k
 
 
+def test_a_run_record_a_checkpoint_and_a_dataset_stay_tied_together(tiny, tmp_path):
+    """A refused resume leaves the run's record as it was; a resumed run keeps the commit it began at; a branch
+    stopped early is no input for the descriptors; masks rendered otherwise under the same path are not resumed
+    on; a split smaller than one batch is refused (it used to spin for ever)."""
+    import shutil
+
+    from training.train import BranchConfig, FeatureConfig, run_branch, run_features
+
+    root, _ = tiny
+    data = tmp_path / "dataset"
+    shutil.copytree(root / "dataset", data)
+    cfg = dict(view="frontal", data=str(data), epochs=1, batch=16, val_every=1000, val_limit=8, workers=0, threads=1,
+               warmup_steps=2)
+    cut = tmp_path / "cut"
+    with pytest.raises(SystemExit):
+        run_branch(BranchConfig(run_dir=str(cut), max_steps=2, **cfg))
+    record = json.loads((cut / "config.json").read_text())
+    with pytest.raises(SystemExit, match="another run.*lr"):
+        run_branch(BranchConfig(run_dir=str(cut), **{**cfg, "lr": 5e-4}))
+    assert json.loads((cut / "config.json").read_text()) == record, "the refused run's settings are not recorded"
+    with pytest.raises(SystemExit, match="stopped at step 2"):
+        run_features(FeatureConfig(data=str(data), frontal_run=str(cut), lateral_run=str(cut),
+                                   out=str(tmp_path / "f.npz"), threads=1))
+    key = data / "render_key.json"
+    rendered = json.loads(key.read_text())
+    key.write_text(json.dumps({**rendered, "render_rows": rendered["render_rows"] + 1}))
+    with pytest.raises(SystemExit, match="how the dataset's masks were rendered changed .render_rows"):
+        run_branch(BranchConfig(run_dir=str(cut), **cfg))
+    key.write_text(json.dumps(rendered))  # (the same key, written otherwise)
+    run_branch(BranchConfig(run_dir=str(cut), **cfg))
+    resumed = json.loads((cut / "config.json").read_text())
+    assert resumed["commit"] == record["commit"] and len(resumed["resumed_at"]) == 1
+    with pytest.raises(SystemExit, match="fewer than one batch"):
+        run_branch(BranchConfig(run_dir=str(tmp_path / "big"), **{**cfg, "batch": 4096}))
+
+
+def test_the_stage_command_refuses_what_it_cannot_do_with_a_message(tmp_path, capsys, monkeypatch):
+    from training.__main__ import main
+
+    with pytest.raises(SystemExit, match="unknown option --bogus for ShipConfig"):  # (it used to drop them)
+        main(["ship", "--frontal-run=runs/x", "--bogus=1"])
+    with pytest.raises(SystemExit, match="no such file"):
+        main(["train-joint", f"--features={tmp_path / 'missing.npz'}", f"--run_dir={tmp_path / 'j'}"])
+    assert not (tmp_path / "j" / "config.json").exists(), "a refused run records nothing"
+    assert main(["evaluate", f"--weights={tmp_path / 'none'}", f"--out_dir={tmp_path / 'e'}"]) == 2
+    assert "error" in capsys.readouterr().err
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    assert main(["render"]) == 2 and "only train-branch runs under torchrun" in capsys.readouterr().err
+
+
 def test_a_branch_fine_tunes_from_a_shipped_weights_file_on_hand_drawn_like_masks(tiny, tmp_path):
     """``--init resources/weights/frontal.pt`` starts from the shipped branch (its readout left out), another
     view's or the joint head's file is refused; ``--hand_drawn_share`` makes that share of the training masks
