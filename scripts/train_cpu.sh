@@ -27,13 +27,16 @@ for view in frontal lateral; do
     pids+=($!)
 done
 # Each branch's own status (a bare `wait` returns 0): a failed branch, or one stopped by MAX_MINUTES
-# (exit 75; run the script again to resume), stops here, before anything is exported or shipped.
+# (exit 75; run the script again to resume), stops here, before anything is exported or shipped; the
+# other branch is waited for first (left running, it would meet the next run of this script).
+failed=0
 for pid in "${pids[@]}"; do
-    if ! wait "$pid"; then
-        log "a branch did not finish (see runs/logs/branch_*.log); run this script again to resume"
-        exit 1
-    fi
+    wait "$pid" || failed=1
 done
+if (( failed )); then
+    log "a branch did not finish (see runs/logs/branch_*.log); run this script again to resume"
+    exit 1
+fi
 log "features"
 "$py" -m training extract-features > runs/logs/features.log 2>&1
 log "joint head"

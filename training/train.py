@@ -152,6 +152,28 @@ def _check_resume(ck: dict, fingerprint: dict, ckpt_path: Path) -> None:
                          "--run_dir, or delete it to start over")
 
 
+def _lock_run_dir(run_dir: Path):
+    """An exclusive lock on a branch run's folder, held while the returned file stays open: a second trainer on
+    the same folder (the same command started twice) is refused instead of writing the same checkpoint."""
+    import fcntl
+
+    key = run_dir.resolve()
+    if key in _RUN_LOCKS:  # (this process trained it before: a resume within one process)
+        return _RUN_LOCKS[key]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    fh = open(run_dir / ".lock", "w")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise SystemExit(f"{run_dir} is being trained by another process: wait for it, or stop it first") from None
+    _RUN_LOCKS[key] = fh
+    return fh
+
+
+_RUN_LOCKS: dict = {}  #: the run folders this process trains, and their locks (they go with the process)
+
+
 def _load_checkpoint(path: Path, device="cpu", keys=("model", "step")) -> dict:
     """A run's ``ckpt.pt`` (tensors and plain data only), or a clear error where it is cut off or not one."""
     try:
@@ -346,6 +368,8 @@ def run_branch(cfg: BranchConfig) -> Path:
     total = int(cfg.epochs * steps_per_epoch)
     step = 0
     ckpt_path = run_dir / "ckpt.pt"
+    if rank == 0:
+        _lock_run_dir(run_dir)  # (held until this process ends)
     fingerprint = _fingerprint(cfg, REPO / cfg.data, world)
     ck = None
     if ckpt_path.exists():

@@ -396,6 +396,18 @@ def test_a_run_record_a_checkpoint_and_a_dataset_stay_tied_together(tiny, tmp_pa
     assert resumed["commit"] == record["commit"] and len(resumed["resumed_at"]) == 1
     with pytest.raises(SystemExit, match="fewer than one batch"):
         run_branch(BranchConfig(run_dir=str(tmp_path / "big"), **{**cfg, "batch": 4096}))
+    # the same run started twice: the second is refused while the first holds the folder
+    (tmp_path / "busy").mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, sys, time; fh = open(sys.argv[1], 'w'); "
+                               "fcntl.flock(fh, fcntl.LOCK_EX); print('held', flush=True); time.sleep(60)",
+                               str(tmp_path / "busy" / ".lock")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(SystemExit, match="being trained by another process"):
+            run_branch(BranchConfig(run_dir=str(tmp_path / "busy"), **cfg))
+    finally:
+        holder.kill()
+        holder.wait()
 
 
 def test_the_stage_command_refuses_what_it_cannot_do_with_a_message(tmp_path, capsys, monkeypatch):
