@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import shutil
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from training.config import REPO, git_commit, repo_relative
@@ -93,6 +93,26 @@ def _run_record(path: Path, view: str, res: Path) -> tuple[dict, str]:
                 entry["runs"][("frontal", "lateral").index(view)])
     ck = torch.load(path, map_location="cpu", weights_only=True)  # (export_weights checked what it is)
     return {"stage": "train-branch", "config": ck["config"], "commit": ck.get("commit", "unknown")}, repo_relative(path)
+
+
+def _done(out_dir: Path, stage: str, key: dict, outputs: tuple[Path, ...]) -> bool:
+    """Whether ``stage`` (one that does not resume by itself: space, augment) ran to its end into ``out_dir``
+    with these settings and inputs (``key``) and its outputs are there: `all`, run again after a cut-off, then
+    goes on from where it stopped instead of making them again (space and augment: about 10 min)."""
+    marker = out_dir / f".{stage}_done.json"
+    try:
+        done = marker.is_file() and json.loads(marker.read_text()) == json.loads(json.dumps(key, default=str))
+    except (OSError, ValueError):
+        done = False
+    if done and all(path.exists() for path in outputs):
+        print(f"all: {stage} done already with these settings ({repo_relative(out_dir)}), kept; delete "
+              f"{repo_relative(marker)} to make it again")
+        return True
+    return False
+
+
+def _mark_done(out_dir: Path, stage: str, key: dict) -> None:
+    (out_dir / f".{stage}_done.json").write_text(json.dumps(key, indent=1, default=str))
 
 
 @dataclass(frozen=True)
@@ -178,11 +198,21 @@ def run_all(args: list[str]) -> None:
     if p["space"] is not None:
         from training.space import SpaceConfig, run
 
-        run(SpaceConfig(**p["space"]))
+        cfg = SpaceConfig(**p["space"])
+        key = {"config": asdict(cfg)}
+        if not _done(REPO / cfg.out_dir, "space", key, (REPO / cfg.resources_dir / "body_space.npz",)):
+            run(cfg)
+            _mark_done(REPO / cfg.out_dir, "space", key)
     if p["augment"] is not None:
+        from shapemask_studio.core.resources import sha256_of
         from training.augment.pipeline import AugmentConfig, run
 
-        run(AugmentConfig(**p["augment"]))
+        cfg = AugmentConfig(**p["augment"])
+        key = {"config": asdict(cfg), "population_sha256": sha256_of(REPO / cfg.population),
+               "body_space_sha256": sha256_of(REPO / cfg.body_space)}
+        if not _done(REPO / cfg.out_dir, "augment", key, (REPO / cfg.out_dir / "bodies.npz",)):
+            run(cfg)
+            _mark_done(REPO / cfg.out_dir, "augment", key)
     data = (p["render"] or PRESETS[preset]["render"] or {}).get("out_dir", "data/dataset")
     if p["render"] is not None:
         from training.dataset import RenderConfig, run

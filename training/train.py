@@ -581,6 +581,28 @@ def _reused_features(path: str, option: str, cfg: "FeatureConfig"):
     return data
 
 
+def _features_key(cfg: "FeatureConfig", identity: dict) -> dict:
+    """What a features file is made from: its settings (less the threads and batch, which change nothing), the
+    dataset (its bodies and how their masks were rendered) and each branch's digest."""
+    from training.dataset import RENDER_KEY
+
+    data = REPO / cfg.data
+    render_key = data / RENDER_KEY
+    return {"config": {k: v for k, v in asdict(cfg).items() if k not in ("threads", "batch")},
+            "data_sha256": sha256_of(data / "meta.npz") if (data / "meta.npz").exists() else None,
+            "render_key": json.loads(render_key.read_text()) if render_key.exists() else None,
+            "branches": identity}
+
+
+def _features_made_from(path: Path) -> dict | None:
+    """The ``made_from`` record of a features file (None for one from before it was kept, or unreadable)."""
+    try:
+        with np.load(path) as f:
+            return json.loads(str(f["made_from"])) if "made_from" in f.files else None
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 def run_features(cfg: FeatureConfig) -> Path:
     from training.dataset import MaskDataset, lateral_layout_of
 
@@ -589,7 +611,6 @@ def run_features(cfg: FeatureConfig) -> Path:
     device = _device()
     out = REPO / cfg.out
     _check_hand_drawn_share(cfg.hand_drawn_share)
-    write_run_record(out.parent, "extract-features", cfg)
     space = BodySpace.load()
     lateral_ck = branch_checkpoint(REPO / cfg.lateral_run, "lateral", "--lateral_run")
     _require_finished(lateral_ck, cfg.lateral_run, "--lateral_run")
@@ -620,6 +641,12 @@ def run_features(cfg: FeatureConfig) -> Path:
             continue
         _require_finished(ck, run, option)
         identity[view] = branch_identity(ck)
+    made_from = _features_key(cfg, identity)
+    if out.is_file() and _features_made_from(out) == made_from:
+        print(f"extract-features: {cfg.out} holds these branches' descriptors of this dataset already, kept "
+              "(delete it to extract them again)")
+        return out
+    write_run_record(out.parent, "extract-features", cfg)
     lateral = load_branch(REPO / cfg.lateral_run, device, lateral_ck) if "lateral" not in reused else None
     front = load_branch(REPO / cfg.frontal_run, device, front_ck) if front_ck is not None else None
     if device.type == "cpu" and fast_bf16_cpu():  # as the Predictor runs them on this CPU
@@ -629,7 +656,8 @@ def run_features(cfg: FeatureConfig) -> Path:
     columns = {"front": ("front", "front_profile", "front_outline") + (("front_mirror",) if cfg.mirror_front else ()),
                "lateral": ("lateral", "lateral_profile", "lateral_outline")}
     arrays = {"lateral_layout": np.array(layout), "extract_config": np.array(json.dumps(asdict(cfg))),
-              "front_branch": np.array(identity["front"]), "lateral_branch": np.array(identity["lateral"])}
+              "front_branch": np.array(identity["front"]), "lateral_branch": np.array(identity["lateral"]),
+              "made_from": np.array(json.dumps(made_from))}
     for split, name in ((0, "train"), (1, "test"), (2, "realworld")):
         copies = [None] + ([cfg.seed + 7 + c for c in range(cfg.perturbed_copies)] if split == 0 else [])
         fs, ls, fp, lp, fo, lo, ws, bs = [], [], [], [], [], [], [], []

@@ -159,6 +159,10 @@ def test_train_evaluate_end_to_end(tiny):
                                        out=str(root / "features" / "features.npz"), threads=1))
     f = np.load(feats)
     assert f["train_front"].shape[1] == 512
+    made = feats.stat().st_mtime_ns
+    again = run_features(FeatureConfig(data=data, frontal_run=str(runs["frontal"]), lateral_run=str(runs["lateral"]),
+                                       out=str(root / "features" / "features.npz"), threads=2))
+    assert again == feats and feats.stat().st_mtime_ns == made, "the same branches and data: the file is kept"
     n_train = int((np.load(root / "dataset" / "meta.npz")["split"] == 0).sum())
     assert len(f["train_front"]) == 2 * n_train  # clean + one perturbed copy
     # the mirrored frontal masks' descriptors, row for row: the frontal branch of the flipped mask
@@ -410,6 +414,22 @@ def test_a_run_record_a_checkpoint_and_a_dataset_stay_tied_together(tiny, tmp_pa
         holder.wait()
 
 
+def test_all_keeps_a_stage_done_with_the_same_settings_and_makes_it_again_otherwise(tmp_path, capsys):
+    from training.pipeline import _done, _mark_done
+
+    out = tmp_path / "augment"
+    out.mkdir()
+    key = {"config": {"n_gan": 15000, "levels": (1.0, 2.0)}, "population_sha256": "abc"}
+    assert not _done(out, "augment", key, ())  # never run
+    _mark_done(out, "augment", key)
+    assert not _done(out, "augment", key, (out / "bodies.npz",)), "its output is gone"
+    (out / "bodies.npz").write_bytes(b"x")
+    assert _done(out, "augment", key, (out / "bodies.npz",)) and "kept" in capsys.readouterr().out
+    assert not _done(out, "augment", {**key, "population_sha256": "def"}, (out / "bodies.npz",)), "other input"
+    (out / ".augment_done.json").write_text("{cut")
+    assert not _done(out, "augment", key, (out / "bodies.npz",))
+
+
 def test_the_stage_command_refuses_what_it_cannot_do_with_a_message(tmp_path, capsys, monkeypatch):
     from training.__main__ import main
 
@@ -552,7 +572,7 @@ def test_a_whole_lateral_layout_goes_from_the_render_to_the_weights_and_is_never
     fa = np.load(run_features(FeatureConfig(out=str(tmp_path / "again.npz"), reuse_lateral=str(feats["whole"]),
                                             **whole_run)))
     assert json.loads(str(fa["extract_config"]))["reuse_lateral"] == str(feats["whole"])
-    for k in set(fw.files) - {"extract_config"}:
+    for k in set(fw.files) - {"extract_config", "made_from"}:  # (how each was made differs)
         np.testing.assert_array_equal(fa[k], fw[k])
     for reuse, match in ((dict(reuse_lateral=str(feats["whole"]), seed=1), r"other settings \(seed 0, this run 1\)"),
                          (dict(reuse_lateral=str(feats["paper"])), "'paper' layout, .* the 'whole' one"),
