@@ -186,6 +186,19 @@ def _load_checkpoint(path: Path, device="cpu", keys=("model", "step")) -> dict:
     return ck
 
 
+def _log_up_to(path: Path, step: int) -> None:
+    """Drop a log's rows past ``step`` (a run killed between two checkpoints logged steps that its resume takes
+    again: its curves would show them twice)."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    keep = [r for r in rows if r.get("step", "").isdigit() and int(r["step"]) <= step]
+    if len(keep) < len(rows) and rows:
+        with open(path, "w", newline="") as fh:
+            writer = csv.DictWriter(fh, list(rows[0]))
+            writer.writeheader()
+            writer.writerows(keep)
+
+
 def save_atomic(obj, path: Path) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(obj, tmp)
@@ -387,6 +400,8 @@ def run_branch(cfg: BranchConfig) -> Path:
     ddp = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
     log_path = run_dir / "log.csv"
     new_log = not log_path.exists() or step == 0
+    if rank == 0 and not new_log:
+        _log_up_to(log_path, step)
     logf = open(log_path, "w" if new_log else "a", newline="") if rank == 0 else None
     writer = csv.DictWriter(logf, ["step", "lr", "lam", "train_loss", "val_mm", "seconds"]) if logf else None
     if writer and new_log:

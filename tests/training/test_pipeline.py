@@ -395,7 +395,11 @@ def test_a_run_record_a_checkpoint_and_a_dataset_stay_tied_together(tiny, tmp_pa
     with pytest.raises(SystemExit, match="how the dataset's masks were rendered changed .render_rows"):
         run_branch(BranchConfig(run_dir=str(cut), **cfg))
     key.write_text(json.dumps(rendered))  # (the same key, written otherwise)
+    with open(cut / "log.csv", "a") as fh:  # as a run killed after logging step 50, its checkpoint at step 2
+        fh.write("50,1e-3,0.1,0.5,,9\n")
     run_branch(BranchConfig(run_dir=str(cut), **cfg))
+    steps = [int(line.split(",")[0]) for line in (cut / "log.csv").read_text().splitlines()[1:]]
+    assert steps == sorted(set(steps)), "no step logged twice"
     resumed = json.loads((cut / "config.json").read_text())
     assert resumed["commit"] == record["commit"] and len(resumed["resumed_at"]) == 1
     with pytest.raises(SystemExit, match="fewer than one batch"):
