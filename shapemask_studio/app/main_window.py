@@ -260,13 +260,18 @@ class MainWindow(SessionMixin, QMainWindow):
         self.errors.append(message)
         self.statusBar().showMessage(message, 15000)
         if modal_box and not self._closing:
-            for c in getattr(self, "canvases", {}).values():
-                c.end_stroke()  # the box takes the mouse: its release would never reach the canvas
+            self._end_strokes()
             box = QMessageBox(QMessageBox.Icon.Warning, title, message, QMessageBox.StandardButton.Ok, self)
             box.setAttribute(Qt.WidgetAttribute.WA_DeleteOnClose)
             box.finished.connect(lambda _r, b=box: b in self._boxes and self._boxes.remove(b))
             self._boxes.append(box)
             box.open()
+
+    def _end_strokes(self) -> None:
+        """Before a box or a dialog opens: it takes the mouse, so a stroke's release would never reach its
+        canvas. The stroke ends here (and what waits for its end comes in)."""
+        for c in getattr(self, "canvases", {}).values():
+            c.end_stroke()
 
     def _guard(self, what: str, fn, *args):
         """Run a user action; a ShapeMaskError or a bug becomes a message, never a crash."""
@@ -853,10 +858,12 @@ class MainWindow(SessionMixin, QMainWindow):
 
     # ============================================================ files
     def _ask_open(self, title: str, filters: str) -> str | None:
+        self._end_strokes()
         path, _ = QFileDialog.getOpenFileName(self, title, "", filters)
         return path or None
 
     def _ask_save(self, title: str, filters: str, default: str = "") -> str | None:
+        self._end_strokes()
         path, _ = QFileDialog.getSaveFileName(self, title, default, filters)
         return path or None
 
@@ -936,6 +943,8 @@ class MainWindow(SessionMixin, QMainWindow):
             if subj.docs["front"].is_empty and subj.docs["lateral"].is_empty:
                 self.show_error("Nothing is drawn.", "Save masks")
                 return None
+            if not path:
+                self._end_strokes()
             folder = path or QFileDialog.getExistingDirectory(self, "Save the masks (front.png, lateral.png) in")
             if not folder:
                 return None
@@ -947,6 +956,7 @@ class MainWindow(SessionMixin, QMainWindow):
             if there and path is None:  # (a path given by a caller, e.g. a test, means "write there")
                 buttons = QMessageBox.StandardButton.Yes | QMessageBox.StandardButton.No
                 question = f"{' and '.join(there)} {'is' if len(there) == 1 else 'are'} already in {folder}. Replace?"
+                self._end_strokes()
                 if QMessageBox.question(self, "Save masks", question, buttons) != QMessageBox.StandardButton.Yes:
                     return None
         else:

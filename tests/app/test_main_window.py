@@ -105,6 +105,26 @@ def test_a_mask_image_that_arrives_mid_stroke_waits_for_the_release(qtbot, windo
     wait_settled(qtbot, window)
 
 
+def test_a_file_dialog_opened_mid_stroke_ends_the_stroke(qtbot, window, monkeypatch):
+    """A dialog (a shortcut pressed mid-drag) takes the mouse as a message box does: the stroke ends as it opens,
+    so the brush does not paint on, and what waits for the stroke's end comes in."""
+    from PySide6.QtCore import QEvent, QPointF
+    from PySide6.QtGui import QMouseEvent
+    from PySide6.QtWidgets import QApplication, QFileDialog
+
+    canvas, doc = window.canvases["front"], window.document("front")
+    p = canvas.to_widget(60, 60)
+    left = Qt.MouseButton.LeftButton
+    QApplication.sendEvent(canvas, QMouseEvent(QEvent.Type.MouseButtonPress, QPointF(p),
+                                               QPointF(canvas.mapToGlobal(p.toPoint())), left, left,
+                                               Qt.KeyboardModifier.NoModifier))
+    assert doc.in_stroke
+    seen = []
+    monkeypatch.setattr(QFileDialog, "getOpenFileName", lambda *a, **k: (seen.append(doc.in_stroke), ("", ""))[1])
+    assert window.load_mask_image("front") is None  # (the dialog was cancelled)
+    assert seen == [False] and not canvas.painting and doc.can_undo
+
+
 def test_stroke_reconstructs_and_undo_restores(qtbot, window):
     start_from_mean(qtbot, window)
     doc = window.document("front")
