@@ -347,8 +347,6 @@ class MainWindow(SessionMixin, QMainWindow):
     def _request(self, subj: Subject, extras: bool = True) -> int | None:
         """Send the subject's masks to the worker (latest wins); show the mean body when nothing is drawn."""
         drawn = subj.drawn()
-        if not drawn and self._refine_job is not None and self._refine_masks[0] == subj.name:
-            self.worker.cancel(self._refine_job)  # (it fits masks that are gone)
         if not drawn:
             subj.min_valid_id = self.worker.next_id  # drop anything in flight
             subj.latest_id = -1  # (no job's: next_id is the next request's, maybe another subject's)
