@@ -115,15 +115,22 @@ def _fingerprint(cfg, data_dir: Path, world: int = 1) -> dict:
     """What a branch run trains: its config (less RESUME_FREE), its dataset (its bodies, and how their masks were
     rendered: ``render_key.json``), its body space, and the number of processes (a step is a batch per process)."""
     keys = {k: v for k, v in asdict(cfg).items() if k not in RESUME_FREE}
-    from training.dataset import RENDER_KEY, lateral_layout_of
+    from training.dataset import lateral_layout_of
 
-    meta = data_dir / "meta.npz"
     layout = lateral_layout_of(data_dir)  # (meta.npz holds the bodies, not what their lateral masks show)
-    render_key = data_dir / RENDER_KEY
-    return {"config": keys, "data_sha256": sha256_of(meta) if meta.exists() else None,
-            "render_key": json.loads(render_key.read_text()) if render_key.exists() else None,
+    return {"config": keys, **_dataset_key(data_dir),
             "body_space_sha256": sha256_of(REPO / "resources" / "body_space.npz"), "world_size": int(world),
             **({"lateral_layout": layout} if layout != "paper" else {})}
+
+
+def _dataset_key(data_dir: Path) -> dict:
+    """What a dataset folder holds, for a run made from it: its bodies (``meta.npz``'s sha256) and how their masks
+    were rendered (``render_key.json``); None for either where it is not there."""
+    from training.dataset import RENDER_KEY
+
+    meta, render_key = data_dir / "meta.npz", data_dir / RENDER_KEY
+    return {"data_sha256": sha256_of(meta) if meta.exists() else None,
+            "render_key": json.loads(render_key.read_text()) if render_key.exists() else None}
 
 
 def _check_resume(ck: dict, fingerprint: dict, ckpt_path: Path) -> None:
@@ -599,14 +606,8 @@ def _reused_features(path: str, option: str, cfg: "FeatureConfig"):
 def _features_key(cfg: "FeatureConfig", identity: dict) -> dict:
     """What a features file is made from: its settings (less the threads and batch, which change nothing), the
     dataset (its bodies and how their masks were rendered) and each branch's digest."""
-    from training.dataset import RENDER_KEY
-
-    data = REPO / cfg.data
-    render_key = data / RENDER_KEY
     return {"config": {k: v for k, v in asdict(cfg).items() if k not in ("threads", "batch")},
-            "data_sha256": sha256_of(data / "meta.npz") if (data / "meta.npz").exists() else None,
-            "render_key": json.loads(render_key.read_text()) if render_key.exists() else None,
-            "branches": identity}
+            **_dataset_key(REPO / cfg.data), "branches": identity}
 
 
 def _features_made_from(path: Path) -> dict | None:
@@ -645,17 +646,17 @@ def run_features(cfg: FeatureConfig) -> Path:
     if "front" in reused and cfg.mirror_front and "train_front_mirror" not in reused["front"].files:
         raise SystemExit(f"{cfg.reuse_front} has no mirrored frontal descriptors (--mirror_front=false, or extract "
                          "the frontal ones again)")
-    front_ck = (branch_checkpoint(REPO / cfg.frontal_run, "frontal", "--frontal_run") if "front" not in reused
-                else None)  # (the branches whose columns are reused are not run)
+    front_ck = None  # (the branches whose columns are reused are not run)
+    if "front" not in reused:
+        front_ck = branch_checkpoint(REPO / cfg.frontal_run, "frontal", "--frontal_run")
+        _require_finished(front_ck, cfg.frontal_run, "--frontal_run")
     identity = {}
-    for view, ck, run, option in (("front", front_ck, cfg.frontal_run, "--frontal_run"),
-                                  ("lateral", lateral_ck, cfg.lateral_run, "--lateral_run")):
+    for view, ck in (("front", front_ck), ("lateral", lateral_ck)):
         if view in reused:
             old_id = reused[view][f"{view}_branch"] if f"{view}_branch" in reused[view].files else ""
             identity[view] = str(old_id)
-            continue
-        _require_finished(ck, run, option)
-        identity[view] = branch_identity(ck)
+        else:
+            identity[view] = branch_identity(ck)
     made_from = _features_key(cfg, identity)
     if out.is_file() and _features_made_from(out) == made_from:
         print(f"extract-features: {cfg.out} holds these branches' descriptors of this dataset already, kept "

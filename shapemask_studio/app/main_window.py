@@ -865,6 +865,10 @@ class MainWindow(SessionMixin, QMainWindow):
         path, _ = QFileDialog.getSaveFileName(self, title, default, filters)
         return path or None
 
+    def _ask_folder(self, title: str) -> str | None:
+        self._end_strokes()
+        return QFileDialog.getExistingDirectory(self, title) or None
+
     def load_mask_image(self, view: str, path: str | None = None, subject: str | None = None) -> int | None:
         """Read a mask image (in the worker) into ``view`` of ``subject`` (default: the one shown)."""
         path = path or self._ask_open(f"Load {VIEW_TITLES[view].lower()} mask",
@@ -941,9 +945,7 @@ class MainWindow(SessionMixin, QMainWindow):
             if subj.docs["front"].is_empty and subj.docs["lateral"].is_empty:
                 self.show_error("Nothing is drawn.", "Save masks")
                 return None
-            if not path:
-                self._end_strokes()
-            folder = path or QFileDialog.getExistingDirectory(self, "Save the masks (front.png, lateral.png) in")
+            folder = path or self._ask_folder("Save the masks (front.png, lateral.png) in")
             if not folder:
                 return None
             files = {Path(folder) / f"{v}.png": mask_to_png_bytes(d.snapshot())
