@@ -14,7 +14,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from PySide6.QtCore import QPointF, QRect, QRectF, QSize, Qt, Signal
+from PySide6.QtCore import QEvent, QPointF, QRect, QRectF, QSize, Qt, Signal
 from PySide6.QtGui import QColor, QImage, QPainter, QPainterPath, QPen
 from PySide6.QtWidgets import QSizePolicy, QWidget
 
@@ -281,6 +281,15 @@ class MaskCanvas(QWidget):
         if self.document is not None and self.document.in_stroke:
             self.document.commit_stroke()
             self.stroke_finished.emit(time.perf_counter() if t_release is None else t_release)
+
+    def event(self, event) -> bool:
+        # The window lost the focus mid-drag (another application's window came up, or the user switched to
+        # one): the release goes to that window. The stroke ends here, not at the next move over this canvas,
+        # so what waits for its end (a mask read meanwhile) comes in now. (Qt hands a window's deactivation
+        # down to its child widgets.)
+        if event.type() == QEvent.Type.WindowDeactivate:
+            self.end_stroke()
+        return super().event(event)
 
     def leaveEvent(self, event) -> None:  # noqa: N802 (Qt)
         old = self._cursor_rect(self._cursor)

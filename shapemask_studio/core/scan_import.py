@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -226,8 +227,47 @@ def _ends_mid_line(path) -> bool:
     if suffix not in (".obj", ".off"):
         return False
     with open(path, "rb") as fh:
-        fh.seek(max(0, path.stat().st_size - 1))
-        return fh.read(1) not in (b"\n", b"\r")
+        fh.seek(max(0, path.stat().st_size - 4096))
+        tail = fh.read()
+    if tail.endswith((b"\n", b"\r")):
+        return False
+    # No final line break: many exporters leave it off. Cut off is what the last line does not complete.
+    last = tail.splitlines()[-1].decode("latin-1") if tail.strip() else ""
+    return not _complete_record(last, suffix)
+
+
+_OBJ_INDEX = re.compile(r"-?\d+(/(-?\d+)?(/-?\d+)?)?")
+_OBJ_KEYWORDS = {"o", "g", "s", "usemtl", "mtllib", "vp", "cstype", "deg", "curv", "surf", "parm", "end", "mg"}
+
+
+def _complete_record(line: str, suffix: str) -> bool:
+    """Whether a text mesh file's last line is a whole record (a cut inside a number cannot be told from a
+    shorter number: that is not what this catches, but a vertex with too few coordinates or a face with too few
+    corners is)."""
+    tokens = line.split()
+    if not tokens or tokens[0].startswith("#"):
+        return True
+
+    def numbers(items) -> bool:
+        try:
+            [float(t) for t in items]
+        except ValueError:
+            return False
+        return True
+
+    if suffix == ".off":
+        if not numbers(tokens):
+            return tokens == ["OFF"]
+        first = float(tokens[0])
+        return len(tokens) == 3 or (first.is_integer() and len(tokens) >= int(first) + 1 >= 4)
+    key, args = tokens[0], tokens[1:]
+    if key in ("v", "vn"):
+        return len(args) >= 3 and numbers(args)
+    if key == "vt":
+        return len(args) >= 1 and numbers(args)
+    if key in ("f", "l", "p"):
+        return len(args) >= {"f": 3, "l": 2, "p": 1}[key] and all(_OBJ_INDEX.fullmatch(t) for t in args)
+    return key in _OBJ_KEYWORDS
 
 
 class _Renamed(io.BufferedReader):

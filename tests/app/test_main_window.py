@@ -71,6 +71,33 @@ def test_a_message_box_mid_stroke_ends_the_stroke(qtbot, window):
     assert not doc.mask[150, 170:190].any()
 
 
+def test_a_window_taking_the_focus_mid_stroke_ends_the_stroke(qtbot, window):
+    """Another window that comes up mid-drag takes the release: the stroke ends as the window loses the focus,
+    not at the next mouse move over the canvas, so what waits for the stroke's end comes in then."""
+    from PySide6.QtCore import QEvent, QPointF
+    from PySide6.QtGui import QMouseEvent
+    from PySide6.QtWidgets import QApplication, QWidget
+
+    window.activateWindow()
+    qtbot.waitUntil(window.isActiveWindow, timeout=SETTLE_TIMEOUT_MS)
+    canvas, doc = window.canvases["front"], window.document("front")
+    p = canvas.to_widget(60, 60)
+    left = Qt.MouseButton.LeftButton
+    QApplication.sendEvent(canvas, QMouseEvent(QEvent.Type.MouseButtonPress, QPointF(p),
+                                               QPointF(canvas.mapToGlobal(p.toPoint())), left, left,
+                                               Qt.KeyboardModifier.NoModifier))
+    assert canvas.painting and doc.in_stroke
+    waiting = []
+    window._after_stroke.append(lambda: waiting.append(doc.in_stroke))
+    other = QWidget()
+    qtbot.addWidget(other)
+    other.show()
+    other.activateWindow()
+    qtbot.waitUntil(lambda: not window.isActiveWindow(), timeout=SETTLE_TIMEOUT_MS)
+    assert not canvas.painting and not doc.in_stroke and doc.can_undo, "the stroke ended, one undo step"
+    assert waiting == [False], "what waited for the release came in"
+
+
 def test_a_mask_image_that_arrives_mid_stroke_waits_for_the_release(qtbot, window, predictor, tmp_path):
     """A mask read on the worker that arrives while the button is held is put in at the release: the stroke
     stays one undo step, and the rest of the drag does not paint over the new mask."""

@@ -435,6 +435,23 @@ def test_a_cut_off_obj_says_so(tmp_path):
     assert not any("cut off" in n for n in scan_import.load_scan(full).notices)
 
 
+def test_a_whole_obj_without_a_final_line_break_is_not_called_cut_off(tmp_path):
+    """Many exporters leave the last line break off: a file whose last line is a whole record loads with no
+    "cut off" notice; one whose last face lost a corner still gets it."""
+    text = trimesh.exchange.obj.export_obj(trimesh.creation.icosphere(subdivisions=3)).rstrip("\n")
+    path = tmp_path / "whole.obj"
+    path.write_text(text)
+    assert not text.endswith("\n") and text.splitlines()[-1].startswith("f ")
+    assert not any("cut off" in n for n in scan_import.load_scan(path).notices)
+    path.write_text(text + "\n# made by hand")
+    assert not any("cut off" in n for n in scan_import.load_scan(path).notices)
+    path.write_text(text.rsplit(" ", 1)[0])  # the last face with two corners
+    assert any("cut off" in n for n in scan_import.load_scan(path).notices)
+    off = tmp_path / "whole.off"
+    off.write_text(trimesh.exchange.off.export_off(trimesh.creation.icosphere(subdivisions=3)).rstrip("\n"))
+    assert not scan_import._ends_mid_line(off)
+
+
 @pytest.mark.parametrize("kept", [0.6, 0.05])
 def test_a_cut_off_binary_stl_says_so(tmp_path, kept):
     """A binary STL holding fewer triangles than its header counts: refused, or loaded with a notice, but
