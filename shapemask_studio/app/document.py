@@ -181,6 +181,11 @@ class MaskDocument:
     def undo_depth(self) -> int:
         return len(self._undo)
 
+    @property
+    def undo_limit(self) -> int:
+        """How many steps this document keeps to undo (the oldest goes past it)."""
+        return self._undo.maxlen
+
     # ---------------------------------------------------------- settings
     @property
     def radius_px(self) -> float:
@@ -418,9 +423,13 @@ class EditHistory:
     the mean body, "Clear both") are one step: one undo takes them all back.
     """
 
-    def __init__(self, documents, max_steps: int = 1000):
+    def __init__(self, documents, max_steps: int | None = None):
         self.documents = list(documents)
-        # each entry: the documents one step changed, in the order it changed them
+        # each entry: the documents one step changed, in the order it changed them. By default as many as the
+        # documents keep: then every step kept here is whole in each of its documents (a step of both views
+        # kept here while one view had dropped its half would undo the other view alone).
+        if max_steps is None:
+            max_steps = min((d.undo_limit for d in self.documents), default=DEFAULT_UNDO_STEPS)
         self._done: deque[tuple[MaskDocument, ...]] = deque(maxlen=max_steps)
         self._undone: list[tuple[MaskDocument, ...]] = []
         self._group: list[MaskDocument] | None = None

@@ -860,9 +860,18 @@ class MainWindow(SessionMixin, QMainWindow):
         path, _ = QFileDialog.getOpenFileName(self, title, "", filters)
         return path or None
 
-    def _ask_save(self, title: str, filters: str, default: str = "") -> str | None:
+    def _ask_save(self, title: str, filters: str, default: str = "", suffix: str = "") -> str | None:
+        """A file name to write, asked for; ``suffix`` is added where the name has none (the dialog asked
+        before replacing the file it was given, not that one: asked here, where it is there)."""
         self._end_strokes()
         path, _ = QFileDialog.getSaveFileName(self, title, default, filters)
+        if path and suffix and not path.lower().endswith(suffix.lower()):
+            path += suffix
+            if Path(path).exists():
+                answer = QMessageBox.question(self, title, f"{Path(path).name} already exists. Replace it?",
+                                              QMessageBox.StandardButton.Yes | QMessageBox.StandardButton.No,
+                                              QMessageBox.StandardButton.No)
+                return path if answer == QMessageBox.StandardButton.Yes else None
         return path or None
 
     def _ask_folder(self, title: str) -> str | None:
@@ -971,7 +980,8 @@ class MainWindow(SessionMixin, QMainWindow):
             pred = subj.shown.prediction
             v, faces = pred.vertices.copy(), self.space.faces
             if kind == "obj":
-                path = path or self._ask_save("Export the body as OBJ", "OBJ (*.obj)", f"body_{subj.name}.obj")
+                path = path or self._ask_save("Export the body as OBJ", "OBJ (*.obj)", f"body_{subj.name}.obj",
+                                              ".obj")
                 if not path:
                     return None
                 header = (f"ShapeMask Studio body, subject {subj.name}, net {pred.net}, stature {h:.1f} cm\n"
@@ -982,7 +992,7 @@ class MainWindow(SessionMixin, QMainWindow):
                     self.show_error("This body space has no skeleton regressor.", "Export skeleton")
                     return None
                 path = path or self._ask_save("Export the skeleton as JSON", "JSON (*.json)",
-                                              f"skeleton_{subj.name}.json")
+                                              f"skeleton_{subj.name}.json", ".json")
                 if not path:
                     return None
                 j, names, parents = pred.joints.copy(), self.space.joint_names, np.asarray(self.space.joint_parents)

@@ -7,7 +7,10 @@ the worker.
 
 from __future__ import annotations
 
+import math
 import os
+import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -95,11 +98,19 @@ class SessionMixin:
     def _apply_settings(self, s: dict) -> None:
         def get(key, typ, default=None):
             v = s.get(key, default)
-            return v if isinstance(v, typ) and not (typ in (int, float) and isinstance(v, bool)) else default
+            if not isinstance(v, typ) or (typ == (int, float) and isinstance(v, bool)):
+                return default
+            if typ == (int, float):  # (a number past a float's range, or not finite: not a setting)
+                try:
+                    v = float(v)
+                except OverflowError:
+                    return default
+                return v if math.isfinite(v) else default
+            return v
 
         r = get("radius_px", (int, float))
-        if r is not None and np.isfinite(r):
-            self.set_radius(float(r))
+        if r is not None:
+            self.set_radius(r)
         if get("tool", str) in ("brush", "eraser"):
             self.set_tool(s["tool"])
         if get("mirror", bool) is not None:
@@ -124,7 +135,7 @@ class SessionMixin:
         from shapemask_studio.core.session import save_session
 
         path = path or self._ask_save("Save the session", f"ShapeMask session (*{SESSION_SUFFIX})",
-                                      "session" + SESSION_SUFFIX)
+                                      "session" + SESSION_SUFFIX, SESSION_SUFFIX)
         if not path:
             return None
         if not str(path).endswith(SESSION_SUFFIX):
@@ -257,7 +268,7 @@ class SessionMixin:
         session from before the layouts were recorded was drawn for the paper's) and not one whose weights
         are there too (``other_layouts``); else None."""
         drawn_for = settings.get("lateral_layout")
-        drawn_for = drawn_for if drawn_for in LATERAL_LAYOUTS else "paper"
+        drawn_for = drawn_for if isinstance(drawn_for, str) and drawn_for in LATERAL_LAYOUTS else "paper"
         if self.lateral_layout is None or drawn_for == self.lateral_layout or drawn_for in self.other_layouts:
             return None
         return drawn_for
@@ -312,15 +323,25 @@ class SessionMixin:
     def _on_autosave(self, job_id: int, path: str) -> None:
         pass
 
+    def _aside_path(self, kind: str) -> Path:
+        """A free name beside the autosave for a copy of it set aside (``autosave.<kind>-<time>.smsession``:
+        one set aside earlier is never written over)."""
+        stem = f"autosave.{kind}-{time.strftime('%Y%m%d-%H%M%S')}"
+        path, n = self.autosave_path.with_name(stem + SESSION_SUFFIX), 1
+        while path.exists():
+            path, n = self.autosave_path.with_name(f"{stem}-{n}{SESSION_SUFFIX}"), n + 1
+        return path
+
     def _set_autosave_aside(self, what: str, exc: Exception) -> None:
-        """An autosave that could not be read or restored: moved to ``.corrupt`` (kept, not offered again)."""
-        bad = self.autosave_path.with_suffix(".corrupt")
+        """An autosave that could not be read or restored: moved aside (kept, not offered again; one from a
+        newer version opens there with File > Open session)."""
+        bad = self._aside_path("unread")
         try:
             os.replace(self.autosave_path, bad)
         except OSError:
             pass
-        self.show_error(f"The autosaved session could not be {what} ({exc}); it was moved to {bad.name}.",
-                        "Recovery", modal_box=False)
+        self.show_error(f"The autosaved session could not be {what} ({exc}); it was moved to {bad.name} in "
+                        f"{bad.parent}.", "Recovery", modal_box=False)
 
     def _offer_recovery(self, policy: str) -> None:
         from shapemask_studio.core.session import load_session
@@ -330,7 +351,7 @@ class SessionMixin:
             return
         try:
             state = load_session(path.read_bytes())
-        except (ShapeMaskError, OSError) as exc:
+        except Exception as exc:  # (any failure: the app must start, and must not meet this file again)
             self._set_autosave_aside("read", exc)
             return
         if state.is_empty():
@@ -343,11 +364,25 @@ class SessionMixin:
             policy = "restore" if answer == QMessageBox.StandardButton.Yes else "discard"
         if policy == "restore":
             try:
-                self.apply_session(state)
-            except ShapeMaskError as exc:  # e.g. written by another program: set aside, start empty
+                left_out = self.apply_session(state)
+            except Exception as exc:  # e.g. written by another program: set aside, start empty
                 self._set_autosave_aside("restored", exc)
                 return
-            self.statusBar().showMessage("Restored the autosaved session", 6000)
+            lost = ([f"subjects {', '.join(left_out)} left out"] if left_out else []) + (
+                [f"its {state.mask_shape[1]}x{state.mask_shape[0]} px masks resampled to "
+                 f"{self.doc_shape[1]}x{self.doc_shape[0]}"] if tuple(state.mask_shape) != tuple(self.doc_shape) else [])
+            if not lost:
+                self.statusBar().showMessage("Restored the autosaved session", 6000)
+                return
+            # The next autosave writes what this window holds: the file as it was is kept first.
+            kept = self._aside_path("restored")
+            try:
+                shutil.copy2(path, kept)
+                where = f"the autosave as it was is kept as {kept.name} in {kept.parent}"
+            except OSError as exc:
+                where = f"the autosave as it was could not be kept ({exc.strerror or exc})"
+            self.show_error(f"Restored the autosaved session ({'; '.join(lost)}): {where}.", "Recovery",
+                            modal_box=False)
         else:
             try:
                 os.replace(path, path.with_name("autosave.previous" + SESSION_SUFFIX))

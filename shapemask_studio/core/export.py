@@ -16,6 +16,7 @@ import contextlib
 import io
 import json
 import os
+import stat
 import tempfile
 from pathlib import Path
 
@@ -224,6 +225,8 @@ def write_all_atomic(files: dict) -> None:
     try:
         for path, data in files.items():
             path = Path(path)
+            if path.is_symlink():  # a link stays one: its target is what is written
+                path = path.resolve()
             if not path.parent.is_dir():
                 raise ShapeMaskError(f"folder does not exist: {path.parent}")
             if path.is_dir():
@@ -236,6 +239,8 @@ def write_all_atomic(files: dict) -> None:
                 fh.write(payload)
                 fh.flush()
                 os.fsync(fh.fileno())
+            if path.exists():  # a file written over keeps its permissions (one the user made private stays so)
+                os.chmod(tmp, stat.S_IMODE(path.stat().st_mode))
         for tmp, path in staged:
             old = None
             if len(staged) > 1 and path.exists():  # keep it until every file is in place

@@ -27,6 +27,7 @@ from __future__ import annotations
 import io
 import json
 import lzma
+import math
 import struct
 import zipfile
 import zlib
@@ -192,19 +193,36 @@ def load_session(data: bytes) -> SessionState:
     active = header.get("active")
     if not isinstance(active, str) or active not in subjects:
         active = next(iter(subjects))
-    settings = header.get("settings")
-    if not isinstance(settings, dict):
-        settings = {}
+    settings = _plain_settings(header.get("settings"))
     ref = header.get("reference_coeffs")
     reference = None
     if ref is not None:
         try:
             reference = np.asarray(ref, np.float32).ravel()
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:
             raise ShapeMaskError("session file has malformed reference coefficients") from exc
         if reference.size == 0 or reference.size > 1024 or not np.all(np.isfinite(reference)):
             raise ShapeMaskError("session file has malformed reference coefficients")
     return SessionState(subjects=subjects, active=active, settings=settings, reference_coeffs=reference)
+
+
+def _plain_settings(settings) -> dict:
+    """A header's settings, less what no setting of this app can be: a value that is not a string, a flag, a
+    finite number or null (a list, a table, an integer past a float's range, from another program or a file
+    edited by hand). The app then checks each setting it knows."""
+    if not isinstance(settings, dict):
+        return {}
+
+    def plain(v) -> bool:
+        if v is None or isinstance(v, bool):
+            return True
+        if isinstance(v, str):
+            return len(v) <= 4096
+        if isinstance(v, int):
+            return abs(v) <= 2 ** 53
+        return isinstance(v, float) and math.isfinite(v)
+
+    return {k: v for k, v in settings.items() if isinstance(k, str) and plain(v)}
 
 
 def _read_header(zf: zipfile.ZipFile) -> dict:
@@ -217,7 +235,8 @@ def _read_header(zf: zipfile.ZipFile) -> dict:
     raw = _read_member(zf, info)
     try:
         header = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:  # (nested past the limit)
+    # (ValueError: also an integer of more digits than Python converts; RecursionError: nested past the limit)
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise ShapeMaskError(f"session header is not valid JSON (corrupt file): {exc}") from exc
     if not isinstance(header, dict) or header.get("format") != SESSION_FORMAT:
         raise ShapeMaskError(f"not a ShapeMask session file (format is not {SESSION_FORMAT!r})")

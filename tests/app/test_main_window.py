@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import io
 import json
+import zipfile
 
 import cv2
 import numpy as np
@@ -835,7 +837,7 @@ def test_an_autosave_that_cannot_be_restored_is_set_aside(qtbot, make_window, pr
     again = make_window(recovery="restore")  # the app starts, empty, and says why
     assert again.document("front").is_empty
     assert any("could not be restored" in e for e in again.errors)
-    assert (autosave_dir / "autosave.corrupt").exists()
+    assert len(list(autosave_dir.glob("autosave.unread-*.smsession"))) == 1
 
 
 def test_a_second_window_neither_autosaves_over_the_first_nor_offers_its_drawing(qtbot, make_window, predictor,
@@ -865,7 +867,75 @@ def test_corrupt_autosave_is_set_aside(qtbot, make_window, autosave_dir):
     (autosave_dir / "autosave.smsession").write_bytes(b"garbage")
     w = make_window(recovery="restore")
     assert any("autosave" in e for e in w.errors)
-    assert (autosave_dir / "autosave.corrupt").exists()
+    assert len(list(autosave_dir.glob("autosave.unread-*.smsession"))) == 1
+
+
+def test_an_autosave_no_app_could_read_is_set_aside_and_the_app_starts(qtbot, make_window, autosave_dir):
+    """An autosave whose header holds what Python cannot convert (a reference of an integer past a float's
+    range, a setting of one) does not stop the app at every start: it is set aside, under a name that does not
+    write over one set aside before."""
+    from shapemask_studio.core.session import SessionState, SubjectState, save_session
+
+    m = np.zeros((256, 256), bool)
+    m[60:200, 100:150] = True
+    path = autosave_dir / "autosave.smsession"
+    autosave_dir.mkdir(parents=True)
+    for bad in ({"reference_coeffs": [10 ** 400]}, {"settings": {"radius_px": 10 ** 400, "lateral_layout": []}}):
+        data = save_session(SessionState({"A": SubjectState(m, m)}))
+        header = json.loads(zipfile.ZipFile(io.BytesIO(data)).read("session.json"))
+        header.update(bad)
+        out = io.BytesIO()
+        with zipfile.ZipFile(io.BytesIO(data)) as src, zipfile.ZipFile(out, "w") as dst:
+            for name in src.namelist():
+                dst.writestr(name, json.dumps(header) if name == "session.json" else src.read(name))
+        path.write_bytes(out.getvalue())
+        w = make_window(recovery="restore")
+        if "settings" in bad:  # what no setting can be is left out; the masks come in
+            assert np.array_equal(w.document("front").mask, m) and not w.errors, w.errors
+        else:
+            assert w.document("front").is_empty and any("could not be read" in e for e in w.errors)
+        w.close()
+    assert len(list(autosave_dir.glob("autosave.unread-*.smsession"))) == 1
+
+
+def test_a_restored_autosave_that_loses_something_is_kept_first(qtbot, make_window, autosave_dir):
+    """An autosave holding a subject this app has not (a newer app's), or masks of another size, is restored as
+    far as this app can, and the file as it was is kept beside it before the next autosave writes over it."""
+    from shapemask_studio.core.session import SessionState, SubjectState, load_session, save_session
+
+    m = np.zeros((128, 128), bool)
+    m[30:100, 50:75] = True
+    data = save_session(SessionState({n: SubjectState(m, m) for n in ("A", "B", "C")}))
+    autosave_dir.mkdir(parents=True)
+    (autosave_dir / "autosave.smsession").write_bytes(data)
+    w = make_window(recovery="restore")
+    assert w.document("front").mask.any()
+    message = w.errors[-1]
+    assert "subjects C left out" in message and "128x128 px masks resampled" in message, message
+    kept = list(autosave_dir.glob("autosave.restored-*.smsession"))
+    assert len(kept) == 1 and kept[0].read_bytes() == data and kept[0].name in message
+    assert set(load_session(kept[0].read_bytes()).subjects) == {"A", "B", "C"}
+
+
+def test_a_name_typed_without_its_suffix_is_not_written_over_unasked(qtbot, window, tmp_path, monkeypatch):
+    """The file dialog checks the name typed ("work"), not the one written ("work.smsession"): replacing that
+    one is asked here."""
+    from PySide6.QtWidgets import QFileDialog, QMessageBox
+
+    existing = tmp_path / "work.smsession"
+    existing.write_bytes(b"the user's other session")
+    monkeypatch.setattr(QFileDialog, "getSaveFileName", lambda *a, **k: (str(tmp_path / "work"), ""))
+    asked = []
+    monkeypatch.setattr(QMessageBox, "question",
+                        lambda *a, **k: (asked.append(a[2]), QMessageBox.StandardButton.No)[1])
+    assert window.save_session() is None
+    assert asked and "work.smsession already exists" in asked[0]
+    assert existing.read_bytes() == b"the user's other session"
+    monkeypatch.setattr(QMessageBox, "question", lambda *a, **k: QMessageBox.StandardButton.Yes)
+    assert window.save_session() is not None
+    wait_settled(qtbot, window)
+    qtbot.waitUntil(lambda: existing.read_bytes() != b"the user's other session", timeout=SETTLE_TIMEOUT_MS)
+    assert window._ask_save("Export", "OBJ (*.obj)", "", ".obj") == str(tmp_path / "work.obj")  # (none there)
 
 
 # ------------------------------------------------------------------ errors

@@ -195,6 +195,24 @@ def test_edits_made_in_one_history_step_undo_and_redo_together():
     assert h.undo() is f and f.is_empty and not h.can_undo
 
 
+def test_a_step_of_both_views_is_undone_whole_or_not_at_all():
+    """The history keeps as many steps as its documents do: once one view has dropped its half of a step of
+    both (a session opened, then many strokes on one view), the step is gone from the history too, and an
+    undo does not take the other view back alone."""
+    f, lat = MaskDocument((32, 32), "front", max_undo=3), MaskDocument((32, 32), "lateral", max_undo=3)
+    h = EditHistory([f, lat])
+    full = np.ones((32, 32), bool)
+    with h.step():
+        f.set_mask(full)
+        lat.set_mask(full)
+    for r in (5, 10, 15):
+        f.paint_stroke([(r, r)], erase=True)
+    for _ in range(3):
+        assert h.undo() is f
+    assert f.mask.all() and lat.mask.all()
+    assert h.undo() is None and lat.mask.all(), "the lateral view is not taken back without the frontal one"
+
+
 def test_resample_mask():
     m = np.zeros((100, 50), bool)
     m[10:90, 10:40] = True

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import stat
 
 import numpy as np
 import pytest
@@ -156,6 +157,19 @@ def test_write_atomic_writes_and_replaces(tmp_path):
     export.write_atomic(path, b"second")
     assert path.read_bytes() == b"second"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["body.obj"], "no temporary files left"
+
+
+def test_writing_over_a_link_or_a_private_file_keeps_it_so(tmp_path):
+    """A file saved again through a symbolic link is written where the link points (the link stays one), and
+    a file written over keeps its permissions."""
+    real = tmp_path / "real.smsession"
+    real.write_text("old")
+    real.chmod(0o600)
+    link = tmp_path / "link.smsession"
+    link.symlink_to(real)
+    export.write_atomic(link, "new")
+    assert link.is_symlink() and real.read_text() == "new"
+    assert stat.S_IMODE(real.stat().st_mode) == 0o600
 
 
 def test_write_atomic_into_a_missing_folder_raises(tmp_path):

@@ -99,6 +99,10 @@ BAD = {
     "bad subject": _rewrite(GOOD, lambda h: h.update(subjects=["A"])),
     "bad reference": _rewrite(GOOD, lambda h: h.update(reference_coeffs=["x"])),
     "nan reference": _rewrite(GOOD, lambda h: h.update(reference_coeffs=[float("nan")])),
+    "huge reference": _rewrite(GOOD, lambda h: h.update(reference_coeffs=[10 ** 400])),
+    "integer past the digit limit": _rewrite(GOOD, replace={HEADER_NAME: json.dumps(
+        {**json.loads(zipfile.ZipFile(io.BytesIO(GOOD)).read(HEADER_NAME)), "x": 0}).replace(
+        '"x": 0', '"x": ' + "9" * 5000).encode()}),
 }
 
 
@@ -156,6 +160,15 @@ def test_save_refuses_bad_states():
         save_session(SessionState({"A": SubjectState(m, m)}, settings={"x": object()}))
     with pytest.raises(ShapeMaskError):
         save_session(SessionState({"A/../x": SubjectState(m, m)}, active="A/../x"))
+
+
+def test_settings_that_no_setting_can_be_are_left_out():
+    """Settings from another program or edited by hand: a list, a table, an integer past a float's range or a
+    non-finite number are left out (the app checks each setting it knows); plain values stay."""
+    odd = {"radius_px": 10 ** 400, "lateral_layout": [], "net": {"x": 1}, "tool": "eraser", "mirror": True,
+           "height_cm": 172.5, "scan": None}
+    state = load_session(_rewrite(GOOD, lambda h: h.update(settings=odd)))
+    assert state.settings == {"tool": "eraser", "mirror": True, "height_cm": 172.5, "scan": None}
 
 
 @pytest.mark.parametrize("active", [["A"], {"A": 1}, 3, None, "Z"])
