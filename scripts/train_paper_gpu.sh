@@ -11,8 +11,9 @@
 # with `python -m training ship --frontal_run=runs/paper/branch_frontal_paper
 # --lateral_run=runs/paper/branch_lateral_paper --joint_run=runs/paper/joint --preset=paper
 # --eval_report=runs/paper/eval/report.json`
-# only if it is better. Cut off, run it again: the branches resume from their run directories; the
-# descriptors and the joint head are made again (minutes on a GPU). The dataset is the default render
+# only if it is better. Cut off, run it again: the branches resume from their run directories, a
+# features file of the same branches is kept, and the joint head goes on after its last epoch saved. The
+# dataset is the default render
 # (the whole side silhouette, as the shipped cpu weights read), so the two compare.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."

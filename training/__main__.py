@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib
-import os
 import sys
 
 #: stage -> (module, config class, function): the function runs the config built from ``--key=value`` args
@@ -28,9 +27,11 @@ def main(argv: list[str] | None = None) -> int:
         print("stages:", ", ".join(STAGES))
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     stage, args = argv[0], argv[1:]
-    if stage != "train-branch" and int(os.environ.get("WORLD_SIZE", "1")) > 1:
-        # (every rank would write the same files; `all` would start branch trainers that share one rank)
-        print(f"training {stage}: runs as one process; only train-branch runs under torchrun", file=sys.stderr)
+    from training.config import single_process_refusal
+
+    why = single_process_refusal(stage)
+    if why:
+        print(f"training {stage}: {why}", file=sys.stderr)
         return 2
     from shapemask_studio.core.errors import ShapeMaskError
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 import tomllib
@@ -11,6 +12,20 @@ from pathlib import Path
 from typing import Any, get_type_hints
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def torchrun_world() -> int:
+    """How many processes torchrun started this one among (1 outside torchrun)."""
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def single_process_refusal(stage: str) -> str | None:
+    """Why ``stage`` cannot run here, where it is started as one of several torchrun ranks (only train-branch
+    runs so: the others would all write the same files, and ``all`` would start branch trainers that share one
+    rank); None where it can."""
+    if stage == "train-branch" or torchrun_world() == 1:
+        return None
+    return f"{stage} runs as one process; only train-branch runs under torchrun"
 
 
 def _coerce(value: str, typ: Any) -> Any:

@@ -45,7 +45,7 @@ from shapemask_studio.core.nets import (DESCRIPTOR, OUTLINE, PROFILE, STANDARDIZ
                                         JointMaskNet, branch_args, fast_bf16_cpu, front_descriptors, mask_outline,
                                         mask_profiles)
 from shapemask_studio.core.resources import sha256_of
-from training.config import REPO, git_commit, write_run_record
+from training.config import REPO, git_commit, single_process_refusal, torchrun_world, write_run_record
 from training.dataset import oversampled
 
 VIEW_OF = {"frontal": "front", "lateral": "lateral"}
@@ -82,7 +82,7 @@ def mean_vertex_mm(pred_w: torch.Tensor, true_w: torch.Tensor, space: BodySpace,
 
 def _dist():
     """(rank, world, is_distributed) from torchrun's environment, initializing the group."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
+    world = torchrun_world()
     if world > 1 and not torch.distributed.is_initialized():
         backend = "nccl" if torch.cuda.is_available() else "gloo"
         torch.distributed.init_process_group(backend)
@@ -99,16 +99,19 @@ def _device() -> torch.device:
 
 
 def _single_process(stage: str) -> None:
-    """Stages other than train-branch are one process: refuse to run as several torchrun ranks (they would
-    all write the same files)."""
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
-        raise SystemExit(f"{stage} runs as one process: start it without torchrun")
+    """Refuse a stage that is one process (all but train-branch) started under torchrun, for the callers of the
+    Python API (the stage command says it before this)."""
+    why = single_process_refusal(stage)
+    if why:
+        raise SystemExit(f"{why}: start it without torchrun")
 
 
 #: BranchConfig keys that a resumed run may change (they do not change what is trained)
 RESUME_FREE = ("run_dir", "workers", "threads", "val_every", "val_limit", "max_minutes", "max_steps")
 #: exit status of a stage stopped before its end (``--max_minutes``, ``--max_steps``): run it again to resume
 EXIT_INCOMPLETE = 75
+#: where a joint head's epochs are saved while it is fitted (gone once its ckpt.pt is written)
+JOINT_PARTIAL = "fit_partial.pt"
 
 
 def _fingerprint(cfg, data_dir: Path, world: int = 1) -> dict:
@@ -160,8 +163,9 @@ def _check_resume(ck: dict, fingerprint: dict, ckpt_path: Path) -> None:
 
 
 def _lock_run_dir(run_dir: Path):
-    """An exclusive lock on a branch run's folder, held while the returned file stays open: a second trainer on
-    the same folder (the same command started twice) is refused instead of writing the same checkpoint."""
+    """An exclusive lock on a branch or joint run's folder, held while the returned file stays open: a second
+    trainer on the same folder (the same command started twice) is refused instead of writing the same
+    checkpoint."""
     import fcntl
 
     key = run_dir.resolve()
@@ -840,7 +844,14 @@ def run_joint(cfg: JointConfig) -> Path:
     if args.outline and "train_front_outline" not in f.files:  # (a head without profiles reads no outlines)
         raise SystemExit(f"{cfg.features} has no outline readings: run extract-features again (it writes them), "
                          "or train-joint with --outline=false")
+    _lock_run_dir(run_dir)  # (held until this process ends)
     write_run_record(run_dir, "train-joint", cfg)  # (after the checks: a run refused leaves the last record)
+    # A fit cut off between two epochs goes on from the last one's checkpoint where it fits the same head to the
+    # same features; the closed-form ridge before it is made again (the same, a few minutes).
+    partial = run_dir / JOINT_PARTIAL
+    fit_key = {"config": {k: v for k, v in asdict(cfg).items() if k not in ("run_dir", "threads")},
+               "features": _features_made_from(REPO / cfg.features) or _file_key(REPO / cfg.features),
+               "body_space_sha256": sha256_of(REPO / "resources" / "body_space.npz")}
 
     x, vx = joint_inputs(f, "train", args), joint_inputs(f, "test", args)
     y, vy = (torch.from_numpy(f[f"{s}_target"].astype(np.float32)) for s in ("train", "test"))
@@ -890,12 +901,13 @@ def run_joint(cfg: JointConfig) -> Path:
             writer.writeheader()
             writer.writerow({"step": 0, "train_loss": "", "val_mm": f"{validate(sample) if args.residual else val:.3f}"})
             if args.residual:
-                _train_residual(model, cfg, z, y, rows, sigma ** 2, lambda: validate(sample), writer, logf)
+                _train_residual(model, cfg, z, y, rows, sigma ** 2, lambda: validate(sample), writer, logf,
+                                (partial, fit_key))
                 val = validate()
         if args.residual:
             plot_curves(log_path, run_dir / "curves.png")
     else:
-        val = _train_layers(model, cfg, x, y, rows, sigma ** 2, validate, log_path)
+        val = _train_layers(model, cfg, x, y, rows, sigma ** 2, validate, log_path, (partial, fit_key))
         plot_curves(log_path, run_dir / "curves.png")
     layout = str(f["lateral_layout"]) if "lateral_layout" in f.files else "paper"
     branches = {name: str(f[f"{view}_branch"]) for name, view in (("frontal", "front"), ("lateral", "lateral"))
@@ -903,6 +915,7 @@ def run_joint(cfg: JointConfig) -> Path:
     save_atomic({"model": model.state_dict(), "args": asdict(model.args), "config": asdict(cfg),
                  "val_mm": val, "lateral_layout": layout, **({"readouts": readouts} if readouts else {}),
                  **({"branches": branches} if branches else {})}, run_dir / "ckpt.pt")
+    partial.unlink(missing_ok=True)
     kind = ("ridge and residual MLP, last epoch" if args.residual else "ridge") if cfg.linear else "three layers, last epoch"
     print(f"joint head ({kind}): synthetic test mean vertex error {val:.2f} mm")
     return run_dir
@@ -931,12 +944,13 @@ def _fit_readouts(model: JointMaskNet, xtx: torch.Tensor, xty: torch.Tensor, lam
 
 
 def _train_residual(model: JointMaskNet, cfg: JointConfig, z: torch.Tensor, y: torch.Tensor, rows: torch.Tensor,
-                    sigma2: torch.Tensor, validate: Callable[[], float], writer: csv.DictWriter, logf) -> float:
+                    sigma2: torch.Tensor, validate: Callable[[], float], writer: csv.DictWriter, logf,
+                    resume: tuple[Path, dict] | None = None) -> float:
     """The residual MLP (``JointArgs.residual``) trained on what the fitted ridge (``model.fc``, fixed)
     leaves of the training rows ``rows`` of the standardized inputs ``z``: the squared vertex error
     (the whitened difference weighted by the body space's variances ``sigma2``), AdamW with cosine decay
-    to 5 %, ``residual_epochs`` epochs, the last one kept. ``validate`` scores each epoch for the log
-    -> the last one's figure."""
+    to 5 %, ``residual_epochs`` epochs, the last one kept. ``validate`` scores each epoch for the log; ``resume``
+    as :func:`_fit_epochs` takes it -> the last one's figure."""
     with torch.no_grad():
         base = torch.cat([model.fc(z[s:s + 65536]) for s in range(0, len(z), 65536)])
 
@@ -945,11 +959,12 @@ def _train_residual(model: JointMaskNet, cfg: JointConfig, z: torch.Tensor, y: t
         return (d ** 2 * sigma2).sum(1).mean() / sigma2.sum()
 
     return _fit_epochs(model, model.res.parameters(), cfg, rows, cfg.residual_epochs, cfg.residual_lr, 0, loss_of,
-                       validate, writer, logf, "joint residual")
+                       validate, writer, logf, "joint residual", resume)
 
 
 def _train_layers(model: JointMaskNet, cfg: JointConfig, x: tuple, y: torch.Tensor, rows: torch.Tensor,
-                  sigma2: torch.Tensor, validate: Callable[[], float], log_path: Path) -> float:
+                  sigma2: torch.Tensor, validate: Callable[[], float], log_path: Path,
+                  resume: tuple[Path, dict] | None = None) -> float:
     """The paper's three layers trained on the descriptors (AdamW, cosine schedule, the shape loss over
     the body space's ``sigma2``); the last epoch's head is kept -> its synthetic test error."""
     # The head kept is the last epoch's (the cosine schedule's end). The synthetic test split's
@@ -962,23 +977,39 @@ def _train_layers(model: JointMaskNet, cfg: JointConfig, x: tuple, y: torch.Tens
         writer = csv.DictWriter(logf, ["step", "train_loss", "val_mm"])
         writer.writeheader()
         return _fit_epochs(model, model.parameters(), cfg, rows, cfg.epochs, cfg.lr, 100, loss_of, validate,
-                           writer, logf, "joint")
+                           writer, logf, "joint", resume)
 
 
 def _fit_epochs(model: nn.Module, params, cfg: JointConfig, rows: torch.Tensor, epochs: int, lr: float, warmup: int,
                 loss_of: Callable[[torch.Tensor, int, int], torch.Tensor], validate: Callable[[], float],
-                writer: csv.DictWriter, logf, desc: str) -> float:
+                writer: csv.DictWriter, logf, desc: str, resume: tuple[Path, dict] | None = None) -> float:
     """AdamW over ``params`` for ``epochs`` passes over the (weighted) training ``rows``, shuffled, in
     batches of ``cfg.batch``; the learning rate warmed up over ``warmup`` steps, then cosine decay to 5 %.
     ``loss_of(rows of the batch, step, total steps)`` is the batch's loss. Each epoch is validated and
-    logged -> the last epoch's figure."""
+    logged -> the last epoch's figure.
+
+    ``resume`` = (path, key): after each epoch the fit so far (the model, the optimizer, the random states, the
+    log's rows) is saved there with ``key``; a fit started again with the same key goes on after the last epoch
+    saved, to the same head as one not cut off. One saved with another key is set aside."""
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=cfg.weight_decay)
     n = len(rows)
     steps_per_epoch = max(1, n // cfg.batch)
     total = epochs * steps_per_epoch
     g = torch.Generator().manual_seed(cfg.seed)
-    val, step = float("nan"), 0
-    for _ in tqdm(range(epochs), desc=desc):
+    val, step, start, logged = float("nan"), 0, 0, []
+    if resume is not None and resume[0].is_file():
+        ck = _load_checkpoint(resume[0], keys=("model", "epoch", "key"))
+        if json.dumps(ck["key"], sort_keys=True) != json.dumps(resume[1], sort_keys=True):
+            print(f"{desc}: {resume[0]} is a fit of other settings or features: starting over")
+        elif ck["epoch"] <= epochs:
+            model.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optimizer"])
+            g.set_state(ck["generator"])
+            torch.set_rng_state(ck["torch_rng"])
+            start, step, val, logged = ck["epoch"], ck["step"], ck["val"], list(ck["log"])
+            writer.writerows(logged)
+            print(f"{desc}: resumed after epoch {start} of {epochs} ({resume[0]})")
+    for epoch in tqdm(range(start, epochs), desc=desc, initial=start, total=epochs):
         model.train()
         perm = rows[torch.randperm(n, generator=g)]
         tot = 0.0
@@ -993,9 +1024,20 @@ def _fit_epochs(model: nn.Module, params, cfg: JointConfig, rows: torch.Tensor, 
             step += 1
             tot += loss.item()
         val = validate()
-        writer.writerow({"step": step, "train_loss": f"{tot / steps_per_epoch:.5f}", "val_mm": f"{val:.3f}"})
+        logged.append({"step": step, "train_loss": f"{tot / steps_per_epoch:.5f}", "val_mm": f"{val:.3f}"})
+        writer.writerow(logged[-1])
         logf.flush()
+        if resume is not None:
+            save_atomic({"model": model.state_dict(), "optimizer": opt.state_dict(), "generator": g.get_state(),
+                         "torch_rng": torch.get_rng_state(), "epoch": epoch + 1, "step": step, "val": val,
+                         "log": logged, "key": resume[1]}, resume[0])
     return val
+
+
+def _file_key(path: Path) -> dict:
+    """A file, as far as its name, size and time tell it (for one too large to hash each run)."""
+    st = path.stat()
+    return {"path": str(path), "bytes": st.st_size, "mtime_ns": st.st_mtime_ns}
 
 
 # ------------------------------------------------------------ shipping

@@ -604,6 +604,71 @@ def test_a_whole_lateral_layout_goes_from_the_render_to_the_weights_and_is_never
                             out_dir=str(tmp_path / "eval"), figures_dir=str(tmp_path / "eval"), threads=1))
 
 
+def _synthetic_features(path: Path, n_train: int = 600, n_test: int = 100) -> Path:
+    """A features file as extract-features writes it (both frontal readings, the lateral descriptor, both views'
+    profiles and outline readings), of random inputs whose targets are a noisy linear function of them."""
+    from shapemask_studio.core.nets import DESCRIPTOR, OUTLINE, PROFILE
+
+    rng = np.random.default_rng(0)
+    widths = {"front": DESCRIPTOR, "front_mirror": DESCRIPTOR, "lateral": DESCRIPTOR, "front_profile": PROFILE,
+              "lateral_profile": PROFILE, "front_outline": OUTLINE, "lateral_outline": OUTLINE}
+    mix = {k: rng.normal(0, 0.05, (w, 50)) for k, w in widths.items()}
+    out = {}
+    for split, n in (("train", n_train), ("test", n_test)):
+        cols = {k: rng.random((n, w)).astype(np.float32) for k, w in widths.items()}
+        out.update({f"{split}_{k}": v for k, v in cols.items()})
+        target = sum(v @ mix[k] for k, v in cols.items())
+        out[f"{split}_target"] = (target - target.mean(0) + rng.normal(0, 0.1, target.shape)).astype(np.float32)
+    out["train_base"] = np.arange(n_train) < 50
+    np.savez(path, **out)
+    return path
+
+
+def test_a_cut_off_joint_fit_resumes_to_the_same_head(tmp_path, monkeypatch, capsys):
+    """The residual MLP's epochs are saved as it trains: a fit cut off after its second epoch goes on from
+    there to the same head and log as one not cut off, and leaves no partial fit behind; a partial fit of
+    other settings is set aside, not resumed."""
+    import training.train as train
+    from training.train import JOINT_PARTIAL, JointConfig, run_joint
+
+    feats = _synthetic_features(tmp_path / "features.npz")
+    cfg = dict(features=str(feats), residual_epochs=4, batch=64, threads=1,
+               profiles=False, readouts=False)  # (the descriptors alone: small solves)
+    full = run_joint(JointConfig(run_dir=str(tmp_path / "full"), **cfg))
+    assert not (full / JOINT_PARTIAL).exists()
+
+    real_save = train.save_atomic
+
+    def killed_after_two_epochs(obj, path):
+        real_save(obj, path)
+        if path.name == JOINT_PARTIAL and obj["epoch"] == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "save_atomic", killed_after_two_epochs)
+    cut = tmp_path / "cut"
+    with pytest.raises(KeyboardInterrupt):
+        run_joint(JointConfig(run_dir=str(cut), **cfg))
+    monkeypatch.setattr(train, "save_atomic", real_save)
+    assert (cut / JOINT_PARTIAL).is_file() and not (cut / "ckpt.pt").exists()
+    capsys.readouterr()
+    run_joint(JointConfig(run_dir=str(cut), **cfg))
+    assert "resumed after epoch 2 of 4" in capsys.readouterr().out
+    a, b = (torch.load(d / "ckpt.pt", weights_only=True) for d in (full, cut))
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    assert (full / "log.csv").read_text() == (cut / "log.csv").read_text(), "each epoch logged once"
+    assert not (cut / JOINT_PARTIAL).exists()
+
+    monkeypatch.setattr(train, "save_atomic", killed_after_two_epochs)
+    with pytest.raises(KeyboardInterrupt):
+        run_joint(JointConfig(run_dir=str(cut), **cfg))
+    monkeypatch.setattr(train, "save_atomic", real_save)
+    capsys.readouterr()
+    other = run_joint(JointConfig(run_dir=str(cut), **{**cfg, "residual_lr": 5e-4}))
+    assert "other settings or features: starting over" in capsys.readouterr().out
+    assert len((other / "log.csv").read_text().splitlines()) == 2 + 4
+
+
 def test_loss_terms():
     from training.train import lam_at, shape_loss
 
