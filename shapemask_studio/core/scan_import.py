@@ -57,8 +57,8 @@ PROBE_FACES = 60_000  #: the facing is scored on a copy decimated to this
 SPECK_AREA_FRACTION = 0.002  #: connected pieces smaller than this share of the area are dropped
 APART_AREA_FRACTION = 0.05  #: pieces under this share of the area are dropped where they lie apart from the body
 APART_DISTANCE = 0.05  #: ... further than this share of the body's extent from its larger pieces
-FLAT_RATIO = 0.03  #: a piece thinner than this share of its width is flat ...
-FLAT_MIN_SIZE = 0.5  #: ... and dropped (a floor, a wall) where its width is this share of the body's length
+FLAT_RATIO = 0.08  #: a piece thinner than this share of its width is flat (a turntable 2 cm thick and 80 cm wide: 0.05) ...
+FLAT_MIN_SIZE = 0.15  #: ... and dropped (a floor, a wall) where its width is this share of the body's length
 N_SAMPLES = 40_000  #: area-weighted surface samples for detection and alignment
 N_DISTANCE_SAMPLES = 300_000  #: denser samples for distances
 FACINGS = ("-y", "+y", "-x", "+x", "-z", "+z")
@@ -378,7 +378,7 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
         v, f = cluster_decimate(v, f, DECIMATE_TO_FACES)
         notices.append(f"decimated from {n0} to {len(f)} faces (vertex clustering) to fit in memory")
     labels, face_piece, piece_area = _pieces(v, f)
-    flat = _flat_pieces(v, labels, piece_area >= APART_AREA_FRACTION * piece_area.sum())
+    flat = _flat_pieces(v, labels, piece_area)
     if flat.any() and not flat.all():
         n = int(flat.sum())
         notices.append(f"dropped {n} large flat piece{'s' if n > 1 else ''} (a floor, a wall: "
@@ -401,7 +401,10 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
                        f"({figure_area[main] / piece_area.sum():.0%} of the area) and dropped the other"
                        f"{'s' if n_figures > 2 else ''} ({int(other[face_piece].sum())} faces); "
                        "crop the scan to one person to choose another")
-    apart = _apart_from_the_body(v, labels, big & ~other) & ~small & ~other
+    # The body is the main figure's large pieces and what lies near them, piece to piece (a hand that a hole cut
+    # off at the wrist lies near the forearm, which a hole cut off at the elbow). A large piece of no figure's
+    # size apart from it (the scanning rig over the head, a pole or a stool beside the body) is not body.
+    apart = _apart_from_the_body(v, labels, big & (figure == main)) & ~small & ~other
     drop = small | apart | other
     if drop.any() and not drop.all():
         for dropped, where in ((small, ""), (apart, " apart from the body")):
@@ -421,20 +424,32 @@ def _pieces(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     return labels, face_piece, np.bincount(face_piece, face_areas(v, f), minlength=labels.max() + 1)
 
 
-def _flat_pieces(v: np.ndarray, labels: np.ndarray, large: np.ndarray) -> np.ndarray:
-    """Per connected piece: whether it is one of the ``large`` ones, flat (thinner than FLAT_RATIO of its
+def _flat_pieces(v: np.ndarray, labels: np.ndarray, area: np.ndarray) -> np.ndarray:
+    """Per connected piece (of ``area`` each): whether it is a large one, flat (thinner than FLAT_RATIO of its
     width) and at least FLAT_MIN_SIZE as wide as the largest of the others is long: the floor a person stands
-    on in a photogrammetry scan, a wall behind them. No part of a body is flat (a patch of skin that holes cut
-    out is curved, and small)."""
-    spread = np.zeros((len(large), 3))  # each piece's spread along its principal axes, widest first
-    for i in np.flatnonzero(large):
-        pts = v[labels == i]
-        if len(pts) >= 4:
-            spread[i] = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False) / np.sqrt(len(pts))
-    flat = large & (spread[:, 2] < FLAT_RATIO * spread[:, 0])
-    if not flat.any() or not (large & ~flat).any():
-        return np.zeros(len(large), bool)
-    return flat & (spread[:, 1] >= FLAT_MIN_SIZE * spread[large & ~flat, 0].max())
+    on in a photogrammetry scan, a turntable, a wall behind them. No part of a body is flat (a patch of skin
+    that holes cut out is curved, and small). Large is a share of the area that the flat pieces found leave (a
+    floor of many times the body's area would leave no piece of the body large beside it)."""
+    spread: dict[int, np.ndarray] = {}  # a piece's spread along its principal axes, widest first
+
+    def spread_of(i: int) -> np.ndarray:
+        if i not in spread:
+            pts = v[labels == i]
+            spread[i] = (np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False) / np.sqrt(len(pts))
+                         if len(pts) >= 4 else np.zeros(3))
+        return spread[i]
+
+    flat = np.zeros(len(area), bool)
+    while True:
+        large = ~flat & (area >= APART_AREA_FRACTION * area[~flat].sum())
+        thin = [i for i in np.flatnonzero(large) if spread_of(i)[2] < FLAT_RATIO * spread_of(i)[0]]
+        if not thin:
+            break
+        flat[thin] = True
+    if not flat.any() or not large.any():
+        return np.zeros(len(area), bool)
+    body_length = max(spread_of(i)[0] for i in np.flatnonzero(large))
+    return flat & np.array([flat[i] and spread_of(i)[1] >= FLAT_MIN_SIZE * body_length for i in range(len(area))])
 
 
 def _figures(v: np.ndarray, labels: np.ndarray, big: np.ndarray) -> np.ndarray:
@@ -459,18 +474,24 @@ def _figures(v: np.ndarray, labels: np.ndarray, big: np.ndarray) -> np.ndarray:
 
 
 def _apart_from_the_body(v: np.ndarray, labels: np.ndarray, body_pieces: np.ndarray) -> np.ndarray:
-    """Per connected piece: whether it lies further than APART_DISTANCE of the body's extent from the body's
-    pieces (``body_pieces``, the larger ones): a bit of the scanning rig over the head, a stand beside the body,
-    which would otherwise set the scan's height and its framing. A hand or a foot that a hole in the scan cut off
-    lies near the body and stays."""
-    if body_pieces.all():
-        return np.zeros(len(body_pieces), bool)
-    on_body = body_pieces[labels]
-    body = v[on_body]
-    gap = np.full(len(body_pieces), np.inf)
-    d, _ = cKDTree(body).query(v[~on_body], k=1)
-    np.minimum.at(gap, labels[~on_body], d)
-    return (gap > APART_DISTANCE * float(np.ptp(body, axis=0).max())) & ~body_pieces
+    """Per connected piece: whether it lies further than APART_DISTANCE of the body's extent from the body: its
+    pieces (``body_pieces``, the larger ones) and, piece to piece, every piece within that reach of one of the
+    body's. Apart are a bit of the scanning rig over the head, a stand beside the body, which would otherwise
+    set the scan's height and its framing. A hand or a foot that a hole in the scan cut off lies near the body
+    (or near a forearm that another hole cut off) and stays."""
+    near = body_pieces.copy()
+    if near.all():
+        return np.zeros(len(near), bool)
+    reach = APART_DISTANCE * float(np.ptp(v[near[labels]], axis=0).max())
+    added = near.copy()
+    while added.any() and not near.all():
+        off = ~near[labels]
+        gap = np.full(len(near), np.inf)
+        d, _ = cKDTree(v[added[labels]]).query(v[off], k=1, distance_upper_bound=reach)
+        np.minimum.at(gap, labels[off], d)
+        added = (gap <= reach) & ~near
+        near |= added
+    return ~near
 
 
 def _parse_axis(text: str, what: str) -> np.ndarray:

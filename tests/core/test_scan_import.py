@@ -294,6 +294,57 @@ def test_a_floor_under_the_feet_is_dropped(tmp_path, body_space, body_coeffs):
     assert len(scan.faces) == len(alone.faces) and scan.notices[1:] == alone.notices
 
 
+@pytest.mark.parametrize("kind", ["turntable", "huge floor"])
+def test_a_turntable_or_a_floor_of_many_times_the_bodys_area_is_dropped(tmp_path, body_space, body_coeffs, kind):
+    """A turntable under the feet (a disc 80 cm wide and 2 cm thick: its own spread is 5 % as thin as wide) and
+    a floor of 6 x 6 m (more than 19 times the body's area: beside it no piece of the body is a large share of
+    the scan's) are flat pieces, dropped; the body is as without them."""
+    path = tmp_path / "floor.ply"
+    make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0,
+              noise_mm=0.0, offset=(0.0, 0.0, 0.0))
+    alone = scan_import.load_scan(path)
+    mesh = trimesh.load(str(path), process=False)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    if kind == "turntable":
+        floor = trimesh.creation.cylinder(radius=0.4, height=0.02, sections=64)
+        floor = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(floor.vertices, floor.faces, 0.03))
+    else:
+        floor = trimesh.creation.box((6.0, 6.0, 0.01))
+        floor = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(floor.vertices, floor.faces, 0.3))
+    floor.apply_translation([v[:, 0].mean(), v[:, 1].mean(), v[:, 2].min() - 0.012])
+    trimesh.util.concatenate([trimesh.Trimesh(v, f, process=False), floor]).export(str(path))
+    scan = scan_import.load_scan(path)
+    assert any(n.startswith("dropped 1 large flat piece") for n in scan.notices), scan.notices
+    assert scan.detected["up"] == "+z" and abs(scan.height_m - HEIGHT_M) < 0.005, scan.detected
+    assert len(scan.faces) == len(alone.faces)
+
+
+def test_a_large_piece_apart_is_dropped_and_a_hand_cut_off_twice_is_kept(tmp_path, body_space, body_coeffs):
+    """A box of the rig 20 cm over the head, 10 % of the scan's area (too large for a loose piece, too small for
+    a second person), would make the body 2 m tall or turn it upside down: it is dropped. A hand that holes cut
+    off at the wrist, beside a forearm that another cut off at the elbow, lies near the body through the
+    forearm: both stay."""
+    path = tmp_path / "rig.ply"
+    make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0,
+              noise_mm=0.0, offset=(0.0, 0.0, 0.0))
+    mesh = trimesh.load(str(path), process=False)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    tip = np.linalg.norm(v - v[np.flatnonzero(v[:, 0] == v[:, 0].max())[0]], axis=1)
+    f = f[~((((tip > 0.16) & (tip < 0.18)) | ((tip > 0.40) & (tip < 0.42)))[f]).any(axis=1)]
+    rig = trimesh.creation.box((0.3, 0.2, 0.1))
+    rig = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(rig.vertices, rig.faces, 0.02))
+    rig.apply_translation([0.0, 0.0, v[:, 2].max() + 0.25])
+    body_area = scan_import.face_areas(v, f).sum()
+    assert 0.05 < rig.area / (rig.area + body_area) < 0.2
+    trimesh.util.concatenate([trimesh.Trimesh(v, f, process=False), rig]).export(str(path))
+    scan = scan_import.load_scan(path)
+    assert any(n.startswith(f"dropped 1 loose piece apart from the body ({len(rig.faces)} faces") for n in scan.notices), \
+        scan.notices
+    assert scan.detected["up"] == "+z" and abs(scan.height_m - HEIGHT_M) < 0.005, scan.detected
+    kept = np.isin(np.arange(len(v)), f)
+    assert np.ptp(scan.vertices[:, 0]) == pytest.approx(np.ptp(v[kept, 0]), abs=1e-6), "the hand is kept"
+
+
 def test_nan_vertices_are_dropped_with_a_notice(tmp_path, body_space, body_coeffs):
     path = tmp_path / "nan.ply"
     make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0)
