@@ -158,8 +158,7 @@ def _print(report: dict, as_json: bool, lines: list[str]) -> None:
 # ------------------------------------------------------------ reconstruct
 def cmd_reconstruct(args) -> dict:
     from shapemask_studio.core import export, measure, skeleton
-    from shapemask_studio.core.masks import LATERAL_LAYOUTS
-    from shapemask_studio.core.refine import NOT_REFINED, REFINE_KEY, kept_initial_reason, not_refined_reason, refine
+    from shapemask_studio.core.refine import refine
 
     t0 = time.perf_counter()
     from_masks = args.front is not None or args.lateral is not None
@@ -208,12 +207,7 @@ def cmd_reconstruct(args) -> dict:
     if args.refine:
         pred = refine(predictor, pred)
 
-    header = f"shapemask reconstruct: {pred.net} net"
-    if pred.lateral_layout and pred.lateral_layout != predictor.lateral_layout:  # the other layout's weights
-        header += f", lateral mask read in the {pred.lateral_layout} layout ({LATERAL_LAYOUTS[pred.lateral_layout]})"
-    if args.refine:  # say what refinement did: it may have kept the network's body
-        refined = pred.repairs.get(REFINE_KEY, [{}])[0].get("kept") == "refined"
-        header += ", refined to the silhouettes" if refined else ", refinement asked for, the network's body kept"
+    header = f"shapemask reconstruct: {pred.net} net" + _how_made(pred, args.refine)
     if scan is not None:
         height_cm = args.height_cm if args.height_cm is not None else scan.height_m * 100.0
         scale, shift = scan_import.fit_transform(pred, scan)
@@ -264,13 +258,7 @@ def cmd_reconstruct(args) -> dict:
 
     lines = [f"wrote {out} ({pred.net} net, IoU {_iou_text(pred.iou)})"]
     if "refine" in report:
-        r = report["refine"]
-        if r.get("stopped_early") in NOT_REFINED:
-            lines.append(f"not refined: {not_refined_reason(r)}")
-        else:
-            why = kept_initial_reason(r)
-            lines.append(f"refined: IoU {_iou_text(r['iou_before'])} -> {_iou_text(r['iou_after'])}, "
-                         f"kept the {r['kept']} body" + (f" ({why})" if why else ""))
+        lines.append(_refine_line(report["refine"]))
     if scan is not None:
         d = report["scan"]["distance_to_scan"]
         det = scan.detected
@@ -286,8 +274,8 @@ def cmd_reconstruct(args) -> dict:
 
 def _repair_lines(repairs: dict) -> list[str]:
     """One line per repair step of each view's mask, with its note where it has one."""
-    return [f"repair ({view}): {s['step']} {s['changed_px']} px" + (f" ({s['note']})" if s.get("note") else "")
-            for view, steps in repairs.items() for s in steps]
+    return [f"repair ({view}): {s['step']}" + (f" {s['changed_px']} px" if s["changed_px"] else "")
+            + (f" ({s['note']})" if s.get("note") else "") for view, steps in repairs.items() for s in steps]
 
 
 # ------------------------------------------------------------------ masks
@@ -323,6 +311,32 @@ def cmd_masks(args) -> dict:
 
 
 # ------------------------------------------------------------------- swap
+def _how_made(pred, refine_asked: bool) -> str:
+    """What an OBJ header says of how its body was made: the layout its lateral mask was read in, and what
+    refinement did where it was asked for (it may have kept the network's body)."""
+    from shapemask_studio.core.masks import LATERAL_LAYOUTS
+    from shapemask_studio.core.refine import REFINE_KEY
+
+    text = ""
+    if pred.lateral_layout:
+        text += f", lateral mask read in the {pred.lateral_layout} layout ({LATERAL_LAYOUTS[pred.lateral_layout]})"
+    if refine_asked:
+        refined = pred.repairs.get(REFINE_KEY, [{}])[0].get("kept") == "refined"
+        text += ", refined to the silhouettes" if refined else ", refinement asked for, the network's body kept"
+    return text
+
+
+def _refine_line(r: dict) -> str:
+    """The line that says what refinement did, from its report."""
+    from shapemask_studio.core.refine import NOT_REFINED, kept_initial_reason, not_refined_reason
+
+    if r.get("stopped_early") in NOT_REFINED:
+        return f"not refined: {not_refined_reason(r)}"
+    why = kept_initial_reason(r)
+    return (f"refined: IoU {_iou_text(r['iou_before'])} -> {_iou_text(r['iou_after'])}, kept the {r['kept']} body"
+            + (f" ({why})" if why else ""))
+
+
 def cmd_swap(args) -> dict:
     from shapemask_studio.core import export, measure
     from shapemask_studio.core.refine import refine
@@ -348,16 +362,20 @@ def cmd_swap(args) -> dict:
         if args.refine:
             pred = refine(predictor, pred)
         path = out_dir / f"{name}.obj"
-        header = f"shapemask swap: front {Path(front).name} + lateral {Path(lateral).name}\n" \
-                 f"canonical frame: metres, Z up, facing -Y, stature {height_cm:g} cm"
+        header = (f"shapemask swap: front {Path(front).name} + lateral {Path(lateral).name}"
+                  + _how_made(pred, args.refine) + f"\ncanonical frame: metres, Z up, facing -Y, stature {height_cm:g} cm")
         files[path] = export.to_obj(export.to_canonical(pred.vertices, height_cm), space.faces, header=header)
         entry = {"front": str(front), "lateral": str(lateral), "obj": str(path)}
         entry.update(_prediction_report(pred, measure.measure(pred.vertices, space, height_cm)))
         entry["warnings"] = _fit_warnings(pred)
         report["bodies"][name] = entry
     files[out_dir / "swap.json"] = json.dumps(report, indent=1) + "\n"
+    inputs = (args.a_front, args.a_lateral, args.b_front, args.b_lateral)
+    for path in files:
+        _check_not_input(path, "--out-dir", inputs)
     _write(files, (out_dir,))
     _print(report, args.json, [f"wrote {p}" for p in files] + [
+        f"{name}: {_refine_line(entry['refine'])}" for name, entry in report["bodies"].items() if "refine" in entry] + [
         f"warning ({name}): {w}" for name, entry in report["bodies"].items() for w in entry["warnings"]])
     return report
 

@@ -275,6 +275,29 @@ def test_swap(inputs, tmp_path, capsys):
     for name in names[:2]:
         v = np.asarray(_obj(tmp_path / "sw" / name).vertices)
         assert len(v) == N_VERTICES and np.ptp(v[:, 2]) == pytest.approx(1.70, abs=1e-6)
+        header = (tmp_path / "sw" / name).read_text().splitlines()[0]
+        layout = report["bodies"][name[:-4]]["lateral_layout"]
+        assert f"lateral mask read in the {layout} layout" in header, header
+
+
+def test_swap_says_what_refinement_did_and_never_writes_over_an_input(inputs, tmp_path, capsys):
+    """With --refine, each body's line says whether it was refined or why not, as reconstruct's does; an input
+    file named like one of the outputs in --out-dir is refused, not overwritten."""
+    out = tmp_path / "sw"
+    rc, stdout, err = run(["swap", "--a-front", inputs["a_front"], "--a-lateral", inputs["a_lateral"],
+                           "--b-front", inputs["b_front"], "--b-lateral", inputs["b_lateral"], "--out-dir", out,
+                           "--refine"], capsys)
+    assert rc == 0, err
+    for name in ("a_front_b_lateral", "b_front_a_lateral"):
+        assert any(line.startswith(f"{name}: refined: ") or line.startswith(f"{name}: not refined: ")
+                   for line in stdout.splitlines()), stdout
+        assert "refine" in (out / f"{name}.obj").read_text().splitlines()[0]
+    inside = out / "swap.json"
+    inside.write_bytes(Path(inputs["a_front"]).read_bytes())
+    rc, _, err = run(["swap", "--a-front", inside, "--a-lateral", inputs["a_lateral"],
+                      "--b-front", inputs["b_front"], "--b-lateral", inputs["b_lateral"], "--out-dir", out], capsys)
+    assert rc == 2 and "is one of the inputs" in err
+    assert inside.read_bytes() == Path(inputs["a_front"]).read_bytes()
 
 
 # -------------------------------------------------------------------- errors

@@ -640,7 +640,7 @@ class RepairReport:
 
 
 def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask",
-               hint: str = "draw a person, head up") -> tuple[np.ndarray, RepairReport]:
+               hint: str = "draw a person, head up", keep_parts: bool = False) -> tuple[np.ndarray, RepairReport]:
     """Repair a bool mask: keep the body component, drop specks, fill holes, close small gaps.
 
     Raises :class:`ShapeMaskError` for an empty mask, an all-white one, or one
@@ -652,6 +652,9 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
     close_px : radius of the closing; default ~1 px at the network's resolution
     view : name used in error messages ("front", "lateral")
     hint : what the message for a mask that is not a body tells the user to do
+    keep_parts : keep every part past a speck's size that the closing left apart from the largest, not the
+        largest alone (a scan's view, of pieces near the body only: a hole right round a knee leaves the shin
+        apart, and it is body); the step ``keep_parts`` says how many
     """
     m = np.asarray(mask, bool)
     report = RepairReport()
@@ -708,7 +711,20 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
         report.add("close_gaps", int(closed.sum() - sub.sum()), radius_px=int(close_px))
         sub = closed
     labels, n = ndimage.label(sub, structure=_EIGHT)
-    if n > 1:
+    if n > 1 and keep_parts:
+        sizes = np.bincount(labels.ravel())
+        sizes[0] = 0
+        keep = sizes >= SPECK_FRACTION * sizes.max()
+        parts = int(np.count_nonzero(keep))
+        if parts > 1:
+            report.steps.append({"step": "keep_parts", "changed_px": 0, "parts": parts, "note": (
+                f"the {view} view shows {parts} parts apart (a hole right round a limb cuts it through): all "
+                "are kept; fill the hole in the scan, or paint over the gap, for the best body")})
+        kept = keep[labels]
+        speck_px += int(sub.sum() - kept.sum())
+        speck_n += n - parts
+        sub = kept
+    elif n > 1:
         sizes = np.bincount(labels.ravel())[1:]
         biggest = int(np.argmax(sizes)) + 1
         kept = labels == biggest

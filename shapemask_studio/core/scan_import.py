@@ -216,11 +216,10 @@ def _ends_mid_line(path) -> bool:
     if suffix == ".stl":
         size = path.stat().st_size
         with open(path, "rb") as fh:
-            head = fh.read(84)
-            text = head.lstrip().startswith(b"solid") and b"facet" in head + fh.read(1024)
-            if text:
+            if _text_stl(path):
                 fh.seek(max(0, size - 512))
                 return b"endsolid" not in fh.read()
+            head = fh.read(84)
         if len(head) < 84:
             return False
         return size < 84 + 50 * int.from_bytes(head[80:84], "little")
@@ -270,6 +269,18 @@ def _complete_record(line: str, suffix: str) -> bool:
     return key in _OBJ_KEYWORDS
 
 
+def _cut_off_message(path: Path) -> str:
+    binary_stl = Path(path).suffix.lower() == ".stl" and not _text_stl(Path(path))
+    return ("it looks cut off (" + ("it holds fewer triangles than its header counts" if binary_stl else
+                                   "its last line is incomplete") + "): copy or export it again")
+
+
+def _text_stl(path: Path) -> bool:
+    with open(path, "rb") as fh:
+        head = fh.read(84)
+        return head.lstrip().startswith(b"solid") and b"facet" in head + fh.read(1024)
+
+
 class _Renamed(io.BufferedReader):
     """A binary file whose ``name`` is what it is given (trimesh names the mesh after its file's name, and
     cannot hash a name that is not UTF-8)."""
@@ -305,7 +316,7 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
         cut = _ends_mid_line(path)
     except OSError as exc:  # no permission, a device error
         raise ShapeMaskError(f"cannot read scan {path}: {exc.strerror or exc}") from exc
-    cut_off = "it looks cut off (its last line is incomplete): copy or export it again"
+    cut_off = _cut_off_message(path)
 
     def refuse(message: str) -> ShapeMaskError:
         return ShapeMaskError(f"{message}; {cut_off}" if cut else message)
@@ -385,7 +396,6 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
                        f"{int(flat[face_piece].sum())} faces)")
         v, f = _compact(v, f[~flat[face_piece]])
         labels, face_piece, piece_area = _pieces(v, f)
-    small = piece_area < SPECK_AREA_FRACTION * piece_area.sum()
     big = piece_area >= APART_AREA_FRACTION * piece_area.sum()
     if not big.any():
         big = piece_area == piece_area.max()
@@ -401,6 +411,9 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
                        f"({figure_area[main] / piece_area.sum():.0%} of the area) and dropped the other"
                        f"{'s' if n_figures > 2 else ''} ({int(other[face_piece].sum())} faces); "
                        "crop the scan to one person to choose another")
+    # Specks are a share of what is left of the scan without the other figures (a second person's area would
+    # make a small part of the body's own a speck).
+    small = piece_area < SPECK_AREA_FRACTION * (piece_area.sum() - piece_area[other].sum())
     # The body is the main figure's large pieces and what lies near them, piece to piece (a hand that a hole cut
     # off at the wrist lies near the forearm, which a hole cut off at the elbow). A large piece of no figure's
     # size apart from it (the scanning rig over the head, a pole or a stool beside the body) is not body.
@@ -636,8 +649,8 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
     check()
     v_file, faces, notices = clean_mesh(v_file, faces, name=f"scan {Path(path).name}")
     check()
-    if _ends_mid_line(path):
-        notices.append("the file ends in the middle of a line: it may be cut off, and part of the scan missing")
+    if _ends_mid_line(path):  # (what loaded is part of the scan: a body made from it would be of that part)
+        raise ShapeMaskError(f"cannot use scan {Path(path).name}: {_cut_off_message(path)}")
     samples_file, _ = sample_surface(v_file, faces, N_SAMPLES, seed=0)
     detected: dict = {}
 
@@ -781,7 +794,8 @@ def fit_to_scan(prediction, scan: Scan) -> np.ndarray:
 def _clean_scan_view(scan: Scan, raw: np.ndarray, view: str):
     """:func:`clean_mask` of a scan's rendered view, with errors that speak of the scan, not of a drawing."""
     try:
-        return clean_mask(raw, view=view, hint="check --up and --facing, that the scan is one whole standing person, "
+        return clean_mask(raw, view=view, keep_parts=True,
+                          hint="check --up and --facing, that the scan is one whole standing person, "
                           "and that no floor or wall is joined to it (crop it off: only a floor apart from the body "
                           "is dropped)")
     except ShapeMaskError as exc:

@@ -253,6 +253,7 @@ def test_a_second_person_in_the_scan_is_dropped_and_a_body_cut_in_two_is_kept(tm
     path = tmp_path / "two.ply"
     make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0,
               noise_mm=0.0, offset=(0.0, 0.0, 0.0))
+    alone = scan_import.load_scan(path)
     mesh = trimesh.load(str(path), process=False)
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     other = v * 0.9 + [1.2, 0.0, 0.0]  # 1.2 m to the side, 10% smaller
@@ -262,6 +263,7 @@ def test_a_second_person_in_the_scan_is_dropped_and_a_body_cut_in_two_is_kept(tm
         scan.notices
     assert abs(scan.height_m - HEIGHT_M) < 0.005, scan.height_m
     assert np.ptp(scan.vertices[:, 0]) == pytest.approx(np.ptp(v[:, 0]), abs=1e-6), "only the larger body"
+    assert len(scan.faces) == len(alone.faces), "the body keeps the small pieces it keeps alone"
 
     z = v[:, 2]
     waist = z.min() + 0.55 * np.ptp(z)
@@ -343,6 +345,29 @@ def test_a_large_piece_apart_is_dropped_and_a_hand_cut_off_twice_is_kept(tmp_pat
     assert scan.detected["up"] == "+z" and abs(scan.height_m - HEIGHT_M) < 0.005, scan.detected
     kept = np.isin(np.arange(len(v)), f)
     assert np.ptp(scan.vertices[:, 0]) == pytest.approx(np.ptp(v[kept, 0]), abs=1e-6), "the hand is kept"
+
+
+def test_a_limb_that_a_hole_cuts_through_stays_in_the_masks(tmp_path, body_space, body_coeffs):
+    """Holes right round both knees leave the shins apart from the body in the rendered views: they are body
+    (the scan's pieces near it were kept), so the masks keep them and the repair says so, where a drawing's
+    repair would keep the largest part alone."""
+    from shapemask_studio.core.masks import clean_mask, render_view
+
+    path = tmp_path / "knees.ply"
+    make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0,
+              noise_mm=0.0, offset=(0.0, 0.0, 0.0))
+    mesh = trimesh.load(str(path), process=False)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    legs = np.isin(body_space.parts, [body_space.part_names.index(n) for n in ("leg_l", "leg_r")])
+    knee = legs & (np.abs(v[:, 2] - v[:, 2].min() - 0.27 * np.ptp(v[:, 2])) < 0.012)
+    trimesh.Trimesh(v, f[~knee[f].any(axis=1)], process=False).export(str(path))
+    scan = scan_import.load_scan(path)
+    raw, _ = render_view(scan.vertices, scan.faces, "front", 480, close_profile=False)
+    drawing, _ = clean_mask(raw, view="front")
+    kept, report = scan_import._clean_scan_view(scan, raw, "front")
+    assert [s["parts"] for s in report.steps if s["step"] == "keep_parts"] == [3], report.steps
+    rows = np.flatnonzero(kept.any(axis=1))
+    assert rows[-1] - rows[0] > 1.3 * np.ptp(np.flatnonzero(drawing.any(axis=1))), "the shins and feet are kept"
 
 
 def test_nan_vertices_are_dropped_with_a_notice(tmp_path, body_space, body_coeffs):
@@ -481,14 +506,14 @@ def test_a_cut_off_obj_says_so(tmp_path):
         scan_import.load_scan(cut)
     assert "broadcast" not in str(err.value)
     cut.write_bytes(text[: int(len(text) * 0.9)].rstrip(b"\n").rstrip(b"0123456789 ") + b" 1")  # among the faces
-    scan = scan_import.load_scan(cut)  # what is there loads, with a notice
-    assert any("cut off" in n for n in scan.notices)
+    with pytest.raises(ShapeMaskError, match="cut.obj: it looks cut off"):  # what is there would read, but part
+        scan_import.load_scan(cut)  # of the body is missing: a body made from it would be wrong
     assert not any("cut off" in n for n in scan_import.load_scan(full).notices)
 
 
 def test_a_whole_obj_without_a_final_line_break_is_not_called_cut_off(tmp_path):
     """Many exporters leave the last line break off: a file whose last line is a whole record loads with no
-    "cut off" notice; one whose last face lost a corner still gets it."""
+    "cut off" notice; one whose last face lost a corner is refused as cut off."""
     text = trimesh.exchange.obj.export_obj(trimesh.creation.icosphere(subdivisions=3)).rstrip("\n")
     path = tmp_path / "whole.obj"
     path.write_text(text)
@@ -497,7 +522,8 @@ def test_a_whole_obj_without_a_final_line_break_is_not_called_cut_off(tmp_path):
     path.write_text(text + "\n# made by hand")
     assert not any("cut off" in n for n in scan_import.load_scan(path).notices)
     path.write_text(text.rsplit(" ", 1)[0])  # the last face with two corners
-    assert any("cut off" in n for n in scan_import.load_scan(path).notices)
+    with pytest.raises(ShapeMaskError, match="cut off"):
+        scan_import.load_scan(path)
     off = tmp_path / "whole.off"
     off.write_text(trimesh.exchange.off.export_off(trimesh.creation.icosphere(subdivisions=3)).rstrip("\n"))
     assert not scan_import._ends_mid_line(off)
@@ -526,13 +552,12 @@ def test_a_cut_off_binary_stl_says_so(tmp_path, kept):
 
 
 def _refused_or_loaded_as_cut_off(path):
-    """A cut-off scan is refused with that said (and its name), or loads with a notice that says it."""
-    try:
-        scan = scan_import.load_scan(path)
-    except ShapeMaskError as exc:
-        assert "cut off" in str(exc) and path.name in str(exc), exc
-    else:
-        assert any("cut off" in n for n in scan.notices), scan.notices
+    """A cut-off scan is refused with that said (and its name, and for a binary STL no "line")."""
+    with pytest.raises(ShapeMaskError, match="cut off") as err:
+        scan_import.load_scan(path)
+    assert path.name in str(err.value)
+    if not scan_import._text_stl(path):
+        assert "fewer triangles than its header counts" in str(err.value) and "line" not in str(err.value)
 
 
 def test_point_cloud_says_so(tmp_path):
