@@ -331,10 +331,8 @@ def _error_cases(f, tmp):
         "out is the input": (["reconstruct", "--scan", f["scan"], "--out", f["scan"]], "would be overwritten"),
         "masks-dir is a file": (["reconstruct", "--front", f["a_front"], "--out", tmp / "o.obj",
                                  "--masks-dir", f["a_front"]], "--masks-dir"),
-        "a body in alpha only": (["reconstruct", "--front", f["alpha_only.png"], "--out", tmp / "o.obj"],
-                                 "alpha channel"),
         "wrong unit": (["reconstruct", "--scan", f["scan"], "--unit", "m", "--out", tmp / "o.obj"],
-                       "--unit cm would make it 1.68 m"),
+                       "cm would make it 1.68 m"),
         "masks wrong unit": (["masks", "--scan", f["scan"], "--unit", "mm", "--out-dir", tmp / "d"], "is the unit right"),
         "swap names the bad input": (["swap", "--a-front", f["a_front"], "--a-lateral", f["a_lateral"],
                                       "--b-front", f["b_front"], "--b-lateral", f["bar.png"], "--out-dir", tmp / "d"],
@@ -342,6 +340,17 @@ def _error_cases(f, tmp):
         "an inverted mask": (["reconstruct", "--front", f["inverted.png"], "--out", tmp / "o.obj"], "inverted"),
         "a mask file is named": (["reconstruct", "--front", f["bar.png"], "--out", tmp / "o.obj"], "bar.png: front mask"),
     }
+
+
+def test_a_body_painted_black_on_a_transparent_layer_is_read(inputs, tmp_path, capsys):
+    """Black everywhere, the body only in the alpha channel (a silhouette painted on a transparent layer): the
+    opaque part is the body, as the same mask in white on black gives."""
+    rc, stdout, err = run(["reconstruct", "--front", inputs["alpha_only.png"], "--out", tmp_path / "a.obj", "--json"],
+                          capsys)
+    assert rc == 0, err
+    rc, plain, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "b.obj", "--json"], capsys)
+    assert rc == 0, err
+    assert json.loads(stdout)["coeffs"] == pytest.approx(json.loads(plain)["coeffs"], abs=1e-4)
 
 
 @pytest.mark.parametrize("case", list(_error_cases({k: Path(k) for k in (

@@ -98,6 +98,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self.model_error = ""
         self.scan = None
         self.scan_name = ""
+        self.scan_path: str | None = None  # the scan imported last (again with the Scan panel's unit, up, facing)
         self.reference_coeffs: np.ndarray | None = None
         self.reference_vertices: np.ndarray | None = None
         self.heatmap_mode = "auto"
@@ -223,6 +224,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self.subjects_panel.swap_kept.connect(self.keep_swap)
         self.scan_panel.import_requested.connect(lambda: self.import_scan())
         self.scan_panel.remove_requested.connect(self.remove_scan)
+        self.scan_panel.frame_changed.connect(self._on_scan_frame_changed)
         self.export_panel.export_requested.connect(self._on_export_requested)
         self.export_panel.height_changed.connect(lambda _h: self._remeasure_all())
         self.refine_panel.refine_requested.connect(self.refine)
@@ -906,7 +908,8 @@ class MainWindow(SessionMixin, QMainWindow):
         if not self.model_ready:
             self.show_error("The networks are not loaded: a scan cannot be reconstructed yet.", "Import scan")
             return None
-        job = self.worker.import_scan(path, self.doc_shape, self.layout_choice)
+        self.scan_path = str(path)
+        job = self.worker.import_scan(path, self.doc_shape, self.layout_choice, self.scan_panel.frame())
         self._jobs[job] = "scan"
         self._mask_target[job] = self.active  # its masks go to this subject, even if another is shown by then
         self.statusBar().showMessage(f"Importing {Path(path).name}…")
@@ -916,7 +919,8 @@ class MainWindow(SessionMixin, QMainWindow):
         self.scan = result.scan
         self.scan_name = Path(result.path).name
         self.body_view.set_scan(*result.display)  # decimated on the worker (a big scan would slow every frame)
-        self.scan_panel.show_scan(self.scan_name, len(self.scan.vertices), result.notices, result.repairs)
+        self.scan_panel.show_scan(self.scan_name, len(self.scan.vertices), result.notices, result.repairs,
+                                  self.scan.detected)
         height_cm = float(self.scan.height_m) * 100.0 if hasattr(self.scan, "height_m") else None
         if height_cm and 50.0 <= height_cm <= 300.0:
             # Measurements and exports at the scanned person's stature.
@@ -933,7 +937,14 @@ class MainWindow(SessionMixin, QMainWindow):
                                      "brush if needed", 8000)
         self._request_all()  # every body is fitted to the scan and measured at its stature (as remove_scan)
 
+    def _on_scan_frame_changed(self) -> None:
+        """The Scan panel's unit, up axis or facing was set: the scan imported last (loaded, or refused with
+        the frame detected) is imported again with it; its masks replace the subject's (one undo away)."""
+        if self.scan_path is not None:
+            self.import_scan(self.scan_path)
+
     def remove_scan(self, refit: bool = True) -> None:
+        self.scan_path = None
         self.scan = None
         self.body_view.set_scan(None)
         self.scan_panel.clear_scan()

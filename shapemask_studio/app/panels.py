@@ -10,6 +10,7 @@ from PySide6.QtCore import Qt, Signal
 from PySide6.QtWidgets import (
     QButtonGroup,
     QCheckBox,
+    QComboBox,
     QDoubleSpinBox,
     QFormLayout,
     QGridLayout,
@@ -131,11 +132,19 @@ class SubjectsPanel(QGroupBox):
             b.setChecked(True)
 
 
+#: the scan frame's choices (``auto``: detected), as ``load_scan`` takes them
+SCAN_UNITS = ("auto", "m", "cm", "mm", "in")
+SCAN_UPS = ("auto", "+z", "+y", "+x", "-z", "-y", "-x")
+SCAN_FACINGS = ("auto", "-y", "+y", "-x", "+x", "-z", "+z")
+
+
 class ScanPanel(QGroupBox):
-    """Scan import: what was loaded, what the mask extraction repaired."""
+    """Scan import: the scan's unit, up axis and facing (detected, or set here where detection got them wrong),
+    what was loaded and detected, what the mask extraction repaired."""
 
     import_requested = Signal()
     remove_requested = Signal()
+    frame_changed = Signal()  #: the unit, up axis or facing was set: a scan loaded is imported again with it
 
     def __init__(self, parent: QWidget | None = None):
         super().__init__("Scan", parent)
@@ -152,17 +161,45 @@ class ScanPanel(QGroupBox):
         self.repairs.setWordWrap(True)
         self.repairs.setHorizontalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
         self.repairs.hide()
+        self.frame_boxes: dict[str, QComboBox] = {}
+        frame = QHBoxLayout()
+        for key, label, choices in (("unit", "Unit", SCAN_UNITS), ("up", "Up", SCAN_UPS),
+                                    ("facing", "Facing", SCAN_FACINGS)):
+            box = QComboBox(self)
+            box.addItems(choices)
+            box.setToolTip(f"The scan's {label.lower()} (auto: detected); set it where the detection got it wrong")
+            box.currentTextChanged.connect(lambda _t: self.frame_changed.emit())
+            frame.addWidget(QLabel(label, self))
+            frame.addWidget(box)
+            self.frame_boxes[key] = box
         row = QHBoxLayout()
         row.addWidget(self.import_button)
         row.addWidget(self.remove_button)
         lay = QVBoxLayout(self)
         lay.addLayout(row)
+        lay.addLayout(frame)
         lay.addWidget(self.info)
         lay.addWidget(self.repairs)
 
-    def show_scan(self, name: str, n_vertices: int, notices: list, repairs: dict) -> None:
-        self.info.setText(f"<b>{name}</b>: {n_vertices} vertices. Fix the masks with the brush; "
-                          "the heatmap shows the distance to the scan.")
+    def frame(self) -> dict:
+        """The unit, up axis and facing set ({"unit": None, ...} where detected), as ``load_scan`` takes them."""
+        return {k: (None if b.currentText() == "auto" else b.currentText()) for k, b in self.frame_boxes.items()}
+
+    def set_frame(self, **values) -> None:
+        """Set the boxes (``None``: auto) without asking for an import."""
+        for key, value in values.items():
+            box = self.frame_boxes[key]
+            box.blockSignals(True)
+            box.setCurrentText(value or "auto")
+            box.blockSignals(False)
+
+    def show_scan(self, name: str, n_vertices: int, notices: list, repairs: dict, detected: dict | None = None) -> None:
+        d = detected or {}
+        frame = ", ".join(f"{key} {d[key]} ({d.get(key + '_source', 'detected')})" for key in ("unit", "up", "facing")
+                          if key in d)
+        height = f", {d['height_m']:.2f} m tall" if isinstance(d.get("height_m"), (int, float)) else ""
+        self.info.setText(f"<b>{name}</b>: {n_vertices} vertices{height}" + (f"; {frame}" if frame else "")
+                          + ". Fix the masks with the brush; the heatmap shows the distance to the scan.")
         self.repairs.clear()
         for notice in notices:
             self.repairs.addItem(f"scan: {notice}")

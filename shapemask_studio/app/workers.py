@@ -430,9 +430,12 @@ class Worker(QObject):
     def read_mask_image(self, path: str, doc_shape: tuple[int, int], view: str) -> int:
         return self._submit("mask_image", _job_read_mask_image, os.fspath(path), doc_shape, view)
 
-    def import_scan(self, path: str, doc_shape: tuple[int, int] = (256, 256), lateral_layout: str = "auto") -> int:
-        """``lateral_layout``: the layout to draw the scan's lateral mask in (``auto``: the networks' own)."""
-        return self._submit("scan", _job_import_scan, os.fspath(path), tuple(doc_shape), lateral_layout)
+    def import_scan(self, path: str, doc_shape: tuple[int, int] = (256, 256), lateral_layout: str = "auto",
+                    frame: dict | None = None) -> int:
+        """``lateral_layout``: the layout to draw the scan's lateral mask in (``auto``: the networks' own);
+        ``frame``: the scan's ``unit``, ``up`` and ``facing`` where they are given (None: detected)."""
+        return self._submit("scan", _job_import_scan, os.fspath(path), tuple(doc_shape), lateral_layout,
+                            dict(frame or {}))
 
     def refine(self, prediction, request: LiveRequest, iterations: int = 60) -> int:
         """Refine ``prediction`` (made from ``request``'s masks); delivers "refine", then its "extras"."""
@@ -662,8 +665,10 @@ def _job_read_mask_image(ctx: JobContext, path: str, doc_shape, view: str) -> di
     return {"path": path, "view": view, "mask": resample_mask(framed, doc_shape), "repairs": report.steps}
 
 
-def _job_import_scan(ctx: JobContext, path: str, doc_shape, lateral_layout: str = "auto") -> ScanResult:
+def _job_import_scan(ctx: JobContext, path: str, doc_shape, lateral_layout: str = "auto",
+                     frame: dict | None = None) -> ScanResult:
     from shapemask_studio.app.overlays import repair_overlay
+    from shapemask_studio.core.export import check_height_cm
     from shapemask_studio.core.scan_import import load_scan, scan_masks
 
     predictor = _require_predictor(ctx)
@@ -671,11 +676,18 @@ def _job_import_scan(ctx: JobContext, path: str, doc_shape, lateral_layout: str 
         predictor = predictor.for_layout(lateral_layout)
     ctx.progress(0.1, "reading the scan")
     try:
-        scan = load_scan(path, predictor=predictor, should_stop=ctx.should_stop)
+        scan = load_scan(path, predictor=predictor, should_stop=ctx.should_stop, **(frame or {}))
     except Cancelled:
         return None
     if ctx.should_stop():
         return None
+    try:  # (a unit or an up axis read wrong makes a giant or a doll: the body would take its size)
+        check_height_cm(scan.height_m * 100.0)
+    except ShapeMaskError as exc:
+        d = scan.detected
+        raise ShapeMaskError(f"the scan is {scan.height_m:g} m tall in {d['unit']} ({d['unit_source']}) along up "
+                             f"axis {d['up']} ({d['up_source']}), not a person's height: set its Unit (and Up) in "
+                             "the Scan panel") from exc
     ctx.progress(0.6, "extracting the masks")
     sm = scan_masks(scan, predictor)
     repaired = {"front": repair_overlay(sm.front_raw, sm.front_clean, doc_shape),

@@ -416,7 +416,9 @@ def binarize(image: np.ndarray) -> np.ndarray:
     drawing (with a white mark on it or not), a 16-bit file of 0-255 values; JPEG noise near black stays
     background.
 
-    With an alpha channel that is not uniform, transparent pixels are background.
+    With an alpha channel that is not uniform, transparent pixels are background; where every opaque pixel is
+    black (a body painted black on a transparent layer, whatever colour lies under the transparency), the opaque
+    part is the body.
     """
     img = np.asarray(image)
     if img.size == 0:
@@ -430,7 +432,10 @@ def binarize(image: np.ndarray) -> np.ndarray:
         colour = img[..., :-1]
         on = colour.max(axis=2) > _black_level(colour)
         if alpha.min() != alpha.max():
-            on &= alpha > _black_level(alpha)
+            opaque = alpha > _black_level(alpha)
+            on &= opaque
+            if not on.any():  # the opaque part is all black: the drawing is its shape
+                return opaque
         return on
     if img.ndim == 3 and img.shape[2] == 3:
         return img.max(axis=2) > _black_level(img)
@@ -559,8 +564,6 @@ def read_mask_image(path) -> np.ndarray:
     if orientation in _EXIF_UPRIGHT:  # a photo's mask stored sideways, shown upright by every viewer
         img = np.ascontiguousarray(_EXIF_UPRIGHT[orientation](img))
     mask = binarize(img)  # (OpenCV's BGR(A) order: binarize takes the colour channels' max)
-    if not mask.any():
-        _explain_empty(img, path)
     return _fit(mask)
 
 
@@ -600,15 +603,6 @@ def working_mask(image: np.ndarray) -> np.ndarray:
     """Any image array -> the bool mask that :func:`clean_mask` works on: binarized and, past
     :data:`MAX_IMAGE_PX`, cropped to what is drawn and downscaled (:func:`_fit`)."""
     return _fit(binarize(image))
-
-
-def _explain_empty(img: np.ndarray, path: str) -> None:
-    """Say why a file with something in it gives an empty mask (a body in alpha only)."""
-    if img.ndim == 3 and img.shape[2] in (2, 4):
-        colour, alpha = img[..., :-1], img[..., -1]
-        if colour.max() == 0 and alpha.min() != alpha.max():
-            raise ShapeMaskError(f"{path}: the image is black everywhere and the body is only in its alpha "
-                                 "channel; draw the body in white (or any light colour) on black")
 
 
 def mask_to_png_bytes(mask: np.ndarray) -> bytes:

@@ -671,7 +671,8 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
                                                 key=lambda u: abs(np.log(candidates[u] / 1.7)))
         if not fitting:
             notices.append(f"no unit makes the height ({height_units:g} file units) a person's "
-                           f"{PERSON_HEIGHT_M[0]}-{PERSON_HEIGHT_M[1]} m; assumed {chosen}: pass --unit if wrong")
+                           f"{PERSON_HEIGHT_M[0]}-{PERSON_HEIGHT_M[1]} m; assumed {chosen}: if wrong, give the "
+                           "unit (--unit; in the app, the Scan panel's Unit)")
         detected.update(unit=chosen, unit_source="detected")
     else:
         if unit not in UNITS_M:
@@ -681,9 +682,9 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
     detected["height_m"] = round(height_units * m_per_unit, 4)
     if unit is not None and not PLAUSIBLE_HEIGHT_M[0] <= detected["height_m"] <= PLAUSIBLE_HEIGHT_M[1]:
         fits = [u for u, m in UNITS_M.items() if PERSON_HEIGHT_M[0] <= height_units * m <= PERSON_HEIGHT_M[1]]
-        raise ShapeMaskError(f"with --unit {unit} the scan is {detected['height_m']:g} m tall, not a person's "
+        raise ShapeMaskError(f"in the unit given ({unit}) the scan is {detected['height_m']:g} m tall, not a person's "
                              f"{PLAUSIBLE_HEIGHT_M[0]}-{PLAUSIBLE_HEIGHT_M[1]} m: is the unit right?"
-                             + (f" (--unit {fits[0]} would make it {height_units * UNITS_M[fits[0]]:.2f} m)" if fits else ""))
+                             + (f" ({fits[0]} would make it {height_units * UNITS_M[fits[0]]:.2f} m)" if fits else ""))
 
     if facing is None:
         facing_vec, info = detect_facing(samples_file, up_vec)
@@ -691,7 +692,7 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
     else:
         facing_vec = _parse_axis(facing, "--facing")
         if abs(facing_vec @ up_vec) > 0.5:
-            raise ShapeMaskError(f"--facing {facing} is the up axis; give a horizontal direction")
+            raise ShapeMaskError(f"facing {facing} is along the up axis: give a horizontal direction")
         detected["facing_source"] = "given"
     detected["facing"] = _axis_name(facing_vec)
 
@@ -795,7 +796,7 @@ def _clean_scan_view(scan: Scan, raw: np.ndarray, view: str):
     """:func:`clean_mask` of a scan's rendered view, with errors that speak of the scan, not of a drawing."""
     try:
         return clean_mask(raw, view=view, keep_parts=True,
-                          hint="check --up and --facing, that the scan is one whole standing person, "
+                          hint="check the up axis and facing (--up and --facing; in the app, the Scan panel's Up and Facing), that the scan is one whole standing person, "
                           "and that no floor or wall is joined to it (crop it off: only a floor apart from the body "
                           "is dropped)")
     except ShapeMaskError as exc:
@@ -832,7 +833,7 @@ def scan_masks(scan: Scan, predictor, render_rows: int = RENDER_BODY_ROWS) -> Sc
         lateral_faces = scan.faces[np.isin(space.parts[nearest], keep_parts)]
     if len(lateral_faces) < MIN_FACES:
         raise ShapeMaskError("could not find the scan's head, torso and left leg for the lateral mask; "
-                             "check --up and --facing")
+                             "check the up axis and facing (--up and --facing; in the app, the Scan panel's Up and Facing)")
     lateral_raw, _ = render_view(scan.vertices, lateral_faces, "lateral", render_rows, close_profile=False)
     lateral_clean, rep_lat = _clean_scan_view(scan, lateral_raw, "lateral")
     lateral = frame_mask(lateral_clean)

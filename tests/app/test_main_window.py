@@ -345,6 +345,45 @@ def test_import_scan_gives_masks_and_body(qtbot, window, predictor, tmp_path):
     assert window.scan_panel.repairs.count() >= 1
 
 
+def test_the_scan_panel_sets_the_unit_up_and_facing_and_imports_again(qtbot, window, predictor, tmp_path):
+    """Where detection gets a scan's frame wrong, the Scan panel's boxes give it: a unit that makes a giant is
+    refused with what to set, and setting the boxes imports the same scan again with them (the panel says what
+    was detected and what was given)."""
+    from shapemask_studio.core.export import to_canonical, to_obj
+
+    space = predictor.space
+    v = space.to_vertices(space.sample(1, np.random.default_rng(2))[0])
+    path = tmp_path / "scan_mm.obj"
+    path.write_text(to_obj(to_canonical(v, 175.0) * 1000.0, space.faces))  # millimetres, Z up, facing -Y
+    boxes = window.scan_panel.frame_boxes
+    boxes["unit"].setCurrentText("cm")  # (no scan yet: nothing is imported)
+    assert window.scan_path is None and "scan" not in window._jobs.values()
+    n = len(window.errors)
+    window.import_scan(str(path))
+    qtbot.waitUntil(lambda: len(window.errors) > n, timeout=SETTLE_TIMEOUT_MS)
+    assert window.scan is None and "in the unit given (cm) the scan is 17.5 m tall" in window.errors[-1]
+    assert "mm would make it 1.75 m" in window.errors[-1], window.errors[-1]
+    boxes["unit"].setCurrentText("auto")  # imported again, the unit detected
+    qtbot.waitUntil(lambda: window.scan is not None or len(window.errors) > n + 1, timeout=SETTLE_TIMEOUT_MS)
+    assert window.scan is not None and window.scan.detected["unit"] == "mm", window.errors[n + 1:]
+    assert "unit mm (detected)" in window.scan_panel.info.text()
+    first = window.scan
+    boxes["facing"].setCurrentText("-y")
+    qtbot.waitUntil(lambda: window.scan is not first, timeout=SETTLE_TIMEOUT_MS)
+    assert window.scan.detected["facing_source"] == "given" and "facing -y (given)" in window.scan_panel.info.text()
+    assert window.scan_panel.frame() == {"unit": None, "up": None, "facing": "-y"}
+    wait_settled(qtbot, window)
+    window.remove_scan()
+    boxes["facing"].setCurrentText("auto")  # no scan: nothing imported again
+    assert window.scan is None and "scan" not in window._jobs.values()
+    doll = tmp_path / "doll.obj"  # 35 cm tall in metres: no unit makes it a person, the nearest is kept
+    doll.write_text(to_obj(to_canonical(v, 175.0) * 0.2, space.faces))
+    n = len(window.errors)
+    window.import_scan(str(doll))
+    qtbot.waitUntil(lambda: len(window.errors) > n, timeout=SETTLE_TIMEOUT_MS)
+    assert window.scan is None and "not a person's height: set its Unit" in window.errors[-1], window.errors[-1]
+
+
 def test_closing_during_a_scan_import_stops_it_at_its_next_stage(qtbot, make_window, predictor, tmp_path,
                                                                   monkeypatch):
     """The window closes while a large scan is still being read: the import stops when the reading ends, the

@@ -429,6 +429,12 @@ def test_binarize_colour_and_alpha():
     np.testing.assert_array_equal(M.binarize(white), body)
     grey_alpha = np.stack([body * 255, body * 255], axis=2).astype(np.uint8)
     np.testing.assert_array_equal(M.binarize(grey_alpha), body)
+    # A body painted black on a transparent layer (white, or black, under the transparency): the opaque part.
+    for under in (255, 0):
+        layer = np.full((6, 6, 4), under, np.uint8)
+        layer[body, :3] = 0
+        layer[..., 3] = body * 255
+        np.testing.assert_array_equal(M.binarize(layer), body)
     np.testing.assert_array_equal(M.binarize(rgb.astype(np.float32) / 255), body)
 
 

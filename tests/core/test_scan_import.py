@@ -189,7 +189,7 @@ def test_overrides_win(tmp_path, body_space, body_coeffs):
 def test_a_given_unit_that_makes_no_person_is_refused_with_the_right_one(tmp_path, body_space, body_coeffs):
     path = tmp_path / "scan.obj"
     make_scan(body_space, body_coeffs, path, unit="cm", up="+z", facing="-x", subdivide=False)
-    with pytest.raises(ShapeMaskError, match=r"with --unit mm the scan is 0\.1\d+ m tall.*--unit cm would make it"):
+    with pytest.raises(ShapeMaskError, match=r"in the unit given \(mm\) the scan is 0\.1\d+ m tall.*\(cm would make it"):
         scan_import.load_scan(path, unit="mm")
 
 
