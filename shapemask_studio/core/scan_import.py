@@ -327,7 +327,9 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
         except UnicodeEncodeError:  # a name that is not UTF-8 (trimesh fails on it): the open file, renamed
             with _Renamed(io.FileIO(path, "r")) as fh:
                 fh.name = "scan" + suffix
-                return trimesh.load(fh, file_type=suffix[1:], process=False, **kw)
+                # (a glTF's buffers and textures are files beside it: found in its folder, not the open file's)
+                return trimesh.load(fh, file_type=suffix[1:], process=False,
+                                    resolver=trimesh.resolvers.FilePathResolver(str(path.parent) + os.sep), **kw)
         return trimesh.load(str(path), file_type=suffix[1:], process=False, **kw)
 
     try:
@@ -341,8 +343,10 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     faces = getattr(mesh, "faces", None)
     vertices = getattr(mesh, "vertices", None)
     if vertices is None or len(vertices) == 0:
-        try:  # force="mesh" empties a point cloud: say what it is
-            is_cloud = isinstance(load(), trimesh.PointCloud)
+        try:  # force="mesh" empties a point cloud: say what it is (a glTF's comes in a scene)
+            whole = load()
+            parts = whole.geometry.values() if isinstance(whole, trimesh.Scene) else [whole]
+            is_cloud = any(isinstance(g, trimesh.PointCloud) for g in parts)
         except Exception:
             is_cloud = False
         if is_cloud:

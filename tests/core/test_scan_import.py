@@ -7,6 +7,8 @@ and noise added, written with trimesh.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -106,6 +108,21 @@ def test_detects_unit_up_and_facing(tmp_path, body_space, body_coeffs, suffix, u
     assert d["height_m"] == pytest.approx(HEIGHT_M, abs=0.01)
     assert scan.vertices[:, 2].min() == pytest.approx(0.0, abs=1e-9)
     assert _orientation_error_m(scan, truth) < 0.01, "canonical frame: Z up, facing -Y, +X the body's left"
+
+
+def test_a_gltf_with_its_buffers_beside_it_loads_under_a_name_that_is_not_utf8(tmp_path, body_space, body_coeffs):
+    """A .gltf keeps its vertices in .bin files beside it: they are found in its folder, also where its own name
+    is not UTF-8 (read through the open file then)."""
+    glb = tmp_path / "scan.glb"
+    make_scan(body_space, body_coeffs, glb, unit="m", up="+z", facing="-y", subdivide=False, holes=0)
+    files = trimesh.load(str(glb), force="mesh", process=False).export(file_type="gltf")
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+    odd = os.fsdecode(os.fsencode(str(tmp_path)) + b"/caf\xe9.gltf")
+    os.replace(tmp_path / "model.gltf", odd)
+    assert len(files) > 1 and any(n.endswith(".bin") for n in files)
+    scan = scan_import.load_scan(odd)
+    assert scan.height_m == pytest.approx(HEIGHT_M, abs=0.01)
 
 
 def test_a_scan_in_inches_is_a_person_of_its_height(tmp_path, body_space, body_coeffs):
@@ -560,10 +577,11 @@ def _refused_or_loaded_as_cut_off(path):
         assert "fewer triangles than its header counts" in str(err.value) and "line" not in str(err.value)
 
 
-def test_point_cloud_says_so(tmp_path):
-    path = tmp_path / "cloud.ply"
+@pytest.mark.parametrize("suffix", [".ply", ".glb"])
+def test_point_cloud_says_so(tmp_path, suffix):
+    path = tmp_path / f"cloud{suffix}"
     trimesh.PointCloud(np.random.default_rng(0).normal(size=(100, 3))).export(str(path))
-    with pytest.raises(ShapeMaskError, match="no faces"):
+    with pytest.raises(ShapeMaskError, match="point cloud"):
         scan_import.load_scan(path)
 
 
