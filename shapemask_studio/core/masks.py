@@ -743,8 +743,10 @@ def clean_mask(mask: np.ndarray, close_px: int | None = None, view: str = "mask"
     # Rendered bodies fill 22-34% of their box seen from the front, 42-63% from the side.
     max_fill = 0.85 if view == "lateral" else 0.65
     if h < 16 or h < 1.05 * w * (1.0 if view == "lateral" else 0.5) or fill > max_fill:
-        # The background of an inverted mask (a dark body on white) is one part that touches every border.
-        inverted = m[0].any() and m[-1].any() and m[:, 0].any() and m[:, -1].any()
+        # The background of an inverted mask (a dark body on white) is one part that covers the borders (noise,
+        # or a drawing that touches every border here and there, does not).
+        border = np.concatenate([m[0], m[-1], m[1:-1, 0], m[1:-1, -1]])
+        inverted = border.mean() > 0.8
         raise ShapeMaskError(
             f"{view} mask does not look like a standing body "
             f"({w}x{h} px, {fill:.0%} of its box filled): "

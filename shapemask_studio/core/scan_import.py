@@ -207,32 +207,62 @@ def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 # --------------------------------------------------------------- loading
-def _ends_mid_line(path) -> bool:
-    """Whether a mesh file looks cut off, as a file cut off in a copy does: a text one (OBJ, OFF) stops in
-    the middle of a line, a text STL has no ``endsolid`` line, a binary STL holds fewer triangles than its
-    header counts."""
+def _cut_off_reason(path) -> str | None:
+    """Why a mesh file looks cut off, as a file cut off in a copy does, or None: a text one (OBJ, OFF, PLY)
+    stops in the middle of a line, or a text OFF or PLY holds fewer lines than its header counts; a text STL has
+    no ``endsolid`` line; a binary STL holds fewer triangles than its header counts."""
     path = Path(os.fspath(path))
     suffix = path.suffix.lower()
+    size = path.stat().st_size
     if suffix == ".stl":
-        size = path.stat().st_size
         with open(path, "rb") as fh:
             if _text_stl(path):
                 fh.seek(max(0, size - 512))
-                return b"endsolid" not in fh.read()
+                return None if b"endsolid" in fh.read() else "it has no endsolid line at its end"
             head = fh.read(84)
-        if len(head) < 84:
-            return False
-        return size < 84 + 50 * int.from_bytes(head[80:84], "little")
-    if suffix not in (".obj", ".off"):
-        return False
+        if len(head) < 84 or size >= 84 + 50 * int.from_bytes(head[80:84], "little"):
+            return None
+        return "it holds fewer triangles than its header counts"
+    if suffix not in (".obj", ".off", ".ply"):
+        return None
     with open(path, "rb") as fh:
-        fh.seek(max(0, path.stat().st_size - 4096))
+        head = fh.read(4096)
+        fh.seek(max(0, size - 4096))
         tail = fh.read()
-    if tail.endswith((b"\n", b"\r")):
-        return False
+    if suffix in (".off", ".ply"):
+        counted = _counted_records(head, suffix)
+        if counted is None:  # (binary PLY, or a header this does not read)
+            return None
+        with open(path, "rb") as fh:  # (line by line: a large file is not held whole)
+            lines = sum(1 for line in fh if line.strip() and not line.lstrip().startswith(b"#"))
+        if lines < counted:
+            return "it holds fewer lines than its header counts"
+    if tail.endswith((b"\n", b"\r")) or suffix == ".ply":
+        return None
     # No final line break: many exporters leave it off. Cut off is what the last line does not complete.
     last = tail.splitlines()[-1].decode("latin-1") if tail.strip() else ""
-    return not _complete_record(last, suffix)
+    return None if _complete_record(last, suffix) else "its last line is incomplete"
+
+
+def _counted_records(head: bytes, suffix: str) -> int | None:
+    """How many non-empty lines a text OFF or PLY file's header says the file holds, itself included (None
+    for a binary PLY, or a header not read)."""
+    text = head.decode("latin-1")
+    if suffix == ".off":
+        lines = [line.split() for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")]
+        if not lines or lines[0][0] != "OFF":  # (COFF, NOFF and the others: not read here)
+            return None
+        header = 1 if len(lines[0]) > 1 else 2  # the counts on the OFF line, or on the next
+        counts = (lines[0][1:] if header == 1 else lines[1] if len(lines) > 1 else [])[:2]
+        if len(counts) < 2 or not all(t.isdigit() for t in counts):
+            return None
+        return header + int(counts[0]) + int(counts[1])  # and a line per vertex and face
+    if "format ascii" not in text or "end_header" not in text:
+        return None
+    header = text[:text.index("end_header")].splitlines()
+    elements = [int(line.split()[2]) for line in header
+                if line.startswith("element ") and len(line.split()) == 3 and line.split()[2].isdigit()]
+    return len([line for line in header if line.strip()]) + 1 + sum(elements)
 
 
 _OBJ_INDEX = re.compile(r"-?\d+(/(-?\d+)?(/-?\d+)?)?")
@@ -269,10 +299,8 @@ def _complete_record(line: str, suffix: str) -> bool:
     return key in _OBJ_KEYWORDS
 
 
-def _cut_off_message(path: Path) -> str:
-    binary_stl = Path(path).suffix.lower() == ".stl" and not _text_stl(Path(path))
-    return ("it looks cut off (" + ("it holds fewer triangles than its header counts" if binary_stl else
-                                   "its last line is incomplete") + "): copy or export it again")
+def _cut_off_message(reason: str) -> str:
+    return f"it looks cut off ({reason}): copy or export it again"
 
 
 def _text_stl(path: Path) -> bool:
@@ -313,10 +341,10 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
                              "a file's size in memory)")
 
     try:
-        cut = _ends_mid_line(path)
+        cut = _cut_off_reason(path)
     except OSError as exc:  # no permission, a device error
         raise ShapeMaskError(f"cannot read scan {path}: {exc.strerror or exc}") from exc
-    cut_off = _cut_off_message(path)
+    cut_off = _cut_off_message(cut) if cut else ""
 
     def refuse(message: str) -> ShapeMaskError:
         return ShapeMaskError(f"{message}; {cut_off}" if cut else message)
@@ -653,8 +681,9 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
     check()
     v_file, faces, notices = clean_mesh(v_file, faces, name=f"scan {Path(path).name}")
     check()
-    if _ends_mid_line(path):  # (what loaded is part of the scan: a body made from it would be of that part)
-        raise ShapeMaskError(f"cannot use scan {Path(path).name}: {_cut_off_message(path)}")
+    cut = _cut_off_reason(path)
+    if cut:  # (what loaded is part of the scan: a body made from it would be of that part)
+        raise ShapeMaskError(f"cannot use scan {Path(path).name}: {_cut_off_message(cut)}")
     samples_file, _ = sample_surface(v_file, faces, N_SAMPLES, seed=0)
     detected: dict = {}
 

@@ -508,6 +508,10 @@ def test_a_frame_drawn_round_the_picture_is_removed(small_front):
     inverted = ~np.pad(small_front, 3)  # a dark body on white is still told to be inverted
     with pytest.raises(ShapeMaskError, match="inverted"):
         M.clean_mask(inverted, view="front")
+    noise = np.random.default_rng(0).random((300, 200)) < 0.5  # noise touches every border: not inverted
+    with pytest.raises(ShapeMaskError, match="does not look like a standing body") as err:
+        M.clean_mask(noise, view="front")
+    assert "inverted" not in str(err.value)
 
 
 def test_clean_mask_fills_holes(small_front):

@@ -543,7 +543,7 @@ def test_a_whole_obj_without_a_final_line_break_is_not_called_cut_off(tmp_path):
         scan_import.load_scan(path)
     off = tmp_path / "whole.off"
     off.write_text(trimesh.exchange.off.export_off(trimesh.creation.icosphere(subdivisions=3)).rstrip("\n"))
-    assert not scan_import._ends_mid_line(off)
+    assert not scan_import._cut_off_reason(off)
 
 
 @pytest.mark.parametrize("kept", [0.6, 0.05])
@@ -559,13 +559,32 @@ def test_a_cut_off_binary_stl_says_so(tmp_path, kept):
     ascii_stl = tmp_path / "text.stl"
     ascii_stl.write_bytes(trimesh.exchange.stl.export_stl_ascii(trimesh.creation.icosphere(subdivisions=3)).encode())
     for whole in (full, ascii_stl):
-        assert not scan_import._ends_mid_line(whole)
-    assert scan_import._ends_mid_line(cut)
+        assert not scan_import._cut_off_reason(whole)
+    assert scan_import._cut_off_reason(cut)
     text = ascii_stl.read_bytes()  # an ASCII STL cut off: no "endsolid" line at its end
     cut_text = tmp_path / "cut_text.stl"
     cut_text.write_bytes(text[: int(len(text) * kept)])
-    assert scan_import._ends_mid_line(cut_text)
+    assert scan_import._cut_off_reason(cut_text)
     _refused_or_loaded_as_cut_off(cut_text)
+
+
+@pytest.mark.parametrize("suffix", [".off", ".ply"])
+def test_a_text_off_or_ply_cut_at_a_line_break_says_so(tmp_path, suffix):
+    """A text OFF or PLY cut off where a line ends: its header counts more vertices and faces than it holds, so
+    it is refused as cut off (not with the reader's "cannot reshape array"); the whole file loads."""
+    mesh = trimesh.creation.icosphere(subdivisions=3)
+    data = (trimesh.exchange.off.export_off(mesh).encode() if suffix == ".off"
+            else trimesh.exchange.ply.export_ply(mesh, encoding="ascii"))
+    whole = tmp_path / f"whole{suffix}"
+    whole.write_bytes(data)
+    assert scan_import._cut_off_reason(whole) is None
+    scan_import.read_mesh(whole)
+    cut = tmp_path / f"cut{suffix}"
+    part = data[: int(len(data) * 0.7)]
+    cut.write_bytes(part[: part.rindex(b"\n") + 1])
+    with pytest.raises(ShapeMaskError, match="fewer lines than its header counts") as err:
+        scan_import.load_scan(cut)
+    assert "reshape" not in str(err.value)
 
 
 def _refused_or_loaded_as_cut_off(path):
