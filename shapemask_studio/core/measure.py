@@ -211,25 +211,40 @@ def _argbest(values: np.ndarray, lo: int, hi: int, fn) -> int:
     return lo + int(fn(values[lo:hi]))
 
 
-def _underbust_level(levels: np.ndarray, front: np.ndarray, i_waist: int, i_chest: int, stature: float) -> int:
-    """Index of the underbust level: below the bust, where the front has receded.
+def _underbust_level(levels: np.ndarray, front: np.ndarray, i_waist: int, i_chest: int, stature: float) -> float:
+    """The underbust level (a fractional index into ``levels``): below the bust, where the front has receded.
 
     The search looks at most ``_UNDERBUST_SEARCH`` of the stature below the bust
-    (a belly further down is not the ribcage). There, the highest level whose
-    front is within a quarter of the bust's protrusion over the ribcage; on a
-    flat chest (protrusion under ``_FLAT_CHEST``), or when nothing recedes, the
-    level a typical bust-to-underbust drop below the bust.
+    (a belly further down is not the ribcage). There, the highest level where the
+    front has receded to within a quarter of the bust's protrusion over the ribcage:
+    the level under the run of levels below the bust that have not, counted softly
+    (so the level moves smoothly with the body, not by centimetres where the front
+    hovers at that line); on a flat chest (protrusion under ``_FLAT_CHEST``), the level a typical
+    bust-to-underbust drop below the bust, the two blended between half and
+    one and a half of ``_FLAT_CHEST``, so that the level moves smoothly there too.
     """
     if i_chest <= i_waist:
-        return i_waist
+        return float(i_waist)
     lo = max(i_waist, int(np.searchsorted(levels, levels[i_chest] - _UNDERBUST_SEARCH * stature)))
+    drop = float(np.interp(levels[i_chest] - _UNDERBUST_DROP * stature, levels, np.arange(len(levels))))
+    drop = float(np.clip(drop, i_waist, i_chest - 1))
     window = front[lo:i_chest]  # strictly below the bust
     protrusion = front[i_chest] - window.min()
-    if protrusion >= _FLAT_CHEST * stature:
-        below = np.flatnonzero(window <= window.min() + 0.25 * protrusion)
-        return lo + int(below.max())
-    drop = int(np.searchsorted(levels, levels[i_chest] - _UNDERBUST_DROP * stature))
-    return int(np.clip(drop, i_waist, i_chest - 1))
+    flat = _FLAT_CHEST * stature
+    bust = float(np.clip((protrusion - 0.5 * flat) / flat, 0.0, 1.0))
+    if bust == 0.0:
+        return drop
+    line = window.min() + 0.25 * protrusion
+    soft = max(0.05 * protrusion, 1e-4 * stature)
+    above = 1.0 / (1.0 + np.exp(-np.clip((window[::-1] - line) / soft, -50, 50)))  # from the bust down
+    run = float(np.cumprod(above).sum())  # the soft count of levels not yet receded, from the bust down
+    receded = float(np.clip(i_chest - 1 - run, lo, i_chest - 1))
+    return bust * receded + (1.0 - bust) * drop
+
+
+def _at(values: np.ndarray, x: float) -> float:
+    """``values`` at a fractional index (linear between the levels)."""
+    return float(np.interp(x, np.arange(len(values)), values))
 
 
 def measure(vertices_norm: np.ndarray, space: BodySpace, height_cm: float = 170.0) -> dict[str, float]:
@@ -277,13 +292,13 @@ def measure(vertices_norm: np.ndarray, space: BodySpace, height_cm: float = 170.
     i_waist = _argbest(girth, i_hip, i_hip + int(0.75 * (n - i_hip)), np.argmin)
     # The bust sits in the top fifth of the trunk, above the waist (on a round belly the
     # girth falls all the way up, and its largest value would be the waist's).
-    i_chest = _argbest(girth, max(i_waist + 1, int(_CHEST_FROM * n)), n - 1, np.argmax)
-    i_under = _underbust_level(levels, front, i_waist, i_chest, stature)
+    i_chest = _argbest(girth, max(i_waist + 1, int(_CHEST_FROM * n)), n, np.argmax)
+    x_under = _underbust_level(levels, front, i_waist, i_chest, stature)
 
     out = {name: float("nan") for name in DEFINITIONS}
     out["stature"] = height_cm
     out["chest"] = girth[i_chest] * cm
-    out["underbust"] = girth[i_under] * cm
+    out["underbust"] = _at(girth, x_under) * cm
     out["waist"] = girth[i_waist] * cm
     out["hip"] = girth[i_hip] * cm
     out["inseam"] = (crotch_z - zmin) * cm

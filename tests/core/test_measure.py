@@ -98,16 +98,31 @@ def test_underbust_level_below_the_bust():
     stature, levels = 2.0, np.linspace(-0.1, 0.45, 64)  # normalized units, ~0.9 cm apart
     i_waist, i_chest = 20, 60
     bust = np.where(np.abs(levels - levels[i_chest]) < 0.03, 0.03, 0.0)  # 3 cm forward over 5 cm
-    i = measure._underbust_level(levels, 0.1 + bust, i_waist, i_chest, stature)
-    assert i < i_chest and bust[i] == 0 and bust[i + 1] > 0  # the first level under the breasts
+    x = measure._underbust_level(levels, 0.1 + bust, i_waist, i_chest, stature)
+    i = int(round(x))
+    assert x < i_chest and bust[i] == 0 and bust[i + 1] > 0  # the first level under the breasts
     flat = np.full(64, 0.1)
-    i = measure._underbust_level(levels, flat, i_waist, i_chest, stature)
-    assert levels[i_chest] - levels[i] == pytest.approx(measure._UNDERBUST_DROP * stature, abs=0.01)
+    x = measure._underbust_level(levels, flat, i_waist, i_chest, stature)
+    assert levels[i_chest] - np.interp(x, np.arange(64), levels) == pytest.approx(
+        measure._UNDERBUST_DROP * stature, abs=0.01)
     # A belly that protrudes below the search range does not drag the underbust down to it.
     belly = flat + np.where(levels < levels[i_chest] - 0.15, 0.08, 0.0)
-    i = measure._underbust_level(levels, belly, i_waist, i_chest, stature)
-    assert levels[i_chest] - levels[i] <= measure._UNDERBUST_SEARCH * stature + 0.01
+    x = measure._underbust_level(levels, belly, i_waist, i_chest, stature)
+    assert levels[i_chest] - np.interp(x, np.arange(64), levels) <= measure._UNDERBUST_SEARCH * stature + 0.01
     assert measure._underbust_level(levels, flat, 30, 30, stature) == 30  # no room: the waist level
+
+
+def test_torso_girths_move_smoothly_with_the_body(body_space):
+    """Between two bodies, in small steps, no torso girth jumps: the underbust level is found softly (it jumped
+    by 5 cm, its girth by 8 cm, where the front hovered at the line that says it has receded) and the chest is
+    looked for up to the top level."""
+    rng = np.random.default_rng(2)
+    a, b = body_space.sample(2, rng)
+    ts = np.linspace(0.80, 0.86, 61)  # (around where the underbust jumped by 7.8 cm between two steps)
+    rows = np.array([[measure.measure(body_space.to_vertices(a + (b - a) * t), body_space)[k]
+                      for k in ("chest", "underbust", "waist")] for t in ts])
+    steps = np.abs(np.diff(rows, axis=0)).max(axis=0)
+    assert steps.max() < 0.3, dict(zip(("chest", "underbust", "waist"), steps))
 
 
 def test_lengths_scale_with_the_stature(body_space, sampled_bodies):
