@@ -12,7 +12,11 @@ its bounding box), and the loss per view is
 - the mean, over the view's vertices, of the input mask's outside distance
   (px) sampled at their positions: pulls the body inside the mask;
 - the mean distance from each input boundary pixel to the nearest projected
-  vertex (a one-sided chamfer): pushes the body out to fill the mask;
+  edge of the mesh (a one-sided chamfer): pushes the body out to fill the mask.
+  To the nearest edge, not vertex: a projected edge is up to 1.5 px long, so the
+  distance to the vertices has a floor of about 0.3 px even for the true body,
+  and lowering that floor (more vertices on the outline) inflated the body:
+  refined against its own masks, a body moved about 4 mm and lost IoU;
 
 both against the input's outline at sub-pixel precision (the framed coverage
 upsampled ``target_upsample`` times before thresholding),
@@ -76,7 +80,14 @@ class RefineConfig:
     chamfer_weight: float = 1.0  # mean distance of input boundary pixels to the body, px
     band_px: float = 2.0  # vertices within this of the body's own outline take part (4: slower, no better)
     band_every: int = 10  # steps between updates of that band (a multiple of nearest_every)
-    nearest_every: int = 1  # steps between nearest-vertex searches (2 saves ~20 % time, costs accuracy)
+    # The chamfer's distance: to the nearest projected mesh edge ("edges"), or to the nearest vertex ("vertices",
+    # until the twenty-first session). Refined against its own rendered masks, a body moved 4.0 mm with the
+    # vertices and 1.4 with the edges; a FrontalNet body refined against both true masks went 8.65 -> 5.02 mm with
+    # the vertices, -> 3.98 with the edges (4 bodies).
+    chamfer_to: str = "edges"
+    # steps between nearest-vertex (or nearest-edge candidate) searches: the vertices 1 (2 saved ~20 % time and
+    # cost accuracy); the edges 5 (a search of 8 candidate edges per boundary pixel takes longer)
+    nearest_every: int = 5
     max_seconds: float = 0.85  # time budget of the steps (the whole call stays under 1 s); 0 = none
     min_iterations: int = 10  # steps always taken (unless cancelled), whatever the budget says
     patience: int = 15  # stop after this many steps without a lower loss; 0 = never
@@ -176,15 +187,19 @@ def project_framed(vertices: torch.Tensor, view: str, out_px: int = MASK_PX) -> 
 
 
 def silhouette_loss(xy: torch.Tensor, target: _ViewTarget, cfg: RefineConfig, out_px: int = MASK_PX,
-                    nearest: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                    nearest: torch.Tensor | None = None,
+                    edges: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The two data terms of one view, in px (see the module docstring).
 
     Parameters
     ----------
     xy : (V, 2) projected vertices (:func:`project_framed`)
     target : the input mask
-    nearest : (B,) index of the vertex nearest to each input boundary pixel; found
-        again (KD-tree) when None. The body moves little per step, so callers reuse it.
+    nearest : (B,) index of the vertex nearest to each input boundary pixel, or with ``edges`` (B, k, 2) the
+        ends of the k edges whose midpoints are nearest; found again (KD-tree) when None. The body moves little
+        per step, so callers reuse it.
+    edges : (E, 2) the mesh edges between the vertices of ``xy`` (their rows): the chamfer is then to the
+        nearest projected edge (see the module docstring); None: to the nearest vertex
 
     Returns
     -------
@@ -194,10 +209,49 @@ def silhouette_loss(xy: torch.Tensor, target: _ViewTarget, cfg: RefineConfig, ou
     grid = (xy / (out_px / 2) - 1)[None, None]  # align_corners=False: -1 is the left edge of pixel 0
     outside = F.grid_sample(target.sdf, grid, mode="bilinear", padding_mode="border", align_corners=False)
     loss = cfg.outside_weight * outside.clamp_min(0).mean()
+    if edges is None or not len(edges):
+        if nearest is None:
+            nearest = torch.as_tensor(cKDTree(xy.detach().numpy()).query(target.boundary, k=1)[1])
+        d = (xy[nearest] - target.boundary_t).norm(dim=1)
+        return loss + cfg.chamfer_weight * d.mean(), nearest
     if nearest is None:
-        nearest = torch.as_tensor(cKDTree(xy.detach().numpy()).query(target.boundary, k=1)[1])
-    d = (xy[nearest] - target.boundary_t).norm(dim=1)
+        mid = xy.detach().numpy()[edges].mean(axis=1)
+        k = min(_EDGE_CANDIDATES, len(edges))
+        cand = cKDTree(mid).query(target.boundary, k=k)[1].reshape(len(target.boundary), k)
+        nearest = torch.as_tensor(edges[cand])  # (B, k, 2)
+    a, b = xy[nearest[..., 0]], xy[nearest[..., 1]]
+    p = target.boundary_t[:, None, :]
+    ab = b - a
+    t = (((p - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)).clamp(0.0, 1.0)
+    d = (a + t[..., None] * ab - p).norm(dim=-1).min(dim=1).values
     return loss + cfg.chamfer_weight * d.mean(), nearest
+
+
+_EDGE_CANDIDATES = 8  #: edges (by nearest midpoint) among which each boundary pixel's nearest is found
+
+
+def _band_edges(space, band: np.ndarray) -> np.ndarray:
+    """The mesh edges with both ends among the vertices ``band`` (sorted indices), as rows of ``band``."""
+    edges = _mesh_edges(space)
+    local = np.full(space.n_vertices, -1, np.int64)
+    local[band] = np.arange(len(band))
+    ends = local[edges]
+    return ends[(ends >= 0).all(axis=1)]
+
+
+def _mesh_edges(space) -> np.ndarray:
+    """The body space mesh's edges (E, 2), cached per space."""
+    hit = _EDGES.get(id(space))
+    if hit is None or hit[0] is not space.faces:
+        f = np.asarray(space.faces, np.int64)
+        e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+        hit = (space.faces, np.unique(e, axis=0))
+        _EDGES.clear()
+        _EDGES[id(space)] = hit
+    return hit[1]
+
+
+_EDGES: dict = {}
 
 
 def _silhouette_band(predictor, coeffs: np.ndarray, views, used: dict, band_px: float,
@@ -343,6 +397,8 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
         raise ShapeMaskError("nothing to refine against: the prediction has no input masks")
     if iterations < 0:
         raise ShapeMaskError(f"iterations must be >= 0, got {iterations}")
+    if config.chamfer_to not in ("edges", "vertices"):
+        raise ShapeMaskError(f"chamfer_to must be 'edges' or 'vertices', got {config.chamfer_to!r}")
     space = predictor.space
     targets = {v: _ViewTarget(prediction.inputs[v], config.target_upsample) for v in views}
     layout = prediction.lateral_layout  # the bodies' own lateral masks are drawn in the layout the mask was read in
@@ -384,6 +440,7 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
             band = _silhouette_band(predictor, (w.detach() * sigma).numpy(), views, used, config.band_px, layout)
             sel = np.unique(np.concatenate(list(band.values())))
             where = {v: torch.as_tensor(np.searchsorted(sel, band[v])) for v in views}
+            edges = {v: _band_edges(space, band[v]) if config.chamfer_to == "edges" else None for v in views}
             basis_sel = basis_rows[torch.as_tensor(sel)]  # (n, 3, k)
             mean_sel = mean_t[sel]
         opt.zero_grad()
@@ -392,7 +449,7 @@ def _refine(predictor, prediction, iterations, callback, should_stop, config):
         for v in views:
             reuse = nearest.get(v) if i % config.nearest_every else None  # band updates fall on these steps
             term, nearest[v] = silhouette_loss(project_framed(vertices[where[v]], v), targets[v], config,
-                                               nearest=reuse)
+                                               nearest=reuse, edges=edges[v])
             loss = loss + term
         value = float(loss.detach())
         if value < best_value:  # the loss of the parameters before this step

@@ -81,6 +81,27 @@ def test_refine_moves_the_mean_body_towards_the_masks(random_predictor, sampled_
     assert out.net == start.net
 
 
+def test_a_body_refined_against_its_own_masks_stays_where_it_is(random_predictor, sampled_bodies):
+    """The true body is where the loss is lowest: refined against its own rendered masks (all gates off, every
+    step taken), a body barely moves. The chamfer to the nearest vertex (the old loss) has a floor that more
+    vertices on the outline lower: it inflated the body and moved it several times as far."""
+    space = random_predictor.space
+    unbounded = dict(max_seconds=0.0, patience=0, min_iou_gain=-1.0, **NO_GATE)
+    moved = {}
+    for chamfer, every in (("edges", 5), ("vertices", 1)):
+        errs = []
+        for v in sampled_bodies[:2]:
+            coeffs = space.project(v).astype(np.float32)
+            body = space.to_vertices(coeffs)
+            front, lateral = random_predictor.renderer.masks(body, body_rows=480)
+            start = random_predictor.from_coeffs(coeffs, "joint", inputs={"front": front, "lateral": lateral})
+            out = refine(random_predictor, start, iterations=40,
+                         config=RefineConfig(chamfer_to=chamfer, nearest_every=every, **unbounded))
+            errs.append(vertex_error_mm(out.vertices, body).mean())
+        moved[chamfer] = float(np.mean(errs))
+    assert moved["edges"] < 2.0 and moved["edges"] < 0.6 * moved["vertices"], moved
+
+
 def test_masks_far_from_the_body_are_left_as_predicted(random_predictor, sampled_bodies):
     start = _mean_body_prediction(random_predictor, sampled_bodies[0])
     iou = np.mean(list(start.iou.values()))
