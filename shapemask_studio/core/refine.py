@@ -120,8 +120,14 @@ class RefineConfig:
     # 2628 hand-drawn masks), with the gain rule: 0.85 +0.149 (250) / +0.236 (232), 0.90 +0.131 (236) /
     # +0.034 (68), 0.92 +0.083 (135) / +0.003 (13), 0.93 +0.043 (62) / +0.0004 (3), 0.94 +0.007 (12) / 0 (0),
     # 0.95 0 (0) / 0 (0); no gate at all +0.241 / +1.33. Every gate raises the error: it stays at 0.95.
+    # With the chamfer to the edges (2026-12-18, twenty-first session; the v18 nets, the first 400 base bodies of
+    # the synthetic test split, one hand-drawn-like draw each, screened at 0.9; runs/s21/gate400_*.json), with
+    # the gain rule of 0.01, clean / hand-drawn (how many of 400 refined): 0.90 -0.089 (181) / +0.044 (14),
+    # 0.91 -0.083 (167) / +0.004 (6), 0.92 -0.073 (126) / +0.007 (2), 0.93 -0.043 (74) / 0 (1), 0.935 -0.042
+    # (45) / 0 (1), 0.94 -0.022 (21) / 0 (0), 0.95 +0.0006 (1) / 0 (0); no gate at all (gain rule off) -0.120 on
+    # clean masks. The gate is the lowest under which it raised the error on neither kind of mask: 0.93.
     # 0 = always refine.
-    min_start_iou: float = 0.95
+    min_start_iou: float = 0.93
     single_view_min_start_iou: float = 0.935
     hand_made_repairs: tuple[str, ...] = ("remove_specks", "fill_holes", "keep_largest_figure")
     # The refined body is kept only if it raised the mean IoU by at least this much; a smaller gain is
