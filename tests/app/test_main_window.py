@@ -39,6 +39,18 @@ def qtbot_stroke(qtbot, canvas, points):
     qtbot.mouseRelease(canvas, Qt.MouseButton.LeftButton, pos=pos[-1])
 
 
+def press_on(canvas, rc, button=Qt.MouseButton.LeftButton):
+    """A mouse press on ``canvas`` at document (row, col) ``rc``, sent straight to it."""
+    from PySide6.QtCore import QEvent, QPointF
+    from PySide6.QtGui import QMouseEvent
+    from PySide6.QtWidgets import QApplication
+
+    p = canvas.to_widget(*rc)
+    QApplication.sendEvent(canvas, QMouseEvent(QEvent.Type.MouseButtonPress, QPointF(p),
+                                               QPointF(canvas.mapToGlobal(p.toPoint())), button, button,
+                                               Qt.KeyboardModifier.NoModifier))
+
+
 # ------------------------------------------------------------------ painting
 def test_a_message_box_mid_stroke_ends_the_stroke(qtbot, window):
     """A box that opens while the button is held (the networks failed to load, an import failed) takes the
@@ -76,18 +88,12 @@ def test_a_message_box_mid_stroke_ends_the_stroke(qtbot, window):
 def test_a_window_taking_the_focus_mid_stroke_ends_the_stroke(qtbot, window):
     """Another window that comes up mid-drag takes the release: the stroke ends as the window loses the focus,
     not at the next mouse move over the canvas, so what waits for the stroke's end comes in then."""
-    from PySide6.QtCore import QEvent, QPointF
-    from PySide6.QtGui import QMouseEvent
-    from PySide6.QtWidgets import QApplication, QWidget
+    from PySide6.QtWidgets import QWidget
 
     window.activateWindow()
     qtbot.waitUntil(window.isActiveWindow, timeout=SETTLE_TIMEOUT_MS)
     canvas, doc = window.canvases["front"], window.document("front")
-    p = canvas.to_widget(60, 60)
-    left = Qt.MouseButton.LeftButton
-    QApplication.sendEvent(canvas, QMouseEvent(QEvent.Type.MouseButtonPress, QPointF(p),
-                                               QPointF(canvas.mapToGlobal(p.toPoint())), left, left,
-                                               Qt.KeyboardModifier.NoModifier))
+    press_on(canvas, (60, 60))
     assert canvas.painting and doc.in_stroke
     waiting = []
     window._after_stroke.append(lambda: waiting.append(doc.in_stroke))
@@ -137,16 +143,10 @@ def test_a_mask_image_that_arrives_mid_stroke_waits_for_the_release(qtbot, windo
 def test_a_file_dialog_opened_mid_stroke_ends_the_stroke(qtbot, window, monkeypatch):
     """A dialog (a shortcut pressed mid-drag) takes the mouse as a message box does: the stroke ends as it opens,
     so the brush does not paint on, and what waits for the stroke's end comes in."""
-    from PySide6.QtCore import QEvent, QPointF
-    from PySide6.QtGui import QMouseEvent
-    from PySide6.QtWidgets import QApplication, QFileDialog
+    from PySide6.QtWidgets import QFileDialog
 
     canvas, doc = window.canvases["front"], window.document("front")
-    p = canvas.to_widget(60, 60)
-    left = Qt.MouseButton.LeftButton
-    QApplication.sendEvent(canvas, QMouseEvent(QEvent.Type.MouseButtonPress, QPointF(p),
-                                               QPointF(canvas.mapToGlobal(p.toPoint())), left, left,
-                                               Qt.KeyboardModifier.NoModifier))
+    press_on(canvas, (60, 60))
     assert doc.in_stroke
     seen = []
     monkeypatch.setattr(QFileDialog, "getOpenFileName", lambda *a, **k: (seen.append(doc.in_stroke), ("", ""))[1])

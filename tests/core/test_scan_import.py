@@ -264,15 +264,20 @@ def test_a_piece_apart_from_the_body_is_dropped_and_a_hand_cut_off_is_kept(tmp_p
     assert np.ptp(truth[:, 0]) == pytest.approx(np.ptp(v[:, 0]), abs=1e-6)
 
 
+def _plain_scan(body_space, body_coeffs, path):
+    """A scan of the test body (metres, Z up, facing -Y, no holes or noise) written to ``path`` -> (it loaded,
+    its file's vertices, faces)."""
+    make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0,
+              noise_mm=0.0, offset=(0.0, 0.0, 0.0))
+    mesh = trimesh.load(str(path), process=False)
+    return scan_import.load_scan(path), np.asarray(mesh.vertices), np.asarray(mesh.faces)
+
+
 def test_a_second_person_in_the_scan_is_dropped_and_a_body_cut_in_two_is_kept(tmp_path, body_space, body_coeffs):
     """Two people side by side, the second a bit smaller: the scan keeps the larger one and says so. A body that
     a missing strip across the waist cut in two large pieces is one figure and stays whole."""
     path = tmp_path / "two.ply"
-    make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0,
-              noise_mm=0.0, offset=(0.0, 0.0, 0.0))
-    alone = scan_import.load_scan(path)
-    mesh = trimesh.load(str(path), process=False)
-    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    alone, v, f = _plain_scan(body_space, body_coeffs, path)
     other = v * 0.9 + [1.2, 0.0, 0.0]  # 1.2 m to the side, 10% smaller
     trimesh.Trimesh(np.vstack([v, other]), np.vstack([f, f + len(v)]), process=False).export(str(path))
     scan = scan_import.load_scan(path)
@@ -298,11 +303,7 @@ def test_a_floor_under_the_feet_is_dropped(tmp_path, body_space, body_coeffs):
     """A photogrammetry scan holds the floor too (here a 3 x 3 m slab, 2 cm thick, 5 mm under the feet): it is
     flat, so it is dropped, and the body's height, up axis and masks are as without it."""
     path = tmp_path / "floor.ply"
-    make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0,
-              noise_mm=0.0, offset=(0.0, 0.0, 0.0))
-    alone = scan_import.load_scan(path)
-    mesh = trimesh.load(str(path), process=False)
-    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    alone, v, f = _plain_scan(body_space, body_coeffs, path)
     floor = trimesh.creation.box((3.0, 3.0, 0.02))
     floor.apply_translation([v[:, 0].mean(), v[:, 1].mean(), v[:, 2].min() - 0.015])
     trimesh.util.concatenate([trimesh.Trimesh(v, f, process=False), floor]).export(str(path))
@@ -319,11 +320,7 @@ def test_a_turntable_or_a_floor_of_many_times_the_bodys_area_is_dropped(tmp_path
     a floor of 6 x 6 m (more than 19 times the body's area: beside it no piece of the body is a large share of
     the scan's) are flat pieces, dropped; the body is as without them."""
     path = tmp_path / "floor.ply"
-    make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0,
-              noise_mm=0.0, offset=(0.0, 0.0, 0.0))
-    alone = scan_import.load_scan(path)
-    mesh = trimesh.load(str(path), process=False)
-    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    alone, v, f = _plain_scan(body_space, body_coeffs, path)
     if kind == "turntable":
         floor = trimesh.creation.cylinder(radius=0.4, height=0.02, sections=64)
         floor = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(floor.vertices, floor.faces, 0.03))
