@@ -363,7 +363,8 @@ def cmd_swap(args) -> dict:
             pred = refine(predictor, pred)
         path = out_dir / f"{name}.obj"
         header = (f"shapemask swap: front {Path(front).name} + lateral {Path(lateral).name}"
-                  + _how_made(pred, args.refine) + f"\ncanonical frame: metres, Z up, facing -Y, stature {height_cm:g} cm")
+                  + _how_made(pred, args.refine)
+                  + f"\ncanonical frame: metres, Z up, facing -Y, stature {height_cm:g} cm")
         files[path] = export.to_obj(export.to_canonical(pred.vertices, height_cm), space.faces, header=header)
         entry = {"front": str(front), "lateral": str(lateral), "obj": str(path)}
         entry.update(_prediction_report(pred, measure.measure(pred.vertices, space, height_cm)))

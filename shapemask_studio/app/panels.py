@@ -185,15 +185,8 @@ class ScanPanel(QGroupBox):
         """The unit, up axis and facing set ({"unit": None, ...} where detected), as ``load_scan`` takes them."""
         return {k: (None if b.currentText() == "auto" else b.currentText()) for k, b in self.frame_boxes.items()}
 
-    def set_frame(self, **values) -> None:
-        """Set the boxes (``None``: auto) without asking for an import."""
-        for key, value in values.items():
-            box = self.frame_boxes[key]
-            box.blockSignals(True)
-            box.setCurrentText(value or "auto")
-            box.blockSignals(False)
-
-    def show_scan(self, name: str, n_vertices: int, notices: list, repairs: dict, detected: dict | None = None) -> None:
+    def show_scan(self, name: str, n_vertices: int, notices: list, repairs: dict,
+                  detected: dict | None = None) -> None:
         d = detected or {}
         frame = ", ".join(f"{key} {d[key]} ({d.get(key + '_source', 'detected')})" for key in ("unit", "up", "facing")
                           if key in d)

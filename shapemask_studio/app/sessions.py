@@ -368,9 +368,10 @@ class SessionMixin:
             except Exception as exc:  # e.g. written by another program: set aside, start empty
                 self._set_autosave_aside("restored", exc)
                 return
-            lost = ([f"subjects {', '.join(left_out)} left out"] if left_out else []) + (
-                [f"its {state.mask_shape[1]}x{state.mask_shape[0]} px masks resampled to "
-                 f"{self.doc_shape[1]}x{self.doc_shape[0]}"] if tuple(state.mask_shape) != tuple(self.doc_shape) else [])
+            lost = [f"subjects {', '.join(left_out)} left out"] if left_out else []
+            if tuple(state.mask_shape) != tuple(self.doc_shape):
+                lost.append(f"its {state.mask_shape[1]}x{state.mask_shape[0]} px masks resampled to "
+                            f"{self.doc_shape[1]}x{self.doc_shape[0]}")
             if not lost:
                 self.statusBar().showMessage("Restored the autosaved session", 6000)
                 return

@@ -57,7 +57,8 @@ PROBE_FACES = 60_000  #: the facing is scored on a copy decimated to this
 SPECK_AREA_FRACTION = 0.002  #: connected pieces smaller than this share of the area are dropped
 APART_AREA_FRACTION = 0.05  #: pieces under this share of the area are dropped where they lie apart from the body
 APART_DISTANCE = 0.05  #: ... further than this share of the body's extent from its larger pieces
-FLAT_RATIO = 0.08  #: a piece thinner than this share of its width is flat (a turntable 2 cm thick and 80 cm wide: 0.05) ...
+#: a piece thinner than this share of its width is flat (a turntable 2 cm thick and 80 cm wide: 0.05) ...
+FLAT_RATIO = 0.08
 FLAT_MIN_SIZE = 0.15  #: ... and dropped (a floor, a wall) where its width is this share of the body's length
 N_SAMPLES = 40_000  #: area-weighted surface samples for detection and alignment
 N_DISTANCE_SAMPLES = 300_000  #: denser samples for distances
@@ -829,7 +830,8 @@ def _clean_scan_view(scan: Scan, raw: np.ndarray, view: str):
     """:func:`clean_mask` of a scan's rendered view, with errors that speak of the scan, not of a drawing."""
     try:
         return clean_mask(raw, view=view, keep_parts=True,
-                          hint="check the up axis and facing (--up and --facing; in the app, the Scan panel's Up and Facing), that the scan is one whole standing person, "
+                          hint="check the up axis and facing (--up and --facing; in the app, the Scan panel's Up "
+                          "and Facing), that the scan is one whole standing person, "
                           "and that no floor or wall is joined to it (crop it off: only a floor apart from the body "
                           "is dropped)")
     except ShapeMaskError as exc:
@@ -866,7 +868,8 @@ def scan_masks(scan: Scan, predictor, render_rows: int = RENDER_BODY_ROWS) -> Sc
         lateral_faces = scan.faces[np.isin(space.parts[nearest], keep_parts)]
     if len(lateral_faces) < MIN_FACES:
         raise ShapeMaskError("could not find the scan's head, torso and left leg for the lateral mask; "
-                             "check the up axis and facing (--up and --facing; in the app, the Scan panel's Up and Facing)")
+                             "check the up axis and facing (--up and --facing; in the app, the Scan panel's Up and "
+                             "Facing)")
     lateral_raw, _ = render_view(scan.vertices, lateral_faces, "lateral", render_rows, close_profile=False)
     lateral_clean, rep_lat = _clean_scan_view(scan, lateral_raw, "lateral")
     lateral = frame_mask(lateral_clean)
