@@ -210,8 +210,9 @@ def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.nd
 # --------------------------------------------------------------- loading
 def _cut_off_reason(path) -> str | None:
     """Why a mesh file looks cut off, as a file cut off in a copy does, or None: a text one (OBJ, OFF, PLY)
-    stops in the middle of a line, or a text OFF or PLY holds fewer lines than its header counts; a text STL has
-    no ``endsolid`` line; a binary STL holds fewer triangles than its header counts."""
+    stops in the middle of a line, or a text OFF or PLY holds fewer lines than its header counts; a binary PLY
+    holds fewer bytes than its header counts; a text STL has no ``endsolid`` line; a binary STL holds fewer
+    triangles than its header counts."""
     path = Path(os.fspath(path))
     suffix = path.suffix.lower()
     size = path.stat().st_size
@@ -230,9 +231,12 @@ def _cut_off_reason(path) -> str | None:
         head = fh.read(4096)
         fh.seek(max(0, size - 4096))
         tail = fh.read()
+    if suffix == ".ply" and b"format binary" in head:
+        least = _binary_ply_bytes(head)
+        return "it holds fewer bytes than its header counts" if least is not None and size < least else None
     if suffix in (".off", ".ply"):
         counted = _counted_records(head, suffix)
-        if counted is None:  # (binary PLY, or a header this does not read)
+        if counted is None:  # (a header this does not read)
             return None
         with open(path, "rb") as fh:  # (line by line: a large file is not held whole)
             lines = sum(1 for line in fh if line.strip() and not line.lstrip().startswith(b"#"))
@@ -243,6 +247,39 @@ def _cut_off_reason(path) -> str | None:
     # No final line break: many exporters leave it off. Cut off is what the last line does not complete.
     last = tail.splitlines()[-1].decode("latin-1") if tail.strip() else ""
     return None if _complete_record(last, suffix) else "its last line is incomplete"
+
+
+_PLY_BYTES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+def _binary_ply_bytes(head: bytes) -> int | None:
+    """The fewest bytes a binary PLY file whose header is in ``head`` can hold: the header, every element's
+    fixed properties, and each list's count with, for the faces' corners, three (None for a header this does
+    not read)."""
+    end = head.find(b"end_header")
+    if end < 0:
+        return None
+    header_bytes = head.index(b"\n", end) + 1 if b"\n" in head[end:] else None
+    if header_bytes is None:
+        return None
+    total, count, per, name = header_bytes, 0, 0, ""
+    for line in head[:end].decode("latin-1").splitlines():
+        words = line.split()
+        if words[:1] == ["element"] and len(words) == 3 and words[2].isdigit():
+            total += count * per
+            name, count, per = words[1], int(words[2]), 0
+        elif words[:1] == ["property"] and len(words) >= 3:
+            if words[1] == "list" and len(words) == 5:
+                if words[2] not in _PLY_BYTES or words[3] not in _PLY_BYTES:
+                    return None
+                corners = name == "face" and words[4] in ("vertex_indices", "vertex_index")  # (other lists: maybe empty)
+                per += _PLY_BYTES[words[2]] + (3 * _PLY_BYTES[words[3]] if corners else 0)
+            elif words[1] in _PLY_BYTES:
+                per += _PLY_BYTES[words[1]]
+            else:
+                return None
+    return total + count * per
 
 
 def _counted_records(head: bytes, suffix: str) -> int | None:

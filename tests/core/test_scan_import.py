@@ -565,6 +565,23 @@ def test_a_cut_off_binary_stl_says_so(tmp_path, kept):
     _refused_or_loaded_as_cut_off(cut_text)
 
 
+def test_a_binary_ply_cut_off_says_so(tmp_path):
+    """A binary PLY holding fewer bytes than its header counts (its vertices, and three corners a face) is
+    refused as cut off, not with the reader's words; a whole one, with vertex colours too, loads."""
+    mesh = trimesh.creation.icosphere(subdivisions=3)
+    mesh.visual.vertex_colors = np.full((len(mesh.vertices), 4), 200, np.uint8)
+    data = trimesh.exchange.ply.export_ply(mesh)
+    whole = tmp_path / "whole.ply"
+    whole.write_bytes(data)
+    assert scan_import._cut_off_reason(whole) is None
+    scan_import.read_mesh(whole)
+    cut = tmp_path / "cut.ply"
+    for kept in (len(data) - 1, len(data) // 2):
+        cut.write_bytes(data[:kept])
+        with pytest.raises(ShapeMaskError, match=r"cut.ply: it looks cut off \(it holds fewer bytes than its header"):
+            scan_import.load_scan(cut)
+
+
 @pytest.mark.parametrize("suffix", [".off", ".ply"])
 def test_a_text_off_or_ply_cut_at_a_line_break_says_so(tmp_path, suffix):
     """A text OFF or PLY cut off where a line ends: its header counts more vertices and faces than it holds, so
