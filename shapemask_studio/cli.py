@@ -186,17 +186,10 @@ def cmd_reconstruct(args) -> dict:
         from shapemask_studio.core import scan_import
 
         scan = scan_import.load_scan(args.scan, unit=args.unit, up=args.up, facing=args.facing, predictor=predictor)
-        if args.height_cm is None:  # the body takes the scan's height: check it before the work
-            try:
-                export.check_height_cm(scan.height_m * 100.0)
-            except ShapeMaskError as exc:
-                given_up = scan.detected["up_source"] == "given"
-                raise ShapeMaskError(f"the scan is {scan.height_m:g} m tall in {scan.detected['unit']} "
-                                     f"({scan.detected['unit_source']}) along "
-                                     f"{'the given' if given_up else 'its'} up axis {scan.detected['up']}, not a "
-                                     "person's height: "
-                                     + ("is --up right? Else pass" if given_up else "pass")
-                                     + " --unit, or --height-cm for the body's stature") from exc
+        problem = scan_import.height_problem(scan) if args.height_cm is None else None
+        if problem:  # the body takes the scan's height: checked before the work
+            raise ShapeMaskError(f"{problem}: " + ("is --up right? Else pass" if scan.detected["up_source"] == "given"
+                                                   else "pass") + " --unit, or --height-cm for the body's stature")
         masks = scan_import.scan_masks(scan, predictor)
         pred = scan_import.predict_from_masks(predictor, masks, args.net)
         report["input"] = {"scan": str(args.scan)}

@@ -668,8 +668,7 @@ def _job_read_mask_image(ctx: JobContext, path: str, doc_shape, view: str) -> di
 def _job_import_scan(ctx: JobContext, path: str, doc_shape, lateral_layout: str = "auto",
                      frame: dict | None = None) -> ScanResult:
     from shapemask_studio.app.overlays import repair_overlay
-    from shapemask_studio.core.export import check_height_cm
-    from shapemask_studio.core.scan_import import load_scan, scan_masks
+    from shapemask_studio.core.scan_import import height_problem, load_scan, scan_masks
 
     predictor = _require_predictor(ctx)
     if lateral_layout != "auto":  # the "Side" box says the layout: the scan's lateral mask is drawn in it
@@ -681,13 +680,9 @@ def _job_import_scan(ctx: JobContext, path: str, doc_shape, lateral_layout: str 
         return None
     if ctx.should_stop():
         return None
-    try:  # (a unit or an up axis read wrong makes a giant or a doll: the body would take its size)
-        check_height_cm(scan.height_m * 100.0)
-    except ShapeMaskError as exc:
-        d = scan.detected
-        raise ShapeMaskError(f"the scan is {scan.height_m:g} m tall in {d['unit']} ({d['unit_source']}) along up "
-                             f"axis {d['up']} ({d['up_source']}), not a person's height: set its Unit (and Up) in "
-                             "the Scan panel") from exc
+    problem = height_problem(scan)
+    if problem:
+        raise ShapeMaskError(f"{problem}: set its Unit (and Up) in the Scan panel")
     ctx.progress(0.6, "extracting the masks")
     sm = scan_masks(scan, predictor)
     repaired = {"front": repair_overlay(sm.front_raw, sm.front_clean, doc_shape),

@@ -337,10 +337,6 @@ def _complete_record(line: str, suffix: str) -> bool:
     return key in _OBJ_KEYWORDS
 
 
-def _cut_off_message(reason: str) -> str:
-    return f"it looks cut off ({reason}): copy or export it again"
-
-
 def _text_stl(path: Path) -> bool:
     with open(path, "rb") as fh:
         head = fh.read(84)
@@ -382,10 +378,8 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
         cut = _cut_off_reason(path)
     except OSError as exc:  # no permission, a device error
         raise ShapeMaskError(f"cannot read scan {path}: {exc.strerror or exc}") from exc
-    cut_off = _cut_off_message(cut) if cut else ""
-
-    def refuse(message: str) -> ShapeMaskError:
-        return ShapeMaskError(f"{message}; {cut_off}" if cut else message)
+    if cut:  # (refused before it is read: what would load is part of the scan, a body made from it wrong)
+        raise ShapeMaskError(f"cannot read scan {path.name}: it looks cut off ({cut}): copy or export it again")
 
     def load(**kw):
         try:
@@ -401,8 +395,6 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     try:
         mesh = load(force="mesh")
     except Exception as exc:  # trimesh raises many kinds on corrupt input
-        if cut:  # what the reader tripped over says nothing more
-            raise ShapeMaskError(f"cannot read scan {path.name}: {cut_off}") from exc
         detail = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
         raise ShapeMaskError(f"cannot read scan {path.name} (corrupt, or not a valid {suffix[1:].upper()} mesh; "
                              f"the reader said: {detail})") from exc
@@ -416,10 +408,10 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
         except Exception:
             is_cloud = False
         if is_cloud:
-            raise refuse(f"scan {path.name} is a point cloud (no faces): export it as a triangle mesh")
-        raise refuse(f"scan {path.name} has no vertices")
+            raise ShapeMaskError(f"scan {path.name} is a point cloud (no faces): export it as a triangle mesh")
+        raise ShapeMaskError(f"scan {path.name} has no vertices")
     if faces is None or len(faces) == 0:
-        raise refuse(f"scan {path.name} has no faces (a point cloud?): export it as a triangle mesh")
+        raise ShapeMaskError(f"scan {path.name} has no faces (a point cloud?): export it as a triangle mesh")
     return np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
 
 
@@ -719,9 +711,6 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
     check()
     v_file, faces, notices = clean_mesh(v_file, faces, name=f"scan {Path(path).name}")
     check()
-    cut = _cut_off_reason(path)
-    if cut:  # (what loaded is part of the scan: a body made from it would be of that part)
-        raise ShapeMaskError(f"cannot use scan {Path(path).name}: {_cut_off_message(cut)}")
     samples_file, _ = sample_surface(v_file, faces, N_SAMPLES, seed=0)
     detected: dict = {}
 
@@ -782,6 +771,21 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
     scan = build(facing_vec)
     scan.detected["load_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
     return scan
+
+
+def height_problem(scan: Scan) -> str | None:
+    """What is wrong with a scan's height, where it is no person's stature (a unit or an up axis read wrong
+    makes a giant or a doll, and a body would take its size), in words; else None."""
+    from shapemask_studio.core.export import check_height_cm
+
+    try:
+        check_height_cm(scan.height_m * 100.0)
+    except ShapeMaskError:
+        d = scan.detected
+        given = d["up_source"] == "given"
+        return (f"the scan is {scan.height_m:g} m tall in {d['unit']} ({d['unit_source']}) along "
+                f"{'the given' if given else 'its'} up axis {d['up']}, not a person's height")
+    return None
 
 
 def _facing_by_fit(build, up_vec: np.ndarray, geometric: np.ndarray, predictor, check=lambda: None
