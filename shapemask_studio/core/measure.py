@@ -57,7 +57,8 @@ _N_LIMB_LEVELS = 16
 
 
 # ------------------------------------------------------------- slicing
-def _edges(faces: np.ndarray) -> np.ndarray:
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+    """A triangle mesh's edges (E, 2), each once, its two ends in ascending order."""
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     return np.unique(np.sort(e, axis=1), axis=0)
 
@@ -167,10 +168,10 @@ class _Topology:
         faces = np.asarray(space.faces, np.int64)
         arm = space.part_mask("arm_l", "arm_r")
         fa = arm[faces].any(axis=1)
-        self.trunk = _edges(faces[~fa])  # head, torso, legs: horizontal sections leave the arms out
+        self.trunk = mesh_edges(faces[~fa])  # head, torso, legs: horizontal sections leave the arms out
         self.limb = {}
         for name in ("leg_l", "leg_r", "arm_l", "arm_r"):
-            self.limb[name] = _edges(faces[space.part_mask(name)[faces].any(axis=1)])
+            self.limb[name] = mesh_edges(faces[space.part_mask(name)[faces].any(axis=1)])
         torso = space.part_mask("torso")
         self.torso_vertices = np.flatnonzero(torso)
         self.seam = {}  # vertices on triangles shared by an arm and the torso, per side

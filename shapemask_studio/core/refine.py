@@ -45,6 +45,7 @@ from scipy.spatial import cKDTree
 
 from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.masks import BODY_ROWS_FRACTION, MASK_PX
+from shapemask_studio.core.measure import mesh_edges
 
 REFINE_KEY = "refine"  #: key of the refinement record in ``Prediction.repairs``
 #: the record's ``stopped_early`` when no step was taken: the outline is too rough (``RefineConfig.min_start_iou``)
@@ -237,7 +238,7 @@ _EDGE_CANDIDATES = 8  #: edges (by nearest midpoint) among which each boundary p
 
 
 def _band_edges(space, band: np.ndarray) -> np.ndarray:
-    """The mesh edges with both ends among the vertices ``band`` (sorted indices), as rows of ``band``."""
+    """The mesh edges with both ends among the vertices ``band`` (distinct indices), as rows of ``band``."""
     edges = _mesh_edges(space)
     local = np.full(space.n_vertices, -1, np.int64)
     local[band] = np.arange(len(band))
@@ -249,9 +250,7 @@ def _mesh_edges(space) -> np.ndarray:
     """The body space mesh's edges (E, 2), cached per space."""
     hit = _EDGES.get(id(space))
     if hit is None or hit[0] is not space.faces:
-        f = np.asarray(space.faces, np.int64)
-        e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-        hit = (space.faces, np.unique(e, axis=0))
+        hit = (space.faces, mesh_edges(np.asarray(space.faces, np.int64)))
         _EDGES.clear()
         _EDGES[id(space)] = hit
     return hit[1]

@@ -41,7 +41,7 @@ def test_hull_perimeters_by_group_match_one_at_a_time(rng):
 @pytest.mark.parametrize("radius", [0.05, 0.16, 0.4])
 def test_cylinder_girth_is_two_pi_r(radius):
     mesh = trimesh.creation.cylinder(radius=radius, height=1.0, sections=96)
-    edges = measure._edges(np.asarray(mesh.faces))
+    edges = measure.mesh_edges(np.asarray(mesh.faces))
     v = np.asarray(mesh.vertices, np.float64)
     levels = np.linspace(-0.4, 0.4, 9)
     p, level = measure.horizontal_sections(v, edges, levels)
@@ -58,10 +58,10 @@ def test_tilted_cylinder_girth_perpendicular_to_its_axis():
     mesh.apply_transform(rot)
     axis = rot[:3, :3] @ [0, 0, 1]
     v = np.asarray(mesh.vertices, np.float64)
-    pts = measure.plane_section(v, measure._edges(np.asarray(mesh.faces)), 0.2 * axis, axis, radius=0.5)
+    pts = measure.plane_section(v, measure.mesh_edges(np.asarray(mesh.faces)), 0.2 * axis, axis, radius=0.5)
     assert measure.hull_perimeter(pts) == pytest.approx(2 * np.pi * radius, rel=0.01)
     # A horizontal cut of the tilted cylinder is an ellipse, longer than the true girth.
-    flat = measure.horizontal_section(v, measure._edges(np.asarray(mesh.faces)), 0.0)
+    flat = measure.horizontal_section(v, measure.mesh_edges(np.asarray(mesh.faces)), 0.0)
     assert measure.hull_perimeter(flat) > 1.05 * 2 * np.pi * radius
 
 
