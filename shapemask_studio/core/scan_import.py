@@ -392,8 +392,18 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
                                     resolver=trimesh.resolvers.FilePathResolver(str(path.parent) + os.sep), **kw)
         return trimesh.load(str(path), file_type=suffix[1:], process=False, **kw)
 
+    bad_faces = 0
     try:
-        mesh = load(force="mesh")
+        try:
+            mesh = load(force="mesh")
+        except IndexError:  # (trimesh's OBJ reader fails whole on a face naming a vertex the file lacks)
+            if suffix != ".obj":
+                raise
+            text, bad_faces = _obj_without_bad_faces(path)
+            if not bad_faces:
+                raise
+            mesh = trimesh.load(io.BytesIO(text), file_type="obj", process=False, force="mesh",
+                                resolver=trimesh.resolvers.FilePathResolver(str(path.parent) + os.sep))
     except Exception as exc:  # trimesh raises many kinds on corrupt input
         detail = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
         raise ShapeMaskError(f"cannot read scan {path.name} (corrupt, or not a valid {suffix[1:].upper()} mesh; "
@@ -412,7 +422,34 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
         raise ShapeMaskError(f"scan {path.name} has no vertices")
     if faces is None or len(faces) == 0:
         raise ShapeMaskError(f"scan {path.name} has no faces (a point cloud?): export it as a triangle mesh")
-    return np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    faces = np.asarray(faces, np.int64)
+    if bad_faces:  # (left for clean_mesh to drop and count, as it does a PLY's bad indices)
+        faces = np.concatenate([faces, np.full((bad_faces, 3), -1, np.int64)])
+    return np.asarray(vertices, np.float64), faces
+
+
+def _obj_without_bad_faces(path: Path) -> tuple[bytes, int]:
+    """An OBJ file's text without the faces that name a vertex it does not have, and how many triangles those
+    faces make (a polygon of n corners makes n - 2). Indices count from 1; negative ones back from the last
+    vertex read so far."""
+    with open(path, "rb") as fh:
+        lines = fh.read().splitlines(keepends=True)
+    n_vertices = sum(1 for line in lines if line.startswith(b"v ") or line.startswith(b"v\t"))
+    kept, dropped, seen = [], 0, 0
+    for line in lines:
+        if line.startswith((b"v ", b"v\t")):
+            seen += 1
+        elif line.startswith((b"f ", b"f\t")):
+            corners = line.split()[1:]
+            try:
+                index = [int(c.split(b"/")[0]) for c in corners]
+            except ValueError:
+                index = [0]
+            if not all(1 <= i <= n_vertices or -seen <= i <= -1 for i in index):
+                dropped += max(1, len(corners) - 2)
+                continue
+        kept.append(line)
+    return b"".join(kept), dropped
 
 
 def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -425,12 +462,14 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
         raise ShapeMaskError(f"{name} is not a triangle mesh (vertices {v.shape}, faces {f.shape})")
     ok = np.all((f >= 0) & (f < len(v)), axis=1)
     if not ok.all():
-        notices.append(f"dropped {int((~ok).sum())} faces with invalid vertex indices")
+        n = int((~ok).sum())
+        notices.append(f"dropped {n} face{'s' if n > 1 else ''} naming a vertex the file does not have")
         f = f[ok]
     finite = np.all(np.isfinite(v), axis=1)
     if not finite.all():
         bad = ~finite[f].all(axis=1)
-        notices.append(f"dropped {int(bad.sum())} faces with non-finite (NaN or infinite) coordinates")
+        n = int(bad.sum())
+        notices.append(f"dropped {n} face{'s' if n > 1 else ''} with non-finite (NaN or infinite) coordinates")
         f = f[~bad]
     f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
     if len(f) < MIN_FACES:

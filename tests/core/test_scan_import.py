@@ -396,6 +396,24 @@ def test_nan_vertices_are_dropped_with_a_notice(tmp_path, body_space, body_coeff
     assert any("non-finite" in n for n in scan.notices)
 
 
+def test_an_obj_face_naming_a_missing_vertex_is_dropped_not_the_whole_scan(tmp_path, body_space, body_coeffs):
+    """trimesh's OBJ reader fails whole on one face index past the vertices: the scan loads without that face
+    (and one with a negative index back past the first vertex), and the notice says so."""
+    path = tmp_path / "body.obj"
+    make_scan(body_space, body_coeffs, path, unit="m", up="+z", facing="-y", subdivide=False, holes=0)
+    whole = len(scan_import.load_scan(path).faces)
+    lines = path.read_text().splitlines()
+    n_vertices = sum(line.startswith("v ") for line in lines)
+    faces = [i for i, line in enumerate(lines) if line.startswith("f ")]
+    lines[faces[10]] = f"f 1 2 {n_vertices + 5}"
+    lines[faces[20]] = f"f -1 -2 -{n_vertices + 1}"
+    path.write_text("\n".join(lines) + "\n")
+    scan = scan_import.load_scan(path)
+    assert any("dropped 2 faces naming a vertex the file does not have" in n for n in scan.notices), scan.notices
+    assert whole - 2 <= len(scan.faces) <= whole
+    assert 1.5 < scan.height_m < 2.1
+
+
 @pytest.mark.parametrize("scale", [1e200, 1e-9])
 def test_a_scan_in_no_plausible_unit_is_refused_clearly(tmp_path, body_space, body_coeffs, scale):
     """Coordinates so large that its areas overflow (or so small that they vanish) are a clear error, not an
