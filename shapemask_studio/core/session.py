@@ -49,6 +49,9 @@ MAX_MASK_PX = 4096  #: largest mask side a session may hold
 MAX_SUBJECTS = 8
 _MAX_MEMBER_BYTES = 32 << 20  #: uncompressed size limit per member (a zip bomb is refused)
 _MAX_HEADER_BYTES = 1 << 20
+#: a session holds its header and two masks a subject; an archive of many more files is no session (and
+#: reading the list of a million takes seconds: it is counted first)
+_MAX_MEMBERS = 256
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 VIEWS = ("front", "lateral")
 
@@ -163,6 +166,10 @@ def load_session(data: bytes) -> SessionState:
     data = bytes(data)
     if not data:
         raise ShapeMaskError("the session file is empty")
+    members = _member_count(data)
+    if members is not None and members > _MAX_MEMBERS:
+        raise ShapeMaskError(f"not a ShapeMask session file: the archive holds more than {_MAX_MEMBERS} files "
+                             f"(a session holds {1 + 2 * MAX_SUBJECTS} at most)")
     try:
         zf = zipfile.ZipFile(io.BytesIO(data))
     except (zipfile.BadZipFile, UnicodeDecodeError, ValueError, EOFError, OSError) as exc:
@@ -204,6 +211,16 @@ def load_session(data: bytes) -> SessionState:
         if reference.size == 0 or reference.size > 1024 or not np.all(np.isfinite(reference)):
             raise ShapeMaskError("session file has malformed reference coefficients")
     return SessionState(subjects=subjects, active=active, settings=settings, reference_coeffs=reference)
+
+
+def _member_count(data: bytes) -> int | None:
+    """How many files a zip archive's end record says it holds, read from its last bytes before the list
+    itself is (None where no end record is found: the zip reader then says what is wrong). A zip64 archive's
+    record says 0xFFFF, which is more than any session holds too."""
+    end = data.rfind(b"PK\x05\x06", max(0, len(data) - 22 - 0xFFFF))
+    if end < 0 or end + 22 > len(data):
+        return None
+    return int.from_bytes(data[end + 10:end + 12], "little")
 
 
 def _plain_settings(settings) -> dict:

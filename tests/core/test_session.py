@@ -142,6 +142,23 @@ def test_messages_say_what_is_wrong():
         load_session(BAD["png size"])
 
 
+def test_an_archive_of_many_files_is_refused_before_its_list_is_read():
+    """A zip of 100,000 files (a session holds 17 at most) is refused by the count in its end record: reading
+    its list took seconds. A session with a few files more than its own (a note added by hand) still loads."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        zf.writestr(HEADER_NAME, zipfile.ZipFile(io.BytesIO(GOOD)).read(HEADER_NAME))
+        for i in range(100_000):
+            zf.writestr(f"x{i}", b"")
+    with pytest.raises(ShapeMaskError, match="holds more than 256 files"):
+        load_session(buf.getvalue())
+    buf = io.BytesIO(GOOD)
+    with zipfile.ZipFile(buf, "a") as zf:
+        for i in range(20):
+            zf.writestr(f"notes/{i}.txt", b"a note")
+    assert set(load_session(buf.getvalue()).subjects) == {"A", "B"}
+
+
 def test_header_keys():
     h = json.loads(zipfile.ZipFile(io.BytesIO(GOOD)).read(HEADER_NAME))
     assert h["format"] == SESSION_FORMAT and h["version"] == SESSION_VERSION
