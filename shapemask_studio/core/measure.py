@@ -52,6 +52,7 @@ _N_TORSO_LEVELS = 64  # torso sections between the crotch and the armpits (~8 mm
 _CHEST_FROM = 0.78  # of the crotch-to-armpit levels: the bust is looked for above this (it lies at ~0.97)
 _UNDERBUST_SEARCH = 0.06  # of the stature: how far below the bust the underbust is looked for (~10 cm)
 _FLAT_CHEST = 0.006  # of the stature: a bust protruding less than this (~1 cm) counts as flat
+_HIP_SOFTNESS = 0.001  # of the stature: back protrusions this close to the most count alike (~2 mm)
 _UNDERBUST_DROP = 0.04  # of the stature: bust to underbust on a flat chest (~7 cm at 1.70 m)
 _N_LIMB_LEVELS = 16
 
@@ -212,6 +213,13 @@ def _argbest(values: np.ndarray, lo: int, hi: int, fn) -> int:
     return lo + int(fn(values[lo:hi]))
 
 
+def _soft_argmax(values: np.ndarray, softness: float) -> float:
+    """Where ``values`` peak, as a fractional index: the levels weighed by how close each comes to the peak
+    (within a few ``softness``), so that the place moves smoothly where two levels come equally close."""
+    w = np.exp((values - values.max()) / softness)
+    return float(np.sum(w * np.arange(len(values))) / w.sum())
+
+
 def _underbust_level(levels: np.ndarray, front: np.ndarray, i_waist: int, i_chest: int, stature: float) -> float:
     """The underbust level (a fractional index into ``levels``): below the bust, where the front has receded.
 
@@ -289,7 +297,8 @@ def measure(vertices_norm: np.ndarray, space: BodySpace, height_cm: float = 170.
     levels = np.linspace(crotch_z + 0.005 * stature, armpit_z - 0.005 * stature, _N_TORSO_LEVELS)
     girth, front, back = _torso_profile(v, topo.trunk, levels)
     n = len(levels)
-    i_hip = _argbest(back, 0, n // 2, np.argmax)
+    x_hip = _soft_argmax(back[: n // 2], _HIP_SOFTNESS * stature)
+    i_hip = int(round(x_hip))
     i_waist = _argbest(girth, i_hip, i_hip + int(0.75 * (n - i_hip)), np.argmin)
     # The bust sits in the top fifth of the trunk, above the waist (on a round belly the
     # girth falls all the way up, and its largest value would be the waist's).
@@ -301,7 +310,7 @@ def measure(vertices_norm: np.ndarray, space: BodySpace, height_cm: float = 170.
     out["chest"] = girth[i_chest] * cm
     out["underbust"] = _at(girth, x_under) * cm
     out["waist"] = girth[i_waist] * cm
-    out["hip"] = girth[i_hip] * cm
+    out["hip"] = _at(girth, x_hip) * cm
     out["inseam"] = (crotch_z - zmin) * cm
     out["thigh"] = np.mean([hull_perimeter(horizontal_section(v, topo.limb[f"leg_{s}"], crotch_z - 0.012 * stature))
                             for s in ("l", "r")]) * cm
