@@ -134,17 +134,28 @@ def framed_to_document(xy: np.ndarray, framing: Framing) -> np.ndarray:
 
 
 def outline_paths(coverage: np.ndarray, framing: Framing, min_points: int = 8) -> list[np.ndarray]:
-    """Outer contours of ``coverage > 0.5`` (framed, float) as document-space (x, y) polylines."""
-    binary = (np.asarray(coverage) > 0.5).astype(np.uint8)
-    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    """Outer contours of ``coverage`` at 0.5 (framed, float) as document-space (x, y) polylines.
+
+    The contours run where the coverage crosses 0.5, between pixel centres (marching squares): on a binary
+    mask, along the pixels' edges, where the body's silhouette ends, not through its outer pixels' centres
+    half a pixel inside it. Holes' contours are left out.
+    """
+    from skimage import measure
+
+    c = np.pad(np.asarray(coverage, np.float64), 1)  # (closed round a body that touches the border)
     paths = []
-    for c in contours:
-        if len(c) < 3:
+    for rc in measure.find_contours(c, 0.5, positive_orientation="high"):
+        if len(rc) < 4:
             continue
-        # Contour points are pixel indices; their centres are at +0.5.
-        xy = c[:, 0, :].astype(np.float64) + 0.5
-        if len(xy) >= min_points or cv2.contourArea(c) > 4:
-            paths.append(framed_to_document(xy, framing))
+        # (row, col) of a padded pixel's centre -> edge coordinates: the pad's -1, the centre's +0.5.
+        xy = rc[:, ::-1] - 0.5
+        x, y = xy[:, 0], xy[:, 1]
+        area = 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+        # With the body on the contour's left, an outer contour runs anticlockwise on screen (y down): its
+        # shoelace area is negative; a hole's is positive.
+        if area >= 0 or (len(xy) < min_points and -area <= 4):
+            continue
+        paths.append(framed_to_document(xy, framing))
     return paths
 
 
@@ -168,20 +179,27 @@ def project_to_framed(points: np.ndarray, bbox_vertices: np.ndarray, view: str) 
     return out
 
 
-def _boundary_distance(binary: np.ndarray) -> np.ndarray:
-    """(H, W) float32: distance in px from each pixel centre to the mask's boundary (either side)."""
-    b = binary.astype(np.uint8)
-    inside = cv2.distanceTransform(b, cv2.DIST_L2, 3)
-    outside = cv2.distanceTransform(1 - b, cv2.DIST_L2, 3)
-    # Each transform is 0 on the other side; the boundary lies half a pixel out.
-    return np.maximum(inside, outside) - 0.5
+SIGNED_DISTANCE_UPSAMPLE = 4  #: the signed distances are taken on the coverage at 4x, to a quarter pixel
 
 
-def _sample(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    h, w = img.shape
-    c = np.clip(np.floor(xy[:, 0]).astype(int), 0, w - 1)
-    r = np.clip(np.floor(xy[:, 1]).astype(int), 0, h - 1)
-    return img[r, c]
+def _signed_distance(coverage: np.ndarray, up: int = SIGNED_DISTANCE_UPSAMPLE) -> np.ndarray:
+    """(H*up, W*up) float32: each fine pixel centre's distance to where ``coverage`` crosses 0.5, in framed
+    px, positive inside. Two masks alike give equal distances everywhere."""
+    c = np.asarray(coverage, np.float32)
+    fine = cv2.resize(c, (c.shape[1] * up, c.shape[0] * up), interpolation=cv2.INTER_LINEAR) > 0.5
+    b = fine.astype(np.uint8)
+    inside = cv2.distanceTransform(b, cv2.DIST_L2, cv2.DIST_MASK_5)
+    outside = cv2.distanceTransform(1 - b, cv2.DIST_L2, cv2.DIST_MASK_5)
+    # Each transform is the distance to the nearest centre on the other side; the boundary lies half way.
+    return (np.where(fine, inside - 0.5, 0.5 - outside) / up).astype(np.float32)
+
+
+def _sample(img: np.ndarray, xy: np.ndarray, up: int = SIGNED_DISTANCE_UPSAMPLE) -> np.ndarray:
+    """``img`` (a field at ``up`` times the framed size) at framed (x, y) edge coordinates, bilinear."""
+    from scipy import ndimage
+
+    rows, cols = np.asarray(xy[:, 1]) * up - 0.5, np.asarray(xy[:, 0]) * up - 0.5
+    return ndimage.map_coordinates(img, [rows, cols], order=1, mode="nearest")
 
 
 def silhouette_error_mm(vertices: np.ndarray, own_masks: dict, inputs: dict, lateral_vertices: np.ndarray,
@@ -189,9 +207,10 @@ def silhouette_error_mm(vertices: np.ndarray, own_masks: dict, inputs: dict, lat
     """Per-vertex disagreement between the body's silhouettes and the drawn masks, in mm at 1.70 m.
 
     A vertex on the body's own outline in a view (within
-    :data:`SILHOUETTE_BAND_PX` of it) gets the distance from its projection to
-    the drawn mask's outline; other vertices get 0. The larger of the two views
-    is kept. Cheap: two distance transforms per view at 128 px.
+    :data:`SILHOUETTE_BAND_PX` of it) gets how much further from the drawn mask's outline its projection lies
+    than from the body's own (the difference of the two signed distances: where the two outlines are one,
+    0, wherever the vertex is); other vertices get 0. The larger of the two views is kept. The distances are
+    taken to a quarter pixel (:data:`SIGNED_DISTANCE_UPSAMPLE`), some 3.5 mm.
 
     Parameters
     ----------
@@ -213,9 +232,19 @@ def silhouette_error_mm(vertices: np.ndarray, own_masks: dict, inputs: dict, lat
             continue
         idx = np.arange(len(v)) if view == "front" else np.asarray(lateral_vertices)
         xy = project_to_framed(v[idx], v[idx], view)
-        on_outline = _sample(_boundary_distance(np.asarray(own) > 0.5), xy) <= SILHOUETTE_BAND_PX
-        off_px = np.maximum(_sample(_boundary_distance(np.asarray(drawn) > 0.5), xy), 0.0)
-        e = np.where(on_outline, off_px * MM_PER_FRAMED_PX, 0.0).astype(np.float32)
+        # Both fields on the box round the two masks (a vertex further out is off the outline band).
+        own, drawn = np.asarray(own, np.float32), np.asarray(drawn, np.float32)
+        rows, cols = np.nonzero((own > 0) | (drawn > 0))
+        if not rows.size:
+            continue
+        margin = int(np.ceil(SILHOUETTE_BAND_PX)) + 2
+        r0, c0 = max(rows.min() - margin, 0), max(cols.min() - margin, 0)
+        box = np.s_[r0:rows.max() + margin + 1, c0:cols.max() + margin + 1]
+        xy = xy - (c0, r0)
+        own_d = _sample(_signed_distance(own[box]), xy)
+        drawn_d = _sample(_signed_distance(drawn[box]), xy)
+        on_outline = np.abs(own_d) <= SILHOUETTE_BAND_PX
+        e = np.where(on_outline, np.abs(drawn_d - own_d) * MM_PER_FRAMED_PX, 0.0).astype(np.float32)
         err[idx] = np.maximum(err[idx], e)
     if smoother is not None:
         # Keep the peaks: a smoothed map that never drops below a third of the raw one.
