@@ -23,6 +23,7 @@ import numpy as np
 from scipy import ndimage
 
 from shapemask_studio import MAX_IMAGE_PIXELS
+from shapemask_studio.core.arrays import unique_rows
 from shapemask_studio.core.errors import ShapeMaskError, quiet_warnings
 
 MASK_PX = 128  #: side of a network mask
@@ -220,7 +221,7 @@ def is_closed(faces: np.ndarray) -> bool:
     if len(f) == 0:
         return False
     e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(e, axis=0, return_counts=True)
+    _, counts = unique_rows(e, return_counts=True)
     return bool(np.all(counts == 2))
 
 
@@ -236,7 +237,7 @@ def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     f = np.asarray(faces, np.int64)
     e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
     key = np.sort(e, axis=1)
-    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    _, inv, counts = unique_rows(key, return_inverse=True, return_counts=True)
     boundary = e[counts[inv.ravel()] == 1]
     nxt = {}
     for a, b in boundary:

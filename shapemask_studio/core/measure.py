@@ -17,6 +17,7 @@ import weakref
 
 import numpy as np
 
+from shapemask_studio.core.arrays import unique_rows
 from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.errors import ShapeMaskError
 
@@ -61,7 +62,7 @@ _N_LIMB_LEVELS = 16
 def mesh_edges(faces: np.ndarray) -> np.ndarray:
     """A triangle mesh's edges (E, 2), each once, its two ends in ascending order."""
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    return np.unique(np.sort(e, axis=1), axis=0)
+    return unique_rows(np.sort(e, axis=1))
 
 
 _N_DIRECTIONS = 128  # support-function samples for hull perimeters (error < 0.02% on a square)

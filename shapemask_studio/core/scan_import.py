@@ -38,6 +38,7 @@ import numpy as np
 from scipy import sparse
 from scipy.spatial import cKDTree
 
+from shapemask_studio.core.arrays import unique_rows
 from shapemask_studio.core.errors import Cancelled, ShapeMaskError
 from shapemask_studio.core.masks import OTHER_FIGURE_FRACTION, RENDER_BODY_ROWS, clean_mask, frame_mask, render_view
 
@@ -187,14 +188,13 @@ def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int)
     cell = np.sqrt(2.0 * total / max(target_faces, 1))
     for _ in range(4):
         key = np.floor((vertices - vertices.min(axis=0)) / cell).astype(np.int64)
-        _, inverse = np.unique(key, axis=0, return_inverse=True)
-        inverse = inverse.ravel()
+        _, inverse = unique_rows(key, return_inverse=True)
         n = inverse.max() + 1
         counts = np.bincount(inverse, minlength=n)[:, None]
         merged = np.stack([np.bincount(inverse, vertices[:, i], minlength=n) for i in range(3)], axis=1) / counts
         f = inverse[faces]
         f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
-        f = np.unique(np.sort(f, axis=1), axis=0) if len(f) else f
+        f = unique_rows(np.sort(f, axis=1)) if len(f) else f
         if len(f) <= 1.3 * target_faces:
             break
         cell *= np.sqrt(len(f) / target_faces)
@@ -477,8 +477,8 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
                              f"{MIN_FACES} are needed): is it a body, and not empty, corrupt or not finite?")
     v, f = _compact(v, f)
     # Files that store each triangle's corners apart (STL) would fall into one piece per triangle.
-    v, inverse = np.unique(v, axis=0, return_inverse=True)
-    f = inverse.ravel()[f]
+    v, inverse = unique_rows(v, return_inverse=True)
+    f = inverse[f]
     extent = float(np.ptp(v, axis=0).max())
     if extent <= 0:
         raise ShapeMaskError(f"{name} has no extent (all vertices at one point)")
