@@ -99,6 +99,8 @@ class MainWindow(SessionMixin, QMainWindow):
         self.scan = None
         self.scan_name = ""
         self.scan_path: str | None = None  # the scan imported last (again with the Scan panel's unit, up, facing)
+        self.scan_subject: str | None = None  # the subject whose masks it gave (again into it)
+        self._scan_job: int | None = None  # the scan import that counts: an older one, or a removed one, is dropped
         self.reference_coeffs: np.ndarray | None = None
         self.reference_vertices: np.ndarray | None = None
         self.heatmap_mode = "auto"
@@ -423,6 +425,10 @@ class MainWindow(SessionMixin, QMainWindow):
                 if not self._refine_auto:  # (an automatic one gave way to a stroke: nothing to say)
                     self.statusBar().showMessage("Refinement cancelled", 5000)
                 return
+        if kind == "scan":
+            if job_id != self._scan_job:  # (stopped for a newer import, or the scan removed: nothing to say)
+                return
+            self._scan_job = None
         if kind == "autosave":
             self._autosave_dirty = True  # not written: try again (at the latest when the app closes)
             self.statusBar().showMessage(f"Autosave failed: {message}", 10000)
@@ -901,21 +907,37 @@ class MainWindow(SessionMixin, QMainWindow):
             msg += "".join(f". {s['note'].capitalize()}" for s in steps if s.get("note"))
         self.statusBar().showMessage(msg, 6000)
 
-    def import_scan(self, path: str | None = None) -> int | None:
+    def import_scan(self, path: str | None = None, subject: str | None = None) -> int | None:
+        """Import a scan as ``subject``'s masks (default: the one shown). An import still running is stopped:
+        the newest is the one that counts."""
         path = path or self._ask_open("Import a scan", "Meshes (*.obj *.ply *.stl *.off *.glb *.gltf)")
         if not path:
             return None
         if not self.model_ready:
             self.show_error("The networks are not loaded: a scan cannot be reconstructed yet.", "Import scan")
             return None
+        subject = subject if subject in self.subjects else self.active
+        self._stop_scan_import()
         self.scan_path = str(path)
+        self.scan_subject = subject
         job = self.worker.import_scan(path, self.doc_shape, self.layout_choice, self.scan_panel.frame())
+        self._scan_job = job
         self._jobs[job] = "scan"
-        self._mask_target[job] = self.active  # its masks go to this subject, even if another is shown by then
+        self._mask_target[job] = subject  # its masks go to this subject, even if another is shown by then
         self.statusBar().showMessage(f"Importing {Path(path).name}…")
         return job
 
+    def _stop_scan_import(self) -> None:
+        """Stop the scan import under way, if any (its result, should it come all the same, is dropped)."""
+        job, self._scan_job = self._scan_job, None  # (first: a job that never ran says "cancelled" at once)
+        if job is not None:
+            self.worker.cancel(job)
+
     def _on_scan(self, job_id: int, result) -> None:
+        if job_id != self._scan_job:  # (another import was asked for since, or the scan was removed)
+            self._mask_target.pop(job_id, None)
+            return
+        self._scan_job = None
         self.scan = result.scan
         self.scan_name = Path(result.path).name
         self.body_view.set_scan(*result.display)  # decimated on the worker (a big scan would slow every frame)
@@ -941,10 +963,12 @@ class MainWindow(SessionMixin, QMainWindow):
         """The Scan panel's unit, up axis or facing was set: the scan imported last (loaded, or refused with
         the frame detected) is imported again with it; its masks replace the subject's (one undo away)."""
         if self.scan_path is not None:
-            self.import_scan(self.scan_path)
+            self.import_scan(self.scan_path, self.scan_subject)
 
     def remove_scan(self, refit: bool = True) -> None:
+        self._stop_scan_import()
         self.scan_path = None
+        self.scan_subject = None
         self.scan = None
         self.body_view.set_scan(None)
         self.scan_panel.clear_scan()

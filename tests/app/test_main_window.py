@@ -433,6 +433,50 @@ def test_a_scan_import_goes_to_the_subject_that_asked(qtbot, window, predictor, 
     assert window.active == "B"
 
 
+def test_a_scan_removed_while_it_imports_stays_removed_and_the_boxes_import_into_its_subject(
+        qtbot, window, predictor, tmp_path, monkeypatch):
+    """Remove scan while the import runs: the scan does not come back when the import ends (before, it came
+    back, over the subject's masks, with the boxes no longer tied to it). The Scan panel's boxes import the scan
+    again into the subject it was imported into, not the one shown; and a newer import stops the older one."""
+    import threading
+    import time
+
+    from shapemask_studio.core import scan_import
+    from shapemask_studio.core.export import to_canonical, to_obj
+
+    space = predictor.space
+    path = tmp_path / "scan.obj"
+    path.write_text(to_obj(to_canonical(space.mean, 175.0), space.faces))
+    reading, read_mesh = threading.Event(), scan_import.read_mesh
+
+    def slow_read(p):
+        reading.set()
+        time.sleep(0.5)
+        return read_mesh(p)
+
+    monkeypatch.setattr(scan_import, "read_mesh", slow_read)
+    n = len(window.errors)
+    window.import_scan(str(path))
+    assert reading.wait(10)
+    window.remove_scan()
+    qtbot.waitUntil(lambda: not window.worker.busy("jobs"), timeout=SETTLE_TIMEOUT_MS)
+    qtbot.wait(100)
+    assert window.scan is None and window.document("front", "A").is_empty
+    assert len(window.errors) == n, window.errors[n:]  # (the import stopped: no error to show)
+
+    first = window.import_scan(str(path))
+    second = window.import_scan(str(path))  # (the first, stopped, never lands)
+    qtbot.waitUntil(lambda: window.scan is not None or len(window.errors) > n, timeout=SETTLE_TIMEOUT_MS)
+    assert window.scan is not None and first not in window._jobs and second not in window._jobs, window.errors
+    assert len(window.errors) == n and window.scan_subject == "A"
+    window.subjects_panel.subject_selected.emit("B")
+    shown = window.scan
+    window.scan_panel.frame_boxes["unit"].setCurrentText("m")
+    qtbot.waitUntil(lambda: window.scan is not shown or len(window.errors) > n, timeout=SETTLE_TIMEOUT_MS)
+    assert window.scan is not shown and window.scan.detected["unit_source"] == "given", window.errors[n:]
+    assert window.document("front", "B").is_empty and not window.document("front", "A").is_empty
+
+
 def test_a_scan_import_refits_every_subject_even_with_the_same_masks(qtbot, window, predictor, tmp_path):
     """The other subject's body is drawn in the scan's frame and measured at its stature, and the same scan
     imported again (the masks unchanged) is fitted again."""
