@@ -450,6 +450,8 @@ def binarize(image: np.ndarray) -> np.ndarray:
 #: an integer image of at most this many levels, none above LABEL_MAX, is a label image (0 the background, each
 #: part its own small number): every level but the darkest is body
 LABEL_LEVELS, LABEL_MAX = 16, 64
+_NOISE_SHARE = 0.15  #: of the range, from the darkest: where noise near black may lie (JPEG's)
+_TONE_SHARE = 0.01  #: of the body, solid under the threshold and above that noise: a tone of the body
 
 
 def _black_level(img: np.ndarray) -> float:
@@ -459,7 +461,10 @@ def _black_level(img: np.ndarray) -> float:
     - any other image: the middle of the range of thresholds that split it best into a dark and a bright class
       (Otsu's criterion: between a 0/255 mask's two levels, 127; between a JPEG's noise near black and its
       body, the middle of the gap), or half of the brightest value where that is lower. So noise near black
-      stays background, and a grey body with a white mark on it is still body;
+      stays background, and a grey body with a white mark on it is still body. Where a solid region of a
+      darker tone lies under that threshold and above the dark end's noise (grey legs under a white torso,
+      a label image spread over 0-255), the split is made again below it, until the darkest class alone is
+      background; tones within ``_NOISE_SHARE`` of the range from black count as black;
     - an image of one level: half of it (black everywhere: an empty mask).
     """
     from skimage.filters import threshold_otsu
@@ -488,11 +493,36 @@ def _black_level(img: np.ndarray) -> float:
     else:
         counts, edges = np.histogram(values, bins=256)
         centers = (edges[:-1] + edges[1:]) / 2
-    # Otsu's best threshold is the lowest of a range where no pixel lies between (skimage returns that one):
-    # the same criterion on the histogram reversed gives its highest; the middle of the two stays clear of both.
-    low = float(threshold_otsu(hist=(counts, centers)))
-    high = -float(threshold_otsu(hist=(counts[::-1], -centers[::-1])))
-    return min(half, (low + high) / 2.0)
+    def split(counts, centers) -> float:
+        # Otsu's best threshold is the lowest of a range where no pixel lies between (skimage returns that
+        # one): the same criterion on the histogram reversed gives its highest; the middle stays clear of both.
+        if np.count_nonzero(counts) < 2:
+            return float(centers[np.flatnonzero(counts)[0]]) if counts.any() else float(centers[0])
+        low = float(threshold_otsu(hist=(counts, centers)))
+        high = -float(threshold_otsu(hist=(counts[::-1], -centers[::-1])))
+        return (low + high) / 2.0
+
+    level = min(half, split(counts, centers))
+    # Otsu splits the two largest classes: in a body of two tones (grey legs, a white torso; a label image of
+    # 0-255 levels) that is between the tones, and the darker one would be lost. While a class of its own lies
+    # under the threshold, above the dark end's noise, split again below it: the background is the darkest.
+    # A tone is a solid region of its own; the outline's blur and a JPEG's ringing, which lie there too, are
+    # thin bands along the edges.
+    noise = darkest + _NOISE_SHARE * (top - darkest)
+    plane = None
+    for _ in range(8):
+        below = centers <= level
+        if not counts[below & (centers > noise)].any():
+            break
+        if plane is None:
+            plane = img if img.ndim == 2 else img.max(axis=2)
+            body = np.count_nonzero(plane > noise)
+        band = ((plane > noise) & (plane <= level)).astype(np.uint8)
+        solid = np.count_nonzero(cv2.erode(band, np.ones((5, 5), np.uint8)))
+        if solid < _TONE_SHARE * body:
+            break
+        level = split(counts[below], centers[below])
+    return level
 
 
 #: EXIF orientation tag -> the array operation that shows the image upright, as a viewer does

@@ -403,6 +403,26 @@ def test_anything_not_black_is_body(small_front, tmp_path):
     np.testing.assert_array_equal(M.read_mask_image(tmp_path / "mask.jpg"), small_front)
 
 
+def test_a_body_of_two_tones_is_body_in_both(small_front, tmp_path):
+    """Grey legs under a white torso, and a part-label image spread over 0-255: Otsu's split fell between the
+    tones, and the darker part was dropped as background (a body made from half of it). Saved as a JPEG, its
+    noise near black still stays background."""
+    from PIL import Image
+
+    rows = np.flatnonzero(small_front.any(axis=1))
+    for tones in ((100, 255), (60, 255), (45, 200)):
+        img = np.zeros(small_front.shape, np.uint8)
+        for tone, band in zip(tones, np.array_split(rows, 2)):
+            img[band] = np.where(small_front[band], tone, 0)
+        np.testing.assert_array_equal(M.binarize(img), small_front, err_msg=str(tones))
+        Image.fromarray(img).save(tmp_path / "tones.jpg", quality=40)
+        assert np.mean(M.read_mask_image(tmp_path / "tones.jpg") != small_front) < 0.01, tones
+    labels = np.zeros(small_front.shape, np.uint8)
+    for part, band in enumerate(np.array_split(rows, 6), start=1):
+        labels[band] = np.where(small_front[band], round(part * 255 / 6), 0)
+    np.testing.assert_array_equal(M.binarize(labels), small_front)
+
+
 @pytest.mark.parametrize("suffix", [".tga", ".gif", ".pcx"])
 def test_formats_that_pillow_reads_and_opencv_does_not_are_read(small_front, tmp_path, suffix):
     from PIL import Image
