@@ -410,6 +410,28 @@ def test_a_poor_fit_is_warned_about(inputs, tmp_path, capsys, monkeypatch):
     assert rc == 0 and "warning" not in stdout
 
 
+def test_weights_with_damaged_bytes_are_refused(inputs, tmp_path, capsys, monkeypatch):
+    """A block of zeros inside a tensor of a weights file: torch.load reads it without a word (the bodies come
+    out a little wrong); the entries' checksums tell, and the file is refused, named."""
+    import shutil
+    import zipfile
+
+    res = tmp_path / "res"
+    shutil.copytree(resource_path("weights"), res / "weights")
+    (res / "body_space.npz").symlink_to(resource_path("body_space.npz"))
+    path = res / "weights" / "frontal.pt"
+    with zipfile.ZipFile(path) as zf:
+        entry = max(zf.infolist(), key=lambda i: i.file_size)
+        start = entry.header_offset + 30 + len(entry.filename.encode()) + len(entry.extra)
+    data = bytearray(path.read_bytes())
+    data[start + 1024:start + 1024 + 4096] = bytes(4096)
+    path.write_bytes(bytes(data))
+    monkeypatch.setenv("SHAPEMASK_RESOURCES", str(res))
+    rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
+    assert rc == 2 and "frontal.pt" in err and "damaged" in err, err
+    assert not (tmp_path / "o.obj").exists()
+
+
 def test_huge_image_is_refused(tmp_path, capsys):
     path = tmp_path / "huge.png"
     cv2.imwrite(str(path), np.zeros((9000, 9000), np.uint8), [cv2.IMWRITE_PNG_COMPRESSION, 1])

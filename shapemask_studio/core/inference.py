@@ -176,9 +176,28 @@ class ViewCache:
         self._views[view] = (mask.copy(), framed, repairs, descriptor, profile)
 
 
+def _damaged_entry(path: Path) -> str | None:
+    """The first entry of a weights file (a zip archive) whose bytes do not match their CRC, or None (also for
+    a file that is no zip: torch.load says what is wrong with it). torch.load does not check them: a block of
+    zeros in a tensor loaded, and the bodies came out a little wrong with nothing said."""
+    import zipfile
+
+    try:
+        if not zipfile.is_zipfile(path):
+            return None
+        with zipfile.ZipFile(path) as zf:
+            return zf.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError, RuntimeError):
+        return None  # (torch.load reads it, or says it cannot)
+
+
 def _load_weights(path: Path, kind: str, body_space_sha: str | None) -> dict:
     if not path.exists():
         raise ShapeMaskError(f"weights file not found: {path}")
+    damaged = _damaged_entry(path)
+    if damaged:
+        raise ShapeMaskError(f"cannot read weights {path}: the file is damaged ({damaged} does not match its "
+                             "checksum); restore it from the release or retrain")
     try:
         with quiet_warnings():  # (torch warns of a plain pickle before it refuses it: the error says it all)
             ck = torch.load(path, map_location="cpu", weights_only=True)
