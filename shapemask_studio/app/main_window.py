@@ -51,7 +51,10 @@ from shapemask_studio.core.session import SESSION_SUFFIX
 APP_NAME = "ShapeMask Studio"
 VIEW_TITLES = {"front": "Frontal", "lateral": "Lateral"}
 NET_LABELS = {"frontal": "Frontal", "lateral": "Lateral", "joint": "Joint", "coeffs": "—", "refined": "Refined"}
-HEATMAP_TITLES = {"silhouette": "silhouette, mm", "reference": "vs reference, mm", "scan": "to scan, mm"}
+#: the colour bar's titles: the silhouette and reference maps are in mm at the 1.70 m every body is drawn at, the
+#: scan's in the scan's own mm
+HEATMAP_TITLES = {"silhouette": "silhouette\nmm at 1.70 m", "reference": "vs reference\nmm at 1.70 m",
+                  "scan": "to scan\nmm"}
 LIVE_INTERVAL_MS = 50  #: during a drag, masks go to the worker at most this often
 PAINTING_RENDER_GAP_MS = 200  #: while the user paints, 3D renders leave at least this gap for the brush
 PAINTING_ACTIVE_S = 0.3  #: the user counts as painting this long after the last brush dab
@@ -523,6 +526,7 @@ class MainWindow(SessionMixin, QMainWindow):
             for c in self.canvases.values():
                 c.set_overlay(None)
             self.body_view.set_heatmap(None)
+            self.body_view.request_render()  # (the older body's colours stay on screen until it renders)
             self.measurements.set_measurements(None, "Not measured: " + result["message"])
             self.statusBar().showMessage(message, 10000)
 
@@ -574,7 +578,7 @@ class MainWindow(SessionMixin, QMainWindow):
     def _show_body(self, subj: Subject, stroke_end: bool = False) -> None:
         r = subj.shown
         self.body_view.set_message("")
-        self.body_view.set_skeleton(r.prediction.joints)
+        self.body_view.set_skeleton(r.prediction.joints if r.display_joints is None else r.display_joints)
         self._update_heatmap(subj, render=False)
         self.body_view.show_body(r.display_vertices, r.frame, min_interval_ms=self._render_gap_ms(stroke_end),
                                  normals=r.normals)
@@ -587,7 +591,6 @@ class MainWindow(SessionMixin, QMainWindow):
             self._show_body(subj)
             self._apply_extras(subj)
         else:
-            self.body_view.show_body(self.space.mean, "normalized")
             if self.space.joint_mean is not None:
                 self.body_view.set_skeleton(self.space.joint_mean)
             self.body_view.set_heatmap(None)
@@ -598,7 +601,7 @@ class MainWindow(SessionMixin, QMainWindow):
             self.body_view.caption.setText("mean body")
             if not self.model_error:
                 self.body_view.set_message("")  # (another subject's error; the networks' own stays)
-            self.body_view.render()
+            self.body_view.show_body(self.space.mean, "normalized")  # (renders, once, with all of the above)
         if subj.error:  # this subject's last prediction failed: say so over its (older) body
             self.body_view.set_message(subj.error)
         self._update_status(subj)

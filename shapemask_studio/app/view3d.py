@@ -68,7 +68,7 @@ class _MeshSlot:
             self.mesh.point_data[SCALARS] = np.zeros(n_vertices, np.float32)
             kw.update(scalars=SCALARS, cmap=HEATMAP_CMAP, clim=(0.0, 30.0), show_scalar_bar=True,
                       scalar_bar_args=dict(title=scalar_bar_title, vertical=True, position_x=0.83, position_y=0.25,
-                                           height=0.5, width=0.05, n_labels=4, fmt="%.0f", color="white",
+                                           height=0.5, width=0.05, n_labels=6, fmt="%.0f", color="white",
                                            title_font_size=14, label_font_size=12))
             # pyvista would otherwise make the scalars the normals' sibling only.
             self.mesh.point_data.active_normals_name = "Normals"
@@ -143,6 +143,10 @@ class BodyView(QWidget):
         self.plotter.add_light(pv.Light(light_type="headlight", intensity=1.0))
         # Drops go to the main window (scans, masks, sessions), not to pyvista's reader.
         self.plotter.interactor.setAcceptDrops(False)
+        # No keys of pyvista's or VTK's own: "q" finalized the view, "w" drew every body as a wireframe, "r"
+        # and "v" moved the camera off the presets, "3" asked for stereo. The app's shortcuts are the keys.
+        self.plotter.iren.clear_key_event_callbacks()
+        self.plotter.iren.interactor.RemoveObservers("CharEvent")  # (the interactor style's key handler)
         layout.addWidget(self.plotter.interactor, 1)
         self.message = QLabel("", self)
         self.message.setWordWrap(True)
@@ -168,6 +172,7 @@ class BodyView(QWidget):
         self._frame = "normalized"
         self._camera = "three-quarter"
         self._has_body = False
+        self._refit = False  # fit the camera to the next body (a scan came or went)
         self._skeleton_visible = False
         self._overlap = False
         self._heatmap_on = False
@@ -231,7 +236,8 @@ class BodyView(QWidget):
             return
         self.vertices = np.asarray(vertices, np.float32)
         self.body.set_points(self.vertices, normals=normals)
-        first = not self._has_body or frame != self._frame
+        first = not self._has_body or frame != self._frame or self._refit
+        self._refit = False
         self._frame = frame
         self._has_body = True
         if not self._comparing:
@@ -307,11 +313,13 @@ class BodyView(QWidget):
 
     # ---------------------------------------------------------------- scan
     def set_scan(self, vertices_m: np.ndarray | None, faces: np.ndarray | None = None) -> None:
-        """Show a scan (its own topology: a new actor per scan), or remove it with None.
+        """Show a scan (its own topology: a new actor per scan), or remove it with None. The next body shown
+        fits the camera to it again (another scan is another person's height).
 
         Give a display copy of a big scan (``workers.scan_display_mesh``): this runs on the GUI thread.
         Flat shading: smooth shading would compute the normals here, on the first frame.
         """
+        self._refit = True
         if self._scan_actor is not None:
             self.plotter.remove_actor(self._scan_actor, render=False)
             self._scan_actor = None
@@ -417,10 +425,12 @@ class BodyView(QWidget):
             return
         single = not self._comparing
         self.body.actor.visibility = single and self._has_body
-        # The skeleton sits inside the body: make the body see-through when it shows.
-        self.body.actor.prop.opacity = 0.35 if (self._skeleton_visible and single) else 1.0
+        # The skeleton sits inside the body: make the body see-through when it shows (in the scan's frame too:
+        # the joints come placed as the body is).
+        skeleton = single and self._skeleton_visible and self._has_body
+        self.body.actor.prop.opacity = 0.35 if skeleton else 1.0
         for _, actor in (self._skel_lines, self._skel_points):
-            actor.visibility = single and self._skeleton_visible and self._has_body and self._frame == "normalized"
+            actor.visibility = skeleton
         self.reference.actor.visibility = (single and self._overlap and getattr(self, "_reference_set", False)
                                            and self._frame == "normalized")
         if self._scan_actor is not None:

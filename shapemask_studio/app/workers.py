@@ -90,6 +90,7 @@ class LiveResult:
     frame : "normalized" or "scan"
     worker_ms : time the worker spent on it
     normals : (N, 3) float32 vertex normals of ``display_vertices`` (computed here, not on the GUI thread)
+    display_joints : (J, 3) float32, the skeleton's joints placed as ``display_vertices`` are
     """
 
     key: str
@@ -99,6 +100,18 @@ class LiveResult:
     worker_ms: float
     versions: tuple = ()
     normals: np.ndarray | None = None
+    display_joints: np.ndarray | None = None
+
+
+def _placed(pred, scan) -> tuple[np.ndarray, np.ndarray, str]:
+    """What the 3D view draws of a prediction: (vertices, joints, frame): normalized, or fitted onto the scan."""
+    if scan is None:
+        return pred.vertices, pred.joints, "normalized"
+    from shapemask_studio.core.scan_import import fit_transform
+
+    scale, shift = fit_transform(pred, scan)
+    placed = [(np.asarray(p, np.float64) * scale + shift).astype(np.float32) for p in (pred.vertices, pred.joints)]
+    return placed[0], placed[1], "scan"
 
 
 @dataclass
@@ -575,16 +588,13 @@ def _job_predict(ctx: JobContext, req: LiveRequest):
                              parallel=False if one_thread else None, lateral_layout=req.lateral_layout)
     if pred is None:
         return None
-    display, frame = pred.vertices, "normalized"
-    if req.scan is not None:
-        from shapemask_studio.core.scan_import import fit_to_scan
-
-        display, frame = np.asarray(fit_to_scan(pred, req.scan), np.float32), "scan"
+    display, joints, frame = _placed(pred, req.scan)
     if ctx.final_pending(req.key):
         return None
     normals = ctx.worker.normals(display)
     ctx.worker.emit_result(ctx, "prediction", LiveResult(req.key, pred, display, frame,
-                                                         (time.perf_counter() - t0) * 1e3, req.versions, normals))
+                                                         (time.perf_counter() - t0) * 1e3, req.versions, normals,
+                                                         joints))
     if not req.extras or ctx.newer_pending(req.key) or ctx.should_stop():
         return None
     ctx.worker._wait_drawn(ctx, req.key, EXTRAS_WAIT_S)
@@ -720,13 +730,9 @@ def _job_refine(ctx: JobContext, prediction, req: LiveRequest, iterations: int):
         return None  # cancelled before it found a better body: nothing changes ("cancelled")
     # Cancelled midway with a better body: deliver the best found so far (its record says
     # "cancelled"), as the Refine panel promises.
-    display, frame = result.vertices, "normalized"
-    if req.scan is not None:
-        from shapemask_studio.core.scan_import import fit_to_scan
-
-        display, frame = np.asarray(fit_to_scan(result, req.scan), np.float32), "scan"
+    display, joints, frame = _placed(result, req.scan)
     ctx.worker.emit_result(ctx, "refine", LiveResult(req.key, result, display, frame, (time.perf_counter() - t0) * 1e3,
-                                                     req.versions, ctx.worker.normals(display)))
+                                                     req.versions, ctx.worker.normals(display), joints))
     ctx.worker.emit_result(ctx, "extras", _extras(predictor, req, result, display, ctx.worker.smoother()))
     return None
 

@@ -343,6 +343,13 @@ def test_import_scan_gives_masks_and_body(qtbot, window, predictor, tmp_path):
     assert window.effective_heatmap() == "scan"
     assert np.isfinite(subj.extras.scan_error_mm).all()
     assert window.scan_panel.repairs.count() >= 1
+    # The skeleton shows over the scan too, placed as the body is (it was hidden, the body see-through for none).
+    window.body_view.set_skeleton_visible(True)
+    points, actor = window.body_view._skel_points
+    body = subj.shown.display_vertices
+    assert actor.visibility and window.body_view.body.actor.prop.opacity < 1
+    assert np.all(points.points >= body.min(axis=0) - 1e-3) and np.all(points.points <= body.max(axis=0) + 1e-3)
+    assert np.ptp(points.points[:, 2]) > 0.6 * np.ptp(body[:, 2])  # (in metres, as the scan)
 
 
 def test_the_scan_panel_sets_the_unit_up_and_facing_and_imports_again(qtbot, window, predictor, tmp_path):
@@ -1069,7 +1076,14 @@ def test_screenshot_composes_the_3d_view(qtbot, window):
     c = window.body_view.plotter.interactor
     centre = c.mapTo(window, c.rect().center())
     colour = image.pixelColor(centre)
-    assert (colour.red(), colour.green(), colour.blue()) != (0, 0, 0)
+    from PySide6.QtGui import QColor
+
+    from shapemask_studio.app.view3d import BACKGROUND
+
+    background = QColor(BACKGROUND)
+    assert (colour.red(), colour.green(), colour.blue()) != (0, 0, 0)  # (the view, not a black hole in the window)
+    # the body, not the view's background (the mean body stands at the view's centre)
+    assert abs(colour.red() - background.red()) + abs(colour.green() - background.green()) > 60, colour.name()
 
 
 # ------------------------------------------------------------------ refine

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from shapemask_studio.app.view3d import _hidden_side
 
@@ -67,3 +68,49 @@ def trimesh_sphere_faces() -> np.ndarray:
 
     return np.asarray(trimesh.creation.icosphere(subdivisions=2).faces)
 
+
+
+def _sphere_view(qtbot):
+    import trimesh
+
+    from shapemask_studio.app.view3d import BodyView
+
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    view = BodyView()
+    qtbot.addWidget(view)
+    view.resize(400, 400)
+    view.show()
+    view.set_topology(sphere.faces, len(sphere.vertices), np.zeros((0, 2), np.int64), 1, sphere.vertices)
+    return view, np.asarray(sphere.vertices, np.float32)
+
+
+def test_pyvistas_and_vtks_own_keys_do_nothing_in_the_view(qtbot):
+    """"w" drew the bodies as wireframes, "v" and "r" moved the camera off its preset, "q" finalized the
+    view: with the 3D view focused, none of them does anything."""
+    from PySide6.QtCore import Qt
+
+    view, v = _sphere_view(qtbot)
+    view.show_body(v)
+    camera = view.plotter.camera.position
+    for key in (Qt.Key.Key_W, Qt.Key.Key_V, Qt.Key.Key_R, Qt.Key.Key_Q, Qt.Key.Key_3):
+        qtbot.keyClick(view.plotter.interactor, key)
+    assert str(view.body.actor.prop.representation).lower().endswith("surface")
+    assert view.plotter.camera.position == camera
+    assert view.screenshot() is not None and not view.plotter._closed
+    view.close_plotter()
+
+
+def test_the_camera_fits_a_new_scans_body_in_the_same_frame(qtbot):
+    """A second scan, of a taller person, in the scan frame as the first: the front view fits it again (it
+    kept the first one's fit and cut off the head)."""
+    view, v = _sphere_view(qtbot)
+    view.camera_preset("front")
+    view.set_scan(v, view.body.mesh.faces.reshape(-1, 4)[:, 1:])
+    view.show_body(v, frame="scan")
+    small = view.plotter.camera.parallel_scale
+    view.set_scan(v * 1.3, view.body.mesh.faces.reshape(-1, 4)[:, 1:])
+    view.show_body(v * 1.3, frame="scan")
+    assert view.plotter.camera.parallel_scale > 1.2 * small
+    view.show_body(v * 1.31, frame="scan")  # (a stroke's body: the camera stays)
+    assert view.plotter.camera.parallel_scale == pytest.approx(1.3 * small, rel=0.1)
+    view.close_plotter()
