@@ -99,12 +99,12 @@ def _check_out_dir(path: str, flag: str = "--out-dir") -> Path:
 def _fit_warnings(pred, scan=None) -> list[str]:
     """Warnings for a body that matches its masks poorly (upside down, cropped, views swapped, ...; from a
     scan: its up axis or facing detected wrong)."""
-    from shapemask_studio.core import inference
+    from shapemask_studio.core import masks
 
     if not pred.iou:
         return []
     mean = float(np.mean(list(pred.iou.values())))
-    if mean >= inference.POOR_FIT_IOU:
+    if mean >= masks.POOR_FIT_IOU:
         return []
     per_view = ", ".join(f"{k} {v:.2f}" for k, v in pred.iou.items())
     if scan is not None:

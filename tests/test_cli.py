@@ -390,9 +390,9 @@ def test_a_huge_image_in_a_small_file_is_refused_before_decoding(tmp_path, capsy
 
 
 def test_a_poor_fit_is_warned_about(inputs, tmp_path, capsys, monkeypatch):
-    from shapemask_studio.core import inference
+    from shapemask_studio.core import masks
 
-    monkeypatch.setattr(inference, "POOR_FIT_IOU", 1.01)  # the test weights are untrained: every fit is poor
+    monkeypatch.setattr(masks, "POOR_FIT_IOU", 1.01)  # the test weights are untrained: every fit is poor
     rc, stdout, err = run(["reconstruct", "--front", inputs["upside_down.png"], "--out", tmp_path / "o.obj",
                            "--json"], capsys)
     assert rc == 0, err
@@ -405,7 +405,7 @@ def test_a_poor_fit_is_warned_about(inputs, tmp_path, capsys, monkeypatch):
     rc, stdout, err = run(["masks", "--scan", inputs["scan"], "--out-dir", tmp_path / "m"], capsys)
     assert rc == 0 and "warning: the body matches the scan's masks poorly" in stdout, err  # masks alone, too
     assert json.loads((tmp_path / "m" / "report.json").read_text())["warnings"] == warnings
-    monkeypatch.setattr(inference, "POOR_FIT_IOU", 0.0)
+    monkeypatch.setattr(masks, "POOR_FIT_IOU", 0.0)
     rc, stdout, _ = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
     assert rc == 0 and "warning" not in stdout
 

@@ -25,18 +25,24 @@ IMPORTER = textwrap.dedent(
     BLOCKED = ("PySide6", "PySide2", "PyQt5", "PyQt6", "shiboken6", "qtpy", "pyvistaqt", "shapemask_studio.app")
 
     class Blocker:
-        # Refuses the GUI stack, and records who asked.
+        # Refuses the GUI stack (and, while the core is imported, the training pipeline), and records who asked.
+        training_blocked = False
+
         def find_spec(self, name, path=None, target=None):
             if any(name == b or name.startswith(b + ".") for b in BLOCKED):
                 raise ImportError(f"blocked GUI import: {name}")
+            if self.training_blocked and (name == "training" or name.startswith("training.")):
+                raise ImportError(f"blocked training import: {name}")
             return None
 
-    sys.meta_path.insert(0, Blocker())
+    blocker = Blocker()
+    sys.meta_path.insert(0, blocker)
 
     # Optional dependencies of `training` (the [train] extra) may be absent.
     OPTIONAL = {"anny", "sklearn"}
     result = {"imported": [], "blocked": {}, "skipped": {}, "errors": {}}
     for root in ("shapemask_studio.core", "training"):
+        blocker.training_blocked = root == "shapemask_studio.core"
         package = importlib.import_module(root)
         names = [root] + [m.name for m in pkgutil.walk_packages(package.__path__, root + ".")]
         for name in names:
@@ -44,7 +50,7 @@ IMPORTER = textwrap.dedent(
                 importlib.import_module(name)
             except ImportError as exc:
                 text = "".join(traceback.format_exception(exc))
-                if "blocked GUI import" in text:
+                if "blocked GUI import" in text or "blocked training import" in text:
                     result["blocked"][name] = text
                 elif getattr(exc, "name", None) in OPTIONAL:
                     result["skipped"][name] = str(exc)
@@ -86,3 +92,14 @@ def test_import_linter_contract():
     proc = subprocess.run([_lint_imports()], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert " 0 broken" in proc.stdout, proc.stdout
+
+
+def test_the_window_imports_without_torch():
+    """torch (seconds to import) comes with the networks, on the worker: the window's modules do not import it,
+    so that the window shows before it."""
+    env = {**os.environ, "PYTHONPATH": str(REPO), "QT_QPA_PLATFORM": "offscreen"}
+    code = "import sys, shapemask_studio.app.main_window; print('torch' in sys.modules)"
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1] == "False"

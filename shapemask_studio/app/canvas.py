@@ -20,7 +20,7 @@ from PySide6.QtWidgets import QSizePolicy, QWidget
 
 from shapemask_studio.app.document import DocumentChange, MaskDocument
 from shapemask_studio.app.overlays import ViewOverlay
-from shapemask_studio.core.inference import POOR_FIT_IOU
+from shapemask_studio.core.masks import POOR_FIT_IOU  # (not from core.inference: torch, seconds at start-up)
 
 POOR_FIT_RGB = "#f85149"  #: the "poor match" note beside a low IoU
 

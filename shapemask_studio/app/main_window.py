@@ -45,7 +45,6 @@ from shapemask_studio.app.view3d import BodyView
 from shapemask_studio.app.workers import Extras, LiveRequest, LiveResult, Worker
 from shapemask_studio.core.body_space import MM_PER_UNIT
 from shapemask_studio.core.errors import ShapeMaskError
-from shapemask_studio.core.refine import NOT_REFINED, kept_initial_reason, not_refined_reason
 from shapemask_studio.core.session import SESSION_SUFFIX
 
 APP_NAME = "ShapeMask Studio"
@@ -1121,6 +1120,9 @@ class MainWindow(SessionMixin, QMainWindow):
             self._show_body(subj)
             self._update_status(subj)
         if isinstance(rec, dict) and "iou_before" in rec:
+            # (here, not at the top: core.refine imports torch, seconds before the window could show)
+            from shapemask_studio.core.refine import NOT_REFINED, kept_initial_reason, not_refined_reason
+
             def mean(x):
                 return float(np.mean(list(x.values()))) if isinstance(x, dict) else float(x)
 

@@ -38,9 +38,6 @@ from shapemask_studio.core.resources import resource_path, sha256_of
 WEIGHTS_FORMAT = "shapemask-weights/1"
 LAYOUT_READER = "layout.npz"  #: beside the weights: the reader of a lateral mask's layout (core.layout)
 NETS = ("auto", "frontal", "lateral", "joint")
-#: A body whose own silhouettes overlap its masks less than this (IoU) matches them poorly: the CLI
-#: warns, the app marks the canvas (an upside-down, cropped or mirrored mask, or swapped views).
-POOR_FIT_IOU = 0.8
 #: rows the body spans in its own re-rendered masks (IoU, outlines, ghost): as in a framed 128 px mask
 IOU_RENDER_ROWS = 120
 

@@ -794,6 +794,11 @@ def prepare_mask(image: np.ndarray, view: str, out_px: int = MASK_PX) -> tuple[n
     return frame_mask(m, out_px), report, m
 
 
+#: A body whose own silhouettes overlap its masks less than this (IoU) matches them poorly: the CLI
+#: warns, the app marks the canvas (an upside-down, cropped or mirrored mask, or swapped views).
+POOR_FIT_IOU = 0.8
+
+
 def iou(a: np.ndarray, b: np.ndarray) -> float:
     """Intersection over union of two masks (bool, or coverage thresholded at 0.5)."""
     a = np.asarray(a) > 0.5
