@@ -1199,7 +1199,8 @@ def test_refine_cancelled_midway_keeps_the_best_body_so_far(qtbot, window, predi
     qtbot.waitUntil(lambda: window._refine_job is None, timeout=SETTLE_TIMEOUT_MS)
     assert not window.errors, window.errors
     shown = window.subject.shown
-    if shown is before:  # cancelled before any better body was found: nothing changed
+    if shown is before:  # cancelled before any better body was found: nothing changed, and the panel says so
+        assert window.refine_panel.bar.format().startswith("cancelled"), window.refine_panel.bar.format()
         return
     record = shown.prediction.repairs["refine"][0]
     if record["stopped_early"] == "noisy masks":  # (networks whose body fails the gate: nothing was refined)

@@ -17,7 +17,7 @@ Run by hand (not collected by pytest), under an X server::
    - *instant*: press, moves and release sent at once, so the release's
      prediction is the first one after the previous stroke's pause (the worst
      case: on this VM the weights and code are out of the caches by then).
-2. *Throughput*: strokes (press, 4 moves, release, each followed by the event
+2. *Throughput*: strokes (press, 2-3 moves, release, each followed by the event
    loop's processing and a repaint) as fast as possible for a few seconds,
    while every stroke sends a prediction, so inference runs all the time and
    results keep arriving. Target: >= 60 strokes/s.
@@ -193,7 +193,7 @@ def main(argv=None) -> int:
     instant = latency_run(timed=False)
 
     # --------------------------------------------------------- throughput
-    n = 0
+    n = events = 0
     stroke_ms = []
     shown0 = w.subject.shown_id
     renders = [0]
@@ -203,7 +203,9 @@ def main(argv=None) -> int:
     while time.perf_counter() - t0 < args.seconds:
         ts = time.perf_counter()
         button = Qt.MouseButton.LeftButton if n % 2 == 0 else Qt.MouseButton.RightButton
-        stroke(bump[::2] if n % 4 < 2 else bump[1::2], button, between=app.processEvents)
+        points = bump[::2] if n % 4 < 2 else bump[1::2]
+        stroke(points, button, between=app.processEvents)
+        events += len(points) + 1  # a press, a move to each point after the first, a release
         app.processEvents()  # the release too
         canvas.repaint()
         stroke_ms.append((time.perf_counter() - ts) * 1e3)
@@ -223,8 +225,8 @@ def main(argv=None) -> int:
         "timed_strokes": timed,
         "instant_strokes": instant,
         "throughput_strokes_per_s": round(n / elapsed, 1),
-        # Each stroke is a press, 4 moves and a release, each handled (and painted) by the event loop.
-        "brush_events_per_s": round(n * 6 / elapsed, 1),
+        # (each handled, and painted, by the event loop)
+        "brush_events_per_s": round(events / elapsed, 1),
         "stroke_processing_ms": _pcts(stroke_ms),
         "bodies_shown_during_throughput": bool(results_during),
         "renders_3d_per_s_during_throughput": round(renders[0] / elapsed, 1),

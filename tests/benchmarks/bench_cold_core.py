@@ -4,8 +4,9 @@ Run by hand (not collected by pytest)::
 
     .venv/bin/python tests/benchmarks/bench_cold_core.py [--calls 100]
 
-The layer is the shipped branches' first fully connected layer (1984 -> 1024,
-int8 weights, batch 1: ``core.nets.Int8Linear``), timed:
+The layer is of the shape of the shipped branches' first fully connected layer (1984 -> 1024,
+int8 weights, batch 1: ``core.nets.Int8Linear``), randomly initialised (the time does not depend on
+the values), timed:
 
 - back to back;
 - after a 30 ms sleep (what a stroke's prediction follows in the app);

@@ -92,7 +92,8 @@ def main() -> None:
         "measure": _time(lambda: measure(bodies[next(counter) % len(bodies)], space), args.calls),
     }
     preds = [predict() for _ in range(args.refines)]
-    refine(predictor, preds[0])  # warm-up: the first call builds caches (basis rows, torch's kernels)
+    if preds:
+        refine(predictor, preds[0])  # warm-up: the first call builds caches (basis rows, torch's kernels)
     refine_ms, gains = [], []
     c0 = time.process_time()
     for p in preds:
@@ -101,9 +102,10 @@ def main() -> None:
         refine_ms.append(time.perf_counter() - t0)  # the whole call, as a user waits for it
         rec = r.repairs["refine"][0]
         gains.append(np.mean(list(rec["iou_after"].values())) - np.mean(list(rec["iou_before"].values())))
-    report["refine"] = _stats(refine_ms)
-    report["refine"]["cpu_mean_ms"] = round((time.process_time() - c0) / len(preds) * 1e3, 2)
-    report["refine"]["mean_iou_gain"] = round(float(np.mean(gains)), 4)
+    if preds:
+        report["refine"] = _stats(refine_ms)
+        report["refine"]["cpu_mean_ms"] = round((time.process_time() - c0) / len(preds) * 1e3, 2)
+        report["refine"]["mean_iou_gain"] = round(float(np.mean(gains)), 4)
     report["machine"]["load_avg_1m_after"] = round(os.getloadavg()[0], 2)
     print(json.dumps(report, indent=1))
 

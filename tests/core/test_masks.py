@@ -915,9 +915,10 @@ def test_the_whole_lateral_layout_is_the_whole_bodys_side_silhouette(body_space,
             full, _ = M.render_view(v, body_space.faces, "lateral", rows, jitter_px=jitter)
             np.testing.assert_array_equal(side, full)
             # the paper's layout leaves out parts the whole silhouette shows (the arms hang in front of it)
+            # (both span the same rows; the whole one is wider, the hands further forward than the belly)
             cut = paper.view(v, "lateral", rows, jitter_px=jitter)
-            if cut.shape == side.shape:
-                assert side.sum() > cut.sum()
+            assert cut.shape[0] == side.shape[0] and cut.shape[1] <= side.shape[1]
+            assert side.sum() > cut.sum()
         # an arm alone, drawn from the side, lies inside the whole silhouette
         arm_faces = body_space.faces[arms[body_space.faces].all(axis=1)]
         geo_side, geo = M.render_view(v, body_space.faces, "lateral", 240)
