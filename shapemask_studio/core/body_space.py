@@ -112,25 +112,53 @@ class BodySpace:
 
     @classmethod
     def from_arrays(cls, data: dict) -> "BodySpace":
-        """Build from a dict of arrays with the file's keys."""
-        mean = np.asarray(data["mean"], np.float32)
-        basis = np.asarray(data["basis"], np.float32)
+        """Build from a dict of arrays with the file's keys; a :class:`ShapeMaskError` that names the key
+        for arrays that make no body space (of another shape or kind, out of range, not finite)."""
+        def array(key, dtype, default=None):
+            try:
+                return np.asarray(data[key] if key in data else default, dtype)
+            except (TypeError, ValueError, OverflowError) as exc:
+                raise ShapeMaskError(f"body space {key!r} is not an array of numbers") from exc
+
+        mean, basis, sigma = array("mean", np.float32), array("basis", np.float32), array("sigma", np.float32)
+        if mean.ndim != 2 or mean.shape[1] != 3 or not len(mean):
+            raise ShapeMaskError(f"body space mean is {mean.shape}, not (N, 3) vertices")
         if basis.ndim != 3 or basis.shape[1:] != mean.shape:
             raise ShapeMaskError(f"basis shape {basis.shape} does not match mean {mean.shape}")
+        k, n = basis.shape[0], len(mean)
+        if sigma.shape != (k,) or not np.all(np.isfinite(sigma)) or not np.all(sigma > 0):
+            raise ShapeMaskError(f"body space sigma must be {k} positive numbers, one a component (is {sigma.shape})")
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(basis))):
+            raise ShapeMaskError("body space mean or basis holds values that are not finite")
+        faces, parts = array("faces", np.int64), array("parts", np.int64)
+        if faces.ndim != 2 or faces.shape[1] != 3 or not len(faces) or faces.min() < 0 or faces.max() >= n:
+            raise ShapeMaskError(f"body space faces must be (F, 3) indices of its {n} vertices")
+        part_names = tuple(str(s) for s in data.get("part_names", PART_NAMES))
+        if parts.shape != (n,) or parts.min() < 0 or parts.max() >= len(part_names):
+            raise ShapeMaskError(f"body space parts must label each of its {n} vertices with one of "
+                                 f"{len(part_names)} parts")
+        joint_map = array("joint_coeff_map", np.float32) if "joint_coeff_map" in data else None
+        joint_mean = array("joint_mean", np.float32) if "joint_mean" in data else None
+        if joint_map is not None and (joint_mean is None or joint_map.ndim != 3 or joint_map.shape[1:] != (3, k)
+                                      or joint_mean.shape != joint_map.shape[:2]):
+            raise ShapeMaskError("body space joint regressor is malformed (joint_coeff_map (J, 3, k) and "
+                                 "joint_mean (J, 3) go together)")
+        try:
+            stature = float(data.get("stature_mean_m", 1.7))
+        except (TypeError, ValueError) as exc:
+            raise ShapeMaskError("body space stature_mean_m is not a number") from exc
         return cls(
             mean=mean,
             basis=basis,
-            sigma=np.asarray(data["sigma"], np.float32),
-            faces=np.asarray(data["faces"], np.int32),
-            parts=np.asarray(data["parts"], np.int8),
-            part_names=tuple(str(s) for s in data.get("part_names", PART_NAMES)),
+            sigma=sigma,
+            faces=faces.astype(np.int32),
+            parts=parts.astype(np.int8),
+            part_names=part_names,
             joint_names=tuple(str(s) for s in data.get("joint_names", ())),
-            joint_parents=np.asarray(data.get("joint_parents", np.zeros(0)), np.int16),
-            joint_coeff_map=(
-                np.asarray(data["joint_coeff_map"], np.float32) if "joint_coeff_map" in data else None
-            ),
-            joint_mean=np.asarray(data["joint_mean"], np.float32) if "joint_mean" in data else None,
-            stature_mean_m=float(data.get("stature_mean_m", 1.7)),
+            joint_parents=array("joint_parents", np.int16, np.zeros(0)),
+            joint_coeff_map=joint_map,
+            joint_mean=joint_mean,
+            stature_mean_m=stature,
         )
 
     def to_arrays(self) -> dict[str, np.ndarray]:

@@ -310,6 +310,27 @@ def test_incomplete_or_mismatched_files_raise(body_space, tmp_path):
         BodySpace.load(mismatched)
 
 
+@pytest.mark.parametrize("key, bad, words", [
+    ("sigma", lambda a: a[:40], "sigma"), ("sigma", lambda a: a * 0, "sigma"), ("sigma", lambda a: a * np.nan, "sigma"),
+    ("faces", lambda a: a + 20000, "faces"), ("faces", lambda a: -a, "faces"), ("parts", lambda a: a[:10], "parts"),
+    ("parts", lambda a: a + 10, "parts"), ("mean", lambda a: np.full(a.shape, "x"), "'mean' is not an array"),
+    ("basis", lambda a: a * np.inf, "not finite"), ("joint_mean", None, "joint regressor"),
+    ("stature_mean_m", lambda a: np.array(["tall"]), "stature"),
+])
+def test_arrays_that_make_no_body_space_are_refused_by_name(body_space, tmp_path, key, bad, words):
+    """A body space file whose arrays are of another length, out of range or not numbers: refused when it is
+    read, saying which (they loaded, and failed later in a prediction, or gave the mean body silently)."""
+    arrays = dict(body_space.to_arrays())
+    if bad is None:
+        del arrays[key]
+    else:
+        arrays[key] = bad(arrays[key])
+    path = tmp_path / "bad.npz"
+    np.savez(path, **arrays)
+    with pytest.raises(ShapeMaskError, match=words):
+        BodySpace.load(path)
+
+
 def test_mirror_swaps_left_and_right(body_space, renderer, rng):
     """The mirrored coefficients are the projection of the mirrored body, whose frontal mask is the
     body's flipped left-right (the body's left on the image's right, DESIGN.md); twice is the identity."""
