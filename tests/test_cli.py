@@ -432,6 +432,28 @@ def test_weights_with_damaged_bytes_are_refused(inputs, tmp_path, capsys, monkey
     assert not (tmp_path / "o.obj").exists()
 
 
+def test_branch_files_swapped_that_do_not_say_which_they_hold_are_refused_at_load(inputs, tmp_path, capsys,
+                                                                                   monkeypatch):
+    """frontal.pt and lateral.pt swapped, from a time their files did not say which view they hold: refused
+    when the weights load, clearly (before, a RuntimeError about tensor sizes at the first prediction)."""
+    import shutil
+
+    shipped = Path(__file__).resolve().parents[1] / "resources"  # (resource_path points at untrained weights)
+    res = tmp_path / "res"
+    shutil.copytree(shipped / "weights", res / "weights")
+    (res / "body_space.npz").symlink_to(shipped / "body_space.npz")
+    for name, other in (("frontal.pt", "lateral.pt"), ("lateral.pt", "frontal.pt")):
+        ck = torch.load(shipped / "weights" / other, weights_only=True)
+        ck.pop("view", None)
+        torch.save(ck, res / "weights" / name)
+    monkeypatch.setenv("SHAPEMASK_RESOURCES", str(res))
+    rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
+    assert rc == 2 and "do not fit together" in err and "internal" not in err.lower(), err
+    predictor = Predictor.load(shipped / "weights", shipped / "body_space.npz")  # framed inputs of two shapes
+    with pytest.raises(ShapeMaskError, match="both alike"):
+        predictor.predict_inputs(np.zeros((128, 128), np.float32), np.zeros((2, 128, 128), np.float32))
+
+
 def test_huge_image_is_refused(tmp_path, capsys):
     path = tmp_path / "huge.png"
     cv2.imwrite(str(path), np.zeros((9000, 9000), np.uint8), [cv2.IMWRITE_PNG_COMPRESSION, 1])

@@ -402,7 +402,26 @@ class Predictor:
             p.layout_reader = LayoutReader.load(wdir / LAYOUT_READER)
             p.layout_sets = sets
             p.info["other_layouts"] = sorted(sets)
+        p._check_runs(wdir)
         return p
+
+    def _check_runs(self, wdir: Path) -> None:
+        """Run the three nets once on the mean body's masks: weights whose layers load but do not fit together
+        (a frontal and a lateral file swapped where they do not say which they hold, files of two trainings)
+        fail here, with a clear error, and not at the user's first mask."""
+        front, lateral = self.renderer.masks(self.space.mean)
+        for net in ("frontal", "lateral", "joint"):
+            try:
+                coeffs, _ = self.predict_inputs(front if net != "lateral" else None,
+                                                lateral if net != "frontal" else None, net)
+            except (RuntimeError, ValueError, IndexError) as exc:
+                said = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
+                raise ShapeMaskError(f"the weights in {wdir} do not fit together ({net} net: {said}): a frontal "
+                                     "and a lateral file swapped, or files of different trainings; restore the "
+                                     "shipped files or export the weights again") from exc
+            if np.shape(coeffs) != (self.space.n_components,):
+                raise ShapeMaskError(f"the {net} net in {wdir} gives {np.shape(coeffs)} coefficients, not "
+                                     f"{self.space.n_components}: restore the shipped files")
 
     # ------------------------------------------------------------ layouts
     def for_layout(self, layout: str) -> "Predictor":
@@ -483,6 +502,10 @@ class Predictor:
         """Framed inputs (B, 128, 128) or (128, 128) float -> (coeffs (B, k) or (k,), net used). These
         networks' own layout: a lateral input is not read for its layout here (:meth:`predict` does that)."""
         net = self._choose(front is not None, lateral is not None, net)
+        shapes = [np.shape(x) for x in (front, lateral) if x is not None]
+        if any(len(sh) not in (2, 3) or sh[-2:] != (MASK_PX, MASK_PX) for sh in shapes) or len(set(shapes)) > 1:
+            raise ShapeMaskError(f"framed inputs must be ({MASK_PX}, {MASK_PX}) or (B, {MASK_PX}, {MASK_PX}), both "
+                                 f"alike; got {' and '.join(map(str, shapes))}")
         single = (front if front is not None else lateral).ndim == 2
         desc = {v: self.descriptor(v, x, mirror=self.reads_mirror(net)) for v, x in (("front", front), ("lateral", lateral))
                 if x is not None and v in self._views_of(net)}
@@ -612,9 +635,9 @@ class Predictor:
         if net == "auto":
             return "joint" if has_front and has_lateral else ("frontal" if has_front else "lateral")
         if net in ("frontal", "joint") and not has_front:
-            raise ShapeMaskError(f"--net {net} needs a frontal mask")
+            raise ShapeMaskError(f"the {net} net (--net {net}) needs a frontal mask")
         if net in ("lateral", "joint") and not has_lateral:
-            raise ShapeMaskError(f"--net {net} needs a lateral mask")
+            raise ShapeMaskError(f"the {net} net (--net {net}) needs a lateral mask")
         return net
 
     # ------------------------------------------------------------- predict
@@ -640,7 +663,7 @@ class Predictor:
         """
         t0 = time.perf_counter()
         if lateral_layout not in LAYOUT_CHOICES:
-            raise ValueError(f"lateral_layout must be one of {', '.join(LAYOUT_CHOICES)}, not {lateral_layout!r}")
+            raise ShapeMaskError(f"lateral_layout must be one of {', '.join(LAYOUT_CHOICES)}, not {lateral_layout!r}")
         _prepared = dict(_prepared or {})
         layout = self.lateral_layout if lateral is not None else None  # what the lateral mask shows
         if self._reads_layouts(lateral is not None, lateral_layout):

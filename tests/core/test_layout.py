@@ -81,7 +81,7 @@ def test_a_paper_layout_lateral_mask_goes_to_the_paper_weights(predictor, bodies
     assert paper is predictor.for_layout("paper") and paper.lateral_layout == "paper"
     np.testing.assert_array_equal(predictor.predict(front=fronts[0], lateral=laterals["paper"][0]).coeffs,
                                   paper.predict(front=fronts[0], lateral=laterals["paper"][0]).coeffs)
-    with pytest.raises(ValueError, match="lateral_layout must be one of"):
+    with pytest.raises(ShapeMaskError, match="lateral_layout must be one of"):
         predictor.predict(front=fronts[0], lateral=laterals["paper"][0], lateral_layout="sideways")
 
 
