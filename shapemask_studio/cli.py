@@ -235,7 +235,7 @@ def cmd_reconstruct(args) -> dict:
         if scan is not None:
             unit = scan.detected["unit"]
             data = skeleton.skeleton_dict(space.joint_names, space.joint_parents, joints_out)
-            data.update(units=unit, frame=f"the scan's frame ({Path(args.scan).name})")
+            data.update(units=unit, frame=f"the scan's frame ({Path(args.scan).name})", height_cm=round(float(height_cm), 2))
             files[skel_path] = json.dumps(data, indent=1) + "\n"
         else:
             files[skel_path] = export.skeleton_json(pred.joints, pred.vertices, space.joint_names,
@@ -422,8 +422,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_reconstruct)
 
     m = sub.add_parser("masks", help="a scan's frontal and lateral masks (PNG) and a report")
-    m.add_argument("--scan", required=True, metavar="MESH")
-    m.add_argument("--out-dir", required=True, metavar="DIR")
+    m.add_argument("--scan", required=True, metavar="MESH", help="the scan (OBJ, PLY, STL, OFF, GLB, glTF)")
+    m.add_argument("--out-dir", required=True, metavar="DIR",
+                   help="where front.png, lateral.png and report.json are written")
     m.add_argument("--lateral-layout", choices=LAYOUT_CHOICES[1:], default=None,
                    help="the layout lateral.png is drawn in: whole (the whole side silhouette) or paper (DESIGN.md's: "
                         "the arms and the right leg left out); default: the shipped networks' own")
@@ -435,7 +436,8 @@ def build_parser() -> argparse.ArgumentParser:
     for who in ("a", "b"):
         for view in ("front", "lateral"):
             s.add_argument(f"--{who}-{view}", required=True, metavar="PNG")
-    s.add_argument("--out-dir", required=True, metavar="DIR")
+    s.add_argument("--out-dir", required=True, metavar="DIR",
+                   help="where a_front_b_lateral.obj, b_front_a_lateral.obj and swap.json are written")
     s.add_argument("--height-cm", type=float, default=170.0, metavar="H", help="stature of both bodies")
     s.add_argument("--refine", action="store_true", help="refine each body as reconstruct --refine does")
     layout_option(s)

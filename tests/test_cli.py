@@ -229,6 +229,7 @@ def test_reconstruct_from_a_scan_overlays_it(inputs, tmp_path, capsys):
     assert np.ptp(fit[:, 2]) == pytest.approx(np.ptp(scan[:, 2]), rel=0.01)
     skel = json.loads((tmp_path / "s.json").read_text())
     assert skel["units"] == "cm"
+    assert skel["height_cm"] == pytest.approx(168.0, abs=1.0)  # (as the masks' skeleton file says its stature)
 
 
 def test_scan_overrides_are_used(inputs, tmp_path, capsys):
