@@ -1211,7 +1211,7 @@ class MainWindow(SessionMixin, QMainWindow):
         return image
 
     def closeEvent(self, event) -> None:  # noqa: N802 (Qt)
-        # A save or an export the user asked for may still wait behind a long job (a scan import), and
+        # A save or an export the user asked for may still wait behind a long write (a large export), and
         # shutting the worker down would drop it: write it here, now; if that fails, the window stays open.
         failed = []
         for job_id, kind, run in self.worker.take_waiting(("session_write", "export")):
@@ -1241,7 +1241,7 @@ class MainWindow(SessionMixin, QMainWindow):
         for d in self._all_docs():
             if d.in_stroke:
                 d.commit_stroke()
-        # An autosave handed to the worker may still wait behind a long job, and shutting the worker
+        # An autosave handed to the worker may still wait behind a long write, and shutting the worker
         # down drops it: stop the worker first, then write the current state here.
         if "autosave" in self._jobs.values():
             self._autosave_dirty = True

@@ -1,6 +1,6 @@
 """All slow work of the app, off the GUI thread: model load, inference, scan import, refinement, export.
 
-One :class:`Worker` (a QObject living in the GUI thread) runs jobs on two
+One :class:`Worker` (a QObject living in the GUI thread) runs jobs on three
 background lanes and reports back through Qt signals, which Qt queues to the
 GUI thread:
 
@@ -15,8 +15,10 @@ GUI thread:
   (:meth:`Worker.body_drawn`, at most ``EXTRAS_WAIT_S``), so that they do not
   share the two cores with the 3D render.
 - the *jobs* lane runs everything else in order: loading the body space and
-  the networks, importing a scan, refining, swapping, reading and writing
-  files. Jobs can report progress and be cancelled.
+  the networks, importing a scan, refining, swapping, reading files. Jobs can
+  report progress and be cancelled.
+- the *files* lane writes files (sessions, autosaves, exports), so that saving
+  the user's work never waits behind a scan import.
 
 Job functions take plain data (numpy arrays, paths, core objects) and return
 plain data; they never touch a widget or VTK.
@@ -39,7 +41,9 @@ from PySide6.QtCore import QObject, Signal
 
 from shapemask_studio.core.errors import Cancelled, ShapeMaskError
 
-LIVE, JOBS = "live", "jobs"
+#: the lanes: strokes' predictions; long jobs (loading the networks, scans, masks, sessions, refinement, swap);
+#: writing files (sessions, autosaves, exports), which the user's work must not wait behind a scan import for
+LIVE, JOBS, FILES = "live", "jobs", "files"
 LANE_NICENESS = 5  #: the lanes' threads run this much nicer than the GUI thread, so the brush comes first
 #: a prediction's extras wait (at most this long) until the window has drawn its body, so that the
 #: 3D render (software GL, both cores) does not share the CPU with them
@@ -266,7 +270,7 @@ class Worker(QObject):
         #: set by the window while a stroke is being drawn: the second core is then the brush's (_job_predict)
         self.brush_down = threading.Event()
         self._next_id = 1
-        self._lanes = {LIVE: _Lane(LIVE, self), JOBS: _Lane(JOBS, self)}
+        self._lanes = {name: _Lane(name, self) for name in (LIVE, JOBS, FILES)}
         for lane in self._lanes.values():
             lane.thread.start()
 
@@ -459,14 +463,14 @@ class Worker(QObject):
 
     def export(self, files: dict) -> int:
         """``files``: {path: payload builder () -> str | bytes}; all written atomically together."""
-        return self._submit("export", _job_export, files)
+        return self._submit("export", _job_export, files, lane=FILES)
 
     def read_session(self, path: str, doc_shape: tuple[int, int] | None = None) -> int:
         """``doc_shape``: the masks are resampled to it here (a session's masks may be up to 4096 px)."""
         return self._submit("session_read", _job_read_session, os.fspath(path), doc_shape)
 
     def write_session(self, path: str, data: bytes, kind: str = "session_write") -> int:
-        return self._submit(kind, _job_write_bytes, os.fspath(path), data,
+        return self._submit(kind, _job_write_bytes, os.fspath(path), data, lane=FILES,
                             key=("autosave" if kind == "autosave" else None))
 
 

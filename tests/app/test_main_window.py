@@ -484,6 +484,38 @@ def test_a_scan_removed_while_it_imports_stays_removed_and_the_boxes_import_into
     assert window.document("front", "B").is_empty and not window.document("front", "A").is_empty
 
 
+def test_a_save_does_not_wait_behind_a_scan_import(qtbot, window, predictor, tmp_path, monkeypatch):
+    """Files are written on a lane of their own: a session saved while a large scan imports is on disk before
+    the import ends (it waited behind it, for tens of seconds with a large scan)."""
+    import threading
+
+    from shapemask_studio.core import scan_import
+    from shapemask_studio.core.export import to_canonical, to_obj
+
+    space = predictor.space
+    path = tmp_path / "scan.obj"
+    path.write_text(to_obj(to_canonical(space.mean, 175.0), space.faces))
+    reading, release, read_mesh = threading.Event(), threading.Event(), scan_import.read_mesh
+
+    def slow_read(p):
+        reading.set()
+        release.wait(20)
+        return read_mesh(p)
+
+    monkeypatch.setattr(scan_import, "read_mesh", slow_read)
+    draw_body(qtbot, window, predictor)
+    window.import_scan(str(path))
+    assert reading.wait(10)
+    saved = tmp_path / "s.smsession"
+    window.save_session(str(saved))
+    try:
+        qtbot.waitUntil(saved.exists, timeout=10_000)
+    finally:
+        release.set()
+    assert window.scan is None  # (the import still ran)
+    qtbot.waitUntil(lambda: window.scan is not None or bool(window.errors), timeout=SETTLE_TIMEOUT_MS)
+
+
 def test_a_scan_import_refits_every_subject_even_with_the_same_masks(qtbot, window, predictor, tmp_path):
     """The other subject's body is drawn in the scan's frame and measured at its stature, and the same scan
     imported again (the masks unchanged) is fitted again."""
@@ -828,9 +860,11 @@ def test_an_autosave_still_queued_at_close_is_written(qtbot, make_window, predic
 
 def test_a_save_waiting_behind_a_long_job_is_written_at_close_or_the_window_stays(qtbot, make_window, predictor,
                                                                                     tmp_path):
-    """Closing while a scan import holds the worker: a session the user saved meanwhile is written, not
-    dropped; one that cannot be written keeps the window open, with the drawing, to try again."""
+    """Closing while a long write holds the files' lane (a large export): a session the user saved meanwhile is
+    written, not dropped; one that cannot be written keeps the window open, with the drawing, to try again."""
     import threading
+
+    from shapemask_studio.app.workers import FILES
 
     w = make_window()
     started, go = threading.Event(), threading.Event()
@@ -842,7 +876,7 @@ def test_a_save_waiting_behind_a_long_job_is_written_at_close_or_the_window_stay
     front, lateral = body_masks(predictor, seed=8)
     w.document("front").set_mask(front)
     w.document("lateral").set_mask(lateral)
-    w.worker._submit("scan", long_job)
+    w.worker._submit("export", long_job, lane=FILES)
     assert started.wait(10)
     bad = tmp_path / "no such folder" / "s.smsession"
     w.save_session(str(bad))
