@@ -134,6 +134,9 @@ def build_actions(w) -> dict:
     w.radius_spin.setToolTip("Brush radius ([ and ], or the mouse wheel over a canvas)")
     w.radius_spin.setValue(w.subjects["A"].docs["front"].radius_px)
     w.radius_spin.valueChanged.connect(w.set_radius)
+    # Typed in and confirmed, the keys go back to the canvas last painted on (the box kept B, E, [, ] and
+    # Ctrl+Z for its own text until a canvas was clicked).
+    w.radius_spin.editingFinished.connect(lambda: w.canvases[w.current_view].setFocus())
     tb.addWidget(w.radius_spin)
     tb.addSeparator()
     for k in ("undo", "redo", "clear", "mean", "use_ghost"):

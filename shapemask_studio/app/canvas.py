@@ -184,13 +184,16 @@ class MaskCanvas(QWidget):
             self._update_cursor_area()
             return
         self._refresh_image(ev.bbox)
+        dropped = False
         if ev.kind in ("clear", "replace", "undo", "redo") and self.overlay is not None:
             self.overlay = None  # it described the previous mask, and so did its ghost
             self._set_ghost(None)
+            dropped = True
         if self._repair_image is not None:
             self._repair_argb = self._repair_image = None  # the user is fixing the mask: the highlight is stale
             self.update()
-        if ev.bbox is None or ev.kind in ("clear", "replace"):
+        if ev.bbox is None or ev.kind in ("clear", "replace") or dropped:
+            # (all of it: the title's IoU and the outline went with the overlay, wherever they were drawn)
             self.update()
         else:
             self.update(self._widget_rect(ev.bbox).adjusted(-2, -2, 2, 2))
@@ -248,6 +251,9 @@ class MaskCanvas(QWidget):
     def mousePressEvent(self, event) -> None:  # noqa: N802 (Qt)
         if self.document is None or event.button() not in (Qt.MouseButton.LeftButton, Qt.MouseButton.RightButton):
             return super().mousePressEvent(event)
+        if self._painting_button is not None:  # the other button pressed mid-stroke: the stroke goes on as it was
+            event.accept()
+            return
         self._painting_button = event.button()
         self.activated.emit(self.document.view)
         self.document.begin_stroke()
@@ -407,7 +413,8 @@ class MaskCanvas(QWidget):
             p.drawLine(QPointF(xm, y0), QPointF(xm, y0 + h * s))
         if self._cursor is not None:
             rad = self.document.radius_px * s
-            color = QColor("#ff7b72") if self.document.tool == "eraser" else QColor("#58a6ff")
+            erasing = self.document.tool == "eraser" or self._painting_button == Qt.MouseButton.RightButton
+            color = QColor("#ff7b72") if erasing else QColor("#58a6ff")
             p.setPen(QPen(color, 1.2))
             p.drawEllipse(self._cursor, rad, rad)
             if self.document.mirror:

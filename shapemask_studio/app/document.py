@@ -11,7 +11,9 @@ one undo step::
 
 Coordinates are continuous pixel units: pixel ``(i, j)`` covers
 ``[i, i+1) x [j, j+1)``, so its centre is ``(i + 0.5, j + 0.5)``; a pixel is
-painted when its centre lies within ``radius_px`` of the stroke.
+painted when its centre lies within ``radius_px`` of the stroke, and the pixel
+under the pointer always is (the smallest brush at a pixel's corner reaches no
+centre).
 
 :class:`EditHistory` gives several documents (a subject's two views) one
 undo order, so that Ctrl+Z undoes the last stroke wherever it was.
@@ -380,6 +382,11 @@ class MaskDocument:
             py = py - t * dy
             px = px - t * dx
         inside = py * py + px * px <= np.float32(rad * rad)
+        # The pixel under the pointer is always touched (a small brush at a pixel's corner reaches no centre).
+        for r, c in (p0, p1):
+            i, j = int(np.floor(r)) - r0, int(np.floor(c)) - c0
+            if 0 <= i < inside.shape[0] and 0 <= j < inside.shape[1]:
+                inside[i, j] = True
         region = self._mask[r0:r1, c0:c1]
         if not (region[inside] != value).any():  # nothing new under the brush
             return None

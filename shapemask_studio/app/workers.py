@@ -673,8 +673,11 @@ def _job_read_mask_image(ctx: JobContext, path: str, doc_shape, view: str) -> di
 
     from shapemask_studio.app.document import resample_mask
 
-    mask = read_mask_image(path)
-    cleaned, report = clean_mask(mask, view=view)
+    mask = read_mask_image(path)  # (its errors name the file)
+    try:
+        cleaned, report = clean_mask(mask, view=view)
+    except ShapeMaskError as exc:  # (an all-black image: "front mask is empty" said nothing of which file)
+        raise ShapeMaskError(f"{os.path.basename(path)}: {exc}") from exc
     framed = frame_mask(cleaned, out_px=int(doc_shape[0])) if doc_shape[0] == doc_shape[1] else frame_mask(cleaned)
     return {"path": path, "view": view, "mask": resample_mask(framed, doc_shape), "repairs": report.steps}
 

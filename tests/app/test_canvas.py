@@ -76,3 +76,61 @@ def test_a_second_figure_in_the_drawing_is_pointed_out(qtbot):
     assert _count(c, POOR_FIT_RGB, tol=30) > 20
     c.set_overlay(ViewOverlay(outline=[square], iou=0.95))
     assert c.warning_text == ""
+
+
+def test_the_smallest_brush_paints_the_pixel_under_the_pointer():
+    """At a radius of 0.5 px a click near a pixel's corner reached no pixel centre and painted nothing."""
+    doc = MaskDocument((32, 32), "front")
+    doc.radius_px = 0.5
+    for r, c in ((10.9, 10.9), (20.02, 5.97)):
+        doc.begin_stroke()
+        doc.stroke_to(r, c)
+        doc.commit_stroke()
+        assert doc.mask[int(r), int(c)], (r, c)
+
+
+def test_an_undo_that_drops_the_overlay_repaints_the_whole_canvas(qtbot):
+    """The title's IoU and the outline go with the overlay on an undo: the whole canvas is repainted, not the
+    undone stroke's box only (the old IoU and bits of the outline stayed on screen)."""
+    from PySide6.QtCore import QRect
+
+    c, doc = _canvas(qtbot)
+    doc.begin_stroke()
+    doc.stroke_to(30.0, 30.0)
+    doc.commit_stroke()
+    c.set_overlay(ViewOverlay(outline=[np.array([[10, 10], [50, 10], [50, 50]], np.float32)], iou=0.95))
+    updates = []
+    original = c.update
+    c.update = lambda *a: (updates.append(a[0] if a else None), original(*a))
+    doc.undo()
+    assert c.overlay is None
+    assert any(u is None or (isinstance(u, QRect) and u.contains(c.rect())) for u in updates), updates
+
+
+def test_the_other_button_pressed_mid_stroke_does_not_split_it(qtbot):
+    """A right press during a left drag: the stroke goes on, one undo step, still painting (before: the press
+    began an erasing stroke, and the first part was an undo step of its own)."""
+    from PySide6.QtCore import QEvent, QPointF, Qt
+    from PySide6.QtGui import QMouseEvent
+
+    c, doc = _canvas(qtbot)
+    steps = []
+    c.stroke_finished.connect(lambda *a: steps.append(a))
+
+    def send(kind, x, button, buttons):
+        p = QPointF(x, c.height() / 2)
+        c.event(QMouseEvent(kind, p, c.mapToGlobal(p), button, buttons, Qt.KeyboardModifier.NoModifier))
+
+    left, right = Qt.MouseButton.LeftButton, Qt.MouseButton.RightButton
+    send(QEvent.Type.MouseButtonPress, 60, left, left)
+    send(QEvent.Type.MouseMove, 120, Qt.MouseButton.NoButton, left)
+    send(QEvent.Type.MouseButtonPress, 120, right, left | right)
+    send(QEvent.Type.MouseMove, 200, Qt.MouseButton.NoButton, left | right)
+    send(QEvent.Type.MouseButtonRelease, 200, right, left)
+    send(QEvent.Type.MouseButtonRelease, 220, left, Qt.MouseButton.NoButton)
+    assert len(steps) == 1
+    row = doc.mask[int(doc.mask.shape[0] / 2 + 0.5) - 1: int(doc.mask.shape[0] / 2 + 0.5) + 1].any(axis=0)
+    cols = np.flatnonzero(row)
+    assert cols.size and np.all(np.diff(cols) == 1), cols  # one painted run, no erased middle
+    doc.undo()
+    assert not doc.mask.any()

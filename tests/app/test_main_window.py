@@ -249,6 +249,15 @@ def test_brush_keys_wheel_and_mirror(qtbot, window):
     qtbot.keyClick(window, Qt.Key.Key_BracketLeft)
     assert doc.radius_px < r0
     assert window.radius_spin.value() == pytest.approx(doc.radius_px)
+    from PySide6.QtCore import QPoint, QPointF
+    from PySide6.QtGui import QWheelEvent
+
+    canvas, r1 = window.canvases["front"], doc.radius_px
+    at = QPointF(canvas.width() / 2, canvas.height() / 2)
+    wheel = QWheelEvent(at, canvas.mapToGlobal(at), QPoint(0, 0), QPoint(0, 120), Qt.MouseButton.NoButton,
+                        Qt.KeyboardModifier.NoModifier, Qt.ScrollPhase.NoScrollPhase, False)
+    canvas.event(wheel)  # a notch of the wheel over a canvas: the brush grows
+    assert doc.radius_px > r1 and window.radius_spin.value() == pytest.approx(doc.radius_px, abs=0.05)
     window.set_mirror(True)
     drag(window.canvases["front"], [(100, 60), (120, 60)])
     m = doc.mask
@@ -256,6 +265,14 @@ def test_brush_keys_wheel_and_mirror(qtbot, window):
     window.set_tool("eraser")
     drag(window.canvases["front"], [(100, 60), (120, 60)])
     assert not doc.mask.any()
+    # a radius typed into the box: once confirmed, the keys are the canvas's again (the box kept them)
+    window.radius_spin.setFocus()
+    window.radius_spin.lineEdit().selectAll()
+    qtbot.keyClicks(window.radius_spin, "9")
+    qtbot.keyClick(window.radius_spin, Qt.Key.Key_Return)
+    assert doc.radius_px == pytest.approx(9.0)
+    qtbot.keyClick(window.focusWidget(), Qt.Key.Key_B)
+    assert doc.tool == "brush"
 
 
 def test_heatmap_vs_reference(qtbot, window, predictor):
