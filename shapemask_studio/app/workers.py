@@ -41,6 +41,7 @@ from PySide6.QtCore import QObject, Signal
 
 from shapemask_studio.core.errors import Cancelled, ShapeMaskError
 
+LOADER_JOIN_S = 60.0  #: how long closing waits for the other layouts' weights to finish loading
 #: the lanes: strokes' predictions; long jobs (loading the networks, scans, masks, sessions, refinement, swap);
 #: writing files (sessions, autosaves, exports), which the user's work must not wait behind a scan import for
 LIVE, JOBS, FILES = "live", "jobs", "files"
@@ -262,6 +263,7 @@ class Worker(QObject):
         self.predictor = None  # set on the jobs lane once loaded; read by the live lane
         self.space = None
         self._normals = None
+        self._loaders: list[threading.Thread] = []  # the other layouts' weights loading beside the first strokes
         self._smoother = None
         self._view_caches: dict = {}  # subject key -> core.inference.ViewCache (live lane only)
         self._drawn_id = 0  # the newest prediction job whose body the window has drawn (or will not draw)
@@ -409,7 +411,9 @@ class Worker(QObject):
                 for j in sorted(taken, key=lambda j: j.job_id)]
 
     def shutdown(self, timeout_s: float = 5.0) -> None:
-        """Stop both lanes: cancel what runs, drop what waits. Threads are daemons, so a stuck job cannot hang exit."""
+        """Stop the lanes: cancel what runs, drop what waits. Lane threads are daemons, so a stuck job cannot
+        hang exit. The other layouts' weights, loading, are waited for (a second or two): a daemon thread still
+        inside torch when the interpreter ends takes the process down (std::terminate, exit code 134)."""
         with self._cond:
             self._stopping.set()
             for lane in self._lanes.values():
@@ -419,6 +423,8 @@ class Worker(QObject):
             self._cond.notify_all()
         for lane in self._lanes.values():
             lane.thread.join(timeout_s)
+        for thread in self._loaders:
+            thread.join(LOADER_JOIN_S)
 
     # ------------------------------------------------------------ requests
     @property
@@ -559,7 +565,10 @@ def _job_load_model(ctx: JobContext, loader, doc_shape=None) -> dict:
     # The other lateral layouts' weights load on their first mask (Predictor.for_layout): load them now, beside
     # the first strokes, so that a side mask drawn without the arms does not wait for them.
     for layout in getattr(predictor, "layout_sets", {}):
-        threading.Thread(target=_load_layout, args=(predictor, layout), name="shapemask-layouts", daemon=True).start()
+        # (not a daemon: see Worker.shutdown)
+        loader = threading.Thread(target=_load_layout, args=(predictor, layout), name="shapemask-layouts")
+        ctx.worker._loaders.append(loader)
+        loader.start()
     return out
 
 

@@ -1100,6 +1100,14 @@ def test_bad_mask_image_gives_message(qtbot, window, tmp_path):
     window.load_mask_image("front", str(bad))
     qtbot.waitUntil(lambda: len(window.errors) > n, timeout=SETTLE_TIMEOUT_MS)
     assert "decode" in window.errors[-1]
+    black = tmp_path / "black.png"  # an image that reads, of no body: the message names the file too
+    from PIL import Image
+
+    Image.fromarray(np.zeros((64, 64), np.uint8)).save(black)
+    window.load_mask_image("front", str(black))
+    qtbot.waitUntil(lambda: len(window.errors) > n + 1, timeout=SETTLE_TIMEOUT_MS)
+    assert "black.png" in window.errors[-1] and "empty" in window.errors[-1], window.errors[-1]
+    assert window.document("front").is_empty
 
 
 def test_scribble_is_reported_not_reconstructed(qtbot, window):
@@ -1531,3 +1539,45 @@ def test_swap_command_shows_the_swapped_bodies_or_says_what_is_missing(qtbot, pr
     assert "subject B has no front mask" in capsys.readouterr().err
     _event_loops_run()
 
+
+
+def test_quitting_while_the_other_layouts_weights_load_exits_cleanly(tmp_path):
+    """The app quit just after its networks were ready, while the paper layout's weights still loaded on a
+    thread of their own: the process ended with std::terminate (exit code 134, "terminate called without an
+    active exception"), the thread being a daemon still inside torch. Now closing waits for it."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(f"""
+        import sys, time
+        from PySide6.QtWidgets import QApplication
+        app = QApplication(sys.argv[:1])
+        import torch
+        from shapemask_studio.app.main_window import MainWindow
+        from shapemask_studio.core.inference import Predictor
+        load = Predictor.for_layout
+
+        def slow_load(self, layout):  # (a slower machine: torch builds modules for seconds)
+            t0 = time.time()
+            while time.time() - t0 < 4:
+                torch.nn.Linear(512, 512)
+            return load(self, layout)
+
+        Predictor.for_layout = slow_load
+        w = MainWindow(autosave_dir={str(tmp_path)!r}, recovery="discard")
+        w.confirm_close_unsaved = False
+        w.show()
+        t0 = time.time()
+        while not (w.model_ready or w.model_error) and time.time() - t0 < 120:
+            app.processEvents()
+            time.sleep(0.005)
+        import threading
+        loading = [t.name for t in threading.enumerate() if t.name == "shapemask-layouts"]
+        w.close()
+        print("ready", w.model_ready, "loading", loading)
+    """)
+    for _ in range(2):
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stdout + proc.stderr[-2000:]
+        assert "ready True" in proc.stdout, proc.stdout + proc.stderr[-2000:]
