@@ -186,10 +186,8 @@ def cmd_reconstruct(args) -> dict:
         from shapemask_studio.core import scan_import
 
         scan = scan_import.load_scan(args.scan, unit=args.unit, up=args.up, facing=args.facing, predictor=predictor)
-        problem = scan_import.height_problem(scan) if args.height_cm is None else None
-        if problem:  # the body takes the scan's height: checked before the work
-            raise ShapeMaskError(f"{problem}: " + ("is --up right? Else pass" if scan.detected["up_source"] == "given"
-                                                   else "pass") + " --unit, or --height-cm for the body's stature")
+        if args.height_cm is None:  # the body takes the scan's height: checked before the work
+            _refuse_no_person(scan, " --unit, or --height-cm for the body's stature")
         masks = scan_import.scan_masks(scan, predictor)
         pred = scan_import.predict_from_masks(predictor, masks, args.net)
         report["input"] = {"scan": str(args.scan)}
@@ -271,6 +269,16 @@ def _repair_lines(repairs: dict) -> list[str]:
             + (f" ({s['note']})" if s.get("note") else "") for view, steps in repairs.items() for s in steps]
 
 
+def _refuse_no_person(scan, what_to_pass: str) -> None:
+    """A scan whose height is no person's is refused (a wrong unit, or up axis), saying what to pass."""
+    from shapemask_studio.core import scan_import
+
+    problem = scan_import.height_problem(scan)
+    if problem:
+        raise ShapeMaskError(f"{problem}: " + ("is --up right? Else pass" if scan.detected["up_source"] == "given"
+                                               else "pass") + what_to_pass)
+
+
 # ------------------------------------------------------------------ masks
 def cmd_masks(args) -> dict:
     from shapemask_studio.core import scan_import
@@ -281,6 +289,7 @@ def cmd_masks(args) -> dict:
     layout = args.lateral_layout or predictor.lateral_layout
     drawn_by = predictor.for_layout(layout)  # (that layout's weights: they check the masks below)
     scan = scan_import.load_scan(args.scan, unit=args.unit, up=args.up, facing=args.facing, predictor=predictor)
+    _refuse_no_person(scan, " --unit")  # (a scan of no person's height: its unit or up axis read wrong)
     masks = scan_import.scan_masks(scan, drawn_by)
     # The body these masks give, only to check them: one that matches them poorly points at a wrong frame.
     warnings = _fit_warnings(scan_import.predict_from_masks(drawn_by, masks), scan)

@@ -198,6 +198,10 @@ def test_a_scan_no_unit_makes_a_person_is_refused_early(tmp_path, capsys):
     rc, _, err = run(["reconstruct", "--scan", path, "--up", "z", "--out", tmp_path / "o.obj"], capsys)
     assert rc == cli.EXIT_BAD_INPUT and "along the given up axis +z" in err and "is --up right?" in err, err
     assert not (tmp_path / "o.obj").exists()
+    # masks from it: refused as well (they were written, with a notice, and exit 0)
+    rc, _, err = run(["masks", "--scan", path, "--out-dir", tmp_path / "m"], capsys)
+    assert rc == cli.EXIT_BAD_INPUT and "not a person's height" in err and "--unit" in err, err
+    assert "--height-cm" not in err and not (tmp_path / "m" / "front.png").exists()
 
 
 def test_masks_dir_never_overwrites_an_input(inputs, tmp_path, capsys):

@@ -79,8 +79,24 @@ def _save_atomically(image, path: str) -> bool:
         tmp.unlink(missing_ok=True)
 
 
+def _no_display() -> str | None:
+    """Why the app cannot open a window here (Linux without a display: Qt's own message blames a missing
+    library), or None."""
+    if not sys.platform.startswith("linux") or os.environ.get("QT_QPA_PLATFORM"):
+        return None
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        return None
+    return ("shapemask-studio: no display to open a window on (DISPLAY and WAYLAND_DISPLAY are unset). Run it on "
+            "a desktop, or off screen for a picture: xvfb-run -a shapemask-studio ... --screenshot shot.png "
+            "(the CLI, shapemask, needs no display)")
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
+    why = _no_display()
+    if why:
+        print(why, file=sys.stderr)
+        return 2
     # Before numpy loads: BLAS/OpenMP pools on one thread (the worker's products are
     # small; idle pool threads spinning on two cores slow the brush and the worker).
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):

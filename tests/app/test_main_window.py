@@ -1581,3 +1581,16 @@ def test_quitting_while_the_other_layouts_weights_load_exits_cleanly(tmp_path):
         proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stdout + proc.stderr[-2000:]
         assert "ready True" in proc.stdout, proc.stdout + proc.stderr[-2000:]
+
+
+def test_without_a_display_the_app_says_so(monkeypatch, capsys):
+    """On a machine with no display the app said, through Qt, that a library was missing (and aborted): it now
+    says that there is no display and how to draw it off screen, and exits with 2."""
+    from shapemask_studio.app.__main__ import main
+
+    for var in ("DISPLAY", "WAYLAND_DISPLAY", "QT_QPA_PLATFORM"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setattr("sys.platform", "linux")
+    assert main([]) == 2
+    err = capsys.readouterr().err
+    assert "no display" in err and "xvfb-run" in err
