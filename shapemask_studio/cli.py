@@ -96,9 +96,10 @@ def _check_out_dir(path: str, flag: str = "--out-dir") -> Path:
     return p
 
 
-def _fit_warnings(pred, scan=None) -> list[str]:
+def _fit_warnings(pred, scan=None, predictor=None) -> list[str]:
     """Warnings for a body that matches its masks poorly (upside down, cropped, views swapped, ...; from a
-    scan: its up axis or facing detected wrong)."""
+    scan: its up axis or facing detected wrong). With the ``predictor``, a mistake that, undone, makes the
+    body match is named (:meth:`Predictor.better_reading`)."""
     from shapemask_studio.core import masks
 
     if not pred.iou:
@@ -112,6 +113,10 @@ def _fit_warnings(pred, scan=None) -> list[str]:
         return [f"the body matches the scan's masks poorly (IoU {per_view}): is the up axis ({det['up']}, "
                 f"{det['up_source']}) or the facing ({det['facing']}, {det['facing_source']}) wrong (pass --up, "
                 "--facing), or is more than one person in the scan?"]
+    better = predictor.better_reading(pred) if predictor is not None else None
+    if better is not None:
+        return [f"the body matches the masks poorly (IoU {per_view}): it seems {better[0]} (undone, the body "
+                f"matches them at IoU {better[1]:.2f}); fix the mask images and run again"]
     return [f"the body matches the masks poorly (IoU {per_view}): is a mask upside down, cropped, mirrored, "
             "or are the frontal and lateral masks swapped?"]
 
@@ -226,7 +231,7 @@ def cmd_reconstruct(args) -> dict:
 
     measurements = measure.measure(pred.vertices, space, height_cm)
     report.update(_prediction_report(pred, measurements))
-    report["warnings"] = _fit_warnings(pred, scan)
+    report["warnings"] = _fit_warnings(pred, scan, predictor)
     report["height_cm"] = round(float(height_cm), 2)
     files: dict = {out: export.to_obj(vertices, space.faces, colors, header=header)}
     if skel_path is not None:
@@ -370,7 +375,7 @@ def cmd_swap(args) -> dict:
         files[path] = export.to_obj(export.to_canonical(pred.vertices, height_cm), space.faces, header=header)
         entry = {"front": str(front), "lateral": str(lateral), "obj": str(path)}
         entry.update(_prediction_report(pred, measure.measure(pred.vertices, space, height_cm)))
-        entry["warnings"] = _fit_warnings(pred)
+        entry["warnings"] = _fit_warnings(pred, predictor=predictor)
         report["bodies"][name] = entry
     files[out_dir / "swap.json"] = json.dumps(report, indent=1) + "\n"
     inputs = (args.a_front, args.a_lateral, args.b_front, args.b_lateral)

@@ -459,6 +459,27 @@ def test_branch_files_swapped_that_do_not_say_which_they_hold_are_refused_at_loa
         predictor.predict_inputs(np.zeros((128, 128), np.float32), np.zeros((2, 128, 128), np.float32))
 
 
+def test_a_mirrored_lateral_mask_or_swapped_views_are_named(tmp_path, capsys, monkeypatch):
+    """A poor fit whose cause can be undone (the lateral mask mirrored, the views swapped, both upside down):
+    the warning names it and what the body would match then (it listed five possible causes)."""
+    shipped = Path(__file__).resolve().parents[1] / "resources"
+    monkeypatch.setenv("SHAPEMASK_RESOURCES", str(shipped))
+    front = cv2.imread(str(shipped / "samples" / "front_0.png"), cv2.IMREAD_GRAYSCALE)
+    lateral = cv2.imread(str(shipped / "samples" / "lateral_0.png"), cv2.IMREAD_GRAYSCALE)
+    cases = {"the lateral mask is mirrored": (front, lateral[:, ::-1]),
+             "the frontal and lateral masks are swapped": (lateral, front),
+             "the masks are upside down": (front[::-1], lateral[::-1])}
+    for words, (f, lat) in cases.items():
+        cv2.imwrite(str(tmp_path / "f.png"), f)
+        cv2.imwrite(str(tmp_path / "l.png"), lat)
+        rc, stdout, err = run(["reconstruct", "--front", tmp_path / "f.png", "--lateral", tmp_path / "l.png",
+                               "--out", tmp_path / "o.obj"], capsys)
+        assert rc == 0 and f"it seems {words}" in stdout, stdout + err
+    rc, stdout, _ = run(["reconstruct", "--front", shipped / "samples" / "front_0.png", "--lateral",
+                         shipped / "samples" / "lateral_0.png", "--out", tmp_path / "o.obj"], capsys)
+    assert rc == 0 and "warning" not in stdout
+
+
 def test_huge_image_is_refused(tmp_path, capsys):
     path = tmp_path / "huge.png"
     cv2.imwrite(str(path), np.zeros((9000, 9000), np.uint8), [cv2.IMWRITE_PNG_COMPRESSION, 1])

@@ -28,8 +28,8 @@ import torch
 from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.errors import ShapeMaskError, quiet_warnings
 from shapemask_studio.core.layout import LayoutReader
-from shapemask_studio.core.masks import (LATERAL_LAYOUTS, LAYOUT_CHOICES, MASK_PX, MaskRenderer, iou, prepare_mask,
-                                         read_mask_image)
+from shapemask_studio.core.masks import (LATERAL_LAYOUTS, LAYOUT_CHOICES, MASK_PX, POOR_FIT_IOU, MaskRenderer, iou,
+                                         prepare_mask, read_mask_image)
 from shapemask_studio.core.nets import (OUTLINE, PROFILE, Branch, BranchArgs, JointArgs, JointMaskNet,
                                         fast_bf16_cpu, flip_view_profiles, freeze_branches, front_descriptors,
                                         head_profiles, int8_linear_available, quantize_linears)
@@ -778,6 +778,33 @@ class Predictor:
         if cache is not None:
             cache.put_layout(lateral, layout)
         return layout
+
+    def better_reading(self, prediction: Prediction) -> tuple[str, float] | None:
+        """For a body that matches its masks poorly: a mistake in the masks that, undone, makes it match, as
+        ``(what, mean IoU then)``, or None. Tried: the lateral mask mirrored (the body must face image-left),
+        both masks upside down, the two views swapped. Up to three predictions more (the CLI's warning)."""
+        inputs = prediction.inputs
+        if not prediction.iou or float(np.mean(list(prediction.iou.values()))) >= POOR_FIT_IOU:
+            return None
+        tries = {}
+        if "lateral" in inputs:
+            tries["the lateral mask is mirrored: the body must face image-left"] = {
+                **inputs, "lateral": inputs["lateral"][:, ::-1]}
+        tries["the masks are upside down"] = {v: m[::-1] for v, m in inputs.items()}
+        if len(inputs) == 2:
+            tries["the frontal and lateral masks are swapped"] = {"front": inputs["lateral"],
+                                                                  "lateral": inputs["front"]}
+        best = None
+        for what, masks in tries.items():
+            try:
+                other = self.predict(front=masks.get("front"), lateral=masks.get("lateral"), render=True)
+            except ShapeMaskError:
+                continue
+            score = float(np.mean(list(other.iou.values())))
+            if score >= POOR_FIT_IOU and (best is None or score > best[1]):
+                best = (what, score)
+        mean = float(np.mean(list(prediction.iou.values())))
+        return best if best is not None and best[1] > mean + 0.1 else None
 
     def from_coeffs(self, coeffs: np.ndarray, net: str = "coeffs", render: bool = True,
                     inputs: dict | None = None, parallel: bool | None = None,
