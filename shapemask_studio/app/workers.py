@@ -678,7 +678,7 @@ def _job_measure(ctx: JobContext, key: str, for_id: int, vertices: np.ndarray, h
 
 
 def _job_read_mask_image(ctx: JobContext, path: str, doc_shape, view: str) -> dict:
-    from shapemask_studio.core.masks import clean_mask, frame_mask, read_mask_image
+    from shapemask_studio.core.masks import clean_mask, frame_mask, photo_hint, read_mask_image
 
     from shapemask_studio.app.document import resample_mask
 
@@ -686,7 +686,7 @@ def _job_read_mask_image(ctx: JobContext, path: str, doc_shape, view: str) -> di
     try:
         cleaned, report = clean_mask(mask, view=view)
     except ShapeMaskError as exc:  # (an all-black image: "front mask is empty" said nothing of which file)
-        raise ShapeMaskError(f"{os.path.basename(path)}: {exc}") from exc
+        raise ShapeMaskError(f"{os.path.basename(path)}: {exc}{photo_hint(path)}") from exc
     framed = frame_mask(cleaned, out_px=int(doc_shape[0])) if doc_shape[0] == doc_shape[1] else frame_mask(cleaned)
     return {"path": path, "view": view, "mask": resample_mask(framed, doc_shape), "repairs": report.steps}
 

@@ -29,7 +29,7 @@ from shapemask_studio.core.body_space import BodySpace
 from shapemask_studio.core.errors import ShapeMaskError, quiet_warnings
 from shapemask_studio.core.layout import LayoutReader
 from shapemask_studio.core.masks import (LATERAL_LAYOUTS, LAYOUT_CHOICES, MASK_PX, POOR_FIT_IOU, MaskRenderer, iou,
-                                         prepare_mask, read_mask_image)
+                                         photo_hint, prepare_mask, read_mask_image)
 from shapemask_studio.core.nets import (OUTLINE, PROFILE, Branch, BranchArgs, JointArgs, JointMaskNet,
                                         fast_bf16_cpu, flip_view_profiles, freeze_branches, front_descriptors,
                                         head_profiles, int8_linear_available, quantize_linears)
@@ -490,8 +490,8 @@ class Predictor:
             mask = read_mask_image(image)
             try:
                 framed, report, cleaned = prepare_mask(mask, view)
-            except ShapeMaskError as exc:  # say which file
-                raise ShapeMaskError(f"{os.fspath(image)}: {exc}") from exc
+            except ShapeMaskError as exc:  # say which file (and where it is a photo, that it looks like one)
+                raise ShapeMaskError(f"{os.fspath(image)}: {exc}{photo_hint(image)}") from exc
         else:
             framed, report, cleaned = prepare_mask(image, view)
         return framed, report.steps, cleaned

@@ -553,6 +553,28 @@ def _image_header(path: str) -> tuple[tuple[int, int] | None, int]:
             return None, 1
 
 
+def photo_hint(path) -> str:
+    """For a mask image that was refused: " (it looks like a photo ...)" where the file holds many shades spread
+    over the range, as a photo or a painting does and no mask (a mask's JPEG noise and blurred outline lie near
+    its two levels); else "". Read again, at most 1024 px: only said when the image is refused anyway."""
+    import os
+
+    try:
+        img = cv2.imdecode(np.fromfile(os.fspath(path), dtype=np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_2)
+    except (OSError, cv2.error, ValueError):
+        return ""
+    if img is None or img.size == 0:
+        return ""
+    img = img[:: max(1, img.shape[0] // 1024), :: max(1, img.shape[1] // 1024)]
+    counts = np.bincount(img.ravel(), minlength=256).astype(np.float64) / img.size
+    mid = counts[int(0.15 * 255):int(0.85 * 255)].sum()
+    shades = int(np.count_nonzero(counts >= 0.001))
+    if mid < 0.3 or shades < 48:
+        return ""
+    return (" (it looks like a photo or a painting, in many shades, not a mask: give a mask image, the body "
+            "light on a black background; anything not black is body)")
+
+
 def read_mask_image(path) -> np.ndarray:
     """Read a PNG/JPG/... file as a bool mask (any size; past MAX_IMAGE_PX cropped to what is drawn and, if still
     longer, downscaled: :func:`_fit`).

@@ -952,3 +952,25 @@ def test_the_culled_front_view_is_the_whole_bodys_front_view(body_space, sampled
     # A mesh with a hole is drawn whole: through the hole the inside would show.
     opened = M.MaskRenderer(body_space.faces[10:], body_space.parts)
     assert not M.is_closed(body_space.faces[10:]) and opened._front_keep_sign(sampled_bodies[0]) == 0
+
+
+def test_a_photo_refused_as_a_mask_is_said_to_look_like_one(small_front, tmp_path):
+    """A photo given as a mask read as "all white" or "not a standing body", which said nothing of what was
+    wrong: the refusal now says it looks like a photo. A mask (its JPEG too) is never called one."""
+    from shapemask_studio.core.inference import Predictor
+
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:300, 0:200]
+    photo = (60 + 120 * (yy / 300) + 40 * np.sin(xx / 15) + rng.normal(0, 12, yy.shape)).clip(0, 255)
+    cv2.imwrite(str(tmp_path / "photo.jpg"), np.dstack([photo, photo * 0.9, photo * 0.7]).astype(np.uint8))
+    assert "looks like a photo" in M.photo_hint(tmp_path / "photo.jpg")
+    with pytest.raises(ShapeMaskError, match="photo.jpg: .*looks like a photo"):
+        Predictor.prepare(str(tmp_path / "photo.jpg"), "front")
+    mask = small_front.astype(np.uint8) * 255
+    for name in ("mask.png", "mask.jpg"):
+        cv2.imwrite(str(tmp_path / name), mask)
+        assert M.photo_hint(tmp_path / name) == ""
+    grey = (small_front * 100).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "grey.jpg"), grey, [cv2.IMWRITE_JPEG_QUALITY, 30])
+    assert M.photo_hint(tmp_path / "grey.jpg") == ""
+    assert M.photo_hint(tmp_path / "none.png") == ""
