@@ -53,6 +53,7 @@ _N_TORSO_LEVELS = 64  # torso sections between the crotch and the armpits (~8 mm
 _CHEST_FROM = 0.78  # of the crotch-to-armpit levels: the bust is looked for above this (it lies at ~0.97)
 _UNDERBUST_SEARCH = 0.06  # of the stature: how far below the bust the underbust is looked for (~10 cm)
 _FLAT_CHEST = 0.006  # of the stature: a bust protruding less than this (~1 cm) counts as flat
+_CHEST_SOFTNESS = 0.002  # of the stature: bust girths this close to the largest count alike (~3 mm)
 _HIP_SOFTNESS = 0.001  # of the stature: back protrusions this close to the most count alike (~2 mm)
 _UNDERBUST_DROP = 0.04  # of the stature: bust to underbust on a flat chest (~7 cm at 1.70 m)
 _N_LIMB_LEVELS = 16
@@ -303,8 +304,16 @@ def measure(vertices_norm: np.ndarray, space: BodySpace, height_cm: float = 170.
     i_waist = _argbest(girth, i_hip, i_hip + int(0.75 * (n - i_hip)), np.argmin)
     # The bust sits in the top fifth of the trunk, above the waist (on a round belly the
     # girth falls all the way up, and its largest value would be the waist's).
-    i_chest = _argbest(girth, max(i_waist + 1, int(_CHEST_FROM * n)), n, np.argmax)
-    x_under = _underbust_level(levels, front, i_waist, i_chest, stature)
+    lo_chest = max(i_waist + 1, int(_CHEST_FROM * n))
+    i_chest = _argbest(girth, lo_chest, n, np.argmax)
+    # The underbust is found below the bust level; where two levels are near the bust's girth, each is taken
+    # as the bust in turn and their underbust levels weighed alike (taken at the single largest, it moved by a
+    # level, and the girth by up to 0.8 cm, between bodies a step apart).
+    candidates = np.arange(min(lo_chest, i_chest), max(n, i_chest + 1))
+    weight = np.exp((girth[candidates] - girth[i_chest]) / (_CHEST_SOFTNESS * stature))
+    near = weight > 1e-3
+    x_under = float(sum(w * _underbust_level(levels, front, i_waist, int(c), stature)
+                        for c, w in zip(candidates[near], weight[near])) / weight[near].sum())
 
     out = {name: float("nan") for name in DEFINITIONS}
     out["stature"] = height_cm

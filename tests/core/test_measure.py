@@ -125,7 +125,7 @@ def test_torso_girths_move_smoothly_with_the_body(body_space):
     assert steps.max() < 0.3, dict(zip(("chest", "underbust", "waist"), steps))
 
 
-def test_the_hip_moves_smoothly_where_two_levels_stick_out_alike(body_space):
+def test_the_hip_and_underbust_move_smoothly_where_two_levels_are_alike(body_space):
     """The hip level is where the back sticks out most, found softly: taken at the single level that sticks out
     most, the hip girth jumped by 1.2 cm between two bodies a step apart, where two levels stuck out alike."""
     rng = np.random.default_rng(0)
@@ -134,6 +134,10 @@ def test_the_hip_moves_smoothly_where_two_levels_stick_out_alike(body_space):
     ts = np.linspace(0.88, 0.93, 31)  # (around where the hip jumped by 1.24 cm between two steps)
     hips = np.array([measure.measure(body_space.to_vertices(a + (b - a) * t), body_space)["hip"] for t in ts])
     assert np.abs(np.diff(hips)).max() < 0.2, np.round(np.diff(hips), 2)
+    # the same pair, where the bust's level moved by one and the underbust with it (0.8 cm between two steps)
+    ts = np.linspace(0.05, 0.075, 26)
+    under = np.array([measure.measure(body_space.to_vertices(a + (b - a) * t), body_space)["underbust"] for t in ts])
+    assert np.abs(np.diff(under)).max() < 0.2, np.round(np.diff(under), 2)
 
 
 def test_lengths_scale_with_the_stature(body_space, sampled_bodies):
