@@ -45,6 +45,7 @@ from shapemask_studio.app.view3d import BodyView
 from shapemask_studio.app.workers import Extras, LiveRequest, LiveResult, Worker
 from shapemask_studio.core.body_space import MM_PER_UNIT
 from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.masks import POOR_FIT_IOU
 from shapemask_studio.core.session import SESSION_SUFFIX
 
 APP_NAME = "ShapeMask Studio"
@@ -427,6 +428,8 @@ class MainWindow(SessionMixin, QMainWindow):
                 if not self._refine_auto:  # (an automatic one gave way to a stroke: nothing to say)
                     self.statusBar().showMessage("Refinement cancelled", 5000)
                 return
+        if kind == "fit_hint":  # (a hint not found says nothing: the canvas marks the poor match already)
+            return
         if kind == "scan":
             if job_id != self._scan_job:  # (stopped for a newer import, or the scan removed: nothing to say)
                 return
@@ -508,10 +511,23 @@ class MainWindow(SessionMixin, QMainWindow):
             return  # it belongs to a body no longer shown (another body, or the masks were cleared)
         subj.extras, subj.extras_id, subj.extras_error = extras, job_id, ""
         self._remeasure(subj)  # (where the stature changed while they were made)
+        iou = extras.prediction.iou
+        if subj.check_fit and iou and subj.body_is_current():
+            subj.check_fit = False
+            if float(np.mean(list(iou.values()))) < POOR_FIT_IOU:  # what, undone, would make it match: on the jobs lane
+                self._jobs[self.worker.fit_hint(subj.name, extras.prediction, subj.versions())] = "fit_hint"
         if subj.name == self.active:
             self._apply_extras(subj)
             if self.refine_panel.auto.isChecked():
                 self._auto_refine_timer.start()
+
+    def _on_fit_hint(self, job_id: int, result: dict) -> None:
+        subj = self.subjects[result["key"]]
+        if not result["hint"] or result["versions"] != subj.versions():  # (the masks changed since: not theirs)
+            return
+        message = f"Subject {subj.name}'s body matches its masks poorly: {result['hint']}. Fix the mask images"
+        self.errors.append(message)
+        self.statusBar().showMessage(message, 15000)
 
     def _on_extras_failed(self, job_id: int, result: dict) -> None:
         """The body is shown but what follows it could not be made: say so, and show none of an older body's."""
@@ -902,6 +918,7 @@ class MainWindow(SessionMixin, QMainWindow):
     def _on_mask_image(self, job_id: int, result: dict) -> None:
         subject = self._mask_target.pop(job_id, self.active)
         self.subjects[subject].docs[result["view"]].set_mask(result["mask"])
+        self.subjects[subject].check_fit = True  # (a mirrored or swapped file is a common mistake: see _on_extras)
         steps = result.get("repairs") or []
         msg = f"Loaded {Path(result['path']).name} as the {VIEW_TITLES[result['view']].lower()} mask"
         if steps:

@@ -26,6 +26,7 @@ class Subject:
     latest_id: int = 0
     min_valid_id: int = 0
     error: str = ""
+    check_fit: bool = False  #: a mask came from a file: a poor fit of its body is looked into (a mirrored file)
 
     @classmethod
     def create(cls, name: str, shape=DEFAULT_SHAPE) -> "Subject":

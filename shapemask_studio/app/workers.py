@@ -464,6 +464,11 @@ class Worker(QObject):
         """Refine ``prediction`` (made from ``request``'s masks); delivers "refine", then its "extras"."""
         return self._submit("refine", _job_refine, prediction, request, int(iterations))
 
+    def fit_hint(self, key: str, prediction, versions: tuple) -> int:
+        """Look into a body that matches its masks poorly (``Predictor.better_reading``); delivers "fit_hint"
+        (a dict: ``key``, ``versions``, ``hint``: what, undone, makes it match, or "")."""
+        return self._submit("fit_hint", _job_fit_hint, key, prediction, versions, key=f"{key}\0fit_hint")
+
     def swap(self, masks: dict, net: str = "auto", lateral_layout: str = "auto") -> int:
         return self._submit("swap", _job_swap, masks, net, lateral_layout)
 
@@ -675,6 +680,13 @@ def _job_measure(ctx: JobContext, key: str, for_id: int, vertices: np.ndarray, h
     measurements, error = _measurements(_require_predictor(ctx), vertices, height_cm)
     return {"key": key, "for_id": for_id, "height_cm": height_cm, "measurements": measurements,
             "measure_error": error}
+
+
+def _job_fit_hint(ctx: JobContext, key: str, prediction, versions: tuple) -> dict:
+    better = _require_predictor(ctx).better_reading(prediction)
+    hint = "" if better is None else (f"it seems {better[0]} (undone, the body matches the masks at IoU "
+                                      f"{better[1]:.2f})")
+    return {"key": key, "versions": versions, "hint": hint}
 
 
 def _job_read_mask_image(ctx: JobContext, path: str, doc_shape, view: str) -> dict:

@@ -1110,6 +1110,30 @@ def test_bad_mask_image_gives_message(qtbot, window, tmp_path):
     assert window.document("front").is_empty
 
 
+def test_a_mirrored_lateral_mask_file_is_named_as_such(qtbot, window, predictor, tmp_path):
+    """A lateral mask image facing image-right (a common mistake): the status bar says it seems mirrored, with
+    the IoU the body would reach. Masks that fit say nothing."""
+    from shapemask_studio.core.inference import Predictor
+
+    try:
+        Predictor.load()
+    except ShapeMaskError:
+        pytest.skip("the shipped weights do not load here (an untrained net matches nothing)")
+    front, lateral = body_masks(predictor, seed=3)
+    for name, m in (("f.png", front), ("l.png", lateral[:, ::-1])):
+        cv2.imwrite(str(tmp_path / name), m.astype(np.uint8) * 255)
+    window.load_mask_image("front", str(tmp_path / "f.png"))
+    window.load_mask_image("lateral", str(tmp_path / "l.png"))
+    qtbot.waitUntil(lambda: any("seems the lateral mask is mirrored" in e for e in window.errors),
+                    timeout=SETTLE_TIMEOUT_MS)
+    n = len(window.errors)
+    cv2.imwrite(str(tmp_path / "l.png"), lateral.astype(np.uint8) * 255)
+    window.load_mask_image("lateral", str(tmp_path / "l.png"))
+    wait_settled(qtbot, window)
+    qtbot.wait(300)
+    assert len(window.errors) == n, window.errors[n:]
+
+
 def test_scribble_is_reported_not_reconstructed(qtbot, window):
     drag(window.canvases["front"], [(100, 100), (104, 104)])
     wait_settled(qtbot, window)
