@@ -784,7 +784,8 @@ class Predictor:
         ``(what, mean IoU then)``, or None. Tried: the lateral mask mirrored (the body must face image-left),
         both masks upside down, the two views swapped. Up to three predictions more (the CLI's warning)."""
         inputs = prediction.inputs
-        if not prediction.iou or float(np.mean(list(prediction.iou.values()))) >= POOR_FIT_IOU:
+        mean = float(np.mean(list(prediction.iou.values()))) if prediction.iou else 1.0
+        if mean >= POOR_FIT_IOU:
             return None
         tries = {}
         if "lateral" in inputs:
@@ -803,7 +804,6 @@ class Predictor:
             score = float(np.mean(list(other.iou.values())))
             if score >= POOR_FIT_IOU and (best is None or score > best[1]):
                 best = (what, score)
-        mean = float(np.mean(list(prediction.iou.values())))
         return best if best is not None and best[1] > mean + 0.1 else None
 
     def from_coeffs(self, coeffs: np.ndarray, net: str = "coeffs", render: bool = True,
