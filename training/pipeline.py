@@ -249,8 +249,12 @@ def run_all(args: list[str]) -> None:
                    p["branch"].get("preset", "cpu"))
     from training.evaluate import EvalConfig, run as evaluate
 
+    shipping = ship_flag if ship_flag is not None else preset == "full"
     ev = {"data": data, "weights": weights, **p["evaluate"]}
+    if not shipping:
+        # docs/figures shows the shipped weights: a run that ships nothing keeps its figures beside its report
+        ev.setdefault("figures_dir", ev.get("out_dir", EvalConfig.out_dir))
     evaluate(EvalConfig(**ev))
-    if ship_flag if ship_flag is not None else preset == "full":
+    if shipping:
         ship(REPO / runs["frontal"], REPO / runs["lateral"], REPO / f"{root}/joint", p["branch"].get("preset", "cpu"),
              REPO / ev.get("out_dir", "runs/eval") / "report.json")

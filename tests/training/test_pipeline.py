@@ -434,6 +434,23 @@ def test_all_keeps_a_stage_done_with_the_same_settings_and_makes_it_again_otherw
     assert not _done(out, "augment", key, (out / "bodies.npz",))
 
 
+@pytest.mark.parametrize("flag, ships, figures", [("--ship=false", False, "runs/eval"), (None, True, "docs/figures")])
+def test_a_run_that_ships_nothing_leaves_the_shipped_figures_alone(flag, ships, figures, monkeypatch):
+    """``all --ship=false`` used to write its figures over docs/figures, which shows the shipped weights."""
+    import training.evaluate
+    import training.pipeline
+    import training.train
+
+    calls = {}
+    for name in ("run_features", "run_joint", "export_weights"):
+        monkeypatch.setattr(training.train, name, lambda *a, **k: None)
+    monkeypatch.setattr(training.evaluate, "run", lambda cfg: calls.setdefault("evaluate", cfg))
+    monkeypatch.setattr(training.pipeline, "ship", lambda *a: calls.setdefault("ship", a))
+    training.pipeline.run_all(["--preset=full", "--from=joint"] + ([flag] if flag else []))
+    assert calls["evaluate"].figures_dir == figures and calls["evaluate"].out_dir == "runs/eval"
+    assert ("ship" in calls) == ships
+
+
 def test_the_stage_command_refuses_what_it_cannot_do_with_a_message(tmp_path, capsys, monkeypatch):
     from training.__main__ import main
 
