@@ -15,10 +15,11 @@ GUI thread:
   (:meth:`Worker.body_drawn`, at most ``EXTRAS_WAIT_S``), so that they do not
   share the two cores with the 3D render.
 - the *jobs* lane runs everything else in order: loading the body space and
-  the networks, importing a scan, refining, swapping, reading files. Jobs can
-  report progress and be cancelled.
+  the networks, importing a scan, refining, swapping, reading mask images.
+  Jobs can report progress and be cancelled.
 - the *files* lane writes files (sessions, autosaves, exports), so that saving
-  the user's work never waits behind a scan import.
+  the user's work never waits behind a scan import, and reads sessions, in
+  order with those writes (an Open right after a Save reads what was saved).
 
 Job functions take plain data (numpy arrays, paths, core objects) and return
 plain data; they never touch a widget or VTK.
@@ -478,7 +479,8 @@ class Worker(QObject):
 
     def read_session(self, path: str, doc_shape: tuple[int, int] | None = None) -> int:
         """``doc_shape``: the masks are resampled to it here (a session's masks may be up to 4096 px)."""
-        return self._submit("session_read", _job_read_session, os.fspath(path), doc_shape)
+        # (on the files lane, after the writes asked for before it: an Open right after a Save reads what was saved)
+        return self._submit("session_read", _job_read_session, os.fspath(path), doc_shape, lane=FILES)
 
     def write_session(self, path: str, data: bytes, kind: str = "session_write") -> int:
         return self._submit(kind, _job_write_bytes, os.fspath(path), data, lane=FILES,

@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from shapemask_studio.app.workers import JOBS, LiveRequest, Worker
+from shapemask_studio.app.workers import FILES, JOBS, LiveRequest, Worker
 
 
 class BlockingPredictor:
@@ -90,8 +90,15 @@ def test_saves_waiting_behind_a_long_job_are_taken_off_to_run_elsewhere(worker, 
         started.set()
         assert go.wait(10)
 
+    files_busy = threading.Event()
+
+    def long_write(ctx):
+        files_busy.set()
+        assert go.wait(10)
+
     worker._submit("scan", long_job)
-    assert started.wait(10)
+    worker._submit("blocker", long_write, lane=FILES)  # (so that the saves below wait, whichever thread runs first)
+    assert started.wait(10) and files_busy.wait(10)
     saved = worker.write_session(str(tmp_path / "a.smsession"), b"session bytes")
     other = worker._submit("swap", lambda ctx: None)
     exported = worker.export({str(tmp_path / "body.obj"): lambda: "o body\n"})
@@ -123,3 +130,32 @@ def test_a_sessions_masks_come_resampled_to_the_canvas_from_the_worker(worker, q
     st = results[0]["state"].subjects["A"]
     assert st.front.shape == st.lateral.shape == (256, 256) and st.front.dtype == bool
     assert st.front[25:225, 100:150].all() and not st.front[:, :95].any()
+
+
+def test_an_open_right_after_a_save_reads_what_was_saved(worker, qtbot, tmp_path):
+    """Reads of sessions wait for the writes asked for before them (they ran on another lane, and read the old file)."""
+    from shapemask_studio.core.session import SessionState, SubjectState, save_session
+
+    def session(label):
+        mask = np.zeros((64, 64), bool)
+        mask[8:56, 24:40] = True
+        return save_session(SessionState(subjects={"A": SubjectState(mask, mask, label)}, active="A", settings={}))
+
+    path = tmp_path / "s.smsession"
+    path.write_bytes(session("old"))
+    started, go = threading.Event(), threading.Event()
+
+    def slow_export(ctx):
+        started.set()
+        assert go.wait(10)
+
+    results = []
+    worker.finished.connect(lambda job_id, kind, result: results.append((kind, result)))
+    worker._submit("export", slow_export, lane=FILES)  # a write still running when the user saves and opens
+    assert started.wait(10)
+    worker.write_session(str(path), session("new"))
+    worker.read_session(str(path))
+    go.set()
+    qtbot.waitUntil(lambda: any(kind == "session_read" for kind, _ in results), timeout=10_000)
+    state = next(result for kind, result in results if kind == "session_read")["state"]
+    assert state.subjects["A"].label == "new"
