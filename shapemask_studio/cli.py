@@ -162,7 +162,7 @@ def _print(report: dict, as_json: bool, lines: list[str]) -> None:
 
 # ------------------------------------------------------------ reconstruct
 def cmd_reconstruct(args) -> dict:
-    from shapemask_studio.core import export, measure, skeleton
+    from shapemask_studio.core import export, measure
     from shapemask_studio.core.refine import refine
 
     t0 = time.perf_counter()
@@ -206,17 +206,15 @@ def cmd_reconstruct(args) -> dict:
     header = f"shapemask reconstruct: {pred.net} net" + _how_made(pred, args.refine)
     if scan is not None:
         height_cm = args.height_cm if args.height_cm is not None else scan.height_m * 100.0
-        scale, shift = scan_import.fit_transform(pred, scan)
-        body_m = np.asarray(pred.vertices, np.float64) * scale + shift
+        body_m, joints_m = scan_import.place_on_scan(pred, scan)
         distance_mm = scan_import.distance_to_scan(body_m, scan)
         vertices = scan.to_scan_frame(body_m)
-        joints_out = scan.to_scan_frame(np.asarray(pred.joints, np.float64) * scale + shift)
+        joints_out = scan.to_scan_frame(joints_m)
         colors = None
         if args.heatmap:  # the scale tops out at the 99th percentile, so one outlier does not wash it out
             colors = export.heatmap_colors(distance_mm, vmax=float(np.percentile(distance_mm, 99)))
             report["heatmap"] = "distance to the scan, mm (0 to the 99th percentile)"
-        header += (f"\nin the scan's frame and units ({scan.detected['unit']}, up {scan.detected['up']}, "
-                   f"facing {scan.detected['facing']}) of {Path(args.scan).name}")
+        header += "\n" + scan_import.scan_frame_note(scan, Path(args.scan).name)
         report["scan"] = {"detected": masks.detected, "notices": scan.notices,
                           "distance_to_scan": scan_import.distance_stats(distance_mm)}
     else:
@@ -227,7 +225,7 @@ def cmd_reconstruct(args) -> dict:
             deviation_mm = np.linalg.norm(vertices - export.to_canonical(space.mean, height_cm), axis=1) * 1000
             colors = export.heatmap_colors(deviation_mm)
             report["heatmap"] = "distance from the mean body, mm"
-        header += f"\ncanonical frame: metres, Z up, facing -Y, stature {height_cm:g} cm"
+        header += f"\nstature {height_cm:g} cm, {export.CANONICAL_FRAME_NOTE}"
 
     measurements = measure.measure(pred.vertices, space, height_cm)
     report.update(_prediction_report(pred, measurements))
@@ -235,11 +233,9 @@ def cmd_reconstruct(args) -> dict:
     report["height_cm"] = round(float(height_cm), 2)
     files: dict = {out: export.to_obj(vertices, space.faces, colors, header=header)}
     if skel_path is not None:
-        if scan is not None:
-            unit = scan.detected["unit"]
-            data = skeleton.skeleton_dict(space.joint_names, space.joint_parents, joints_out)
-            data.update(units=unit, frame=f"the scan's frame ({Path(args.scan).name})", height_cm=round(float(height_cm), 2))
-            files[skel_path] = json.dumps(data, indent=1) + "\n"
+        if scan is not None:  # (its height_cm is the fitted body's in the file, whatever stature it was measured at)
+            files[skel_path] = export.scan_skeleton_json(joints_out, space.joint_names, space.joint_parents, scan,
+                                                         Path(args.scan).name)
         else:
             files[skel_path] = export.skeleton_json(pred.joints, pred.vertices, space.joint_names,
                                                     space.joint_parents, height_cm)
@@ -371,7 +367,7 @@ def cmd_swap(args) -> dict:
         path = out_dir / f"{name}.obj"
         header = (f"shapemask swap: front {Path(front).name} + lateral {Path(lateral).name}"
                   + _how_made(pred, args.refine)
-                  + f"\ncanonical frame: metres, Z up, facing -Y, stature {height_cm:g} cm")
+                  + f"\nstature {height_cm:g} cm, {export.CANONICAL_FRAME_NOTE}")
         files[path] = export.to_obj(export.to_canonical(pred.vertices, height_cm), space.faces, header=header)
         entry = {"front": str(front), "lateral": str(lateral), "obj": str(path)}
         entry.update(_prediction_report(pred, measure.measure(pred.vertices, space, height_cm)))

@@ -234,6 +234,15 @@ def test_reconstruct_from_a_scan_overlays_it(inputs, tmp_path, capsys):
     skel = json.loads((tmp_path / "s.json").read_text())
     assert skel["units"] == "cm"
     assert skel["height_cm"] == pytest.approx(168.0, abs=1.0)  # (as the masks' skeleton file says its stature)
+    # Measured at another stature, the body in the files keeps the scan's size, and the skeleton says so (it
+    # said 190 beside positions of a body of 168 cm).
+    rc, stdout, err = run(["reconstruct", "--scan", inputs["scan"], "--out", out, "--json", "--height-cm", "190",
+                           "--skeleton", tmp_path / "s.json"], capsys)
+    assert rc == 0, err
+    assert json.loads(stdout)["measurements_cm"]["stature"] == pytest.approx(190.0, abs=0.5)
+    skel = json.loads((tmp_path / "s.json").read_text())
+    assert skel["height_cm"] == pytest.approx(168.0, abs=1.0)
+    assert np.ptp([j["position"][2] for j in skel["joints"]]) < 168.0
 
 
 def test_scan_overrides_are_used(inputs, tmp_path, capsys):

@@ -6,7 +6,7 @@ menus and the toolbars; the slots are :class:`MainWindow` methods.
 
 from __future__ import annotations
 
-from PySide6.QtCore import Qt
+from PySide6.QtCore import QEvent, QObject, Qt
 from PySide6.QtGui import QAction, QActionGroup, QKeySequence
 from PySide6.QtWidgets import QComboBox, QDoubleSpinBox, QLabel
 
@@ -30,6 +30,21 @@ STYLE_SHEET = (
     " background: #2d333b; }"
     "QCheckBox::indicator:checked { background: #1f6feb; border-color: #58a6ff; }"
 )
+
+
+class TypingFirst(QObject):
+    """An event filter for a widget that takes typed keys (a combo box selects its item by the first letters):
+    a key without Ctrl, Alt or Meta goes to the widget, not to the window's one-key shortcuts (B, E, O, 1...)."""
+
+    COMMAND_KEYS = (Qt.KeyboardModifier.ControlModifier | Qt.KeyboardModifier.AltModifier
+                    | Qt.KeyboardModifier.MetaModifier)
+
+    def eventFilter(self, obj, event) -> bool:
+        if (event.type() == QEvent.Type.ShortcutOverride and event.text().isprintable() and event.text()
+                and not event.modifiers() & self.COMMAND_KEYS):
+            event.accept()  # (delivered to the widget as a key press)
+            return True
+        return False
 
 
 def make_action(w, text: str, slot, shortcut=None, checkable: bool = False, checked: bool = False,
@@ -173,4 +188,7 @@ def build_actions(w) -> dict:
                               "auto: read from the mask")
     w.layout_combo.currentTextChanged.connect(w.set_layout_choice)
     tb.addWidget(w.layout_combo)
+    w._typing_first = TypingFirst(w)
+    for combo in (w.heatmap_combo, w.net_combo, w.layout_combo):
+        combo.installEventFilter(w._typing_first)
     return act

@@ -37,7 +37,8 @@ from PySide6.QtWidgets import (
 from shapemask_studio.app.actions import HEATMAPS, STYLE_SHEET, build_actions
 from shapemask_studio.app.canvas import MaskCanvas, make_native
 from shapemask_studio.app.document import DEFAULT_SHAPE, DocumentChange, MaskDocument, resample_mask
-from shapemask_studio.app.panels import ExportPanel, MeasurementsPanel, RefinePanel, ScanPanel, SubjectsPanel
+from shapemask_studio.app.panels import (KEEP_SWAP_TEXT, ExportPanel, MeasurementsPanel, RefinePanel, ScanPanel,
+                                         SubjectsPanel)
 from shapemask_studio.app.sessions import (AUTOSAVE_DELAY_MS, AUTOSAVE_MAX_WAIT_S, AUTOSAVE_NAME, SessionMixin,
                                            default_autosave_dir)
 from shapemask_studio.app.subjects import SUBJECTS, VIEWS, Subject
@@ -159,6 +160,10 @@ class MainWindow(SessionMixin, QMainWindow):
         self._autosave_timer.setSingleShot(True)
         self._autosave_timer.setInterval(AUTOSAVE_DELAY_MS)
         self._autosave_timer.timeout.connect(self.autosave_now)
+        self._edit_actions_timer = QTimer(self)
+        self._edit_actions_timer.setSingleShot(True)
+        self._edit_actions_timer.setInterval(0)
+        self._edit_actions_timer.timeout.connect(self._update_edit_actions)
         self._auto_refine_timer = QTimer(self)
         self._auto_refine_timer.setSingleShot(True)
         self._auto_refine_timer.setInterval(AUTO_REFINE_PAUSE_MS)
@@ -299,7 +304,14 @@ class MainWindow(SessionMixin, QMainWindow):
         for v, c in self.canvases.items():
             c.set_document(subj.docs[v])
         self.subjects_panel.select(name)
+        self._update_edit_actions()
         self._apply_shown(subj)
+
+    def _update_edit_actions(self) -> None:
+        """Undo and Redo are enabled where the active subject has a step to undo or redo."""
+        history = self.subject.history
+        self.act["undo"].setEnabled(history.can_undo)
+        self.act["redo"].setEnabled(history.can_redo)
 
     def _on_document_changed(self, subject: str, ev: DocumentChange) -> None:
         if ev.kind == "settings":
@@ -317,6 +329,10 @@ class MainWindow(SessionMixin, QMainWindow):
             if not self._live_timer.isActive():
                 self._live_timer.start()
             return
+        if subject == self.active:
+            # (from the event loop: the history files a step after its documents have changed, a step of both
+            # views, e.g. the mean body, once both have, and an undo after its document has)
+            self._edit_actions_timer.start()
         self.worker.brush_down.clear()  # a stroke's end, a cancelled stroke, an undo...: no stroke is being drawn
         self._live_timer.stop()
         rid = self._request(subj)
@@ -518,6 +534,7 @@ class MainWindow(SessionMixin, QMainWindow):
                 self._jobs[self.worker.fit_hint(subj.name, extras.prediction, subj.versions())] = "fit_hint"
         if subj.name == self.active:
             self._apply_extras(subj)
+            self._update_status(subj)  # (the caption's fit score is this body's now)
             if self.refine_panel.auto.isChecked():
                 self._auto_refine_timer.start()
 
@@ -623,7 +640,11 @@ class MainWindow(SessionMixin, QMainWindow):
 
     def _apply_extras(self, subj: Subject) -> None:
         ex = subj.extras
-        if ex is None:
+        if ex is None:  # (none yet, or they failed): show none of the subject shown before
+            for c in self.canvases.values():
+                c.set_overlay(None)
+            self.measurements.set_measurements(
+                None, "Not measured: " + subj.extras_error if subj.extras_error else "Measuring…")
             return
         for v, c in self.canvases.items():
             c.set_overlay(ex.overlays.get(v))
@@ -631,7 +652,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self._update_heatmap(subj)
 
     def _show_measurements(self, ex: Extras) -> None:
-        note = ex.measure_error or (f"at a stature of {ex.height_cm:.0f} cm")
+        note = ex.measure_error or f"at a stature of {ex.height_cm:g} cm"
         self.measurements.set_measurements(ex.measurements, note)
 
     def _update_status(self, subj: Subject) -> None:
@@ -646,8 +667,8 @@ class MainWindow(SessionMixin, QMainWindow):
         lat = f"{self.last_latency_ms:.0f} ms" if self.last_latency_ms is not None else "—"
         self.latency_label.setText(
             f"latency {lat} (worker {r.worker_ms:.0f} ms, 3D {self.body_view.last_render_ms:.0f} ms)")
-        iou = ""
-        if subj.extras is not None and subj.extras.prediction.iou:
+        iou = ""  # (the fit score of the body shown only: an older body's extras stand in for the rest)
+        if subj.extras is not None and subj.extras_id == subj.shown_id and subj.extras.prediction.iou:
             iou = "  IoU " + " ".join(f"{k[0].upper()} {v:.2f}" for k, v in subj.extras.prediction.iou.items())
         self.body_view.caption.setText(f"subject {subj.name} · {net}{iou}")
 
@@ -729,6 +750,8 @@ class MainWindow(SessionMixin, QMainWindow):
             c.update()
 
     def set_net(self, net: str) -> None:
+        if net != self.net and self.body_view.comparing:
+            self.end_comparison()  # (its four bodies were made by the other net)
         self.net = net
         if self.net_combo.currentText() != net:
             self.net_combo.setCurrentText(net)
@@ -736,6 +759,8 @@ class MainWindow(SessionMixin, QMainWindow):
 
     def set_layout_choice(self, choice: str) -> None:
         """What the lateral masks show (``whole``, ``paper``), or ``auto``: read from each mask."""
+        if choice != self.layout_choice and self.body_view.comparing:
+            self.end_comparison()  # (its four bodies read the lateral masks the other way)
         self.layout_choice = choice
         if self.layout_combo.currentText() != choice:
             self.layout_combo.setCurrentText(choice)
@@ -750,11 +775,13 @@ class MainWindow(SessionMixin, QMainWindow):
         history = self.subject.history
         if history.undo() is None:
             self.statusBar().showMessage("Finish the stroke to undo" if history.in_stroke else "Nothing to undo", 2000)
+        self._edit_actions_timer.start()
 
     def redo(self) -> None:
         history = self.subject.history
         if history.redo() is None:
             self.statusBar().showMessage("Finish the stroke to redo" if history.in_stroke else "Nothing to redo", 2000)
+        self._edit_actions_timer.start()
 
     def clear_view(self, view: str | None = None) -> None:
         self.document(view or self.current_view).clear()
@@ -855,15 +882,22 @@ class MainWindow(SessionMixin, QMainWindow):
         order = (["A", "B", "A front + B lateral", "B front + A lateral"] if self._swap_kind == "lateral"
                  else ["A", "B", "B front + A lateral", "A front + B lateral"])
         self.swap_result = result
-        self.body_view.show_comparison([(k.replace(" + ", "\n+ "), result[k].vertices) for k in order])
+        # (labelled with the subject each exchanged body becomes if the swap is kept)
+        # (a lateral swap's body becomes the subject of its frontal mask, a frontal swap's that of its lateral)
+        owner = {k: k.split(" + ")[0 if self._swap_kind == "lateral" else 1][0] for k in order if "+" in k}
+        labels = {k: k.replace(" + ", "\n+ ") + (f"\n(new {owner[k]})" if k in owner else "") for k in order}
+        self.body_view.show_comparison([(labels[k], result[k].vertices) for k in order])
         self.subjects_panel.back.setEnabled(True)
         self.subjects_panel.keep.setEnabled(True)
+        view = "lateral" if self._swap_kind == "lateral" else "frontal"
+        self.subjects_panel.keep.setText(f"Keep: exchange the {view} masks")
         self.statusBar().showMessage("Swapped bodies side by side; paint or press 'Back to one body' to return", 8000)
 
     def end_comparison(self) -> None:
         self.body_view.end_comparison()
         self.subjects_panel.back.setEnabled(False)
         self.subjects_panel.keep.setEnabled(False)
+        self.subjects_panel.keep.setText(KEEP_SWAP_TEXT)
 
     def keep_swap(self) -> None:
         """Make the shown swap real: exchange that view's masks between A and B (one undo step each)."""
@@ -1033,14 +1067,27 @@ class MainWindow(SessionMixin, QMainWindow):
                 return None
             pred = subj.shown.prediction
             v, faces = pred.vertices.copy(), self.space.faces
+            # A body shown over a scan is written as it is shown: fitted onto the scan, in the scan's frame and
+            # units (as the CLI writes it), so that it overlays the scan in another program.
+            scan = self.scan if subj.shown.frame == "scan" else None
+            scan_name = self.scan_name
+            if scan is not None:
+                from shapemask_studio.core.scan_import import place_on_scan, scan_frame_note
+
+                def on_scan():
+                    return tuple(scan.to_scan_frame(p) for p in place_on_scan(pred, scan))
             if kind == "obj":
                 path = path or self._ask_save("Export the body as OBJ", "OBJ (*.obj)", f"body_{subj.name}.obj",
                                               ".obj")
                 if not path:
                     return None
-                header = (f"ShapeMask Studio body, subject {subj.name}, net {pred.net}, stature {h:.1f} cm\n"
-                          "canonical frame: metres, Z up, facing -Y")
-                files = {Path(path): lambda: ex.to_obj(ex.to_canonical(v, h), faces, header=header)}
+                header = f"ShapeMask Studio body, subject {subj.name}, net {pred.net}"
+                if scan is not None:
+                    header += "\n" + scan_frame_note(scan, scan_name)
+                    files = {Path(path): lambda: ex.to_obj(on_scan()[0], faces, header=header)}
+                else:
+                    header += f", stature {h:.1f} cm\n{ex.CANONICAL_FRAME_NOTE}"
+                    files = {Path(path): lambda: ex.to_obj(ex.to_canonical(v, h), faces, header=header)}
             elif kind == "skeleton":
                 if len(pred.joints) == 0:
                     self.show_error("This body space has no skeleton regressor.", "Export skeleton")
@@ -1050,7 +1097,10 @@ class MainWindow(SessionMixin, QMainWindow):
                 if not path:
                     return None
                 j, names, parents = pred.joints.copy(), self.space.joint_names, np.asarray(self.space.joint_parents)
-                files = {Path(path): lambda: ex.skeleton_json(j, v, names, parents, h)}
+                if scan is not None:
+                    files = {Path(path): lambda: ex.scan_skeleton_json(on_scan()[1], names, parents, scan, scan_name)}
+                else:
+                    files = {Path(path): lambda: ex.skeleton_json(j, v, names, parents, h)}
             else:
                 raise ValueError(kind)
         job = self.worker.export(files)
@@ -1077,6 +1127,8 @@ class MainWindow(SessionMixin, QMainWindow):
             if not auto and self._refine_masks[0] != subj.name:
                 self.statusBar().showMessage(f"Subject {self._refine_masks[0]}'s body is being refined: refine "
                                              f"this one once it is done (or cancel it)", 5000)
+            elif not auto:
+                self.statusBar().showMessage("This body is being refined already", 3000)
             return
         if not subj.body_is_current():
             # The body shown is of older masks or settings (the prediction of the last stroke, or of another

@@ -81,6 +81,9 @@ class MeasurementsPanel(QGroupBox):
             val.setText(f"{v:.1f}" if isinstance(v, (int, float)) else str(v))
 
 
+KEEP_SWAP_TEXT = "Keep the swap"
+
+
 class SubjectsPanel(QGroupBox):
     """Subjects A and B; swapping their masks."""
 
@@ -101,17 +104,19 @@ class SubjectsPanel(QGroupBox):
             b.toggled.connect(lambda on, n=name: on and self.subject_selected.emit(n))
             row.addWidget(b)
         self.buttons[names[0]].setChecked(True)
+        # Both swaps build the same two bodies (A's front with B's lateral, B's front with A's lateral); they
+        # differ in which masks "Keep" exchanges, and so in which subject each body becomes.
         self.swap_lateral = QPushButton("Swap lateral masks", self)
-        self.swap_lateral.setToolTip("Build A's front with B's lateral and B's front with A's lateral; "
-                                     "show them side by side")
+        self.swap_lateral.setToolTip("Show A and B beside A with B's lateral mask and B with A's lateral mask; "
+                                     "Keep then exchanges the lateral masks")
         self.swap_front = QPushButton("Swap frontal masks", self)
-        self.swap_front.setToolTip("Build B's front with A's lateral and A's front with B's lateral; "
-                                   "show them side by side")
+        self.swap_front.setToolTip("Show A and B beside A with B's frontal mask and B with A's frontal mask; "
+                                   "Keep then exchanges the frontal masks")
         self.back = QPushButton("Back to one body", self)
         self.back.setEnabled(False)
-        self.keep = QPushButton("Keep the swap", self)
-        self.keep.setToolTip("Exchange the swapped masks between A and B for good "
-                             "(Ctrl+Z undoes it, in subject A and in subject B)")
+        self.keep = QPushButton(KEEP_SWAP_TEXT, self)
+        self.keep.setToolTip("Exchange the swapped masks between A and B for good: each subject becomes the body "
+                             "labelled \"new\" (Ctrl+Z undoes it, in subject A and in subject B)")
         self.keep.setEnabled(False)
         self.keep.clicked.connect(self.swap_kept.emit)
         self.swap_lateral.clicked.connect(lambda: self.swap_requested.emit("lateral"))

@@ -113,11 +113,10 @@ def _placed(pred, scan) -> tuple[np.ndarray, np.ndarray, str]:
     """What the 3D view draws of a prediction: (vertices, joints, frame): normalized, or fitted onto the scan."""
     if scan is None:
         return pred.vertices, pred.joints, "normalized"
-    from shapemask_studio.core.scan_import import fit_transform
+    from shapemask_studio.core.scan_import import place_on_scan
 
-    scale, shift = fit_transform(pred, scan)
-    placed = [(np.asarray(p, np.float64) * scale + shift).astype(np.float32) for p in (pred.vertices, pred.joints)]
-    return placed[0], placed[1], "scan"
+    vertices, joints = place_on_scan(pred, scan)
+    return vertices.astype(np.float32), joints.astype(np.float32), "scan"
 
 
 @dataclass

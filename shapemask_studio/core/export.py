@@ -91,6 +91,11 @@ def _format_rows(values: np.ndarray, prefix: str, fmt: str) -> str:
     return prefix + text[:-1].replace("\n", "\n" + prefix) + "\n" if text else ""
 
 
+#: the header line of a body written in the canonical frame (DESIGN.md), with how to open it upright in Blender,
+#: whose OBJ importer assumes Y up (its Up and Forward axes then leave the points as they are)
+CANONICAL_FRAME_NOTE = "canonical frame: metres, Z up, facing -Y (Blender: import with Up axis Z, Forward axis Y)"
+
+
 def to_obj(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None, header: str = "") -> str:
     """A triangle mesh as Wavefront OBJ text.
 
@@ -131,7 +136,8 @@ def to_obj(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = 
         fmt += " %.4f %.4f %.4f"
     lines = [f"# {line}".rstrip() for line in header.splitlines()] if header else []
     head = "\n".join(lines + [f"# {len(v)} vertices, {len(f)} faces"]) + "\n"
-    return head + _format_rows(rows, "v ", fmt) + _format_rows(f.astype(np.int64) + 1, "f ", "%d %d %d")
+    # "s 1": one smoothing group, so that Blender and Maya shade the body smooth rather than faceted
+    return head + _format_rows(rows, "v ", fmt) + "s 1\n" + _format_rows(f.astype(np.int64) + 1, "f ", "%d %d %d")
 
 
 # -------------------------------------------------------------- skeleton
@@ -158,6 +164,19 @@ def skeleton_json(joints_norm: np.ndarray, vertices_norm: np.ndarray, names, par
     offset, scale = canonical_transform(vertices_norm, height_cm)
     data = skeleton_dict(names, np.asarray(parents), (j - offset) * scale)
     data["height_cm"] = float(height_cm)
+    return json.dumps(data, indent=1) + "\n"
+
+
+def scan_skeleton_json(joints_file: np.ndarray, names, parents, scan, scan_name: str) -> str:
+    """The skeleton of a body fitted onto a scan as JSON text, in the scan's own frame and units.
+
+    ``joints_file``: (J, 3) positions in the scan file's frame and units (``scan.to_scan_frame``);
+    ``height_cm`` is the fitted body's height there (the scan's), so that it describes the positions."""
+    from shapemask_studio.core.skeleton import skeleton_dict
+
+    data = skeleton_dict(names, np.asarray(parents), np.asarray(joints_file, np.float64))
+    data.update(units=scan.detected["unit"], frame=f"the scan's frame ({scan_name})",
+                height_cm=round(float(scan.height_m) * 100.0, 2))
     return json.dumps(data, indent=1) + "\n"
 
 
@@ -231,6 +250,11 @@ def write_all_atomic(files: dict) -> None:
                 raise ShapeMaskError(f"folder does not exist: {path.parent}")
             if path.is_dir():
                 raise ShapeMaskError(f"{path} is a folder, not a file name")
+            # A file its owner made read-only is not written over (a rename needs only the folder's permission,
+            # and root's ignores the file's): as cp refuses it
+            if path.exists() and not path.stat().st_mode & (stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH):
+                raise ShapeMaskError(f"{path} is read-only: not written over (choose another name, or make it "
+                                     "writable)")
             tmp = _temp_path(path)
             staged.append((tmp, path))
             # (surrogateescape: a file name that is not UTF-8, quoted in a header, is written as its own bytes)

@@ -906,6 +906,21 @@ def fit_to_scan(prediction, scan: Scan) -> np.ndarray:
     return np.asarray(prediction.vertices, np.float64) * scale + shift
 
 
+def place_on_scan(prediction, scan: Scan) -> tuple[np.ndarray, np.ndarray]:
+    """The body and its skeleton's joints as :func:`fit_to_scan` places them: ((N, 3), (J, 3)) float64,
+    canonical metres. What the app's 3D view shows over the scan; ``scan.to_scan_frame`` of them is what an
+    export writes (the scan's own frame and units)."""
+    scale, shift = fit_transform(prediction, scan)
+    return tuple(np.asarray(p, np.float64).reshape(-1, 3) * scale + shift
+                 for p in (prediction.vertices, prediction.joints))
+
+
+def scan_frame_note(scan: Scan, name: str) -> str:
+    """The line that says, in a file's header, that its points are in a scan's frame and units."""
+    d = scan.detected
+    return f"in the scan's frame and units ({d['unit']}, up {d['up']}, facing {d['facing']}) of {name}"
+
+
 def _clean_scan_view(scan: Scan, raw: np.ndarray, view: str):
     """:func:`clean_mask` of a scan's rendered view, with errors that speak of the scan, not of a drawing."""
     try:

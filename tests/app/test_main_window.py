@@ -369,6 +369,39 @@ def test_import_scan_gives_masks_and_body(qtbot, window, predictor, tmp_path):
     assert np.ptp(points.points[:, 2]) > 0.6 * np.ptp(body[:, 2])  # (in metres, as the scan)
 
 
+def test_a_body_shown_over_a_scan_is_exported_over_it_in_its_frame_and_units(qtbot, window, predictor, tmp_path):
+    """The app wrote such a body in the canonical frame (metres, Z up, feet at 0): 1000 times too small beside a
+    scan in mm, lying on another axis, elsewhere. As the CLI does, it is written where the 3D view shows it."""
+    pytest.importorskip("shapemask_studio.core.scan_import")
+    from scipy.spatial import cKDTree
+
+    from shapemask_studio.core.export import to_canonical, to_obj
+
+    space = predictor.space
+    v = space.to_vertices(space.sample(1, np.random.default_rng(2))[0])
+    c = to_canonical(v, 175.0) * 1000.0
+    scan_points = np.c_[c[:, 0], c[:, 2], -c[:, 1]] + [500.0, 20.0, -300.0]  # millimetres, Y up, off the origin
+    path = tmp_path / "scan_mm_yup.obj"
+    path.write_text(to_obj(scan_points, space.faces))
+    window.import_scan(str(path))
+    qtbot.waitUntil(lambda: bool(window.scan is not None or window.errors), timeout=SETTLE_TIMEOUT_MS)
+    assert window.scan is not None, window.errors
+    wait_settled(qtbot, window)
+    assert window.subject.shown.frame == "scan"
+    window.export("obj", str(tmp_path / "fitted.obj"))
+    window.export("skeleton", str(tmp_path / "fitted.json"))
+    qtbot.waitUntil(lambda: (tmp_path / "fitted.json").exists() and (tmp_path / "fitted.obj").exists(),
+                    timeout=SETTLE_TIMEOUT_MS)
+    text = (tmp_path / "fitted.obj").read_text()
+    assert "in the scan's frame and units (mm, up +y" in text[:400]
+    fitted = np.array([line.split()[1:4] for line in text.splitlines() if line.startswith("v ")], float)
+    assert np.median(cKDTree(scan_points).query(fitted)[0]) < 30.0  # mm: over the scan
+    skel = json.loads((tmp_path / "fitted.json").read_text())
+    assert skel["units"] == "mm" and skel["height_cm"] == pytest.approx(175.0, abs=1.0)
+    joints = np.array([j["position"] for j in skel["joints"]])
+    assert np.all(joints.min(axis=0) >= fitted.min(axis=0)) and np.all(joints.max(axis=0) <= fitted.max(axis=0))
+
+
 def test_the_scan_panel_sets_the_unit_up_and_facing_and_imports_again(qtbot, window, predictor, tmp_path):
     """Where detection gets a scan's frame wrong, the Scan panel's boxes give it: a unit that makes a giant is
     refused with what to set, and setting the boxes imports the same scan again with them (the panel says what
@@ -1618,3 +1651,86 @@ def test_without_a_display_the_app_says_so(monkeypatch, capsys):
     assert main([]) == 2
     err = capsys.readouterr().err
     assert "no display" in err and "xvfb-run" in err
+
+
+# ------------------------------------------------- what the panels and caption show
+def test_the_captions_fit_score_is_the_shown_bodys(qtbot, window, predictor):
+    """The score came from the body's extras while the new body's were still on their way, and stayed there."""
+    draw_body(qtbot, window, predictor)
+    first = window.subject.extras.prediction.iou
+    doc = window.document("front")
+    doc.set_mask(ndimage.binary_dilation(doc.snapshot(), iterations=8))  # a fatter body, which fits another way
+    wait_settled(qtbot, window)
+    subj = window.subject
+    assert subj.extras_id == subj.shown_id and subj.extras.prediction.iou != first
+    score = " ".join(f"{k[0].upper()} {v:.2f}" for k, v in subj.extras.prediction.iou.items())
+    assert window.body_view.caption.text().endswith("IoU " + score), window.body_view.caption.text()
+
+
+def test_a_subject_without_measurements_shows_none_of_the_others(qtbot, window, predictor, monkeypatch):
+    from shapemask_studio.app import workers
+
+    draw_body(qtbot, window, predictor)
+    assert window.measurements.values, "A is measured"
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("overlay bug")
+
+    monkeypatch.setattr(workers, "_extras", broken)
+    window.subjects_panel.select("B")
+    front, lateral = body_masks(predictor, seed=11)
+    window.document("front").set_mask(front)
+    window.document("lateral").set_mask(lateral)
+    wait_settled(qtbot, window)
+    assert window.subject.shown is not None and window.subject.extras is None
+    window.subjects_panel.select("A")
+    assert window.measurements.values
+    window.subjects_panel.select("B")
+    assert not window.measurements.values and "Not measured" in window.measurements.note.text()
+
+
+def test_a_swap_shown_ends_with_a_change_of_net_and_keep_says_what_it_exchanges(qtbot, window, predictor):
+    for name, seed in (("A", None), ("B", 11)):
+        front, lateral = body_masks(predictor, seed=seed)
+        window.document("front", name).set_mask(front)
+        window.document("lateral", name).set_mask(lateral)
+    wait_settled(qtbot, window)
+    window.swap("front")
+    qtbot.waitUntil(lambda: window.subjects_panel.keep.isEnabled(), timeout=SETTLE_TIMEOUT_MS)
+    assert "frontal" in window.subjects_panel.keep.text()
+    labels = [label for label, _ in window.body_view._compare_bodies]
+    assert labels[2].endswith("(new A)") and labels[2].startswith("B front"), labels  # A keeps its lateral
+    window.set_net("frontal")
+    assert not window.body_view.comparing and not window.subjects_panel.keep.isEnabled()
+    assert window.subjects_panel.keep.text() == "Keep the swap"
+
+
+def test_undo_and_redo_are_enabled_where_there_is_a_step(qtbot, window, predictor):
+    act = window.act
+
+    def enabled():
+        qtbot.wait(1)  # (they follow the history from the event loop)
+        return act["undo"].isEnabled(), act["redo"].isEnabled()
+
+    assert enabled() == (False, False)
+    drag(window.canvases["front"], [(60, 40), (200, 40)])
+    assert enabled() == (True, False)
+    window.undo()
+    assert enabled() == (False, True)
+    window.subjects_panel.select("B")
+    assert enabled() == (False, False), "B has no steps"
+    start_from_mean(qtbot, window)  # one step of both views
+    assert enabled() == (True, False)
+    window.undo()
+    assert enabled() == (False, True)
+    window.subjects_panel.select("A")
+    assert enabled() == (False, True)
+
+
+def test_a_letter_typed_in_a_combo_box_is_the_boxs(qtbot, window):
+    """O chose "off" in the heatmap box, and also toggled the overlap (a one-key shortcut)."""
+    overlap = window.act["overlap"].isChecked()
+    window.heatmap_combo.setFocus()
+    qtbot.keyClick(window.heatmap_combo, Qt.Key.Key_O, Qt.KeyboardModifier.NoModifier)
+    assert window.act["overlap"].isChecked() == overlap
+    assert window.heatmap_combo.currentText() == "off"

@@ -172,6 +172,26 @@ def test_writing_over_a_link_or_a_private_file_keeps_it_so(tmp_path):
     assert stat.S_IMODE(real.stat().st_mode) == 0o600
 
 
+def test_a_read_only_file_is_not_written_over(tmp_path):
+    """A rename needs only the folder's permission (and root ignores the file's): it replaced a file its owner
+    had made read-only."""
+    kept = tmp_path / "body.obj"
+    kept.write_text("the user's")
+    kept.chmod(0o444)
+    other = tmp_path / "skeleton.json"
+    with pytest.raises(ShapeMaskError, match="body.obj is read-only"):
+        export.write_all_atomic({other: "new", kept: "new"})
+    assert kept.read_text() == "the user's" and not other.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["body.obj"], "no temporary file is left"
+
+
+def test_obj_opens_smooth_shaded_and_says_how_to_open_it_upright(body_space, sampled_bodies):
+    text = export.to_obj(export.to_canonical(sampled_bodies[0], 170.0), body_space.faces,
+                         header=export.CANONICAL_FRAME_NOTE)
+    assert "\ns 1\nf " in text and "Up axis Z, Forward axis Y" in text.splitlines()[0]
+    assert len(_load_obj(text).faces) == len(body_space.faces)
+
+
 def test_write_atomic_into_a_missing_folder_raises(tmp_path):
     with pytest.raises(ShapeMaskError, match="folder"):
         export.write_atomic(tmp_path / "missing" / "x.obj", "data")
