@@ -1,4 +1,5 @@
-"""``python -m training <stage> [--key=value ...]``; ``python -m training all --preset smoke|full``."""
+"""``python -m training <stage> [--key=value ...]``, or ``python -m training all [--preset=smoke|full|paper]
+[--from=STAGE] [--ship=true|false]``; ``python -m training <stage> --help`` lists a stage's options."""
 
 from __future__ import annotations
 
@@ -27,6 +28,17 @@ def main(argv: list[str] | None = None) -> int:
         print("stages:", ", ".join(STAGES))
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     stage, args = argv[0], argv[1:]
+    if "-h" in args or "--help" in args:
+        if stage == "all":
+            from training import pipeline
+
+            print(pipeline.__doc__)
+        else:
+            from training.config import config_help
+
+            module, config, _ = CONFIGURED[stage]
+            print(f"python -m training {stage}: {config_help(getattr(importlib.import_module(module), config))}")
+        return 0
     from training.config import single_process_refusal
 
     why = single_process_refusal(stage)

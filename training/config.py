@@ -28,9 +28,15 @@ def single_process_refusal(stage: str) -> str | None:
     return f"{stage} runs as one process; only train-branch runs under torchrun"
 
 
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+
+
 def _coerce(value: str, typ: Any) -> Any:
+    """A ``--key=value`` string as the field's type (ValueError where it is not one: ``--ship=ture`` was False)."""
     if typ is bool:
-        return value.lower() in ("1", "true", "yes", "on")
+        if value.lower() not in _TRUE + _FALSE:
+            raise ValueError("expected true or false")
+        return value.lower() in _TRUE
     if typ in (int, float, str):
         return typ(value)
     if getattr(typ, "__origin__", None) is tuple or typ is tuple:
@@ -38,23 +44,69 @@ def _coerce(value: str, typ: Any) -> Any:
     return json.loads(value)
 
 
+def _from_toml(value: Any, typ: Any) -> Any:
+    """A TOML value as the field's type: strings are read as on the command line, the rest checked."""
+    if isinstance(value, str) and typ is not str:
+        return _coerce(value, typ)
+    if typ is bool and not isinstance(value, bool) or typ is int and (isinstance(value, bool) or not isinstance(
+            value, int)) or typ is float and (isinstance(value, bool) or not isinstance(value, (int, float))):
+        raise ValueError(f"expected {typ.__name__}, got {value!r}")
+    if (getattr(typ, "__origin__", None) is tuple or typ is tuple) and isinstance(value, list):
+        return tuple(value)
+    return float(value) if typ is float else value
+
+
+def config_help(cls) -> str:
+    """The options of a stage's config: ``--name=default``, one a line, after the class's own description."""
+    doc = (cls.__doc__ or "").strip()
+    lines = [doc, "", "options (--name=value; --config=file.toml sets several):"] if doc else ["options:"]
+    for f in dataclasses.fields(cls):
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else "(required)")
+        if isinstance(default, tuple):
+            default = ",".join(map(str, default))
+        lines.append(f"  --{f.name}={default}")
+    return "\n".join(lines)
+
+
 def parse_overrides(cls, args: list[str], base: Any | None = None):
-    """Build ``cls`` from ``--key=value`` args (and ``--config=file.toml``) over ``base``."""
+    """Build ``cls`` from ``--key=value`` args (and ``--config=file.toml``) over ``base``; an unknown key or a
+    value of the wrong type is refused with a message (SystemExit), from the command line as from the file."""
     hints = get_type_hints(cls)
     values = dataclasses.asdict(base) if base is not None else {}
+
+    def known(key: str, where: str) -> None:
+        if key not in hints:
+            names = ", ".join(f.name for f in dataclasses.fields(cls))
+            raise SystemExit(f"unknown option {where}{key} for {cls.__name__}; known: {names}")
+
     for arg in args:
         if not arg.startswith("--") or "=" not in arg:
             raise SystemExit(f"expected --key=value, got {arg!r}")
         key, value = arg[2:].split("=", 1)
         key = key.replace("-", "_")
         if key == "config":
-            with open(value, "rb") as fh:
-                values.update(tomllib.load(fh))
+            try:
+                with open(value, "rb") as fh:
+                    table = tomllib.load(fh)
+            except OSError as exc:
+                raise SystemExit(f"--config: cannot read {value}: {exc.strerror or exc}") from None
+            except tomllib.TOMLDecodeError as exc:
+                raise SystemExit(f"--config: {value} is not TOML: {exc}") from None
+            for k, v in table.items():
+                k = k.replace("-", "_")
+                known(k, f"{value}: ")
+                try:
+                    values[k] = _from_toml(v, hints[k])
+                except (ValueError, TypeError) as exc:
+                    raise SystemExit(f"{value}: {k} = {v!r}: {exc}") from None
             continue
-        if key not in hints:
-            names = ", ".join(f.name for f in dataclasses.fields(cls))
-            raise SystemExit(f"unknown option --{key} for {cls.__name__}; known: {names}")
-        values[key] = _coerce(value, hints[key])
+        known(key, "--")
+        try:
+            values[key] = _coerce(value, hints[key])
+        except (ValueError, TypeError) as exc:  # (json.JSONDecodeError is a ValueError)
+            want = getattr(hints[key], "__name__", str(hints[key]))
+            raise SystemExit(f"--{key}={value}: not a {want} ({exc})") from None
     return cls(**values)
 
 

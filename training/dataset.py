@@ -132,6 +132,7 @@ def _render_key(cfg: RenderConfig, detail_path: Path | None) -> dict:
 def _claim_out_dir(out: Path, key: dict) -> None:
     """Keep the finished shards of an earlier call (resume) only if they were rendered from the same inputs."""
     path = out / RENDER_KEY
+    out.mkdir(parents=True, exist_ok=True)
     shards = sorted(out.glob("masks_[0-9][0-9][0-9].npy"))
     if shards:
         old = json.loads(path.read_text()) if path.exists() else None
@@ -145,7 +146,6 @@ def _claim_out_dir(out: Path, key: dict) -> None:
 
 def run(cfg: RenderConfig) -> dict:
     out = REPO / cfg.out_dir
-    write_run_record(out, "render", cfg)
     space = BodySpace.load()
     bodies = np.load(REPO / cfg.bodies)
     coeffs = bodies["coeffs"].astype(np.float32)
@@ -171,6 +171,7 @@ def run(cfg: RenderConfig) -> dict:
               else "rendering the body-space bodies without detail (--detail is empty)")
 
     _claim_out_dir(out, _render_key(cfg, detail_path if detail is not None else None))
+    write_run_record(out, "render", cfg)  # (after the checks: a run refused leaves the last record)
     renderer = MaskRenderer(space.faces, space.parts, lateral_layout=cfg.lateral_layout)
     renderer.render(space.mean, cfg.render_rows)  # compile the kernel once, before the threads
     n_shards = (m + cfg.shard_size - 1) // cfg.shard_size

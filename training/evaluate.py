@@ -30,6 +30,7 @@ import torch
 from tqdm import tqdm
 
 from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace
+from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.inference import Predictor
 from shapemask_studio.core.masks import frame_mask, lateral_faces
 from training.config import REPO, git_commit, write_run_record
@@ -105,13 +106,16 @@ def run(cfg: EvalConfig) -> dict:
     torch.set_num_threads(cfg.threads)
     out_dir = REPO / cfg.out_dir
     fig_dir = REPO / cfg.figures_dir
-    fig_dir.mkdir(parents=True, exist_ok=True)
-    write_run_record(out_dir, "evaluate", cfg)
+    if not (REPO / cfg.data / "manifest.json").is_file():
+        raise ShapeMaskError(f"--data {cfg.data}: no rendered dataset there (no manifest.json); run "
+                             "`python -m training render` or name the dataset's folder")
     p = Predictor.load(REPO / cfg.weights)
     data_layout = lateral_layout_of(REPO / cfg.data)
     if data_layout != p.lateral_layout:
         raise SystemExit(f"{cfg.weights} read lateral masks of the {p.lateral_layout!r} layout, {cfg.data} holds the "
                          f"{data_layout!r} layout: evaluate on a dataset rendered the same way")
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    write_run_record(out_dir, "evaluate", cfg)  # (after the checks: a run refused leaves the last record)
     space = p.space
     rng = np.random.default_rng(cfg.seed)
     pop = np.load(REPO / cfg.population)

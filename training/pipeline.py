@@ -1,23 +1,22 @@
-"""``python -m training all --preset smoke|full|paper``: every stage in order, then ship.
+"""``python -m training all [--preset=smoke|full|paper] [--from=STAGE] [--ship=true|false]``: every stage in
+order (space, augment, render, the two branches side by side, the joint head), then evaluate, then ship.
+
+A stage already done with the same settings and inputs is kept; ``--from=augment|render|branches|joint``
+starts there and keeps what comes before; ``--ship`` says whether to export the weights into ``resources/``
+(default: only for ``full``).
 
 Presets
 -------
-smoke : a few hundred bodies and minutes of training; checks the pipeline end to end
-        (writes under ``runs/smoke``, ships nothing unless ``--ship=true``).
-full  : the CPU preset: the ~145k dataset (its lateral masks the whole side silhouette, the render
-        stage's default since v14), both branches trained side by side
-        on the two cores (one thread each), then the joint head; 113 min here from nothing
-        (measured in a fresh clone of 2c59b36, where it reproduced the shipped v7 weights bit
-        for bit; from data v8 on, the split fix gives other weights). The descriptors now also
-        read every frontal mask mirrored (the joint head's ``front_mirror``): about 15 min more,
-        estimated, not yet timed; the joint head is now a ridge fit (``JointConfig.linear``): about
-        2 min where training the three layers took 9 (an estimate from this CPU's 3 min against
-        26); on a CPU without bf16 units every stage is 2-3 times slower. The shipped (v17) lateral
-        branch is this preset's own, trained from random init on the whole layout (fourteenth session,
-        89 min on a CPU without bf16 units; v14's and v15's was v7's fine-tuned for it), and the shipped
-        frontal branch is v7's: the two come from different sessions' data, not from one run of ``all``
-        (MODEL_CARD.md, "Fifteenth session").
-paper : the paper's exact stride-1 networks (for a GPU; ``--ship=true`` to ship).
+smoke : a small dataset (about 5000 bodies rendered, 400 training samples) and a minute of training a branch;
+        checks the pipeline end to end (writes under ``runs/smoke``, ships nothing unless ``--ship=true``).
+full  : the CPU preset that ships: the ~145k dataset (its lateral masks the whole side silhouette), both
+        branches trained from random init side by side on the two cores (one thread each), the descriptors
+        (every frontal mask read mirrored too), then the joint head (a ridge fit with readouts and a residual
+        MLP). Measured from nothing (twenty-second session, MODEL_CARD.md): 105 min on a 2-core CPU with
+        bf16 units, where it gave the shipped v18 weights again to within 0.05 mm; about 4.5 h estimated on
+        one without (every stage 2-3 times slower).
+paper : the paper's exact stride-1 networks and three-layer joint head (for a GPU: ``scripts/train_paper_gpu.sh``;
+        ``--ship=true`` to ship). Its report and figures go to ``runs/paper/eval``.
 """
 
 from __future__ import annotations
@@ -28,7 +27,8 @@ import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from training.config import REPO, git_commit, repo_relative
+from shapemask_studio.core.errors import ShapeMaskError
+from training.config import REPO, _coerce, git_commit, repo_relative
 from training.train import EXIT_INCOMPLETE
 
 PRESETS = {
@@ -95,24 +95,48 @@ def _run_record(path: Path, view: str, res: Path) -> tuple[dict, str]:
     return {"stage": "train-branch", "config": ck["config"], "commit": ck.get("commit", "unknown")}, repo_relative(path)
 
 
+def _joint_record(joint_run: Path) -> dict:
+    """What made the joint head in ``joint_run/ckpt.pt``: its own config (a later run cut off before it saved
+    a head has left its config.json, of a head that is not there) and the commit that fitted it."""
+    import torch
+
+    record = json.loads((joint_run / "config.json").read_text())
+    ck = torch.load(joint_run / "ckpt.pt", map_location="cpu", weights_only=True)
+    config = json.loads(json.dumps(ck.get("config"), default=str))  # (as config.json holds it)
+    if config is not None and config != record.get("config"):
+        record = {"stage": "train-joint", "config": config, "commit": ck.get("commit", "unknown")}
+    return record
+
+
 def _done(out_dir: Path, stage: str, key: dict, outputs: tuple[Path, ...]) -> bool:
     """Whether ``stage`` (one that does not resume by itself: space, augment) ran to its end into ``out_dir``
-    with these settings and inputs (``key``) and its outputs are there: `all`, run again after a cut-off, then
-    goes on from where it stopped instead of making them again (space and augment: about 10 min)."""
+    with these settings and inputs (``key``) and its outputs are there as it wrote them (their sha256: a stage
+    run alone since, into the same folder, has replaced them): `all`, run again after a cut-off, then goes on
+    from where it stopped instead of making them again (space and augment: about 10 min)."""
+    from shapemask_studio.core.resources import sha256_of
+
     marker = out_dir / f".{stage}_done.json"
     try:
-        done = marker.is_file() and json.loads(marker.read_text()) == json.loads(json.dumps(key, default=str))
+        done = json.loads(marker.read_text()) if marker.is_file() else None
     except (OSError, ValueError):
-        done = False
-    if done and all(path.exists() for path in outputs):
-        print(f"all: {stage} done already with these settings ({repo_relative(out_dir)}), kept; delete "
-              f"{repo_relative(marker)} to make it again")
-        return True
-    return False
+        done = None
+    if not isinstance(done, dict) or done.get("key") != json.loads(json.dumps(key, default=str)):
+        return False
+    written = done.get("outputs", {})
+    if set(written) != {repo_relative(p) for p in outputs} or not all(
+            path.is_file() and sha256_of(path) == written[repo_relative(path)] for path in outputs):
+        print(f"all: {stage}'s outputs changed since it ran ({repo_relative(out_dir)}): making them again")
+        return False
+    print(f"all: {stage} done already with these settings ({repo_relative(out_dir)}), kept; delete "
+          f"{repo_relative(marker)} to make it again")
+    return True
 
 
-def _mark_done(out_dir: Path, stage: str, key: dict) -> None:
-    (out_dir / f".{stage}_done.json").write_text(json.dumps(key, indent=1, default=str))
+def _mark_done(out_dir: Path, stage: str, key: dict, outputs: tuple[Path, ...]) -> None:
+    from shapemask_studio.core.resources import sha256_of
+
+    record = {"key": key, "outputs": {repo_relative(p): sha256_of(p) for p in outputs}}
+    (out_dir / f".{stage}_done.json").write_text(json.dumps(record, indent=1, default=str))
 
 
 @dataclass(frozen=True)
@@ -122,7 +146,7 @@ class ShipConfig:
     frontal_run: str = "runs/branch_frontal_cpu"
     lateral_run: str = "runs/branch_lateral_cpu"
     joint_run: str = "runs/joint"
-    preset: str = "cpu"
+    preset: str = ""  # the branches' own preset (cpu, paper); a preset given that is not theirs is refused
     eval_report: str = ""  # the evaluation of these weights, shipped beside them (none: the old one is removed)
 
 
@@ -142,13 +166,16 @@ def ship(frontal_run: Path, lateral_run: Path, joint_run: Path, preset: str, eva
     from training.train import export_weights
 
     res = resources or REPO / "resources"
+    if eval_report is not None and not eval_report.is_file():  # (a typo removed the shipped report)
+        raise ShapeMaskError(f"--eval_report {eval_report}: no such file; nothing was shipped")
     commit = git_commit()  # (before the files change: the export's commit, as the weights files record it)
     # (read before the export, which may replace the very weights file a branch is named by)
     records = {name: _run_record(run, name, res) for name, run in (("frontal", frontal_run), ("lateral", lateral_run))}
-    records["joint"] = json.loads((joint_run / "config.json").read_text()), repo_relative(joint_run)
+    records["joint"] = _joint_record(joint_run), repo_relative(joint_run)
     export_weights(frontal_run, lateral_run, joint_run, res / "weights", preset)
+    preset = torch.load(res / "weights" / "joint.pt", weights_only=True)["preset"]  # (the runs' own, where not given)
     extra = {"preset": preset, "runs": [records[name][1] for name in ("frontal", "lateral", "joint")]}
-    if eval_report and eval_report.exists():  # shipped beside the weights it describes
+    if eval_report is not None:  # shipped beside the weights it describes
         shutil.copyfile(eval_report, res / "eval_report.json")
         extra["evaluation"] = "resources/eval_report.json"
     elif (res / "eval_report.json").exists():  # it described the weights just replaced
@@ -179,7 +206,10 @@ def run_all(args: list[str]) -> None:
         elif a == "--preset":
             continue
         elif a.startswith("--ship="):
-            ship_flag = a.split("=", 1)[1].lower() in ("1", "true", "yes")
+            try:
+                ship_flag = _coerce(a.split("=", 1)[1], bool)
+            except ValueError:
+                raise SystemExit(f"{a}: expected --ship=true or --ship=false") from None
         elif a in PRESETS:
             preset = a
         else:
@@ -198,11 +228,15 @@ def run_all(args: list[str]) -> None:
     if p["space"] is not None:
         from training.space import SpaceConfig, run
 
+        from training.space import DETAIL_FILE
+
         cfg = SpaceConfig(**p["space"])
         key = {"config": asdict(cfg)}
-        if not _done(REPO / cfg.out_dir, "space", key, (REPO / cfg.resources_dir / "body_space.npz",)):
+        outputs = (REPO / cfg.resources_dir / "body_space.npz", REPO / cfg.out_dir / "population.npz",
+                   REPO / cfg.out_dir / DETAIL_FILE)
+        if not _done(REPO / cfg.out_dir, "space", key, outputs):
             run(cfg)
-            _mark_done(REPO / cfg.out_dir, "space", key)
+            _mark_done(REPO / cfg.out_dir, "space", key, outputs)
     if p["augment"] is not None:
         from shapemask_studio.core.resources import sha256_of
         from training.augment.pipeline import AugmentConfig, run
@@ -210,9 +244,10 @@ def run_all(args: list[str]) -> None:
         cfg = AugmentConfig(**p["augment"])
         key = {"config": asdict(cfg), "population_sha256": sha256_of(REPO / cfg.population),
                "body_space_sha256": sha256_of(REPO / cfg.body_space)}
-        if not _done(REPO / cfg.out_dir, "augment", key, (REPO / cfg.out_dir / "bodies.npz",)):
+        outputs = (REPO / cfg.out_dir / "bodies.npz",)
+        if not _done(REPO / cfg.out_dir, "augment", key, outputs):
             run(cfg)
-            _mark_done(REPO / cfg.out_dir, "augment", key)
+            _mark_done(REPO / cfg.out_dir, "augment", key, outputs)
     data = (p["render"] or PRESETS[preset]["render"] or {}).get("out_dir", "data/dataset")
     if p["render"] is not None:
         from training.dataset import RenderConfig, run

@@ -24,6 +24,7 @@ import torch
 from tqdm import tqdm
 
 from shapemask_studio.core.body_space import MM_PER_UNIT, PART_NAMES, BodySpace, normalize_vertices
+from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.skeleton import JOINTS
 from training.config import REPO, write_run_record
 
@@ -294,6 +295,11 @@ def run(cfg: SpaceConfig) -> dict:
     out_dir = REPO / cfg.out_dir
     if cfg.detail_only:
         return _detail_only(cfg, out_dir)
+    try:
+        import anny  # noqa: F401  (a training-only dependency)
+    except ImportError as exc:
+        raise ShapeMaskError(f"the space stage draws its bodies with the anny package ({exc}); install the training "
+                             "dependencies: `bash scripts/setup.sh --train`") from None
     write_run_record(out_dir, "space", cfg)
     pop = generate_population(cfg)
     normalized, offset, scale = normalize_vertices(pop["vertices"])

@@ -118,6 +118,9 @@ def _fingerprint(cfg, data_dir: Path, world: int = 1) -> dict:
     """What a branch run trains: its config (less RESUME_FREE), its dataset (its bodies, and how their masks were
     rendered: ``render_key.json``), its body space, and the number of processes (a step is a batch per process)."""
     keys = {k: v for k, v in asdict(cfg).items() if k not in RESUME_FREE}
+    # The perturbations are drawn from one stream per loader worker: resumed with another number of workers
+    # (0 and 1 are the same one stream) the run trains on other masks than it began on.
+    keys["perturbation_streams"] = max(1, int(getattr(cfg, "workers", 0)))
     from training.dataset import lateral_layout_of
 
     layout = lateral_layout_of(data_dir)  # (meta.npz holds the bodies, not what their lateral masks show)
@@ -844,6 +847,12 @@ def run_joint(cfg: JointConfig) -> Path:
     if args.outline and "train_front_outline" not in f.files:  # (a head without profiles reads no outlines)
         raise SystemExit(f"{cfg.features} has no outline readings: run extract-features again (it writes them), "
                          "or train-joint with --outline=false")
+    unused = (("epochs", "lr", "dropout", "lam_max", "lam_ramp") if cfg.linear else
+              ("ridge", "readouts", "residual_epochs", "residual_lr", "residual_dropout"))
+    unused = [k for k in unused if getattr(cfg, k) != getattr(JointConfig, k)]
+    if unused:  # (accepted, and silently ignored before)
+        print(f"train-joint: {', '.join('--' + k for k in unused)} {'is' if len(unused) == 1 else 'are'} for the "
+              f"{'three trained layers (--linear=false)' if cfg.linear else 'ridge head (--linear=true)'}: ignored")
     _lock_run_dir(run_dir)  # (held until this process ends)
     write_run_record(run_dir, "train-joint", cfg)  # (after the checks: a run refused leaves the last record)
     # A fit cut off between two epochs goes on from the last one's checkpoint where it fits the same head to the
@@ -913,7 +922,7 @@ def run_joint(cfg: JointConfig) -> Path:
     branches = {name: str(f[f"{view}_branch"]) for name, view in (("frontal", "front"), ("lateral", "lateral"))
                 if f"{view}_branch" in f.files and str(f[f"{view}_branch"])}  # (which branches made its inputs)
     save_atomic({"model": model.state_dict(), "args": asdict(model.args), "config": asdict(cfg),
-                 "val_mm": val, "lateral_layout": layout, **({"readouts": readouts} if readouts else {}),
+                 "commit": git_commit(), "val_mm": val, "lateral_layout": layout, **({"readouts": readouts} if readouts else {}),
                  **({"branches": branches} if branches else {})}, run_dir / "ckpt.pt")
     partial.unlink(missing_ok=True)
     kind = ("ridge and residual MLP, last epoch" if args.residual else "ridge") if cfg.linear else "three layers, last epoch"
@@ -1060,13 +1069,22 @@ def export_weights(frontal_run: Path, lateral_run: Path, joint_run: Path, out_di
         if branch_identity(cks[name]) != made_by:
             raise SystemExit(f"{joint_run} was fitted on the descriptors of another {name} branch than {runs[name]}: "
                              "extract its features and fit the joint head again with this branch")
-    common = {"format": WEIGHTS_FORMAT, "body_space_sha256": bs_sha, "commit": git_commit(), "preset": preset,
-              "lateral_layout": layout}
-    for name, run in runs.items():
+    for name, run in runs.items():  # (every check before the first file is written: no mixed set is left)
         ck = cks[name]
         if ck.get("total") is not None and ck["step"] < ck["total"]:
             raise SystemExit(f"{run} stopped at step {ck['step']} of {ck['total']}: finish its training "
                              "(run train-branch again) before exporting it")
+    trained = {str(ck["config"].get("preset")) for ck in cks.values() if (ck.get("config") or {}).get("preset")}
+    if not preset and len(trained) == 1:
+        preset = trained.pop()
+    elif trained and trained != {preset}:
+        raise SystemExit(f"the branches were trained with the {', '.join(sorted(trained))} preset, not {preset!r}: "
+                         f"pass --preset={sorted(trained)[0]}")
+    preset = preset or "cpu"
+    common = {"format": WEIGHTS_FORMAT, "body_space_sha256": bs_sha, "commit": git_commit(), "preset": preset,
+              "lateral_layout": layout}
+    for name, run in runs.items():
+        ck = cks[name]
         args, state = dict(ck["args"]), dict(ck["model"])
         readout = joint.get("readouts", {}).get(name)
         if readout is not None:  # the readout fitted with the joint head (run_joint): into the branch's own file

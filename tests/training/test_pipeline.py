@@ -6,6 +6,7 @@ training-only dependency and CI does not install it).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -17,6 +18,7 @@ import pytest
 import torch
 
 from shapemask_studio.core.body_space import MM_PER_UNIT, BodySpace
+from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.inference import Predictor
 
 REPO = Path(__file__).resolve().parents[2]
@@ -132,8 +134,10 @@ def test_render_resumes_only_shards_of_the_same_inputs(tiny, tmp_path):
     np.savez(tmp_path / "other.npz", **bodies)
     with pytest.raises(SystemExit, match="other inputs: bodies_sha256"):
         run(RenderConfig(**{**same, "bodies": str(tmp_path / "other.npz")}))
+    record = (out / "config.json").read_text()
     with pytest.raises(SystemExit, match="other inputs: render_rows"):
         run(RenderConfig(**{**same, "render_rows": 200}))
+    assert (out / "config.json").read_text() == record, "a refused run leaves its record as it was"
 
 
 def test_train_evaluate_end_to_end(tiny):
@@ -285,6 +289,12 @@ def test_train_evaluate_end_to_end(tiny):
     assert not refiled["args"]["readout"] and not any(k.startswith("readout") for k in refiled["state_dict"])
     for k, v in torch.load(runs["frontal"] / "ckpt.pt", weights_only=True)["model"].items():
         assert torch.equal(refiled["state_dict"][k], v), k
+    before = (shipped / "weights" / "joint.pt").read_bytes()
+    with pytest.raises(SystemExit, match="trained with the cpu preset, not 'paper'"):  # (it was recorded as given)
+        ship(runs["frontal"], runs["lateral"], joint, "paper", resources=shipped)
+    assert (shipped / "weights" / "joint.pt").read_bytes() == before
+    ship(runs["frontal"], runs["lateral"], joint, "", resources=shipped)  # (the runs' own preset)
+    assert json.loads((shipped / "manifest.json").read_text())["artefacts"]["weights/joint.pt"]["preset"] == "cpu"
     ship(runs["frontal"], runs["lateral"], joint, "cpu", resources=shipped)  # (as the rest of the test had it)
     p = Predictor.load(root / "weights")
     assert p.info["preset"] == "cpu" and p.joint.args.front_mirror and p.joint.args.profiles and p.joint.args.outline
@@ -358,6 +368,8 @@ def test_a_cut_off_branch_resumes_to_the_same_weights_and_another_run_is_refused
         export_weights(cut, cut, cut, tmp_path / "w", "cpu")
     with pytest.raises(SystemExit, match="another run.*lr"):  # nor resumed with other settings
         run_branch(BranchConfig(run_dir=str(cut), **{**cfg, "lr": 5e-4}))
+    with pytest.raises(SystemExit, match="perturbation_streams"):  # (one stream of perturbations a loader worker)
+        run_branch(BranchConfig(run_dir=str(cut), **{**cfg, "workers": 2}))
     run_branch(BranchConfig(run_dir=str(cut), **cfg))  # resumed: the same data order and perturbations
     a = torch.load(full / "ckpt.pt", weights_only=True)
     b = torch.load(cut / "ckpt.pt", weights_only=True)
@@ -423,15 +435,23 @@ def test_all_keeps_a_stage_done_with_the_same_settings_and_makes_it_again_otherw
 
     out = tmp_path / "augment"
     out.mkdir()
+    bodies = out / "bodies.npz"
     key = {"config": {"n_gan": 15000, "levels": (1.0, 2.0)}, "population_sha256": "abc"}
-    assert not _done(out, "augment", key, ())  # never run
-    _mark_done(out, "augment", key)
-    assert not _done(out, "augment", key, (out / "bodies.npz",)), "its output is gone"
-    (out / "bodies.npz").write_bytes(b"x")
-    assert _done(out, "augment", key, (out / "bodies.npz",)) and "kept" in capsys.readouterr().out
-    assert not _done(out, "augment", {**key, "population_sha256": "def"}, (out / "bodies.npz",)), "other input"
+    assert not _done(out, "augment", key, (bodies,))  # never run
+    bodies.write_bytes(b"x")
+    _mark_done(out, "augment", key, (bodies,))
+    assert _done(out, "augment", key, (bodies,)) and "kept" in capsys.readouterr().out
+    assert not _done(out, "augment", {**key, "population_sha256": "def"}, (bodies,)), "other input"
+    # the stage run alone since, into the same folder: its output is another (it was kept, stale)
+    bodies.write_bytes(b"y")
+    assert not _done(out, "augment", key, (bodies,)) and "changed since" in capsys.readouterr().out
+    bodies.unlink()
+    assert not _done(out, "augment", key, (bodies,)), "its output is gone"
+    # (the space stage's outputs are more than the body space: a population gone is made again)
+    bodies.write_bytes(b"x")
+    assert not _done(out, "augment", key, (bodies, out / "population.npz"))
     (out / ".augment_done.json").write_text("{cut")
-    assert not _done(out, "augment", key, (out / "bodies.npz",))
+    assert not _done(out, "augment", key, (bodies,))
 
 
 @pytest.mark.parametrize("flag, ships, figures", [("--ship=false", False, "runs/eval"), (None, True, "docs/figures")])
@@ -461,6 +481,37 @@ def test_the_stage_command_refuses_what_it_cannot_do_with_a_message(tmp_path, ca
     assert not (tmp_path / "j" / "config.json").exists(), "a refused run records nothing"
     assert main(["evaluate", f"--weights={tmp_path / 'none'}", f"--out_dir={tmp_path / 'e'}"]) == 2
     assert "error" in capsys.readouterr().err
+    # a word that is no boolean, a value of another type, a TOML key that is no option: refused (``--ship=ture``
+    # was false, a TOML key went on to a TypeError), and nothing runs
+    with pytest.raises(SystemExit, match="--ship=ture: expected --ship=true or --ship=false"):
+        main(["all", "--ship=ture"])
+    with pytest.raises(SystemExit, match="--ridge=abc: not a float"):
+        main(["train-joint", "--ridge=abc"])
+    (tmp_path / "c.toml").write_text("ridge = 0.1\nbogus = 1\n")
+    with pytest.raises(SystemExit, match="unknown option .*c.toml: bogus for JointConfig"):
+        main(["train-joint", f"--config={tmp_path / 'c.toml'}"])
+    (tmp_path / "c.toml").write_text("linear = 3\n")
+    with pytest.raises(SystemExit, match="linear = 3: expected bool"):
+        main(["train-joint", f"--config={tmp_path / 'c.toml'}"])
+    # every stage lists its options
+    assert main(["render", "--help"]) == 0 and "--render_rows=480" in capsys.readouterr().out
+    assert main(["all", "--help"]) == 0 and "--from" in capsys.readouterr().out
+    # a typo in --eval_report removed the shipped report and shipped the weights anyway
+    res = tmp_path / "res"
+    res.mkdir()
+    (res / "eval_report.json").write_text("{}")
+    from training.pipeline import ship
+
+    with pytest.raises(ShapeMaskError, match="no such file; nothing was shipped"):
+        ship(tmp_path / "f", tmp_path / "l", tmp_path / "j", "cpu", tmp_path / "typo.json", resources=res)
+    assert (res / "eval_report.json").exists() and not (res / "weights").exists()
+    # a missing dataset is named as missing (it read as one "of the 'paper' layout")
+    assert main(["evaluate", f"--data={tmp_path / 'nope'}", f"--out_dir={tmp_path / 'e2'}"]) == 2
+    assert "no rendered dataset there" in capsys.readouterr().err and not (tmp_path / "e2").exists()
+    # the space stage without anny: the message, no traceback, no record
+    monkeypatch.setitem(sys.modules, "anny", None)
+    assert main(["space", f"--out_dir={tmp_path / 'sp'}"]) == 2
+    assert "setup.sh --train" in capsys.readouterr().err and not (tmp_path / "sp" / "config.json").exists()
     monkeypatch.setenv("WORLD_SIZE", "2")
     assert main(["render"]) == 2 and "only train-branch runs under torchrun" in capsys.readouterr().err
 
@@ -639,6 +690,23 @@ def _synthetic_features(path: Path, n_train: int = 600, n_test: int = 100) -> Pa
     out["train_base"] = np.arange(n_train) < 50
     np.savez(path, **out)
     return path
+
+
+def test_the_manifest_records_the_joint_head_that_is_there_not_a_later_runs_config(tmp_path):
+    """A train-joint run killed before it saved its head leaves its config.json over the head's run: ship
+    recorded that config (another ridge, other epochs) for the head it shipped."""
+    from training.config import write_run_record
+    from training.pipeline import _joint_record
+    from training.train import JointConfig, run_joint
+
+    cfg = JointConfig(features=str(_synthetic_features(tmp_path / "features.npz")), run_dir=str(tmp_path / "joint"),
+                      residual_epochs=1, batch=64, threads=1, profiles=False, readouts=False)
+    run = run_joint(cfg)
+    assert _joint_record(run)["config"]["ridge"] == cfg.ridge
+    write_run_record(run, "train-joint", dataclasses.replace(cfg, ridge=0.5, residual_epochs=400))  # (then killed)
+    record = _joint_record(run)
+    assert record["config"]["ridge"] == cfg.ridge and record["config"]["residual_epochs"] == 1
+    assert record["commit"] != "unknown"
 
 
 def test_a_cut_off_joint_fit_resumes_to_the_same_head(tmp_path, monkeypatch, capsys):

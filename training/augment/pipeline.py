@@ -271,11 +271,11 @@ def run(cfg: AugmentConfig) -> dict:
     """Run the stage; returns the report (also written to ``out_dir/report.json``)."""
     t_start = time.perf_counter()
     out_dir = _path(cfg.out_dir)
-    write_run_record(out_dir, "augment", cfg)
     space = BodySpace.load(_path(cfg.body_space))
     pop_path = _path(cfg.population)
     if not pop_path.exists():
         raise ShapeMaskError(f"population not found: {pop_path}; run `python -m training space` first")
+    write_run_record(out_dir, "augment", cfg)  # (after the checks: a run refused leaves the last record)
     with np.load(pop_path) as z:
         pop = {k: z[k] for k in ("coeffs", "split", "realworld_index", "stature_m")}
     split_pop = pop["split"]
