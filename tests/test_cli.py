@@ -294,6 +294,28 @@ def test_swap(inputs, tmp_path, capsys):
         assert f"lateral mask read in the {layout} layout" in header, header
 
 
+def test_each_swapped_body_is_that_pair_of_masks_body(tmp_path, capsys, monkeypatch):
+    """(With the shipped weights: the untrained test weights give nearly one body whatever the masks.)"""
+    shipped = Path(__file__).resolve().parents[1] / "resources"
+    monkeypatch.setenv("SHAPEMASK_RESOURCES", str(shipped))
+    f = {f"{who}_{view}": shipped / "samples" / f"{view}_{i}.png" for who, i in (("a", 0), ("b", 1))
+         for view in ("front", "lateral")}
+    rc, _, err = run(["swap", "--a-front", f["a_front"], "--a-lateral", f["a_lateral"], "--b-front", f["b_front"],
+                      "--b-lateral", f["b_lateral"], "--out-dir", tmp_path / "sw"], capsys)
+    assert rc == 0, err
+    for name, front, lateral, own in (("a_front_b_lateral", "a_front", "b_lateral", "a_lateral"),
+                                      ("b_front_a_lateral", "b_front", "a_lateral", "b_lateral")):
+        bodies = {}
+        for key, lat in (("pair", lateral), ("own", own)):
+            rc, _, err = run(["reconstruct", "--front", f[front], "--lateral", f[lat],
+                              "--out", tmp_path / f"{name}_{key}.obj"], capsys)
+            assert rc == 0, err
+            bodies[key] = np.asarray(_obj(tmp_path / f"{name}_{key}.obj").vertices)
+        swapped = np.asarray(_obj(tmp_path / "sw" / f"{name}.obj").vertices)
+        np.testing.assert_allclose(swapped, bodies["pair"], atol=1e-6)
+        assert np.abs(swapped - bodies["own"]).mean() > 2e-3, "a subject's own body (m)"
+
+
 def test_swap_says_what_refinement_did_and_never_writes_over_an_input(inputs, tmp_path, capsys):
     """With --refine, each body's line says whether it was refined or why not, as reconstruct's does; an input
     file named like one of the outputs in --out-dir is refused, not overwritten."""

@@ -367,6 +367,9 @@ def test_import_scan_gives_masks_and_body(qtbot, window, predictor, tmp_path):
     assert actor.visibility and window.body_view.body.actor.prop.opacity < 1
     assert np.all(points.points >= body.min(axis=0) - 1e-3) and np.all(points.points <= body.max(axis=0) + 1e-3)
     assert np.ptp(points.points[:, 2]) > 0.6 * np.ptp(body[:, 2])  # (in metres, as the scan)
+    # the scan's masks replaced both views as one step: one undo takes both back
+    window.undo()
+    assert window.document("front").is_empty and window.document("lateral").is_empty
 
 
 def test_a_body_shown_over_a_scan_is_exported_over_it_in_its_frame_and_units(qtbot, window, predictor, tmp_path):
@@ -965,12 +968,16 @@ def test_a_drawing_saved_as_it_is_leaves_nothing_to_recover_and_a_later_change_d
             assert np.array_equal(load_session(path.read_bytes()).subjects["A"].lateral, lateral)
 
 
-def test_autosave_is_debounced(qtbot, make_window, predictor, autosave_dir):
+def test_autosave_waits_for_a_pause_then_saves(qtbot, make_window, predictor, autosave_dir):
+    """(That a user who never pauses is saved all the same: the next test.)"""
+    from shapemask_studio.app.main_window import AUTOSAVE_DELAY_MS
+
     w = make_window()
     front, _ = body_masks(predictor)
     w.document("front").set_mask(front)
     path = autosave_dir / "autosave.smsession"
-    assert not path.exists()
+    qtbot.wait(AUTOSAVE_DELAY_MS // 2)
+    assert not path.exists(), "saved before the pause it waits for"
     qtbot.waitUntil(path.exists, timeout=15_000)
 
 
@@ -1226,7 +1233,8 @@ def test_refine_with_progress(qtbot, window, predictor, monkeypatch):
     assert record["stopped_early"] != "noisy masks" and record["iterations"] > 0, record
 
 
-def test_a_rough_drawing_is_not_refined_and_the_user_is_told(qtbot, window, predictor):
+def test_a_body_under_the_gate_is_not_refined_and_the_user_is_told(qtbot, window, predictor):
+    """(The gate itself, and the body refinement keeps, are tested in tests/core/test_refine.py.)"""
     pytest.importorskip("shapemask_studio.core.refine")
     draw_body(qtbot, window, predictor, seed=3)
     before = window.subject.shown
@@ -1306,27 +1314,31 @@ def test_refine_cancel_keeps_the_body(qtbot, window, predictor):
     assert window.refine_panel.refine_button.isEnabled()
 
 
-def test_refine_cancelled_midway_keeps_the_best_body_so_far(qtbot, window, predictor):
-    pytest.importorskip("shapemask_studio.core.refine")
+def test_refine_cancelled_midway_keeps_the_best_body_so_far(qtbot, window, predictor, monkeypatch):
+    """Cancelled after some steps, a refinement that has found a better body delivers it, and says it stopped.
+    (LateralNet's body of the mean body's masks, which fits the frontal mask at IoU 0.90, is one that
+    refinement makes better within a few steps; the gate is opened to 0.9 for it.)"""
+    import functools
+
+    from shapemask_studio.core import refine as refine_module
+
+    monkeypatch.setattr(refine_module, "refine", functools.partial(refine_module.refine,
+                                                                   config=RefineConfig(min_start_iou=0.9)))
     draw_body(qtbot, window, predictor)
+    window.set_net("lateral")
+    wait_settled(qtbot, window)
     before = window.subject.shown
-    window.worker.progress.connect(lambda job, f, msg: f >= 0.2 and window.cancel_refine())
+    assert before.prediction.net == "lateral"
+    window.worker.progress.connect(lambda job, f, msg: msg.startswith("refining 8/") and window.cancel_refine())
     window.refine()
     qtbot.waitUntil(lambda: window._refine_job is None, timeout=SETTLE_TIMEOUT_MS)
     assert not window.errors, window.errors
     shown = window.subject.shown
-    if shown is before:  # cancelled before any better body was found: nothing changed, and the panel says so
-        assert window.refine_panel.bar.format().startswith("cancelled"), window.refine_panel.bar.format()
-        return
+    assert shown is not before, "the better body found before the cancel is delivered"
     record = shown.prediction.repairs["refine"][0]
-    if record["stopped_early"] == "noisy masks":  # (networks whose body fails the gate: nothing was refined)
-        np.testing.assert_array_equal(shown.prediction.coeffs, before.prediction.coeffs)
-        return
-    # A cancelled run is delivered only with a better body; one that ended before the cancel may keep its start.
-    assert record["kept"] == "refined" or not record["cancelled"]
-    if record["cancelled"]:
-        assert 0 < record["iterations"] < 60
-        assert "stopped" in window.refine_panel.bar.format()
+    assert record["cancelled"] and record["kept"] == "refined" and 8 <= record["iterations"] < 60, record
+    assert not np.array_equal(shown.prediction.coeffs, before.prediction.coeffs)
+    assert "stopped" in window.refine_panel.bar.format()
 
 
 def test_a_refinement_of_one_subject_is_said_to_the_other_and_cancelled_by_clearing(qtbot, window, predictor):
@@ -1356,18 +1368,24 @@ def test_a_refinement_of_one_subject_is_said_to_the_other_and_cancelled_by_clear
     wait_settled(qtbot, window)
 
 
-def test_refine_when_i_pause(qtbot, window, predictor):
+def test_refine_when_i_pause(qtbot, window, predictor, monkeypatch):
     """With "Refine when I pause" the body is refined once the user pauses, once per drawing;
-    the next stroke cancels a refinement still running and its own body is refined in turn."""
-    pytest.importorskip("shapemask_studio.core.refine")
-    from shapemask_studio.app.main_window import AUTO_REFINE_PAUSE_MS
+    the next stroke cancels a refinement still running and its own body is refined in turn. (The gate is
+    opened to 0.9, which the mean body's passes, so that the pause's refinement takes its steps.)"""
+    import functools
 
+    from shapemask_studio.app.main_window import AUTO_REFINE_PAUSE_MS
+    from shapemask_studio.core import refine as refine_module
+
+    monkeypatch.setattr(refine_module, "refine", functools.partial(refine_module.refine,
+                                                                   config=RefineConfig(min_start_iou=0.9)))
     window.refine_panel.auto.setChecked(True)
     draw_body(qtbot, window, predictor)  # settled: the pause's refinement has run too
     assert not window.errors, window.errors
     subj = window.subject
     first = subj.shown
     assert "refine" in first.prediction.repairs and first.versions == subj.versions()
+    assert first.prediction.repairs["refine"][0]["iterations"] > 0, first.prediction.repairs["refine"]
     qtbot.wait(2 * AUTO_REFINE_PAUSE_MS)
     assert subj.shown is first and window._refine_job is None  # not refined again
 
@@ -1544,11 +1562,23 @@ def test_screenshot_command(qtbot, predictor, tmp_path, monkeypatch):
     for name, m in (("f.png", front), ("l.png", lateral)):
         cv2.imwrite(str(tmp_path / name), m.astype(np.uint8) * 255)
     out = tmp_path / "shot.png"
+    from shapemask_studio.app.main_window import MainWindow
+
+    grabbed, grab = [], MainWindow.grab_window
+
+    def grab_and_look(self):  # what the window holds when the screenshot is taken
+        subj = self.subject
+        grabbed.append((subj.shown is not None and subj.body_is_current(), subj.extras is not None,
+                        not subj.docs["front"].is_empty and not subj.docs["lateral"].is_empty))
+        return grab(self)
+
+    monkeypatch.setattr(MainWindow, "grab_window", grab_and_look)
     rc = main(["--front", str(tmp_path / "f.png"), "--lateral", str(tmp_path / "l.png"), "--screenshot", str(out),
                "--size", "1200x800"])
     assert rc == 0
     image = QImage(str(out))
     assert (image.width(), image.height()) == (1200, 800)
+    assert grabbed == [(True, True, True)], "the masks, their body and its overlays are in the screenshot"
     _event_loops_run()
 
 

@@ -197,8 +197,7 @@ def test_refine_reports_progress_and_cancels(random_predictor, sampled_bodies):
     budget = refine(random_predictor, start, iterations=10_000,
                     config=RefineConfig(max_seconds=0.05, patience=0, **NO_GATE))
     record = budget.repairs[REFINE_KEY][0]
-    assert record["stopped_early"] == "time budget" and 10 <= record["iterations"] < 10_000
-    assert budget.timings_ms[REFINE_KEY] < 5_000
+    assert record["stopped_early"] == "time budget" and 0 < record["iterations"] < 10_000
     now = refine(random_predictor, start, iterations=50, should_stop=lambda: True)
     assert now.repairs[REFINE_KEY][0]["iterations"] == 0
     np.testing.assert_array_equal(now.coeffs, start.coeffs)

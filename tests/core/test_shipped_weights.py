@@ -18,10 +18,17 @@ def samples():
     return unpack(z["front"]), unpack(z["lateral"]), z["vertices"].astype(np.float32)
 
 
-def test_shipped_weights_beat_the_mean_body(samples):
+#: mean vertex error (mm at 1.70 m) the shipped weights must stay under on the ten sample bodies: v18 is at
+#: 4.5 (joint), 11.9 (frontal), 16.5 (lateral) there, the mean body at 31; the bounds leave a retrain as good
+#: some room, and catch one that is much worse (a net 4 times worse passed the old bound, 0.8 x the mean body's)
+SAMPLE_ERROR_BOUNDS_MM = {"joint": 6.5, "frontal": 14.0, "lateral": 19.0}
+
+
+def test_shipped_weights_are_as_accurate_as_shipped(samples):
     p = Predictor.load()
     fronts, lats, verts = samples
     base = np.linalg.norm(p.space.mean[None] - verts, axis=-1).mean(axis=1) * MM_PER_UNIT
+    means = {}
     for net, kw in (("joint", lambda i: dict(front=fronts[i], lateral=lats[i])),
                     ("frontal", lambda i: dict(front=fronts[i])), ("lateral", lambda i: dict(lateral=lats[i]))):
         err = []
@@ -29,8 +36,9 @@ def test_shipped_weights_beat_the_mean_body(samples):
             r = p.predict(**kw(i), render=False)
             assert r.net == net
             err.append(np.linalg.norm(r.vertices - verts[i], axis=1).mean() * MM_PER_UNIT)
-        err = np.array(err)
-        assert err.mean() < 0.8 * base.mean(), (net, err.mean(), base.mean())
+        means[net] = float(np.mean(err))
+        assert means[net] < min(SAMPLE_ERROR_BOUNDS_MM[net], 0.8 * base.mean()), (net, means[net], base.mean())
+    assert means["joint"] < min(means["frontal"], means["lateral"]), means
 
 
 def test_sample_pngs_reconstruct(tmp_path):
