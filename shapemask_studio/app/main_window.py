@@ -308,10 +308,14 @@ class MainWindow(SessionMixin, QMainWindow):
         self._apply_shown(subj)
 
     def _update_edit_actions(self) -> None:
-        """Undo and Redo are enabled where the active subject has a step to undo or redo."""
+        """Undo and Redo are enabled where the active subject has a step to undo or redo; the swaps where both
+        subjects have both views drawn."""
         history = self.subject.history
         self.act["undo"].setEnabled(history.can_undo)
         self.act["redo"].setEnabled(history.can_redo)
+        drawn = all(not d.is_empty for subj in self.subjects.values() for d in subj.docs.values())
+        for button in (self.subjects_panel.swap_lateral, self.subjects_panel.swap_front):
+            button.setEnabled(drawn)
 
     def _on_document_changed(self, subject: str, ev: DocumentChange) -> None:
         if ev.kind == "settings":
@@ -329,10 +333,9 @@ class MainWindow(SessionMixin, QMainWindow):
             if not self._live_timer.isActive():
                 self._live_timer.start()
             return
-        if subject == self.active:
-            # (from the event loop: the history files a step after its documents have changed, a step of both
-            # views, e.g. the mean body, once both have, and an undo after its document has)
-            self._edit_actions_timer.start()
+        # (from the event loop: the history files a step after its documents have changed, a step of both
+        # views, e.g. the mean body, once both have, and an undo after its document has)
+        self._edit_actions_timer.start()
         self.worker.brush_down.clear()  # a stroke's end, a cancelled stroke, an undo...: no stroke is being drawn
         self._live_timer.stop()
         rid = self._request(subj)

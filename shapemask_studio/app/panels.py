@@ -108,10 +108,10 @@ class SubjectsPanel(QGroupBox):
         # differ in which masks "Keep" exchanges, and so in which subject each body becomes.
         self.swap_lateral = QPushButton("Swap lateral masks", self)
         self.swap_lateral.setToolTip("Show A and B beside A with B's lateral mask and B with A's lateral mask; "
-                                     "Keep then exchanges the lateral masks")
+                                     "Keep then exchanges the lateral masks (A and B need both views drawn)")
         self.swap_front = QPushButton("Swap frontal masks", self)
         self.swap_front.setToolTip("Show A and B beside A with B's frontal mask and B with A's frontal mask; "
-                                   "Keep then exchanges the frontal masks")
+                                   "Keep then exchanges the frontal masks (A and B need both views drawn)")
         self.back = QPushButton("Back to one body", self)
         self.back.setEnabled(False)
         self.keep = QPushButton(KEEP_SWAP_TEXT, self)

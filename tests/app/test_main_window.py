@@ -1720,11 +1720,15 @@ def test_a_subject_without_measurements_shows_none_of_the_others(qtbot, window, 
 
 
 def test_a_swap_shown_ends_with_a_change_of_net_and_keep_says_what_it_exchanges(qtbot, window, predictor):
+    buttons = (window.subjects_panel.swap_lateral, window.subjects_panel.swap_front)
     for name, seed in (("A", None), ("B", 11)):
+        qtbot.wait(1)
+        assert not any(b.isEnabled() for b in buttons), "a swap needs both views of both subjects"
         front, lateral = body_masks(predictor, seed=seed)
         window.document("front", name).set_mask(front)
         window.document("lateral", name).set_mask(lateral)
     wait_settled(qtbot, window)
+    assert all(b.isEnabled() for b in buttons)
     window.swap("front")
     qtbot.waitUntil(lambda: window.subjects_panel.keep.isEnabled(), timeout=SETTLE_TIMEOUT_MS)
     assert "frontal" in window.subjects_panel.keep.text()
