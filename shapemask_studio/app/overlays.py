@@ -252,10 +252,33 @@ def silhouette_error_mm(vertices: np.ndarray, own_masks: dict, inputs: dict, lat
     return err
 
 
-def ghost_mask(coverage: np.ndarray, doc_shape: tuple[int, int]) -> np.ndarray:
-    """The framed (128, 128) coverage of a predicted view -> (H, W) bool over a whole document."""
+def ghost_framing(coverage: np.ndarray, doc_shape: tuple[int, int], like: np.ndarray | None = None) -> Framing:
+    """Where the ghost of a view not drawn goes: its framed (128, 128) ``coverage`` placed over the document
+    as the body drawn in the other view (``like``, bool) stands, its top and feet on the same rows and centred on
+    the same column, as the two views of a photo pair are; with nothing to stand like, over the whole document."""
+    on = np.asarray(coverage) > 0.5
+    drawn = None if like is None else np.asarray(like, bool)
+    if drawn is None or not on.any() or not drawn.any():
+        return whole_image_framing(doc_shape)
+    rows, cols = np.flatnonzero(on.any(axis=1)), np.flatnonzero(on.any(axis=0))
+    d_rows, d_cols = np.flatnonzero(drawn.any(axis=1)), np.flatnonzero(drawn.any(axis=0))
+    scale = (rows[-1] + 1 - rows[0]) / (d_rows[-1] + 1 - d_rows[0])  # framed pixels per document pixel
+    # (framed = (doc - (row0, col0)) * scale + (top, left)): the ghost's top on the drawn body's top row, its
+    # box's centre on the drawn box's centre column
+    return Framing(row0=int(d_rows[0]), col0=0, scale=float(scale), top=float(rows[0]),
+                   left=float((cols[0] + cols[-1] + 1) / 2 - (d_cols[0] + d_cols[-1] + 1) / 2 * scale))
+
+
+def ghost_mask(coverage: np.ndarray, doc_shape: tuple[int, int], framing: Framing | None = None) -> np.ndarray:
+    """The framed (128, 128) coverage of a predicted view -> (H, W) bool over a document, placed by
+    ``framing`` (:func:`ghost_framing`; by default over the whole document)."""
     c = np.asarray(coverage, np.float32)
-    return cv2.resize(c, (doc_shape[1], doc_shape[0]), interpolation=cv2.INTER_LINEAR) > 0.5
+    fr = framing or whole_image_framing(doc_shape)
+    # document pixel centre (x + 0.5) -> framed edge coordinate (x + 0.5 - col0) * scale + left -> its pixel index
+    mat = np.float32([[fr.scale, 0, (0.5 - fr.col0) * fr.scale + fr.left - 0.5],
+                      [0, fr.scale, (0.5 - fr.row0) * fr.scale + fr.top - 0.5]])
+    return cv2.warpAffine(c, mat, (doc_shape[1], doc_shape[0]), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0.5
 
 
 def view_overlays(prediction, drawn: dict, doc_shapes: dict, lateral_vertices: np.ndarray) -> dict[str, ViewOverlay]:
@@ -278,9 +301,10 @@ def view_overlays(prediction, drawn: dict, doc_shapes: dict, lateral_vertices: n
         if view in drawn:
             fr = framing_of(drawn[view])
             ghost = None
-        else:
-            fr = whole_image_framing(shape)
-            ghost = ghost_mask(own, shape)
+        else:  # (the other view's drawn body sets its height and place: the outline and joints follow it)
+            other = drawn.get("lateral" if view == "front" else "front")
+            fr = ghost_framing(own, shape, other if other is not None and other.shape == tuple(shape) else None)
+            ghost = ghost_mask(own, shape, fr)
         idx = slice(None) if view == "front" else np.asarray(lateral_vertices)
         joints = np.zeros((0, 2), np.float32)
         if len(prediction.joints):

@@ -59,3 +59,26 @@ def test_the_outline_runs_along_the_masks_edges_and_leaves_out_holes():
     (xy,) = overlays.outline_paths(m, identity)
     assert np.allclose([xy[:, 0].min(), xy[:, 0].max(), xy[:, 1].min(), xy[:, 1].max()], [0, 30, 0, 30],
                        atol=0.01)
+
+
+def test_the_ghost_stands_as_the_body_drawn_in_the_other_view(own):
+    """The predicted lateral view of a frontal drawing stands where the drawing does: its top and feet on the
+    drawing's rows, centred on its column (it spanned the whole canvas, whatever size the body was drawn at)."""
+    pred, lateral_vertices = own
+    shape = (256, 256)
+    drawn = np.zeros(shape, bool)
+    front = cv2.resize(pred.masks["front"], (60, 110), interpolation=cv2.INTER_AREA) > 0.5  # (a small drawing)
+    drawn[30:140, 20:80] = front
+    d_rows, d_cols = np.flatnonzero(drawn.any(axis=1)), np.flatnonzero(drawn.any(axis=0))
+    ov = overlays.view_overlays(pred, {"front": drawn}, {"front": shape, "lateral": shape}, lateral_vertices)
+    ghost = ov["lateral"].ghost
+    g_rows, g_cols = np.flatnonzero(ghost.any(axis=1)), np.flatnonzero(ghost.any(axis=0))
+    assert abs(g_rows[0] - d_rows[0]) <= 1 and abs(g_rows[-1] - d_rows[-1]) <= 1, (g_rows[[0, -1]], d_rows[[0, -1]])
+    assert abs((g_cols[0] + g_cols[-1]) / 2 - (d_cols[0] + d_cols[-1]) / 2) <= 1
+    # its outline is drawn where it is
+    outline = np.concatenate(ov["lateral"].outline)
+    assert abs(outline[:, 1].min() - d_rows[0]) <= 1.5 and abs(outline[:, 1].max() - (d_rows[-1] + 1)) <= 1.5
+    # with nothing drawn to stand like, over the whole document, as before
+    whole = overlays.ghost_mask(pred.masks["lateral"], shape)
+    expected = cv2.resize(pred.masks["lateral"].astype(np.float32), (256, 256), interpolation=cv2.INTER_LINEAR) > 0.5
+    assert (whole != expected).mean() < 0.002
