@@ -39,20 +39,37 @@ def _coerce(value: str, typ: Any) -> Any:
         return value.lower() in _TRUE
     if typ in (int, float, str):
         return typ(value)
-    if getattr(typ, "__origin__", None) is tuple or typ is tuple:
-        return tuple(v.strip() for v in value.split(",") if v.strip())
+    if _is_tuple(typ):
+        return _tuple_of(typ, [v.strip() for v in value.split(",") if v.strip()])
     return json.loads(value)
 
 
+def _is_tuple(typ: Any) -> bool:
+    return getattr(typ, "__origin__", None) is tuple or typ is tuple
+
+
+def _tuple_of(typ: Any, items: list) -> tuple:
+    """``items`` as the tuple field's elements (``tuple[float, ...]``: each a float), checked as a value."""
+    args = [a for a in getattr(typ, "__args__", ()) if a is not Ellipsis]
+    elem = args[0] if args else None
+    if elem in (int, float, bool, str):
+        return tuple(_from_toml(v, elem) for v in items)
+    return tuple(items)
+
+
 def _from_toml(value: Any, typ: Any) -> Any:
-    """A TOML value as the field's type: strings are read as on the command line, the rest checked."""
+    """A TOML value (or a command line's string) as the field's type; ValueError where it is not one."""
     if isinstance(value, str) and typ is not str:
         return _coerce(value, typ)
-    if typ is bool and not isinstance(value, bool) or typ is int and (isinstance(value, bool) or not isinstance(
-            value, int)) or typ is float and (isinstance(value, bool) or not isinstance(value, (int, float))):
-        raise ValueError(f"expected {typ.__name__}, got {value!r}")
-    if (getattr(typ, "__origin__", None) is tuple or typ is tuple) and isinstance(value, list):
-        return tuple(value)
+    if _is_tuple(typ):
+        if not isinstance(value, list):
+            raise ValueError(f"expected a list, got {value!r}")
+        return _tuple_of(typ, value)
+    if typ is str and not isinstance(value, str) or typ is bool and not isinstance(value, bool) or typ is int and (
+            isinstance(value, bool) or not isinstance(value, int)) or typ is float and (
+            isinstance(value, bool) or not isinstance(value, (int, float))):
+        name = getattr(typ, "__name__", str(typ))
+        raise ValueError(f"expected {name}, got {value!r}")
     return float(value) if typ is float else value
 
 
@@ -107,7 +124,10 @@ def parse_overrides(cls, args: list[str], base: Any | None = None):
         except (ValueError, TypeError) as exc:  # (json.JSONDecodeError is a ValueError)
             want = getattr(hints[key], "__name__", str(hints[key]))
             raise SystemExit(f"--{key}={value}: not a {want} ({exc})") from None
-    return cls(**values)
+    try:
+        return cls(**values)
+    except (ValueError, TypeError) as exc:  # (a config's own checks, in __post_init__)
+        raise SystemExit(f"{cls.__name__}: {exc}") from None
 
 
 def repo_relative(path: Path) -> str:

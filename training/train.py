@@ -1075,6 +1075,9 @@ def export_weights(frontal_run: Path, lateral_run: Path, joint_run: Path, out_di
             raise SystemExit(f"{run} stopped at step {ck['step']} of {ck['total']}: finish its training "
                              "(run train-branch again) before exporting it")
     trained = {str(ck["config"].get("preset")) for ck in cks.values() if (ck.get("config") or {}).get("preset")}
+    if len(trained) > 1:
+        raise SystemExit(f"the branches were trained with different presets ({', '.join(sorted(trained))}): ship two "
+                         "branches of one preset")
     if not preset and len(trained) == 1:
         preset = trained.pop()
     elif trained and trained != {preset}:

@@ -189,6 +189,6 @@ def build_actions(w) -> dict:
     w.layout_combo.currentTextChanged.connect(w.set_layout_choice)
     tb.addWidget(w.layout_combo)
     w._typing_first = TypingFirst(w)
-    for combo in (w.heatmap_combo, w.net_combo, w.layout_combo):
+    for combo in w.findChildren(QComboBox):  # (the toolbar's and the panels': the Scan panel's Unit, Up, Facing)
         combo.installEventFilter(w._typing_first)
     return act

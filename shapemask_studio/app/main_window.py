@@ -129,6 +129,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self._swap_kind = "lateral"
         self.swap_result: dict | None = None  # the bodies of the last swap shown
         self._swap_versions: dict[str, tuple] = {}  # the subjects' mask versions the shown swap was made from
+        self._swap_settings: tuple = ()  # the net and lateral layout it was made with
         self._boxes: list[QMessageBox] = []
         self._closing = False
         self._autosave_dirty = False
@@ -870,15 +871,17 @@ class MainWindow(SessionMixin, QMainWindow):
                  for n, s in self.subjects.items()}
         self._swap_kind = which
         self._swap_versions = {n: s.versions() for n, s in self.subjects.items()}
+        self._swap_settings = (self.net, self.layout_choice)  # (a swap made by another net is not shown)
         self._jobs[self.worker.swap(masks, self.net, self.layout_choice)] = "swap"
         self.statusBar().showMessage(f"Swapping {which} masks…", 3000)
 
     def _swap_is_current(self) -> bool:
-        return self._swap_versions == {n: s.versions() for n, s in self.subjects.items()}
+        return (self._swap_versions == {n: s.versions() for n, s in self.subjects.items()}
+                and self._swap_settings == (self.net, self.layout_choice))
 
     def _on_swap(self, job_id: int, result: dict) -> None:
         if not self._swap_is_current():
-            self.statusBar().showMessage("Swap dropped: the masks changed meanwhile; swap again", 6000)
+            self.statusBar().showMessage("Swap dropped: the masks or the net changed meanwhile; swap again", 6000)
             return
         # The originals first, then the exchanged bodies, each under the subject whose masks it keeps most
         # of: its frontal mask after a lateral swap, its lateral mask after a frontal one.
@@ -907,7 +910,8 @@ class MainWindow(SessionMixin, QMainWindow):
         view = "lateral" if self._swap_kind == "lateral" else "front"
         if not self._swap_is_current():  # the bodies shown are of masks that are gone
             self.end_comparison()
-            self.statusBar().showMessage("Not swapped: the masks changed since the swap was shown; swap again", 6000)
+            self.statusBar().showMessage("Not swapped: the masks or the net changed since the swap was shown; swap "
+                                         "again", 6000)
             return
         a, b = self.subjects["A"].docs[view], self.subjects["B"].docs[view]
         mask_a, mask_b = a.snapshot(), b.snapshot()

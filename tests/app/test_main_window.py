@@ -1322,8 +1322,9 @@ def test_refine_cancelled_midway_keeps_the_best_body_so_far(qtbot, window, predi
 
     from shapemask_studio.core import refine as refine_module
 
-    monkeypatch.setattr(refine_module, "refine", functools.partial(refine_module.refine,
-                                                                   config=RefineConfig(min_start_iou=0.9)))
+    # (no time budget: the cancel, not the clock of a loaded machine, stops it)
+    monkeypatch.setattr(refine_module, "refine", functools.partial(
+        refine_module.refine, config=RefineConfig(min_start_iou=0.9, max_seconds=0)))
     draw_body(qtbot, window, predictor)
     window.set_net("lateral")
     wait_settled(qtbot, window)
@@ -1737,6 +1738,12 @@ def test_a_swap_shown_ends_with_a_change_of_net_and_keep_says_what_it_exchanges(
     window.set_net("frontal")
     assert not window.body_view.comparing and not window.subjects_panel.keep.isEnabled()
     assert window.subjects_panel.keep.text() == "Keep the swap"
+    # a swap still on its way when the net changes is dropped, not shown as if the frontal net had made it
+    window.swap("lateral")
+    window.set_net("joint")
+    qtbot.waitUntil(lambda: "swap" not in window._jobs.values(), timeout=SETTLE_TIMEOUT_MS)
+    qtbot.wait(50)
+    assert not window.body_view.comparing and not window.subjects_panel.keep.isEnabled()
 
 
 def test_undo_and_redo_are_enabled_where_there_is_a_step(qtbot, window, predictor):
@@ -1762,9 +1769,13 @@ def test_undo_and_redo_are_enabled_where_there_is_a_step(qtbot, window, predicto
 
 
 def test_a_letter_typed_in_a_combo_box_is_the_boxs(qtbot, window):
-    """O chose "off" in the heatmap box, and also toggled the overlap (a one-key shortcut)."""
-    overlap = window.act["overlap"].isChecked()
+    """O chose "off" in the heatmap box, and also toggled the overlap (a one-key shortcut); M in the Scan panel's
+    Unit box toggled the mirror."""
+    overlap, mirror = window.act["overlap"].isChecked(), window.act["mirror"].isChecked()
     window.heatmap_combo.setFocus()
     qtbot.keyClick(window.heatmap_combo, Qt.Key.Key_O, Qt.KeyboardModifier.NoModifier)
     assert window.act["overlap"].isChecked() == overlap
     assert window.heatmap_combo.currentText() == "off"
+    unit = window.scan_panel.frame_boxes["unit"]
+    qtbot.keyClick(unit, Qt.Key.Key_M, Qt.KeyboardModifier.NoModifier)
+    assert window.act["mirror"].isChecked() == mirror and unit.currentText() == "m"

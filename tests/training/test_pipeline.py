@@ -493,6 +493,13 @@ def test_the_stage_command_refuses_what_it_cannot_do_with_a_message(tmp_path, ca
     (tmp_path / "c.toml").write_text("linear = 3\n")
     with pytest.raises(SystemExit, match="linear = 3: expected bool"):
         main(["train-joint", f"--config={tmp_path / 'c.toml'}"])
+    for line, says in (('out_dir = 5', "expected str"), ("segmerge_subspaces = [50.7]", "expected int"),
+                       ("segmerge_levels = 1.5", "expected a list"), ('segmerge_levels = ["x"]', "could not convert")):
+        (tmp_path / "c.toml").write_text(line + "\n")
+        with pytest.raises(SystemExit, match=says):
+            main(["augment", f"--config={tmp_path / 'c.toml'}"])
+    with pytest.raises(SystemExit, match="--segmerge_levels=a,b: not a tuple"):
+        main(["augment", "--segmerge_levels=a,b"])
     # every stage lists its options
     assert main(["render", "--help"]) == 0 and "--render_rows=480" in capsys.readouterr().out
     assert main(["all", "--help"]) == 0 and "--from" in capsys.readouterr().out
