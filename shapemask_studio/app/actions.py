@@ -21,6 +21,9 @@ STYLE_SHEET = (
     "QPushButton, QToolButton, QComboBox, QDoubleSpinBox { background: #2d333b; border: 1px solid #444c56;"
     " border-radius: 3px; padding: 3px 8px; }"
     "QToolButton:checked { background: #1f6feb; }"
+    # (a control that cannot act now looks it: the style above gave it the same colours)
+    "QPushButton:disabled, QToolButton:disabled, QComboBox:disabled, QDoubleSpinBox:disabled { color: #545d68;"
+    " background: #22272e; border-color: #373e47; }"
     "QTableWidget { background: #161b22; gridline-color: #30363d; }"
     "QHeaderView::section { background: #22272e; color: #8b949e; border: 0; }"
     "QProgressBar { border: 1px solid #444c56; border-radius: 3px; text-align: center; }"
