@@ -173,6 +173,9 @@ def cmd_reconstruct(args) -> dict:
         raise ShapeMaskError("give a frontal mask (--front), a lateral mask (--lateral), both, or a --scan")
     if not args.scan and any(x is not None for x in (args.unit, args.up, args.facing)):
         raise ShapeMaskError("--unit, --up and --facing apply to --scan only")
+    if args.scan and args.y_up:
+        raise ShapeMaskError("--y-up applies to a body from masks: a body fitted to a scan is written in the scan's own "
+                             "frame and units")
     if args.scan and args.lateral_layout != "auto":
         raise ShapeMaskError("--lateral-layout applies to a lateral mask image: a scan's masks are drawn in the "
                              "weights' own layout")
@@ -225,7 +228,9 @@ def cmd_reconstruct(args) -> dict:
             deviation_mm = np.linalg.norm(vertices - export.to_canonical(space.mean, height_cm), axis=1) * 1000
             colors = export.heatmap_colors(deviation_mm)
             report["heatmap"] = "distance from the mean body, mm"
-        header += f"\nstature {height_cm:g} cm, {export.CANONICAL_FRAME_NOTE}"
+        if args.y_up:
+            vertices = export.to_y_up(vertices)
+        header += f"\nstature {height_cm:g} cm, {export.Y_UP_FRAME_NOTE if args.y_up else export.CANONICAL_FRAME_NOTE}"
 
     measurements = measure.measure(pred.vertices, space, height_cm)
     report.update(_prediction_report(pred, measurements))
@@ -238,7 +243,7 @@ def cmd_reconstruct(args) -> dict:
                                                          Path(args.scan).name)
         else:
             files[skel_path] = export.skeleton_json(pred.joints, pred.vertices, space.joint_names,
-                                                    space.joint_parents, height_cm)
+                                                    space.joint_parents, height_cm, y_up=args.y_up)
     if masks_dir is not None:
         mask_files = _mask_files(masks_dir, pred)
         for path in mask_files:
@@ -367,8 +372,10 @@ def cmd_swap(args) -> dict:
         path = out_dir / f"{name}.obj"
         header = (f"shapemask swap: front {Path(front).name} + lateral {Path(lateral).name}"
                   + _how_made(pred, args.refine)
-                  + f"\nstature {height_cm:g} cm, {export.CANONICAL_FRAME_NOTE}")
-        files[path] = export.to_obj(export.to_canonical(pred.vertices, height_cm), space.faces, header=header)
+                  + f"\nstature {height_cm:g} cm, "
+                  + (export.Y_UP_FRAME_NOTE if args.y_up else export.CANONICAL_FRAME_NOTE))
+        body = export.to_canonical(pred.vertices, height_cm)
+        files[path] = export.to_obj(export.to_y_up(body) if args.y_up else body, space.faces, header=header)
         entry = {"front": str(front), "lateral": str(lateral), "obj": str(path)}
         entry.update(_prediction_report(pred, measure.measure(pred.vertices, space, height_cm)))
         entry["warnings"] = _fit_warnings(pred, predictor=predictor)
@@ -402,6 +409,11 @@ def build_parser() -> argparse.ArgumentParser:
     def json_option(p):
         p.add_argument("--json", action="store_true", help="print a JSON report on stdout")
 
+    def y_up_option(p):
+        p.add_argument("--y-up", action="store_true",
+                       help="write the body (and skeleton) with Y up and the body facing +Z, as Maya, Unity and "
+                            "three.js expect (default: DESIGN.md's canonical frame, Z up, facing -Y); not with --scan")
+
     def layout_option(p):
         p.add_argument("--lateral-layout", choices=LAYOUT_CHOICES, default="auto",
                        help="what a lateral mask shows: the whole side silhouette, or the paper's layout (the arms "
@@ -426,6 +438,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write the network inputs and the body's own masks (both views) as PNG")
     r.add_argument("--heatmap", action="store_true",
                    help="vertex colours: distance to the scan, or from the mean body for masks")
+    y_up_option(r)
     layout_option(r)
     scan_frame_options(r)
     json_option(r)
@@ -450,6 +463,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where a_front_b_lateral.obj, b_front_a_lateral.obj and swap.json are written")
     s.add_argument("--height-cm", type=float, default=170.0, metavar="H", help="stature of both bodies")
     s.add_argument("--refine", action="store_true", help="refine each body as reconstruct --refine does")
+    y_up_option(s)
     layout_option(s)
     json_option(s)
     s.set_defaults(func=cmd_swap)

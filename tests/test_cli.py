@@ -276,6 +276,20 @@ def test_masks_from_a_scan(inputs, tmp_path, capsys):
         in stdout, "the report says which layout lateral.png is in"
 
 
+def test_a_body_is_written_y_up_for_maya_and_unity_on_request(inputs, tmp_path, capsys):
+    base = ["reconstruct", "--front", inputs["a_front"], "--lateral", inputs["a_lateral"], "--height-cm", "180"]
+    assert run([*base, "--out", tmp_path / "z.obj"], capsys)[0] == 0
+    rc, _, err = run([*base, "--out", tmp_path / "y.obj", "--y-up", "--skeleton", tmp_path / "y.json"], capsys)
+    assert rc == 0, err
+    z, y = (np.asarray(_obj(tmp_path / f"{k}.obj").vertices) for k in "zy")
+    np.testing.assert_allclose(y, np.c_[z[:, 0], z[:, 2], -z[:, 1]], atol=1e-6)
+    assert "Y up, facing +Z" in (tmp_path / "y.obj").read_text()[:400]
+    skel = json.loads((tmp_path / "y.json").read_text())
+    assert skel["frame"].startswith("Y up") and max(j["position"][1] for j in skel["joints"]) < 1.8
+    rc, _, err = run(["reconstruct", "--scan", inputs["scan"], "--out", tmp_path / "s.obj", "--y-up"], capsys)
+    assert rc == 2 and "scan's own frame" in err
+
+
 def test_swap(inputs, tmp_path, capsys):
     rc, stdout, err = run(["swap", "--a-front", inputs["a_front"], "--a-lateral", inputs["a_lateral"],
                            "--b-front", inputs["b_front"], "--b-lateral", inputs["b_lateral"],

@@ -1078,6 +1078,7 @@ class MainWindow(SessionMixin, QMainWindow):
             # units (as the CLI writes it), so that it overlays the scan in another program.
             scan = self.scan if subj.shown.frame == "scan" else None
             scan_name = self.scan_name
+            y_up = self.export_panel.y_up.isChecked()  # (masks' bodies: one over a scan keeps the scan's frame)
             if scan is not None:
                 from shapemask_studio.core.scan_import import place_on_scan, scan_frame_note
 
@@ -1092,6 +1093,9 @@ class MainWindow(SessionMixin, QMainWindow):
                 if scan is not None:
                     header += "\n" + scan_frame_note(scan, scan_name)
                     files = {Path(path): lambda: ex.to_obj(on_scan()[0], faces, header=header)}
+                elif y_up:
+                    header += f", stature {h:.1f} cm\n{ex.Y_UP_FRAME_NOTE}"
+                    files = {Path(path): lambda: ex.to_obj(ex.to_y_up(ex.to_canonical(v, h)), faces, header=header)}
                 else:
                     header += f", stature {h:.1f} cm\n{ex.CANONICAL_FRAME_NOTE}"
                     files = {Path(path): lambda: ex.to_obj(ex.to_canonical(v, h), faces, header=header)}
@@ -1107,7 +1111,7 @@ class MainWindow(SessionMixin, QMainWindow):
                 if scan is not None:
                     files = {Path(path): lambda: ex.scan_skeleton_json(on_scan()[1], names, parents, scan, scan_name)}
                 else:
-                    files = {Path(path): lambda: ex.skeleton_json(j, v, names, parents, h)}
+                    files = {Path(path): lambda: ex.skeleton_json(j, v, names, parents, h, y_up=y_up)}
             else:
                 raise ValueError(kind)
         job = self.worker.export(files)

@@ -243,8 +243,13 @@ class ExportPanel(QGroupBox):
             b.clicked.connect(lambda _=False, k=kind: self.export_requested.emit(k))
             row.addWidget(b)
             self.buttons[kind] = b
+        self.y_up = QCheckBox("Y up (Maya, Unity, three.js)", self)
+        self.y_up.setToolTip("Write the OBJ and the skeleton with Y up and the body facing +Z; unchecked, in the "
+                             "canonical frame (Z up, facing -Y: Blender with Up axis Z, Forward axis Y). A body "
+                             "over a scan is written in the scan's frame either way")
         lay = QFormLayout(self)
         lay.addRow("Stature", self.height_cm)
+        lay.addRow(self.y_up)
         lay.addRow(row)
 
 

@@ -96,6 +96,17 @@ def _format_rows(values: np.ndarray, prefix: str, fmt: str) -> str:
 CANONICAL_FRAME_NOTE = "canonical frame: metres, Z up, facing -Y (Blender: import with Up axis Z, Forward axis Y)"
 
 
+#: the header line of a body written for a Y-up program (Maya, Unity, three.js): the canonical frame turned
+#: -90 deg about X (a rotation: +X stays the body's left)
+Y_UP_FRAME_NOTE = "Y-up frame: metres, Y up, facing +Z (the canonical frame turned -90 deg about X)"
+
+
+def to_y_up(points: np.ndarray) -> np.ndarray:
+    """Canonical points (Z up, facing -Y) -> the Y-up frame (Y up, facing +Z): ``(x, y, z) -> (x, z, -y)``."""
+    p = np.asarray(points, np.float64)
+    return np.stack([p[..., 0], p[..., 2], -p[..., 1]], axis=-1)
+
+
 def to_obj(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None, header: str = "") -> str:
     """A triangle mesh as Wavefront OBJ text.
 
@@ -142,8 +153,9 @@ def to_obj(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = 
 
 # -------------------------------------------------------------- skeleton
 def skeleton_json(joints_norm: np.ndarray, vertices_norm: np.ndarray, names, parents,
-                  height_cm: float = DEFAULT_HEIGHT_CM) -> str:
-    """The skeleton as JSON text, in the canonical frame of the body it belongs to.
+                  height_cm: float = DEFAULT_HEIGHT_CM, y_up: bool = False) -> str:
+    """The skeleton as JSON text, in the canonical frame of the body it belongs to (``y_up``: in the Y-up
+    frame, :func:`to_y_up`, as the body's OBJ written with it).
 
     Parameters
     ----------
@@ -162,7 +174,10 @@ def skeleton_json(joints_norm: np.ndarray, vertices_norm: np.ndarray, names, par
     if j.ndim != 2 or j.shape[1] != 3 or len(j) != len(names) or len(names) != len(parents):
         raise ShapeMaskError(f"joints {j.shape}, {len(names)} names and {len(parents)} parents do not match")
     offset, scale = canonical_transform(vertices_norm, height_cm)
-    data = skeleton_dict(names, np.asarray(parents), (j - offset) * scale)
+    positions = (j - offset) * scale
+    data = skeleton_dict(names, np.asarray(parents), to_y_up(positions) if y_up else positions)
+    if y_up:
+        data["frame"] = "Y up (Y up, facing +Z, +X the body's left)"
     data["height_cm"] = float(height_cm)
     return json.dumps(data, indent=1) + "\n"
 

@@ -405,6 +405,21 @@ def test_a_body_shown_over_a_scan_is_exported_over_it_in_its_frame_and_units(qtb
     assert np.all(joints.min(axis=0) >= fitted.min(axis=0)) and np.all(joints.max(axis=0) <= fitted.max(axis=0))
 
 
+def test_the_export_panels_y_up_box_writes_the_body_and_skeleton_y_up(qtbot, window, predictor, tmp_path):
+    draw_body(qtbot, window, predictor)
+    window.export("obj", str(tmp_path / "z.obj"))
+    window.export_panel.y_up.setChecked(True)
+    window.export("obj", str(tmp_path / "y.obj"))
+    window.export("skeleton", str(tmp_path / "y.json"))
+    qtbot.waitUntil(lambda: all((tmp_path / n).exists() for n in ("z.obj", "y.obj", "y.json")),
+                    timeout=SETTLE_TIMEOUT_MS)
+    z, y = ([line.split()[1:4] for line in (tmp_path / n).read_text().splitlines() if line.startswith("v ")]
+            for n in ("z.obj", "y.obj"))
+    z, y = np.asarray(z, float), np.asarray(y, float)
+    np.testing.assert_allclose(y, np.c_[z[:, 0], z[:, 2], -z[:, 1]], atol=1e-6)
+    assert json.loads((tmp_path / "y.json").read_text())["frame"].startswith("Y up")
+
+
 def test_the_scan_panel_sets_the_unit_up_and_facing_and_imports_again(qtbot, window, predictor, tmp_path):
     """Where detection gets a scan's frame wrong, the Scan panel's boxes give it: a unit that makes a giant is
     refused with what to set, and setting the boxes imports the same scan again with them (the panel says what

@@ -266,3 +266,15 @@ def test_a_rename_failing_midway_puts_the_replaced_files_back(tmp_path, monkeypa
     export.write_all_atomic(files)  # and when nothing fails, every file is new and nothing is left over
     assert (tmp_path / "a.obj").read_text() == "new a" and (tmp_path / "c.png").read_bytes() == b"new c"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.obj", "b.json", "c.png"]
+
+
+def test_the_y_up_frame_is_the_canonical_one_turned_upright_for_y_up_programs(body_space, sampled_bodies):
+    v = export.to_canonical(sampled_bodies[0], 170.0)
+    y = export.to_y_up(v)
+    assert y[:, 1].min() == pytest.approx(0.0) and np.ptp(y[:, 1]) == pytest.approx(1.70)  # standing on y = 0
+    np.testing.assert_allclose(y[:, 0], v[:, 0])  # +X stays the body's left (a rotation, not a mirror)
+    feet = v[:, 2] < 0.03  # the toes, which point to -Y in the canonical frame, point to +Z
+    assert np.argmax(y[feet, 2]) == np.argmin(v[feet, 1])
+    skel = json.loads(export.skeleton_json(body_space.joint_mean, body_space.mean, body_space.joint_names,
+                                           body_space.joint_parents, 170.0, y_up=True))
+    assert skel["frame"].startswith("Y up") and min(j["position"][1] for j in skel["joints"]) > 0
