@@ -182,6 +182,7 @@ def cmd_reconstruct(args) -> dict:
     inputs = (args.scan, args.front, args.lateral)
     out = _check_out_file(args.out, ".obj", "--out", inputs)
     skel_path = _check_out_file(args.skeleton, ".json", "--skeleton", inputs) if args.skeleton else None
+    csv_path = _check_out_file(args.measurements, ".csv", "--measurements", inputs) if args.measurements else None
     masks_dir = _check_out_dir(args.masks_dir, "--masks-dir") if args.masks_dir else None
     if args.height_cm is not None:
         export.check_height_cm(args.height_cm)
@@ -244,6 +245,10 @@ def cmd_reconstruct(args) -> dict:
         else:
             files[skel_path] = export.skeleton_json(pred.joints, pred.vertices, space.joint_names,
                                                     space.joint_parents, height_cm, y_up=args.y_up)
+    if csv_path is not None:
+        given = ", ".join(f"{k} {Path(v).name}" for k, v in report["input"].items())
+        made_from = f"{given}, {pred.net} net, stature {height_cm:g} cm"
+        files[csv_path] = export.measurements_csv(measurements, "shapemask reconstruct: " + made_from)
     if masks_dir is not None:
         mask_files = _mask_files(masks_dir, pred)
         for path in mask_files:
@@ -434,6 +439,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refine the body against the masks' silhouettes (needs both masks; a body whose "
                         "silhouette IoU is under the gate is kept as the network made it)")
     r.add_argument("--skeleton", metavar="OUT.json", help="also write the skeleton (joints, parents, positions)")
+    r.add_argument("--measurements", metavar="OUT.csv",
+                   help="also write the body's measurements (cm, at --height-cm) as CSV for a spreadsheet")
     r.add_argument("--masks-dir", metavar="DIR",
                    help="also write the network inputs and the body's own masks (both views) as PNG")
     r.add_argument("--heatmap", action="store_true",

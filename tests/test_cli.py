@@ -290,6 +290,24 @@ def test_a_body_is_written_y_up_for_maya_and_unity_on_request(inputs, tmp_path, 
     assert rc == 2 and "scan's own frame" in err
 
 
+def test_the_measurements_are_written_as_csv(inputs, tmp_path, capsys):
+    import csv
+
+    rc, stdout, err = run(["reconstruct", "--front", inputs["a_front"], "--lateral", inputs["a_lateral"], "--json",
+                           "--height-cm", "176", "--out", tmp_path / "b.obj", "--measurements", tmp_path / "m.csv"],
+                          capsys)
+    assert rc == 0, err
+    rows = list(csv.reader((tmp_path / "m.csv").open()))
+    table = {r[0]: r[1] for r in rows[1:-1]}
+    reported = json.loads(stdout)["measurements_cm"]
+    assert set(table) == set(reported) and float(table["stature"]) == 176.0
+    assert all(float(table[k]) == pytest.approx(v, abs=0.05) for k, v in reported.items() if v is not None)
+    assert rows[-1][0] == "source" and "a_front.png" in rows[-1][2]
+    rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "c.obj", "--measurements",
+                      tmp_path / "m.txt"], capsys)
+    assert rc == 2 and ".csv" in err
+
+
 def test_swap(inputs, tmp_path, capsys):
     rc, stdout, err = run(["swap", "--a-front", inputs["a_front"], "--a-lateral", inputs["a_lateral"],
                            "--b-front", inputs["b_front"], "--b-lateral", inputs["b_lateral"],

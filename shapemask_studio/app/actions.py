@@ -87,6 +87,7 @@ def build_actions(w) -> dict:
     act["save_masks"] = A("Save masks (PNG)…", lambda: w.export("masks"))
     act["export_obj"] = A("Export OBJ…", lambda: w.export("obj"), "Ctrl+E")
     act["export_skeleton"] = A("Export skeleton JSON…", lambda: w.export("skeleton"))
+    act["export_measurements"] = A("Export measurements CSV…", lambda: w.export("measurements"))
     act["quit"] = A("Quit", w.close, QKeySequence.StandardKey.Quit)
     act["undo"] = A("Undo", w.undo, "Ctrl+Z", tip="Undo the last stroke (Ctrl+Z)")
     act["redo"] = A("Redo", w.redo, ["Ctrl+Shift+Z", "Ctrl+Y"], tip="Redo (Ctrl+Shift+Z)")
@@ -125,7 +126,7 @@ def build_actions(w) -> dict:
     m = w.menuBar()
     file_menu = m.addMenu("&File")
     for k in ("open", "save", None, "load_front", "load_lateral", "save_masks", None, "import_scan", None,
-              "export_obj", "export_skeleton", None, "quit"):
+              "export_obj", "export_skeleton", "export_measurements", None, "quit"):
         file_menu.addSeparator() if k is None else file_menu.addAction(act[k])
     edit = m.addMenu("&Edit")
     for k in ("undo", "redo", None, "clear", "clear_all", "mean", "use_ghost", None, "brush", "eraser",

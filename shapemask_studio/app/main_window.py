@@ -1099,6 +1099,20 @@ class MainWindow(SessionMixin, QMainWindow):
                 else:
                     header += f", stature {h:.1f} cm\n{ex.CANONICAL_FRAME_NOTE}"
                     files = {Path(path): lambda: ex.to_obj(ex.to_canonical(v, h), faces, header=header)}
+            elif kind == "measurements":
+                ex_ok = subj.extras is not None and subj.extras_id == subj.shown_id
+                values = subj.extras.measurements if ex_ok else None
+                if values is None or not self._at_this_stature(subj.extras.height_cm):
+                    why = subj.extras.measure_error if ex_ok and subj.extras.measure_error else "they are being made"
+                    self.show_error(f"This body's measurements are not there yet ({why}).", "Export measurements")
+                    return None
+                path = path or self._ask_save("Export the measurements as CSV", "CSV (*.csv)",
+                                              f"measurements_{subj.name}.csv", ".csv")
+                if not path:
+                    return None
+                source = f"ShapeMask Studio, subject {subj.name}, net {pred.net}, stature {h:g} cm"
+                values = dict(values)
+                files = {Path(path): lambda: ex.measurements_csv(values, source)}
             elif kind == "skeleton":
                 if len(pred.joints) == 0:
                     self.show_error("This body space has no skeleton regressor.", "Export skeleton")

@@ -223,7 +223,7 @@ class ScanPanel(QGroupBox):
 class ExportPanel(QGroupBox):
     """Stature and the export buttons."""
 
-    export_requested = Signal(str)  # "obj", "skeleton", "masks"
+    export_requested = Signal(str)  # "obj", "skeleton", "measurements", "masks"
     height_changed = Signal(float)
 
     def __init__(self, parent: QWidget | None = None):
@@ -238,7 +238,8 @@ class ExportPanel(QGroupBox):
         self.height_cm.valueChanged.connect(self.height_changed.emit)
         self.buttons = {}
         row = QHBoxLayout()
-        for kind, text in (("obj", "OBJ…"), ("skeleton", "Skeleton JSON…"), ("masks", "Masks PNG…")):
+        for kind, text in (("obj", "OBJ…"), ("skeleton", "Skeleton JSON…"), ("measurements", "Measurements CSV…"),
+                           ("masks", "Masks PNG…")):
             b = QPushButton(text, self)
             b.clicked.connect(lambda _=False, k=kind: self.export_requested.emit(k))
             row.addWidget(b)

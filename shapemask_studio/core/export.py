@@ -151,6 +151,26 @@ def to_obj(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = 
     return head + _format_rows(rows, "v ", fmt) + "s 1\n" + _format_rows(f.astype(np.int64) + 1, "f ", "%d %d %d")
 
 
+# ---------------------------------------------------------- measurements
+def measurements_csv(measurements: dict, source: str = "") -> str:
+    """A body's measurements (``core.measure.measure``: name -> cm) as CSV text for a spreadsheet: a header row,
+    then ``measurement, cm, definition`` a row (a measurement that could not be taken has an empty value), then,
+    where given, a ``source`` row (which masks, net and stature made the body)."""
+    import csv
+
+    from shapemask_studio.core.measure import DEFINITIONS
+
+    out = io.StringIO()
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow(["measurement", "cm", "definition"])
+    for name, value in measurements.items():
+        v = float(value)
+        w.writerow([name, f"{v:.1f}" if np.isfinite(v) else "", DEFINITIONS.get(name, "")])
+    if source:
+        w.writerow(["source", "", source])
+    return out.getvalue()
+
+
 # -------------------------------------------------------------- skeleton
 def skeleton_json(joints_norm: np.ndarray, vertices_norm: np.ndarray, names, parents,
                   height_cm: float = DEFAULT_HEIGHT_CM, y_up: bool = False) -> str:

@@ -420,6 +420,20 @@ def test_the_export_panels_y_up_box_writes_the_body_and_skeleton_y_up(qtbot, win
     assert json.loads((tmp_path / "y.json").read_text())["frame"].startswith("Y up")
 
 
+def test_the_measurements_shown_are_exported_as_csv(qtbot, window, predictor, tmp_path):
+    import csv
+
+    draw_body(qtbot, window, predictor)
+    window.export("measurements", str(tmp_path / "m.csv"))
+    qtbot.waitUntil(lambda: (tmp_path / "m.csv").exists(), timeout=SETTLE_TIMEOUT_MS)
+    rows = list(csv.reader((tmp_path / "m.csv").open()))
+    assert rows[0] == ["measurement", "cm", "definition"]
+    table = {r[0]: r[1] for r in rows[1:] if r[0] != "source"}
+    shown = window.measurements.values
+    assert set(table) == set(shown) and all(float(table[k]) == pytest.approx(shown[k], abs=0.05) for k in shown)
+    assert rows[-1][0] == "source" and "subject A" in rows[-1][2] and "stature 170 cm" in rows[-1][2]
+
+
 def test_the_scan_panel_sets_the_unit_up_and_facing_and_imports_again(qtbot, window, predictor, tmp_path):
     """Where detection gets a scan's frame wrong, the Scan panel's boxes give it: a unit that makes a giant is
     refused with what to set, and setting the boxes imports the same scan again with them (the panel says what
