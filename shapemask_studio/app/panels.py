@@ -237,12 +237,12 @@ class ExportPanel(QGroupBox):
         self.height_cm.setKeyboardTracking(False)
         self.height_cm.valueChanged.connect(self.height_changed.emit)
         self.buttons = {}
-        row = QHBoxLayout()
-        for kind, text in (("obj", "OBJ…"), ("skeleton", "Skeleton JSON…"), ("measurements", "Measurements CSV…"),
-                           ("masks", "Masks PNG…")):
+        row = QGridLayout()  # (two by two: four in a row ran past the panel's width)
+        for i, (kind, text) in enumerate((("obj", "OBJ…"), ("skeleton", "Skeleton JSON…"),
+                                          ("measurements", "Measurements CSV…"), ("masks", "Masks PNG…"))):
             b = QPushButton(text, self)
             b.clicked.connect(lambda _=False, k=kind: self.export_requested.emit(k))
-            row.addWidget(b)
+            row.addWidget(b, i // 2, i % 2)
             self.buttons[kind] = b
         self.y_up = QCheckBox("Y up (Maya, Unity, three.js)", self)
         self.y_up.setToolTip("Write the OBJ and the skeleton with Y up and the body facing +Z; unchecked, in the "
