@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pyvista as pv
 from PySide6.QtCore import QTimer, Qt, Signal
-from PySide6.QtWidgets import QHBoxLayout, QLabel, QToolButton, QVBoxLayout, QWidget
+from PySide6.QtWidgets import QHBoxLayout, QLabel, QSizePolicy, QToolButton, QVBoxLayout, QWidget
 from pyvistaqt import QtInteractor
 
 from shapemask_studio.app.canvas import make_native
@@ -100,6 +100,14 @@ class _MeshSlot:
         self.mesh.Modified()
 
 
+class _Caption(QLabel):
+    """The 3D view's caption: its whole text is its tooltip too (a narrow view cuts the text)."""
+
+    def setText(self, text: str) -> None:  # noqa: N802 (Qt's name)
+        super().setText(text)
+        self.setToolTip(text)
+
+
 class BodyView(QWidget):
     """The 3D view of the current body (and what it is compared with).
 
@@ -127,10 +135,12 @@ class BodyView(QWidget):
             b.clicked.connect(lambda _=False, n=name: self.camera_preset(n))
             bar.addWidget(b)
             self.camera_buttons[name] = b
-        bar.addStretch(1)
-        self.caption = QLabel("", self)
+        bar.addSpacing(12)
+        self.caption = _Caption("", self)
         self.caption.setObjectName("bodyCaption")
-        bar.addWidget(self.caption)
+        # (its text may be cut where the view is narrow: it set the whole window's least width, past a --size asked)
+        self.caption.setSizePolicy(QSizePolicy.Policy.Ignored, QSizePolicy.Policy.Preferred)
+        bar.addWidget(self.caption, 1)  # (left-aligned: a cut keeps the subject and the net, loses the fit score)
         layout.addWidget(header)
         # No periodic re-render (auto_update): the view renders when something
         # changes, which matters on a machine with two busy cores.
