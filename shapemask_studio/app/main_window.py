@@ -102,6 +102,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self.model_error = ""
         self.scan = None
         self.scan_name = ""
+        self.space_error = ""  # why the body space could not be loaded ("" once it is)
         self.scan_path: str | None = None  # the scan imported last (again with the Scan panel's unit, up, facing)
         self.scan_subject: str | None = None  # the subject whose masks it gave (again into it)
         self._scan_job: int | None = None  # the scan import that counts: an older one, or a removed one, is dropped
@@ -436,8 +437,9 @@ class MainWindow(SessionMixin, QMainWindow):
             self.model_label.setText("Networks: not available")
             self.body_view.set_message(f"Networks not available: {message}\nYou can keep painting; "
                                        "install the weights, then use Body > Reload networks.")
-            self.show_error(f"The networks could not be loaded: {message}\n\nYou can keep painting.",
-                            "Networks not available")
+            if not self.space_error:  # (one box at start: the body space's said what to restore)
+                self.show_error(f"The networks could not be loaded: {message}\n\nYou can keep painting.",
+                                "Networks not available")
             self._start_pending_mean()  # (the body space's mean masks)
             return
         if kind == "refine":
@@ -461,6 +463,9 @@ class MainWindow(SessionMixin, QMainWindow):
             self.statusBar().showMessage(f"Autosave failed: {message}", 10000)
             self.errors.append(message)
             return
+        if kind == "space":
+            self.space_error = message
+            message += "\n\nYou can keep painting; restore the file, then use Body > Reload networks."
         titles = {"space": "Body space", "scan": "Import scan", "swap": "Swap", "export": "Export",
                   "session_read": "Open session", "session_write": "Save session", "mask_image": "Load mask"}
         self.show_error(message, titles.get(kind, "ShapeMask Studio"))
@@ -478,6 +483,7 @@ class MainWindow(SessionMixin, QMainWindow):
     def _on_space(self, job_id: int, info) -> None:
         from shapemask_studio.core.skeleton import bones
 
+        self.space_error = ""
         self.space_info = info
         self.space = info.space
         parents = np.asarray(self.space.joint_parents)
@@ -499,6 +505,8 @@ class MainWindow(SessionMixin, QMainWindow):
         # the layouts whose weights are there too (a lateral mask of one of them goes to its own weights)
         self.other_layouts = tuple(info.get("info", {}).get("other_layouts", ()))
         self.model_ready = True
+        if self.model_error:  # (the failure's message may still be on the status bar)
+            self.statusBar().showMessage("Networks loaded", 5000)
         self.model_error = ""
         self.model_label.setText("Networks: ready")
         self.body_view.set_message("")
@@ -835,10 +843,13 @@ class MainWindow(SessionMixin, QMainWindow):
         self.statusBar().showMessage("No ghost to use: draw one view, and the other shows the predicted one", 5000)
 
     def reload_networks(self) -> None:
-        """Load the networks again (newer weights, or ones installed after a failed start)."""
+        """Load the networks again (newer weights, or ones installed after a failed start), and the body space
+        where it failed to load (without it no body is drawn)."""
         if "model" in self._jobs.values():
             return
         self.model_label.setText("Networks: loading…")
+        if self.space is None and "space" not in self._jobs.values():
+            self._jobs[self.worker.load_space(self.doc_shape)] = "space"
         self._jobs[self.worker.load_model(self.doc_shape)] = "model"
 
     # ======================================================== reference

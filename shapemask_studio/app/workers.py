@@ -809,7 +809,10 @@ def _job_read_session(ctx: JobContext, path: str, doc_shape: tuple[int, int] | N
             data = fh.read(64 << 20)
     except OSError as exc:
         raise ShapeMaskError(f"cannot read {path}: {exc.strerror or exc}") from exc
-    state = load_session(data)
+    try:
+        state = load_session(data)
+    except ShapeMaskError as exc:  # (say which file: several may be opened one after the other)
+        raise ShapeMaskError(f"{os.path.basename(path)}: {exc}") from exc
     if doc_shape is not None:
         state.subjects = {name: dataclasses.replace(st, front=resample_mask(st.front, doc_shape),
                                                     lateral=resample_mask(st.lateral, doc_shape))

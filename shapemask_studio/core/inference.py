@@ -203,7 +203,10 @@ def _load_weights(path: Path, kind: str, body_space_sha: str | None) -> dict:
         raise ShapeMaskError(f"cannot read weights {path}: the file is corrupt or not a ShapeMask weights file "
                              f"({type(exc).__name__}); restore it from the release or retrain") from exc
     if not isinstance(ck, dict) or ck.get("format") != WEIGHTS_FORMAT or ck.get("kind") != kind:
-        raise ShapeMaskError(f"{path} is not a ShapeMask {kind} weights file (format {WEIGHTS_FORMAT})")
+        what = (f"it is a {ck.get('view') or ''} {ck.get('kind')} file".replace("  ", " ")
+                if isinstance(ck, dict) and ck.get("format") == WEIGHTS_FORMAT else f"format {WEIGHTS_FORMAT}")
+        raise ShapeMaskError(f"{path} is not a ShapeMask {kind} weights file ({what}); restore it from the release "
+                             "or retrain")
     for key, may_be_none in (("config", True), ("readout_config", True), ("args", False)):  # (read with .get, **)
         value = ck.get(key)
         if key in ck and not isinstance(value, dict) and not (may_be_none and value is None):

@@ -198,13 +198,18 @@ def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int)
         if len(f) <= 1.3 * target_faces:
             break
         cell *= np.sqrt(len(f) / target_faces)
-    used, f = np.unique(f, return_inverse=True)
-    return merged[used], f.reshape(-1, 3)
+    return _compact(merged, f)
 
 
 def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    used, inverse = np.unique(faces, return_inverse=True)
-    return vertices[used], inverse.reshape(-1, 3).astype(np.int64)
+    """The vertices the faces use, in their order, and the faces renumbered to them: as ``np.unique(faces,
+    return_inverse=True)`` gives, in O(n) without its sort (half a second of the GIL on a 7 M-face scan, the app's
+    brush and 3D view frozen meanwhile)."""
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    used = np.zeros(len(vertices), bool)
+    used[f.ravel()] = True
+    remap = np.cumsum(used) - 1
+    return vertices[used], remap[f]
 
 
 # --------------------------------------------------------------- loading
@@ -350,6 +355,31 @@ class _Renamed(io.BufferedReader):
     name = ""
 
 
+def _gltf_external_bytes(path: Path) -> int:
+    """The bytes of the files a .gltf refers to (its buffers and images, beside it; embedded data: URIs count in
+    the .gltf itself), so that a small .gltf cannot load a huge buffer past the size limit; a file it names that
+    is not there is said as such."""
+    import json
+    from urllib.parse import unquote
+
+    try:
+        doc = json.loads(path.read_bytes())
+    except (OSError, ValueError) as exc:
+        raise ShapeMaskError(f"cannot read scan {path.name}: not a glTF JSON file ({type(exc).__name__}: {exc})") from None
+    total = 0
+    for what in ("buffers", "images"):
+        for item in doc.get(what, []) if isinstance(doc, dict) else []:
+            uri = item.get("uri") if isinstance(item, dict) else None
+            if not isinstance(uri, str) or uri.startswith("data:"):
+                continue
+            ref = path.parent / unquote(uri)
+            if not ref.is_file():
+                raise ShapeMaskError(f"cannot read scan {path.name}: the file {uri} it refers to is not beside it "
+                                     f"in {path.parent}")
+            total += ref.stat().st_size
+    return total
+
+
 def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     """Read a mesh file (OBJ, PLY, STL, OFF, GLB/glTF) -> (vertices (V, 3) float64, faces (F, 3) int64).
 
@@ -369,6 +399,8 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     size = path.stat().st_size
     if size == 0:
         raise ShapeMaskError(f"scan is an empty file: {path}")
+    if suffix == ".gltf":  # (its buffers and images are files beside it: they count, and must be there)
+        size += _gltf_external_bytes(path)
     if size > MAX_FILE_BYTES:
         raise ShapeMaskError(f"scan {path.name} is {size / 2**30:.1f} GiB, too large to load: "
                              f"decimate it below {MAX_FILE_BYTES >> 20} MiB first (loading takes some 30 times "

@@ -906,6 +906,7 @@ def test_bad_session_file_gives_message(qtbot, window, predictor, tmp_path, cont
     window.open_session(str(path))
     qtbot.waitUntil(lambda: len(window.errors) > n, timeout=SETTLE_TIMEOUT_MS)
     assert "session" in window.errors[-1].lower()
+    assert "bad.smsession" in window.errors[-1], "the message names the file"
     assert np.array_equal(window.document("front").mask, front)  # the drawing is kept
     assert window.isVisible()
 
@@ -1808,3 +1809,30 @@ def test_a_letter_typed_in_a_combo_box_is_the_boxs(qtbot, window):
     unit = window.scan_panel.frame_boxes["unit"]
     qtbot.keyClick(unit, Qt.Key.Key_M, Qt.KeyboardModifier.NoModifier)
     assert window.act["mirror"].isChecked() == mirror and unit.currentText() == "m"
+
+
+def test_reload_networks_brings_back_a_body_space_that_failed_to_load(qtbot, make_window, predictor):
+    """The start-up message says to restore the files and use Reload networks: the networks came back, the body
+    space (and so any body drawn) did not; and a second box stacked on the first."""
+    state = {"space": False, "model": False}
+
+    def space_loader():
+        if not state["space"]:
+            raise ShapeMaskError("body space not found: body_space.npz")
+        return predictor.space
+
+    def predictor_loader():
+        if not state["model"]:
+            raise ShapeMaskError("trained for another body space")
+        return predictor
+
+    w = make_window(space_loader=space_loader, predictor_loader=predictor_loader)
+    qtbot.waitUntil(lambda: bool(w.model_error), timeout=SETTLE_TIMEOUT_MS)
+    assert w.space is None and w.space_error and len(w._boxes) == 1, [b.text() for b in w._boxes]
+    assert "Reload networks" in w._boxes[0].text()
+    state.update(space=True, model=True)
+    w.reload_networks()
+    qtbot.waitUntil(lambda: w.model_ready and w.space is not None, timeout=SETTLE_TIMEOUT_MS)
+    assert w.statusBar().currentMessage() == "Networks loaded"
+    draw_body(qtbot, w, predictor)
+    assert w.subject.shown is not None

@@ -644,6 +644,21 @@ def test_too_large_files_are_refused(tmp_path, monkeypatch):
         scan_import.load_scan(path)
 
 
+def test_a_gltfs_buffers_count_towards_the_size_limit_and_must_be_there(tmp_path, monkeypatch):
+    """A 600-byte .gltf naming a 2 GiB .bin loaded it (10 s, 2.2 GB of memory): only the .gltf's size was checked."""
+    import json
+
+    doc = {"asset": {"version": "2.0"}, "buffers": [{"uri": "data.bin", "byteLength": 4000}]}
+    path = tmp_path / "scan.gltf"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ShapeMaskError, match="data.bin it refers to is not beside it"):
+        scan_import.load_scan(path)
+    (tmp_path / "data.bin").write_bytes(bytes(4000))
+    monkeypatch.setattr(scan_import, "MAX_FILE_BYTES", 2000)
+    with pytest.raises(ShapeMaskError, match="too large"):
+        scan_import.load_scan(path)
+
+
 @settings(max_examples=40, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.binary(min_size=1, max_size=2000), suffix=st.sampled_from(scan_import.SUFFIXES))
 def test_fuzzed_files_load_or_raise_a_clear_error(tmp_path, data, suffix):
@@ -683,3 +698,17 @@ def test_a_scan_whose_name_is_not_utf8_is_read_as_any_other(tmp_path, suffix):
     v1, f1 = scan_import.read_mesh(odd)
     np.testing.assert_array_equal(v0, v1)
     np.testing.assert_array_equal(f0, f1)
+
+
+def test_compacting_a_mesh_keeps_the_used_vertices_in_order_as_np_unique_does():
+    """(It was np.unique, whose sort held the GIL for half a second on a 7 M-face scan.)"""
+    from shapemask_studio.core.scan_import import _compact
+
+    rng = np.random.default_rng(3)
+    vertices = rng.random((500, 3))
+    faces = rng.integers(0, 400, (300, 3))
+    v, f = _compact(vertices, faces)
+    used, inverse = np.unique(faces, return_inverse=True)
+    np.testing.assert_array_equal(v, vertices[used])
+    np.testing.assert_array_equal(f, inverse.reshape(-1, 3))
+    assert f.dtype == np.int64 and f.max() == len(v) - 1
