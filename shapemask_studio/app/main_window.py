@@ -576,8 +576,18 @@ class MainWindow(SessionMixin, QMainWindow):
             self.measurements.set_measurements(None, "Not measured: " + result["message"])
             self.statusBar().showMessage(message, 10000)
 
+    def _settings_changed(self) -> None:
+        """A setting that a session holds with the drawing changed (the stature, the net, the side layout, the
+        reference): the autosave follows, as after a stroke."""
+        if not self._autosave_dirty:
+            self._dirty_since = time.monotonic()
+        self._autosave_dirty = True
+        if self.autosave_path is not None and not self._autosave_timer.isActive():
+            self._autosave_timer.start()
+
     def _remeasure_all(self) -> None:
         """The stature changed: measure the bodies shown again (the bodies stay as they are, refined or not)."""
+        self._settings_changed()
         for subj in self.subjects.values():
             self._remeasure(subj)
 
@@ -766,6 +776,8 @@ class MainWindow(SessionMixin, QMainWindow):
     def set_net(self, net: str) -> None:
         if net != self.net and self.body_view.comparing:
             self.end_comparison()  # (its four bodies were made by the other net)
+        if net != self.net:
+            self._settings_changed()
         self.net = net
         if self.net_combo.currentText() != net:
             self.net_combo.setCurrentText(net)
@@ -775,6 +787,8 @@ class MainWindow(SessionMixin, QMainWindow):
         """What the lateral masks show (``whole``, ``paper``), or ``auto``: read from each mask."""
         if choice != self.layout_choice and self.body_view.comparing:
             self.end_comparison()  # (its four bodies read the lateral masks the other way)
+        if choice != self.layout_choice:
+            self._settings_changed()
         self.layout_choice = choice
         if self.layout_combo.currentText() != choice:
             self.layout_combo.setCurrentText(choice)
@@ -862,11 +876,13 @@ class MainWindow(SessionMixin, QMainWindow):
         self.statusBar().showMessage("Current body pinned as the reference", 4000)
 
     def _clear_reference(self) -> None:
+        self._settings_changed()
         self.reference_coeffs = self.reference_vertices = None
         self.body_view.set_reference(None)
         self._update_heatmap(self.subject)
 
     def _set_reference_coeffs(self, coeffs, vertices=None) -> None:
+        self._settings_changed()
         self.reference_coeffs = np.asarray(coeffs, np.float32)
         if vertices is None and self.space is not None:
             vertices = self.space.to_vertices(self.reference_coeffs[: self.space.n_components])

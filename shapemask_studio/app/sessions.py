@@ -72,6 +72,7 @@ class SessionMixin:
         if len(unknown) == len(state.subjects):
             raise ShapeMaskError(f"the session's subjects ({', '.join(unknown)}) are none of this app's "
                                  f"({', '.join(self.subjects)}); nothing was loaded")
+        self._end_strokes()  # (a stroke under way is the drawing's, one undo away: not part of the session's step)
         for name, st in state.subjects.items():
             subj = self.subjects.get(name)
             if subj is None:
@@ -83,8 +84,9 @@ class SessionMixin:
                     if not np.array_equal(resample_mask(m, self.doc_shape), subj.docs[v].mask):
                         subj.docs[v].set_mask(m)
         self._apply_settings(state.settings)
-        # What the session does not hold goes: a scan (the file names it only) and a reference it has none of.
-        if self.scan is not None:
+        # What the session does not hold goes: a scan (the file names it only), also one still being imported
+        # (its masks would replace the session's), and a reference it has none of.
+        if self.scan is not None or self._scan_job is not None:
             self.remove_scan(refit=False)
         if state.reference_coeffs is not None:
             self._set_reference_coeffs(state.reference_coeffs)
@@ -120,8 +122,13 @@ class SessionMixin:
             self.export_panel.height_cm.setValue(float(h))
         if get("net", str) in ("auto", "frontal", "lateral", "joint"):
             self.net_combo.setCurrentText(s["net"])
-        if get("side_layout", str) in LAYOUT_CHOICES:
-            self.layout_combo.setCurrentText(s["side_layout"])
+        side = get("side_layout", str)
+        # (a layout these weights cannot read would give no body: "auto" then, which says what to redraw)
+        readable = not self.model_ready or side == "auto" or side in (self.lateral_layout, *self.other_layouts)
+        if side in LAYOUT_CHOICES and readable:
+            self.layout_combo.setCurrentText(side)
+        elif side in LAYOUT_CHOICES:
+            self.layout_combo.setCurrentText("auto")
         if get("heatmap", str) in HEATMAPS:
             self.set_heatmap_mode(s["heatmap"])
         for key in ("outline", "joints", "ghost", "skeleton", "overlap"):
@@ -138,7 +145,7 @@ class SessionMixin:
                                       "session" + SESSION_SUFFIX, SESSION_SUFFIX)
         if not path:
             return None
-        if not str(path).endswith(SESSION_SUFFIX):
+        if not str(path).lower().endswith(SESSION_SUFFIX):  # (Body.SMSESSION is one: as _ask_save reads it)
             path = str(path) + SESSION_SUFFIX
         data = self._guard("Save session", lambda: save_session(self.session_state()))
         if data is None:
@@ -149,8 +156,12 @@ class SessionMixin:
         return job
 
     def mask_versions(self) -> tuple:
-        """Every subject's masks' versions: what a session file or an autosave holds the drawing of."""
-        return tuple((name, subj.versions()) for name, subj in sorted(self.subjects.items()))
+        """What a session file or an autosave holds: every subject's masks' versions, and the settings that make
+        its bodies (the stature, the net, the side layout) and the pinned reference (a change of them alone was
+        not "unsaved": closing removed the autosave and lost it)."""
+        ref = None if self.reference_coeffs is None else np.asarray(self.reference_coeffs, np.float32).tobytes()
+        return (tuple((name, subj.versions()) for name, subj in sorted(self.subjects.items())),
+                (round(float(self.height_cm), 3), self.net, self.layout_choice, ref))
 
     def _on_session_write(self, job_id: int, path: str) -> None:
         self._saved(job_id)

@@ -1836,3 +1836,38 @@ def test_reload_networks_brings_back_a_body_space_that_failed_to_load(qtbot, mak
     assert w.statusBar().currentMessage() == "Networks loaded"
     draw_body(qtbot, w, predictor)
     assert w.subject.shown is not None
+
+
+def test_a_change_of_the_settings_a_session_holds_is_unsaved_and_autosaved(qtbot, window, predictor, tmp_path):
+    """The stature, net and side layout are in the session file: changed alone after a save, closing removed the
+    autosave and lost them. And a suffix typed in capitals is the suffix."""
+    draw_body(qtbot, window, predictor)
+    job = window.save_session(str(tmp_path / "Body.SMSESSION"))
+    qtbot.waitUntil(lambda: job not in window._jobs, timeout=SETTLE_TIMEOUT_MS)
+    assert (tmp_path / "Body.SMSESSION").exists() and not window._unsaved()
+    window.export_panel.height_cm.setValue(190.0)
+    assert window._unsaved() and window._autosave_dirty
+    window.export_panel.height_cm.setValue(170.0)
+    assert not window._unsaved()
+    window.set_net("frontal")
+    assert window._unsaved()
+
+
+def test_opening_a_session_stops_a_scan_import_under_way(qtbot, window, predictor, tmp_path):
+    """The import went on and its masks replaced the session's just opened."""
+    from shapemask_studio.app.document import resample_mask
+    from shapemask_studio.core.export import to_canonical, to_obj
+    from shapemask_studio.core.session import SessionState, SubjectState
+
+    space = predictor.space
+    path = tmp_path / "scan.obj"
+    path.write_text(to_obj(to_canonical(space.to_vertices(space.sample(1, np.random.default_rng(2))[0]), 175.0),
+                           space.faces))
+    front, lateral = body_masks(predictor, seed=9)
+    window.import_scan(str(path))
+    assert window._scan_job is not None
+    window.apply_session(SessionState(subjects={"A": SubjectState(front, lateral, "A")}, active="A", settings={}))
+    assert window._scan_job is None
+    wait_settled(qtbot, window)
+    qtbot.wait(200)
+    assert window.scan is None and np.array_equal(window.document("front").mask, resample_mask(front, window.doc_shape))
