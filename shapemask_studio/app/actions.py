@@ -80,7 +80,9 @@ def build_actions(w) -> dict:
 
     act = {}
     act["open"] = A("Open session…", lambda: w.open_session(), QKeySequence.StandardKey.Open)
-    act["save"] = A("Save session…", lambda: w.save_session(), QKeySequence.StandardKey.Save)
+    act["save"] = A("Save session", lambda: w.save_session(), QKeySequence.StandardKey.Save,
+                    tip="Save to the session file opened or saved last (the first time, ask for one)")
+    act["save_as"] = A("Save session as…", lambda: w.save_session(ask=True), QKeySequence.StandardKey.SaveAs)
     act["import_scan"] = A("Import scan…", lambda: w.import_scan(), "Ctrl+I")
     act["load_front"] = A("Load frontal mask…", lambda: w.load_mask_image("front"))
     act["load_lateral"] = A("Load lateral mask…", lambda: w.load_mask_image("lateral"))
@@ -125,7 +127,7 @@ def build_actions(w) -> dict:
 
     m = w.menuBar()
     file_menu = m.addMenu("&File")
-    for k in ("open", "save", None, "load_front", "load_lateral", "save_masks", None, "import_scan", None,
+    for k in ("open", "save", "save_as", None, "load_front", "load_lateral", "save_masks", None, "import_scan", None,
               "export_obj", "export_skeleton", "export_measurements", None, "quit"):
         file_menu.addSeparator() if k is None else file_menu.addAction(act[k])
     edit = m.addMenu("&Edit")

@@ -103,6 +103,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self.scan = None
         self.scan_name = ""
         self.space_error = ""  # why the body space could not be loaded ("" once it is)
+        self.session_path: str | None = None  # the session file opened or saved last (File > Save writes there)
         self.scan_path: str | None = None  # the scan imported last (again with the Scan panel's unit, up, facing)
         self.scan_subject: str | None = None  # the subject whose masks it gave (again into it)
         self._scan_job: int | None = None  # the scan import that counts: an older one, or a removed one, is dropped
@@ -320,6 +321,7 @@ class MainWindow(SessionMixin, QMainWindow):
         drawn = all(not d.is_empty for subj in self.subjects.values() for d in subj.docs.values())
         for button in (self.subjects_panel.swap_lateral, self.subjects_panel.swap_front):
             button.setEnabled(drawn)
+        self.update_title()
 
     def _on_document_changed(self, subject: str, ev: DocumentChange) -> None:
         if ev.kind == "settings":
@@ -584,6 +586,8 @@ class MainWindow(SessionMixin, QMainWindow):
         self._autosave_dirty = True
         if self.autosave_path is not None and not self._autosave_timer.isActive():
             self._autosave_timer.start()
+        if hasattr(self, "_edit_actions_timer"):  # (the settings are set while the window is built)
+            self._edit_actions_timer.start()  # (the title's unsaved mark)
 
     def _remeasure_all(self) -> None:
         """The stature changed: measure the bodies shown again (the bodies stay as they are, refined or not)."""

@@ -138,11 +138,14 @@ class SessionMixin:
         if get("auto_refine", bool) is not None:
             self.refine_panel.auto.setChecked(s["auto_refine"])
 
-    def save_session(self, path: str | None = None) -> int | None:
+    def save_session(self, path: str | None = None, ask: bool = False) -> int | None:
+        """Save the session to ``path``; else to the session file opened or saved last (File > Save), or to a file
+        asked for (the first save, File > Save as, ``ask``)."""
         from shapemask_studio.core.session import save_session
 
-        path = path or self._ask_save("Save the session", f"ShapeMask session (*{SESSION_SUFFIX})",
-                                      "session" + SESSION_SUFFIX, SESSION_SUFFIX)
+        path = path or (None if ask else self.session_path) or self._ask_save(
+            "Save the session", f"ShapeMask session (*{SESSION_SUFFIX})",
+            self.session_path or "session" + SESSION_SUFFIX, SESSION_SUFFIX)
         if not path:
             return None
         if not str(path).lower().endswith(SESSION_SUFFIX):  # (Body.SMSESSION is one: as _ask_save reads it)
@@ -155,6 +158,13 @@ class SessionMixin:
         self._save_versions[job] = self.mask_versions()
         return job
 
+    def update_title(self) -> None:
+        """The window's title: the session file's name (untitled before one is opened or saved), marked where
+        the drawing has changes that file does not hold."""
+        name = Path(self.session_path).name if self.session_path else "untitled"
+        self.setWindowTitle(f"{name}[*] - ShapeMask Studio")
+        self.setWindowModified(self._unsaved())
+
     def mask_versions(self) -> tuple:
         """What a session file or an autosave holds: every subject's masks' versions, and the settings that make
         its bodies (the stature, the net, the side layout) and the pinned reference (a change of them alone was
@@ -165,6 +175,8 @@ class SessionMixin:
 
     def _on_session_write(self, job_id: int, path: str) -> None:
         self._saved(job_id)
+        self.session_path = path  # (File > Save writes here from now on)
+        self.update_title()
         self.statusBar().showMessage(f"Session saved to {path}", 6000)
         if job_id == self._close_when_saved:  # "Save" in the question at close: saved, so close now
             self._close_when_saved = None
@@ -253,6 +265,8 @@ class SessionMixin:
         kept = [n for n in self.subjects if n not in result["state"].subjects and not self.subjects[n].is_empty()]
         if not kept:
             self._saved_versions = self.mask_versions()  # the file holds the drawing as it is now
+        self.session_path = result["path"]
+        self.update_title()
         # (else a subject the file does not hold keeps its drawing, which no file holds: closing asks, or autosaves)
         message = f"Opened {Path(result['path']).name}" + (f" (left out: subjects {', '.join(left_out)})"
                                                             if left_out else "")
@@ -300,8 +314,15 @@ class SessionMixin:
         lock = QLockFile(str(folder / AUTOSAVE_LOCK_NAME))
         lock.setStaleLockTime(0)  # held as long as its process lives, however long that is
         if not lock.tryLock(200):
-            self.statusBar().showMessage("Another ShapeMask Studio window holds the autosave: this one does not "
-                                         "autosave; save your session (File > Save session) to keep its drawing", 20000)
+            if lock.error() == QLockFile.LockError.LockFailedError:
+                self.statusBar().showMessage("Another ShapeMask Studio window holds the autosave: this one does "
+                                             "not autosave; save your session (File > Save session) to keep its "
+                                             "drawing", 20000)
+            else:  # (a folder that cannot be written: say so, not that another window holds it)
+                why = f"No autosave: the folder {folder} cannot be written"
+                self.errors.append(why)
+                self.statusBar().showMessage(why + "; save your session (File > Save session) to keep the "
+                                             "drawing", 20000)
             return None
         self._autosave_lock = lock
         return folder / AUTOSAVE_NAME

@@ -1871,3 +1871,24 @@ def test_opening_a_session_stops_a_scan_import_under_way(qtbot, window, predicto
     wait_settled(qtbot, window)
     qtbot.wait(200)
     assert window.scan is None and np.array_equal(window.document("front").mask, resample_mask(front, window.doc_shape))
+
+
+def test_save_writes_to_the_session_file_opened_or_saved_last_and_the_title_says_which(qtbot, window, predictor,
+                                                                                        tmp_path, monkeypatch):
+    asked = []
+    monkeypatch.setattr(window, "_ask_save", lambda *a, **k: asked.append(a) or str(tmp_path / "first.smsession"))
+    assert window.windowTitle().startswith("untitled")
+    draw_body(qtbot, window, predictor)
+    qtbot.wait(1)
+    assert window.isWindowModified()
+    job = window.save_session()  # the first time: asks
+    qtbot.waitUntil(lambda: job not in window._jobs, timeout=SETTLE_TIMEOUT_MS)
+    assert len(asked) == 1 and window.windowTitle().startswith("first.smsession") and not window.isWindowModified()
+    drag(window.canvases["front"], [(60, 40), (200, 40)])
+    qtbot.wait(1)
+    assert window.isWindowModified()
+    job = window.save_session()  # then: to that file, without asking
+    qtbot.waitUntil(lambda: job not in window._jobs, timeout=SETTLE_TIMEOUT_MS)
+    assert len(asked) == 1 and not window.isWindowModified()
+    window.save_session(ask=True)  # Save as: asks
+    assert len(asked) == 2
