@@ -112,7 +112,9 @@ def _fit_warnings(pred, scan=None, predictor=None) -> list[str]:
         det = scan.detected
         return [f"the body matches the scan's masks poorly (IoU {per_view}): is the up axis ({det['up']}, "
                 f"{det['up_source']}) or the facing ({det['facing']}, {det['facing_source']}) wrong (pass --up, "
-                "--facing), or is more than one person in the scan?"]
+                "--facing), is more than one person in the scan, or does the person stand otherwise than in the "
+                "body space's pose, the arms down and a little away from the body (arms raised or in a T-pose are "
+                "not read)?"]
     better = predictor.better_reading(pred) if predictor is not None else None
     if better is not None:
         return [f"the body matches the masks poorly (IoU {per_view}): it seems {better[0]} (undone, the body "
@@ -153,17 +155,29 @@ def _load_predictor():
     return Predictor.load()
 
 
+def _refine(predictor, pred):
+    """``core.refine.refine`` without its time budget: the app's 0.85 s keeps a stroke's body quick, but here the
+    same command gave another body when the machine was busier (the clock stopped it at another step)."""
+    import dataclasses
+
+    from shapemask_studio.core.refine import RefineConfig, refine
+
+    return refine(predictor, pred, config=dataclasses.replace(RefineConfig(), max_seconds=0))
+
+
 def _print(report: dict, as_json: bool, lines: list[str]) -> None:
+    """The report as JSON on stdout, or its lines: warnings on stderr, where a batch script watching it sees
+    them (in the JSON they are its ``warnings``)."""
     if as_json:
         print(json.dumps(report, indent=1))
-    else:
-        print("\n".join(lines))
+        return
+    for line in lines:
+        print(line, file=sys.stderr if line.startswith("warning: ") else sys.stdout)
 
 
 # ------------------------------------------------------------ reconstruct
 def cmd_reconstruct(args) -> dict:
     from shapemask_studio.core import export, measure
-    from shapemask_studio.core.refine import refine
 
     t0 = time.perf_counter()
     from_masks = args.front is not None or args.lateral is not None
@@ -205,7 +219,7 @@ def cmd_reconstruct(args) -> dict:
                                  lateral_layout=args.lateral_layout)
         report["input"] = {k: v for k, v in (("front", args.front), ("lateral", args.lateral)) if v}
     if args.refine:
-        pred = refine(predictor, pred)
+        pred = _refine(predictor, pred)
 
     header = f"shapemask reconstruct: {pred.net} net" + _how_made(pred, args.refine)
     if scan is not None:
@@ -352,7 +366,6 @@ def _refine_line(r: dict) -> str:
 
 def cmd_swap(args) -> dict:
     from shapemask_studio.core import export, measure
-    from shapemask_studio.core.refine import refine
 
     out_dir = _check_out_dir(args.out_dir)
     height_cm = export.check_height_cm(args.height_cm)
@@ -373,7 +386,7 @@ def cmd_swap(args) -> dict:
                     raise ShapeMaskError(f"{flag}: {bad}") from exc
             raise
         if args.refine:
-            pred = refine(predictor, pred)
+            pred = _refine(predictor, pred)
         path = out_dir / f"{name}.obj"
         header = (f"shapemask swap: front {Path(front).name} + lateral {Path(lateral).name}"
                   + _how_made(pred, args.refine)

@@ -471,11 +471,12 @@ def test_a_poor_fit_is_warned_about(inputs, tmp_path, capsys, monkeypatch):
     warnings = json.loads(stdout)["warnings"]  # from a scan: what to pass if its frame was detected wrong
     assert len(warnings) == 1 and "the scan's masks poorly" in warnings[0] and "--up, --facing" in warnings[0]
     rc, stdout, err = run(["masks", "--scan", inputs["scan"], "--out-dir", tmp_path / "m"], capsys)
-    assert rc == 0 and "warning: the body matches the scan's masks poorly" in stdout, err  # masks alone, too
+    # masks alone, too; on stderr, where a batch script watching it sees it
+    assert rc == 0 and "warning: the body matches the scan's masks poorly" in err and "warning" not in stdout, err
     assert json.loads((tmp_path / "m" / "report.json").read_text())["warnings"] == warnings
     monkeypatch.setattr(masks, "POOR_FIT_IOU", 0.0)
-    rc, stdout, _ = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
-    assert rc == 0 and "warning" not in stdout
+    rc, stdout, err = run(["reconstruct", "--front", inputs["a_front"], "--out", tmp_path / "o.obj"], capsys)
+    assert rc == 0 and "warning" not in stdout + err
 
 
 def test_weights_with_damaged_bytes_are_refused(inputs, tmp_path, capsys, monkeypatch):
@@ -537,10 +538,10 @@ def test_a_mirrored_lateral_mask_or_swapped_views_are_named(tmp_path, capsys, mo
         cv2.imwrite(str(tmp_path / "l.png"), lat)
         rc, stdout, err = run(["reconstruct", "--front", tmp_path / "f.png", "--lateral", tmp_path / "l.png",
                                "--out", tmp_path / "o.obj"], capsys)
-        assert rc == 0 and f"it seems {words}" in stdout, stdout + err
-    rc, stdout, _ = run(["reconstruct", "--front", shipped / "samples" / "front_0.png", "--lateral",
-                         shipped / "samples" / "lateral_0.png", "--out", tmp_path / "o.obj"], capsys)
-    assert rc == 0 and "warning" not in stdout
+        assert rc == 0 and f"it seems {words}" in err, stdout + err
+    rc, stdout, err = run(["reconstruct", "--front", shipped / "samples" / "front_0.png", "--lateral",
+                           shipped / "samples" / "lateral_0.png", "--out", tmp_path / "o.obj"], capsys)
+    assert rc == 0 and "warning" not in stdout + err
 
 
 def test_huge_image_is_refused(tmp_path, capsys):
@@ -830,3 +831,16 @@ def test_a_lateral_mask_of_the_papers_layout_is_read_so_and_can_be_told(body_spa
     assert area["paper"] < area["whole"]
     with pytest.raises(SystemExit):
         cli.main(["reconstruct", "--front", str(files["front"]), "--out", str(out), "--lateral-layout", "sideways"])
+
+
+def test_cli_refinement_takes_its_steps_whatever_the_clock(inputs, tmp_path, capsys, monkeypatch):
+    """The app's time budget (0.85 s) made the same command give another body on a busier machine."""
+    from shapemask_studio.core import refine as refine_module
+
+    seen = []
+    real = refine_module.refine
+    monkeypatch.setattr(refine_module, "refine", lambda *a, **k: seen.append(k.get("config")) or real(*a, **k))
+    rc, _, err = run(["reconstruct", "--front", inputs["a_front"], "--lateral", inputs["a_lateral"], "--refine",
+                      "--out", tmp_path / "o.obj"], capsys)
+    assert rc == 0, err
+    assert len(seen) == 1 and seen[0].max_seconds == 0
