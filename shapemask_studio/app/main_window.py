@@ -225,6 +225,7 @@ class MainWindow(SessionMixin, QMainWindow):
         need = side.minimumSizeHint().width() + scroll.verticalScrollBar().sizeHint().width() + 2 * scroll.frameWidth()
         scroll.setMinimumWidth(max(300, need))
         scroll.setMaximumWidth(max(340, need + 20))
+        scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)  # (a few px at most to scroll)
         make_native(scroll)
         central = QWidget(self)
         outer = QHBoxLayout(central)

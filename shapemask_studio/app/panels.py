@@ -21,6 +21,7 @@ from PySide6.QtWidgets import (
     QProgressBar,
     QPushButton,
     QRadioButton,
+    QSizePolicy,
     QTableWidget,
     QTableWidgetItem,
     QVBoxLayout,
@@ -164,6 +165,8 @@ class ScanPanel(QGroupBox):
         self.repairs = QListWidget(self)
         self.repairs.setMaximumHeight(120)
         self.repairs.setWordWrap(True)
+        # (as narrow as the panel: its longest line set the side panels' width past their scroll area's)
+        self.repairs.setSizePolicy(QSizePolicy.Policy.Ignored, QSizePolicy.Policy.Preferred)
         self.repairs.setHorizontalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
         self.repairs.hide()
         self.frame_boxes: dict[str, QComboBox] = {}
