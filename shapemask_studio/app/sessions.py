@@ -265,9 +265,9 @@ class SessionMixin:
         kept = [n for n in self.subjects if n not in result["state"].subjects and not self.subjects[n].is_empty()]
         if not kept:
             self._saved_versions = self.mask_versions()  # the file holds the drawing as it is now
+        # (else a subject the file does not hold keeps its drawing, which no file holds: closing asks, or autosaves)
         self.session_path = result["path"]
         self.update_title()
-        # (else a subject the file does not hold keeps its drawing, which no file holds: closing asks, or autosaves)
         message = f"Opened {Path(result['path']).name}" + (f" (left out: subjects {', '.join(left_out)})"
                                                             if left_out else "")
         if kept:
