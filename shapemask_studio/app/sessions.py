@@ -56,6 +56,8 @@ class SessionMixin:
             # what the lateral masks were drawn in: the "Side" box's layout, or the one the shown body's lateral
             # mask was read in, or the loaded networks' layout (None before they load)
             "lateral_layout": self._drawn_layout(),
+            # what its reference coefficients mean (another body space makes them another body)
+            "body_space": self.space_info.fingerprint if self.space_info is not None else None,
         }
         subjects = {n: SubjectState(s.docs["front"].snapshot(), s.docs["lateral"].snapshot(), f"Subject {n}")
                     for n, s in self.subjects.items()}
@@ -88,7 +90,16 @@ class SessionMixin:
         # (its masks would replace the session's), and a reference it has none of.
         if self.scan is not None or self._scan_job is not None:
             self.remove_scan(refit=False)
-        if state.reference_coeffs is not None:
+        made_in = state.settings.get("body_space")
+        here = self.space_info.fingerprint if self.space_info is not None else None
+        if state.reference_coeffs is not None and made_in and here and made_in != here:
+            # (the same coefficients in another body space are another body: not shown as the pinned one)
+            self.errors.append("session reference of another body space")
+            self.statusBar().showMessage("The session's pinned reference was made with another body space: not "
+                                         "restored (pin the body again)", 10000)
+            if self.reference_coeffs is not None:
+                self._clear_reference()
+        elif state.reference_coeffs is not None:
             self._set_reference_coeffs(state.reference_coeffs)
         elif self.reference_coeffs is not None:
             self._clear_reference()

@@ -494,6 +494,19 @@ class SpaceInfo:
 
     space: Any
     mean_masks: dict
+    #: the body space's own digest (its mean body and basis): what a session's pinned reference coefficients mean
+    fingerprint: str = ""
+
+
+def space_fingerprint(space) -> str:
+    """A digest of what a body space's coefficients mean (its mean body and its basis), for a session's
+    reference: the same coefficients in another body space are another body."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for a in (space.mean, space.basis):
+        h.update(np.ascontiguousarray(a, np.float32).tobytes())
+    return h.hexdigest()[:16]
 
 
 @dataclass
@@ -536,7 +549,7 @@ def _job_load_space(ctx: JobContext, loader, doc_shape) -> SpaceInfo:
     ctx.worker.space = space
     ctx.worker.normals(space.mean)  # compiles (or loads) the normals kernel before the first body
     masks = {"front": resample_mask(front, doc_shape), "lateral": resample_mask(lateral, doc_shape)}
-    return SpaceInfo(space, masks)
+    return SpaceInfo(space, masks, space_fingerprint(space))
 
 
 def _job_load_model(ctx: JobContext, loader, doc_shape=None) -> dict:

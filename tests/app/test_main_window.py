@@ -1892,3 +1892,20 @@ def test_save_writes_to_the_session_file_opened_or_saved_last_and_the_title_says
     assert len(asked) == 1 and not window.isWindowModified()
     window.save_session(ask=True)  # Save as: asks
     assert len(asked) == 2
+
+
+def test_a_sessions_reference_from_another_body_space_is_not_restored_as_another_body(qtbot, window, predictor):
+    """A session records no body space: its reference coefficients, opened beside other weights' body space,
+    were silently another body."""
+    from shapemask_studio.core.session import load_session, save_session
+
+    draw_body(qtbot, window, predictor)
+    window.pin_reference()
+    state = load_session(save_session(window.session_state()))
+    assert state.settings["body_space"] == window.space_info.fingerprint and len(state.settings["body_space"]) == 16
+    window._clear_reference()
+    window.apply_session(state)
+    assert window.reference_coeffs is not None, "the same body space: restored"
+    state.settings["body_space"] = "0123456789abcdef"
+    window.apply_session(state)
+    assert window.reference_coeffs is None and "another body space" in window.statusBar().currentMessage()
