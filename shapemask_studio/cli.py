@@ -237,15 +237,14 @@ def cmd_reconstruct(args) -> dict:
                           "distance_to_scan": scan_import.distance_stats(distance_mm)}
     else:
         height_cm = args.height_cm if args.height_cm is not None else export.DEFAULT_HEIGHT_CM
-        vertices = export.to_canonical(pred.vertices, height_cm)
+        vertices = export.to_export_frame(pred.vertices, height_cm, args.y_up)
         colors = None
         if args.heatmap:
-            deviation_mm = np.linalg.norm(vertices - export.to_canonical(space.mean, height_cm), axis=1) * 1000
+            mean = export.to_export_frame(space.mean, height_cm, args.y_up)
+            deviation_mm = np.linalg.norm(vertices - mean, axis=1) * 1000
             colors = export.heatmap_colors(deviation_mm)
             report["heatmap"] = "distance from the mean body, mm"
-        if args.y_up:
-            vertices = export.to_y_up(vertices)
-        header += f"\nstature {height_cm:g} cm, {export.Y_UP_FRAME_NOTE if args.y_up else export.CANONICAL_FRAME_NOTE}"
+        header += f"\nstature {height_cm:g} cm, {export.frame_note(args.y_up)}"
 
     measurements = measure.measure(pred.vertices, space, height_cm)
     report.update(_prediction_report(pred, measurements))
@@ -390,10 +389,9 @@ def cmd_swap(args) -> dict:
         path = out_dir / f"{name}.obj"
         header = (f"shapemask swap: front {Path(front).name} + lateral {Path(lateral).name}"
                   + _how_made(pred, args.refine)
-                  + f"\nstature {height_cm:g} cm, "
-                  + (export.Y_UP_FRAME_NOTE if args.y_up else export.CANONICAL_FRAME_NOTE))
-        body = export.to_canonical(pred.vertices, height_cm)
-        files[path] = export.to_obj(export.to_y_up(body) if args.y_up else body, space.faces, header=header)
+                  + f"\nstature {height_cm:g} cm, {export.frame_note(args.y_up)}")
+        files[path] = export.to_obj(export.to_export_frame(pred.vertices, height_cm, args.y_up), space.faces,
+                                    header=header)
         entry = {"front": str(front), "lateral": str(lateral), "obj": str(path)}
         entry.update(_prediction_report(pred, measure.measure(pred.vertices, space, height_cm)))
         entry["warnings"] = _fit_warnings(pred, predictor=predictor)

@@ -136,8 +136,8 @@ class MainWindow(SessionMixin, QMainWindow):
         self._closing = False
         self._autosave_dirty = False
         self._dirty_since = 0.0  # when the first change not autosaved yet was made (time.monotonic)
-        self._save_versions: dict[int, tuple] = {}  # session write job -> the masks' versions it saves
-        self._saved_versions: tuple | None = None  # the masks' versions the last session written holds
+        self._save_versions: dict[int, tuple] = {}  # session write job -> the saved_state() it saves
+        self._saved_versions: tuple | None = None  # the saved_state() the last session written holds
         #: ask before a close that would lose a drawing no file holds (no autosave here, or it fails)
         self.confirm_close_unsaved = True
         self._close_confirmed = False  # the user chose "Discard" in that question
@@ -163,10 +163,10 @@ class MainWindow(SessionMixin, QMainWindow):
         self._autosave_timer.setSingleShot(True)
         self._autosave_timer.setInterval(AUTOSAVE_DELAY_MS)
         self._autosave_timer.timeout.connect(self.autosave_now)
-        self._edit_actions_timer = QTimer(self)
-        self._edit_actions_timer.setSingleShot(True)
-        self._edit_actions_timer.setInterval(0)
-        self._edit_actions_timer.timeout.connect(self._update_edit_actions)
+        self._controls_timer = QTimer(self)
+        self._controls_timer.setSingleShot(True)
+        self._controls_timer.setInterval(0)
+        self._controls_timer.timeout.connect(self._update_controls)
         self._auto_refine_timer = QTimer(self)
         self._auto_refine_timer.setSingleShot(True)
         self._auto_refine_timer.setInterval(AUTO_REFINE_PAUSE_MS)
@@ -310,12 +310,12 @@ class MainWindow(SessionMixin, QMainWindow):
         for v, c in self.canvases.items():
             c.set_document(subj.docs[v])
         self.subjects_panel.select(name)
-        self._update_edit_actions()
+        self._update_controls()
         self._apply_shown(subj)
 
-    def _update_edit_actions(self) -> None:
-        """Undo and Redo are enabled where the active subject has a step to undo or redo; the swaps where both
-        subjects have both views drawn."""
+    def _update_controls(self) -> None:
+        """Undo and Redo are enabled where the active subject has a step to undo or redo, the swaps where both
+        subjects have both views drawn; the title marks unsaved changes."""
         history = self.subject.history
         self.act["undo"].setEnabled(history.can_undo)
         self.act["redo"].setEnabled(history.can_redo)
@@ -342,7 +342,7 @@ class MainWindow(SessionMixin, QMainWindow):
             return
         # (from the event loop: the history files a step after its documents have changed, a step of both
         # views, e.g. the mean body, once both have, and an undo after its document has)
-        self._edit_actions_timer.start()
+        self._controls_timer.start()
         self.worker.brush_down.clear()  # a stroke's end, a cancelled stroke, an undo...: no stroke is being drawn
         self._live_timer.stop()
         rid = self._request(subj)
@@ -587,8 +587,8 @@ class MainWindow(SessionMixin, QMainWindow):
         self._autosave_dirty = True
         if self.autosave_path is not None and not self._autosave_timer.isActive():
             self._autosave_timer.start()
-        if hasattr(self, "_edit_actions_timer"):  # (the settings are set while the window is built)
-            self._edit_actions_timer.start()  # (the title's unsaved mark)
+        if hasattr(self, "_controls_timer"):  # (the settings are set while the window is built)
+            self._controls_timer.start()  # (the title's unsaved mark)
 
     def _remeasure_all(self) -> None:
         """The stature changed: measure the bodies shown again (the bodies stay as they are, refined or not)."""
@@ -779,9 +779,9 @@ class MainWindow(SessionMixin, QMainWindow):
             c.update()
 
     def set_net(self, net: str) -> None:
-        if net != self.net and self.body_view.comparing:
-            self.end_comparison()  # (its four bodies were made by the other net)
         if net != self.net:
+            if self.body_view.comparing:
+                self.end_comparison()  # (its four bodies were made by the other net)
             self._settings_changed()
         self.net = net
         if self.net_combo.currentText() != net:
@@ -790,9 +790,9 @@ class MainWindow(SessionMixin, QMainWindow):
 
     def set_layout_choice(self, choice: str) -> None:
         """What the lateral masks show (``whole``, ``paper``), or ``auto``: read from each mask."""
-        if choice != self.layout_choice and self.body_view.comparing:
-            self.end_comparison()  # (its four bodies read the lateral masks the other way)
         if choice != self.layout_choice:
+            if self.body_view.comparing:
+                self.end_comparison()  # (its four bodies read the lateral masks the other way)
             self._settings_changed()
         self.layout_choice = choice
         if self.layout_combo.currentText() != choice:
@@ -808,13 +808,13 @@ class MainWindow(SessionMixin, QMainWindow):
         history = self.subject.history
         if history.undo() is None:
             self.statusBar().showMessage("Finish the stroke to undo" if history.in_stroke else "Nothing to undo", 2000)
-        self._edit_actions_timer.start()
+        self._controls_timer.start()
 
     def redo(self) -> None:
         history = self.subject.history
         if history.redo() is None:
             self.statusBar().showMessage("Finish the stroke to redo" if history.in_stroke else "Nothing to redo", 2000)
-        self._edit_actions_timer.start()
+        self._controls_timer.start()
 
     def clear_view(self, view: str | None = None) -> None:
         self.document(view or self.current_view).clear()
@@ -1127,12 +1127,9 @@ class MainWindow(SessionMixin, QMainWindow):
                 if scan is not None:
                     header += "\n" + scan_frame_note(scan, scan_name)
                     files = {Path(path): lambda: ex.to_obj(on_scan()[0], faces, header=header)}
-                elif y_up:
-                    header += f", stature {h:.1f} cm\n{ex.Y_UP_FRAME_NOTE}"
-                    files = {Path(path): lambda: ex.to_obj(ex.to_y_up(ex.to_canonical(v, h)), faces, header=header)}
                 else:
-                    header += f", stature {h:.1f} cm\n{ex.CANONICAL_FRAME_NOTE}"
-                    files = {Path(path): lambda: ex.to_obj(ex.to_canonical(v, h), faces, header=header)}
+                    header += f", stature {h:.1f} cm\n{ex.frame_note(y_up)}"
+                    files = {Path(path): lambda: ex.to_obj(ex.to_export_frame(v, h, y_up), faces, header=header)}
             elif kind == "measurements":
                 ex_ok = subj.extras is not None and subj.extras_id == subj.shown_id
                 values = subj.extras.measurements if ex_ok else None

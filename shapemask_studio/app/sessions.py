@@ -166,7 +166,7 @@ class SessionMixin:
             return None
         job = self.worker.write_session(path, data)
         self._jobs[job] = "session_write"
-        self._save_versions[job] = self.mask_versions()
+        self._save_versions[job] = self.saved_state()
         return job
 
     def update_title(self) -> None:
@@ -176,7 +176,7 @@ class SessionMixin:
         self.setWindowTitle(f"{name}[*] - ShapeMask Studio")
         self.setWindowModified(self._unsaved())
 
-    def mask_versions(self) -> tuple:
+    def saved_state(self) -> tuple:
         """What a session file or an autosave holds: every subject's masks' versions, and the settings that make
         its bodies (the stature, the net, the side layout) and the pinned reference (a change of them alone was
         not "unsaved": closing removed the autosave and lost it)."""
@@ -195,7 +195,7 @@ class SessionMixin:
 
     def _unsaved(self) -> bool:
         """Something is drawn that no session file holds as it is now."""
-        return not all(d.is_empty for d in self._all_docs()) and self._saved_versions != self.mask_versions()
+        return not all(d.is_empty for d in self._all_docs()) and self._saved_versions != self.saved_state()
 
     def drawing_at_risk(self) -> str | None:
         """Why closing now would lose the drawing, or None: nothing is drawn, a session file holds it as it
@@ -249,7 +249,7 @@ class SessionMixin:
         session file, remove it (nothing to recover: the next start does not ask)."""
         if self.autosave_path is None:
             return
-        if self._saved_versions == self.mask_versions():
+        if self._saved_versions == self.saved_state():
             self._autosave_timer.stop()
             try:
                 self.autosave_path.unlink(missing_ok=True)
@@ -275,7 +275,7 @@ class SessionMixin:
             return
         kept = [n for n in self.subjects if n not in result["state"].subjects and not self.subjects[n].is_empty()]
         if not kept:
-            self._saved_versions = self.mask_versions()  # the file holds the drawing as it is now
+            self._saved_versions = self.saved_state()  # the file holds the drawing as it is now
         # (else a subject the file does not hold keeps its drawing, which no file holds: closing asks, or autosaves)
         self.session_path = result["path"]
         self.update_title()

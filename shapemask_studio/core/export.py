@@ -107,6 +107,18 @@ def to_y_up(points: np.ndarray) -> np.ndarray:
     return np.stack([p[..., 0], p[..., 2], -p[..., 1]], axis=-1)
 
 
+def to_export_frame(vertices_norm: np.ndarray, height_cm: float = DEFAULT_HEIGHT_CM, y_up: bool = False) -> np.ndarray:
+    """Normalized vertices -> the points a body of masks is written with: :func:`to_canonical`'s, or with ``y_up``
+    turned into the Y-up frame (:func:`to_y_up`); :func:`frame_note` says which in a file's header."""
+    v = to_canonical(vertices_norm, height_cm)
+    return to_y_up(v) if y_up else v
+
+
+def frame_note(y_up: bool = False) -> str:
+    """The header line of a body written by :func:`to_export_frame` with this ``y_up``."""
+    return Y_UP_FRAME_NOTE if y_up else CANONICAL_FRAME_NOTE
+
+
 def to_obj(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None, header: str = "") -> str:
     """A triangle mesh as Wavefront OBJ text.
 

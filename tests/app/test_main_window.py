@@ -714,7 +714,7 @@ def test_a_failed_session_save_says_so_and_leaves_the_drawing_unsaved(qtbot, win
     qtbot.waitUntil(lambda: bool(window.errors), timeout=SETTLE_TIMEOUT_MS)
     assert "Save session" in window.errors[-1] or "session" in window.errors[-1].lower(), window.errors
     assert not window._save_versions, "the failed write's entry is dropped"
-    assert window._saved_versions != window.mask_versions(), "the drawing is not taken as saved"
+    assert window._saved_versions != window.saved_state(), "the drawing is not taken as saved"
 
 
 def test_session_save_and_load(qtbot, make_window, window, predictor, tmp_path):
@@ -753,12 +753,12 @@ def test_a_session_of_one_subject_leaves_the_others_drawing_unsaved(qtbot, windo
                                                active="A", settings={})))
     window.open_session(str(path))
     qtbot.waitUntil(lambda: not window.document("lateral").is_empty, timeout=SETTLE_TIMEOUT_MS)
-    assert window._saved_versions != window.mask_versions(), "B's drawing is in no file"
+    assert window._saved_versions != window.saved_state(), "B's drawing is in no file"
     assert any("subject B kept its own masks" in m and "Undo" in m for m in messages), messages
     window.document("lateral", "B").clear()
     window.open_session(str(path))  # (B is empty now: the file holds the whole drawing)
     qtbot.waitUntil(lambda: "session_read" not in window._jobs.values(), timeout=SETTLE_TIMEOUT_MS)
-    qtbot.waitUntil(lambda: window._saved_versions == window.mask_versions(), timeout=SETTLE_TIMEOUT_MS)
+    qtbot.waitUntil(lambda: window._saved_versions == window.saved_state(), timeout=SETTLE_TIMEOUT_MS)
     wait_settled(qtbot, window)
 
 

@@ -12,7 +12,6 @@ LateralNet, the lateral mask alone), and the share of lateral masks read in thei
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -23,16 +22,11 @@ from shapemask_studio.core.body_space import MM_PER_UNIT, normalize_vertices
 from shapemask_studio.core.inference import Predictor
 from shapemask_studio.core.masks import MaskRenderer
 
-REPO = Path(__file__).resolve().parents[2]
+from _realworld import realworld_parser  # (beside this script)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--bodies", type=int, default=1000)
-    ap.add_argument("--hand-drawn", action="store_true", help="masks through the hand-drawn-like route")
-    ap.add_argument("--population", default=str(REPO / "data/space/population.npz"))
-    ap.add_argument("--out", default="")
-    args = ap.parse_args()
+    args = realworld_parser(__doc__).parse_args()
     verts = np.load(args.population)["realworld_vertices"][: args.bodies].astype(np.float64)
     p = Predictor.load()
     space = p.space

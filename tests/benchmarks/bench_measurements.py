@@ -15,7 +15,6 @@ true body's projection onto the body space (its 50 coefficients: the PCA floor) 
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -27,7 +26,8 @@ from shapemask_studio.core.inference import Predictor
 from shapemask_studio.core.masks import MaskRenderer
 from shapemask_studio.core.measure import measure
 
-REPO = Path(__file__).resolve().parents[2]
+from _realworld import realworld_parser  # (beside this script)
+
 NETS = ("joint", "frontal", "lateral")
 
 
@@ -39,12 +39,7 @@ def summary(diff: np.ndarray) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--bodies", type=int, default=1000)
-    ap.add_argument("--hand-drawn", action="store_true", help="masks through the hand-drawn-like route")
-    ap.add_argument("--population", default=str(REPO / "data/space/population.npz"))
-    ap.add_argument("--out", default="")
-    args = ap.parse_args()
+    args = realworld_parser(__doc__).parse_args()
     with np.load(args.population) as pop:
         index = pop["realworld_index"][: args.bodies]
         verts = pop["realworld_vertices"][: args.bodies].astype(np.float32)
