@@ -98,7 +98,9 @@ def build_actions(w) -> dict:
         return make_action(w, *args, **kw)
 
     act = {}
-    act["open"] = A("Open session…", lambda: w.open_session(), QKeySequence.StandardKey.Open)
+    act["new"] = A("New session", w.new_session, QKeySequence.StandardKey.New,
+                   tip="Start an empty drawing in every subject (asks first where the drawing is not saved)")
+    act["open"] = A("Open session…", lambda: w.open_session(confirm=True), QKeySequence.StandardKey.Open)
     act["save"] = A("Save session", lambda: w.save_session(), QKeySequence.StandardKey.Save,
                     tip="Save to the session file opened or saved last (the first time, ask for one)")
     act["save_as"] = A("Save session as…", lambda: w.save_session(ask=True), QKeySequence.StandardKey.SaveAs)
@@ -156,7 +158,7 @@ def build_actions(w) -> dict:
 
     m = w.menuBar()
     file_menu = m.addMenu("&File")
-    for k in ("open", "save", "save_as", None, "load_front", "load_lateral", "save_masks", None, "import_scan", None,
+    for k in ("new", "open", "save", "save_as", None, "load_front", "load_lateral", "save_masks", None, "import_scan", None,
               "export_obj", "export_skeleton", "export_measurements", None, "quit"):
         file_menu.addSeparator() if k is None else file_menu.addAction(act[k])
     edit = m.addMenu("&Edit")

@@ -22,6 +22,7 @@ undo order, so that Ctrl+Z undoes the last stroke wherever it was.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 from collections import deque
 from dataclasses import dataclass
 from typing import Callable
@@ -142,6 +143,7 @@ class MaskDocument:
         self._tool = "brush"
         self._mirror = False
         self.version = 0
+        self._digest: tuple[int, bytes] | None = None  # (version, digest): see digest
         self._source_notes: tuple[int, tuple[str, ...]] = (0, ())  # (version, notes): see source_notes
         self.events = _Events()
         r, c = np.mgrid[0:shape[0], 0:shape[1]]
@@ -168,6 +170,16 @@ class MaskDocument:
     @property
     def is_empty(self) -> bool:
         return not self._mask.any()
+
+    def digest(self) -> bytes:
+        """A digest of the mask's pixels (the same mask, the same digest, whatever undo or redo made it); kept
+        for the version it was taken at."""
+        cached = self._digest
+        if cached is None or cached[0] != self.version:
+            h = hashlib.blake2b(np.packbits(self._mask).tobytes(), digest_size=16)
+            h.update(repr(self._mask.shape).encode())
+            cached = self._digest = (self.version, h.digest())
+        return cached[1]
 
     @property
     def source_notes(self) -> tuple[str, ...]:

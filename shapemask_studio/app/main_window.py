@@ -162,6 +162,8 @@ class MainWindow(SessionMixin, QMainWindow):
         self._close_confirmed = False  # the user chose "Discard" in that question
         self._close_when_saved: int | None = None  # the session write whose success closes the window
         self._close_box: QMessageBox | None = None
+        self._after_save: dict[int, Callable[[], None]] = {}  # session write job -> what waits for it (an open)
+        self._reference_unchecked: tuple | None = None  # (body space made in,): a session reference not checked yet
 
         self.worker = Worker(predictor_loader, space_loader, parent=self)
         qc = Qt.ConnectionType.QueuedConnection
@@ -471,6 +473,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self._mask_target.pop(job_id, None)
         self._stale_mask_files.pop(job_id, None)
         self._save_versions.pop(job_id, None)  # (a session file not written saves nothing)
+        self._after_save.pop(job_id, None)  # (nor lets what waited for it go on)
         if kind == "prediction":
             for subj in self.subjects.values():
                 if job_id == subj.latest_id:
@@ -543,6 +546,7 @@ class MainWindow(SessionMixin, QMainWindow):
                                     sample_vertices=self.space.mean)
         for c in self.canvases.values():
             c.set_bones(b)
+        self.check_session_reference()
         if self.reference_coeffs is not None:
             self._set_reference_coeffs(self.reference_coeffs)
         self._apply_shown(self.subject)
@@ -943,11 +947,13 @@ class MainWindow(SessionMixin, QMainWindow):
             self.show_error("Draw a body first: the current body becomes the reference.", "Pin reference")
             return
         self._set_reference_coeffs(shown.prediction.coeffs, shown.prediction.vertices)
+        self._reference_unchecked = None  # (a body of this body space)
         self.statusBar().showMessage("Current body pinned as the reference", 4000)
 
     def _clear_reference(self) -> None:
         self._settings_changed()
         self.reference_coeffs = self.reference_vertices = None
+        self._reference_unchecked = None
         self.body_view.set_reference(None)
         self._update_heatmap(self.subject)
 
@@ -1367,7 +1373,7 @@ class MainWindow(SessionMixin, QMainWindow):
             if suffix in MESH_SUFFIXES:
                 self.import_scan(p)
             elif suffix == SESSION_SUFFIX:
-                self.open_session(p)
+                self.open_session(p, confirm=True)
             elif suffix not in IMAGE_SUFFIXES:
                 self.show_error(f"Cannot open {Path(p).name}: drop a mask image, a mesh or a session file.",
                                 "Drop")

@@ -29,6 +29,8 @@ AUTOSAVE_MAX_WAIT_S = 30.0  #: ... or at the latest this long after the first ch
 AUTOSAVE_ENV = "SHAPEMASK_AUTOSAVE_DIR"
 AUTOSAVE_NAME = "autosave.smsession"
 AUTOSAVE_LOCK_NAME = "autosave.lock"  #: held by the window that autosaves there
+#: a session's pinned reference further than this from the mean, in standard deviations, is no body of the space
+MAX_REFERENCE_SIGMA = 20.0
 
 
 def default_autosave_dir() -> Path:
@@ -53,6 +55,7 @@ class SessionMixin:
             "show_ghost": self.act["ghost"].isChecked(), "show_skeleton": self.act["skeleton"].isChecked(),
             "overlap": self.act["overlap"].isChecked(), "scan": self.scan_name or None,
             "auto_refine": self.refine_panel.auto.isChecked(),
+            "y_up": self.export_panel.y_up.isChecked(), "current_view": self.current_view,
             # what the lateral masks were drawn in: the "Side" box's layout, or the one the shown body's lateral
             # mask was read in, or the loaded networks' layout (None before they load)
             "lateral_layout": self._drawn_layout(),
@@ -91,22 +94,51 @@ class SessionMixin:
         if self.scan is not None or self._scan_job is not None:
             self.remove_scan(refit=False)
         made_in = state.settings.get("body_space")
-        here = self.space_info.fingerprint if self.space_info is not None else None
-        if state.reference_coeffs is not None and made_in and here and made_in != here:
-            # (the same coefficients in another body space are another body: not shown as the pinned one)
-            self.errors.append("session reference of another body space")
-            self.statusBar().showMessage("The session's pinned reference was made with another body space: not "
-                                         "restored (pin the body again)", 10000)
-            if self.reference_coeffs is not None:
-                self._clear_reference()
+        made_in = made_in if isinstance(made_in, str) else None
+        problem = None if state.reference_coeffs is None else self._reference_problem(state.reference_coeffs, made_in)
+        if problem:
+            self._drop_session_reference(problem)
         elif state.reference_coeffs is not None:
             self._set_reference_coeffs(state.reference_coeffs)
+            # (the body space still loading, e.g. an autosave restored at start: checked once it is there)
+            self._reference_unchecked = (made_in,) if self.space_info is None else None
         elif self.reference_coeffs is not None:
             self._clear_reference()
         if state.active in self.subjects:
             self._show_subject(state.active)
         self._request_all()
         return unknown
+
+    def _reference_problem(self, coeffs, made_in: str | None) -> str | None:
+        """Why a session's pinned reference is not a body of the loaded body space (None: it is, or the space is
+        not loaded yet). The same coefficients in another body space are another body."""
+        if self.space_info is None:
+            return None
+        if made_in and made_in != self.space_info.fingerprint:
+            return "was made with another body space"
+        sigma = np.asarray(self.space.sigma, np.float64)
+        c = np.asarray(coeffs, np.float64)
+        if c.size != sigma.size:
+            return f"has {c.size} coefficients where this body space has {sigma.size} (another body space)"
+        if np.max(np.abs(c) / sigma) > MAX_REFERENCE_SIGMA:
+            return f"lies past {MAX_REFERENCE_SIGMA:g} standard deviations of this body space: no body"
+        return None
+
+    def _drop_session_reference(self, problem: str) -> None:
+        self.errors.append(f"session reference: {problem}")
+        self.statusBar().showMessage(f"The session's pinned reference {problem}: not restored (pin the body "
+                                     "again)", 10000)
+        if self.reference_coeffs is not None:
+            self._clear_reference()
+
+    def check_session_reference(self) -> None:
+        """Once the body space has loaded: drop a reference restored before it could be checked."""
+        if self._reference_unchecked is None:
+            return
+        (made_in,), self._reference_unchecked = self._reference_unchecked, None
+        problem = None if self.reference_coeffs is None else self._reference_problem(self.reference_coeffs, made_in)
+        if problem:
+            self._drop_session_reference(problem)
 
     def _apply_settings(self, s: dict) -> None:
         def get(key, typ, default=None):
@@ -148,6 +180,10 @@ class SessionMixin:
                 self.act[key].setChecked(v)
         if get("auto_refine", bool) is not None:
             self.refine_panel.auto.setChecked(s["auto_refine"])
+        if get("y_up", bool) is not None:
+            self.export_panel.y_up.setChecked(s["y_up"])
+        if get("current_view", str) in VIEWS:
+            self._set_current_view(s["current_view"])
 
     def save_session(self, path: str | None = None, ask: bool = False) -> int | None:
         """Save the session to ``path``; else to the session file opened or saved last (File > Save), or to a file
@@ -177,21 +213,28 @@ class SessionMixin:
         self.setWindowModified(self._unsaved())
 
     def saved_state(self) -> tuple:
-        """What a session file or an autosave holds: every subject's masks' versions, and the settings that make
+        """What a session file or an autosave holds: every subject's masks, and the settings that make
         its bodies (the stature, the net, the side layout) and the pinned reference (a change of them alone was
         not "unsaved": closing removed the autosave and lost it)."""
         ref = None if self.reference_coeffs is None else np.asarray(self.reference_coeffs, np.float32).tobytes()
-        return (tuple((name, subj.versions()) for name, subj in sorted(self.subjects.items())),
+        # (the masks' pixels, not their versions: undone back to the saved masks, or a swap kept twice, is saved)
+        return (tuple((name, tuple(subj.docs[v].digest() for v in VIEWS)) for name, subj in sorted(self.subjects.items())),
                 (round(float(self.height_cm), 3), self.net, self.layout_choice, ref))
 
     def _on_session_write(self, job_id: int, path: str) -> None:
         self._saved(job_id)
         self.session_path = path  # (File > Save writes here from now on)
         self.update_title()
-        self.statusBar().showMessage(f"Session saved to {path}", 6000)
+        message = f"Session saved to {path}"
+        if self.scan is not None:
+            message += f" (without the scan {self.scan_name}: sessions keep no scans; import it again to fit onto it)"
+        self.statusBar().showMessage(message, 10000 if self.scan is not None else 6000)
         if job_id == self._close_when_saved:  # "Save" in the question at close: saved, so close now
             self._close_when_saved = None
             self.close()
+        then = self._after_save.pop(job_id, None)
+        if then is not None:  # "Save" in the question before opening or a new session: saved, so go on
+            then()
 
     def _unsaved(self) -> bool:
         """Something is drawn that no session file holds as it is now."""
@@ -258,7 +301,53 @@ class SessionMixin:
             return
         self.autosave_now(sync=True)
 
-    def open_session(self, path: str | None = None) -> int | None:
+    def _ask_replace_drawing(self, title: str, doing: str, go_on) -> bool:
+        """Before ``doing`` replaces a drawing no session file holds as it is: Save (then ``go_on()`` once it is
+        written), Discard or Cancel. True: go on now (nothing unsaved, or Discard)."""
+        self._end_strokes()
+        if not self._unsaved():
+            return True
+        held = (f"changes not saved to {Path(self.session_path).name}" if self.session_path
+                else "a drawing that no session file holds")
+        answer = QMessageBox.question(
+            self, title, f"This window has {held}. {doing} replaces it (it stays one Undo away until the window "
+            "closes, and the autosave then holds the new one). Save it first?",
+            QMessageBox.StandardButton.Save | QMessageBox.StandardButton.Discard | QMessageBox.StandardButton.Cancel,
+            QMessageBox.StandardButton.Save)
+        if answer == QMessageBox.StandardButton.Discard:
+            return True
+        if answer == QMessageBox.StandardButton.Save:
+            job = self.save_session()  # (None: the file dialog cancelled)
+            if job is not None:
+                self._after_save[job] = go_on
+        return False
+
+    def new_session(self) -> None:
+        """File > New session: every subject's masks cleared (one undo step each), no reference, scan or session
+        file; asks first where the drawing is not saved."""
+        if not self._ask_replace_drawing("New session", "A new session", self.new_session):
+            return
+        if self.scan is not None or self._scan_job is not None:
+            self.remove_scan(refit=False)
+        for subj in self.subjects.values():
+            if not subj.is_empty():
+                with subj.history.step():
+                    for d in subj.docs.values():
+                        d.clear()
+        if self.reference_coeffs is not None:
+            self._clear_reference()
+        self._reference_unchecked = None
+        self.session_path = None
+        self._saved_versions = self.saved_state()
+        self.update_title()
+        self.statusBar().showMessage("New session (the drawing before it is one Undo away in each subject)", 8000)
+
+    def open_session(self, path: str | None = None, confirm: bool = False) -> int | None:
+        """Open a session file (asked for without ``path``), read on the worker. ``confirm`` (File > Open, a
+        dropped file): ask first where it would replace a drawing no session file holds."""
+        if confirm and not self._ask_replace_drawing("Open a session", "Opening a session",
+                                                     lambda: self.open_session(path)):
+            return None
         path = path or self._ask_open("Open a session", f"ShapeMask session (*{SESSION_SUFFIX});;All files (*)")
         if not path:
             return None
@@ -274,17 +363,27 @@ class SessionMixin:
             self.show_error(str(exc), "Open session")
             return
         kept = [n for n in self.subjects if n not in result["state"].subjects and not self.subjects[n].is_empty()]
-        if not kept:
+        name = Path(result["path"]).name
+        file_shape = tuple(result.get("mask_shape") or self.doc_shape)
+        lost = ([f"subjects {', '.join(left_out)} left out"] if left_out else []) + (
+            [f"its {file_shape[1]}x{file_shape[0]} px masks resampled to {self.doc_shape[1]}x{self.doc_shape[0]}"]
+            if file_shape != tuple(self.doc_shape) else [])
+        if not kept and not lost:
             self._saved_versions = self.saved_state()  # the file holds the drawing as it is now
         # (else a subject the file does not hold keeps its drawing, which no file holds: closing asks, or autosaves)
-        self.session_path = result["path"]
+        # A file read with less than it holds is not written over by File > Save (it would lose the rest).
+        self.session_path = None if lost else result["path"]
         self.update_title()
-        message = f"Opened {Path(result['path']).name}" + (f" (left out: subjects {', '.join(left_out)})"
-                                                            if left_out else "")
+        message = f"Opened {name}"
+        if lost:
+            message += f" ({'; '.join(lost)}): Save asks for a new name, so that {name} keeps them"
         if kept:
             message += f"; subject {', '.join(kept)} kept {'its' if len(kept) == 1 else 'their'} own masks"
         if unsaved:
             message += ". The unsaved drawing it replaced is one Undo (Ctrl+Z) away in each subject"
+        scan = result["state"].settings.get("scan")
+        if isinstance(scan, str) and scan:
+            message += f". It was saved with the scan {scan} loaded: sessions keep no scans; import it again to fit onto it"
         drawn_for = self.layout_mismatch(result["state"].settings)
         if drawn_for:
             message += (f". Its lateral masks were drawn for the {drawn_for} lateral layout; these networks read "
@@ -343,7 +442,9 @@ class SessionMixin:
         from shapemask_studio.core.session import save_session
 
         self.autosave_path.parent.mkdir(parents=True, exist_ok=True)
-        return save_session(self.session_state())
+        state = self.session_state()
+        state.settings["session_path"] = self.session_path  # (recovered, the drawing is of that file still)
+        return save_session(state)
 
     def autosave_now(self, sync: bool = False) -> None:
         """Write the autosave file (on the worker, or here when ``sync``, e.g. while closing)."""
@@ -415,8 +516,14 @@ class SessionMixin:
             if tuple(state.mask_shape) != tuple(self.doc_shape):
                 lost.append(f"its {state.mask_shape[1]}x{state.mask_shape[0]} px masks resampled to "
                             f"{self.doc_shape[1]}x{self.doc_shape[0]}")
+            of = state.settings.get("session_path")
+            if isinstance(of, str) and of and Path(of).is_file():
+                self.session_path = of  # (File > Save writes there; the title marks the changes it lacks)
+                self.update_title()
             if not lost:
-                self.statusBar().showMessage("Restored the autosaved session", 6000)
+                self.statusBar().showMessage(
+                    "Restored the autosaved session" + (f": its changes are not saved to {Path(of).name} yet "
+                                                        "(File > Save)" if self.session_path else ""), 10000)
                 return
             # The next autosave writes what this window holds: the file as it was is kept first.
             kept = self._aside_path("restored")
@@ -429,7 +536,7 @@ class SessionMixin:
                             modal_box=False)
         else:
             try:
-                os.replace(path, path.with_name("autosave.previous" + SESSION_SUFFIX))
+                os.replace(path, self._aside_path("previous"))  # (an earlier one is not written over)
             except OSError:
                 pass
 

@@ -815,24 +815,29 @@ def _job_export(ctx: JobContext, files: dict) -> list:
 def _job_read_session(ctx: JobContext, path: str, doc_shape: tuple[int, int] | None = None):
     import dataclasses
 
-    from shapemask_studio.core.session import load_session
+    from shapemask_studio.core.session import MAX_SESSION_BYTES, load_session
 
     from shapemask_studio.app.document import resample_mask
 
     try:
         with open(path, "rb") as fh:
-            data = fh.read(64 << 20)
+            size = os.fstat(fh.fileno()).st_size
+            if size > MAX_SESSION_BYTES:  # (read in part, it was "truncated")
+                raise ShapeMaskError(f"{os.path.basename(path)} is {size / 2 ** 20:.0f} MB: too large for a "
+                                     f"session file (at most {MAX_SESSION_BYTES >> 20} MB)")
+            data = fh.read()
     except OSError as exc:
         raise ShapeMaskError(f"cannot read {path}: {exc.strerror or exc}") from exc
     try:
         state = load_session(data)
     except ShapeMaskError as exc:  # (say which file: several may be opened one after the other)
         raise ShapeMaskError(f"{os.path.basename(path)}: {exc}") from exc
+    file_shape = list(state.mask_shape)
     if doc_shape is not None:
         state.subjects = {name: dataclasses.replace(st, front=resample_mask(st.front, doc_shape),
                                                     lateral=resample_mask(st.lateral, doc_shape))
                           for name, st in state.subjects.items()}
-    return {"path": path, "state": state}
+    return {"path": path, "state": state, "mask_shape": file_shape}
 
 
 def _job_write_bytes(ctx: JobContext, path: str, data: bytes) -> str:

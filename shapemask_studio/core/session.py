@@ -48,6 +48,7 @@ MIN_MASK_PX = 64  #: smallest mask side a session may hold
 MAX_MASK_PX = 4096  #: largest mask side a session may hold
 MAX_SUBJECTS = 8
 _MAX_MEMBER_BYTES = 32 << 20  #: uncompressed size limit per member (a zip bomb is refused)
+MAX_SESSION_BYTES = 64 << 20  #: largest session file (8 subjects' 4096 px masks as PNG take a few MB)
 _MAX_HEADER_BYTES = 1 << 20
 #: a session holds its header and two masks a subject; an archive of many more files is no session (and
 #: reading the list of a million takes seconds: it is counted first)
@@ -166,6 +167,9 @@ def load_session(data: bytes) -> SessionState:
     data = bytes(data)
     if not data:
         raise ShapeMaskError("the session file is empty")
+    if len(data) > MAX_SESSION_BYTES:
+        raise ShapeMaskError(f"the file is {len(data) / 2 ** 20:.0f} MB: too large for a session file (at most "
+                             f"{MAX_SESSION_BYTES >> 20} MB)")
     members = _member_count(data)
     if members is not None and members > _MAX_MEMBERS:
         raise ShapeMaskError(f"not a ShapeMask session file: the archive holds more than {_MAX_MEMBERS} files "
@@ -204,12 +208,14 @@ def load_session(data: bytes) -> SessionState:
     ref = header.get("reference_coeffs")
     reference = None
     if ref is not None:
-        try:
-            reference = np.asarray(ref, np.float32).ravel()
-        except (TypeError, ValueError, OverflowError) as exc:
-            raise ShapeMaskError("session file has malformed reference coefficients") from exc
-        if reference.size == 0 or reference.size > 1024 or not np.all(np.isfinite(reference)):
-            raise ShapeMaskError("session file has malformed reference coefficients")
+        # a list of numbers (not flags or strings, which numpy would take for 1.0 or parse)
+        if (not isinstance(ref, list) or not 0 < len(ref) <= 1024
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in ref)):
+            raise ShapeMaskError("session file has malformed reference coefficients (not a list of numbers)")
+        with np.errstate(over="ignore"):  # (past a float32's range: not finite, refused below)
+            reference = np.asarray([float(x) for x in ref if abs(x) < 1e300], np.float32)
+        if reference.size != len(ref) or not np.all(np.isfinite(reference)):
+            raise ShapeMaskError("session file has malformed reference coefficients (not finite)")
     return SessionState(subjects=subjects, active=active, settings=settings, reference_coeffs=reference)
 
 

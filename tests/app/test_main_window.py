@@ -2160,3 +2160,199 @@ def test_a_sessions_reference_from_another_body_space_is_not_restored_as_another
     state.settings["body_space"] = "0123456789abcdef"
     window.apply_session(state)
     assert window.reference_coeffs is None and "another body space" in window.statusBar().currentMessage()
+
+
+# ------------------------------------------------- sessions: what replaces a drawing
+def _answer(monkeypatch, button, asked=None):
+    """QMessageBox.question answers ``button`` (and records the question's text in ``asked``)."""
+    from PySide6.QtWidgets import QMessageBox
+
+    monkeypatch.setattr(QMessageBox, "question", lambda *a, **k: (
+        asked.append(a[2]) if asked is not None else None, getattr(QMessageBox.StandardButton, button))[1])
+
+
+def test_opening_a_session_over_an_unsaved_drawing_asks_first(qtbot, window, predictor, tmp_path, monkeypatch):
+    """File > Open replaced a drawing no file held without a word (the status bar said it was one Undo away;
+    closing then lost it). Cancel keeps it; Save writes it, then opens; Discard opens."""
+    from PySide6.QtWidgets import QFileDialog
+
+    from shapemask_studio.core.session import SessionState, SubjectState, load_session, save_session
+
+    theirs_front, theirs_lateral = body_masks(predictor, seed=11)
+    other = tmp_path / "other.smsession"
+    other.write_bytes(save_session(SessionState(subjects={"A": SubjectState(theirs_front, theirs_lateral, "A")})))
+    monkeypatch.setattr(QFileDialog, "getOpenFileName", lambda *a, **k: (str(other), ""))
+    mine, _ = body_masks(predictor, seed=12)
+    window.document("front").set_mask(mine)
+    asked = []
+    _answer(monkeypatch, "Cancel", asked)
+    window.act["open"].trigger()
+    wait_settled(qtbot, window)
+    assert asked and "no session file holds" in asked[0]
+    assert np.array_equal(window.document("front").mask, mine), "Cancel keeps the drawing"
+
+    kept = tmp_path / "mine.smsession"
+    monkeypatch.setattr(window, "_ask_save", lambda *a, **k: str(kept))
+    _answer(monkeypatch, "Save")
+    window.act["open"].trigger()
+    qtbot.waitUntil(lambda: np.array_equal(window.document("front").mask, theirs_front), timeout=SETTLE_TIMEOUT_MS)
+    assert np.array_equal(load_session(kept.read_bytes()).subjects["A"].front, mine), "saved, then opened"
+    assert window.session_path == str(other)
+
+    window.document("front").set_mask(mine)
+    _answer(monkeypatch, "Discard")
+    window._on_files_dropped("front", [str(other)])  # (a dropped session file asks too)
+    qtbot.waitUntil(lambda: np.array_equal(window.document("front").mask, theirs_front), timeout=SETTLE_TIMEOUT_MS)
+    _answer(monkeypatch, "Cancel", asked := [])
+    window.act["open"].trigger()  # the drawing is the file's as it is: nothing to ask
+    wait_settled(qtbot, window)
+    assert not asked
+
+
+def test_a_new_session_asks_then_starts_empty_and_untitled(qtbot, window, predictor, tmp_path, monkeypatch):
+    """There was no File > New: Clear left the last file's name, and Ctrl+S wrote the new drawing over it."""
+    draw_body(qtbot, window, predictor)
+    window.document("lateral", "B").set_mask(body_masks(predictor, seed=3)[1])
+    job = window.save_session(str(tmp_path / "first.smsession"))
+    qtbot.waitUntil(lambda: job not in window._jobs, timeout=SETTLE_TIMEOUT_MS)
+    drag(window.canvases["front"], [(60, 40), (200, 40)])
+    drawn = window.document("front").snapshot()
+    asked = []
+    _answer(monkeypatch, "Cancel", asked)
+    window.act["new"].trigger()
+    assert asked and "changes not saved to first.smsession" in asked[0]
+    assert np.array_equal(window.document("front").mask, drawn)
+    _answer(monkeypatch, "Discard")
+    window.act["new"].trigger()
+    assert all(d.is_empty for d in window._all_docs())
+    assert window.session_path is None and window.windowTitle().startswith("untitled")
+    asked_name = []
+    monkeypatch.setattr(window, "_ask_save", lambda *a, **k: asked_name.append(a) or None)
+    window.document("front").set_mask(drawn)
+    window.save_session()
+    assert asked_name, "Save asks for a name: the new drawing does not go over first.smsession"
+    window.undo()  # (Ctrl+Z: the masks set after New)
+    window.undo()  # the drawing New replaced
+    assert np.array_equal(window.document("front").mask, drawn)
+    wait_settled(qtbot, window)
+
+
+def test_undo_back_to_the_saved_masks_is_not_unsaved(qtbot, window, predictor, tmp_path):
+    """The unsaved mark compared mask versions, which undo and redo raise too."""
+    draw_body(qtbot, window, predictor)
+    job = window.save_session(str(tmp_path / "s.smsession"))
+    qtbot.waitUntil(lambda: job not in window._jobs, timeout=SETTLE_TIMEOUT_MS)
+    assert not window._unsaved()
+    drag(window.canvases["front"], [(60, 40), (200, 40)])
+    assert window._unsaved()
+    window.undo()
+    assert not window._unsaved()
+    qtbot.wait(1)
+    wait_settled(qtbot, window)
+
+
+def test_a_session_read_with_less_than_it_holds_is_not_saved_over(qtbot, window, predictor, tmp_path, monkeypatch):
+    """A file of three subjects at 512 px, opened here (two subjects, 256 px masks), then Ctrl+S: it was
+    rewritten with two subjects at 256 px."""
+    from shapemask_studio.core.session import SessionState, SubjectState, load_session, save_session
+
+    f, lat = body_masks(predictor, seed=2, shape=(512, 512))
+    path = tmp_path / "big.smsession"
+    path.write_bytes(save_session(SessionState(subjects={n: SubjectState(f, lat, n) for n in "ABC"})))
+    messages = []
+    window.statusBar().messageChanged.connect(messages.append)
+    window.open_session(str(path))
+    qtbot.waitUntil(lambda: not window.document("front").is_empty, timeout=SETTLE_TIMEOUT_MS)
+    assert any("subjects C left out" in m and "512x512 px masks resampled" in m and "new name" in m
+               for m in messages), messages
+    assert window.session_path is None and window._unsaved()
+    asked = []
+    monkeypatch.setattr(window, "_ask_save", lambda *a, **k: asked.append(a) or None)
+    window.save_session()
+    assert asked
+    assert set(load_session(path.read_bytes()).subjects) == {"A", "B", "C"}
+    wait_settled(qtbot, window)
+
+
+def test_a_recovered_drawing_keeps_its_session_file(qtbot, make_window, predictor, autosave_dir, tmp_path):
+    """Saved to proj.smsession, changed, closed (autosaved, not asked): restored, it was "untitled" and forgot
+    the file it was of."""
+    w = make_window()
+    front, lateral = body_masks(predictor, seed=8)
+    w.document("front").set_mask(front)
+    proj = tmp_path / "proj.smsession"
+    job = w.save_session(str(proj))
+    qtbot.waitUntil(lambda: job not in w._jobs, timeout=SETTLE_TIMEOUT_MS)
+    w.document("lateral").set_mask(lateral)
+    w.close()
+    again = make_window(recovery="restore")
+    assert again.session_path == str(proj)
+    assert again.windowTitle().startswith("proj.smsession") and again.isWindowModified()
+    assert "not saved to proj.smsession" in again.statusBar().currentMessage()
+    assert np.array_equal(again.document("lateral").mask, lateral)
+
+
+def test_a_reference_restored_before_the_body_space_loads_is_checked_once_it_has(qtbot, make_window, predictor,
+                                                                                 autosave_dir):
+    """The autosave is restored while the window is built, before the body space loads: its reference of
+    another body space was shown as a body of this one (and the next save stamped it with this one's)."""
+    import threading
+
+    from shapemask_studio.core.session import SessionState, SubjectState, save_session
+
+    front, lateral = body_masks(predictor, seed=5)
+    autosave_dir.mkdir(parents=True, exist_ok=True)
+    for made_in, coeffs, restored in (("0123456789abcdef", np.full(50, 0.5), False), (None, np.full(3, 0.5), False),
+                                      (None, np.full(50, 1e4), False), (None, np.full(50, 0.1), True)):
+        settings = {"body_space": made_in} if made_in else {}
+        (autosave_dir / "autosave.smsession").write_bytes(save_session(SessionState(
+            subjects={"A": SubjectState(front, lateral, "A")}, settings=settings,
+            reference_coeffs=coeffs.astype(np.float32))))
+        loads = threading.Event()
+        w = make_window(recovery="restore", space_loader=lambda: (loads.wait(20), predictor.space)[1])
+        assert w.space_info is None and w.reference_coeffs is not None, "restored before the body space loaded"
+        loads.set()
+        qtbot.waitUntil(lambda: w.space_info is not None, timeout=SETTLE_TIMEOUT_MS)
+        assert (w.reference_coeffs is not None) is restored, (made_in, coeffs[:2])
+        if not restored:
+            assert "not restored" in w.statusBar().currentMessage()
+        wait_settled(qtbot, w)
+        w.close()
+
+
+def test_a_session_keeps_the_export_frame_and_the_current_view_and_says_it_keeps_no_scan(
+        qtbot, make_window, window, predictor, tmp_path):
+    from shapemask_studio.core.export import to_canonical, to_obj
+
+    space = predictor.space
+    scan = tmp_path / "scan.obj"
+    scan.write_text(to_obj(to_canonical(space.mean, 175.0), space.faces))
+    window.import_scan(str(scan))
+    qtbot.waitUntil(lambda: bool(window.scan is not None or window.errors), timeout=SETTLE_TIMEOUT_MS)
+    wait_settled(qtbot, window)
+    window.export_panel.y_up.setChecked(True)
+    window._set_current_view("lateral")
+    path = tmp_path / "s.smsession"
+    window.save_session(str(path))
+    qtbot.waitUntil(lambda: "Session saved" in window.statusBar().currentMessage(), timeout=SETTLE_TIMEOUT_MS)
+    assert "without the scan scan.obj" in window.statusBar().currentMessage()
+    other = make_window()
+    messages = []
+    other.statusBar().messageChanged.connect(messages.append)
+    other.open_session(str(path))
+    qtbot.waitUntil(lambda: any(m.startswith("Opened") for m in messages), timeout=SETTLE_TIMEOUT_MS)
+    assert any("saved with the scan scan.obj loaded" in m for m in messages), messages
+    assert other.export_panel.y_up.isChecked() and other.current_view == "lateral"
+    wait_settled(qtbot, other)
+
+
+def test_a_session_file_too_large_is_named_so(qtbot, window, tmp_path):
+    """Read in part, a file past the limit was "not a zip archive, or it is truncated"."""
+    from shapemask_studio.core.session import MAX_SESSION_BYTES
+
+    path = tmp_path / "huge.smsession"
+    with open(path, "wb") as fh:
+        fh.truncate(MAX_SESSION_BYTES + 1)  # (sparse)
+    window.open_session(str(path))
+    qtbot.waitUntil(lambda: bool(window.errors), timeout=SETTLE_TIMEOUT_MS)
+    assert "huge.smsession" in window.errors[-1] and "too large" in window.errors[-1], window.errors

@@ -100,6 +100,12 @@ BAD = {
     "bad reference": _rewrite(GOOD, lambda h: h.update(reference_coeffs=["x"])),
     "nan reference": _rewrite(GOOD, lambda h: h.update(reference_coeffs=[float("nan")])),
     "huge reference": _rewrite(GOOD, lambda h: h.update(reference_coeffs=[10 ** 400])),
+    "reference past float32": _rewrite(GOOD, lambda h: h.update(reference_coeffs=[1e39])),
+    # (numpy takes a flag for 1.0 and parses strings of digits: neither is a body's coefficients)
+    "flag reference": _rewrite(GOOD, lambda h: h.update(reference_coeffs=True)),
+    "flags in the reference": _rewrite(GOOD, lambda h: h.update(reference_coeffs=[True, 0.5])),
+    "digits as strings": _rewrite(GOOD, lambda h: h.update(reference_coeffs=["1", "2"])),
+    "a number, not a list": _rewrite(GOOD, lambda h: h.update(reference_coeffs=0.5)),
     "integer past the digit limit": _rewrite(GOOD, replace={HEADER_NAME: json.dumps(
         {**json.loads(zipfile.ZipFile(io.BytesIO(GOOD)).read(HEADER_NAME)), "x": 0}).replace(
         '"x": 0', '"x": ' + "9" * 5000).encode()}),
