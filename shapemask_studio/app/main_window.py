@@ -59,7 +59,9 @@ HEATMAP_TITLES = {"silhouette": "silhouette\nmm at 1.70 m", "reference": "vs ref
 #: why a heatmap chosen in the box shows nothing, said in the status bar
 HEATMAP_UNMEASURED = {"reference": 'Heatmap "reference": no reference is pinned; pin a body first (Body > Pin as '
                                    'reference, P)',
-                      "scan": 'Heatmap "scan": no scan is loaded; import one first (File > Import scan…, Ctrl+I)'}
+                      "scan": 'Heatmap "scan": no scan is loaded; import one first (File > Import scan…, Ctrl+I)',
+                      "scan_other": 'Heatmap "scan": the scan loaded is another subject\'s; import one into this '
+                                    'subject to measure its body against it'}
 LIVE_INTERVAL_MS = 50  #: during a drag, masks go to the worker at most this often
 PAINTING_RENDER_GAP_MS = 200  #: while the user paints, 3D renders leave at least this gap for the brush
 PAINTING_ACTIVE_S = 0.3  #: the user counts as painting this long after the last brush dab
@@ -124,6 +126,8 @@ class MainWindow(SessionMixin, QMainWindow):
         self.session_path: str | None = None  # the session file opened or saved last (File > Save writes there)
         self.scan_path: str | None = None  # the scan imported last (again with the Scan panel's unit, up, facing)
         self.scan_subject: str | None = None  # the subject whose masks it gave (again into it)
+        self.scan_owner: str | None = None  # the subject whose masks the loaded scan gave: its bodies are fitted onto it
+        self._scan_frame_for: str | None = None  # the scan the Scan panel's unit, up and facing were used for
         self._scan_job: int | None = None  # the scan import that counts: an older one, or a removed one, is dropped
         self.reference_coeffs: np.ndarray | None = None
         self.reference_vertices: np.ndarray | None = None
@@ -443,7 +447,7 @@ class MainWindow(SessionMixin, QMainWindow):
                 and self._refine_masks[1] != subj.versions():
             self.worker.cancel(self._refine_job)  # it fits masks that are gone: free the worker for these
         req = LiveRequest(subj.name, drawn.get("front"), drawn.get("lateral"), net=self.net,
-                          height_cm=self.height_cm, scan=self.scan, versions=subj.versions(), extras=extras,
+                          height_cm=self.height_cm, scan=self.scan_of(subj), versions=subj.versions(), extras=extras,
                           lateral_layout=self.layout_choice)
         rid = self.worker.predict(req)
         subj.latest_id = rid
@@ -758,7 +762,7 @@ class MainWindow(SessionMixin, QMainWindow):
         subj = subj or self.subject
         mode = self.heatmap_mode
         if mode == "auto":
-            if self.scan is not None and subj.extras is not None and subj.extras.scan_error_mm is not None:
+            if self.scan_of(subj) is not None and subj.extras is not None and subj.extras.scan_error_mm is not None:
                 return "scan"
             if self.reference_vertices is not None:
                 return "reference"
@@ -790,6 +794,8 @@ class MainWindow(SessionMixin, QMainWindow):
         # A heatmap chosen with no reference, or no scan, is off: say why (once: this runs for every body).
         unmeasured = mode if ((mode == "reference" and self.reference_vertices is None)
                               or (mode == "scan" and self.scan is None)) else None
+        if mode == "scan" and self.scan is not None and self.scan_of(subj) is None:
+            unmeasured = "scan_other"
         if unmeasured is not None and unmeasured != self._heatmap_unmeasured:
             self.statusBar().showMessage(HEATMAP_UNMEASURED[unmeasured], 10000)
         self._heatmap_unmeasured = unmeasured
@@ -1088,13 +1094,21 @@ class MainWindow(SessionMixin, QMainWindow):
             return None
         subject = subject if subject in self.subjects else self.active
         self._stop_scan_import()
+        note = ""
+        if self._scan_frame_for is not None and str(path) != self._scan_frame_for:
+            # (a unit, up axis or facing set for the last file, read into this one, made wrong masks unasked)
+            was = self.scan_panel.reset_frame()
+            if was:
+                note = (f" (the Scan panel's {', '.join(was)} were for {Path(self._scan_frame_for).name}: back to "
+                        "auto)")
+        self._scan_frame_for = str(path)
         self.scan_path = str(path)
         self.scan_subject = subject
         job = self.worker.import_scan(path, self.doc_shape, self.layout_choice, self.scan_panel.frame())
         self._scan_job = job
         self._jobs[job] = "scan"
         self._mask_target[job] = subject  # its masks go to this subject, even if another is shown by then
-        self.statusBar().showMessage(f"Importing {Path(path).name}…")
+        self.statusBar().showMessage(f"Importing {Path(path).name}…{note}")
         return job
 
     def _stop_scan_import(self) -> None:
@@ -1121,6 +1135,7 @@ class MainWindow(SessionMixin, QMainWindow):
             self.export_panel.height_cm.setValue(round(height_cm, 1))
             self.export_panel.height_cm.blockSignals(False)
         subj = self.subjects[self._mask_target.pop(job_id, self.active)]
+        self.scan_owner = subj.name
         with subj.history.step():  # (one undo takes the scan's two masks back)
             for v in VIEWS:
                 subj.docs[v].set_mask(resample_mask(result.masks[v], self.doc_shape))
@@ -1135,11 +1150,18 @@ class MainWindow(SessionMixin, QMainWindow):
         the frame detected) is imported again with it; its masks replace the subject's (one undo away)."""
         if self.scan_path is not None:
             self.import_scan(self.scan_path, self.scan_subject)
+        else:  # (set before a file is imported: for the next one)
+            self._scan_frame_for = None
+
+    def scan_of(self, subj: Subject):
+        """The loaded scan where ``subj``'s masks came from it (its bodies are fitted onto it), else None: another
+        subject's scan is no frame for these masks' body."""
+        return self.scan if subj.name == self.scan_owner else None
 
     def remove_scan(self, refit: bool = True) -> None:
         self._stop_scan_import()
         self.scan_path = None
-        self.scan_subject = None
+        self.scan_subject = self.scan_owner = None
         self.scan = None
         self.body_view.set_scan(None)
         self._enable_scan_actions(False)
@@ -1287,7 +1309,7 @@ class MainWindow(SessionMixin, QMainWindow):
         pred = subj.extras.prediction if extras_ok else subj.shown.prediction
         drawn = subj.drawn()
         req = LiveRequest(subj.name, drawn.get("front"), drawn.get("lateral"), net=self.net, height_cm=self.height_cm,
-                          scan=self.scan, versions=subj.versions(), lateral_layout=self.layout_choice)
+                          scan=self.scan_of(subj), versions=subj.versions(), lateral_layout=self.layout_choice)
         self._refine_job = self.worker.refine(pred, req)
         self._refine_auto, self._refine_masks = auto, (subj.name, subj.versions())
         self._jobs[self._refine_job] = "refine"

@@ -189,6 +189,15 @@ class ScanPanel(QGroupBox):
         lay.addWidget(self.info)
         lay.addWidget(self.repairs)
 
+    def reset_frame(self) -> list[str]:
+        """All three boxes back to auto, without a ``frame_changed``; returns the settings that were set."""
+        was = [f"{k} {b.currentText()}" for k, b in self.frame_boxes.items() if b.currentText() != "auto"]
+        for b in self.frame_boxes.values():
+            b.blockSignals(True)
+            b.setCurrentText("auto")
+            b.blockSignals(False)
+        return was
+
     def frame(self) -> dict:
         """The unit, up axis and facing set ({"unit": None, ...} where detected), as ``load_scan`` takes them."""
         return {k: (None if b.currentText() == "auto" else b.currentText()) for k, b in self.frame_boxes.items()}

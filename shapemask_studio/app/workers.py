@@ -515,7 +515,7 @@ class ScanResult:
 
     path: str
     scan: Any
-    masks: dict  # {view: (128, 128) float framed coverage}
+    masks: dict  # {view: float framed coverage at the canvas's size}
     repairs: dict  # {view: [step dicts]}
     notices: list
     repaired: dict = field(default_factory=dict)  # {view: ((H, W) bool added, (H, W) bool removed)} at doc size
@@ -722,6 +722,7 @@ def _job_read_mask_image(ctx: JobContext, path: str, doc_shape, view: str) -> di
 def _job_import_scan(ctx: JobContext, path: str, doc_shape, lateral_layout: str = "auto",
                      frame: dict | None = None) -> ScanResult:
     from shapemask_studio.app.overlays import repair_overlay
+    from shapemask_studio.core.masks import frame_mask
     from shapemask_studio.core.scan_import import height_problem, load_scan, scan_masks
 
     predictor = _require_predictor(ctx)
@@ -742,9 +743,11 @@ def _job_import_scan(ctx: JobContext, path: str, doc_shape, lateral_layout: str 
     repaired = {"front": repair_overlay(sm.front_raw, sm.front_clean, doc_shape),
                 "lateral": repair_overlay(sm.lateral_raw, sm.lateral_clean, doc_shape)}
     display = scan_display_mesh(scan.vertices, scan.faces)
+    # Framed at the canvas's size, as a mask image is (the 128 px network inputs, resampled, were coarser).
+    masks = {v: (frame_mask(clean, out_px=int(doc_shape[0])) if doc_shape[0] == doc_shape[1] else framed)
+             for v, clean, framed in (("front", sm.front_clean, sm.front), ("lateral", sm.lateral_clean, sm.lateral))}
     ctx.progress(1.0, "done")
-    return ScanResult(path, scan, {"front": np.asarray(sm.front), "lateral": np.asarray(sm.lateral)},
-                      dict(sm.repairs), list(scan.notices), repaired, display)
+    return ScanResult(path, scan, masks, dict(sm.repairs), list(scan.notices), repaired, display)
 
 
 def _job_refine(ctx: JobContext, prediction, req: LiveRequest, iterations: int):

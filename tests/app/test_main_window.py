@@ -849,9 +849,10 @@ def test_a_save_does_not_wait_behind_a_scan_import(qtbot, window, predictor, tmp
     qtbot.waitUntil(lambda: window.scan is not None or bool(window.errors), timeout=SETTLE_TIMEOUT_MS)
 
 
-def test_a_scan_import_refits_every_subject_even_with_the_same_masks(qtbot, window, predictor, tmp_path):
-    """The other subject's body is drawn in the scan's frame and measured at its stature, and the same scan
-    imported again (the masks unchanged) is fitted again."""
+def test_a_scan_import_fits_its_own_subject_only_even_with_the_same_masks(qtbot, window, predictor, tmp_path):
+    """The subject the scan was imported into is drawn in the scan's frame, the other not (its masks are not the
+    scan's: fitted onto it, its body was exported in that scan's frame and units), and the same scan imported
+    again (the masks unchanged) is fitted again."""
     from shapemask_studio.core.export import to_canonical, to_obj
 
     space = predictor.space
@@ -868,8 +869,7 @@ def test_a_scan_import_refits_every_subject_even_with_the_same_masks(qtbot, wind
         qtbot.waitUntil(lambda: bool(window.scan is not None or window.errors), timeout=SETTLE_TIMEOUT_MS)
         assert window.scan is not None, window.errors
         wait_settled(qtbot, window)
-        for name in ("A", "B"):
-            assert window.subjects[name].shown.frame == "scan", name
+        assert window.subjects["A"].shown.frame == "scan" and window.subjects["B"].shown.frame == "normalized"
         window.remove_scan()
         wait_settled(qtbot, window)
         assert window.subjects["B"].shown.frame != "scan"
@@ -2356,3 +2356,44 @@ def test_a_session_file_too_large_is_named_so(qtbot, window, tmp_path):
     window.open_session(str(path))
     qtbot.waitUntil(lambda: bool(window.errors), timeout=SETTLE_TIMEOUT_MS)
     assert "huge.smsession" in window.errors[-1] and "too large" in window.errors[-1], window.errors
+
+
+def test_a_second_scan_is_its_subjects_and_the_panels_settings_stay_with_the_first(qtbot, window, predictor,
+                                                                                   tmp_path):
+    """A scan into A (metres), then another into B (cm, a smaller person): A's body was fitted onto B's scan and
+    exported in its frame and units, and the facing set in the Scan panel for A's file was read into B's."""
+    from shapemask_studio.app.document import resample_mask
+    from shapemask_studio.core.export import to_canonical, to_obj
+    from shapemask_studio.core.masks import frame_mask
+    from shapemask_studio.core.scan_import import load_scan, scan_masks
+
+    space = predictor.space
+    first, second = tmp_path / "a.obj", tmp_path / "b.obj"
+    first.write_text(to_obj(to_canonical(space.mean, 180.0), space.faces))
+    v = space.to_vertices(space.sample(1, np.random.default_rng(4))[0])
+    second.write_text(to_obj(to_canonical(v, 120.0) * 100.0, space.faces))  # cm
+    window.import_scan(str(first))
+    qtbot.waitUntil(lambda: window.scan is not None or bool(window.errors), timeout=SETTLE_TIMEOUT_MS)
+    wait_settled(qtbot, window)
+    a_scan = window.scan
+    window.scan_panel.frame_boxes["facing"].setCurrentText("-y")  # (right for it: imported again with it)
+    qtbot.waitUntil(lambda: window.scan is not a_scan or bool(window.errors), timeout=SETTLE_TIMEOUT_MS)
+    wait_settled(qtbot, window)
+    window.subjects_panel.select("B")
+    window.import_scan(str(second))
+    assert window.scan_panel.frame() == {"unit": None, "up": None, "facing": None}
+    assert "facing -y were for a.obj: back to auto" in window.statusBar().currentMessage()
+    qtbot.waitUntil(lambda: window.scan_owner == "B" or bool(window.errors), timeout=SETTLE_TIMEOUT_MS)
+    wait_settled(qtbot, window)
+    assert window.subjects["B"].shown.frame == "scan" and window.subjects["A"].shown.frame == "normalized"
+    window.set_heatmap_mode("scan")
+    window.subjects_panel.select("A")
+    wait_settled(qtbot, window)
+    assert window.heatmap_values(window.subjects["A"]) is None  # (A's body is measured against no scan)
+    assert "another subject's" in window.statusBar().currentMessage()
+    # the scan's masks at the canvas's size, as a mask image's (framed at 128 px and resampled, they were coarser)
+    sm = scan_masks(load_scan(str(second), predictor=predictor), predictor)
+    expected = resample_mask(frame_mask(sm.front_clean, out_px=window.doc_shape[0]), window.doc_shape)
+    coarse = resample_mask(sm.front, window.doc_shape)
+    assert np.array_equal(window.document("front", "B").mask, expected)
+    assert not np.array_equal(expected, coarse)
