@@ -253,6 +253,9 @@ def cmd_reconstruct(args) -> dict:
     measurements = measure.measure(pred.vertices, space, height_cm)
     report.update(_prediction_report(pred, measurements))
     report["warnings"] = _fit_warnings(pred, scan, predictor)
+    if scan is not None:  # (a scan cut off, a pose or a frame read wrong that the masks' fit may not show)
+        far = scan_import.distance_warning(distance_mm, stature_given=args.height_cm is not None)
+        report["warnings"] += [far] if far else []
     if csv_path is not None and scan is None and args.height_cm is None:
         report["warnings"].append(f"the measurements are at a stature of {height_cm:g} cm, the default: masks carry "
                                   "no scale; pass --height-cm with the person's stature")

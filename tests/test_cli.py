@@ -245,6 +245,28 @@ def test_reconstruct_from_a_scan_overlays_it(inputs, tmp_path, capsys):
     assert np.ptp([j["position"][2] for j in skel["joints"]]) < 168.0
 
 
+def test_a_body_far_from_the_scan_is_warned_about(inputs, tmp_path, capsys):
+    """A body lying far from its scan in places (a scan cut off at the feet made one of 159 cm with no word
+    said) is warned about, with the p95 distance the report gives, and without --height-cm saying to pass it;
+    on stderr in text. (The test weights are untrained: their body lies some 4 cm from the scan at p95.)"""
+    import re
+
+    from shapemask_studio.core import scan_import
+
+    given = ["reconstruct", "--scan", inputs["scan"], "--out", tmp_path / "o.obj", "--up", "z", "--facing", "-x"]
+    rc, stdout, err = run(given + ["--json"], capsys)
+    assert rc == 0, err
+    report = json.loads(stdout)
+    p95 = report["scan"]["distance_to_scan"]["p95_mm"]
+    far = [w for w in report["warnings"] if w.startswith("the fitted body lies far from the scan in places")]
+    assert p95 > scan_import.FAR_FROM_SCAN_P95_MM and len(far) == 1, report["warnings"]
+    assert float(re.search(r"\(p95 ([\d.]+) mm\)", far[0]).group(1)) == pytest.approx(p95, abs=0.06)
+    assert "cut off" in far[0] and "--height-cm" in far[0]
+    rc, stdout, err = run(given + ["--height-cm", "170"], capsys)
+    far = [line for line in err.splitlines() if line.startswith("warning: the fitted body lies far from the scan")]
+    assert rc == 0 and len(far) == 1 and "--height-cm" not in far[0] and "warning" not in stdout, err
+
+
 def test_scan_overrides_are_used(inputs, tmp_path, capsys):
     rc, stdout, err = run(["reconstruct", "--scan", inputs["scan"], "--out", tmp_path / "o.obj", "--json",
                            "--unit", "cm", "--up", "z", "--facing", "-x"], capsys)
@@ -469,9 +491,10 @@ def test_a_huge_image_in_a_small_file_is_refused_before_decoding(tmp_path, capsy
 
 
 def test_a_poor_fit_is_warned_about(inputs, tmp_path, capsys, monkeypatch):
-    from shapemask_studio.core import masks
+    from shapemask_studio.core import masks, scan_import
 
     monkeypatch.setattr(masks, "POOR_FIT_IOU", 1.01)  # the test weights are untrained: every fit is poor
+    monkeypatch.setattr(scan_import, "FAR_FROM_SCAN_P95_MM", np.inf)  # (and far from the scan: not this test's)
     rc, stdout, err = run(["reconstruct", "--front", inputs["upside_down.png"], "--out", tmp_path / "o.obj",
                            "--json"], capsys)
     assert rc == 0, err

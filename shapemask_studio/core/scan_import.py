@@ -47,8 +47,10 @@ UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}  #: metres per file 
 PERSON_HEIGHT_M = (1.2, 2.2)  #: heights that identify the unit
 UP_TIE_RATIO = 0.8  #: a second axis this long against the longest: the up axis is told by the spread along them
 PLAUSIBLE_HEIGHT_M = (0.5, 3.0)  #: heights a given --unit may make (else it is refused as a wrong unit)
-#: larger files are refused before reading: loading takes up to about 30 times a file's size in memory (a
-#: 54 MB binary PLY of 2.6 M faces peaked at 1.5 GB), so a 2 GiB one would need some 50 GB
+#: loading takes up to about this many times a file's size in memory (a 54 MB binary PLY of 2.6 M faces peaked
+#: at 1.5 GB, a 133 MB one of 7 M faces at 3.1 GB): a file needing more than the machine has is refused
+LOAD_BYTES_PER_FILE_BYTE = 30
+#: larger files are refused before reading, whatever the machine has: a 2 GiB one would need some 60 GB
 MAX_FILE_BYTES = 512 << 20
 MIN_EXTENT, MAX_EXTENT = 1e-6, 1e9  #: a scan's largest extent in its own units (a body in km is 1.8e-3, in microns 1.8e6)
 MAX_FACES = 2_000_000  #: larger meshes are decimated
@@ -64,6 +66,18 @@ FLAT_MIN_SIZE = 0.15  #: ... and dropped (a floor, a wall) where its width is th
 N_SAMPLES = 40_000  #: area-weighted surface samples for detection and alignment
 N_DISTANCE_SAMPLES = 300_000  #: denser samples for distances
 FACINGS = ("-y", "+y", "-x", "+x", "-z", "+z")
+#: a triangle with an edge this many times the median edge is long (a body scan's longest reach some 11 times it,
+#: an artefact joining the surface to a stray point 47 to 217 times) ...
+SPIKE_EDGE_RATIO = 30.0
+#: ... and a spike, dropped, where it reaches out of the box of the other triangles' vertices by more than this
+#: share of that box's largest extent (a long one inside it, filling a hole in a sole or a crown, stays)
+SPIKE_REACH_FRACTION = 0.02
+#: a fitted body whose vertices' 95th-percentile distance to the scan is past this is warned about (with the
+#: trained weights, a whole standing scan's was 4 to 9 mm; the feet cropped off, 104 mm; tilted 10 degrees, 62)
+FAR_FROM_SCAN_P95_MM = 30.0
+#: the glTF extensions that compress a mesh, which the reader cannot decode: the name each is told by
+_GLTF_COMPRESSION = {"KHR_draco_mesh_compression": "Draco", "EXT_meshopt_compression": "meshopt",
+                     "KHR_meshopt_compression": "meshopt"}
 
 
 # ------------------------------------------------------------------ data
@@ -216,16 +230,16 @@ def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.nd
 def _cut_off_reason(path) -> str | None:
     """Why a mesh file looks cut off, as a file cut off in a copy does, or None: a text one (OBJ, OFF, PLY)
     stops in the middle of a line, or a text OFF or PLY holds fewer lines than its header counts; a binary PLY
-    holds fewer bytes than its header counts; a text STL has no ``endsolid`` line; a binary STL holds fewer
-    triangles than its header counts."""
+    holds fewer bytes than its header counts; a text STL has no ``endsolid`` line (in any case); a binary STL
+    holds fewer triangles than its header counts. Whitespace and NULs that pad a file's end are not looked at."""
     path = Path(os.fspath(path))
     suffix = path.suffix.lower()
     size = path.stat().st_size
     if suffix == ".stl":
         with open(path, "rb") as fh:
             if _text_stl(path):
-                fh.seek(max(0, size - 512))
-                return None if b"endsolid" in fh.read() else "it has no endsolid line at its end"
+                tail, _ = _tail(fh, size, 512)
+                return None if b"endsolid" in tail.lower() else "it has no endsolid line at its end"
             head = fh.read(84)
         if len(head) < 84 or size >= 84 + 50 * int.from_bytes(head[80:84], "little"):
             return None
@@ -234,8 +248,7 @@ def _cut_off_reason(path) -> str | None:
         return None
     with open(path, "rb") as fh:
         head = fh.read(4096)
-        fh.seek(max(0, size - 4096))
-        tail = fh.read()
+        tail, line_broken = _tail(fh, size, 4096)
     if suffix == ".ply" and b"format binary" in head:
         least = _binary_ply_bytes(head)
         return "it holds fewer bytes than its header counts" if least is not None and size < least else None
@@ -247,11 +260,32 @@ def _cut_off_reason(path) -> str | None:
             lines = sum(1 for line in fh if line.strip() and not line.lstrip().startswith(b"#"))
         if lines < counted:
             return "it holds fewer lines than its header counts"
-    if tail.endswith((b"\n", b"\r")) or suffix == ".ply":
+    if line_broken or suffix == ".ply":
         return None
     # No final line break: many exporters leave it off. Cut off is what the last line does not complete.
     last = tail.splitlines()[-1].decode("latin-1") if tail.strip() else ""
     return None if _complete_record(last, suffix) else "its last line is incomplete"
+
+
+_PADDING = b" \t\r\n\x00"
+_BOM = b"\xef\xbb\xbf"  # (UTF-8's byte order mark, which some Windows programs begin a text file with)
+
+
+def _tail(fh, size: int, n: int) -> tuple[bytes, bool]:
+    """The last ``n`` bytes of an open file of ``size`` bytes before the whitespace and NULs that may pad its end
+    (blank lines an exporter leaves, a copy's zeros), and whether that padding holds a line break."""
+    end, line_broken = size, False
+    while end > 0:  # (backwards a block at a time: padding of any length, a large file not read whole)
+        start = max(0, end - (1 << 16))
+        fh.seek(start)
+        block = fh.read(end - start)
+        kept = block.rstrip(_PADDING)
+        line_broken = line_broken or any(c in block[len(kept):] for c in (b"\n", b"\r"))
+        end = start + len(kept)
+        if kept:
+            break
+    fh.seek(max(0, end - n))
+    return fh.read(end - max(0, end - n)), line_broken
 
 
 _PLY_BYTES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
@@ -290,7 +324,7 @@ def _binary_ply_bytes(head: bytes) -> int | None:
 def _counted_records(head: bytes, suffix: str) -> int | None:
     """How many non-empty lines a text OFF or PLY file's header says the file holds, itself included (None
     for a binary PLY, or a header not read)."""
-    text = head.decode("latin-1")
+    text = head.decode("latin-1").removeprefix(_BOM.decode("latin-1"))
     if suffix == ".off":
         lines = [line.split() for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")]
         if not lines or lines[0][0] != "OFF":  # (COFF, NOFF and the others: not read here)
@@ -300,7 +334,7 @@ def _counted_records(head: bytes, suffix: str) -> int | None:
         if len(counts) < 2 or not all(t.isdigit() for t in counts):
             return None
         return header + int(counts[0]) + int(counts[1])  # and a line per vertex and face
-    if "format ascii" not in text or "end_header" not in text:
+    if "format ascii" not in text.lower() or "end_header" not in text:  # (the reader takes the format in any case)
         return None
     header = text[:text.index("end_header")].splitlines()
     elements = [int(line.split()[2]) for line in header
@@ -343,9 +377,16 @@ def _complete_record(line: str, suffix: str) -> bool:
 
 
 def _text_stl(path: Path) -> bool:
+    """Whether an STL file is a text one, as the reader takes it: not the exact size of a binary one of the
+    count in its header, and beginning with ``solid`` (after a UTF-8 byte order mark, in any case) with a
+    ``facet`` soon after."""
+    size = Path(path).stat().st_size
     with open(path, "rb") as fh:
         head = fh.read(84)
-        return head.lstrip().startswith(b"solid") and b"facet" in head + fh.read(1024)
+        if len(head) == 84 and size == 84 + 50 * int.from_bytes(head[80:84], "little"):
+            return False  # (a binary one whose header begins "solid", as SolidWorks writes)
+        return (head.removeprefix(_BOM).lstrip().lower().startswith(b"solid")
+                and b"facet" in (head + fh.read(1024)).lower())
 
 
 class _Renamed(io.BufferedReader):
@@ -355,20 +396,50 @@ class _Renamed(io.BufferedReader):
     name = ""
 
 
-def _gltf_external_bytes(path: Path) -> int:
-    """The bytes of the files a .gltf refers to (its buffers and images, beside it; embedded data: URIs count in
-    the .gltf itself), so that a small .gltf cannot load a huge buffer past the size limit; a file it names that
-    is not there is said as such."""
+def _gltf_json(path: Path) -> dict | None:
+    """A glTF's JSON: a .gltf file's whole, a .glb's first chunk (after its 12-byte header and the chunk's
+    length and type). None for a .glb without a readable one (the reader says what is wrong with it); a .gltf
+    that is not JSON is refused."""
     import json
+    import struct
+
+    if path.suffix.lower() == ".gltf":
+        try:
+            doc = json.loads(path.read_bytes())
+        except (OSError, ValueError, RecursionError) as exc:
+            raise ShapeMaskError(f"cannot read scan {path.name}: not a glTF JSON file ({type(exc).__name__}: "
+                                 f"{exc})") from None
+        return doc if isinstance(doc, dict) else None
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(20)
+            if len(head) < 20 or head[:4] != b"glTF":
+                return None
+            length, kind = struct.unpack("<II", head[12:20])
+            if kind != 0x4E4F534A or length > path.stat().st_size - 20:  # (the chunk type "JSON")
+                return None
+            doc = json.loads(fh.read(length))
+    except (OSError, ValueError, RecursionError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def _gltf_compression(doc: dict | None) -> str | None:
+    """The mesh compression a glTF's JSON requires to be read ("Draco", "meshopt"), or None."""
+    required = doc.get("extensionsRequired") if doc is not None else None
+    names = [_GLTF_COMPRESSION[e] for e in required if e in _GLTF_COMPRESSION] if isinstance(required, list) else []
+    return names[0] if names else None
+
+
+def _gltf_external_bytes(path: Path, doc: dict) -> int:
+    """The bytes of the files a .gltf (its JSON ``doc``) refers to (its buffers and images, beside it; embedded
+    data: URIs count in the .gltf itself), so that a small .gltf cannot load a huge buffer past the size limit;
+    a file it names that is not there is said as such."""
     from urllib.parse import unquote
 
-    try:
-        doc = json.loads(path.read_bytes())
-    except (OSError, ValueError) as exc:
-        raise ShapeMaskError(f"cannot read scan {path.name}: not a glTF JSON file ({type(exc).__name__}: {exc})") from None
     total = 0
     for what in ("buffers", "images"):
-        for item in doc.get(what, []) if isinstance(doc, dict) else []:
+        for item in doc.get(what, []):
             uri = item.get("uri") if isinstance(item, dict) else None
             if not isinstance(uri, str) or uri.startswith("data:"):
                 continue
@@ -378,6 +449,19 @@ def _gltf_external_bytes(path: Path) -> int:
                                      f"in {path.parent}")
             total += ref.stat().st_size
     return total
+
+
+def available_memory_bytes(meminfo: str = "/proc/meminfo") -> int | None:
+    """The memory the machine can give without swapping (Linux's MemAvailable), in bytes; None where that
+    cannot be read (another system)."""
+    try:
+        with open(meminfo, "rb") as fh:
+            for line in fh:
+                if line.startswith(b"MemAvailable:"):
+                    return int(line.split()[1]) * 1024  # (in kB)
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
 
 
 def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
@@ -399,12 +483,25 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     size = path.stat().st_size
     if size == 0:
         raise ShapeMaskError(f"scan is an empty file: {path}")
-    if suffix == ".gltf":  # (its buffers and images are files beside it: they count, and must be there)
-        size += _gltf_external_bytes(path)
+    gltf = _gltf_json(path) if suffix in (".glb", ".gltf") else None
+    if suffix == ".gltf" and gltf is not None:  # (its buffers and images are files beside it: they count, and
+        size += _gltf_external_bytes(path, gltf)  # must be there)
     if size > MAX_FILE_BYTES:
         raise ShapeMaskError(f"scan {path.name} is {size / 2**30:.1f} GiB, too large to load: "
-                             f"decimate it below {MAX_FILE_BYTES >> 20} MiB first (loading takes some 30 times "
-                             "a file's size in memory)")
+                             f"decimate it below {MAX_FILE_BYTES >> 20} MiB first (loading takes some "
+                             f"{LOAD_BYTES_PER_FILE_BYTE} times a file's size in memory)")
+    available = available_memory_bytes()
+    if available is not None and LOAD_BYTES_PER_FILE_BYTE * size > available:
+        raise ShapeMaskError(f"scan {path.name} is {size / 2**20:.0f} MiB: loading it takes some "
+                             f"{LOAD_BYTES_PER_FILE_BYTE * size / 2**30:.1f} GiB of memory (about "
+                             f"{LOAD_BYTES_PER_FILE_BYTE} times its size), more than the {available / 2**30:.1f} GiB "
+                             f"available: decimate it below {available // LOAD_BYTES_PER_FILE_BYTE >> 20} MiB first "
+                             "(or close other programs)")
+    compression = _gltf_compression(gltf)
+    if compression:  # (the reader would fill the mesh with zeros: it would be called empty or corrupt)
+        raise ShapeMaskError(f"cannot read scan {path.name}: its meshes are {compression}-compressed, which this "
+                             "reader cannot decode: export it uncompressed (in Blender's glTF export, Compression "
+                             "unticked; gltfpack without -c or -cc)")
 
     try:
         cut = _cut_off_reason(path)
@@ -413,6 +510,7 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     if cut:  # (refused before it is read: what would load is part of the scan, a body made from it wrong)
         raise ShapeMaskError(f"cannot read scan {path.name}: it looks cut off ({cut}): copy or export it again")
 
+    # (materials skipped: a texture is never used, and an 8192 x 8192 one took 1.9 s and 1 GB to decode)
     def load(**kw):
         try:
             str(path).encode("utf-8")
@@ -420,9 +518,9 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
             with _Renamed(io.FileIO(path, "r")) as fh:
                 fh.name = "scan" + suffix
                 # (a glTF's buffers and textures are files beside it: found in its folder, not the open file's)
-                return trimesh.load(fh, file_type=suffix[1:], process=False,
+                return trimesh.load(fh, file_type=suffix[1:], process=False, skip_materials=True,
                                     resolver=trimesh.resolvers.FilePathResolver(str(path.parent) + os.sep), **kw)
-        return trimesh.load(str(path), file_type=suffix[1:], process=False, **kw)
+        return trimesh.load(str(path), file_type=suffix[1:], process=False, skip_materials=True, **kw)
 
     bad_faces = 0
     try:
@@ -434,8 +532,7 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
             text, bad_faces = _obj_without_bad_faces(path)
             if not bad_faces:
                 raise
-            mesh = trimesh.load(io.BytesIO(text), file_type="obj", process=False, force="mesh",
-                                resolver=trimesh.resolvers.FilePathResolver(str(path.parent) + os.sep))
+            mesh = trimesh.load(io.BytesIO(text), file_type="obj", process=False, force="mesh", skip_materials=True)
     except Exception as exc:  # trimesh raises many kinds on corrupt input
         detail = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
         raise ShapeMaskError(f"cannot read scan {path.name} (corrupt, or not a valid {suffix[1:].upper()} mesh; "
@@ -511,6 +608,13 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
     # Files that store each triangle's corners apart (STL) would fall into one piece per triangle.
     v, inverse = unique_rows(v, return_inverse=True)
     f = inverse[f]
+    spikes, reach, size = _spikes(v, f)
+    if spikes.any():  # (joined to the body, no piece of their own: they would set its height, unit and up axis)
+        n = int(spikes.sum())
+        notices.append(f"dropped {n} spike triangle{'s' if n > 1 else ''} (an edge over {SPIKE_EDGE_RATIO:g} times "
+                       f"the scan's median) reaching {reach:.3g} file units out of the rest of the scan "
+                       f"({reach / size:.0%} of its size)")
+        v, f = _compact(v, f[~spikes])
     extent = float(np.ptp(v, axis=0).max())
     if extent <= 0:
         raise ShapeMaskError(f"{name} has no extent (all vertices at one point)")
@@ -561,6 +665,43 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
                                f"{piece_area[dropped].sum() / piece_area.sum():.2%} of the area)")
         v, f = _compact(v, f[~drop[face_piece]])
     return v, f, notices
+
+
+def _spikes(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """A scan's spikes: triangles with an edge over SPIKE_EDGE_RATIO times the median edge, joined to the other
+    triangles by a corner, with a corner out of the box of the other triangles' corners by more than
+    SPIKE_REACH_FRACTION of that box's largest extent (a scanner's artefact joining the surface to a stray point
+    far over the head or under the feet). A long triangle within the box (a hole filled in a sole or a crown)
+    is kept, and so are long ones of a piece of their own (a coarse turntable: the pieces' rules judge it).
+
+    Returns
+    -------
+    spikes : (F,) bool
+    reach : how far the furthest reaches out of the box, in the mesh's units (0 without spikes)
+    size : the box's largest extent
+    """
+    none = np.zeros(len(f), bool), 0.0, 0.0
+    sample = f[::max(1, len(f) // 100_000)]  # (the median of a large scan's edges from a sample of its triangles)
+    # (squared lengths, an edge at a time: no (F, 3, 3) array of a 7 M-face scan; coordinates near the float
+    # limit overflow here, to be refused by the extent check after)
+    with np.errstate(over="ignore", invalid="ignore"):
+        longest = np.zeros(len(f))
+        for i in range(3):
+            edge = v[f[:, i]] - v[f[:, (i + 1) % 3]]
+            np.maximum(longest, np.einsum("ij,ij->i", edge, edge), out=longest)
+        median = float(np.median(np.square(v[sample] - v[np.roll(sample, 1, axis=1)]).sum(axis=2)))
+        long = longest > SPIKE_EDGE_RATIO ** 2 * median
+        if not long.any() or long.all():
+            return none
+        rest = np.zeros(len(v), bool)
+        rest[f[~long].ravel()] = True
+        lo, hi = v[rest].min(axis=0), v[rest].max(axis=0)
+        size = float((hi - lo).max())
+        out = np.maximum(lo - v, v - hi).max(axis=1)  # (V,) how far each vertex lies out of the box
+        spikes = long & rest[f].any(axis=1) & (out[f].max(axis=1) > SPIKE_REACH_FRACTION * size)
+    if not spikes.any() or not size > 0:
+        return none
+    return spikes, float(out[f[spikes]].max()), size
 
 
 def _pieces(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -1055,6 +1196,21 @@ def distance_to_scan(points_m: np.ndarray, scan: Scan, candidates: int = 6) -> n
     closest = closest_point(tri, np.repeat(p, candidates, axis=0))
     d = np.linalg.norm(closest - np.repeat(p, candidates, axis=0), axis=1).reshape(len(p), candidates)
     return d.min(axis=1) * 1000.0
+
+
+def distance_warning(distances_mm: np.ndarray, stature_given: bool = False) -> str | None:
+    """The warning for a body fitted far from its scan in places, or None: where the 95th percentile of its
+    vertices' distances (mm, :func:`distance_to_scan`) is past :data:`FAR_FROM_SCAN_P95_MM`. A scan cut off
+    (no feet) is as tall as what is left of it, and the body takes that height: with ``stature_given`` false,
+    the warning says to give the person's stature."""
+    p95 = float(np.percentile(np.asarray(distances_mm, np.float64), 95))
+    if not p95 > FAR_FROM_SCAN_P95_MM:
+        return None
+    return (f"the fitted body lies far from the scan in places (p95 {p95:.1f} mm): is the scan cut off (the feet, "
+            "the head), does the person stand far from upright, or were its up axis or facing read wrong (--up, "
+            "--facing; in the app, the Scan panel's Up and Facing)?"
+            + ("" if stature_given else " Where the scan is cut off, its height is not the person's stature, nor "
+               "are the measurements: give the stature (--height-cm; in the app, the Export panel's Stature)"))
 
 
 def distance_stats(distances_mm: np.ndarray) -> dict[str, float]:

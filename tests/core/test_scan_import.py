@@ -273,6 +273,42 @@ def _plain_scan(body_space, body_coeffs, path):
     return scan_import.load_scan(path), np.asarray(mesh.vertices), np.asarray(mesh.faces)
 
 
+def _with_triangles(v, f, points, triangles):
+    """A mesh's vertices and faces with ``points`` added and ``triangles`` (indices past ``len(v)`` name them)."""
+    return np.vstack([v, points]), np.vstack([f, np.asarray(triangles, np.int64)])
+
+
+def test_a_spike_triangle_is_dropped_and_a_long_one_within_the_scan_kept(tmp_path, body_space, body_coeffs):
+    """One artefact triangle joining the crown to a point 1.5 m over the head made a 3.25 m giant (no unit
+    fitted); one 30 cm under the feet turned the body upside down. Each is dropped, with a notice. Long
+    triangles within the rest (hand to hand over the crown; a sole's hole filled from a point 1 cm under it)
+    stay."""
+    path = tmp_path / "spike.ply"
+    alone, v, f = _plain_scan(body_space, body_coeffs, path)
+    for end, reach_m in ((int(np.argmax(v[:, 2])), 1.5), (int(np.argmin(v[:, 2])), -0.3)):
+        beside = next(i for i in f[np.any(f == end, axis=1)][0] if i != end)
+        sv, sf = _with_triangles(v, f, [v[end] + [0.0, 0.0, reach_m]], [[end, beside, len(v)]])
+        trimesh.Trimesh(sv * 1000.0, sf, process=False).export(str(path))  # (in mm)
+        scan = scan_import.load_scan(path)
+        spikes = [n for n in scan.notices if "spike" in n]
+        assert len(spikes) == 1 and spikes[0].startswith("dropped 1 spike triangle ("), scan.notices
+        assert f"reaching {abs(reach_m) * 1000:.3g} file units" in spikes[0]
+        assert (scan.detected["unit"], scan.detected["up"]) == ("mm", "+z"), scan.detected
+        assert abs(scan.height_m - HEIGHT_M) < 0.005 and len(scan.faces) == len(alone.faces)
+
+    left, right, crown = int(np.argmax(v[:, 0])), int(np.argmin(v[:, 0])), int(np.argmax(v[:, 2]))
+    sole = v[:, 2] < v[:, 2].min() + 0.01
+    heel, toe = (int(np.flatnonzero(sole)[k]) for k in (np.argmax(v[sole, 1]), np.argmin(v[sole, 1])))
+    under = np.append((v[heel, :2] + v[toe, :2]) / 2, v[:, 2].min() - 0.01)
+    sv, sf = _with_triangles(v, f, [under], [[left, right, crown], [heel, toe, len(v)]])
+    lengths = np.linalg.norm(sv[sf] - sv[np.roll(sf, 1, axis=1)], axis=2)
+    assert (lengths[-2:].max(axis=1) > scan_import.SPIKE_EDGE_RATIO * np.median(lengths[:-2])).all()
+    trimesh.Trimesh(sv, sf, process=False).export(str(path))
+    scan = scan_import.load_scan(path)
+    assert not any("spike" in n for n in scan.notices), scan.notices
+    assert len(scan.faces) == len(alone.faces) + 2 and scan.height_m == pytest.approx(HEIGHT_M + 0.01, abs=0.005)
+
+
 def test_a_second_person_in_the_scan_is_dropped_and_a_body_cut_in_two_is_kept(tmp_path, body_space, body_coeffs):
     """Two people side by side, the second a bit smaller: the scan keeps the larger one and says so. A body that
     a missing strip across the waist cut in two large pieces is one figure and stays whole."""
@@ -488,6 +524,29 @@ def test_fit_and_distance_to_the_scan(ply_scan, random_predictor, body_coeffs):
     assert np.median(cKDTree(raw.vertices).query(in_file)[0]) < 10.0  # mm
 
 
+def test_a_body_far_from_a_cut_off_scan_is_warned_about(tmp_path, ply_scan, random_predictor, body_space,
+                                                          body_coeffs):
+    """A scan with its feet cut off is as tall as what is left: the body, placed to that height, lies 10 cm
+    from it in places (p95), which the masks' fit did not show. Warned about, saying to give the stature
+    unless given; a body on a whole scan is not."""
+    true = random_predictor.from_coeffs(body_coeffs, "truth", render=False)
+    whole = scan_import.load_scan(ply_scan[0])
+    assert scan_import.distance_warning(scan_import.distance_to_scan(scan_import.fit_to_scan(true, whole), whole)) \
+        is None
+    path = tmp_path / "no_feet.ply"
+    _, v, f = _plain_scan(body_space, body_coeffs, path)
+    trimesh.Trimesh(v, f[(v[f][:, :, 2] > v[:, 2].min() + 0.15).all(axis=1)], process=False).export(str(path))
+    cut = scan_import.load_scan(path)
+    d = scan_import.distance_to_scan(scan_import.fit_to_scan(true, cut), cut)
+    p95 = scan_import.distance_stats(d)["p95_mm"]
+    assert p95 > scan_import.FAR_FROM_SCAN_P95_MM
+    warning = scan_import.distance_warning(d)
+    assert warning.startswith(f"the fitted body lies far from the scan in places (p95 {p95:.1f} mm): is the scan "
+                              "cut off (the feet, the head)")
+    assert "--height-cm" in warning and "--up, --facing" in warning
+    assert "--height-cm" not in scan_import.distance_warning(d, stature_given=True)
+
+
 def test_distance_is_exact_on_a_square():
     v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
     f = np.array([[0, 1, 2], [0, 2, 3]])
@@ -584,6 +643,49 @@ def test_a_cut_off_binary_stl_says_so(tmp_path, kept):
     _refused_or_loaded_as_cut_off(cut_text)
 
 
+@pytest.mark.parametrize("case", ["capitals", "byte order mark", "600 blank lines", "NULs", "CRLF and spaces",
+                                  "all of them"])
+def test_a_whole_ascii_stl_however_written_is_not_called_cut_off(tmp_path, case):
+    """Keywords in capitals (SOLID, FACET, ENDSOLID) made a text STL read as a binary one "holding fewer
+    triangles than its header counts"; blank lines, NULs or spaces after ``endsolid`` (600 newlines) hid it
+    from the check of the last 512 bytes; a byte order mark hid ``solid``. The reader loads each: so does this.
+    Cut off, each is still said to be."""
+    text = trimesh.exchange.stl.export_stl_ascii(trimesh.creation.icosphere(subdivisions=3)).encode()
+    data = {"capitals": text.upper(), "byte order mark": b"\xef\xbb\xbf" + text, "600 blank lines": text + b"\n" * 600,
+            "NULs": text + bytes(5000), "CRLF and spaces": text.replace(b"\n", b"\r\n") + b" \r\n\t" * 300,
+            "all of them": b"\xef\xbb\xbf" + text.upper().replace(b"\n", b"\r\n") + b"\r\n" * 300 + bytes(70000)}[case]
+    path = tmp_path / "scan.stl"
+    path.write_bytes(data)
+    assert scan_import._text_stl(path) and scan_import._cut_off_reason(path) is None
+    assert len(scan_import.read_mesh(path)[1]) == 1280
+    path.write_bytes(data[: int(len(text) * 0.7)])
+    assert scan_import._cut_off_reason(path) == "it has no endsolid line at its end"
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".off"])
+def test_a_text_obj_or_off_padded_with_nuls_is_not_called_cut_off(tmp_path, suffix):
+    """A whole file that NULs pad (a copy's zeros) after its last line break is whole; one cut off in a line
+    before them is not."""
+    mesh = trimesh.creation.icosphere(subdivisions=3)
+    text = (trimesh.exchange.obj.export_obj(mesh) if suffix == ".obj" else trimesh.exchange.off.export_off(mesh))
+    path = tmp_path / f"scan{suffix}"
+    path.write_bytes(text.encode() + bytes(5000))
+    assert scan_import._cut_off_reason(path) is None
+    assert len(scan_import.read_mesh(path)[1]) == 1280
+    path.write_bytes(text.rstrip("\n").rsplit(" ", 2)[0].encode() + bytes(5000))  # the last face lost 2 corners
+    assert scan_import._cut_off_reason(path)
+
+
+def test_a_binary_stl_whose_header_begins_solid_is_binary(tmp_path):
+    """(SolidWorks begins a binary STL's header with "solid"; one of the exact size of its count is binary.)"""
+    data = bytearray(trimesh.exchange.stl.export_stl(trimesh.creation.icosphere(subdivisions=3)))
+    data[:80] = b"SOLID part1 facet".ljust(80, b" ")
+    path = tmp_path / "scan.stl"
+    path.write_bytes(bytes(data))
+    assert not scan_import._text_stl(path) and scan_import._cut_off_reason(path) is None
+    assert len(scan_import.read_mesh(path)[1]) == 1280
+
+
 def test_a_binary_ply_cut_off_says_so(tmp_path):
     """A binary PLY holding fewer bytes than its header counts (its vertices, and three corners a face) is
     refused as cut off, not with the reader's words; a whole one, with vertex colours too, loads."""
@@ -658,6 +760,111 @@ def test_a_gltfs_buffers_count_towards_the_size_limit_and_must_be_there(tmp_path
     monkeypatch.setattr(scan_import, "MAX_FILE_BYTES", 2000)
     with pytest.raises(ShapeMaskError, match="too large"):
         scan_import.load_scan(path)
+
+
+def test_a_scan_needing_more_memory_than_the_machine_has_is_refused(tmp_path, monkeypatch):
+    """A 133 MB PLY of 7 M faces took 3.1 GB to load: a file whose load would need more than the memory
+    available (about LOAD_BYTES_PER_FILE_BYTE times its size) is refused first, saying so; where the available
+    memory cannot be read, it loads as before."""
+    path = tmp_path / "sphere.ply"
+    trimesh.creation.icosphere(subdivisions=3).export(str(path))
+    need = scan_import.LOAD_BYTES_PER_FILE_BYTE * path.stat().st_size
+    monkeypatch.setattr(scan_import, "available_memory_bytes", lambda: need - 1)
+    with pytest.raises(ShapeMaskError, match=r"sphere.ply is 0 MiB: loading it takes some 0.0 GiB of memory .*"
+                                             r"more than the 0.0 GiB available: decimate it"):
+        scan_import.read_mesh(path)
+    for available in (need, None):
+        monkeypatch.setattr(scan_import, "available_memory_bytes", lambda: available)
+        assert len(scan_import.read_mesh(path)[1]) == 1280
+
+
+def test_the_available_memory_is_read_from_meminfo(tmp_path):
+    meminfo = tmp_path / "meminfo"
+    meminfo.write_text("MemTotal:       16314412 kB\nMemFree:  1000 kB\nMemAvailable:    2048 kB\n")
+    assert scan_import.available_memory_bytes(str(meminfo)) == 2048 * 1024
+    meminfo.write_text("MemTotal:       16314412 kB\nMemFree:  1000 kB\n")  # (kernels before 3.14)
+    assert scan_import.available_memory_bytes(str(meminfo)) is None
+    assert scan_import.available_memory_bytes(str(tmp_path / "none")) is None
+    if os.path.exists("/proc/meminfo"):
+        assert scan_import.available_memory_bytes() > 0
+
+
+def test_textures_are_not_decoded_and_uv_seams_change_nothing(tmp_path, monkeypatch):
+    """A texture is never used: an OBJ's or a GLB's is not decoded (an 8192 x 8192 one took 1.9 s and 1 GB).
+    An OBJ whose corners each have their own texture coordinate (a seam everywhere) cleans to the mesh it
+    makes without them."""
+    import PIL.Image
+
+    mesh = trimesh.creation.icosphere(subdivisions=3)
+    plain = tmp_path / "plain.obj"
+    plain.write_text(trimesh.exchange.obj.export_obj(mesh, include_texture=False, include_normals=False))
+    PIL.Image.fromarray(np.full((64, 64, 3), 200, np.uint8)).save(tmp_path / "skin.png")
+    (tmp_path / "skin.mtl").write_text("newmtl skin\nKd 1 1 1\nmap_Kd skin.png\n")
+    corners = np.arange(3 * len(mesh.faces)).reshape(-1, 3) + 1
+    textured = tmp_path / "textured.obj"
+    textured.write_text("mtllib skin.mtl\nusemtl skin\n"
+                        + "".join(f"v {x} {y} {z}\n" for x, y, z in mesh.vertices)
+                        + "".join(f"vt {u} {w}\n" for u, w in np.random.default_rng(0).random((corners.size, 2)))
+                        + "".join(f"f {a}/{ta} {b}/{tb} {c}/{tc}\n"
+                                  for (a, b, c), (ta, tb, tc) in zip(mesh.faces + 1, corners)))
+    glb = tmp_path / "textured.glb"
+    uv = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False, visual=trimesh.visual.TextureVisuals(
+        uv=mesh.vertices[:, :2] / 2 + 0.5, image=PIL.Image.open(tmp_path / "skin.png")))
+    uv.export(str(glb))
+    opened = []
+    real_open = PIL.Image.open
+    monkeypatch.setattr(PIL.Image, "open", lambda *a, **k: opened.append(a) or real_open(*a, **k))
+    v0, f0, _ = scan_import.clean_mesh(*scan_import.read_mesh(plain))
+    v1, f1, _ = scan_import.clean_mesh(*scan_import.read_mesh(textured))
+    assert len(v1) == len(v0) and len(f1) == len(f0) == len(mesh.faces)
+    np.testing.assert_allclose(np.sort(v1[f1].reshape(-1, 9), axis=0), np.sort(v0[f0].reshape(-1, 9), axis=0))
+    assert len(scan_import.read_mesh(glb)[1]) == len(mesh.faces)
+    assert opened == [], "no texture decoded"
+
+
+def _gltf_requiring(path, extension: str, drop_views: bool = True) -> None:
+    """A glTF (.glb or .gltf) of a sphere whose JSON requires ``extension``, its accessors without their buffer
+    views as a compressed file's are (the geometry is in the extension's own data)."""
+    import json
+    import struct
+
+    files = trimesh.Scene(trimesh.creation.icosphere(subdivisions=3)).export(
+        file_type=path.suffix[1:])
+    if path.suffix == ".gltf":
+        for name, data in files.items():
+            (path.parent / name).write_bytes(data)
+        doc, chunk = json.loads(files["model.gltf"]), None
+    else:
+        length, = struct.unpack("<I", files[12:16])
+        doc, chunk = json.loads(files[20:20 + length]), files[20 + length:]
+    doc["extensionsUsed"] = doc.get("extensionsUsed", []) + [extension]
+    if drop_views:
+        doc["extensionsRequired"] = [extension]
+        for accessor in doc["accessors"]:
+            accessor.pop("bufferView", None)
+    text = json.dumps(doc).encode()
+    if path.suffix == ".gltf":
+        (path.parent / "model.gltf").replace(path)
+        path.write_bytes(text)
+        return
+    text += b" " * (-len(text) % 4)
+    body = struct.pack("<II", len(text), 0x4E4F534A) + text + chunk
+    path.write_bytes(b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body)
+
+
+@pytest.mark.parametrize("suffix", [".glb", ".gltf"])
+@pytest.mark.parametrize("extension,named", [("KHR_draco_mesh_compression", "Draco"),
+                                             ("EXT_meshopt_compression", "meshopt")])
+def test_a_compressed_gltf_is_refused_as_such(tmp_path, suffix, extension, named):
+    """A Draco- or meshopt-compressed glTF was read as zeros and called empty or corrupt: it is refused as
+    compressed, saying to export it uncompressed. One that uses an extension without requiring it loads."""
+    path = tmp_path / f"scan{suffix}"
+    _gltf_requiring(path, extension)
+    with pytest.raises(ShapeMaskError, match=rf"scan{suffix}: its meshes are {named}-compressed, .*export it "
+                                             "uncompressed"):
+        scan_import.read_mesh(path)
+    _gltf_requiring(path, extension, drop_views=False)
+    assert len(scan_import.read_mesh(path)[1]) == 1280
 
 
 @settings(max_examples=40, suppress_health_check=[HealthCheck.function_scoped_fixture])
