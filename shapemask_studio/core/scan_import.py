@@ -64,6 +64,15 @@ FLAT_MIN_SIZE = 0.15  #: ... and dropped (a floor, a wall) where its width is th
 N_SAMPLES = 40_000  #: area-weighted surface samples for detection and alignment
 N_DISTANCE_SAMPLES = 300_000  #: denser samples for distances
 FACINGS = ("-y", "+y", "-x", "+x", "-z", "+z")
+#: A body that leans or is turned by less than this from the file's axes is read along them: a body's own build
+#: and pose tilt its principal axis by up to 3.6 deg and turn the line of its shoulders and arms by up to 4.7 deg
+#: (50 population bodies, scripts/probes/scan_straighten.py). Past it, the scan is stood upright along its
+#: principal axis and turned square to its shoulders (a phone scan comes at any turn, often leaning).
+STRAIGHTEN_MIN_DEG = 6.0
+STRAIGHTEN_MAX_DEG = 35.0  #: a lean past this is not stood upright (no standing person's: the up axis stands)
+#: the principal axis is a body's long one only where it holds this much more of the spread than the next (a T
+#: pose's arms span as much as its height)
+STRAIGHTEN_MIN_SPREAD_RATIO = 2.0
 
 
 # ------------------------------------------------------------------ data
@@ -709,36 +718,79 @@ def detect_up(samples: np.ndarray) -> tuple[np.ndarray, dict]:
                 "head_end_score": round(float(abs(score)), 3)}
 
 
-def detect_facing(samples: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, dict]:
-    """The direction the person faces (file frame, axis-aligned, horizontal): (3,) vector, info.
+def straighten_up(samples: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, float]:
+    """The up direction along the body's principal axis where the body leans from ``up`` (an axis) by
+    :data:`STRAIGHTEN_MIN_DEG` to :data:`STRAIGHTEN_MAX_DEG`, else ``up``; and the lean, degrees."""
+    w, vecs = np.linalg.eigh(np.cov((samples - samples.mean(axis=0)).T))
+    axis = vecs[:, 2] * (1.0 if vecs[:, 2] @ up >= 0 else -1.0)
+    lean = float(np.degrees(np.arccos(np.clip(axis @ up, -1.0, 1.0))))
+    long_one = w[2] >= STRAIGHTEN_MIN_SPREAD_RATIO * w[1]
+    if long_one and STRAIGHTEN_MIN_DEG <= lean <= STRAIGHTEN_MAX_DEG:
+        return axis / np.linalg.norm(axis), lean
+    return up, lean
 
-    The left-right axis is the wider horizontal axis of the shoulder band; the
-    front is where the feet stick out past the shins (toes forward).
+
+def horizontal_axes(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors across ``up``: the file's two other axes where ``up`` is one (made perpendicular to it
+    where it leans), in the file's axis order."""
+    i = int(np.argmax(np.abs(up)))
+    out = []
+    for j in (k for k in range(3) if k != i):
+        e = np.zeros(3)
+        e[j] = 1.0
+        e -= (e @ up) * up
+        out.append(e / np.linalg.norm(e))
+    return out[0], out[1]
+
+
+def square_axes(samples: np.ndarray, up: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray], float]:
+    """The horizontal axes turned about ``up`` to the line of the shoulders and arms (the widest spread of the
+    upper body's band, seen from above) where it lies :data:`STRAIGHTEN_MIN_DEG` or more from the file's axes;
+    else the file's (:func:`horizontal_axes`). Returns the two axes and the turn, degrees."""
+    e1, e2 = horizontal_axes(up)
+    band = samples[_band(_along(samples @ up), 0.55, 0.82)]
+    if len(band) < 10:
+        return (e1, e2), 0.0
+    flat = np.stack([band @ e1, band @ e2], axis=1)
+    w, vecs = np.linalg.eigh(np.cov((flat - flat.mean(axis=0)).T))
+    angle = float(np.degrees(np.arctan2(vecs[1, 1], vecs[0, 1])))  # the line's angle from e1
+    turn = (angle + 45.0) % 90.0 - 45.0  # from the nearest of the file's axes
+    if abs(turn) < STRAIGHTEN_MIN_DEG:
+        return (e1, e2), turn
+    c, s_ = np.cos(np.radians(turn)), np.sin(np.radians(turn))
+    return (c * e1 + s_ * e2, -s_ * e1 + c * e2), turn
+
+
+def detect_facing(samples: np.ndarray, up: np.ndarray, axes: tuple[np.ndarray, np.ndarray] | None = None
+                  ) -> tuple[np.ndarray, dict]:
+    """The direction the person faces (file frame, horizontal): (3,) unit vector, info.
+
+    The left-right axis is the wider of the two horizontal ``axes`` (default: the file's) across the shoulder
+    band; the front is where the feet stick out past the shins (toes forward).
     """
-    axis = int(np.argmax(np.abs(up)))
+    axes = horizontal_axes(up) if axes is None else axes
     h = samples @ up
     t = _along(h)
-    horiz = [i for i in range(3) if i != axis]
-    shoulders = samples[_band(t, 0.72, 0.82)][:, horiz]
-    width = _spread(shoulders)
-    fwd_axis = horiz[int(np.argmin(width))]
-    feet = samples[_band(t, 0.0, 0.04), fwd_axis]
-    shins = samples[_band(t, 0.07, 0.14), fwd_axis]
+    shoulders = samples[_band(t, 0.72, 0.82)]
+    width = _spread(np.stack([shoulders @ a for a in axes], axis=1)) if len(shoulders) else np.zeros(2)
+    fwd = axes[int(np.argmin(width))]
+    feet = samples[_band(t, 0.0, 0.04)] @ fwd
+    shins = samples[_band(t, 0.07, 0.14)] @ fwd
     if len(feet) < 10 or len(shins) < 10:
         score = 0.0
     else:
         f_lo, f_hi = np.percentile(feet, [2, 98])
         s_lo, s_hi = np.percentile(shins, [2, 98])
         score = (f_hi - s_hi) - (s_lo - f_lo)  # > 0: the feet reach further towards +axis
-    facing = np.zeros(3)
-    facing[fwd_axis] = 1.0 if score >= 0 else -1.0
+    facing = fwd * (1.0 if score >= 0 else -1.0)
     return facing, {"shoulder_width_depth_ratio": round(float(width.max() / max(width.min(), 1e-12)), 3),
                     "toe_offset_ratio": round(float(score / max(np.ptp(h), 1e-12)), 4)}
 
 
 def _rotation(up: np.ndarray, facing: np.ndarray) -> np.ndarray:
     z = up / np.linalg.norm(up)
-    y = -facing / np.linalg.norm(facing)
+    y = -(facing - (facing @ z) * z)  # (across the up axis, where that leans)
+    y /= np.linalg.norm(y)
     x = np.cross(y, z)
     return np.stack([x, y, z])
 
@@ -792,6 +844,17 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
         up_vec = _parse_axis(up, "--up")
         detected["up_source"] = "given"
     detected["up"] = _axis_name(up_vec)
+    axis_up = up_vec
+    up_vec, lean = straighten_up(samples_file, axis_up)
+    if up_vec is not axis_up:
+        detected["upright_deg"] = round(lean, 1)
+        notices.append(f"stood upright: the body leaned {lean:.0f} deg from the file's {detected['up']} axis")
+    axes, turn = square_axes(samples_file, up_vec)
+    if abs(turn) >= STRAIGHTEN_MIN_DEG:
+        detected["turn_deg"] = round(turn, 1)
+        notices.append(f"turned {abs(turn):.0f} deg about the up axis, square to the shoulders (the body was "
+                       "turned from the file's axes)")
+    facings = [sign * a for a in axes for sign in (1.0, -1.0)]  # the four horizontal directions
 
     height_units = float(np.ptp(v_file @ up_vec))
     if unit is None:
@@ -818,12 +881,13 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
                              + (f" ({fits[0]} would make it {height_units * UNITS_M[fits[0]]:.2f} m)" if fits else ""))
 
     if facing is None:
-        facing_vec, info = detect_facing(samples_file, up_vec)
+        facing_vec, info = detect_facing(samples_file, up_vec, axes)
         detected.update(info, facing_source="detected (feet)")
     else:
-        facing_vec = _parse_axis(facing, "--facing")
-        if abs(facing_vec @ up_vec) > 0.5:
+        given = _parse_axis(facing, "--facing")
+        if abs(given @ axis_up) > 0.5:
             raise ShapeMaskError(f"facing {facing} is along the up axis: give a horizontal direction")
+        facing_vec = max(facings, key=lambda c: float(c @ given))  # (where the scan is turned: the nearest)
         detected["facing_source"] = "given"
     detected["facing"] = _axis_name(facing_vec)
 
@@ -836,7 +900,7 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
         # Score the four facings on a light copy; big scans cost the same as small ones here.
         light = (v_file, faces) if len(faces) <= PROBE_FACES else cluster_decimate(v_file, faces, PROBE_FACES)
         check()
-        best, info = _facing_by_fit(lambda fv: build(fv, *light), up_vec, facing_vec, predictor, check)
+        best, info = _facing_by_fit(lambda fv: build(fv, *light), facings, facing_vec, predictor, check)
         detected.update(info)
         facing_vec = best
     scan = build(facing_vec)
@@ -859,24 +923,22 @@ def height_problem(scan: Scan) -> str | None:
     return None
 
 
-def _facing_by_fit(build, up_vec: np.ndarray, geometric: np.ndarray, predictor, check=lambda: None
+def _facing_by_fit(build, facings, geometric: np.ndarray, predictor, check=lambda: None
                    ) -> tuple[np.ndarray, dict]:
-    """Try the four horizontal facings; return the one whose masks the networks fit best, and the scores
-    (``check`` is called before each: it may raise to stop)."""
-    axis = int(np.argmax(np.abs(up_vec)))
+    """Try the four horizontal facings (``facings``); return the one whose masks the networks fit best, and
+    the scores, by the nearest axis's name (``check`` is called before each: it may raise to stop)."""
     scores, vectors = {}, {}
-    for i in (j for j in range(3) if j != axis):
-        for sign in (1.0, -1.0):
-            check()
-            fv = np.zeros(3)
-            fv[i] = sign
-            try:
-                masks = scan_masks(build(fv), predictor, render_rows=RENDER_BODY_ROWS // 2)
-                score = float(np.mean(list(predict_from_masks(predictor, masks).iou.values())))
-            except ShapeMaskError:
-                score = 0.0  # e.g. a sideways view that does not look like a body
-            scores[_axis_name(fv)] = round(score, 4)
-            vectors[_axis_name(fv)] = fv
+    for k, fv in enumerate(facings):
+        check()
+        try:
+            masks = scan_masks(build(fv), predictor, render_rows=RENDER_BODY_ROWS // 2)
+            score = float(np.mean(list(predict_from_masks(predictor, masks).iou.values())))
+        except ShapeMaskError:
+            score = 0.0  # e.g. a sideways view that does not look like a body
+        name = _axis_name(fv)
+        name = name if name not in scores else f"{name} ({k})"  # (turned by 45 deg, two are as near one axis)
+        scores[name] = round(score, 4)
+        vectors[name] = fv
     best = max(scores, key=scores.get)
     source = "detected (network fit)"
     if best != _axis_name(geometric):

@@ -39,9 +39,21 @@ FRAMES = {
 UNIT_M = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
 
 
+def _turned(deg: float, axis: int) -> np.ndarray:
+    """A rotation by ``deg`` about canonical axis ``axis`` (for row vectors: ``p @ R``)."""
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    i, j = [k for k in range(3) if k != axis]
+    r = np.eye(3)
+    r[i, i] = r[j, j] = c
+    r[i, j], r[j, i] = s, -s
+    return r
+
+
 def make_scan(space, coeffs, path, unit="mm", up="+y", facing="+x", holes=4, noise_mm=2.0, subdivide=True,
-              offset=(310.0, -1200.0, 45.0), seed=0):
-    """Write a scan of a body-space body; returns its canonical vertices (metres) before the file transform."""
+              offset=(310.0, -1200.0, 45.0), seed=0, turn_deg=0.0, lean_deg=0.0):
+    """Write a scan of a body-space body; returns its canonical vertices (metres) before the file transform
+    (and before the body is turned by ``turn_deg`` about its up axis and leant by ``lean_deg`` about its
+    left-right one)."""
     rng = np.random.default_rng(seed)
     v = to_canonical(space.to_vertices(coeffs), HEIGHT_M * 100)
     f = space.faces.astype(np.int64)
@@ -51,7 +63,7 @@ def make_scan(space, coeffs, path, unit="mm", up="+y", facing="+x", holes=4, noi
         centre = v[rng.integers(len(v))]
         near = np.linalg.norm(v - centre, axis=1) < 0.03
         f = f[~near[f].any(axis=1)]
-    noisy = v + rng.normal(0, noise_mm / 1000, v.shape)
+    noisy = (v + rng.normal(0, noise_mm / 1000, v.shape)) @ _turned(turn_deg, 2) @ _turned(lean_deg, 0)
     m = FRAMES[(up, facing)]
     assert np.isclose(np.linalg.det(m), 1.0)
     file_v = noisy @ m / UNIT_M[unit] + np.asarray(offset)
@@ -104,10 +116,38 @@ def test_detects_unit_up_and_facing(tmp_path, body_space, body_coeffs, suffix, u
     d = scan.detected
     assert (d["unit"], d["up"], d["facing"]) == (unit, up, facing), d
     assert d["unit_source"] == d["up_source"] == "detected"
+    assert "turn_deg" not in d and "upright_deg" not in d, "along the file's axes: neither turned nor stood up"
     assert scan.height_m == pytest.approx(HEIGHT_M, abs=0.01)
     assert d["height_m"] == pytest.approx(HEIGHT_M, abs=0.01)
     assert scan.vertices[:, 2].min() == pytest.approx(0.0, abs=1e-9)
     assert _orientation_error_m(scan, truth) < 0.01, "canonical frame: Z up, facing -Y, +X the body's left"
+
+
+@pytest.mark.parametrize("turn_deg,lean_deg", [(25.0, 0.0), (-40.0, 0.0), (0.0, 12.0), (20.0, -10.0)])
+def test_a_scan_turned_or_leaning_from_the_files_axes_is_squared_and_stood_up(tmp_path, body_space, body_coeffs,
+                                                                              turn_deg, lean_deg):
+    """A phone scan comes at any turn about the vertical, often leaning: read along the file's axes, a body
+    turned 20 deg fitted with IoU 0.76 / 0.80 and lay 215 mm from the scan at the 95th percentile (45 deg: 0.42 /
+    0.52), one leaning 10 deg had a chest of 95.9 cm for 116.8. The facings tried are the turned axes."""
+    path = tmp_path / "scan.ply"
+    truth = make_scan(body_space, body_coeffs, path, unit="mm", up="+z", facing="-y", turn_deg=turn_deg,
+                      lean_deg=lean_deg)
+    scan = scan_import.load_scan(path)
+    d = scan.detected
+    if turn_deg:
+        assert abs(abs(d["turn_deg"]) - abs(turn_deg)) < 5, d
+        assert any(n.startswith("turned") for n in scan.notices), scan.notices
+    if lean_deg:
+        assert abs(d["upright_deg"] - abs(lean_deg)) < 5, d
+        assert any(n.startswith("stood upright") for n in scan.notices), scan.notices
+    assert scan.height_m == pytest.approx(HEIGHT_M, abs=0.03)
+    assert _orientation_error_m(scan, truth) < 0.02, "canonical frame: Z up, facing -Y, whatever the turn"
+    mesh = trimesh.load(str(path), process=False)  # (the frame maps the file's points onto the scan's)
+    in_file = mesh.vertices[np.unique(mesh.faces)][::50]
+    # (but for the few that cleaning drops: specks that the holes cut off)
+    assert np.mean(cKDTree(scan.vertices).query(scan.from_scan_frame(in_file))[0] < 1e-6) > 0.95
+    given = scan_import.load_scan(path, facing="-y")  # the nearest of the turned axes
+    assert _orientation_error_m(given, truth) < 0.02
 
 
 def test_a_gltf_with_its_buffers_beside_it_loads_under_a_name_that_is_not_utf8(tmp_path, body_space, body_coeffs):
