@@ -128,6 +128,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self.scan_subject: str | None = None  # the subject whose masks it gave (again into it)
         self.scan_owner: str | None = None  # the subject whose masks the loaded scan gave: its bodies are fitted onto it
         self._scan_frame_for: str | None = None  # the scan the Scan panel's unit, up and facing were used for
+        self._scan_fit_checked = None  # the scan whose fitted body's distance to it was looked into
         self._scan_job: int | None = None  # the scan import that counts: an older one, or a removed one, is dropped
         self.reference_coeffs: np.ndarray | None = None
         self.reference_vertices: np.ndarray | None = None
@@ -605,11 +606,27 @@ class MainWindow(SessionMixin, QMainWindow):
             subj.check_fit = False
             if poor_fit(iou):  # what, undone, would make it match: on the jobs lane
                 self._jobs[self.worker.fit_hint(subj.name, extras.prediction, subj.versions())] = "fit_hint"
+        if (subj.name == self.scan_owner and extras.scan_error_mm is not None and self._scan_fit_checked is not self.scan
+                and subj.body_is_current()):
+            self._check_scan_fit(subj, extras.scan_error_mm)
         if subj.name == self.active:
             self._apply_extras(subj)
             self._update_status(subj)  # (the caption's fit score is this body's now)
             if self.refine_panel.auto.isChecked():
                 self._auto_refine_timer.start()
+
+    def _check_scan_fit(self, subj: Subject, distances_mm: np.ndarray) -> None:
+        """Once a scan's masks give their first body: say so where it lies far from the scan in places (a scan cut
+        off at the feet is as tall as what is left, and so is the body, with no word)."""
+        from shapemask_studio.core.scan_import import distance_warning
+
+        self._scan_fit_checked = self.scan
+        far = distance_warning(distances_mm)
+        if far:
+            message = f"Subject {subj.name}'s body: {far[0].upper()}{far[1:]}"
+            self.errors.append(message)
+            self.scan_panel.add_warning(far)
+            self.statusBar().showMessage(message, 20000)
 
     def _on_fit_hint(self, job_id: int, result: dict) -> None:
         subj = self.subjects[result["key"]]

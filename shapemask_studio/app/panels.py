@@ -225,6 +225,12 @@ class ScanPanel(QGroupBox):
         self.repairs.setVisible(self.repairs.count() > 0)
         self.remove_button.setEnabled(True)
 
+    def add_warning(self, text: str) -> None:
+        """A warning on the scan loaded (its body lies far from it), first in the list of what was done."""
+        self.repairs.insertItem(0, f"warning: {text}")
+        self.repairs.item(0).setToolTip(text)
+        self.repairs.show()
+
     def clear_scan(self) -> None:
         self.info.setText("No scan.")
         self.repairs.clear()

@@ -597,6 +597,7 @@ def test_import_scan_gives_masks_and_body(qtbot, window, predictor, tmp_path):
     assert subj.shown.frame == "scan" and subj.extras.scan_error_mm is not None
     assert window.effective_heatmap() == "scan"
     assert np.isfinite(subj.extras.scan_error_mm).all()
+    assert not any("lies far from the scan" in e for e in window.errors), "a whole scan fits: no warning"
     assert window.scan_panel.repairs.count() >= 1
     # The skeleton shows over the scan too, placed as the body is (it was hidden, the body see-through for none).
     window.body_view.set_skeleton_visible(True)
@@ -2397,3 +2398,25 @@ def test_a_second_scan_is_its_subjects_and_the_panels_settings_stay_with_the_fir
     coarse = resample_mask(sm.front, window.doc_shape)
     assert np.array_equal(window.document("front", "B").mask, expected)
     assert not np.array_equal(expected, coarse)
+
+
+def test_a_body_far_from_its_scan_in_places_is_warned_about_once(qtbot, window, predictor, tmp_path):
+    """A scan cut off at the feet is as tall as what is left of it: the body took that height and the
+    measurements with it, with no word (the CLI warned; the app did not)."""
+    from shapemask_studio.core.export import to_canonical, to_obj
+
+    space = predictor.space
+    v = to_canonical(space.to_vertices(space.sample(1, np.random.default_rng(2))[0]), 175.0)
+    f = space.faces[(v[space.faces][:, :, 2] > 0.25).all(axis=1)]  # the feet and shins cut off
+    path = tmp_path / "no_feet.obj"
+    path.write_text(to_obj(v, f))
+    window.import_scan(str(path))
+    qtbot.waitUntil(lambda: bool(window.scan is not None or window.errors), timeout=SETTLE_TIMEOUT_MS)
+    wait_settled(qtbot, window)
+    assert window.scan is not None
+    far = [e for e in window.errors if "lies far from the scan" in e]
+    assert len(far) == 1 and "Stature" in far[0], window.errors
+    assert window.scan_panel.repairs.item(0).text().startswith("warning: the fitted body lies far")
+    drag(window.canvases["front"], [(60, 40), (200, 40)])  # (the user's edits are not warned about again)
+    wait_settled(qtbot, window)
+    assert len([e for e in window.errors if "lies far from the scan" in e]) == 1
