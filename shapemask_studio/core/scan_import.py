@@ -63,6 +63,9 @@ APART_DISTANCE = 0.05  #: ... further than this share of the body's extent from 
 #: a piece thinner than this share of its width is flat (a turntable 2 cm thick and 80 cm wide: 0.05) ...
 FLAT_RATIO = 0.08
 FLAT_MIN_SIZE = 0.15  #: ... and dropped (a floor, a wall) where its width is this share of the body's length
+#: a piece as thick as this share of its width is round (a dome, a sphere round the scene: 1; a body some 0.2) ...
+ROUND_RATIO = 0.5
+ROUND_MIN_SIZE = 2.0  #: ... and dropped (it encloses the scene) where it is this many times as long as the rest
 N_SAMPLES = 40_000  #: area-weighted surface samples for detection and alignment
 N_DISTANCE_SAMPLES = 300_000  #: denser samples for distances
 FACINGS = ("-y", "+y", "-x", "+x", "-z", "+z")
@@ -635,12 +638,16 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") -> t
         v, f = cluster_decimate(v, f, DECIMATE_TO_FACES)
         notices.append(f"decimated from {n0} to {len(f)} faces (vertex clustering) to fit in memory")
     labels, face_piece, piece_area = _pieces(v, f)
-    flat = _flat_pieces(v, labels, piece_area)
-    if flat.any() and not flat.all():
-        n = int(flat.sum())
-        notices.append(f"dropped {n} large flat piece{'s' if n > 1 else ''} (a floor, a wall: "
-                       f"{int(flat[face_piece].sum())} faces)")
-        v, f = _compact(v, f[~flat[face_piece]])
+    flat, enclosing = _flat_pieces(v, labels, piece_area)
+    drop = flat | enclosing
+    if drop.any() and not drop.all():
+        for dropped, what in ((flat, "flat piece{s} (a floor, a wall"), (enclosing, "piece{s} round the whole scene "
+                                                                          "(a sky dome, a room's box")):
+            if dropped.any():
+                n = int(dropped.sum())
+                notices.append(f"dropped {n} large {what.format(s='s' if n > 1 else '')}: "
+                               f"{int(dropped[face_piece].sum())} faces)")
+        v, f = _compact(v, f[~drop[face_piece]])
         labels, face_piece, piece_area = _pieces(v, f)
     big = piece_area >= APART_AREA_FRACTION * piece_area.sum()
     if not big.any():
@@ -720,11 +727,13 @@ def _pieces(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     return labels, face_piece, np.bincount(face_piece, face_areas(v, f), minlength=labels.max() + 1)
 
 
-def _flat_pieces(v: np.ndarray, labels: np.ndarray, area: np.ndarray) -> np.ndarray:
+def _flat_pieces(v: np.ndarray, labels: np.ndarray, area: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per connected piece (of ``area`` each): whether it is a large one, flat (thinner than FLAT_RATIO of its
     width) and at least FLAT_MIN_SIZE as wide as the largest of the others is long: the floor a person stands
     on in a photogrammetry scan, a turntable, a wall behind them. No part of a body is flat (a patch of skin
-    that holes cut out is curved, and small). Large is a share of the area that the flat pieces found leave (a
+    that holes cut out is curved, and small). Also a large round piece (ROUND_RATIO) ROUND_MIN_SIZE times as long
+    as every other: a sphere or a box round the scene (a glTF's sky dome), which no body part is (returned
+    apart: ``flat, enclosing``). Large is a share of the area that the flat pieces found leave (a
     floor of many times the body's area would leave no piece of the body large beside it)."""
     spread: dict[int, np.ndarray] = {}  # a piece's spread along its principal axes, widest first
 
@@ -736,16 +745,24 @@ def _flat_pieces(v: np.ndarray, labels: np.ndarray, area: np.ndarray) -> np.ndar
         return spread[i]
 
     flat = np.zeros(len(area), bool)
+    enclosing = np.zeros(len(area), bool)
     while True:
-        large = ~flat & (area >= APART_AREA_FRACTION * area[~flat].sum())
+        kept = ~flat & ~enclosing
+        large = kept & (area >= APART_AREA_FRACTION * area[kept].sum())
         thin = [i for i in np.flatnonzero(large) if spread_of(i)[2] < FLAT_RATIO * spread_of(i)[0]]
-        if not thin:
+        # (a sphere or a box round the scene: round, and far longer than all else; it may leave no piece of the
+        # body large beside it, as a floor may)
+        others = lambda i: [spread_of(j)[0] for j in np.flatnonzero(kept) if j != i]  # noqa: E731
+        round_ = [i for i in np.flatnonzero(large) if spread_of(i)[2] >= ROUND_RATIO * spread_of(i)[0]
+                  and others(i) and spread_of(i)[0] >= ROUND_MIN_SIZE * max(others(i))]
+        if not thin and not round_:
             break
         flat[thin] = True
-    if not flat.any() or not large.any():
-        return np.zeros(len(area), bool)
+        enclosing[round_] = True
+    if not (flat | enclosing).any() or not large.any():
+        return np.zeros(len(area), bool), np.zeros(len(area), bool)
     body_length = max(spread_of(i)[0] for i in np.flatnonzero(large))
-    return flat & np.array([flat[i] and spread_of(i)[1] >= FLAT_MIN_SIZE * body_length for i in range(len(area))])
+    return flat & np.array([spread_of(i)[1] >= FLAT_MIN_SIZE * body_length for i in range(len(area))]), enclosing
 
 
 def _figures(v: np.ndarray, labels: np.ndarray, big: np.ndarray) -> np.ndarray:

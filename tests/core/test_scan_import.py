@@ -411,6 +411,25 @@ def test_a_turntable_or_a_floor_of_many_times_the_bodys_area_is_dropped(tmp_path
     assert len(scan.faces) == len(alone.faces)
 
 
+@pytest.mark.parametrize("kind", ["sky dome", "room's box"])
+def test_a_piece_round_the_whole_scene_is_dropped(tmp_path, body_space, body_coeffs, kind):
+    """A glTF scene's sky dome (a sphere of 10 m round the body) was kept as the person, the body dropped as a
+    speck beside it ("0.2 m tall ... pass --unit"); so was a room's box round it, floor apart."""
+    path = tmp_path / "scene.ply"
+    alone, v, f = _plain_scan(body_space, body_coeffs, path)
+    if kind == "sky dome":
+        round_ = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
+    else:
+        round_ = trimesh.creation.box((5.0, 4.0, 3.0))
+        round_ = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(round_.vertices, round_.faces, 0.5))
+    round_.apply_translation([v[:, 0].mean(), v[:, 1].mean(), v[:, 2].min() + 1.3])
+    trimesh.util.concatenate([trimesh.Trimesh(v, f, process=False), round_]).export(str(path))
+    scan = scan_import.load_scan(path)
+    assert any(n.startswith("dropped 1 large piece round the whole scene") for n in scan.notices), scan.notices
+    assert scan.detected["up"] == "+z" and abs(scan.height_m - HEIGHT_M) < 0.005, scan.detected
+    assert len(scan.faces) == len(alone.faces)
+
+
 def test_a_large_piece_apart_is_dropped_and_a_hand_cut_off_twice_is_kept(tmp_path, body_space, body_coeffs):
     """A box of the rig 20 cm over the head, 10 % of the scan's area (too large for a loose piece, too small for
     a second person), would make the body 2 m tall or turn it upside down: it is dropped. A hand that holes cut
