@@ -39,7 +39,7 @@ apt_pkgs=(
     libegl1 libgl1 libglx-mesa0 libdbus-1-3 libfontconfig1
 )
 if [[ $want_test == 1 ]]; then
-    apt_pkgs+=(xvfb xauth)
+    apt_pkgs+=(xvfb xauth assimp-utils)  # (assimp: the test that the OBJ reads in Assimp, as many 3D tools import)
 fi
 
 is_installed() {

@@ -306,3 +306,31 @@ def test_the_y_up_frame_is_the_canonical_one_turned_upright_for_y_up_programs(bo
     skel = json.loads(export.skeleton_json(body_space.joint_mean, body_space.mean, body_space.joint_names,
                                            body_space.joint_parents, 170.0, y_up=True))
     assert skel["frame"].startswith("Y up") and min(j["position"][1] for j in skel["joints"]) > 0
+
+
+@pytest.mark.parametrize("y_up", [False, True])
+def test_obj_reads_in_assimp_as_written(tmp_path, body_space, sampled_bodies, y_up):
+    """Many 3D tools import OBJ through Assimp (and Blender's importer reads the same `v x y z r g b` lines): its
+    own reader, through `assimp export`, must find the body's vertices, faces and colours as written. Needs
+    `assimp` (Debian's assimp-utils: `scripts/setup.sh --test` installs it)."""
+    import shutil
+    import subprocess
+
+    if shutil.which("assimp") is None:
+        pytest.skip("assimp is not installed (Debian's assimp-utils)")
+    v = export.to_export_frame(sampled_bodies[0], 176.0, y_up)
+    colors = export.heatmap_colors(np.linalg.norm(v - v.mean(axis=0), axis=1))
+    obj, ply = tmp_path / "body.obj", tmp_path / "back.ply"
+    obj.write_text(export.to_obj(v, body_space.faces, colors, header=export.frame_note(y_up)))
+    subprocess.run(["assimp", "export", str(obj), str(ply)], check=True, capture_output=True, timeout=120)
+    back = trimesh.load(str(ply), process=False)
+    assert len(back.faces) == len(body_space.faces)
+    # (assimp writes each face's corners apart: the same points, each as often as faces meet there; as float32)
+    from scipy.spatial import cKDTree
+
+    got = np.asarray(back.vertices, np.float64)
+    assert cKDTree(got).query(v)[0].max() < 2e-6 and cKDTree(v).query(got)[0].max() < 2e-6
+    up = 1 if y_up else 2
+    assert np.ptp(back.vertices[:, up]) == pytest.approx(1.76, abs=1e-4)
+    first = np.flatnonzero(np.all(np.abs(np.asarray(back.vertices) - v[0]) < 2e-6, axis=1))[0]
+    np.testing.assert_allclose(np.asarray(back.visual.vertex_colors)[first, :3] / 255.0, colors[0], atol=1 / 255 + 1e-3)
