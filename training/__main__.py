@@ -45,8 +45,16 @@ def main(argv: list[str] | None = None) -> int:
     if why:
         print(f"training {stage}: {why}", file=sys.stderr)
         return 2
+    import signal
+
     from shapemask_studio.core.errors import ShapeMaskError
 
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    # A SIGTERM (a job manager, `kill`) is taken as a Ctrl-C: training stops at a step and saves (StopRequest),
+    # any other stage ends with the one line a Ctrl-C gives it.
+    old_term = signal.signal(signal.SIGTERM, interrupt)
     try:
         if stage in CONFIGURED:
             from training.config import parse_overrides
@@ -62,6 +70,12 @@ def main(argv: list[str] | None = None) -> int:
         what = f"{exc.strerror}: {exc.filename}" if isinstance(exc, OSError) and exc.filename else str(exc)
         print(f"training {stage}: error: {what}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"training {stage}: interrupted: run the same command again to go on from what it saved",
+              file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, old_term if old_term is not None else signal.SIG_DFL)
     return 0
 
 

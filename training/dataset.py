@@ -37,8 +37,10 @@ import numpy as np
 from tqdm import tqdm
 
 from shapemask_studio.core.body_space import BodySpace
+from shapemask_studio.core.errors import ShapeMaskError
 from shapemask_studio.core.masks import MaskRenderer, frame_mask
 from training.config import REPO, repo_relative, write_run_record
+from training.inputs import load_npz, shard_shape
 from training.space import detail_bank
 
 STORE_PX = 256  #: stored masks are framed at twice the network's resolution
@@ -63,6 +65,11 @@ class RenderConfig:
     lateral_layout: str = "whole"
 
 
+def shard_shape_of(rows: int) -> tuple[int, int, int]:
+    """The shape of a ``masks_NNN.npy`` shard of ``rows`` bodies (each a front and a lateral bit-packed mask)."""
+    return (rows, 2, STORE_PX * STORE_PX // 8)
+
+
 def pack(mask: np.ndarray) -> np.ndarray:
     return np.packbits(mask.ravel())
 
@@ -84,7 +91,7 @@ class _Detail:
         if not path.exists():
             raise SystemExit(f"{path} is missing: make it with `python -m training space --detail_only=true` "
                              "(needs anny), or render without detail with --detail=")
-        bank = np.load(path)
+        bank = load_npz(path, "detail bank", "make it again with `python -m training space --detail_only=true`")
         self.path, self.seed = path, seed
         self.residual = bank["residual"]
         bank_rows = {int(r): i for i, r in enumerate(bank["index"])}
@@ -147,12 +154,12 @@ def _claim_out_dir(out: Path, key: dict) -> None:
 def run(cfg: RenderConfig) -> dict:
     out = REPO / cfg.out_dir
     space = BodySpace.load()
-    bodies = np.load(REPO / cfg.bodies)
+    bodies = load_npz(REPO / cfg.bodies, "bodies file", "run augment again")
     coeffs = bodies["coeffs"].astype(np.float32)
     scheme, split = bodies["scheme"], bodies["split"]
     m = len(coeffs) if not cfg.limit else min(cfg.limit, len(coeffs))
     coeffs, scheme, split = coeffs[:m], scheme[:m], split[:m]
-    pop = np.load(REPO / cfg.population)
+    pop = load_npz(REPO / cfg.population, "population file", "run space again")
     rw_rows = np.flatnonzero(split == 2)
     rw_vertices = pop["realworld_vertices"]
     if len(rw_rows) > len(rw_vertices):
@@ -180,9 +187,14 @@ def run(cfg: RenderConfig) -> dict:
     with ThreadPoolExecutor(cfg.threads) as pool:
         for s in tqdm(range(n_shards), desc="shards"):
             path = out / f"masks_{s:03d}.npy"
-            if path.exists():
-                continue  # resumable: finished shards are kept
             idx = np.arange(s * cfg.shard_size, min(m, (s + 1) * cfg.shard_size))
+            if path.exists():  # resumable: finished shards are kept, a cut-off one (a copy stopped) made again
+                found = shard_shape(path)
+                if found == shard_shape_of(len(idx)):
+                    continue
+                tqdm.write(f"render: {path.name} is " + ("cut off or not a shard" if found is None else
+                                                         f"of shape {found}, not {shard_shape_of(len(idx))}")
+                           + ": rendering it again")
             verts = space.to_vertices(coeffs[idx])
             if detail is not None:
                 verts += detail.for_rows(idx, s)
@@ -262,7 +274,7 @@ class MaskDataset:
         from training.perturb import PerturbConfig
 
         self.root = Path(root)
-        meta = np.load(self.root / "meta.npz")
+        meta = load_npz(self.root / "meta.npz", "dataset meta file", "run render again")
         self.index = np.flatnonzero(meta["split"] == split)
         if limit:
             self.index = self.index[:limit]
@@ -281,9 +293,23 @@ class MaskDataset:
         self.sigma = sigma if sigma is not None else BodySpace.load().sigma
         self.pcfg = PerturbConfig()
         self.hand_drawn_share = float(hand_drawn_share)
+        self._check_shards()
         self._shards: dict[int, np.ndarray] = {}
         self._rng = None
         self.epoch = 0
+
+    def _check_shards(self) -> None:
+        """Refuse a shard this split reads that is cut off or holds other rows than meta.npz lists (here, in the
+        process that builds the dataset: in a loader's worker it would fail mid-epoch, wrapped in its traceback)."""
+        for s in np.unique(self.shard[self.index]):
+            path = self.root / f"masks_{int(s):03d}.npy"
+            want = shard_shape_of(int(np.count_nonzero(self.shard == s)))
+            found = shard_shape(path) if path.exists() else None
+            if found != want:
+                what = ("missing" if not path.exists() else "cut off or not a shard" if found is None else
+                        f"of shape {found}, not {want} as meta.npz lists it")
+                raise ShapeMaskError(f"{path} is {what}: run render again on {self.root} (it renders such a "
+                                     "shard anew)")
 
     def set_epoch(self, epoch: int) -> None:
         """Perturb the next epoch's masks from a stream that depends on (seed, epoch, worker) only."""

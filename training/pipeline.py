@@ -23,13 +23,14 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from shapemask_studio.core.errors import ShapeMaskError
 from training.config import REPO, _coerce, git_commit, repo_relative
-from training.train import EXIT_INCOMPLETE
+from training.train import EXIT_INCOMPLETE, StopRequest
 
 PRESETS = {
     "smoke": {
@@ -71,7 +72,10 @@ PRESETS = {
 def _branch(kwargs: dict) -> None:
     from training.train import BranchConfig, run_branch
 
-    run_branch(BranchConfig(**kwargs))
+    try:
+        run_branch(BranchConfig(**kwargs))
+    except ShapeMaskError as exc:  # (said as the stage command says it, not as a traceback of this process)
+        raise SystemExit(f"training train-branch --view={kwargs.get('view')}: error: {exc}") from None
 
 
 def _run_record(path: Path, view: str, res: Path) -> tuple[dict, str]:
@@ -264,8 +268,20 @@ def run_all(args: list[str]) -> None:
              for v in procs_views]
     for pr in procs:
         pr.start()
+
+    def pass_on(signum: int) -> None:
+        # (a Ctrl-C reaches the branches' processes too, a `kill` this one alone; one that reaches a branch
+        # twice at once is taken as one)
+        for pr in procs:
+            if pr.is_alive():
+                os.kill(pr.pid, signum)
+
+    with StopRequest(pass_on) as request:  # (the branches save where they stop; a second signal stops them all)
+        for pr in procs:
+            pr.join()
+    if request.signal:
+        raise KeyboardInterrupt  # (each branch said where it stopped, saved)
     for pr in procs:
-        pr.join()
         if pr.exitcode == EXIT_INCOMPLETE:
             raise SystemExit("branch training stopped before its end (--max_minutes): run the same command "
                              "again to resume")

@@ -28,8 +28,11 @@ import hashlib
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -47,6 +50,7 @@ from shapemask_studio.core.nets import (DESCRIPTOR, OUTLINE, PROFILE, STANDARDIZ
 from shapemask_studio.core.resources import sha256_of
 from training.config import REPO, git_commit, single_process_refusal, torchrun_world, write_run_record
 from training.dataset import oversampled
+from training.inputs import load_npz
 
 VIEW_OF = {"frontal": "front", "lateral": "lateral"}
 
@@ -112,6 +116,42 @@ RESUME_FREE = ("run_dir", "workers", "threads", "val_every", "val_limit", "max_m
 EXIT_INCOMPLETE = 75
 #: where a joint head's epochs are saved while it is fitted (gone once its ckpt.pt is written)
 JOINT_PARTIAL = "fit_partial.pt"
+
+
+class StopRequest:
+    """SIGINT (Ctrl-C) and SIGTERM while the block runs: the first is noted (``signal``: its name) for the loop to
+    stop after the step under way and save there, as ``--max_minutes`` does; a second (a second or more later)
+    stops at once, unsaved (KeyboardInterrupt). ``on_first(signum)``: also called on the first (``all`` passes it
+    on to the branches' processes). The handlers before the block are put back after it; off the main thread
+    (where Python takes no signals) it does nothing."""
+
+    def __init__(self, on_first: Callable[[int], None] | None = None):
+        self.signal: str | None = None
+        self._on_first, self._old, self._at = on_first, {}, 0.0
+
+    def __enter__(self) -> "StopRequest":
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.signal is not None:
+            # (one within a second of the first is the same request: a signal to the whole process group that
+            # ``all`` also passes on to the branches)
+            if time.monotonic() - self._at > 1.0:
+                raise KeyboardInterrupt
+            return
+        self.signal, self._at = signal.Signals(signum).name, time.monotonic()
+        print(f"\n{self.signal}: stopping after the step under way to save it (send it again to stop at once, "
+              "unsaved)", file=sys.stderr, flush=True)
+        if self._on_first is not None:
+            self._on_first(signum)
+
+    def __exit__(self, *exc) -> None:
+        for sig, old in self._old.items():  # (None: a handler not set from Python; the default stands for it)
+            signal.signal(sig, old if old is not None else signal.SIG_DFL)
+        self._old = {}
 
 
 def _fingerprint(cfg, data_dir: Path, world: int = 1) -> dict:
@@ -405,6 +445,11 @@ def run_branch(cfg: BranchConfig) -> Path:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optim"])
         step = int(ck["step"])
+        if step >= total:
+            if rank == 0:
+                print(f"{run_dir.name}: trained to its end already (step {step}/{total}), kept; delete its "
+                      "ckpt.pt to train it again")
+            return run_dir
         if rank == 0:
             print(f"resuming {run_dir.name} at step {step}/{total}")
     elif cfg.init:
@@ -434,61 +479,64 @@ def run_branch(cfg: BranchConfig) -> Path:
                          **({"lateral_layout": train_ds.lateral_layout} if view == "lateral" else {})}, ckpt_path)
 
     stop = False
-    while step < total and not stop:
-        # An epoch's order and perturbations depend on (seed, epoch) only: a resumed run sees what an
-        # uncut one would have seen (with workers=0 exactly; with workers, per worker).
-        if sampler is not None:
-            sampler.set_epoch(epoch)
-        else:
-            loader.generator.manual_seed(cfg.seed + epoch)
-        train_ds.set_epoch(epoch)
-        model.train()
-        skip = step % steps_per_epoch  # resume mid-epoch at roughly the right place
-        for i, (mask, target) in enumerate(loader):
-            if i < skip:
-                continue
-            lr = lr_at(step, total, cfg.lr, cfg.warmup_steps)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            lam = lam_at(step, total, cfg.lam_max, cfg.lam_ramp)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-                pred = ddp(mask.to(device, memory_format=torch.channels_last))
-            loss = shape_loss(pred.float(), target.to(device), sigma2, lam)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step += 1
-            running = loss.item() if running is None else 0.98 * running + 0.02 * loss.item()
-            bar.update(1)
-            bar.set_postfix(loss=f"{running:.4f}", lam=f"{lam:.2f}")
-            row = None
-            if step % 50 == 0 and writer:
-                row = {"step": step, "lr": f"{lr:.2e}", "lam": f"{lam:.3f}", "train_loss": f"{running:.5f}",
-                       "val_mm": "", "seconds": f"{time.time() - t0:.0f}"}
-            if step % cfg.val_every == 0 or step == total:
-                val = evaluate_branch(model, val_ds, space, device)
-                if writer:
-                    row = row or {"step": step, "lr": f"{lr:.2e}", "lam": f"{lam:.3f}",
-                                  "train_loss": f"{running:.5f}", "seconds": f"{time.time() - t0:.0f}"}
-                    row["val_mm"] = f"{val:.3f}"
-                    bar.write(f"step {step}: val mean vertex error {val:.2f} mm")
-                checkpoint()
-                model.train()
-            if row and writer:
-                writer.writerow(row)
-                logf.flush()
-            if cfg.max_steps and step - first_step >= cfg.max_steps:
-                stop = True
-            if cfg.max_minutes:
-                stop = stop or time.time() - t0 > cfg.max_minutes * 60
+    with StopRequest() as request:  # (the loop and its last checkpoint: a Ctrl-C stops it at a step and saves)
+        while step < total and not stop:
+            # An epoch's order and perturbations depend on (seed, epoch) only: a resumed run sees what an
+            # uncut one would have seen (with workers=0 exactly; with workers, per worker).
+            if sampler is not None:
+                sampler.set_epoch(epoch)
+            else:
+                loader.generator.manual_seed(cfg.seed + epoch)
+            train_ds.set_epoch(epoch)
+            model.train()
+            skip = step % steps_per_epoch  # resume mid-epoch at roughly the right place
+            for i, (mask, target) in enumerate(loader):
+                if i < skip:
+                    continue
+                lr = lr_at(step, total, cfg.lr, cfg.warmup_steps)
+                for g in opt.param_groups:
+                    g["lr"] = lr
+                lam = lam_at(step, total, cfg.lam_max, cfg.lam_ramp)
+                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+                    pred = ddp(mask.to(device, memory_format=torch.channels_last))
+                loss = shape_loss(pred.float(), target.to(device), sigma2, lam)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                step += 1
+                running = loss.item() if running is None else 0.98 * running + 0.02 * loss.item()
+                bar.update(1)
+                # (refresh=False: the bar draws at its own pace, every 30 s in a log, not each step)
+                bar.set_postfix(loss=f"{running:.4f}", lam=f"{lam:.2f}", refresh=False)
+                row = None
+                if step % 50 == 0 and writer:
+                    row = {"step": step, "lr": f"{lr:.2e}", "lam": f"{lam:.3f}", "train_loss": f"{running:.5f}",
+                           "val_mm": "", "seconds": f"{time.time() - t0:.0f}"}
+                if step % cfg.val_every == 0 or step == total:
+                    val = evaluate_branch(model, val_ds, space, device)
+                    if writer:
+                        row = row or {"step": step, "lr": f"{lr:.2e}", "lam": f"{lam:.3f}",
+                                      "train_loss": f"{running:.5f}", "seconds": f"{time.time() - t0:.0f}"}
+                        row["val_mm"] = f"{val:.3f}"
+                        bar.write(f"step {step}: val mean vertex error {val:.2f} mm")
+                    checkpoint()
+                    model.train()
+                if row and writer:
+                    writer.writerow(row)
+                    logf.flush()
+                if cfg.max_steps and step - first_step >= cfg.max_steps:
+                    stop = True
+                if cfg.max_minutes:
+                    stop = stop or time.time() - t0 > cfg.max_minutes * 60
+                stop = stop or request.signal is not None
                 if distributed:  # every rank stops at the same step (one alone would hang the others)
                     flag = torch.tensor([float(stop)], device=device)
                     torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
                     stop = bool(flag.item())
-            if step >= total or stop:
-                break
-        epoch += 1
-    checkpoint()
+                if step >= total or stop:
+                    break
+            epoch += 1
+        checkpoint()
     bar.close()
     if logf:
         logf.close()
@@ -497,7 +545,9 @@ def run_branch(cfg: BranchConfig) -> Path:
         torch.distributed.barrier()
     if step < total:  # stopped early: not a finished branch (later stages must not use it yet)
         if rank == 0:
-            print(f"{run_dir.name}: stopped at step {step}/{total} (--max_minutes/--max_steps); run it again "
+            why = request.signal or ("--max_minutes/--max_steps" if cfg.max_minutes or cfg.max_steps else
+                                     "a signal to another process")
+            print(f"{run_dir.name}: stopped at step {step}/{total} ({why}), saved; run the same command again "
                   "to resume", file=sys.stderr)
         raise SystemExit(EXIT_INCOMPLETE)
     return run_dir
@@ -592,7 +642,7 @@ def _reused_features(path: str, option: str, cfg: "FeatureConfig"):
     file = REPO / path
     if not file.is_file():
         raise SystemExit(f"{option}: no features file {path}")
-    data = np.load(file)
+    data = load_npz(file, "features file", f"run extract-features again, or name another {option}")
     made = None
     if "extract_config" in data.files:
         made = json.loads(str(data["extract_config"]))
@@ -619,6 +669,8 @@ def _features_key(cfg: "FeatureConfig", identity: dict) -> dict:
 
 def _features_made_from(path: Path) -> dict | None:
     """The ``made_from`` record of a features file (None for one from before it was kept, or unreadable)."""
+    if not zipfile.is_zipfile(path):  # (a file cut off: made again, or refused by the stage that reads it)
+        return None
     try:
         with np.load(path) as f:
             return json.loads(str(f["made_from"])) if "made_from" in f.files else None
@@ -831,7 +883,7 @@ def run_joint(cfg: JointConfig) -> Path:
     sigma = torch.as_tensor(space.sigma)
     if not (REPO / cfg.features).is_file():
         raise SystemExit(f"--features {cfg.features}: no such file (run extract-features first)")
-    f = np.load(REPO / cfg.features)
+    f = load_npz(REPO / cfg.features, "features file", "run extract-features again")
     if cfg.front_mirror and "train_front_mirror" not in f.files:
         raise SystemExit(f"{cfg.features} has no mirrored frontal descriptors: run extract-features with "
                          "--mirror_front=true, or train-joint with --front_mirror=false")
@@ -854,13 +906,18 @@ def run_joint(cfg: JointConfig) -> Path:
         print(f"train-joint: {', '.join('--' + k for k in unused)} {'is' if len(unused) == 1 else 'are'} for the "
               f"{'three trained layers (--linear=false)' if cfg.linear else 'ridge head (--linear=true)'}: ignored")
     _lock_run_dir(run_dir)  # (held until this process ends)
-    write_run_record(run_dir, "train-joint", cfg)  # (after the checks: a run refused leaves the last record)
     # A fit cut off between two epochs goes on from the last one's checkpoint where it fits the same head to the
     # same features; the closed-form ridge before it is made again (the same, a few minutes).
     partial = run_dir / JOINT_PARTIAL
     fit_key = {"config": {k: v for k, v in asdict(cfg).items() if k not in ("run_dir", "threads")},
                "features": _features_made_from(REPO / cfg.features) or _file_key(REPO / cfg.features),
                "body_space_sha256": sha256_of(REPO / "resources" / "body_space.npz")}
+    if _same_key(_saved_key(run_dir / "ckpt.pt", "fit_key"), fit_key):  # (as extract-features keeps its file)
+        print(f"train-joint: {cfg.run_dir} holds a head fitted with these settings to these features already, kept "
+              "(delete its ckpt.pt to fit it again)")
+        return run_dir
+    # (after the checks: a run refused leaves the last record; a fit resumed keeps the commit it began at)
+    write_run_record(run_dir, "train-joint", cfg, resumed=_same_key(_saved_key(partial, "key"), fit_key))
 
     x, vx = joint_inputs(f, "train", args), joint_inputs(f, "test", args)
     y, vy = (torch.from_numpy(f[f"{s}_target"].astype(np.float32)) for s in ("train", "test"))
@@ -921,7 +978,7 @@ def run_joint(cfg: JointConfig) -> Path:
     layout = str(f["lateral_layout"]) if "lateral_layout" in f.files else "paper"
     branches = {name: str(f[f"{view}_branch"]) for name, view in (("frontal", "front"), ("lateral", "lateral"))
                 if f"{view}_branch" in f.files and str(f[f"{view}_branch"])}  # (which branches made its inputs)
-    save_atomic({"model": model.state_dict(), "args": asdict(model.args), "config": asdict(cfg),
+    save_atomic({"model": model.state_dict(), "args": asdict(model.args), "config": asdict(cfg), "fit_key": fit_key,
                  "commit": git_commit(), "val_mm": val, "lateral_layout": layout, **({"readouts": readouts} if readouts else {}),
                  **({"branches": branches} if branches else {})}, run_dir / "ckpt.pt")
     partial.unlink(missing_ok=True)
@@ -1008,7 +1065,7 @@ def _fit_epochs(model: nn.Module, params, cfg: JointConfig, rows: torch.Tensor, 
     val, step, start, logged = float("nan"), 0, 0, []
     if resume is not None and resume[0].is_file():
         ck = _load_checkpoint(resume[0], keys=("model", "epoch", "key"))
-        if json.dumps(ck["key"], sort_keys=True) != json.dumps(resume[1], sort_keys=True):
+        if not _same_key(ck["key"], resume[1]):
             print(f"{desc}: {resume[0]} is a fit of other settings or features: starting over")
         elif ck["epoch"] <= epochs:
             model.load_state_dict(ck["model"])
@@ -1018,29 +1075,58 @@ def _fit_epochs(model: nn.Module, params, cfg: JointConfig, rows: torch.Tensor, 
             start, step, val, logged = ck["epoch"], ck["step"], ck["val"], list(ck["log"])
             writer.writerows(logged)
             print(f"{desc}: resumed after epoch {start} of {epochs} ({resume[0]})")
-    for epoch in tqdm(range(start, epochs), desc=desc, initial=start, total=epochs):
-        model.train()
-        perm = rows[torch.randperm(n, generator=g)]
-        tot = 0.0
-        for b in range(steps_per_epoch):
-            idx = perm[b * cfg.batch:(b + 1) * cfg.batch]
-            for pg in opt.param_groups:
-                pg["lr"] = lr_at(step, total, lr, warmup)
-            loss = loss_of(idx, step, total)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step += 1
-            tot += loss.item()
-        val = validate()
-        logged.append({"step": step, "train_loss": f"{tot / steps_per_epoch:.5f}", "val_mm": f"{val:.3f}"})
-        writer.writerow(logged[-1])
-        logf.flush()
-        if resume is not None:
-            save_atomic({"model": model.state_dict(), "optimizer": opt.state_dict(), "generator": g.get_state(),
-                         "torch_rng": torch.get_rng_state(), "epoch": epoch + 1, "step": step, "val": val,
-                         "log": logged, "key": resume[1]}, resume[0])
+    # A Ctrl-C or SIGTERM stops the fit at the step under way: the epochs saved before it are what a run started
+    # again resumes from (an epoch is a few seconds to a minute: it is not saved part-way).
+    with StopRequest() as request:
+        for epoch in tqdm(range(start, epochs), desc=desc, initial=start, total=epochs):
+            model.train()
+            perm = rows[torch.randperm(n, generator=g)]
+            tot = 0.0
+            for b in range(steps_per_epoch):
+                idx = perm[b * cfg.batch:(b + 1) * cfg.batch]
+                for pg in opt.param_groups:
+                    pg["lr"] = lr_at(step, total, lr, warmup)
+                loss = loss_of(idx, step, total)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                step += 1
+                tot += loss.item()
+                if request.signal:
+                    break
+            if request.signal:
+                saved = (f"the {epoch} epoch{'s' if epoch > 1 else ''} before it saved ({resume[0]}): run the same "
+                         "command again to resume" if resume is not None and epoch else
+                         "no epoch was saved yet: run the same command again")
+                print(f"{desc}: stopped in epoch {epoch + 1} of {epochs} ({request.signal}); {saved}",
+                      file=sys.stderr)
+                raise SystemExit(EXIT_INCOMPLETE)
+            val = validate()
+            logged.append({"step": step, "train_loss": f"{tot / steps_per_epoch:.5f}", "val_mm": f"{val:.3f}"})
+            writer.writerow(logged[-1])
+            logf.flush()
+            if resume is not None:
+                save_atomic({"model": model.state_dict(), "optimizer": opt.state_dict(), "generator": g.get_state(),
+                             "torch_rng": torch.get_rng_state(), "epoch": epoch + 1, "step": step, "val": val,
+                             "log": logged, "key": resume[1]}, resume[0])
     return val
+
+
+def _same_key(a, b) -> bool:
+    """Whether two keys (fit keys, as saved and as made now) are the same, tuples and lists alike."""
+    return a is not None and json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
+
+
+def _saved_key(path: Path, name: str):
+    """The key ``name`` that a joint head's ``ckpt.pt`` or partial fit was saved with; None where the file is not
+    there, cannot be read (it is made again) or has none (one saved before keys were kept)."""
+    if not path.is_file():
+        return None
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 (cut off, another format: torch raises several kinds)
+        return None
+    return ck.get(name) if isinstance(ck, dict) else None
 
 
 def _file_key(path: Path) -> dict:

@@ -378,6 +378,127 @@ def test_a_cut_off_branch_resumes_to_the_same_weights_and_another_run_is_refused
         assert torch.equal(v, b["model"][k]), k
 
 
+def test_a_ctrl_c_stops_a_branch_at_a_step_saved_and_it_resumes_to_the_same_weights(tiny, tmp_path, monkeypatch,
+                                                                                      capsys):
+    """A Ctrl-C used to end training with a traceback and nothing saved since the last validation; a branch
+    trained to its end and started again said it resumed; the bar redrew every step in a log."""
+    import re
+    import signal
+
+    import training.train as train
+    from training.train import EXIT_INCOMPLETE, BranchConfig, run_branch
+
+    root, _ = tiny
+    cfg = dict(view="frontal", data=str(root / "dataset"), epochs=1, batch=16, val_every=1000, val_limit=8,
+               workers=0, threads=1, warmup_steps=2)
+    full = run_branch(BranchConfig(run_dir=str(tmp_path / "full"), **cfg))
+    err = capsys.readouterr().err
+    assert len(re.findall(r"\d+/\d+ \[", err)) <= 3, "the bar draws at its own pace (30 s) in a log, not each step"
+    real_loss, calls = train.shape_loss, []
+
+    def ctrl_c_in_step_3(*args):
+        calls.append(1)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+        return real_loss(*args)
+
+    monkeypatch.setattr(train, "shape_loss", ctrl_c_in_step_3)
+    before = signal.getsignal(signal.SIGINT)
+    cut = tmp_path / "cut"
+    try:
+        with pytest.raises(SystemExit) as stopped:
+            run_branch(BranchConfig(run_dir=str(cut), **cfg))
+    except KeyboardInterrupt:
+        pytest.fail("a Ctrl-C ended the training unsaved")
+    monkeypatch.setattr(train, "shape_loss", real_loss)
+    assert stopped.value.code == EXIT_INCOMPLETE and signal.getsignal(signal.SIGINT) is before
+    assert "stopped at step 3/" in capsys.readouterr().err
+    assert torch.load(cut / "ckpt.pt", weights_only=True)["step"] == 3, "saved at the step it stopped at"
+    run_branch(BranchConfig(run_dir=str(cut), **cfg))
+    a, b = (torch.load(d / "ckpt.pt", weights_only=True) for d in (full, cut))
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    record, saved = (cut / "config.json").read_text(), (cut / "ckpt.pt").stat().st_mtime_ns
+    capsys.readouterr()
+    run_branch(BranchConfig(run_dir=str(cut), **cfg))
+    out = capsys.readouterr().out
+    assert "trained to its end already" in out and "resuming" not in out
+    assert (cut / "config.json").read_text() == record and (cut / "ckpt.pt").stat().st_mtime_ns == saved
+
+
+def test_a_sigterm_stops_the_branch_command_as_a_ctrl_c_does(tiny, tmp_path):
+    """A SIGTERM (a job manager's, `kill`) killed the training unsaved."""
+    from training.train import EXIT_INCOMPLETE
+
+    root, _ = tiny
+    script = ("import os, signal, sys\n"
+              "import training.train as train\n"
+              "real, calls = train.shape_loss, []\n"
+              "def loss(*a):\n"
+              "    calls.append(1)\n"
+              "    if len(calls) == 4:\n"
+              "        os.kill(os.getpid(), signal.SIGTERM)\n"
+              "    return real(*a)\n"
+              "train.shape_loss = loss\n"
+              "from training.__main__ import main\n"
+              "raise SystemExit(main(sys.argv[1:]))\n")
+    run = tmp_path / "run"
+    done = subprocess.run([sys.executable, "-c", script, "train-branch", "--view=lateral", f"--data={root / 'dataset'}",
+                           f"--run_dir={run}", "--epochs=1", "--batch=16", "--val_limit=8", "--workers=0",
+                           "--threads=1", "--warmup_steps=2"], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert done.returncode == EXIT_INCOMPLETE, done.stderr[-2000:]
+    assert "stopped at step 4/" in done.stderr and "SIGTERM" in done.stderr and "Traceback" not in done.stderr
+    assert torch.load(run / "ckpt.pt", weights_only=True)["step"] == 4
+
+
+def test_an_interrupted_stage_command_says_so_in_one_line(monkeypatch, capsys):
+    import training.dataset
+    from training.__main__ import main
+
+    def interrupted(cfg):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(training.dataset, "run", interrupted)
+    try:
+        code = main(["render"])
+    except KeyboardInterrupt:
+        pytest.fail("a Ctrl-C ends the command with a traceback")
+    err = capsys.readouterr().err
+    assert code == 130 and err.count("\n") == 1 and "interrupted" in err
+
+
+def test_a_cut_off_input_file_is_named_with_the_stage_that_makes_it_again(tiny, tmp_path):
+    """A features file, a meta.npz or a mask shard cut off (a copy stopped part-way) gave a zipfile or mmap
+    traceback; render started again on the folder kept the cut-off shard (it checked only that it was there)."""
+    import shutil
+
+    from training.dataset import MaskDataset, RenderConfig, run
+    from training.train import FeatureConfig, JointConfig, _features_made_from, run_joint
+
+    feats = _synthetic_features(tmp_path / "features.npz", n_train=100, n_test=20)
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(feats.read_bytes()[: feats.stat().st_size // 2])
+    with pytest.raises(ShapeMaskError, match="cut.npz is cut off or not a features file.*run extract-features again"):
+        run_joint(JointConfig(features=str(cut), run_dir=str(tmp_path / "joint"), threads=1))
+    assert _features_made_from(cut) is None, "a features file cut off is extracted again"
+    root, _ = tiny
+    data = tmp_path / "dataset"
+    shutil.copytree(root / "dataset", data)
+    shard = data / "masks_001.npy"
+    whole = shard.read_bytes()
+    shard.write_bytes(whole[: len(whole) // 2])
+    with pytest.raises(ShapeMaskError, match="masks_001.npy is cut off.*run render again"):
+        MaskDataset(data, 0)
+    made = run(RenderConfig(bodies=str(root / "bodies.npz"), population=str(root / "population.npz"),
+                            out_dir=str(data), render_rows=240, shard_size=64))
+    assert made["rendered_now"] == 64 and shard.read_bytes() == whole, "the cut-off shard, and it alone, made again"
+    meta = data / "meta.npz"
+    meta.write_bytes(meta.read_bytes()[:1000])
+    with pytest.raises(ShapeMaskError, match="meta.npz is cut off.*run render again"):
+        MaskDataset(data, 0)
+
+
 def test_a_run_record_a_checkpoint_and_a_dataset_stay_tied_together(tiny, tmp_path):
     """A refused resume leaves the run's record as it was; a resumed run keeps the commit it began at; a branch
     stopped early is no input for the descriptors; masks rendered otherwise under the same path are not resumed
@@ -719,7 +840,11 @@ def test_the_manifest_records_the_joint_head_that_is_there_not_a_later_runs_conf
 def test_a_cut_off_joint_fit_resumes_to_the_same_head(tmp_path, monkeypatch, capsys):
     """The residual MLP's epochs are saved as it trains: a fit cut off after its second epoch goes on from
     there to the same head and log as one not cut off, and leaves no partial fit behind; a partial fit of
-    other settings is set aside, not resumed."""
+    other settings is set aside, not resumed. A Ctrl-C in an epoch stops it saved (it used to end with a
+    traceback); a resumed fit keeps its commit in its record (it lost it); a head fitted already with the same
+    settings to the same features is kept (it was fitted again)."""
+    import signal
+
     import training.train as train
     from training.train import JOINT_PARTIAL, JointConfig, run_joint
 
@@ -751,6 +876,38 @@ def test_a_cut_off_joint_fit_resumes_to_the_same_head(tmp_path, monkeypatch, cap
     assert (full / "log.csv").read_text() == (cut / "log.csv").read_text(), "each epoch logged once"
     assert not (cut / JOINT_PARTIAL).exists()
 
+    assert len(json.loads((cut / "config.json").read_text()).get("resumed_at", [])) == 1, \
+        "a resumed fit keeps the commit it began at"
+    saved = (cut / "ckpt.pt").stat().st_mtime_ns
+    capsys.readouterr()
+    run_joint(JointConfig(run_dir=str(cut), **cfg))  # (as `all` started again does)
+    assert "already, kept" in capsys.readouterr().out and (cut / "ckpt.pt").stat().st_mtime_ns == saved
+
+    (cut / "ckpt.pt").unlink()  # a Ctrl-C in the third epoch: the two before it are saved, and resumed from
+    real_lr, steps = train.lr_at, []
+
+    def ctrl_c_in_epoch_3(*args):
+        steps.append(1)
+        if len(steps) == 2 * ((600 + 2 * 50) // 64) + 3:  # (10 steps an epoch)
+            os.kill(os.getpid(), signal.SIGINT)
+        return real_lr(*args)
+
+    monkeypatch.setattr(train, "lr_at", ctrl_c_in_epoch_3)
+    try:
+        with pytest.raises(SystemExit) as stopped:
+            run_joint(JointConfig(run_dir=str(cut), **cfg))
+    except KeyboardInterrupt:
+        pytest.fail("a Ctrl-C ended the fit with a traceback")
+    monkeypatch.setattr(train, "lr_at", real_lr)
+    assert stopped.value.code == train.EXIT_INCOMPLETE
+    assert "stopped in epoch 3 of 4 (SIGINT); the 2 epochs before it saved" in capsys.readouterr().err
+    run_joint(JointConfig(run_dir=str(cut), **cfg))
+    assert "resumed after epoch 2 of 4" in capsys.readouterr().out
+    b = torch.load(cut / "ckpt.pt", weights_only=True)
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+
+    (cut / "ckpt.pt").unlink()
     monkeypatch.setattr(train, "save_atomic", killed_after_two_epochs)
     with pytest.raises(KeyboardInterrupt):
         run_joint(JointConfig(run_dir=str(cut), **cfg))
