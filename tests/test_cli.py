@@ -245,21 +245,27 @@ def test_reconstruct_from_a_scan_overlays_it(inputs, tmp_path, capsys):
     assert np.ptp([j["position"][2] for j in skel["joints"]]) < 168.0
 
 
-def test_a_body_far_from_the_scan_is_warned_about(inputs, tmp_path, capsys):
+def test_a_body_far_from_the_scan_is_warned_about(inputs, tmp_path, capsys, monkeypatch):
     """A body lying far from its scan in places (a scan cut off at the feet made one of 159 cm with no word
     said) is warned about, with the p95 distance the report gives, and without --height-cm saying to pass it;
-    on stderr in text. (The test weights are untrained: their body lies some 4 cm from the scan at p95.)"""
+    on stderr in text. (The threshold is set about the body's own p95, so that it is tested whatever the
+    weights: the untrained test weights' body lies some 4 cm from the scan at p95.)"""
     import re
 
     from shapemask_studio.core import scan_import
 
     given = ["reconstruct", "--scan", inputs["scan"], "--out", tmp_path / "o.obj", "--up", "z", "--facing", "-x"]
+    monkeypatch.setattr(scan_import, "FAR_FROM_SCAN_P95_MM", 1e9)
     rc, stdout, err = run(given + ["--json"], capsys)
     assert rc == 0, err
     report = json.loads(stdout)
     p95 = report["scan"]["distance_to_scan"]["p95_mm"]
+    assert not [w for w in report["warnings"] if "lies far from the scan" in w], report["warnings"]
+    monkeypatch.setattr(scan_import, "FAR_FROM_SCAN_P95_MM", p95 - 0.5)
+    rc, stdout, err = run(given + ["--json"], capsys)
+    report = json.loads(stdout)
     far = [w for w in report["warnings"] if w.startswith("the fitted body lies far from the scan in places")]
-    assert p95 > scan_import.FAR_FROM_SCAN_P95_MM and len(far) == 1, report["warnings"]
+    assert rc == 0 and len(far) == 1, report["warnings"]
     assert float(re.search(r"\(p95 ([\d.]+) mm\)", far[0]).group(1)) == pytest.approx(p95, abs=0.06)
     assert "cut off" in far[0] and "--height-cm" in far[0]
     rc, stdout, err = run(given + ["--height-cm", "170"], capsys)

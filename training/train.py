@@ -128,14 +128,18 @@ class StopRequest:
     def __init__(self, on_first: Callable[[int], None] | None = None):
         self.signal: str | None = None
         self._on_first, self._old, self._at = on_first, {}, 0.0
+        self._pid = os.getpid()
 
     def __enter__(self) -> "StopRequest":
+        self._pid = os.getpid()  # (loader workers forked in the block inherit the handler: they leave it to this one)
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self._old[sig] = signal.signal(sig, self._handle)
         return self
 
     def _handle(self, signum, frame) -> None:
+        if os.getpid() != self._pid:  # (a loader worker: Ctrl-C reaches the whole group; the trainer says it once)
+            return
         if self.signal is not None:
             # (one within a second of the first is the same request: a signal to the whole process group that
             # ``all`` also passes on to the branches)

@@ -223,6 +223,10 @@ class SessionMixin:
 
     def _on_session_write(self, job_id: int, path: str) -> None:
         self._saved(job_id)
+        if path != self.session_path:  # (the autosave names the file it is of: a crash now restores it as this one's)
+            self._autosave_dirty = True
+            if self.autosave_path is not None and not self._autosave_timer.isActive():
+                self._autosave_timer.start()
         self.session_path = path  # (File > Save writes here from now on)
         self.update_title()
         message = f"Session saved to {path}"
@@ -364,10 +368,7 @@ class SessionMixin:
             return
         kept = [n for n in self.subjects if n not in result["state"].subjects and not self.subjects[n].is_empty()]
         name = Path(result["path"]).name
-        file_shape = tuple(result.get("mask_shape") or self.doc_shape)
-        lost = ([f"subjects {', '.join(left_out)} left out"] if left_out else []) + (
-            [f"its {file_shape[1]}x{file_shape[0]} px masks resampled to {self.doc_shape[1]}x{self.doc_shape[0]}"]
-            if file_shape != tuple(self.doc_shape) else [])
+        lost = self._read_with_less(left_out, result.get("mask_shape") or self.doc_shape)
         if not kept and not lost:
             self._saved_versions = self.saved_state()  # the file holds the drawing as it is now
         # (else a subject the file does not hold keeps its drawing, which no file holds: closing asks, or autosaves)
@@ -390,6 +391,14 @@ class SessionMixin:
                         f"the {self.lateral_layout} one ({LATERAL_LAYOUTS[self.lateral_layout]}): redraw them for "
                         "the best body")
         self.statusBar().showMessage(message, 20000 if drawn_for else 10000)
+
+    def _read_with_less(self, left_out: list, file_shape) -> list[str]:
+        """What a session file holds that this window did not take: subjects it has not, masks of another size
+        (resampled); in words, for the status bar."""
+        file_shape = tuple(int(x) for x in file_shape)
+        return ([f"subjects {', '.join(left_out)} left out"] if left_out else []) + (
+            [f"its {file_shape[1]}x{file_shape[0]} px masks resampled to {self.doc_shape[1]}x{self.doc_shape[0]}"]
+            if file_shape != tuple(self.doc_shape) else [])
 
     def _drawn_layout(self) -> str | None:
         if self.layout_choice != "auto":
@@ -512,12 +521,10 @@ class SessionMixin:
             except Exception as exc:  # e.g. written by another program: set aside, start empty
                 self._set_autosave_aside("restored", exc)
                 return
-            lost = [f"subjects {', '.join(left_out)} left out"] if left_out else []
-            if tuple(state.mask_shape) != tuple(self.doc_shape):
-                lost.append(f"its {state.mask_shape[1]}x{state.mask_shape[0]} px masks resampled to "
-                            f"{self.doc_shape[1]}x{self.doc_shape[0]}")
+            lost = self._read_with_less(left_out, state.mask_shape)
             of = state.settings.get("session_path")
-            if isinstance(of, str) and of and Path(of).is_file():
+            # (restored with less than it holds, the drawing is no longer that file's: Save asks for a name)
+            if isinstance(of, str) and of and Path(of).is_file() and not lost:
                 self.session_path = of  # (File > Save writes there; the title marks the changes it lacks)
                 self.update_title()
             if not lost:

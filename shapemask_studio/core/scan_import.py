@@ -63,9 +63,13 @@ APART_DISTANCE = 0.05  #: ... further than this share of the body's extent from 
 #: a piece thinner than this share of its width is flat (a turntable 2 cm thick and 80 cm wide: 0.05) ...
 FLAT_RATIO = 0.08
 FLAT_MIN_SIZE = 0.15  #: ... and dropped (a floor, a wall) where its width is this share of the body's length
-#: a piece as thick as this share of its width is round (a dome, a sphere round the scene: 1; a body some 0.2) ...
-ROUND_RATIO = 0.5
+#: a piece as thick as this share of its width may enclose the scene (a sphere round it: 1; a room's box 6 x 5 x 2.5
+#: m: 0.44; a body some 0.2) ...
+ROUND_RATIO = 0.3
 ROUND_MIN_SIZE = 2.0  #: ... and dropped (it encloses the scene) where it is this many times as long as the rest
+#: ... and what it holds lies this share of its size inside it (a sky dome's body: some 0.3 of the dome's box's
+#: diagonal; a room's person 0.1; a body's eyes, pieces of their own in some meshes, 0.01)
+ENCLOSED_DEPTH = 0.05
 N_SAMPLES = 40_000  #: area-weighted surface samples for detection and alignment
 N_DISTANCE_SAMPLES = 300_000  #: denser samples for distances
 FACINGS = ("-y", "+y", "-x", "+x", "-z", "+z")
@@ -81,11 +85,21 @@ FAR_FROM_SCAN_P95_MM = 30.0
 #: the glTF extensions that compress a mesh, which the reader cannot decode: the name each is told by
 _GLTF_COMPRESSION = {"KHR_draco_mesh_compression": "Draco", "EXT_meshopt_compression": "meshopt",
                      "KHR_meshopt_compression": "meshopt"}
-#: A body that leans or is turned by less than this from the file's axes is read along them: a body's own build
-#: and pose tilt its principal axis by up to 3.6 deg and turn the line of its shoulders and arms by up to 4.7 deg
-#: (50 population bodies, scripts/probes/scan_straighten.py). Past it, the scan is stood upright along its
-#: principal axis and turned square to its shoulders (a phone scan comes at any turn, often leaning).
+#: A body turned by less than this about its up axis from the file's axes is read along them: a body's own build
+#: and pose turn the line of its shoulders by up to 1.1 deg (50 population bodies standing along the axes,
+#: scripts/probes/scan_straighten.py). Past it, the scan is turned square to its shoulders (a phone scan comes at
+#: any turn).
 STRAIGHTEN_MIN_DEG = 6.0
+#: A body leaning from its up axis by less than this is read along it (a body's own build tilts its principal axis
+#: by up to 3.6 deg); past it, it is stood upright along that axis ...
+LEAN_MIN_DEG = 6.0
+#: ... where its legs lean too, by this much at least (one arm raised sideways moves the whole body's axis, not the
+#: legs': 6 to 12 deg at 45 deg, 9 to 24 at 90, the legs' 2 to 3) ...
+LEGS_LEAN_MIN_DEG = 4.0
+#: ... and the same way, within this (a body's build sets the two up to 5.4 deg apart; one arm raised 90 deg, 7).
+#: What the shape says is then checked by the networks' fit, where there are networks: the file's own axes are
+#: fitted too, and the better kept.
+LEAN_AGREE_DEG = 12.0
 STRAIGHTEN_MAX_DEG = 35.0  #: a lean past this is not stood upright (no standing person's: the up axis stands)
 #: the principal axis is a body's long one only where it holds this much more of the spread than the next (a T
 #: pose's arms span as much as its height)
@@ -443,14 +457,26 @@ def _gltf_compression(doc: dict | None) -> str | None:
     return names[0] if names else None
 
 
+def _glb_image_bytes(doc: dict) -> int:
+    """The bytes of the images a .glb (its JSON ``doc``) holds in its binary chunk (its textures, never read)."""
+    views = doc.get("bufferViews") if isinstance(doc.get("bufferViews"), list) else []
+    total = 0
+    for image in doc.get("images", []) if isinstance(doc.get("images"), list) else []:
+        i = image.get("bufferView") if isinstance(image, dict) else None
+        if isinstance(i, int) and not isinstance(i, bool) and 0 <= i < len(views) and isinstance(views[i], dict):
+            n = views[i].get("byteLength")
+            total += n if isinstance(n, int) and n > 0 else 0
+    return total
+
+
 def _gltf_external_bytes(path: Path, doc: dict) -> int:
-    """The bytes of the files a .gltf (its JSON ``doc``) refers to (its buffers and images, beside it; embedded
-    data: URIs count in the .gltf itself), so that a small .gltf cannot load a huge buffer past the size limit;
-    a file it names that is not there is said as such."""
+    """The bytes of the buffer files a .gltf (its JSON ``doc``) refers to (beside it; embedded data: URIs count
+    in the .gltf itself), so that a small .gltf cannot load a huge buffer past the size limit; a buffer file it
+    names that is not there is said as such. Its images (textures) are never read, and do not count."""
     from urllib.parse import unquote
 
     total = 0
-    for what in ("buffers", "images"):
+    for what in ("buffers",):
         for item in doc.get(what, []):
             uri = item.get("uri") if isinstance(item, dict) else None
             if not isinstance(uri, str) or uri.startswith("data:"):
@@ -496,8 +522,10 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     if size == 0:
         raise ShapeMaskError(f"scan is an empty file: {path}")
     gltf = _gltf_json(path) if suffix in (".glb", ".gltf") else None
-    if suffix == ".gltf" and gltf is not None:  # (its buffers and images are files beside it: they count, and
-        size += _gltf_external_bytes(path, gltf)  # must be there)
+    if suffix == ".gltf" and gltf is not None:  # (its buffers are files beside it: they count, and must be there)
+        size += _gltf_external_bytes(path, gltf)
+    if suffix == ".glb" and gltf is not None:  # (textures are not read: a phone scan's 16k one is no mesh to load)
+        size -= min(_glb_image_bytes(gltf), size - 1)
     if size > MAX_FILE_BYTES:
         raise ShapeMaskError(f"scan {path.name} is {size / 2**30:.1f} GiB, too large to load: "
                              f"decimate it below {MAX_FILE_BYTES >> 20} MiB first (loading takes some "
@@ -731,9 +759,9 @@ def _flat_pieces(v: np.ndarray, labels: np.ndarray, area: np.ndarray) -> tuple[n
     """Per connected piece (of ``area`` each): whether it is a large one, flat (thinner than FLAT_RATIO of its
     width) and at least FLAT_MIN_SIZE as wide as the largest of the others is long: the floor a person stands
     on in a photogrammetry scan, a turntable, a wall behind them. No part of a body is flat (a patch of skin
-    that holes cut out is curved, and small). Also a large round piece (ROUND_RATIO) ROUND_MIN_SIZE times as long
-    as every other: a sphere or a box round the scene (a glTF's sky dome), which no body part is (returned
-    apart: ``flat, enclosing``). Large is a share of the area that the flat pieces found leave (a
+    that holes cut out is curved, and small). Also a large piece that encloses the others: thick (ROUND_RATIO),
+    ROUND_MIN_SIZE times as long as every other, its box round theirs: a sphere or a room's box round the scene
+    (a glTF's sky dome), which no body part is (returned apart: ``flat, enclosing``). Large is a share of the area that the flat pieces found leave (a
     floor of many times the body's area would leave no piece of the body large beside it)."""
     spread: dict[int, np.ndarray] = {}  # a piece's spread along its principal axes, widest first
 
@@ -744,17 +772,31 @@ def _flat_pieces(v: np.ndarray, labels: np.ndarray, area: np.ndarray) -> tuple[n
                          if len(pts) >= 4 else np.zeros(3))
         return spread[i]
 
-    flat = np.zeros(len(area), bool)
-    enclosing = np.zeros(len(area), bool)
+    # Every piece's box, in one pass (a noisy scan has thousands of specks).
+    n = len(area)
+    lo, hi = np.full((n, 3), np.inf), np.full((n, 3), -np.inf)
+    np.minimum.at(lo, labels, v)
+    np.maximum.at(hi, labels, v)
+    length = np.linalg.norm(hi - lo, axis=1)  # (the box's diagonal)
+    flat = np.zeros(n, bool)
+    enclosing = np.zeros(n, bool)
     while True:
         kept = ~flat & ~enclosing
         large = kept & (area >= APART_AREA_FRACTION * area[kept].sum())
         thin = [i for i in np.flatnonzero(large) if spread_of(i)[2] < FLAT_RATIO * spread_of(i)[0]]
-        # (a sphere or a box round the scene: round, and far longer than all else; it may leave no piece of the
-        # body large beside it, as a floor may)
-        others = lambda i: [spread_of(j)[0] for j in np.flatnonzero(kept) if j != i]  # noqa: E731
-        round_ = [i for i in np.flatnonzero(large) if spread_of(i)[2] >= ROUND_RATIO * spread_of(i)[0]
-                  and others(i) and spread_of(i)[0] >= ROUND_MIN_SIZE * max(others(i))]
+        # (a sphere or a room's box round the scene: thick, far longer than all else, its box round the others';
+        # it may leave no piece of the body large beside it, as a floor may)
+        round_ = []
+        for i in np.flatnonzero(large):
+            others = kept.copy()
+            others[i] = False
+            if (others.any() and length[i] >= ROUND_MIN_SIZE * length[others].max()
+                    and np.all(lo[others] >= lo[i]) and np.all(hi[others] <= hi[i])
+                    and spread_of(i)[2] >= ROUND_RATIO * spread_of(i)[0]):
+                # ... and hollow round them: what it holds lies far inside (a body holds its eyes, a cm in)
+                inside = v[others[labels]].mean(axis=0)
+                if cKDTree(v[labels == i]).query(inside)[0] >= ENCLOSED_DEPTH * length[i]:
+                    round_.append(i)
         if not thin and not round_:
             break
         flat[thin] = True
@@ -876,37 +918,49 @@ def detect_up(samples: np.ndarray) -> tuple[np.ndarray, dict]:
                 "head_end_score": round(float(abs(score)), 3)}
 
 
+def _principal_axis(points: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The points' principal axis, signed along ``up``, and their spread's eigenvalues (ascending)."""
+    w, vecs = np.linalg.eigh(np.cov((points - points.mean(axis=0)).T))
+    return vecs[:, 2] * (1.0 if vecs[:, 2] @ up >= 0 else -1.0), w
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1.0, 1.0))))
+
+
 def straighten_up(samples: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, float]:
     """The up direction along the body's principal axis where the body leans from ``up`` (an axis) by
-    :data:`STRAIGHTEN_MIN_DEG` to :data:`STRAIGHTEN_MAX_DEG`, else ``up``; and the lean, degrees."""
-    w, vecs = np.linalg.eigh(np.cov((samples - samples.mean(axis=0)).T))
-    axis = vecs[:, 2] * (1.0 if vecs[:, 2] @ up >= 0 else -1.0)
-    lean = float(np.degrees(np.arccos(np.clip(axis @ up, -1.0, 1.0))))
-    long_one = w[2] >= STRAIGHTEN_MIN_SPREAD_RATIO * w[1]
-    if long_one and STRAIGHTEN_MIN_DEG <= lean <= STRAIGHTEN_MAX_DEG:
-        return axis / np.linalg.norm(axis), lean
-    return up, lean
+    :data:`LEAN_MIN_DEG` to :data:`STRAIGHTEN_MAX_DEG` and its legs lean too (:data:`LEGS_LEAN_MIN_DEG`), the same
+    way (:data:`LEAN_AGREE_DEG`: a raised arm moves the whole body's axis, not the legs'), else ``up``; and the
+    whole body's lean, degrees."""
+    axis, w = _principal_axis(samples, up)
+    lean = _angle_deg(axis, up)
+    legs = samples[_along(samples @ axis) < 0.45]  # (cut across that axis: cut across the file's, a body leaning
+    # sideways has more of one leg in the band than of the other)
+    if w[2] < STRAIGHTEN_MIN_SPREAD_RATIO * w[1] or not LEAN_MIN_DEG <= lean <= STRAIGHTEN_MAX_DEG or len(legs) < 10:
+        return up, lean
+    legs_axis = _principal_axis(legs, axis)[0]
+    if _angle_deg(legs_axis, up) < LEGS_LEAN_MIN_DEG or _angle_deg(legs_axis, axis) > LEAN_AGREE_DEG:
+        return up, lean
+    return axis / np.linalg.norm(axis), lean
 
 
 def horizontal_axes(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors across ``up``: the file's two other axes where ``up`` is one (made perpendicular to it
-    where it leans), in the file's axis order."""
-    i = int(np.argmax(np.abs(up)))
-    out = []
-    for j in (k for k in range(3) if k != i):
-        e = np.zeros(3)
-        e[j] = 1.0
-        e -= (e @ up) * up
-        out.append(e / np.linalg.norm(e))
-    return out[0], out[1]
+    """Two unit vectors across ``up`` and across each other: the file's two other axes where ``up`` is one (the
+    first made perpendicular to it where it leans, the second across both), in the file's axis order."""
+    j1, j2 = (k for k in range(3) if k != int(np.argmax(np.abs(up))))
+    e1 = np.eye(3)[j1] - up[j1] * up
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    return e1, e2 * (1.0 if e2[j2] >= 0 else -1.0)
 
 
 def square_axes(samples: np.ndarray, up: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray], float]:
-    """The horizontal axes turned about ``up`` to the line of the shoulders and arms (the widest spread of the
-    upper body's band, seen from above) where it lies :data:`STRAIGHTEN_MIN_DEG` or more from the file's axes;
+    """The horizontal axes turned about ``up`` to the line of the shoulders (the widest spread of the shoulder
+    band, seen from above) where it lies :data:`STRAIGHTEN_MIN_DEG` or more from the file's axes;
     else the file's (:func:`horizontal_axes`). Returns the two axes and the turn, degrees."""
     e1, e2 = horizontal_axes(up)
-    band = samples[_band(_along(samples @ up), 0.55, 0.82)]
+    band = samples[_band(_along(samples @ up), 0.72, 0.82)]  # (the shoulders: steadier than with the arms)
     if len(band) < 10:
         return (e1, e2), 0.0
     flat = np.stack([band @ e1, band @ e2], axis=1)
@@ -1003,11 +1057,12 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
         detected["up_source"] = "given"
     detected["up"] = _axis_name(up_vec)
     axis_up = up_vec
-    up_vec, lean = straighten_up(samples_file, axis_up)
+    if up is None:  # (an up axis given is taken as it is, and so is a facing given)
+        up_vec, lean = straighten_up(samples_file, axis_up)
     if up_vec is not axis_up:
         detected["upright_deg"] = round(lean, 1)
         notices.append(f"stood upright: the body leaned {lean:.0f} deg from the file's {detected['up']} axis")
-    axes, turn = square_axes(samples_file, up_vec)
+    axes, turn = square_axes(samples_file, up_vec) if facing is None else (horizontal_axes(up_vec), 0.0)
     if abs(turn) >= STRAIGHTEN_MIN_DEG:
         detected["turn_deg"] = round(turn, 1)
         notices.append(f"turned {abs(turn):.0f} deg about the up axis, square to the shoulders (the body was "
@@ -1045,12 +1100,12 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
         given = _parse_axis(facing, "--facing")
         if abs(given @ axis_up) > 0.5:
             raise ShapeMaskError(f"facing {facing} is along the up axis: give a horizontal direction")
-        facing_vec = max(facings, key=lambda c: float(c @ given))  # (where the scan is turned: the nearest)
+        facing_vec = max(facings, key=lambda c: float(c @ given))  # (the file's axis, across a lean)
         detected["facing_source"] = "given"
     detected["facing"] = _axis_name(facing_vec)
 
-    def build(fv: np.ndarray, v: np.ndarray = v_file, f: np.ndarray = faces) -> Scan:
-        return _canonical_scan(v, f, m_per_unit, _rotation(up_vec, fv), samples_file,
+    def build(fv: np.ndarray, v: np.ndarray = v_file, f: np.ndarray = faces, along=None) -> Scan:
+        return _canonical_scan(v, f, m_per_unit, _rotation(up_vec if along is None else along, fv), samples_file,
                                detected=dict(detected, facing=_axis_name(fv)), notices=list(notices),
                                path=str(path))
 
@@ -1059,6 +1114,23 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
         light = (v_file, faces) if len(faces) <= PROBE_FACES else cluster_decimate(v_file, faces, PROBE_FACES)
         check()
         best, info = _facing_by_fit(lambda fv: build(fv, *light), facings, facing_vec, predictor, check)
+        if up_vec is not axis_up or "turn_deg" in detected:
+            # A raised arm turns the line of the shoulders and tilts the principal axis: the file's own axes are
+            # fitted too, and the better fit is kept.
+            file_axes = horizontal_axes(axis_up)
+            plain, plain_info = _facing_by_fit(
+                lambda fv: build(fv, *light, along=axis_up), [sign * a for a in file_axes for sign in (1.0, -1.0)],
+                detect_facing(samples_file, axis_up, file_axes)[0], predictor, check)
+            fits = (max(info["facing_fit_iou"].values()), max(plain_info["facing_fit_iou"].values()))
+            detected["frame_fit_iou"] = {"stood up or turned": fits[0], "along the file's axes": fits[1]}
+            if fits[1] > fits[0]:
+                up_vec, best, info = axis_up, plain, plain_info
+                for key in ("upright_deg", "turn_deg"):
+                    detected.pop(key, None)
+                notices[:] = [n for n in notices if not n.startswith(("stood upright", "turned "))]
+                notices.append("read along the file's axes: the lean or turn that the body's shape suggested fitted "
+                               "worse (an arm raised, a step?)")
+                detected["height_m"] = round(float(np.ptp(v_file @ up_vec)) * m_per_unit, 4)
         detected.update(info)
         facing_vec = best
     scan = build(facing_vec)
@@ -1099,7 +1171,7 @@ def _facing_by_fit(build, facings, geometric: np.ndarray, predictor, check=lambd
         vectors[name] = fv
     best = max(scores, key=scores.get)
     source = "detected (network fit)"
-    if best != _axis_name(geometric):
+    if not np.allclose(vectors[best], geometric):
         source += f"; the feet said {_axis_name(geometric)}"
     return vectors[best], {"facing_fit_iou": scores, "facing_source": source}
 

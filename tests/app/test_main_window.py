@@ -2420,3 +2420,30 @@ def test_a_body_far_from_its_scan_in_places_is_warned_about_once(qtbot, window, 
     drag(window.canvases["front"], [(60, 40), (200, 40)])  # (the user's edits are not warned about again)
     wait_settled(qtbot, window)
     assert len([e for e in window.errors if "lies far from the scan" in e]) == 1
+
+
+def test_a_drawing_restored_with_less_is_untitled_and_the_autosave_follows_a_save_as(qtbot, make_window, predictor,
+                                                                                      autosave_dir, tmp_path):
+    """An autosave restored with less than it holds (a subject this app has not) stayed the drawing of its
+    session file: Ctrl+S wrote that file over with less. And after Save as, the autosave still named the file
+    before: a crash then restored the drawing as that one's."""
+    from shapemask_studio.core.session import SessionState, SubjectState, load_session, save_session
+
+    front, lateral = body_masks(predictor, seed=8)
+    proj = tmp_path / "proj.smsession"
+    state = SessionState(subjects={n: SubjectState(front, lateral, n) for n in "ABC"},
+                         settings={"session_path": str(proj)})
+    proj.write_bytes(save_session(state))
+    autosave_dir.mkdir(parents=True, exist_ok=True)
+    (autosave_dir / "autosave.smsession").write_bytes(save_session(state))
+    w = make_window(recovery="restore")
+    assert np.array_equal(w.document("front").mask, front)
+    assert w.session_path is None, "restored without subject C: not proj.smsession's drawing"
+    wait_settled(qtbot, w)
+    first, second = tmp_path / "first.smsession", tmp_path / "second.smsession"
+    for path in (first, second):
+        job = w.save_session(str(path))
+        qtbot.waitUntil(lambda: job not in w._jobs, timeout=SETTLE_TIMEOUT_MS)
+    assert w._autosave_dirty
+    w.autosave_now(sync=True)
+    assert load_session((autosave_dir / "autosave.smsession").read_bytes()).settings["session_path"] == str(second)

@@ -9,8 +9,8 @@ written as scans in mm, Z up, with the person turned about the vertical, leaning
 feet cut off, and imported as ``shapemask reconstruct --scan`` does (``load_scan``, ``scan_masks``, the
 JointMaskNet body placed on the scan). For each case: the body's mean IoU with the scan's two masks, and the
 95th percentile of its vertices' distances to the scan (mm), each averaged over the bodies; and the same with
-the scan read along the file's axes only (``STRAIGHTEN_MIN_DEG`` past every turn: the import before the
-twenty-fifth session). Prints one JSON object.
+the scan read along the file's axes only (``STRAIGHTEN_MIN_DEG`` and ``LEAN_MIN_DEG`` past every turn and lean:
+the import before the twenty-fifth session). Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -61,13 +61,13 @@ def main() -> None:
     faces = predictor.space.faces.astype(np.int64)
     bodies = np.load(resource_path("samples", "realworld_samples.npz"))["vertices"][: args.bodies]
     out: dict = {"bodies": len(bodies), "cases": {}}
-    threshold_now = scan_import.STRAIGHTEN_MIN_DEG
+    threshold_now = scan_import.STRAIGHTEN_MIN_DEG, scan_import.LEAN_MIN_DEG
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         for name, turn, lean, cut in CASES:
             row = {}
-            for label, threshold in (("now", threshold_now), ("along the file's axes", 1e9)):
-                scan_import.STRAIGHTEN_MIN_DEG = threshold
+            for label, threshold in (("now", threshold_now), ("along the file's axes", (1e9, 1e9))):
+                scan_import.STRAIGHTEN_MIN_DEG, scan_import.LEAN_MIN_DEG = threshold
                 ious, p95s = [], []
                 for i, v in enumerate(bodies):
                     canonical = to_canonical(v, 175.0)
@@ -88,7 +88,7 @@ def main() -> None:
                         p95s.append(float("nan"))
                         row.setdefault("refused", []).append(str(exc)[:120])
                 row[label] = {"iou": round(float(np.mean(ious)), 4), "p95_mm": round(float(np.nanmean(p95s)), 1)}
-            scan_import.STRAIGHTEN_MIN_DEG = threshold_now
+            scan_import.STRAIGHTEN_MIN_DEG, scan_import.LEAN_MIN_DEG = threshold_now
             out["cases"][name] = row
             print(name, row, file=sys.stderr)
     out["seconds"] = round(time.perf_counter() - t0, 1)

@@ -39,23 +39,21 @@ FRAMES = {
 UNIT_M = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
 
 
-def _turned(deg: float, axis: int) -> np.ndarray:
-    """A rotation by ``deg`` about canonical axis ``axis`` (for row vectors: ``p @ R``)."""
-    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
-    i, j = [k for k in range(3) if k != axis]
-    r = np.eye(3)
-    r[i, i] = r[j, j] = c
-    r[i, j], r[j, i] = s, -s
-    return r
+def _turned(deg: float, axis) -> np.ndarray:
+    """A rotation by ``deg`` about canonical axis ``axis`` (0, 1, 2, or a vector) (for row vectors: ``p @ R``)."""
+    k = np.eye(3)[axis] if np.isscalar(axis) else np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    th = np.radians(deg)  # (Rodrigues' formula, transposed for row vectors)
+    return (np.eye(3) + np.sin(th) * cross + (1 - np.cos(th)) * cross @ cross).T
 
 
 def make_scan(space, coeffs, path, unit="mm", up="+y", facing="+x", holes=4, noise_mm=2.0, subdivide=True,
-              offset=(310.0, -1200.0, 45.0), seed=0, turn_deg=0.0, lean_deg=0.0):
-    """Write a scan of a body-space body; returns its canonical vertices (metres) before the file transform
-    (and before the body is turned by ``turn_deg`` about its up axis and leant by ``lean_deg`` about its
-    left-right one)."""
+              offset=(310.0, -1200.0, 45.0), seed=0, turn_deg=0.0, lean_deg=0.0, lean_axis=0, vertices=None):
+    """Write a scan of a body-space body (or of ``vertices``, canonical, metres); returns its canonical vertices
+    (metres) before the file transform (and before the body is turned by ``turn_deg`` about its up axis and
+    leant by ``lean_deg`` about ``lean_axis``, by default its left-right one)."""
     rng = np.random.default_rng(seed)
-    v = to_canonical(space.to_vertices(coeffs), HEIGHT_M * 100)
+    v = to_canonical(space.to_vertices(coeffs), HEIGHT_M * 100) if vertices is None else vertices
     f = space.faces.astype(np.int64)
     if subdivide:
         v, f = trimesh.remesh.subdivide(v, f)
@@ -63,7 +61,7 @@ def make_scan(space, coeffs, path, unit="mm", up="+y", facing="+x", holes=4, noi
         centre = v[rng.integers(len(v))]
         near = np.linalg.norm(v - centre, axis=1) < 0.03
         f = f[~near[f].any(axis=1)]
-    noisy = (v + rng.normal(0, noise_mm / 1000, v.shape)) @ _turned(turn_deg, 2) @ _turned(lean_deg, 0)
+    noisy = (v + rng.normal(0, noise_mm / 1000, v.shape)) @ _turned(turn_deg, 2) @ _turned(lean_deg, lean_axis)
     m = FRAMES[(up, facing)]
     assert np.isclose(np.linalg.det(m), 1.0)
     file_v = noisy @ m / UNIT_M[unit] + np.asarray(offset)
@@ -80,6 +78,14 @@ def body_coeffs(body_space):
 def random_predictor(body_space):
     torch.manual_seed(0)
     return Predictor(body_space, Branch(), Branch(), JointMaskNet())
+
+
+@pytest.fixture(scope="module")
+def trained_predictor():
+    try:
+        return Predictor.load()
+    except ShapeMaskError as exc:
+        pytest.skip(f"no trained weights: {exc}")
 
 
 @pytest.fixture(scope="module")
@@ -123,15 +129,16 @@ def test_detects_unit_up_and_facing(tmp_path, body_space, body_coeffs, suffix, u
     assert _orientation_error_m(scan, truth) < 0.01, "canonical frame: Z up, facing -Y, +X the body's left"
 
 
-@pytest.mark.parametrize("turn_deg,lean_deg", [(25.0, 0.0), (-40.0, 0.0), (0.0, 12.0), (20.0, -10.0)])
+@pytest.mark.parametrize("turn_deg,lean_deg,lean_axis", [(25.0, 0.0, 0), (-40.0, 0.0, 0), (0.0, 12.0, 0),
+                                                         (20.0, -10.0, 0), (0.0, 15.0, (1, 1, 0)), (44.0, 0.0, 0)])
 def test_a_scan_turned_or_leaning_from_the_files_axes_is_squared_and_stood_up(tmp_path, body_space, body_coeffs,
-                                                                              turn_deg, lean_deg):
+                                                                              turn_deg, lean_deg, lean_axis):
     """A phone scan comes at any turn about the vertical, often leaning: read along the file's axes, a body
     turned 20 deg fitted with IoU 0.76 / 0.80 and lay 215 mm from the scan at the 95th percentile (45 deg: 0.42 /
     0.52), one leaning 10 deg had a chest of 95.9 cm for 116.8. The facings tried are the turned axes."""
     path = tmp_path / "scan.ply"
     truth = make_scan(body_space, body_coeffs, path, unit="mm", up="+z", facing="-y", turn_deg=turn_deg,
-                      lean_deg=lean_deg)
+                      lean_deg=lean_deg, lean_axis=lean_axis)
     scan = scan_import.load_scan(path)
     d = scan.detected
     if turn_deg:
@@ -146,8 +153,37 @@ def test_a_scan_turned_or_leaning_from_the_files_axes_is_squared_and_stood_up(tm
     in_file = mesh.vertices[np.unique(mesh.faces)][::50]
     # (but for the few that cleaning drops: specks that the holes cut off)
     assert np.mean(cKDTree(scan.vertices).query(scan.from_scan_frame(in_file))[0] < 1e-6) > 0.95
-    given = scan_import.load_scan(path, facing="-y")  # the nearest of the turned axes
-    assert _orientation_error_m(given, truth) < 0.02
+    if lean_deg:  # (a lean about a diagonal is not read as a turn)
+        assert "turn_deg" not in d or turn_deg, d
+
+
+@pytest.mark.parametrize("raised_deg", [45.0, 70.0])
+def test_an_up_axis_or_facing_given_is_taken_as_it_is_and_a_raised_arm_is_no_lean(tmp_path, body_space,
+                                                                                   body_coeffs, trained_predictor,
+                                                                                   raised_deg):
+    """One arm raised sideways moves the whole body's principal axis (by 6 to 12 deg at 45 deg, 9 to 24 at 90) and
+    turns the line of the shoulders (14 deg at 45): an upright scan was "stood upright" or "turned" askew. And an axis given (--up, --facing; the Scan panel) is the file's, as it is."""
+    path = tmp_path / "scan.ply"
+    v = to_canonical(body_space.to_vertices(body_coeffs), HEIGHT_M * 100)
+    arm = body_space.part_mask("arm_l")
+    a = v[arm]
+    pivot = np.array([a[a[:, 2] > a[:, 2].max() - 0.05, 0].mean(), a[:, 1].mean(), a[:, 2].max() - 0.03])
+    v[arm] = (a - pivot) @ _turned(-raised_deg, 1) + pivot  # (the left arm, +x, raised)
+    assert v[arm][:, 2].mean() > a[:, 2].mean() + 0.1
+    truth = make_scan(body_space, None, path, unit="mm", up="+z", facing="-y", vertices=v)
+    scan = scan_import.load_scan(path)
+    assert "upright_deg" not in scan.detected, scan.detected
+    # (the shoulders' line, the arm in it, reads as a turn; the networks' fit of the file's axes wins over it)
+    if "turn_deg" in scan.detected:
+        fitted = scan_import.load_scan(path, predictor=trained_predictor)
+        assert "turn_deg" not in fitted.detected and fitted.notices[-1].startswith("read along the file's axes"), \
+            fitted.detected
+        assert _orientation_error_m(fitted, truth) < 0.01
+    make_scan(body_space, body_coeffs, path, unit="mm", up="+z", facing="-y", turn_deg=20.0, lean_deg=14.0)
+    for kw in ({"up": "z"}, {"facing": "-y"}):
+        given = scan_import.load_scan(path, **kw)
+        assert ("upright_deg" in given.detected) is ("up" not in kw), (kw, given.detected)
+        assert ("turn_deg" in given.detected) is ("facing" not in kw), (kw, given.detected)
 
 
 def test_a_gltf_with_its_buffers_beside_it_loads_under_a_name_that_is_not_utf8(tmp_path, body_space, body_coeffs):
@@ -411,7 +447,7 @@ def test_a_turntable_or_a_floor_of_many_times_the_bodys_area_is_dropped(tmp_path
     assert len(scan.faces) == len(alone.faces)
 
 
-@pytest.mark.parametrize("kind", ["sky dome", "room's box"])
+@pytest.mark.parametrize("kind", ["sky dome", "room's box", "low room"])
 def test_a_piece_round_the_whole_scene_is_dropped(tmp_path, body_space, body_coeffs, kind):
     """A glTF scene's sky dome (a sphere of 10 m round the body) was kept as the person, the body dropped as a
     speck beside it ("0.2 m tall ... pass --unit"); so was a room's box round it, floor apart."""
@@ -419,15 +455,29 @@ def test_a_piece_round_the_whole_scene_is_dropped(tmp_path, body_space, body_coe
     alone, v, f = _plain_scan(body_space, body_coeffs, path)
     if kind == "sky dome":
         round_ = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
-    else:
-        round_ = trimesh.creation.box((5.0, 4.0, 3.0))
+    else:  # (a room's box 6 x 5 x 2.5 m is 0.44 as thick as wide)
+        round_ = trimesh.creation.box((5.0, 4.0, 3.0) if kind == "room's box" else (6.0, 5.0, 2.5))
         round_ = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(round_.vertices, round_.faces, 0.5))
-    round_.apply_translation([v[:, 0].mean(), v[:, 1].mean(), v[:, 2].min() + 1.3])
+    # (the dome centred on the scene, the rooms' floors 10 cm under the feet)
+    centre_z = v[:, 2].min() + (1.3 if kind == "sky dome" else round_.extents[2] / 2 - 0.1)
+    round_.apply_translation([v[:, 0].mean(), v[:, 1].mean(), centre_z])
     trimesh.util.concatenate([trimesh.Trimesh(v, f, process=False), round_]).export(str(path))
     scan = scan_import.load_scan(path)
     assert any(n.startswith("dropped 1 large piece round the whole scene") for n in scan.notices), scan.notices
     assert scan.detected["up"] == "+z" and abs(scan.height_m - HEIGHT_M) < 0.005, scan.detected
     assert len(scan.faces) == len(alone.faces)
+
+
+def test_a_body_round_its_own_eyes_is_no_room(tmp_path, body_space, body_coeffs):
+    """The mesh's eyes are pieces of their own, inside the head: a body cut off at the shins is thick enough and
+    twice as long as they, its box round theirs; it was dropped as a room round the scene."""
+    path = tmp_path / "cut.ply"
+    alone, v, f = _plain_scan(body_space, body_coeffs, path)
+    cut = f[(v[f][:, :, 2] > v[:, 2].min() + 0.3).all(axis=1)]
+    trimesh.Trimesh(v, cut, process=False).export(str(path))
+    scan = scan_import.load_scan(path)
+    assert not any("round the whole scene" in n for n in scan.notices), scan.notices
+    assert scan.height_m == pytest.approx(HEIGHT_M - 0.3, abs=0.03)
 
 
 def test_a_large_piece_apart_is_dropped_and_a_hand_cut_off_twice_is_kept(tmp_path, body_space, body_coeffs):
@@ -819,6 +869,27 @@ def test_a_gltfs_buffers_count_towards_the_size_limit_and_must_be_there(tmp_path
     monkeypatch.setattr(scan_import, "MAX_FILE_BYTES", 2000)
     with pytest.raises(ShapeMaskError, match="too large"):
         scan_import.load_scan(path)
+
+
+def test_a_glbs_textures_do_not_count_towards_the_size_and_memory_limits(tmp_path, monkeypatch):
+    """Textures are never read: a phone scan's GLB, mostly its texture, was refused as too large to load (30
+    times its size, the texture's included), with the advice to decimate a mesh that is small."""
+    import PIL.Image
+
+    mesh = trimesh.creation.icosphere(subdivisions=3)
+    noise = np.random.default_rng(0).integers(0, 255, (512, 512, 3), dtype=np.uint8)  # (a PNG that stays large)
+    glb = tmp_path / "textured.glb"
+    trimesh.Trimesh(mesh.vertices, mesh.faces, process=False, visual=trimesh.visual.TextureVisuals(
+        uv=mesh.vertices[:, :2] / 2 + 0.5, image=PIL.Image.fromarray(noise))).export(str(glb))
+    plain = tmp_path / "plain.glb"
+    trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(str(plain))
+    assert glb.stat().st_size > 10 * plain.stat().st_size
+    monkeypatch.setattr(scan_import, "available_memory_bytes",
+                        lambda: scan_import.LOAD_BYTES_PER_FILE_BYTE * (plain.stat().st_size + 65536))
+    assert len(scan_import.read_mesh(glb)[1]) == len(mesh.faces)
+    monkeypatch.setattr(scan_import, "available_memory_bytes", lambda: scan_import.LOAD_BYTES_PER_FILE_BYTE * 100)
+    with pytest.raises(ShapeMaskError, match="more than the"):
+        scan_import.read_mesh(glb)
 
 
 def test_a_scan_needing_more_memory_than_the_machine_has_is_refused(tmp_path, monkeypatch):

@@ -988,3 +988,20 @@ def test_the_layout_stage_fits_a_reader_that_tells_the_layouts_apart(tiny, tmp_p
     assert (REPO / "resources" / "manifest.json").read_bytes() == manifest
     with pytest.raises(SystemExit, match="no training bodies"):
         run(LayoutConfig(data=str(tmp_path / "empty"), out=str(out)))
+
+
+def test_a_ctrl_c_reaching_a_loader_worker_is_left_to_the_trainer(monkeypatch, capsys):
+    """Loader workers forked inside the stop block inherit its handler: Ctrl-C reaches the whole process group,
+    and each worker printed the stop message too (with 2 workers, three times)."""
+    import signal
+
+    from training.train import StopRequest
+
+    with StopRequest() as stop:
+        parent = os.getpid()
+        monkeypatch.setattr(os, "getpid", lambda: parent + 1)  # (as in a worker)
+        stop._handle(signal.SIGINT, None)
+        assert stop.signal is None and capsys.readouterr().err == ""
+        monkeypatch.setattr(os, "getpid", lambda: parent)
+        stop._handle(signal.SIGINT, None)
+        assert stop.signal == "SIGINT" and "stopping after the step" in capsys.readouterr().err
