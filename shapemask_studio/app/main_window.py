@@ -46,6 +46,7 @@ from shapemask_studio.app.view3d import BodyView
 from shapemask_studio.app.workers import Extras, LiveRequest, LiveResult, Worker
 from shapemask_studio.core.body_space import MM_PER_UNIT
 from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.export import MAX_HEIGHT_CM, MIN_HEIGHT_CM
 from shapemask_studio.core.masks import fill_enclosed, poor_fit
 from shapemask_studio.core.session import SESSION_SUFFIX
 
@@ -269,7 +270,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self.scan_panel.remove_requested.connect(self.remove_scan)
         self.scan_panel.frame_changed.connect(self._on_scan_frame_changed)
         self.export_panel.export_requested.connect(self._on_export_requested)
-        self.export_panel.height_changed.connect(lambda _h: self._remeasure_all())
+        self.export_panel.height_changed.connect(self._on_height_changed)
         self.refine_panel.refine_requested.connect(self.refine)
         self.refine_panel.cancel_requested.connect(self.cancel_refine)
 
@@ -290,7 +291,21 @@ class MainWindow(SessionMixin, QMainWindow):
 
     @property
     def height_cm(self) -> float:
-        return float(self.export_panel.height_cm.value())
+        """The shown subject's stature (the Export panel's)."""
+        return self.subject.height_cm
+
+    def set_stature(self, subj: Subject, height_cm: float) -> None:
+        """Set a subject's stature, shown in the Export panel where it is the subject shown. Nothing is measured
+        again here: the caller does that, or asks for new bodies."""
+        subj.height_cm = round(float(height_cm), 1)  # (as the spin box holds it: what the user sees is used)
+        if subj.name == self.active:
+            self._show_stature(subj)
+
+    def _show_stature(self, subj: Subject) -> None:
+        box = self.export_panel.height_cm
+        box.blockSignals(True)  # (showing a subject's stature changes none)
+        box.setValue(subj.height_cm)
+        box.blockSignals(False)
 
     @property
     def current_view(self) -> str:
@@ -357,6 +372,7 @@ class MainWindow(SessionMixin, QMainWindow):
         self._auto_refine_timer.stop()  # the pause it waits for was on the other subject's drawing
         self.active = name
         subj = self.subjects[name]
+        self._show_stature(subj)
         for v, c in self.canvases.items():
             c.set_document(subj.docs[v])
         self.subjects_panel.select(name)
@@ -448,7 +464,7 @@ class MainWindow(SessionMixin, QMainWindow):
                 and self._refine_masks[1] != subj.versions():
             self.worker.cancel(self._refine_job)  # it fits masks that are gone: free the worker for these
         req = LiveRequest(subj.name, drawn.get("front"), drawn.get("lateral"), net=self.net,
-                          height_cm=self.height_cm, scan=self.scan_of(subj), versions=subj.versions(), extras=extras,
+                          height_cm=subj.height_cm, scan=self.scan_of(subj), versions=subj.versions(), extras=extras,
                           lateral_layout=self.layout_choice)
         rid = self.worker.predict(req)
         subj.latest_id = rid
@@ -663,25 +679,28 @@ class MainWindow(SessionMixin, QMainWindow):
         if hasattr(self, "_controls_timer"):  # (the settings are set while the window is built)
             self._controls_timer.start()  # (the title's unsaved mark)
 
-    def _remeasure_all(self) -> None:
-        """The stature changed: measure the bodies shown again (the bodies stay as they are, refined or not)."""
+    def _on_height_changed(self, height_cm: float) -> None:
+        """The Export panel's stature changed: the shown subject's. Its body is measured again (the body stays
+        as it is, refined or not); the other subject's stature and measurements stay."""
+        subj = self.subject
+        subj.height_cm = float(height_cm)
         self._settings_changed()
-        for subj in self.subjects.values():
-            self._remeasure(subj)
+        self._remeasure(subj)
 
     def _remeasure(self, subj: Subject) -> None:
         ex = subj.extras
-        if ex is not None and self.model_ready and not self._at_this_stature(ex.height_cm):
-            self.worker.measure(subj.name, subj.extras_id, ex.prediction.vertices, self.height_cm)
+        if ex is not None and self.model_ready and not self._at_this_stature(subj, ex.height_cm):
+            self.worker.measure(subj.name, subj.extras_id, ex.prediction.vertices, subj.height_cm)
 
-    def _at_this_stature(self, height_cm: float) -> bool:
-        """Whether measurements made at ``height_cm`` are of the stature set now."""
-        return abs(height_cm - self.height_cm) <= 1e-6
+    @staticmethod
+    def _at_this_stature(subj: Subject, height_cm: float) -> bool:
+        """Whether measurements made at ``height_cm`` are of the stature ``subj`` has now."""
+        return abs(height_cm - subj.height_cm) <= 1e-6
 
     def _on_measurements(self, job_id: int, result: dict) -> None:
         subj = self.subjects.get(result["key"])
         if subj is None or subj.extras is None or subj.extras_id != result["for_id"] \
-                or not self._at_this_stature(result["height_cm"]):
+                or not self._at_this_stature(subj, result["height_cm"]):
             return  # another body is shown now, or the stature changed again (its measurement follows)
         ex = subj.extras
         ex.measurements, ex.measure_error, ex.height_cm = (result["measurements"], result["measure_error"],
@@ -1145,14 +1164,13 @@ class MainWindow(SessionMixin, QMainWindow):
         self._enable_scan_actions(True)
         self.scan_panel.show_scan(self.scan_name, len(self.scan.vertices), result.notices, result.repairs,
                                   self.scan.detected)
-        height_cm = float(self.scan.height_m) * 100.0 if hasattr(self.scan, "height_m") else None
-        if height_cm and 50.0 <= height_cm <= 300.0:
-            # Measurements and exports at the scanned person's stature.
-            self.export_panel.height_cm.blockSignals(True)
-            self.export_panel.height_cm.setValue(round(height_cm, 1))
-            self.export_panel.height_cm.blockSignals(False)
         subj = self.subjects[self._mask_target.pop(job_id, self.active)]
         self.scan_owner = subj.name
+        height_cm = float(self.scan.height_m) * 100.0 if hasattr(self.scan, "height_m") else None
+        if height_cm and MIN_HEIGHT_CM <= height_cm <= MAX_HEIGHT_CM:
+            # Its subject's measurements and exports at the scanned person's stature (the other subject is
+            # another person: its stature stays).
+            self.set_stature(subj, height_cm)
         with subj.history.step():  # (one undo takes the scan's two masks back)
             for v in VIEWS:
                 subj.docs[v].set_mask(resample_mask(result.masks[v], self.doc_shape))
@@ -1205,7 +1223,7 @@ class MainWindow(SessionMixin, QMainWindow):
         from shapemask_studio.core.masks import mask_to_png_bytes
 
         subj = self.subject
-        h = self.height_cm
+        h = subj.height_cm
         if kind == "masks":
             if subj.docs["front"].is_empty and subj.docs["lateral"].is_empty:
                 self.show_error("Nothing is drawn.", "Save masks")
@@ -1260,7 +1278,7 @@ class MainWindow(SessionMixin, QMainWindow):
             elif kind == "measurements":
                 ex_ok = subj.extras is not None and subj.extras_id == subj.shown_id
                 values = subj.extras.measurements if ex_ok else None
-                if values is None or not self._at_this_stature(subj.extras.height_cm):
+                if values is None or not self._at_this_stature(subj, subj.extras.height_cm):
                     why = subj.extras.measure_error if ex_ok and subj.extras.measure_error else "they are being made"
                     self.show_error(f"This body's measurements are not there yet ({why}).", "Export measurements")
                     return None
@@ -1325,7 +1343,7 @@ class MainWindow(SessionMixin, QMainWindow):
         extras_ok = subj.extras is not None and subj.extras_id == subj.shown_id
         pred = subj.extras.prediction if extras_ok else subj.shown.prediction
         drawn = subj.drawn()
-        req = LiveRequest(subj.name, drawn.get("front"), drawn.get("lateral"), net=self.net, height_cm=self.height_cm,
+        req = LiveRequest(subj.name, drawn.get("front"), drawn.get("lateral"), net=self.net, height_cm=subj.height_cm,
                           scan=self.scan_of(subj), versions=subj.versions(), lateral_layout=self.layout_choice)
         self._refine_job = self.worker.refine(pred, req)
         self._refine_auto, self._refine_masks = auto, (subj.name, subj.versions())
@@ -1441,7 +1459,7 @@ class MainWindow(SessionMixin, QMainWindow):
                     return False
                 if subj.extras_id != subj.shown_id or (subj.extras is None and not subj.extras_error):
                     return False
-                if subj.extras is not None and not self._at_this_stature(subj.extras.height_cm):
+                if subj.extras is not None and not self._at_this_stature(subj, subj.extras.height_cm):
                     return False  # (measured again at the new stature)
         return True
 

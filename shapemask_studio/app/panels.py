@@ -29,7 +29,7 @@ from PySide6.QtWidgets import (
     QHeaderView,
 )
 
-DEFAULT_HEIGHT_CM = 170.0
+from shapemask_studio.core.export import DEFAULT_HEIGHT_CM, MAX_HEIGHT_CM, MIN_HEIGHT_CM
 
 
 class MeasurementsPanel(QGroupBox):
@@ -239,7 +239,7 @@ class ScanPanel(QGroupBox):
 
 
 class ExportPanel(QGroupBox):
-    """Stature and the export buttons."""
+    """The shown subject's stature and the export buttons."""
 
     export_requested = Signal(str)  # "obj", "skeleton", "measurements", "masks"
     height_changed = Signal(float)
@@ -247,12 +247,14 @@ class ExportPanel(QGroupBox):
     def __init__(self, parent: QWidget | None = None):
         super().__init__("Export", parent)
         self.height_cm = QDoubleSpinBox(self)
-        self.height_cm.setRange(50.0, 300.0)
+        self.height_cm.setRange(MIN_HEIGHT_CM, MAX_HEIGHT_CM)
         self.height_cm.setDecimals(1)
         self.height_cm.setSingleStep(1.0)
         self.height_cm.setSuffix(" cm")
         self.height_cm.setValue(DEFAULT_HEIGHT_CM)
         self.height_cm.setKeyboardTracking(False)
+        self.height_cm.setToolTip("The stature of the subject shown (each subject has its own; a scan sets its "
+                                  "subject's): its measurements and exports are at it")
         self.height_cm.valueChanged.connect(self.height_changed.emit)
         self.buttons = {}
         row = QGridLayout()  # (two by two: four in a row ran past the panel's width)

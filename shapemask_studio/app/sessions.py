@@ -21,6 +21,7 @@ from shapemask_studio.app.actions import HEATMAPS
 from shapemask_studio.app.document import resample_mask
 from shapemask_studio.app.subjects import VIEWS
 from shapemask_studio.core.errors import ShapeMaskError
+from shapemask_studio.core.export import MAX_HEIGHT_CM, MIN_HEIGHT_CM
 from shapemask_studio.core.masks import LATERAL_LAYOUTS, LAYOUT_CHOICES
 from shapemask_studio.core.session import SESSION_SUFFIX
 
@@ -41,6 +42,18 @@ def default_autosave_dir() -> Path:
     return Path(base or Path.home() / ".local" / "share" / "shapemask-studio")
 
 
+def _number(v) -> float | None:
+    """A session setting's number as a float; None where it is none (a bool, a string), past a float's range
+    or not finite."""
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return None
+    try:
+        v = float(v)
+    except OverflowError:
+        return None
+    return v if math.isfinite(v) else None
+
+
 class SessionMixin:
     """Session files and autosave for :class:`MainWindow` (uses its documents, settings and worker)."""
 
@@ -50,6 +63,8 @@ class SessionMixin:
         d0 = self.subject.docs["front"]
         settings = {
             "radius_px": d0.radius_px, "tool": d0.tool, "mirror": self.act["mirror"].isChecked(),
+            # every subject's stature; "height_cm" the shown one's, which is what older versions read
+            "statures": {n: subj.height_cm for n, subj in self.subjects.items()},
             "height_cm": self.height_cm, "net": self.net, "side_layout": self.layout_choice, "heatmap": self.heatmap_mode,
             "show_outline": self.act["outline"].isChecked(), "show_joints": self.act["joints"].isChecked(),
             "show_ghost": self.act["ghost"].isChecked(), "show_skeleton": self.act["skeleton"].isChecked(),
@@ -143,15 +158,10 @@ class SessionMixin:
     def _apply_settings(self, s: dict) -> None:
         def get(key, typ, default=None):
             v = s.get(key, default)
-            if not isinstance(v, typ) or (typ == (int, float) and isinstance(v, bool)):
-                return default
-            if typ == (int, float):  # (a number past a float's range, or not finite: not a setting)
-                try:
-                    v = float(v)
-                except OverflowError:
-                    return default
-                return v if math.isfinite(v) else default
-            return v
+            if typ == (int, float):
+                v = _number(v)
+                return default if v is None else v
+            return v if isinstance(v, typ) else default
 
         r = get("radius_px", (int, float))
         if r is not None:
@@ -160,9 +170,12 @@ class SessionMixin:
             self.set_tool(s["tool"])
         if get("mirror", bool) is not None:
             self.set_mirror(s["mirror"])
-        h = get("height_cm", (int, float))
-        if h is not None and 50 <= h <= 300:
-            self.export_panel.height_cm.setValue(float(h))
+        for name, h in self._session_statures(s).items():
+            subj = self.subjects[name]
+            if round(h, 1) != subj.height_cm:
+                self.set_stature(subj, h)
+                self._settings_changed()
+                self._remeasure(subj)
         if get("net", str) in ("auto", "frontal", "lateral", "joint"):
             self.net_combo.setCurrentText(s["net"])
         side = get("side_layout", str)
@@ -184,6 +197,19 @@ class SessionMixin:
             self.export_panel.y_up.setChecked(s["y_up"])
         if get("current_view", str) in VIEWS:
             self._set_current_view(s["current_view"])
+
+    def _session_statures(self, s: dict) -> dict:
+        """{subject: stature in cm} of a session's settings: its "statures" where it has them (numbers in the
+        plausible range, of subjects this app has: the others are left out), else its "height_cm" for every
+        subject (a file of an older version, which had one stature for both)."""
+        def plausible(v) -> bool:
+            return v is not None and MIN_HEIGHT_CM <= v <= MAX_HEIGHT_CM
+
+        statures = s.get("statures")
+        if isinstance(statures, dict):
+            return {n: _number(h) for n, h in statures.items() if n in self.subjects and plausible(_number(h))}
+        h = _number(s.get("height_cm"))
+        return {n: h for n in self.subjects} if plausible(h) else {}
 
     def save_session(self, path: str | None = None, ask: bool = False) -> int | None:
         """Save the session to ``path``; else to the session file opened or saved last (File > Save), or to a file
@@ -214,12 +240,13 @@ class SessionMixin:
 
     def saved_state(self) -> tuple:
         """What a session file or an autosave holds: every subject's masks, and the settings that make
-        its bodies (the stature, the net, the side layout) and the pinned reference (a change of them alone was
-        not "unsaved": closing removed the autosave and lost it)."""
+        its bodies (every subject's stature, the net, the side layout) and the pinned reference (a change of
+        them alone was not "unsaved": closing removed the autosave and lost it)."""
         ref = None if self.reference_coeffs is None else np.asarray(self.reference_coeffs, np.float32).tobytes()
         # (the masks' pixels, not their versions: undone back to the saved masks, or a swap kept twice, is saved)
         return (tuple((name, tuple(subj.docs[v].digest() for v in VIEWS)) for name, subj in sorted(self.subjects.items())),
-                (round(float(self.height_cm), 3), self.net, self.layout_choice, ref))
+                (tuple((name, round(float(subj.height_cm), 3)) for name, subj in sorted(self.subjects.items())),
+                 self.net, self.layout_choice, ref))
 
     def _on_session_write(self, job_id: int, path: str) -> None:
         self._saved(job_id)

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from shapemask_studio.app.document import DEFAULT_SHAPE, EditHistory, MaskDocument
 from shapemask_studio.app.workers import Extras, LiveResult
+from shapemask_studio.core.export import DEFAULT_HEIGHT_CM
 
 SUBJECTS = ("A", "B")
 VIEWS = ("front", "lateral")
@@ -27,6 +28,8 @@ class Subject:
     min_valid_id: int = 0
     error: str = ""
     check_fit: bool = False  #: a mask came from a file: a poor fit of its body is looked into (a mirrored file)
+    #: the person's stature: their body's measurements and exports are at it (two people of two heights)
+    height_cm: float = DEFAULT_HEIGHT_CM
 
     @classmethod
     def create(cls, name: str, shape=DEFAULT_SHAPE) -> "Subject":

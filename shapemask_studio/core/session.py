@@ -80,7 +80,7 @@ class SessionState:
     ----------
     subjects : name -> :class:`SubjectState`, in display order (e.g. "A", "B")
     active : name of the subject shown
-    settings : JSON-serialisable app settings (brush, stature, toggles); the app validates them
+    settings : JSON-serialisable app settings (brush, statures, toggles); the app validates them
     reference_coeffs : (k,) float32 body-space coefficients of the pinned reference body, or None
     """
 
@@ -231,8 +231,9 @@ def _member_count(data: bytes) -> int | None:
 
 def _plain_settings(settings) -> dict:
     """A header's settings, less what no setting of this app can be: a value that is not a string, a flag, a
-    finite number or null (a list, a table, an integer past a float's range, from another program or a file
-    edited by hand). The app then checks each setting it knows."""
+    finite number, null or a table of those by name (each subject's stature), nor a table with such a value
+    (a list, a table in a table, an integer past a float's range, from another program or a file edited by
+    hand). The app then checks each setting it knows."""
     if not isinstance(settings, dict):
         return {}
 
@@ -245,7 +246,10 @@ def _plain_settings(settings) -> dict:
             return abs(v) <= 2 ** 53
         return isinstance(v, float) and math.isfinite(v)
 
-    return {k: v for k, v in settings.items() if isinstance(k, str) and plain(v)}
+    def table(v) -> bool:
+        return isinstance(v, dict) and len(v) <= 64 and all(isinstance(k, str) and plain(x) for k, x in v.items())
+
+    return {k: v for k, v in settings.items() if isinstance(k, str) and (plain(v) or table(v))}
 
 
 def _read_header(zf: zipfile.ZipFile) -> dict:

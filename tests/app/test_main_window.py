@@ -914,6 +914,123 @@ def test_a_new_stature_measures_the_body_shown_again_and_keeps_it(qtbot, window)
     assert window.measurements.values["waist"] == pytest.approx(waist * 187.0 / 170.0, rel=1e-3)
 
 
+def test_each_subject_has_its_own_stature(qtbot, window, monkeypatch, tmp_path):
+    """Two people of different heights: the Export panel's stature is the shown subject's; a change measures that
+    subject's body again and not the other's, which keeps its own; its exports are at its own stature."""
+    start_from_mean(qtbot, window)
+    window.subjects_panel.subject_selected.emit("B")
+    start_from_mean(qtbot, window)
+    asked = []
+    measure = window.worker.measure
+    monkeypatch.setattr(window.worker, "measure", lambda key, *a: (asked.append(key), measure(key, *a))[1])
+    window.export_panel.height_cm.setValue(182.0)
+    wait_settled(qtbot, window)
+    assert asked == ["B"], "the other subject is not measured again"
+    assert window.height_cm == 182.0 and window.measurements.values["stature"] == 182.0
+    assert "182 cm" in window.measurements.note.text()
+    window.subjects_panel.subject_selected.emit("A")
+    wait_settled(qtbot, window)
+    assert window.export_panel.height_cm.value() == 170.0 and window.height_cm == 170.0
+    assert window.measurements.values["stature"] == 170.0 and "170 cm" in window.measurements.note.text()
+    assert asked == ["B"], "showing a subject measures nothing again"
+    window.export("measurements", str(tmp_path / "a.csv"))
+    window.subjects_panel.subject_selected.emit("B")
+    wait_settled(qtbot, window)
+    assert window.export_panel.height_cm.value() == 182.0 and window.measurements.values["stature"] == 182.0
+    window.export("measurements", str(tmp_path / "b.csv"))
+    window.export("obj", str(tmp_path / "b.obj"))
+    qtbot.waitUntil(lambda: all((tmp_path / n).exists() for n in ("a.csv", "b.csv", "b.obj")),
+                    timeout=SETTLE_TIMEOUT_MS)
+    assert "stature 170 cm" in (tmp_path / "a.csv").read_text(encoding="utf-8-sig")
+    assert "stature 182 cm" in (tmp_path / "b.csv").read_text(encoding="utf-8-sig")
+    z = np.array([line.split()[3] for line in (tmp_path / "b.obj").read_text().splitlines()
+                  if line.startswith("v ")], float)
+    assert np.ptp(z) == pytest.approx(1.82, abs=1e-3)
+
+
+def test_a_scan_sets_the_stature_of_its_own_subject_only(qtbot, window, predictor, tmp_path):
+    """A scan imported into B gives B the scanned person's height; A, shown meanwhile, keeps its own (it was
+    measured and exported at the scanned person's)."""
+    pytest.importorskip("shapemask_studio.core.scan_import")
+    from shapemask_studio.core.export import to_canonical, to_obj
+
+    space = predictor.space
+    path = tmp_path / "scan.obj"
+    path.write_text(to_obj(to_canonical(space.mean, 175.0), space.faces))
+    start_from_mean(qtbot, window)
+    window.export_panel.height_cm.setValue(160.0)
+    wait_settled(qtbot, window)
+    window.import_scan(str(path), subject="B")
+    qtbot.waitUntil(lambda: bool(window.scan is not None or window.errors), timeout=SETTLE_TIMEOUT_MS)
+    assert window.scan is not None, window.errors
+    wait_settled(qtbot, window)
+    assert window.active == "A" and window.height_cm == 160.0 and window.export_panel.height_cm.value() == 160.0
+    assert window.measurements.values["stature"] == 160.0
+    window.subjects_panel.subject_selected.emit("B")
+    wait_settled(qtbot, window)
+    assert window.height_cm == pytest.approx(175.0, abs=1.0)
+    assert window.export_panel.height_cm.value() == window.height_cm
+    assert window.subject.extras.height_cm == window.height_cm
+    assert window.subjects["A"].height_cm == 160.0
+
+
+def test_a_session_keeps_each_subjects_stature(qtbot, make_window, window, predictor, tmp_path):
+    """Saved with both statures (and the shown one's as "height_cm", which older versions read); a change of
+    the other subject's alone is unsaved; opened, each subject has its own again."""
+    from shapemask_studio.core.session import load_session
+
+    front, lateral = body_masks(predictor, seed=4)
+    for name in ("A", "B"):
+        window.document("front", name).set_mask(front)
+    window.export_panel.height_cm.setValue(160.0)
+    window.subjects_panel.subject_selected.emit("B")
+    window.export_panel.height_cm.setValue(185.0)
+    path = tmp_path / "two.smsession"
+    job = window.save_session(str(path))
+    qtbot.waitUntil(lambda: job not in window._jobs, timeout=SETTLE_TIMEOUT_MS)
+    settings = load_session(path.read_bytes()).settings
+    assert settings["statures"] == {"A": 160.0, "B": 185.0} and settings["height_cm"] == 185.0
+    assert not window._unsaved()
+    window.subjects_panel.subject_selected.emit("A")
+    assert not window._unsaved(), "showing another subject changes no stature"
+    window.export_panel.height_cm.setValue(161.0)
+    assert window._unsaved() and window._autosave_dirty
+    window.export_panel.height_cm.setValue(160.0)
+    assert not window._unsaved()
+
+    other = make_window()
+    other.open_session(str(path))
+    qtbot.waitUntil(lambda: not other.document("front").is_empty, timeout=SETTLE_TIMEOUT_MS)
+    assert other.active == "B" and other.height_cm == 185.0 and other.export_panel.height_cm.value() == 185.0
+    other.subjects_panel.subject_selected.emit("A")
+    assert other.height_cm == 160.0 and other.export_panel.height_cm.value() == 160.0
+
+
+def test_an_older_sessions_one_stature_is_every_subjects_and_odd_statures_are_left_out(qtbot, window, predictor,
+                                                                                       tmp_path):
+    from shapemask_studio.core.session import SessionState, SubjectState, save_session
+
+    front, lateral = body_masks(predictor, seed=5)
+    subjects = {n: SubjectState(front, lateral, f"Subject {n}") for n in ("A", "B")}
+
+    def open_with(settings):
+        path = tmp_path / "s.smsession"
+        path.write_bytes(save_session(SessionState(subjects=subjects, active="A", settings=settings)))
+        window.open_session(str(path))
+        qtbot.waitUntil(lambda: "session_read" not in window._jobs.values(), timeout=SETTLE_TIMEOUT_MS)
+        return {n: window.subjects[n].height_cm for n in ("A", "B")}
+
+    assert open_with({"height_cm": 181.0}) == {"A": 181.0, "B": 181.0}
+    assert window.export_panel.height_cm.value() == 181.0
+    # (where it has statures, "height_cm" is the shown one's only: a stature out of range, not a number or of a
+    # subject this app has not is left out, and that subject keeps its own)
+    assert open_with({"height_cm": 190.0, "statures": {"A": 175, "B": 400.0, "C": 160.0}}) == {"A": 175.0,
+                                                                                             "B": 181.0}
+    assert open_with({"statures": {"A": "tall", "B": True}}) == {"A": 175.0, "B": 181.0}
+    window.subjects_panel.subject_selected.emit("B")
+    assert window.height_cm == 181.0 and window.export_panel.height_cm.value() == 181.0
+
+
 def test_the_skeleton_and_overlap_toggles_render_the_view_again(qtbot, window):
     """A toggle that changes what the 3D view shows schedules a render: the view does not stay as it was
     last drawn until something else renders it."""

@@ -186,12 +186,14 @@ def test_save_refuses_bad_states():
 
 
 def test_settings_that_no_setting_can_be_are_left_out():
-    """Settings from another program or edited by hand: a list, a table, an integer past a float's range or a
-    non-finite number are left out (the app checks each setting it knows); plain values stay."""
-    odd = {"radius_px": 10 ** 400, "lateral_layout": [], "net": {"x": 1}, "tool": "eraser", "mirror": True,
-           "height_cm": 172.5, "scan": None}
+    """Settings from another program or edited by hand: a list, a table in a table or with a list, an integer
+    past a float's range or a non-finite number are left out (the app checks each setting it knows); plain
+    values stay, and tables of them (each subject's stature)."""
+    odd = {"radius_px": 10 ** 400, "lateral_layout": [], "net": {"x": {"y": 1}}, "side_layout": {"x": [1]},
+           "tool": "eraser", "mirror": True, "height_cm": 172.5, "scan": None, "statures": {"A": 160, "B": 182.5}}
     state = load_session(_rewrite(GOOD, lambda h: h.update(settings=odd)))
-    assert state.settings == {"tool": "eraser", "mirror": True, "height_cm": 172.5, "scan": None}
+    assert state.settings == {"tool": "eraser", "mirror": True, "height_cm": 172.5, "scan": None,
+                              "statures": {"A": 160, "B": 182.5}}
 
 
 @pytest.mark.parametrize("active", [["A"], {"A": 1}, 3, None, "Z"])
