@@ -1,4 +1,4 @@
-"""Shared fixtures: the shipped body space (loaded once) and a mask renderer."""
+"""Shared fixtures: the shipped body space (loaded once), a mask renderer, the shipped networks."""
 
 from __future__ import annotations
 
@@ -46,6 +46,18 @@ def sampled_bodies(body_space):
     """(4, N, 3) float32: three bodies drawn from the body space (fixed seed), then the mean."""
     coeffs = body_space.sample(3, np.random.default_rng(20261213))
     return np.concatenate([body_space.to_vertices(coeffs), body_space.mean[None]], axis=0)
+
+
+@pytest.fixture(scope="session")
+def trained_predictor():
+    """The shipped networks (:meth:`Predictor.load`); the test is skipped where they do not load."""
+    from shapemask_studio.core.errors import ShapeMaskError
+    from shapemask_studio.core.inference import Predictor
+
+    try:
+        return Predictor.load()
+    except ShapeMaskError as exc:
+        pytest.skip(f"no trained weights: {exc}")
 
 
 @pytest.fixture

@@ -1900,7 +1900,8 @@ def test_closing_an_empty_or_autosaved_window_does_not_ask(qtbot, make_window, p
 
 
 # ----------------------------------------------------- session leftovers
-def test_opening_a_session_drops_the_scan_and_a_reference_it_does_not_hold(qtbot, window, predictor, tmp_path):
+def _import_mean_body_scan(qtbot, window, predictor, tmp_path):
+    """The mean body, 175 cm tall, imported as a scan (``scan.obj``), and the window settled."""
     from shapemask_studio.core.export import to_canonical, to_obj
 
     space = predictor.space
@@ -1909,6 +1910,10 @@ def test_opening_a_session_drops_the_scan_and_a_reference_it_does_not_hold(qtbot
     window.import_scan(str(scan))
     qtbot.waitUntil(lambda: bool(window.scan is not None or window.errors), timeout=SETTLE_TIMEOUT_MS)
     wait_settled(qtbot, window)
+
+
+def test_opening_a_session_drops_the_scan_and_a_reference_it_does_not_hold(qtbot, window, predictor, tmp_path):
+    _import_mean_body_scan(qtbot, window, predictor, tmp_path)
     window.pin_reference()
     assert window.scan is not None and window.reference_coeffs is not None
     path = tmp_path / "other.smsession"
@@ -2440,14 +2445,7 @@ def test_a_reference_restored_before_the_body_space_loads_is_checked_once_it_has
 
 def test_a_session_keeps_the_export_frame_and_the_current_view_and_says_it_keeps_no_scan(
         qtbot, make_window, window, predictor, tmp_path):
-    from shapemask_studio.core.export import to_canonical, to_obj
-
-    space = predictor.space
-    scan = tmp_path / "scan.obj"
-    scan.write_text(to_obj(to_canonical(space.mean, 175.0), space.faces))
-    window.import_scan(str(scan))
-    qtbot.waitUntil(lambda: bool(window.scan is not None or window.errors), timeout=SETTLE_TIMEOUT_MS)
-    wait_settled(qtbot, window)
+    _import_mean_body_scan(qtbot, window, predictor, tmp_path)
     window.export_panel.y_up.setChecked(True)
     window._set_current_view("lateral")
     path = tmp_path / "s.smsession"

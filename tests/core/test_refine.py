@@ -24,16 +24,6 @@ def random_predictor(body_space):
     return Predictor(body_space, Branch(), Branch(), JointMaskNet())
 
 
-@pytest.fixture(scope="module")
-def trained_predictor():
-    from shapemask_studio.core.errors import ShapeMaskError as Missing
-
-    try:
-        return Predictor.load()
-    except Missing as exc:
-        pytest.skip(f"no trained weights: {exc}")
-
-
 def _mean_body_prediction(predictor, target_vertices, views=("front", "lateral")):
     front, lateral = predictor.renderer.masks(target_vertices)
     inputs = {k: m for k, m in (("front", front), ("lateral", lateral)) if k in views}

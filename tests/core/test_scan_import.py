@@ -81,14 +81,6 @@ def random_predictor(body_space):
 
 
 @pytest.fixture(scope="module")
-def trained_predictor():
-    try:
-        return Predictor.load()
-    except ShapeMaskError as exc:
-        pytest.skip(f"no trained weights: {exc}")
-
-
-@pytest.fixture(scope="module")
 def ply_scan(tmp_path_factory, body_space, body_coeffs):
     path = tmp_path_factory.mktemp("scan") / "person.ply"
     truth = make_scan(body_space, body_coeffs, path)
