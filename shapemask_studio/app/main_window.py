@@ -1170,7 +1170,10 @@ class MainWindow(SessionMixin, QMainWindow):
         if height_cm and MIN_HEIGHT_CM <= height_cm <= MAX_HEIGHT_CM:
             # Its subject's measurements and exports at the scanned person's stature (the other subject is
             # another person: its stature stays).
+            was = subj.height_cm
             self.set_stature(subj, height_cm)
+            if subj.height_cm != was:  # (the masks may come back the same: the stature alone is then unsaved)
+                self._settings_changed()
         with subj.history.step():  # (one undo takes the scan's two masks back)
             for v in VIEWS:
                 subj.docs[v].set_mask(resample_mask(result.masks[v], self.doc_shape))

@@ -67,8 +67,9 @@ FLAT_MIN_SIZE = 0.15  #: ... and dropped (a floor, a wall) where its width is th
 #: m: 0.44; a body some 0.2) ...
 ROUND_RATIO = 0.3
 ROUND_MIN_SIZE = 2.0  #: ... and dropped (it encloses the scene) where it is this many times as long as the rest
-#: ... and what it holds lies this share of its size inside it (a sky dome's body: some 0.3 of the dome's box's
-#: diagonal; a room's person 0.1; a body's eyes, pieces of their own in some meshes, 0.01)
+#: ... and what it holds lies this share of its size inside it, the median of their vertices (a sky dome's body:
+#: some 0.3 of the dome's box's diagonal; a room's person 0.1; a body's eyes, pieces of their own in some meshes,
+#: and specks near its skin, 0.01)
 ENCLOSED_DEPTH = 0.05
 N_SAMPLES = 40_000  #: area-weighted surface samples for detection and alignment
 N_DISTANCE_SAMPLES = 300_000  #: denser samples for distances
@@ -458,15 +459,26 @@ def _gltf_compression(doc: dict | None) -> str | None:
 
 
 def _glb_image_bytes(doc: dict) -> int:
-    """The bytes of the images a .glb (its JSON ``doc``) holds in its binary chunk (its textures, never read)."""
+    """The bytes of the images a .glb (its JSON ``doc``) holds in its binary chunk (its textures, never read):
+    each buffer view an image names once, none that an accessor (the mesh) reads too, at most the buffers' size."""
+    def listed(key: str) -> list:
+        items = doc.get(key)
+        return [x for x in items if isinstance(x, dict)] if isinstance(items, list) else []
+
+    def index(x) -> int | None:
+        return x if isinstance(x, int) and not isinstance(x, bool) else None
+
     views = doc.get("bufferViews") if isinstance(doc.get("bufferViews"), list) else []
+    meshes = {index(a.get("bufferView")) for a in listed("accessors")}
+    named = {index(im.get("bufferView")) for im in listed("images")} - meshes - {None}
     total = 0
-    for image in doc.get("images", []) if isinstance(doc.get("images"), list) else []:
-        i = image.get("bufferView") if isinstance(image, dict) else None
-        if isinstance(i, int) and not isinstance(i, bool) and 0 <= i < len(views) and isinstance(views[i], dict):
+    for i in named:
+        if 0 <= i < len(views) and isinstance(views[i], dict):
             n = views[i].get("byteLength")
-            total += n if isinstance(n, int) and n > 0 else 0
-    return total
+            total += n if isinstance(n, int) and not isinstance(n, bool) and n > 0 else 0
+    buffers = sum(b.get("byteLength") for b in listed("buffers")
+                  if isinstance(b.get("byteLength"), int) and b.get("byteLength") > 0)
+    return min(total, buffers)
 
 
 def _gltf_external_bytes(path: Path, doc: dict) -> int:
@@ -793,9 +805,10 @@ def _flat_pieces(v: np.ndarray, labels: np.ndarray, area: np.ndarray) -> tuple[n
             if (others.any() and length[i] >= ROUND_MIN_SIZE * length[others].max()
                     and np.all(lo[others] >= lo[i]) and np.all(hi[others] <= hi[i])
                     and spread_of(i)[2] >= ROUND_RATIO * spread_of(i)[0]):
-                # ... and hollow round them: what it holds lies far inside (a body holds its eyes, a cm in)
-                inside = v[others[labels]].mean(axis=0)
-                if cKDTree(v[labels == i]).query(inside)[0] >= ENCLOSED_DEPTH * length[i]:
+                # ... and hollow round them: what it holds lies far inside (a body holds its eyes a cm in, specks
+                # lie near its skin)
+                depth = np.median(cKDTree(v[labels == i]).query(v[others[labels]])[0])
+                if depth >= ENCLOSED_DEPTH * length[i]:
                     round_.append(i)
         if not thin and not round_:
             break
@@ -940,7 +953,9 @@ def straighten_up(samples: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, floa
     if w[2] < STRAIGHTEN_MIN_SPREAD_RATIO * w[1] or not LEAN_MIN_DEG <= lean <= STRAIGHTEN_MAX_DEG or len(legs) < 10:
         return up, lean
     legs_axis = _principal_axis(legs, axis)[0]
-    if _angle_deg(legs_axis, up) < LEGS_LEAN_MIN_DEG or _angle_deg(legs_axis, axis) > LEAN_AGREE_DEG:
+    legs_lean = _angle_deg(legs_axis, up)
+    if (legs_lean < LEGS_LEAN_MIN_DEG or _angle_deg(legs_axis, axis) > LEAN_AGREE_DEG
+            or _angle_deg(legs_axis, axis) >= legs_lean):  # (nearer the whole body's axis than the file's: the same way)
         return up, lean
     return axis / np.linalg.norm(axis), lean
 

@@ -2562,3 +2562,27 @@ def test_a_drawing_restored_with_less_is_untitled_and_the_autosave_follows_a_sav
     assert w._autosave_dirty
     w.autosave_now(sync=True)
     assert load_session((autosave_dir / "autosave.smsession").read_bytes()).settings["session_path"] == str(second)
+
+
+def test_a_scan_imported_again_that_changes_only_the_stature_is_unsaved_and_autosaved(qtbot, window, predictor,
+                                                                                       tmp_path):
+    """The scan's masks come back the same (they are framed): its stature, set anew, was in the file's
+    saved_state but marked nothing (no title mark, no autosave)."""
+    _import_mean_body_scan(qtbot, window, predictor, tmp_path)
+    window.export_panel.height_cm.setValue(150.0)
+    job = window.save_session(str(tmp_path / "s.smsession"))
+    qtbot.waitUntil(lambda: job not in window._jobs, timeout=SETTLE_TIMEOUT_MS)
+    window._autosave_dirty = False
+    assert not window._unsaved()
+    window.import_scan(str(tmp_path / "scan.obj"))
+    qtbot.waitUntil(lambda: window._scan_job is None, timeout=SETTLE_TIMEOUT_MS)
+    wait_settled(qtbot, window)
+    assert window.height_cm == pytest.approx(175.0, abs=0.2) and window._unsaved()
+    qtbot.waitUntil(window.isWindowModified, timeout=SETTLE_TIMEOUT_MS)  # (the title's mark)
+    from shapemask_studio.core.session import load_session
+
+    def autosaved() -> bool:
+        path = window.autosave_path
+        return path.exists() and load_session(path.read_bytes()).settings.get("statures", {}).get("A") == 175.0
+
+    qtbot.waitUntil(autosaved, timeout=SETTLE_TIMEOUT_MS)

@@ -470,6 +470,29 @@ def test_a_body_round_its_own_eyes_is_no_room(tmp_path, body_space, body_coeffs)
     scan = scan_import.load_scan(path)
     assert not any("round the whole scene" in n for n in scan.notices), scan.notices
     assert scan.height_m == pytest.approx(HEIGHT_M - 0.3, abs=0.03)
+    # Specks near the skin all round it (their mean lies deep in the torso) are no room's contents either (cut at
+    # the thighs, the body is as thick as a room: 0.3 of its width).
+    cut = f[(v[f][:, :, 2] > v[:, 2].min() + 0.6).all(axis=1)]
+    keep = np.unique(cut)
+    rng = np.random.default_rng(0)
+    specks = [trimesh.creation.icosphere(subdivisions=0, radius=0.004).apply_translation(
+        v[i] + 0.02 * rng.standard_normal(3)) for i in rng.choice(keep, 12, replace=False)]
+    trimesh.util.concatenate([trimesh.Trimesh(v, cut, process=False), *specks]).export(str(path))
+    scan = scan_import.load_scan(path)
+    assert not any("round the whole scene" in n for n in scan.notices), scan.notices
+    assert scan.height_m == pytest.approx(HEIGHT_M - 0.6, abs=0.03)
+
+
+def test_a_glbs_texture_bytes_are_its_images_own_views_once_within_its_buffers():
+    """Counted once per image that names it, also where the mesh's own accessor reads that view, and past the
+    buffers' length, a crafted GLB's "texture" took its size under the limits."""
+    doc = {"buffers": [{"byteLength": 1000}],
+           "bufferViews": [{"byteLength": 600}, {"byteLength": 300}, {"byteLength": 5000}],
+           "accessors": [{"bufferView": 0}], "images": [{"bufferView": 0}, {"bufferView": 1}, {"bufferView": 1}]}
+    assert scan_import._glb_image_bytes(doc) == 300
+    doc["images"].append({"bufferView": 2})
+    assert scan_import._glb_image_bytes(doc) == 1000, "at most the buffers"
+    assert scan_import._glb_image_bytes({"images": [{"bufferView": True}], "bufferViews": [{"byteLength": 9}]}) == 0
 
 
 def test_a_large_piece_apart_is_dropped_and_a_hand_cut_off_twice_is_kept(tmp_path, body_space, body_coeffs):
