@@ -166,9 +166,8 @@ class MainWindow(SessionMixin, QMainWindow):
         #: ask before a close that would lose a drawing no file holds (no autosave here, or it fails)
         self.confirm_close_unsaved = True
         self._close_confirmed = False  # the user chose "Discard" in that question
-        self._close_when_saved: int | None = None  # the session write whose success closes the window
         self._close_box: QMessageBox | None = None
-        self._after_save: dict[int, Callable[[], None]] = {}  # session write job -> what waits for it (an open)
+        self._after_save: dict[int, Callable[[], None]] = {}  # session write job -> what waits for it (a close, an open)
         self._reference_unchecked: tuple | None = None  # (body space made in,): a session reference not checked yet
 
         self.worker = Worker(predictor_loader, space_loader, parent=self)

@@ -251,20 +251,15 @@ class SessionMixin:
     def _on_session_write(self, job_id: int, path: str) -> None:
         self._saved(job_id)
         if path != self.session_path:  # (the autosave names the file it is of: a crash now restores it as this one's)
-            self._autosave_dirty = True
-            if self.autosave_path is not None and not self._autosave_timer.isActive():
-                self._autosave_timer.start()
+            self._settings_changed()
         self.session_path = path  # (File > Save writes here from now on)
         self.update_title()
         message = f"Session saved to {path}"
         if self.scan is not None:
             message += f" (without the scan {self.scan_name}: sessions keep no scans; import it again to fit onto it)"
         self.statusBar().showMessage(message, 10000 if self.scan is not None else 6000)
-        if job_id == self._close_when_saved:  # "Save" in the question at close: saved, so close now
-            self._close_when_saved = None
-            self.close()
         then = self._after_save.pop(job_id, None)
-        if then is not None:  # "Save" in the question before opening or a new session: saved, so go on
+        if then is not None:  # "Save" in the question at close, before opening or a new session: saved, so go on
             then()
 
     def _unsaved(self) -> bool:
@@ -307,7 +302,9 @@ class SessionMixin:
                 self._close_confirmed = True
                 self.close()
             elif choice == QMessageBox.StandardButton.Save:
-                self._close_when_saved = self.save_session()  # (None: the user cancelled the file dialog)
+                job = self.save_session()  # (None: the user cancelled the file dialog)
+                if job is not None:
+                    self._after_save[job] = self.close
 
         box.finished.connect(answered)
         box.open()

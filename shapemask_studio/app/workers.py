@@ -818,20 +818,18 @@ def _job_export(ctx: JobContext, files: dict) -> list:
 def _job_read_session(ctx: JobContext, path: str, doc_shape: tuple[int, int] | None = None):
     import dataclasses
 
-    from shapemask_studio.core.session import MAX_SESSION_BYTES, load_session
+    from shapemask_studio.core.session import MAX_SESSION_BYTES, check_session_size, load_session
 
     from shapemask_studio.app.document import resample_mask
 
     try:
         with open(path, "rb") as fh:
             size = os.fstat(fh.fileno()).st_size
-            if size > MAX_SESSION_BYTES:  # (read in part, it was "truncated")
-                raise ShapeMaskError(f"{os.path.basename(path)} is {size / 2 ** 20:.0f} MB: too large for a "
-                                     f"session file (at most {MAX_SESSION_BYTES >> 20} MB)")
-            data = fh.read()
+            data = fh.read() if size <= MAX_SESSION_BYTES else b""  # (one too large is not read: refused below)
     except OSError as exc:
         raise ShapeMaskError(f"cannot read {path}: {exc.strerror or exc}") from exc
     try:
+        check_session_size(size)
         state = load_session(data)
     except ShapeMaskError as exc:  # (say which file: several may be opened one after the other)
         raise ShapeMaskError(f"{os.path.basename(path)}: {exc}") from exc

@@ -488,16 +488,15 @@ def _gltf_external_bytes(path: Path, doc: dict) -> int:
     from urllib.parse import unquote
 
     total = 0
-    for what in ("buffers",):
-        for item in doc.get(what, []):
-            uri = item.get("uri") if isinstance(item, dict) else None
-            if not isinstance(uri, str) or uri.startswith("data:"):
-                continue
-            ref = path.parent / unquote(uri)
-            if not ref.is_file():
-                raise ShapeMaskError(f"cannot read scan {path.name}: the file {uri} it refers to is not beside it "
-                                     f"in {path.parent}")
-            total += ref.stat().st_size
+    for item in doc.get("buffers", []):
+        uri = item.get("uri") if isinstance(item, dict) else None
+        if not isinstance(uri, str) or uri.startswith("data:"):
+            continue
+        ref = path.parent / unquote(uri)
+        if not ref.is_file():
+            raise ShapeMaskError(f"cannot read scan {path.name}: the file {uri} it refers to is not beside it "
+                                 f"in {path.parent}")
+        total += ref.stat().st_size
     return total
 
 
@@ -772,9 +771,10 @@ def _flat_pieces(v: np.ndarray, labels: np.ndarray, area: np.ndarray) -> tuple[n
     width) and at least FLAT_MIN_SIZE as wide as the largest of the others is long: the floor a person stands
     on in a photogrammetry scan, a turntable, a wall behind them. No part of a body is flat (a patch of skin
     that holes cut out is curved, and small). Also a large piece that encloses the others: thick (ROUND_RATIO),
-    ROUND_MIN_SIZE times as long as every other, its box round theirs: a sphere or a room's box round the scene
-    (a glTF's sky dome), which no body part is (returned apart: ``flat, enclosing``). Large is a share of the area that the flat pieces found leave (a
-    floor of many times the body's area would leave no piece of the body large beside it)."""
+    ROUND_MIN_SIZE times as long as every other, its box round theirs, the rest far inside it (ENCLOSED_DEPTH):
+    a sphere or a room's box round the scene (a glTF's sky dome), which no body part is (returned apart:
+    ``flat, enclosing``). Large is a share of the area that the flat pieces found leave (a floor of many times
+    the body's area would leave no piece of the body large beside it)."""
     spread: dict[int, np.ndarray] = {}  # a piece's spread along its principal axes, widest first
 
     def spread_of(i: int) -> np.ndarray:
@@ -988,6 +988,11 @@ def square_axes(samples: np.ndarray, up: np.ndarray) -> tuple[tuple[np.ndarray, 
     return (c * e1 + s_ * e2, -s_ * e1 + c * e2), turn
 
 
+def _four_facings(axes: tuple[np.ndarray, np.ndarray]) -> list[np.ndarray]:
+    """The four horizontal directions a person may face, along and against each of two horizontal ``axes``."""
+    return [sign * a for a in axes for sign in (1.0, -1.0)]
+
+
 def detect_facing(samples: np.ndarray, up: np.ndarray, axes: tuple[np.ndarray, np.ndarray] | None = None
                   ) -> tuple[np.ndarray, dict]:
     """The direction the person faces (file frame, horizontal): (3,) unit vector, info.
@@ -1082,7 +1087,7 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
         detected["turn_deg"] = round(turn, 1)
         notices.append(f"turned {abs(turn):.0f} deg about the up axis, square to the shoulders (the body was "
                        "turned from the file's axes)")
-    facings = [sign * a for a in axes for sign in (1.0, -1.0)]  # the four horizontal directions
+    facings = _four_facings(axes)
 
     height_units = float(np.ptp(v_file @ up_vec))
     if unit is None:
@@ -1134,7 +1139,7 @@ def load_scan(path, unit: str | None = None, up: str | None = None, facing: str 
             # fitted too, and the better fit is kept.
             file_axes = horizontal_axes(axis_up)
             plain, plain_info = _facing_by_fit(
-                lambda fv: build(fv, *light, along=axis_up), [sign * a for a in file_axes for sign in (1.0, -1.0)],
+                lambda fv: build(fv, *light, along=axis_up), _four_facings(file_axes),
                 detect_facing(samples_file, axis_up, file_axes)[0], predictor, check)
             fits = (max(info["facing_fit_iou"].values()), max(plain_info["facing_fit_iou"].values()))
             detected["frame_fit_iou"] = {"stood up or turned": fits[0], "along the file's axes": fits[1]}

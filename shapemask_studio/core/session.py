@@ -167,9 +167,7 @@ def load_session(data: bytes) -> SessionState:
     data = bytes(data)
     if not data:
         raise ShapeMaskError("the session file is empty")
-    if len(data) > MAX_SESSION_BYTES:
-        raise ShapeMaskError(f"the file is {len(data) / 2 ** 20:.0f} MB: too large for a session file (at most "
-                             f"{MAX_SESSION_BYTES >> 20} MB)")
+    check_session_size(len(data))
     members = _member_count(data)
     if members is not None and members > _MAX_MEMBERS:
         raise ShapeMaskError(f"not a ShapeMask session file: the archive holds more than {_MAX_MEMBERS} files "
@@ -217,6 +215,14 @@ def load_session(data: bytes) -> SessionState:
         if reference.size != len(ref) or not np.all(np.isfinite(reference)):
             raise ShapeMaskError("session file has malformed reference coefficients (not finite)")
     return SessionState(subjects=subjects, active=active, settings=settings, reference_coeffs=reference)
+
+
+def check_session_size(n_bytes: int) -> None:
+    """Raise :class:`ShapeMaskError` for a file of ``n_bytes`` too large to be a session (a reader asks before
+    reading it: read in part, it would be called truncated)."""
+    if n_bytes > MAX_SESSION_BYTES:
+        raise ShapeMaskError(f"the file is {n_bytes / 2 ** 20:.0f} MB: too large for a session file (at most "
+                             f"{MAX_SESSION_BYTES >> 20} MB)")
 
 
 def _member_count(data: bytes) -> int | None:

@@ -405,13 +405,9 @@ def test_a_ctrl_c_stops_a_branch_at_a_step_saved_and_it_resumes_to_the_same_weig
     monkeypatch.setattr(train, "shape_loss", ctrl_c_in_step_3)
     before = signal.getsignal(signal.SIGINT)
     cut = tmp_path / "cut"
-    try:
-        with pytest.raises(SystemExit) as stopped:
-            run_branch(BranchConfig(run_dir=str(cut), **cfg))
-    except KeyboardInterrupt:
-        pytest.fail("a Ctrl-C ended the training unsaved")
+    code = _exit_code_of_a_ctrl_c(lambda: run_branch(BranchConfig(run_dir=str(cut), **cfg)), "the training unsaved")
     monkeypatch.setattr(train, "shape_loss", real_loss)
-    assert stopped.value.code == EXIT_INCOMPLETE and signal.getsignal(signal.SIGINT) is before
+    assert code == EXIT_INCOMPLETE and signal.getsignal(signal.SIGINT) is before
     assert "stopped at step 3/" in capsys.readouterr().err
     assert torch.load(cut / "ckpt.pt", weights_only=True)["step"] == 3, "saved at the step it stopped at"
     run_branch(BranchConfig(run_dir=str(cut), **cfg))
@@ -893,13 +889,9 @@ def test_a_cut_off_joint_fit_resumes_to_the_same_head(tmp_path, monkeypatch, cap
         return real_lr(*args)
 
     monkeypatch.setattr(train, "lr_at", ctrl_c_in_epoch_3)
-    try:
-        with pytest.raises(SystemExit) as stopped:
-            run_joint(JointConfig(run_dir=str(cut), **cfg))
-    except KeyboardInterrupt:
-        pytest.fail("a Ctrl-C ended the fit with a traceback")
+    code = _exit_code_of_a_ctrl_c(lambda: run_joint(JointConfig(run_dir=str(cut), **cfg)), "the fit with a traceback")
     monkeypatch.setattr(train, "lr_at", real_lr)
-    assert stopped.value.code == train.EXIT_INCOMPLETE
+    assert code == train.EXIT_INCOMPLETE
     assert "stopped in epoch 3 of 4 (SIGINT); the 2 epochs before it saved" in capsys.readouterr().err
     run_joint(JointConfig(run_dir=str(cut), **cfg))
     assert "resumed after epoch 2 of 4" in capsys.readouterr().out
@@ -1005,3 +997,14 @@ def test_a_ctrl_c_reaching_a_loader_worker_is_left_to_the_trainer(monkeypatch, c
         monkeypatch.setattr(os, "getpid", lambda: parent)
         stop._handle(signal.SIGINT, None)
         assert stop.signal == "SIGINT" and "stopping after the step" in capsys.readouterr().err
+
+
+def _exit_code_of_a_ctrl_c(run, ended: str):
+    """The exit code with which ``run()``, sent a Ctrl-C on the way, stops (it must stop with one, not let the
+    KeyboardInterrupt through: that would have ended ``ended``)."""
+    try:
+        with pytest.raises(SystemExit) as stopped:
+            run()
+    except KeyboardInterrupt:
+        pytest.fail(f"a Ctrl-C ended {ended}")
+    return stopped.value.code
